@@ -1,0 +1,47 @@
+# Every target works on a fresh machine that has only python3: the virtual environment is
+# created and filled on first use, and again whenever pyproject.toml changes.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-dev
+DEMO   := out/demo
+
+.PHONY: test demo bench lint format clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $@
+
+test: $(STAMP)  ## the tests (CPU, seconds each); slow ones are left to `make bench`
+	$(BIN)/python -m pytest -m "not slow"
+
+demo: $(STAMP)  ## the main job, end to end on embedded defaults
+	mkdir -p $(DEMO)
+	$(BIN)/cropfollow camera default --out $(DEMO)/camera.json
+	$(BIN)/cropfollow camera show $(DEMO)/camera.json
+	$(BIN)/cropfollow gt synth --count 200 --noise-px 1 --seed 1 \
+		--out $(DEMO)/annotations.jsonl --truth $(DEMO)/truth.csv
+	$(BIN)/cropfollow label $(DEMO)/annotations.jsonl --camera $(DEMO)/camera.json \
+		--out $(DEMO)/labels.csv
+	$(BIN)/cropfollow gt figure --camera $(DEMO)/camera.json --out $(DEMO)/ground_truthing.png
+	$(BIN)/cropfollow gt check --count 500 --noise-px 1 --seed 0
+	@echo "demo outputs are in $(DEMO)/"
+
+bench: $(STAMP)  ## benchmarks and slow tests
+	$(BIN)/cropfollow bench label
+	$(BIN)/python -m pytest -m slow; rc=$$?; [ $$rc -eq 0 ] || [ $$rc -eq 5 ]
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .ruff_cache *.egg-info

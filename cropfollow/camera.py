@@ -1,0 +1,373 @@
+"""Pinhole camera, camera pose over the ground, and rotation homographies H = K R K⁻¹.
+
+Frames (DESIGN.md, "Conventions"):
+
+- Image: x right, y down; integer coordinates are pixel centres, (0, 0) is the centre of the
+  top-left pixel, so the image area spans [-0.5, width - 0.5] x [-0.5, height - 0.5].
+- Camera frame C: X right, Y down, Z forward (optical axis). x = fx X/Z + cx, y = fy Y/Z + cy.
+- Row frame W (the ground truth's world): origin on the ground below the camera centre,
+  x along the crop rows (forward), y left, z up (REP 103).
+- Level frame L: at the camera centre, X right, Y down (along gravity), Z forward and
+  horizontal, turned by the heading φ about the vertical.
+
+A camera pose is (height, roll, pitch, yaw) of the camera over flat ground:
+
+- ``yaw_deg`` = heading φ: the yaw of the optical axis relative to the rows, counter-clockwise
+  (to the left) positive; the rows' vanishing point then lies right of centre.
+- ``pitch_deg`` = θ: the angle of the optical axis below horizontal (down positive).
+- ``roll_deg`` = α: rotation of the camera about its optical axis, right-hand about the
+  forward axis, i.e. positive when the camera's right side goes down (REP 103 roll). The
+  horizon then rises to the right in the image.
+
+With those, a vector v_L in the level frame has camera coordinates
+v_C = Rz(-α) · Rx(θ) · v_L, and the row direction is v_L = (sin φ, 0, cos φ).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+# TerraSentia's front OV2710 camera (720p), calibrated at 832x468 (16:9). Only fx, cx and cy
+# were reported; square pixels (fy = fx) are assumed. Lens distortion is not modelled.
+OV2710_832X468_FX_PX = 342.69  # issue 2, TerraSentia calibration
+OV2710_832X468_CX_PX = 407.9  # issue 2, TerraSentia calibration
+OV2710_832X468_CY_PX = 221.8  # issue 2, TerraSentia calibration
+MODEL_INPUT_WIDTH_PX = 320  # paper, "Perception Model": 320 x 240 RGB
+MODEL_INPUT_HEIGHT_PX = 240  # paper, "Perception Model"
+
+_CAMERA_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
+
+
+class CameraError(ValueError):
+    """A camera description that cannot be used; the message says what and how to fix it."""
+
+
+def rotation_x(angle_rad: float) -> FloatArray:
+    """Right-hand rotation about the X axis."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rotation_y(angle_rad: float) -> FloatArray:
+    """Right-hand rotation about the Y axis."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rotation_z(angle_rad: float) -> FloatArray:
+    """Right-hand rotation about the Z axis."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# Row frame (x fwd, y left, z up) → camera-convention axes before any rotation
+# (X right = -y, Y down = -z, Z forward = x).
+_CAMERA_AXES_FROM_ROW = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics in pixels for images of ``width`` x ``height``."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        for name in ("fx", "fy"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise CameraError(
+                    f"camera {name} must be a positive number of pixels, got {value!r}"
+                )
+        for name in ("cx", "cy"):
+            if not math.isfinite(getattr(self, name)):
+                raise CameraError(
+                    f"camera {name} must be a finite number, got {getattr(self, name)!r}"
+                )
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise CameraError(
+                    f"camera {name} must be a positive whole number of pixels, got {value!r}"
+                )
+
+    # -- construction and files -------------------------------------------------------------
+
+    @classmethod
+    def default(cls) -> Camera:
+        """The camera of the frames the model sees: TerraSentia's OV2710 at 320x240.
+
+        The 832x468 calibration is resized (not cropped) to 320x240, as a plain
+        ``cv2.resize(frame, (320, 240))`` does, so the whole field of view is kept and the
+        pixels become non-square: fx ≈ 131.80, fy ≈ 175.74, cx ≈ 156.58, cy ≈ 113.50.
+        """
+        native = cls(
+            fx=OV2710_832X468_FX_PX,
+            fy=OV2710_832X468_FX_PX,
+            cx=OV2710_832X468_CX_PX,
+            cy=OV2710_832X468_CY_PX,
+            width=832,
+            height=468,
+        )
+        return native.resized(MODEL_INPUT_WIDTH_PX, MODEL_INPUT_HEIGHT_PX)
+
+    @classmethod
+    def from_dict(cls, data: Any) -> Camera:
+        if not isinstance(data, dict):
+            raise CameraError(
+                f"a camera is a JSON object with keys {', '.join(_CAMERA_KEYS)}; got {type(data).__name__}"
+            )
+        missing = [k for k in _CAMERA_KEYS if k not in data]
+        if missing:
+            raise CameraError(
+                f"camera is missing {', '.join(missing)}; a camera file needs {', '.join(_CAMERA_KEYS)}"
+            )
+        unknown = sorted(set(data) - set(_CAMERA_KEYS) - {"comment"})
+        if unknown:
+            raise CameraError(
+                f"camera has unknown key(s) {', '.join(unknown)}; allowed: "
+                f"{', '.join(_CAMERA_KEYS)} and an optional comment"
+            )
+        values: dict[str, Any] = {}
+        for key in ("fx", "fy", "cx", "cy"):
+            value = data[key]
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise CameraError(f"camera {key} must be a number, got {value!r}")
+            values[key] = float(value)
+        for key in ("width", "height"):
+            value = data[key]
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            values[key] = value
+        return cls(**values)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Camera:
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise CameraError(f"cannot read camera file {path}: {exc.strerror or exc}") from exc
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise CameraError(f"camera file {path} is not valid JSON: {exc}") from exc
+        try:
+            return cls.from_dict(data)
+        except CameraError as exc:
+            raise CameraError(f"{path}: {exc}") from exc
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
+
+    def resized(self, width: int, height: int) -> Camera:
+        """The same camera after resizing its images to ``width`` x ``height``.
+
+        Pixel centres map as x' = (x + 0.5)·sx − 0.5 (OpenCV's resize convention).
+        """
+        sx, sy = width / self.width, height / self.height
+        return Camera(
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=(self.cx + 0.5) * sx - 0.5,
+            cy=(self.cy + 0.5) * sy - 0.5,
+            width=width,
+            height=height,
+        )
+
+    def cropped(self, x0: int, y0: int, width: int, height: int) -> Camera:
+        """The same camera after cropping its images to the window at (x0, y0)."""
+        if x0 < 0 or y0 < 0 or x0 + width > self.width or y0 + height > self.height:
+            raise CameraError(
+                f"crop window {width}x{height} at ({x0}, {y0}) does not fit in a "
+                f"{self.width}x{self.height} image"
+            )
+        return Camera(self.fx, self.fy, self.cx - x0, self.cy - y0, width, height)
+
+    # -- matrices -------------------------------------------------------------------------
+
+    @property
+    def K(self) -> FloatArray:  # noqa: N802 — K is the camera matrix's name everywhere
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def K_inv(self) -> FloatArray:  # noqa: N802
+        return np.array(
+            [
+                [1.0 / self.fx, 0.0, -self.cx / self.fx],
+                [0.0, 1.0 / self.fy, -self.cy / self.fy],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+
+    # -- projection -----------------------------------------------------------------------
+
+    def project(self, points_cam: ArrayLike) -> FloatArray:
+        """Camera-frame points (N, 3) → pixels (N, 2). Points at or behind Z = 0 give NaN."""
+        p = np.atleast_2d(np.asarray(points_cam, dtype=float))
+        z = p[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = np.where(z > 0, self.fx * p[:, 0] / z + self.cx, np.nan)
+            y = np.where(z > 0, self.fy * p[:, 1] / z + self.cy, np.nan)
+        return np.stack([x, y], axis=1)
+
+    def back_project(self, pixels: ArrayLike, depth: ArrayLike = 1.0) -> FloatArray:
+        """Pixels (N, 2) at depth Z (scalar or (N,)) → camera-frame points (N, 3)."""
+        px = np.atleast_2d(np.asarray(pixels, dtype=float))
+        z = np.broadcast_to(np.asarray(depth, dtype=float), (px.shape[0],))
+        x = (px[:, 0] - self.cx) / self.fx * z
+        y = (px[:, 1] - self.cy) / self.fy * z
+        return np.stack([x, y, z], axis=1)
+
+    def contains(self, pixels: ArrayLike, tol_px: float = 1e-6) -> NDArray[np.bool_]:
+        """Whether each pixel lies inside the image area [-0.5, w − 0.5] x [-0.5, h − 0.5]."""
+        px = np.atleast_2d(np.asarray(pixels, dtype=float))
+        lo = -0.5 - tol_px
+        return (
+            (px[:, 0] >= lo)
+            & (px[:, 0] <= self.width - 0.5 + tol_px)
+            & (px[:, 1] >= lo)
+            & (px[:, 1] <= self.height - 0.5 + tol_px)
+        )
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """The camera over flat ground, relative to the crop rows (see the module docstring)."""
+
+    height_m: float
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    yaw_deg: float = 0.0
+
+    def camera_from_level(self) -> FloatArray:
+        """R with v_C = R v_L: pitch down by θ, then roll by α about the optical axis."""
+        return rotation_z(-math.radians(self.roll_deg)) @ rotation_x(math.radians(self.pitch_deg))
+
+    def level_from_row(self) -> FloatArray:
+        """R with v_L = R v_W for a direction in the row frame (x fwd, y left, z up)."""
+        return rotation_y(math.radians(self.yaw_deg)) @ _CAMERA_AXES_FROM_ROW
+
+    def camera_from_row(self) -> FloatArray:
+        """R with v_C = R v_W."""
+        return self.camera_from_level() @ self.level_from_row()
+
+    def to_camera(self, points_row: ArrayLike) -> FloatArray:
+        """Row-frame points (N, 3), in metres, → camera-frame points (N, 3)."""
+        p = np.atleast_2d(np.asarray(points_row, dtype=float))
+        centre = np.array([0.0, 0.0, self.height_m])
+        return (p - centre) @ self.camera_from_row().T
+
+    def down_in_camera(self) -> FloatArray:
+        """Unit vector of gravity (the ground normal, pointing down) in the camera frame.
+
+        Equal to (sin α cos θ, cos α cos θ, sin θ).
+        """
+        return self.camera_from_level() @ np.array([0.0, 1.0, 0.0])
+
+
+# -- homographies --------------------------------------------------------------------------
+
+
+def rotation_homography(camera: Camera, rotation: ArrayLike) -> FloatArray:
+    """H = K R K⁻¹: the image of a camera turned by R about its centre (v' = R v)."""
+    return camera.K @ np.asarray(rotation, dtype=float) @ camera.K_inv
+
+
+def warp_points(homography: ArrayLike, points: ArrayLike) -> FloatArray:
+    """Apply H to pixels (N, 2); points sent to infinity come back as ±inf or NaN."""
+    p = np.atleast_2d(np.asarray(points, dtype=float))
+    h = np.column_stack([p, np.ones(len(p))]) @ np.asarray(homography, dtype=float).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return h[:, :2] / h[:, 2:3]
+
+
+def warp_line(homography: ArrayLike, line: ArrayLike) -> FloatArray:
+    """Apply H to a homogeneous line l (a x + b y + c = 0): l' = H⁻ᵀ l, scaled to |(a, b)| = 1."""
+    out = np.linalg.solve(np.asarray(homography, dtype=float).T, np.asarray(line, dtype=float))
+    return normalize_line(out)
+
+
+def warp_segments(homography: ArrayLike, segments: ArrayLike) -> FloatArray:
+    """Apply H to line segments (N, 2, 2) given by their endpoints."""
+    s = np.asarray(segments, dtype=float)
+    return warp_points(homography, s.reshape(-1, 2)).reshape(s.shape)
+
+
+def normalize_line(line: ArrayLike) -> FloatArray:
+    """Scale a homogeneous line so that (a, b) is a unit vector: a·x + b·y + c is a distance."""
+    v = np.asarray(line, dtype=float)
+    n = math.hypot(v[0], v[1])
+    if n == 0.0:
+        raise ValueError("the line at infinity has no direction in the image")
+    return v / n
+
+
+def line_through(p: ArrayLike, q: ArrayLike) -> FloatArray:
+    """The homogeneous line through two pixels, normalised (see ``normalize_line``)."""
+    a = np.array([p[0], p[1], 1.0], dtype=float)
+    b = np.array([q[0], q[1], 1.0], dtype=float)
+    return normalize_line(np.cross(a, b))
+
+
+def warp_image(
+    image: NDArray[Any],
+    homography: ArrayLike,
+    size: tuple[int, int] | None = None,
+    fill: float = 0.0,
+) -> NDArray[Any]:
+    """Warp an image (H, W[, C]) by H with bilinear sampling; ``size`` is (width, height).
+
+    Pure numpy, so that the domain package stays free of OpenCV; for frames in a hot loop use
+    ``cv2.warpPerspective`` with the same H.
+    """
+    src = np.asarray(image)
+    out_w, out_h = size if size is not None else (src.shape[1], src.shape[0])
+    h_inv = np.linalg.inv(np.asarray(homography, dtype=float))
+    ys, xs = np.mgrid[0:out_h, 0:out_w]
+    dst = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=0).astype(float)
+    s = h_inv @ dst
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sx = s[0] / s[2]
+        sy = s[1] / s[2]
+    valid = (s[2] > 0) & (sx >= 0) & (sx <= src.shape[1] - 1) & (sy >= 0) & (sy <= src.shape[0] - 1)
+    sx = np.where(valid, sx, 0.0)
+    sy = np.where(valid, sy, 0.0)
+    x0 = np.clip(np.floor(sx).astype(int), 0, src.shape[1] - 1)
+    y0 = np.clip(np.floor(sy).astype(int), 0, src.shape[0] - 1)
+    x1 = np.clip(x0 + 1, 0, src.shape[1] - 1)
+    y1 = np.clip(y0 + 1, 0, src.shape[0] - 1)
+    wx = sx - x0
+    wy = sy - y0
+    img = src.astype(float)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    wx = wx[:, None]
+    wy = wy[:, None]
+    top = img[y0, x0] * (1 - wx) + img[y0, x1] * wx
+    bottom = img[y1, x0] * (1 - wx) + img[y1, x1] * wx
+    values = top * (1 - wy) + bottom * wy
+    values[~valid] = fill
+    out = values.reshape(out_h, out_w, img.shape[2])
+    if src.ndim == 2:
+        out = out[:, :, 0]
+    if np.issubdtype(src.dtype, np.integer):
+        info = np.iinfo(src.dtype)
+        out = np.clip(np.rint(out), info.min, info.max)
+    return out.astype(src.dtype)

@@ -1,0 +1,146 @@
+"""Camera intrinsics, files, projection and homographies."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from cropfollow.camera import (
+    Camera,
+    CameraError,
+    CameraPose,
+    line_through,
+    rotation_homography,
+    rotation_x,
+    rotation_y,
+    rotation_z,
+    warp_image,
+    warp_line,
+    warp_points,
+)
+
+
+def test_default_camera_is_the_ov2710_calibration_resized_to_320x240() -> None:
+    cam = Camera.default()
+    assert (cam.width, cam.height) == (320, 240)
+    assert cam.fx == pytest.approx(342.69 * 320 / 832)
+    assert cam.fy == pytest.approx(342.69 * 240 / 468)
+    assert cam.cx == pytest.approx((407.9 + 0.5) * 320 / 832 - 0.5)
+    assert cam.cy == pytest.approx((221.8 + 0.5) * 240 / 468 - 0.5)
+    # Resizing keeps the field of view: the same ray hits the same relative image position.
+    native = Camera(342.69, 342.69, 407.9, 221.8, 832, 468)
+    ray = np.array([[0.3, -0.2, 1.0]])
+    a = native.project(ray)[0]
+    b = cam.project(ray)[0]
+    assert (b[0] + 0.5) / 320 == pytest.approx((a[0] + 0.5) / 832)
+    assert (b[1] + 0.5) / 240 == pytest.approx((a[1] + 0.5) / 468)
+
+
+def test_json_round_trip(tmp_path) -> None:
+    cam = Camera(300.0, 310.0, 160.2, 119.7, 320, 240)
+    path = tmp_path / "cam.json"
+    cam.save(path)
+    assert Camera.load(path) == cam
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"fx": 1, "fy": 1, "cx": 1, "cy": 1, "width": 320}, "missing height"),
+        ({"fx": 1, "fy": 1, "cx": 1, "cy": 1, "width": 320, "height": 240, "k1": 0}, "unknown key"),
+        (
+            {"fx": -1, "fy": 1, "cx": 1, "cy": 1, "width": 320, "height": 240},
+            "fx must be a positive",
+        ),
+        (
+            {"fx": "a", "fy": 1, "cx": 1, "cy": 1, "width": 320, "height": 240},
+            "fx must be a number",
+        ),
+        (
+            {"fx": 1, "fy": 1, "cx": 1, "cy": 1, "width": 32.5, "height": 240},
+            "width must be a positive whole",
+        ),
+    ],
+)
+def test_bad_camera_files_are_refused_with_the_key_named(tmp_path, data, message) -> None:
+    path = tmp_path / "cam.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(CameraError, match=message):
+        Camera.load(path)
+
+
+def test_missing_or_broken_camera_file(tmp_path) -> None:
+    with pytest.raises(CameraError, match="cannot read camera file"):
+        Camera.load(tmp_path / "nope.json")
+    (tmp_path / "bad.json").write_text("{fx: 1")
+    with pytest.raises(CameraError, match="not valid JSON"):
+        Camera.load(tmp_path / "bad.json")
+
+
+def test_project_and_back_project_round_trip_with_non_square_pixels() -> None:
+    cam = Camera(131.8, 175.7, 156.6, 113.5, 320, 240)
+    rng = np.random.default_rng(1)
+    pts = np.column_stack([rng.uniform(-2, 2, 50), rng.uniform(-1, 1, 50), rng.uniform(0.5, 9, 50)])
+    px = cam.project(pts)
+    np.testing.assert_allclose(cam.back_project(px, pts[:, 2]), pts, atol=1e-12)
+    assert np.all(np.isnan(cam.project([[0.0, 0.0, -1.0]])))
+
+
+def test_pose_conventions_match_design() -> None:
+    cam = Camera.default()
+    far_ahead = [[1.0e4, 0.0, 1.6]]  # a point far along the row at about camera height
+    # Heading φ > 0 (turned left): the row's vanishing point lies right of centre.
+    px = cam.project(CameraPose(0.4, yaw_deg=10.0).to_camera(far_ahead))[0]
+    assert px[0] > cam.cx + 20
+    assert math.degrees(math.atan((px[0] - cam.cx) / cam.fx)) == pytest.approx(10.0, abs=1e-3)
+    # Pitch down: the horizon is above the principal point.
+    px = cam.project(CameraPose(0.4, pitch_deg=10.0).to_camera([[1.0e6, 0.0, 0.4]]))[0]
+    assert px[1] == pytest.approx(cam.cy - cam.fy * math.tan(math.radians(10.0)), abs=1e-3)
+    # Roll > 0 (right side down): the horizon rises to the right.
+    pose = CameraPose(0.4, roll_deg=5.0)
+    left_far, right_far = cam.project(pose.to_camera([[1e6, 3e5, 0.4], [1e6, -3e5, 0.4]]))
+    assert right_far[1] < left_far[1]
+    # The left row (y > 0 in the row frame) appears left of the right row.
+    near_left, near_right = cam.project(
+        CameraPose(0.4, pitch_deg=15).to_camera([[2, 0.3, 0], [2, -0.4, 0]])
+    )
+    assert near_left[0] < cam.cx < near_right[0]
+    # Gravity in the camera frame: (sin α cos θ, cos α cos θ, sin θ).
+    a, t = math.radians(7.0), math.radians(20.0)
+    np.testing.assert_allclose(
+        CameraPose(0.4, 7.0, 20.0, 13.0).down_in_camera(),
+        [math.sin(a) * math.cos(t), math.cos(a) * math.cos(t), math.sin(t)],
+        atol=1e-12,
+    )
+
+
+def test_rotation_homography_maps_rays_like_the_rotation() -> None:
+    cam = Camera(131.8, 175.7, 156.6, 113.5, 320, 240)
+    rot = rotation_z(0.1) @ rotation_x(-0.3) @ rotation_y(0.2)
+    rays = np.array([[0.1, 0.2, 1.0], [-0.4, 0.1, 1.0], [0.3, -0.3, 1.0]])
+    before = cam.project(rays)
+    after = cam.project(rays @ rot.T)
+    np.testing.assert_allclose(warp_points(rotation_homography(cam, rot), before), after, atol=1e-9)
+
+
+def test_warp_line_keeps_points_on_lines() -> None:
+    cam = Camera.default()
+    h = rotation_homography(cam, rotation_z(0.2) @ rotation_x(0.1))
+    p, q = np.array([10.0, 200.0]), np.array([250.0, 40.0])
+    line = warp_line(h, line_through(p, q))
+    for point in warp_points(h, [p, q, (p + q) / 2]):
+        assert abs(line @ np.array([point[0], point[1], 1.0])) < 1e-9
+
+
+def test_warp_image_moves_content_like_warp_points() -> None:
+    img = np.zeros((60, 80), np.uint8)
+    img[20:24, 30:34] = 255
+    shift = np.array([[1.0, 0.0, 7.0], [0.0, 1.0, -5.0], [0.0, 0.0, 1.0]])
+    out = warp_image(img, shift)
+    ys, xs = np.nonzero(out > 128)
+    assert (xs.min(), xs.max(), ys.min(), ys.max()) == (37, 40, 15, 18)
+    rgb = np.dstack([img, img // 2, img // 4])
+    assert warp_image(rgb, shift).shape == rgb.shape
