@@ -1,0 +1,445 @@
+"""Procedural crop fields: row centre lines, plants as stalks and leaves, weeds, terrain.
+
+World frame: x east along the start of the rows, y north (left of a robot driving along
++x), z up, metres. The robot drives the middle lane; its centre line is the curve c(s)
+parametrised by arc length s, with tangent heading θ(s) and curvature κ(s):
+
+- straight: κ = 0;  arc: κ = 1/R (turning left);  S-curve: κ(s) = sin(2πs/P)/R.
+
+Every row is an offset curve c(s) + o_i(s)·n(s), n the left normal, o_i its lateral offset
+(nominal spacing, a per-row jitter and a slow wander). Everything the renderer draws is a
+*primitive*: a polyline of ``SPINE_POINTS`` points in the world with a width in metres and
+a palette colour; stalks are straight primitives, leaves arch. Primitives are sorted by s so
+that a frame takes the visible ones as one slice.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+CENTRE_DS_M = 0.02  # sampling step of the centre line
+ROW_START_M = -2.0  # rows start a little behind s = 0 so the first frames see plants
+SPINE_POINTS = 5
+TEXTURE_PX = 512  # ground texture tile, periodic
+TEXTURE_RES_M = 0.008  # metres per texture pixel: a 4.1 m tile
+WANDER_WAVELENGTH_M = 9.0  # rows wander slowly, as a planter drifts
+
+# Palette indices. Colours are BGR; the renderer scales them by the frame's lighting.
+PALETTE_BGR = np.array(
+    [
+        # corn leaves: dark, mid, light, sunlit, yellowing
+        (38, 92, 52), (44, 120, 66), (60, 150, 88), (92, 190, 130), (70, 160, 150),
+        # corn stalks: green, pale, brown base
+        (60, 150, 110), (95, 175, 150), (60, 95, 115),
+        # soybean leaves: dark, mid, light, sunlit
+        (40, 105, 60), (48, 135, 78), (70, 165, 110), (110, 205, 160),
+        # weeds: bright yellow-green, mid
+        (60, 185, 150), (50, 150, 110),
+        # tassel
+        (120, 180, 200),
+    ],
+    dtype=np.float32,
+)
+CORN_LEAF = (0, 1, 2, 3, 4)
+CORN_STALK = (5, 6, 7)
+SOY_LEAF = (8, 9, 10, 11)
+WEED = (12, 13)
+TASSEL = 14
+
+
+@dataclass(frozen=True)
+class CentreLine:
+    """The lane's centre line sampled every CENTRE_DS_M: arc length, position, heading."""
+
+    s: FloatArray
+    x: FloatArray
+    y: FloatArray
+    heading: FloatArray
+    curvature: FloatArray
+
+    def at(self, s: FloatArray | float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Position and heading at arc length s (linear interpolation)."""
+        return (
+            np.interp(s, self.s, self.x),
+            np.interp(s, self.s, self.y),
+            np.interp(s, self.s, self.heading),
+        )
+
+    def locate(self, x: float, y: float) -> tuple[float, float, float]:
+        """(s, lateral offset e, tangent heading) of the nearest centre-line point; e left +."""
+        d2 = (self.x - x) ** 2 + (self.y - y) ** 2
+        i = int(np.argmin(d2))
+        # Refine on the segment next to the nearest sample.
+        j = min(max(i, 1), len(self.s) - 1)
+        x0, y0, x1, y1 = self.x[j - 1], self.y[j - 1], self.x[j], self.y[j]
+        dx, dy = x1 - x0, y1 - y0
+        t = ((x - x0) * dx + (y - y0) * dy) / (dx * dx + dy * dy)
+        if i == j and t > 1.0 and j + 1 < len(self.s):
+            j += 1
+            x0, y0, x1, y1 = self.x[j - 1], self.y[j - 1], self.x[j], self.y[j]
+            dx, dy = x1 - x0, y1 - y0
+            t = ((x - x0) * dx + (y - y0) * dy) / (dx * dx + dy * dy)
+        s = self.s[j - 1] + t * (self.s[j] - self.s[j - 1])
+        heading = math.atan2(dy, dx)
+        px, py = x0 + t * dx, y0 + t * dy
+        e = -(x - px) * math.sin(heading) + (y - py) * math.cos(heading)
+        return float(s), float(e), heading
+
+
+def centre_line(scenario: Scenario) -> CentreLine:
+    rows = scenario.rows
+    s = np.arange(ROW_START_M - 1.0, rows.length_m + 5.0 + CENTRE_DS_M, CENTRE_DS_M)
+    if rows.shape == "straight":
+        kappa = np.zeros_like(s)
+    elif rows.shape == "arc":
+        kappa = np.full_like(s, 1.0 / rows.curve_radius_m)
+    else:
+        kappa = np.sin(2 * np.pi * s / rows.s_period_m) / rows.curve_radius_m
+    kappa = np.where(s < 0, 0.0, kappa)  # the headland before the row start is straight
+    heading = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * CENTRE_DS_M)])
+    heading -= np.interp(0.0, s, heading)
+    x = np.concatenate([[0.0], np.cumsum(np.cos(0.5 * (heading[1:] + heading[:-1])) * CENTRE_DS_M)])
+    y = np.concatenate([[0.0], np.cumsum(np.sin(0.5 * (heading[1:] + heading[:-1])) * CENTRE_DS_M)])
+    x -= np.interp(0.0, s, x)
+    y -= np.interp(0.0, s, y)
+    return CentreLine(s, x, y, heading, kappa)
+
+
+@dataclass(frozen=True)
+class Terrain:
+    """Smooth random roll and pitch of the ground under the robot, as functions of (s, e)."""
+
+    roll_amp_rad: FloatArray
+    pitch_amp_rad: FloatArray
+    wavenumber: FloatArray  # rad/m
+    phase_roll: FloatArray
+    phase_pitch: FloatArray
+    lateral_wavenumber: FloatArray
+
+    def attitude(self, s: float, e: float) -> tuple[float, float]:
+        """(roll, pitch) in radians of the ground at (s, e)."""
+        arg = self.wavenumber * s + self.lateral_wavenumber * e
+        roll = float(np.sum(self.roll_amp_rad * np.sin(arg + self.phase_roll)))
+        pitch = float(np.sum(self.pitch_amp_rad * np.sin(arg + self.phase_pitch)))
+        return roll, pitch
+
+
+def terrain(scenario: Scenario, rng: np.random.Generator) -> Terrain:
+    g = scenario.ground
+    n = 6
+    # Wavelengths spread around the typical bump length; amplitudes so that the std matches.
+    wavelengths = g.roughness_wavelength_m * np.exp(rng.uniform(-0.8, 0.8, n))
+    weights = rng.uniform(0.5, 1.0, n)
+    weights /= np.sqrt(np.sum(weights**2) / 2.0)  # Σ a²/2 = 1: unit std
+    return Terrain(
+        roll_amp_rad=math.radians(g.roughness_roll_deg) * weights,
+        pitch_amp_rad=math.radians(g.roughness_pitch_deg) * weights[::-1],
+        wavenumber=2 * np.pi / wavelengths,
+        phase_roll=rng.uniform(0, 2 * np.pi, n),
+        phase_pitch=rng.uniform(0, 2 * np.pi, n),
+        lateral_wavenumber=rng.uniform(-2.0, 2.0, n),
+    )
+
+
+@dataclass(frozen=True)
+class Primitives:
+    """Polylines to draw, sorted by the arc length ``s`` of the plant they belong to."""
+
+    points: NDArray[np.float32]  # (N, SPINE_POINTS, 3) world metres
+    width_m: NDArray[np.float32]  # (N,)
+    colour: NDArray[np.int16]  # (N,) palette index
+    s: NDArray[np.float64]  # (N,) sort key for culling
+    lod_rank: NDArray[np.float32]  # (N,) uniform in [0, 1): far away, only the lowest ranks are drawn
+    row: NDArray[np.int8]  # (N,) row index, -1 for weeds in the lanes
+    straight: NDArray[np.bool_]  # (N,) a straight segment (stalks, soybean leaflets): drawn end to end
+
+
+@dataclass(frozen=True)
+class Field:
+    """A generated field: geometry for the renderer, truth for labels, obstacles for contact."""
+
+    scenario: Scenario
+    centre: CentreLine
+    row_offsets_m: FloatArray  # (K,) nominal offset of each row from the lane centre, left +
+    row_wander: FloatArray  # (K, 3): amplitude m, wavenumber rad/m, phase
+    left_row: int  # index of the row left of the robot's lane
+    right_row: int
+    primitives: Primitives
+    stalk_xy: FloatArray  # (P, 2) plant bases, for contact and LiDAR
+    stalk_radius_m: FloatArray  # (P,)
+    stalk_height_m: FloatArray  # (P,)
+    stalk_s: FloatArray  # (P,) sorted
+    ground_texture: NDArray[np.uint8]  # (TEXTURE_PX, TEXTURE_PX, 3) BGR, periodic
+    terrain: Terrain
+
+    def row_offset(self, row: int, s: FloatArray | float) -> FloatArray:
+        amp, k, phase = self.row_wander[row]
+        return self.row_offsets_m[row] + amp * np.sin(k * np.asarray(s) + phase)
+
+    def lane_distances(self, s: float, e: float) -> tuple[float, float]:
+        """(d_L, d_R): perpendicular distances from a point at (s, e) to the lane's rows."""
+        return (
+            float(self.row_offset(self.left_row, s)) - e,
+            e - float(self.row_offset(self.right_row, s)),
+        )
+
+    @property
+    def row_end_m(self) -> float:
+        return self.scenario.rows.length_m
+
+
+def _plant_positions(spacing: float, jitter: float, start: float, end: float, rng: np.random.Generator) -> FloatArray:
+    n = int((end - start) / spacing * 1.3) + 10
+    steps = spacing * np.clip(1.0 + jitter * rng.standard_normal(n), 0.3, 3.0)
+    s = start + rng.uniform(0, spacing) + np.cumsum(steps)
+    return s[s < end]
+
+
+def _gap_mask(s: FloatArray, scenario: Scenario, rng: np.random.Generator) -> NDArray[np.bool_]:
+    """True where a plant survives (outside every emergence gap)."""
+    g = scenario.gaps
+    keep = np.ones(len(s), dtype=bool)
+    length = scenario.rows.length_m - ROW_START_M
+    for rate, lo, hi in ((g.rate_per_m, g.length_min_m, g.length_max_m), (g.long_rate_per_m, g.long_length_min_m, g.long_length_max_m)):
+        count = rng.poisson(rate * length)
+        starts = rng.uniform(ROW_START_M, scenario.rows.length_m, count)
+        lengths = rng.uniform(lo, hi, count)
+        for a, b in zip(starts, starts + lengths, strict=True):
+            keep &= ~((s >= a) & (s < b))
+    return keep
+
+
+def _world(centre: CentreLine, s: FloatArray, lateral: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    x, y, h = centre.at(s)
+    return x - lateral * np.sin(h), y + lateral * np.cos(h), h
+
+
+def _arch(base: FloatArray, azimuth: FloatArray, length: FloatArray, rise: FloatArray, droop: FloatArray) -> FloatArray:
+    """Leaf spines: from ``base`` (N, 3) out along ``azimuth``, rising then arching down."""
+    n = len(base)
+    pts = np.empty((n, SPINE_POINTS, 3), dtype=np.float64)
+    pts[:, 0] = base
+    seg = length / (SPINE_POINTS - 1)
+    for j in range(1, SPINE_POINTS):
+        t = (j - 0.5) / (SPINE_POINTS - 1)
+        elev = rise - droop * (0.5 * np.pi + rise) * t**1.5
+        step = np.stack([np.cos(elev) * np.cos(azimuth), np.cos(elev) * np.sin(azimuth), np.sin(elev)], axis=1)
+        pts[:, j] = pts[:, j - 1] + seg[:, None] * step
+    pts[:, :, 2] = np.maximum(pts[:, :, 2], 0.005)  # a leaf tip rests on the ground at worst
+    return pts
+
+
+def _straight(a: FloatArray, b: FloatArray) -> FloatArray:
+    t = np.linspace(0.0, 1.0, SPINE_POINTS)[None, :, None]
+    return a[:, None, :] + t * (b - a)[:, None, :]
+
+
+def generate_field(scenario: Scenario) -> Field:
+    """Build the field of a scenario; the same scenario (and seed) gives the same field."""
+    rng = np.random.default_rng(scenario.seed)
+    crop, rows = scenario.crop, scenario.rows
+    centre = centre_line(scenario)
+    k = rows.count
+    nominal = (np.arange(k) - (k - 1) / 2.0) * crop.row_spacing_m
+    right_row = (k - 1) // 2  # the lane is between the middle rows (left of centre when odd)
+    left_row = right_row + 1
+    nominal = nominal - 0.5 * (nominal[left_row] + nominal[right_row])
+    offsets = nominal + crop.row_spacing_jitter_m * rng.standard_normal(k)
+    wander = np.column_stack(
+        [
+            crop.row_wander_m * rng.uniform(0.3, 1.0, k),
+            2 * np.pi / (WANDER_WAVELENGTH_M * rng.uniform(0.6, 1.6, k)),
+            rng.uniform(0, 2 * np.pi, k),
+        ]
+    )
+
+    prim_pts: list[FloatArray] = []
+    prim_w: list[FloatArray] = []
+    prim_c: list[NDArray[np.int16]] = []
+    prim_s: list[FloatArray] = []
+    prim_row: list[NDArray[np.int8]] = []
+    prim_straight: list[NDArray[np.bool_]] = []
+    stalk_xy, stalk_r, stalk_h, stalk_s = [], [], [], []
+
+    def add(points: FloatArray, width: FloatArray, colour: NDArray[np.int_], s: FloatArray, row: int) -> None:
+        prim_row.append(np.full(len(points), row, np.int8))
+        chord = points[:, -1] - points[:, 0]
+        mid = points[:, SPINE_POINTS // 2] - points[:, 0]
+        off = np.linalg.norm(np.cross(chord, mid), axis=1) / np.maximum(np.linalg.norm(chord, axis=1), 1e-9)
+        prim_straight.append(off < 1e-4)
+        prim_pts.append(points)
+        prim_w.append(width)
+        prim_c.append(colour.astype(np.int16))
+        prim_s.append(s)
+
+    for row in range(k):
+        s = _plant_positions(crop.plant_spacing_m, crop.plant_spacing_jitter, ROW_START_M, rows.length_m, rng)
+        s = s[_gap_mask(s, scenario, rng)]
+        n = len(s)
+        if n == 0:
+            continue
+        amp, kw, ph = wander[row]
+        lateral = offsets[row] + amp * np.sin(kw * s + ph) + crop.plant_offset_m * rng.standard_normal(n)
+        x, y, tangent = _world(centre, s, lateral)
+        height = crop.plant_height_m * np.clip(1 + crop.plant_height_jitter * rng.standard_normal(n), 0.3, 2.0)
+        base = np.column_stack([x, y, np.zeros(n)])
+        stalk_xy.append(np.column_stack([x, y]))
+        stalk_r.append(np.full(n, 0.5 * crop.stalk_diameter_m))
+        stalk_s.append(s)
+        # The side of the lane this row's leaves face: across the row, towards both lanes.
+        across = tangent + 0.5 * np.pi
+        if crop.kind == "corn":
+            lean = rng.normal(0, 0.03, (n, 2))
+            top = base + np.column_stack([lean[:, 0] * height, lean[:, 1] * height, height])
+            stalk_h.append(height)
+            colour = np.where(rng.random(n) < 0.5, CORN_STALK[0], CORN_STALK[1])
+            if scenario.crop.growth_stage == "late":
+                # Brown lower third, green above: two primitives per stalk.
+                mid = base + (top - base) * 0.3
+                add(_straight(base, mid), np.full(n, crop.stalk_diameter_m * 1.2), np.full(n, CORN_STALK[2]), s, row)
+                add(_straight(mid, top), np.full(n, crop.stalk_diameter_m), colour, s, row)
+                tassel_top = top + np.column_stack([rng.normal(0, 0.05, n), rng.normal(0, 0.05, n), np.full(n, 0.25)])
+                add(_straight(top, tassel_top), np.full(n, 0.012), np.full(n, TASSEL), s, row)
+            else:
+                add(_straight(base, top), np.full(n, crop.stalk_diameter_m), colour, s, row)
+            m = crop.leaves_per_plant
+            u = (np.arange(m) + 0.5) / m
+            frac = np.clip(0.12 + 0.78 * u[None, :] + rng.normal(0, 0.03, (n, m)), 0.05, 0.95)
+            attach = base[:, None, :] + (top - base)[:, None, :] * frac[:, :, None]
+            plant_az = across[:, None] + (1 - crop.leaf_across_row) * rng.uniform(-0.5 * np.pi, 0.5 * np.pi, (n, 1))
+            az = plant_az + np.pi * (np.arange(m)[None, :] % 2) + rng.normal(0, 0.35, (n, m))
+            # Middle leaves are the longest; the youngest at the top are short.
+            profile = 0.55 + 0.45 * np.sin(np.pi * np.clip(u * 1.15, 0, 1))[None, :]
+            length = crop.leaf_length_m * profile * np.clip(1 + 0.15 * rng.standard_normal((n, m)), 0.5, 1.5)
+            rise = np.radians(crop.leaf_rise_deg) + rng.normal(0, 0.15, (n, m))
+            droop = crop.leaf_droop * np.clip(1 + 0.2 * rng.standard_normal((n, m)), 0.3, 1.7)
+            spines = _arch(attach.reshape(-1, 3), az.ravel(), length.ravel(), rise.ravel(), droop.ravel())
+            # Higher leaves catch more light.
+            shade = np.clip((frac.ravel() * 3.2 + rng.normal(0, 0.7, n * m)).astype(int), 0, 3)
+            yellow = rng.random(n * m) < 0.04
+            colour = np.where(yellow, CORN_LEAF[4], np.asarray(CORN_LEAF)[shade])
+            width = crop.leaf_width_m * np.clip(1 + 0.15 * rng.standard_normal(n * m), 0.5, 1.5)
+            add(spines, width, colour, np.repeat(s, m), row)
+        else:  # soybean: a bushy clump of broad leaflets on short stems
+            stalk_h.append(height * 0.7)
+            m = crop.leaves_per_plant
+            stems_top = base + np.column_stack([rng.normal(0, 0.02, n), rng.normal(0, 0.02, n), height * 0.7])
+            add(_straight(base, stems_top), np.full(n, crop.stalk_diameter_m), np.full(n, CORN_STALK[0]), s, row)
+            # Leaflets on a dome around the plant, reaching further across the row.
+            az = rng.uniform(0, 2 * np.pi, (n, m))
+            reach = height[:, None] * (0.25 + 0.5 * rng.random((n, m))) * (1 + crop.leaf_across_row * np.abs(np.cos(az - across[:, None])))
+            z = height[:, None] * np.clip(0.45 + 0.55 * np.sqrt(rng.random((n, m))) - 0.3 * (reach / (height[:, None] + 1e-9)) ** 2, 0.05, 1.0)
+            centre_pts = base[:, None, :] + np.stack([reach * np.cos(az), reach * np.sin(az), z], axis=2)
+            leaf_dir = az + rng.normal(0, 0.6, (n, m))
+            tilt = rng.normal(0, 0.3, (n, m))
+            half = 0.5 * crop.leaf_length_m * np.clip(1 + 0.2 * rng.standard_normal((n, m)), 0.5, 1.5)
+            d = np.stack([np.cos(leaf_dir) * np.cos(tilt), np.sin(leaf_dir) * np.cos(tilt), np.sin(tilt)], axis=2)
+            a = (centre_pts - half[:, :, None] * d).reshape(-1, 3)
+            b = (centre_pts + half[:, :, None] * d).reshape(-1, 3)
+            spines = _straight(a, b)
+            spines[:, :, 2] = np.maximum(spines[:, :, 2], 0.005)
+            shade = np.clip((z / (height[:, None] + 1e-9) * 3.0 + rng.normal(0, 0.6, (n, m))).astype(int), 0, 3).ravel()
+            width = crop.leaf_width_m * np.clip(1 + 0.2 * rng.standard_normal(n * m), 0.5, 1.5)
+            add(spines, width, np.asarray(SOY_LEAF)[shade], np.repeat(s, m), row)
+
+    # Weeds: low rosettes in the lanes.
+    g = scenario.ground
+    lane_area = (rows.length_m - ROW_START_M) * crop.row_spacing_m * max(k - 1, 1)
+    n_weeds = rng.poisson(g.weeds_per_m2 * lane_area)
+    if n_weeds:
+        s = rng.uniform(ROW_START_M, rows.length_m, n_weeds)
+        lane = rng.integers(0, max(k - 1, 1), n_weeds)
+        mid = 0.5 * (offsets[lane] + offsets[np.minimum(lane + 1, k - 1)])
+        lateral = mid + rng.uniform(-0.32, 0.32, n_weeds) * crop.row_spacing_m
+        x, y, _ = _world(centre, s, lateral)
+        m = 4  # leaves per weed rosette
+        base = np.repeat(np.column_stack([x, y, np.full(n_weeds, 0.01)]), m, axis=0)
+        h = g.weed_height_m * np.clip(1 + 0.3 * rng.standard_normal(n_weeds), 0.3, 2.0)
+        length = np.repeat(h * 1.2, m) * rng.uniform(0.6, 1.0, n_weeds * m)
+        spines = _arch(base, rng.uniform(0, 2 * np.pi, n_weeds * m), length, rng.uniform(0.5, 1.2, n_weeds * m), np.full(n_weeds * m, 0.6))
+        add(spines, np.repeat(np.maximum(h * 0.12, 0.01), m), rng.choice(np.asarray(WEED), n_weeds * m), np.repeat(s, m), -1)
+
+    points = np.concatenate(prim_pts).astype(np.float32)
+    s_all = np.concatenate(prim_s)
+    order = np.argsort(s_all, kind="stable")
+    primitives = Primitives(
+        points=points[order],
+        width_m=np.concatenate(prim_w).astype(np.float32)[order],
+        colour=np.concatenate(prim_c)[order],
+        s=s_all[order],
+        lod_rank=rng.random(len(order)).astype(np.float32),
+        row=np.concatenate(prim_row)[order],
+        straight=np.concatenate(prim_straight)[order],
+    )
+    st_s = np.concatenate(stalk_s)
+    st_order = np.argsort(st_s, kind="stable")
+    return Field(
+        scenario=scenario,
+        centre=centre,
+        row_offsets_m=offsets,
+        row_wander=wander,
+        left_row=left_row,
+        right_row=right_row,
+        primitives=primitives,
+        stalk_xy=np.concatenate(stalk_xy)[st_order],
+        stalk_radius_m=np.concatenate(stalk_r)[st_order],
+        stalk_height_m=np.concatenate(stalk_h)[st_order],
+        stalk_s=st_s[st_order],
+        ground_texture=ground_texture(scenario, rng),
+        terrain=terrain(scenario, rng),
+    )
+
+
+def _periodic_noise(rng: np.random.Generator, size: int, scale_px: float) -> NDArray[np.float32]:
+    """Zero-mean, unit-std noise smoothed over ``scale_px``, periodic over the tile."""
+    white = rng.standard_normal((size, size))
+    f = np.fft.fftfreq(size)
+    kx, ky = np.meshgrid(f, f)
+    filt = np.exp(-0.5 * (kx**2 + ky**2) * (2 * np.pi * scale_px) ** 2)
+    out = np.real(np.fft.ifft2(np.fft.fft2(white) * filt))
+    return ((out - out.mean()) / (out.std() + 1e-12)).astype(np.float32)
+
+
+def ground_texture(scenario: Scenario, rng: np.random.Generator) -> NDArray[np.uint8]:
+    """A periodic tile of soil, clods, residue and (in sun) canopy shadow, BGR uint8."""
+    import cv2
+
+    g, light = scenario.ground, scenario.lighting
+    size = TEXTURE_PX
+    dry = np.array([118, 140, 165], np.float32)  # BGR light brown
+    wet = np.array([48, 62, 82], np.float32)
+    soil = dry + (wet - dry) * g.soil_moisture
+    n = 0.55 * _periodic_noise(rng, size, 18) + 0.3 * _periodic_noise(rng, size, 4) + 0.25 * _periodic_noise(rng, size, 1.0)
+    tex = soil[None, None, :] * (1.0 + 0.16 * n[:, :, None])
+    # Clods and stones: small bright and dark specks.
+    specks = rng.random((size, size)) < 0.004
+    tex[specks] *= rng.choice([0.6, 1.35], int(specks.sum()))[:, None]
+    img = np.clip(tex, 0, 255).astype(np.uint8)
+    # Residue: stalk and leaf fragments, drawn in each periodic copy so the tile wraps.
+    count = int(g.residue_cover * 900)
+    residue_colours = np.array([[130, 165, 185], [150, 180, 196], [105, 130, 150]], np.float32)
+    for _ in range(count):
+        length = rng.uniform(8, 45)
+        angle = rng.uniform(0, np.pi)
+        x0, y0 = rng.uniform(0, size, 2)
+        x1, y1 = x0 + length * np.cos(angle), y0 + length * np.sin(angle)
+        colour = tuple(float(c) for c in residue_colours[rng.integers(0, 3)] * rng.uniform(0.85, 1.1))
+        thick = int(rng.integers(1, 4))
+        for ox in (-size, 0, size):
+            for oy in (-size, 0, size):
+                cv2.line(img, (int(x0 + ox), int(y0 + oy)), (int(x1 + ox), int(y1 + oy)), colour, thick)
+    # Shadows of leaves on the ground: dappled in sun, soft under cloud.
+    sun = (1.0 - light.overcast) * min(1.0, light.sun_elevation_deg / 30.0)
+    if scenario.canopy_closed or scenario.crop.growth_stage != "early":
+        mask = _periodic_noise(rng, size, 10) + 0.5 * _periodic_noise(rng, size, 3)
+        shadow = 1.0 - 0.45 * sun * (mask > 0.2)
+        img = np.clip(img.astype(np.float32) * shadow[:, :, None], 0, 255).astype(np.uint8)
+    return img
