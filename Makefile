@@ -13,7 +13,7 @@ $(BIN)/python:
 
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,sim]'
 	touch $@
 
 test: $(STAMP)  ## the tests (CPU, seconds each); slow ones are left to `make bench`
@@ -29,9 +29,16 @@ demo: $(STAMP)  ## the main job, end to end on embedded defaults
 		--out $(DEMO)/labels.csv
 	$(BIN)/cropfollow gt figure --camera $(DEMO)/camera.json --out $(DEMO)/ground_truthing.png
 	$(BIN)/cropfollow gt check --count 500 --noise-px 1 --seed 0
+	$(BIN)/cropfollow sim preview --suite standard --out $(DEMO)/scenarios.png
+	rm -rf $(DEMO)/dataset
+	$(BIN)/cropfollow sim dataset --suite standard --count 400 --frames-per-run 50 --seed 0 \
+		--out $(DEMO)/dataset
+	$(BIN)/cropfollow label $(DEMO)/dataset/annotations.jsonl --camera $(DEMO)/camera.json \
+		--out $(DEMO)/dataset/relabelled.csv
 	@echo "demo outputs are in $(DEMO)/"
 
 bench: $(STAMP)  ## benchmarks and slow tests
+	$(BIN)/cropfollow bench render
 	$(BIN)/cropfollow bench label
 	$(BIN)/python -m pytest -m slow; rc=$$?; [ $$rc -eq 0 ] || [ $$rc -eq 5 ]
 

@@ -128,6 +128,69 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, metavar="FIGURE.png")
     p.set_defaults(handler=_cmd_gt_figure)
 
+    simp = sub.add_parser(
+        "sim",
+        help="the simulator: scenarios, contact sheets, datasets",
+        description="The simulated field: scenario files, contact sheets and training data.",
+    )
+    sim_sub = simp.add_subparsers(dest="sim_command", metavar="ACTION", required=True)
+    p = sim_sub.add_parser(
+        "scenarios",
+        help="list the shipped scenarios and suites",
+        description="List the shipped scenarios (with their descriptions) and the suites.",
+    )
+    p.set_defaults(handler=_cmd_sim_scenarios)
+    p = sim_sub.add_parser(
+        "schema",
+        help="print the scenario file schema (markdown)",
+        description="Print every scenario key with its default, range, unit and meaning.",
+    )
+    p.set_defaults(handler=_cmd_sim_schema)
+    p = sim_sub.add_parser(
+        "preview",
+        help="render a contact sheet of scenarios across poses",
+        description=(
+            "Render each scenario from six poses (centred, off to each side, turned each way) "
+            "into one captioned PNG. Give --scenario (repeatable; a name or a TOML file) or "
+            "--suite; the default is the standard suite."
+        ),
+    )
+    p.add_argument(
+        "--scenario", action="append", metavar="NAME|FILE", help="a scenario (repeatable)"
+    )
+    p.add_argument("--suite", metavar="NAME", help="a suite of scenarios (default: standard)")
+    p.add_argument("--out", type=Path, required=True, metavar="sheet.png")
+    p.set_defaults(handler=_cmd_sim_preview)
+    p = sim_sub.add_parser(
+        "dataset",
+        help="drive zig-zag runs and write labelled frames",
+        description=(
+            "Write COUNT labelled frames to a new folder OUT: images/, labels.csv (image, "
+            "heading_deg, distance_ratio, run, crop, growth_stage, ...) and annotations.jsonl. "
+            "Each run drives one freshly generated field of a scenario with zig-zag manoeuvres; "
+            "split training and validation by run. Uses every core; the same seed gives the "
+            "same data."
+        ),
+    )
+    p.add_argument(
+        "--suite",
+        default=None,
+        metavar="NAME",
+        help="scenarios to cycle through (default: standard)",
+    )
+    p.add_argument(
+        "--scenario", action="append", metavar="NAME|FILE", help="instead of a suite (repeatable)"
+    )
+    p.add_argument("--count", type=int, required=True, help="frames to write")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="a new or empty folder")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--frames-per-run", type=int, default=200, help="frames per run (default 200)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    p.add_argument(
+        "--format", choices=("jpg", "png"), default="jpg", help="image format (default jpg)"
+    )
+    p.set_defaults(handler=_cmd_sim_dataset)
+
     bench = sub.add_parser(
         "bench",
         help="benchmarks (median and spread over repeats)",
@@ -142,6 +205,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--count", type=int, default=500, help="annotations per repeat (default 500)")
     p.add_argument("--repeats", type=int, default=7, help="repeats (default 7)")
     p.set_defaults(handler=_cmd_bench_label)
+    p = bench_sub.add_parser(
+        "render",
+        help="renderer frames per second on one core, per scenario",
+        description=(
+            "Render FRAMES driving poses per repeat for each scenario of the suite on one core; "
+            "print median, min and max frames/s over repeats and per-frame p50/p99."
+        ),
+    )
+    p.add_argument(
+        "--suite", default="standard", metavar="NAME", help="scenarios (default: standard)"
+    )
+    p.add_argument("--frames", type=int, default=200, help="frames per repeat (default 200)")
+    p.add_argument("--repeats", type=int, default=5, help="repeats (default 5)")
+    p.set_defaults(handler=_cmd_bench_render)
     return parser
 
 
@@ -346,6 +423,101 @@ def _cmd_bench_label(args: argparse.Namespace) -> int:
         f"bench label: {len(data)} annotations x {args.repeats} repeats; per annotation "
         f"median {np.median(v):.1f} µs (min {v.min():.1f}, max {v.max():.1f}); "
         f"{1e6 / np.median(v):,.0f} annotations/s on one core"
+    )
+    return 0
+
+
+def _scenarios(names: list[str] | None, suite_name: str | None):  # type: ignore[no-untyped-def]
+    from sim.scenario import load_scenario, suite
+
+    if names and suite_name:
+        raise ValueError("give --scenario or --suite, not both")
+    if names:
+        return [load_scenario(n) for n in names]
+    return suite(suite_name or "standard")
+
+
+def _cmd_sim_scenarios(args: argparse.Namespace) -> int:
+    import tomllib
+    from importlib import resources
+
+    from sim.scenario import load_scenario, scenario_names
+
+    for name in scenario_names():
+        print(f"{name:22} {load_scenario(name).description}")
+    suites = tomllib.loads(
+        (resources.files("sim") / "scenarios" / "suites.toml").read_text(encoding="utf-8")
+    )
+    for name, body in suites.items():
+        print(f"suite {name}: {', '.join(body['scenarios'])}")
+    return 0
+
+
+def _cmd_sim_schema(args: argparse.Namespace) -> int:
+    from sim.scenario import schema_markdown
+
+    sys.stdout.write(schema_markdown())
+    return 0
+
+
+def _cmd_sim_preview(args: argparse.Namespace) -> int:
+    import cv2
+
+    from sim.preview import contact_sheet
+
+    sheet = contact_sheet(_scenarios(args.scenario, args.suite))
+    if not cv2.imwrite(str(args.out), sheet):
+        raise OSError(f"could not write {args.out}")
+    print(f"wrote {args.out} ({sheet.shape[1]}x{sheet.shape[0]})", file=sys.stderr)
+    return 0
+
+
+def _cmd_sim_dataset(args: argparse.Namespace) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from sim.dataset import write_dataset
+
+    scenarios = _scenarios(args.scenario, args.suite)
+    start = time.perf_counter()
+    with tqdm(total=args.count, unit="img", disable=None, file=sys.stderr) as bar:
+        written = write_dataset(
+            scenarios,
+            args.count,
+            args.out,
+            args.seed,
+            workers=args.workers,
+            frames_per_run=args.frames_per_run,
+            image_format=args.format,
+            progress=bar.update,
+        )
+    elapsed = time.perf_counter() - start
+    print(
+        f"wrote {written} frames to {args.out} in {elapsed:.1f} s ({written / elapsed:.0f} frames/s)",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _cmd_bench_render(args: argparse.Namespace) -> int:
+    from cropfollow.camera import Camera
+    from sim.bench import TARGET_FPS, bench_render
+    from sim.scenario import suite
+
+    print(
+        f"bench render: 320x240, one core, {args.frames} frames x {args.repeats} repeats per scenario; target ≥ {TARGET_FPS:.0f} frames/s"
+    )
+    worst = float("inf")
+    for sc in suite(args.suite):
+        b = bench_render(sc, Camera.default(), args.frames, args.repeats)
+        worst = min(worst, b.fps_median)
+        print(
+            f"{b.scenario:22} {b.fps_median:6.0f} frames/s (min {b.fps_min:.0f}, max {b.fps_max:.0f})  "
+            f"frame p50 {b.frame_ms_p50:.2f} ms, p99 {b.frame_ms_p99:.2f} ms"
+        )
+    print(
+        f"slowest scenario median: {worst:.0f} frames/s ({'meets' if worst >= TARGET_FPS else 'MISSES'} the target)"
     )
     return 0
 

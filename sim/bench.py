@@ -41,7 +41,9 @@ def driving_poses(scenario: Scenario, count: int, seed: int) -> list[CameraWorld
         x, y, h = centre.at(s)
         poses.append(
             CameraWorldPose(
-                float(x - e * math.sin(h)), float(y + e * math.cos(h)), scenario.camera.height_m,
+                float(x - e * math.sin(h)),
+                float(y + e * math.cos(h)),
+                scenario.camera.height_m,
                 float(h + math.radians(25.0) * math.cos(0.7 * s) + rng.normal(0, 0.02)),
                 math.radians(scenario.camera.pitch_deg + rng.normal(0, 1.0)),
                 math.radians(rng.normal(0, 1.0)),
@@ -50,12 +52,19 @@ def driving_poses(scenario: Scenario, count: int, seed: int) -> list[CameraWorld
     return poses
 
 
-def bench_render(scenario: Scenario, camera: Camera, frames: int = 100, repeats: int = 5, seed: int = 0) -> RenderBench:
+def bench_render(
+    scenario: Scenario, camera: Camera, frames: int = 100, repeats: int = 5, seed: int = 0
+) -> RenderBench:
     cv2.setNumThreads(1)  # the target is per core
     field = generate_field(scenario)
     renderer = Renderer(field, camera)
     poses = driving_poses(scenario, frames, seed)
-    effects = [FrameEffects(gain=1.0 + 0.05 * math.sin(i), blur_x_px=2.0 * (i % 3 == 0), noise_offset=(7 * i, 3 * i)) for i in range(frames)]
+    effects = [
+        FrameEffects(
+            gain=1.0 + 0.05 * math.sin(i), blur_x_px=2.0 * (i % 3 == 0), noise_offset=(7 * i, 3 * i)
+        )
+        for i in range(frames)
+    ]
     for p, e in zip(poses[:5], effects[:5], strict=True):
         renderer.render(p, e)
     fps, per_frame = [], []
@@ -68,6 +77,10 @@ def bench_render(scenario: Scenario, camera: Camera, frames: int = 100, repeats:
         fps.append(frames / (time.perf_counter() - start))
     ms = np.asarray(per_frame) * 1e3
     return RenderBench(
-        scenario.name, float(np.median(fps)), float(np.min(fps)), float(np.max(fps)),
-        float(np.percentile(ms, 50)), float(np.percentile(ms, 99)),
+        scenario.name,
+        float(np.median(fps)),
+        float(np.min(fps)),
+        float(np.max(fps)),
+        float(np.percentile(ms, 50)),
+        float(np.percentile(ms, 99)),
     )

@@ -36,13 +36,23 @@ WANDER_WAVELENGTH_M = 9.0  # rows wander slowly, as a planter drifts
 PALETTE_BGR = np.array(
     [
         # corn leaves: dark, mid, light, sunlit, yellowing
-        (38, 92, 52), (44, 120, 66), (60, 150, 88), (92, 190, 130), (70, 160, 150),
+        (38, 92, 52),
+        (44, 120, 66),
+        (60, 150, 88),
+        (92, 190, 130),
+        (70, 160, 150),
         # corn stalks: green, pale, brown base
-        (60, 150, 110), (95, 175, 150), (60, 95, 115),
+        (60, 150, 110),
+        (95, 175, 150),
+        (60, 95, 115),
         # soybean leaves: dark, mid, light, sunlit
-        (40, 105, 60), (48, 135, 78), (70, 165, 110), (110, 205, 160),
+        (40, 105, 60),
+        (48, 135, 78),
+        (70, 165, 110),
+        (110, 205, 160),
         # weeds: bright yellow-green, mid
-        (60, 185, 150), (50, 150, 110),
+        (60, 185, 150),
+        (50, 150, 110),
         # tassel
         (120, 180, 200),
     ],
@@ -157,9 +167,13 @@ class Primitives:
     width_m: NDArray[np.float32]  # (N,)
     colour: NDArray[np.int16]  # (N,) palette index
     s: NDArray[np.float64]  # (N,) sort key for culling
-    lod_rank: NDArray[np.float32]  # (N,) uniform in [0, 1): far away, only the lowest ranks are drawn
+    lod_rank: NDArray[
+        np.float32
+    ]  # (N,) uniform in [0, 1): far away, only the lowest ranks are drawn
     row: NDArray[np.int8]  # (N,) row index, -1 for weeds in the lanes
-    straight: NDArray[np.bool_]  # (N,) a straight segment (stalks, soybean leaflets): drawn end to end
+    straight: NDArray[
+        np.bool_
+    ]  # (N,) a straight segment (stalks, soybean leaflets): drawn end to end
 
 
 @dataclass(frozen=True)
@@ -196,7 +210,9 @@ class Field:
         return self.scenario.rows.length_m
 
 
-def _plant_positions(spacing: float, jitter: float, start: float, end: float, rng: np.random.Generator) -> FloatArray:
+def _plant_positions(
+    spacing: float, jitter: float, start: float, end: float, rng: np.random.Generator
+) -> FloatArray:
     n = int((end - start) / spacing * 1.3) + 10
     steps = spacing * np.clip(1.0 + jitter * rng.standard_normal(n), 0.3, 3.0)
     s = start + rng.uniform(0, spacing) + np.cumsum(steps)
@@ -208,7 +224,10 @@ def _gap_mask(s: FloatArray, scenario: Scenario, rng: np.random.Generator) -> ND
     g = scenario.gaps
     keep = np.ones(len(s), dtype=bool)
     length = scenario.rows.length_m - ROW_START_M
-    for rate, lo, hi in ((g.rate_per_m, g.length_min_m, g.length_max_m), (g.long_rate_per_m, g.long_length_min_m, g.long_length_max_m)):
+    for rate, lo, hi in (
+        (g.rate_per_m, g.length_min_m, g.length_max_m),
+        (g.long_rate_per_m, g.long_length_min_m, g.long_length_max_m),
+    ):
         count = rng.poisson(rate * length)
         starts = rng.uniform(ROW_START_M, scenario.rows.length_m, count)
         lengths = rng.uniform(lo, hi, count)
@@ -217,12 +236,16 @@ def _gap_mask(s: FloatArray, scenario: Scenario, rng: np.random.Generator) -> ND
     return keep
 
 
-def _world(centre: CentreLine, s: FloatArray, lateral: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+def _world(
+    centre: CentreLine, s: FloatArray, lateral: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     x, y, h = centre.at(s)
     return x - lateral * np.sin(h), y + lateral * np.cos(h), h
 
 
-def _arch(base: FloatArray, azimuth: FloatArray, length: FloatArray, rise: FloatArray, droop: FloatArray) -> FloatArray:
+def _arch(
+    base: FloatArray, azimuth: FloatArray, length: FloatArray, rise: FloatArray, droop: FloatArray
+) -> FloatArray:
     """Leaf spines: from ``base`` (N, 3) out along ``azimuth``, rising then arching down."""
     n = len(base)
     pts = np.empty((n, SPINE_POINTS, 3), dtype=np.float64)
@@ -231,7 +254,9 @@ def _arch(base: FloatArray, azimuth: FloatArray, length: FloatArray, rise: Float
     for j in range(1, SPINE_POINTS):
         t = (j - 0.5) / (SPINE_POINTS - 1)
         elev = rise - droop * (0.5 * np.pi + rise) * t**1.5
-        step = np.stack([np.cos(elev) * np.cos(azimuth), np.cos(elev) * np.sin(azimuth), np.sin(elev)], axis=1)
+        step = np.stack(
+            [np.cos(elev) * np.cos(azimuth), np.cos(elev) * np.sin(azimuth), np.sin(elev)], axis=1
+        )
         pts[:, j] = pts[:, j - 1] + seg[:, None] * step
     pts[:, :, 2] = np.maximum(pts[:, :, 2], 0.005)  # a leaf tip rests on the ground at worst
     return pts
@@ -269,11 +294,15 @@ def generate_field(scenario: Scenario) -> Field:
     prim_straight: list[NDArray[np.bool_]] = []
     stalk_xy, stalk_r, stalk_h, stalk_s = [], [], [], []
 
-    def add(points: FloatArray, width: FloatArray, colour: NDArray[np.int_], s: FloatArray, row: int) -> None:
+    def add(
+        points: FloatArray, width: FloatArray, colour: NDArray[np.int_], s: FloatArray, row: int
+    ) -> None:
         prim_row.append(np.full(len(points), row, np.int8))
         chord = points[:, -1] - points[:, 0]
         mid = points[:, SPINE_POINTS // 2] - points[:, 0]
-        off = np.linalg.norm(np.cross(chord, mid), axis=1) / np.maximum(np.linalg.norm(chord, axis=1), 1e-9)
+        off = np.linalg.norm(np.cross(chord, mid), axis=1) / np.maximum(
+            np.linalg.norm(chord, axis=1), 1e-9
+        )
         prim_straight.append(off < 1e-4)
         prim_pts.append(points)
         prim_w.append(width)
@@ -281,15 +310,21 @@ def generate_field(scenario: Scenario) -> Field:
         prim_s.append(s)
 
     for row in range(k):
-        s = _plant_positions(crop.plant_spacing_m, crop.plant_spacing_jitter, ROW_START_M, rows.length_m, rng)
+        s = _plant_positions(
+            crop.plant_spacing_m, crop.plant_spacing_jitter, ROW_START_M, rows.length_m, rng
+        )
         s = s[_gap_mask(s, scenario, rng)]
         n = len(s)
         if n == 0:
             continue
         amp, kw, ph = wander[row]
-        lateral = offsets[row] + amp * np.sin(kw * s + ph) + crop.plant_offset_m * rng.standard_normal(n)
+        lateral = (
+            offsets[row] + amp * np.sin(kw * s + ph) + crop.plant_offset_m * rng.standard_normal(n)
+        )
         x, y, tangent = _world(centre, s, lateral)
-        height = crop.plant_height_m * np.clip(1 + crop.plant_height_jitter * rng.standard_normal(n), 0.3, 2.0)
+        height = crop.plant_height_m * np.clip(
+            1 + crop.plant_height_jitter * rng.standard_normal(n), 0.3, 2.0
+        )
         base = np.column_stack([x, y, np.zeros(n)])
         stalk_xy.append(np.column_stack([x, y]))
         stalk_r.append(np.full(n, 0.5 * crop.stalk_diameter_m))
@@ -302,11 +337,19 @@ def generate_field(scenario: Scenario) -> Field:
             stalk_h.append(height)
             colour = np.where(rng.random(n) < 0.5, CORN_STALK[0], CORN_STALK[1])
             if scenario.crop.growth_stage == "late":
-                # Brown lower third, green above: two primitives per stalk.
-                mid = base + (top - base) * 0.3
-                add(_straight(base, mid), np.full(n, crop.stalk_diameter_m * 1.2), np.full(n, CORN_STALK[2]), s, row)
+                # Brown at the base, green above: two primitives per stalk.
+                mid = base + (top - base) * 0.12
+                add(
+                    _straight(base, mid),
+                    np.full(n, crop.stalk_diameter_m * 1.2),
+                    np.full(n, CORN_STALK[2]),
+                    s,
+                    row,
+                )
                 add(_straight(mid, top), np.full(n, crop.stalk_diameter_m), colour, s, row)
-                tassel_top = top + np.column_stack([rng.normal(0, 0.05, n), rng.normal(0, 0.05, n), np.full(n, 0.25)])
+                tassel_top = top + np.column_stack(
+                    [rng.normal(0, 0.05, n), rng.normal(0, 0.05, n), np.full(n, 0.25)]
+                )
                 add(_straight(top, tassel_top), np.full(n, 0.012), np.full(n, TASSEL), s, row)
             else:
                 add(_straight(base, top), np.full(n, crop.stalk_diameter_m), colour, s, row)
@@ -314,14 +357,22 @@ def generate_field(scenario: Scenario) -> Field:
             u = (np.arange(m) + 0.5) / m
             frac = np.clip(0.12 + 0.78 * u[None, :] + rng.normal(0, 0.03, (n, m)), 0.05, 0.95)
             attach = base[:, None, :] + (top - base)[:, None, :] * frac[:, :, None]
-            plant_az = across[:, None] + (1 - crop.leaf_across_row) * rng.uniform(-0.5 * np.pi, 0.5 * np.pi, (n, 1))
+            plant_az = across[:, None] + (1 - crop.leaf_across_row) * rng.uniform(
+                -0.5 * np.pi, 0.5 * np.pi, (n, 1)
+            )
             az = plant_az + np.pi * (np.arange(m)[None, :] % 2) + rng.normal(0, 0.35, (n, m))
             # Middle leaves are the longest; the youngest at the top are short.
             profile = 0.55 + 0.45 * np.sin(np.pi * np.clip(u * 1.15, 0, 1))[None, :]
-            length = crop.leaf_length_m * profile * np.clip(1 + 0.15 * rng.standard_normal((n, m)), 0.5, 1.5)
+            length = (
+                crop.leaf_length_m
+                * profile
+                * np.clip(1 + 0.15 * rng.standard_normal((n, m)), 0.5, 1.5)
+            )
             rise = np.radians(crop.leaf_rise_deg) + rng.normal(0, 0.15, (n, m))
             droop = crop.leaf_droop * np.clip(1 + 0.2 * rng.standard_normal((n, m)), 0.3, 1.7)
-            spines = _arch(attach.reshape(-1, 3), az.ravel(), length.ravel(), rise.ravel(), droop.ravel())
+            spines = _arch(
+                attach.reshape(-1, 3), az.ravel(), length.ravel(), rise.ravel(), droop.ravel()
+            )
             # Higher leaves catch more light.
             shade = np.clip((frac.ravel() * 3.2 + rng.normal(0, 0.7, n * m)).astype(int), 0, 3)
             yellow = rng.random(n * m) < 0.04
@@ -331,22 +382,49 @@ def generate_field(scenario: Scenario) -> Field:
         else:  # soybean: a bushy clump of broad leaflets on short stems
             stalk_h.append(height * 0.7)
             m = crop.leaves_per_plant
-            stems_top = base + np.column_stack([rng.normal(0, 0.02, n), rng.normal(0, 0.02, n), height * 0.7])
-            add(_straight(base, stems_top), np.full(n, crop.stalk_diameter_m), np.full(n, CORN_STALK[0]), s, row)
+            stems_top = base + np.column_stack(
+                [rng.normal(0, 0.02, n), rng.normal(0, 0.02, n), height * 0.7]
+            )
+            add(
+                _straight(base, stems_top),
+                np.full(n, crop.stalk_diameter_m),
+                np.full(n, CORN_STALK[0]),
+                s,
+                row,
+            )
             # Leaflets on a dome around the plant, reaching further across the row.
             az = rng.uniform(0, 2 * np.pi, (n, m))
-            reach = height[:, None] * (0.25 + 0.5 * rng.random((n, m))) * (1 + crop.leaf_across_row * np.abs(np.cos(az - across[:, None])))
-            z = height[:, None] * np.clip(0.45 + 0.55 * np.sqrt(rng.random((n, m))) - 0.3 * (reach / (height[:, None] + 1e-9)) ** 2, 0.05, 1.0)
-            centre_pts = base[:, None, :] + np.stack([reach * np.cos(az), reach * np.sin(az), z], axis=2)
+            reach = (
+                height[:, None]
+                * (0.25 + 0.5 * rng.random((n, m)))
+                * (1 + crop.leaf_across_row * np.abs(np.cos(az - across[:, None])))
+            )
+            z = height[:, None] * np.clip(
+                0.45
+                + 0.55 * np.sqrt(rng.random((n, m)))
+                - 0.3 * (reach / (height[:, None] + 1e-9)) ** 2,
+                0.05,
+                1.0,
+            )
+            centre_pts = base[:, None, :] + np.stack(
+                [reach * np.cos(az), reach * np.sin(az), z], axis=2
+            )
             leaf_dir = az + rng.normal(0, 0.6, (n, m))
             tilt = rng.normal(0, 0.3, (n, m))
-            half = 0.5 * crop.leaf_length_m * np.clip(1 + 0.2 * rng.standard_normal((n, m)), 0.5, 1.5)
-            d = np.stack([np.cos(leaf_dir) * np.cos(tilt), np.sin(leaf_dir) * np.cos(tilt), np.sin(tilt)], axis=2)
+            half = (
+                0.5 * crop.leaf_length_m * np.clip(1 + 0.2 * rng.standard_normal((n, m)), 0.5, 1.5)
+            )
+            d = np.stack(
+                [np.cos(leaf_dir) * np.cos(tilt), np.sin(leaf_dir) * np.cos(tilt), np.sin(tilt)],
+                axis=2,
+            )
             a = (centre_pts - half[:, :, None] * d).reshape(-1, 3)
             b = (centre_pts + half[:, :, None] * d).reshape(-1, 3)
             spines = _straight(a, b)
             spines[:, :, 2] = np.maximum(spines[:, :, 2], 0.005)
-            shade = np.clip((z / (height[:, None] + 1e-9) * 3.0 + rng.normal(0, 0.6, (n, m))).astype(int), 0, 3).ravel()
+            shade = np.clip(
+                (z / (height[:, None] + 1e-9) * 3.0 + rng.normal(0, 0.6, (n, m))).astype(int), 0, 3
+            ).ravel()
             width = crop.leaf_width_m * np.clip(1 + 0.2 * rng.standard_normal(n * m), 0.5, 1.5)
             add(spines, width, np.asarray(SOY_LEAF)[shade], np.repeat(s, m), row)
 
@@ -364,8 +442,20 @@ def generate_field(scenario: Scenario) -> Field:
         base = np.repeat(np.column_stack([x, y, np.full(n_weeds, 0.01)]), m, axis=0)
         h = g.weed_height_m * np.clip(1 + 0.3 * rng.standard_normal(n_weeds), 0.3, 2.0)
         length = np.repeat(h * 1.2, m) * rng.uniform(0.6, 1.0, n_weeds * m)
-        spines = _arch(base, rng.uniform(0, 2 * np.pi, n_weeds * m), length, rng.uniform(0.5, 1.2, n_weeds * m), np.full(n_weeds * m, 0.6))
-        add(spines, np.repeat(np.maximum(h * 0.12, 0.01), m), rng.choice(np.asarray(WEED), n_weeds * m), np.repeat(s, m), -1)
+        spines = _arch(
+            base,
+            rng.uniform(0, 2 * np.pi, n_weeds * m),
+            length,
+            rng.uniform(0.5, 1.2, n_weeds * m),
+            np.full(n_weeds * m, 0.6),
+        )
+        add(
+            spines,
+            np.repeat(np.maximum(h * 0.12, 0.01), m),
+            rng.choice(np.asarray(WEED), n_weeds * m),
+            np.repeat(s, m),
+            -1,
+        )
 
     points = np.concatenate(prim_pts).astype(np.float32)
     s_all = np.concatenate(prim_s)
@@ -417,7 +507,11 @@ def ground_texture(scenario: Scenario, rng: np.random.Generator) -> NDArray[np.u
     dry = np.array([118, 140, 165], np.float32)  # BGR light brown
     wet = np.array([48, 62, 82], np.float32)
     soil = dry + (wet - dry) * g.soil_moisture
-    n = 0.55 * _periodic_noise(rng, size, 18) + 0.3 * _periodic_noise(rng, size, 4) + 0.25 * _periodic_noise(rng, size, 1.0)
+    n = (
+        0.55 * _periodic_noise(rng, size, 18)
+        + 0.3 * _periodic_noise(rng, size, 4)
+        + 0.25 * _periodic_noise(rng, size, 1.0)
+    )
     tex = soil[None, None, :] * (1.0 + 0.16 * n[:, :, None])
     # Clods and stones: small bright and dark specks.
     specks = rng.random((size, size)) < 0.004
@@ -431,11 +525,15 @@ def ground_texture(scenario: Scenario, rng: np.random.Generator) -> NDArray[np.u
         angle = rng.uniform(0, np.pi)
         x0, y0 = rng.uniform(0, size, 2)
         x1, y1 = x0 + length * np.cos(angle), y0 + length * np.sin(angle)
-        colour = tuple(float(c) for c in residue_colours[rng.integers(0, 3)] * rng.uniform(0.85, 1.1))
+        colour = tuple(
+            float(c) for c in residue_colours[rng.integers(0, 3)] * rng.uniform(0.85, 1.1)
+        )
         thick = int(rng.integers(1, 4))
         for ox in (-size, 0, size):
             for oy in (-size, 0, size):
-                cv2.line(img, (int(x0 + ox), int(y0 + oy)), (int(x1 + ox), int(y1 + oy)), colour, thick)
+                cv2.line(
+                    img, (int(x0 + ox), int(y0 + oy)), (int(x1 + ox), int(y1 + oy)), colour, thick
+                )
     # Shadows of leaves on the ground: dappled in sun, soft under cloud.
     sun = (1.0 - light.overcast) * min(1.0, light.sun_elevation_deg / 30.0)
     if scenario.canopy_closed or scenario.crop.growth_stage != "early":

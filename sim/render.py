@@ -66,7 +66,10 @@ class CameraWorldPose:
     def camera_from_world(self) -> NDArray[np.float64]:
         # The row frame of cropfollow.camera is a world frame; yaw is measured from its x.
         return CameraPose(
-            self.z_m, math.degrees(self.roll_rad), math.degrees(self.pitch_rad), math.degrees(self.yaw_rad)
+            self.z_m,
+            math.degrees(self.roll_rad),
+            math.degrees(self.pitch_rad),
+            math.degrees(self.yaw_rad),
         ).camera_from_row()
 
 
@@ -111,7 +114,9 @@ class Renderer:
         bottom = CANOPY_LIGHT_BGR if self.closed else SKY_HORIZON_BGR
         column = bottom[None, :] * (1 - t) + top[None, :] * t
         self.sky = np.ascontiguousarray(
-            np.broadcast_to(np.clip(column, 0, 255).astype(np.uint8)[:, None, :], (3 * h, camera.width, 3))
+            np.broadcast_to(
+                np.clip(column, 0, 255).astype(np.uint8)[:, None, :], (3 * h, camera.width, 3)
+            )
         )
         # Sensor noise, split into what it adds and what it takes for saturating uint8 maths.
         rng = np.random.default_rng(sc.seed + 7919)
@@ -147,10 +152,15 @@ class Renderer:
         # Pixel centres: x_small = (x + 0.5)·sx − 0.5, y_small = (y − top + 0.5)·sy − 0.5.
         to_half = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, (0.5 - top) * sy - 0.5], [0, 0, 1.0]])
         small = cv2.warpPerspective(
-            self.field.ground_texture, to_half @ h, (half_w, half_h),
-            flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP,
+            self.field.ground_texture,
+            to_half @ h,
+            (half_w, half_h),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_WRAP,
         )
-        cv2.resize(small, (cam.width, cam.height - top), dst=out[top:], interpolation=cv2.INTER_LINEAR)
+        cv2.resize(
+            small, (cam.width, cam.height - top), dst=out[top:], interpolation=cv2.INTER_LINEAR
+        )
 
     def _ground_top(self, r: NDArray[np.float64]) -> int:
         """The first image row that can show ground (the horizon's highest point, clamped)."""
@@ -165,7 +175,9 @@ class Renderer:
         cam = self.camera
         down = r @ np.array([0.0, 0.0, -1.0])
         line = horizon_from_gravity(down, cam)  # l·p < 0 above the horizon
-        corners = np.array([[-1, -1], [cam.width, -1], [cam.width, cam.height], [-1, cam.height]], float)
+        corners = np.array(
+            [[-1, -1], [cam.width, -1], [cam.width, cam.height], [-1, cam.height]], float
+        )
         side = corners @ line[:2] + line[2]
         poly = []
         for i in range(4):
@@ -181,10 +193,18 @@ class Renderer:
         y_h = -(a * cam.cx + cc) / b if abs(b) > 1e-9 else -cam.height
         off = int(np.clip(2 * cam.height - y_h, 0, 2 * cam.height))
         mask = np.zeros((cam.height, cam.width), np.uint8)
-        cv2.fillPoly(mask, [np.round(np.asarray(poly) * (1 << SHIFT)).astype(np.int32)], 255, cv2.LINE_8, SHIFT)
+        cv2.fillPoly(
+            mask,
+            [np.round(np.asarray(poly) * (1 << SHIFT)).astype(np.int32)],
+            255,
+            cv2.LINE_8,
+            SHIFT,
+        )
         cv2.copyTo(self.sky[off : off + cam.height], mask, out)
 
-    def _plants(self, r: NDArray[np.float64], c: NDArray[np.float64], s_cam: float, out: Image) -> None:
+    def _plants(
+        self, r: NDArray[np.float64], c: NDArray[np.float64], s_cam: float, out: Image
+    ) -> None:
         cam = self.camera
         prim = self.field.primitives
         i0, i1 = np.searchsorted(prim.s, [s_cam - BEHIND_M, s_cam + self.view_m])
@@ -211,7 +231,9 @@ class Renderer:
         zpos = np.maximum(z.mean(axis=1), NEAR_M)
         # Widths on a geometric ladder (1, 2, 3, 4, 5, 7, 9, 12, ...) so that few groups form.
         raw = np.maximum(self.f_mean * width / zpos, 1.0)
-        thick = np.minimum(np.rint(np.exp(np.rint(np.log(raw) / WIDTH_STEP) * WIDTH_STEP)), 80).astype(np.int32)
+        thick = np.minimum(
+            np.rint(np.exp(np.rint(np.log(raw) / WIDTH_STEP) * WIDTH_STEP)), 80
+        ).astype(np.int32)
         # In front of the camera and inside the frame (projected bounds, widened by the line).
         visible = (
             (z.max(axis=1) > NEAR_M)
@@ -228,7 +250,12 @@ class Renderer:
         band = far - raw_band  # far first
         colour = colours[idx].astype(np.int64)
         coarse_band = far - math.floor(math.log(COARSE_SPINE_M / NEAR_M) / math.log(BAND_RATIO))
-        key = (band << 20) | (straight[idx].astype(np.int64) << 19) | (thick[idx].astype(np.int64) << 6) | colour
+        key = (
+            (band << 20)
+            | (straight[idx].astype(np.int64) << 19)
+            | (thick[idx].astype(np.int64) << 6)
+            | colour
+        )
         order = np.argsort(key, kind="stable")
         key = key[order]
         scale = float(1 << SHIFT)
@@ -259,7 +286,9 @@ class Renderer:
         axes = (max(1, int(0.5 * leaf.length * diag)), max(1, int(0.5 * leaf.width * diag)))
         cv2.ellipse(mask, centre, axes, leaf.angle_deg, 0, 360, 255, -1)
         mask = cv2.GaussianBlur(mask, (0, 0), 2.0)
-        alpha = cv2.resize(mask, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+        alpha = cv2.resize(mask, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR).astype(
+            np.float32
+        )
         alpha *= leaf.opacity / 255.0
         leaf_bgr = np.array([30, 75, 45], np.float32)
         blended = out.astype(np.float32) * (1 - alpha[:, :, None]) + leaf_bgr * alpha[:, :, None]
@@ -280,19 +309,25 @@ class Renderer:
         gain = self.lane_gain * fx.gain
         if abs(gain - 1.0) > 1e-3:
             cv2.convertScaleAbs(out, out, alpha=gain)
-        kx, ky = int(round(fx.blur_x_px)), int(round(fx.blur_y_px))
+        kx, ky = round(fx.blur_x_px), round(fx.blur_y_px)
         if kx >= 2 or ky >= 2:
             cv2.blur(out, (max(kx, 1), max(ky, 1)), dst=out)
         if fx.lens_leaf is not None:
             self._lens_leaf(fx.lens_leaf, out)
         ox = fx.noise_offset[0] % (NOISE_BANK_PX[0] - cam.width + 1)
         oy = fx.noise_offset[1] % (NOISE_BANK_PX[1] - cam.height + 1)
-        if self.field.scenario.camera.noise_std > 0 and cam.width <= NOISE_BANK_PX[0] and cam.height <= NOISE_BANK_PX[1]:
+        if (
+            self.field.scenario.camera.noise_std > 0
+            and cam.width <= NOISE_BANK_PX[0]
+            and cam.height <= NOISE_BANK_PX[1]
+        ):
             cv2.add(out, self.noise_add[oy : oy + cam.height, ox : ox + cam.width], dst=out)
             cv2.subtract(out, self.noise_sub[oy : oy + cam.height, ox : ox + cam.width], dst=out)
         return out
 
 
-def render(camera: Camera, pose: CameraWorldPose, field: Field, effects: FrameEffects | None = None) -> Image:
+def render(
+    camera: Camera, pose: CameraWorldPose, field: Field, effects: FrameEffects | None = None
+) -> Image:
     """One frame. For many frames of one field, make a ``Renderer`` once and call it."""
     return Renderer(field, camera).render(pose, effects)

@@ -23,9 +23,17 @@ class ScenarioError(ValueError):
     """A scenario that cannot be used; the message names the key and says what is allowed."""
 
 
-def _f(default: Any, doc: str, lo: float | None = None, hi: float | None = None, unit: str = "",
-       choices: tuple[str, ...] | None = None) -> Any:
-    return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi, "unit": unit, "choices": choices})
+def _f(
+    default: Any,
+    doc: str,
+    lo: float | None = None,
+    hi: float | None = None,
+    unit: str = "",
+    choices: tuple[str, ...] | None = None,
+) -> Any:
+    return field(
+        default=default, metadata={"doc": doc, "lo": lo, "hi": hi, "unit": unit, "choices": choices}
+    )
 
 
 @dataclass(frozen=True)
@@ -33,34 +41,54 @@ class CropSpec:
     kind: str = _f("corn", "crop species", choices=("corn", "soybean"))
     growth_stage: str = _f("late", "growth stage", choices=("early", "mid", "late"))
     row_spacing_m: float = _f(0.76, "distance between neighbouring rows", 0.3, 1.5, "m")
-    row_spacing_jitter_m: float = _f(0.02, "std of each row's offset from its nominal place", 0.0, 0.15, "m")
-    row_wander_m: float = _f(0.02, "amplitude of a row's slow lateral wander along its length", 0.0, 0.15, "m")
+    row_spacing_jitter_m: float = _f(
+        0.02, "std of each row's offset from its nominal place", 0.0, 0.15, "m"
+    )
+    row_wander_m: float = _f(
+        0.02, "amplitude of a row's slow lateral wander along its length", 0.0, 0.15, "m"
+    )
     plant_spacing_m: float = _f(0.18, "mean distance between plants along a row", 0.03, 1.0, "m")
     plant_spacing_jitter: float = _f(0.25, "relative std of the plant spacing", 0.0, 1.0)
-    plant_offset_m: float = _f(0.015, "std of a plant's lateral offset from its row line", 0.0, 0.1, "m")
+    plant_offset_m: float = _f(
+        0.015, "std of a plant's lateral offset from its row line", 0.0, 0.1, "m"
+    )
     plant_height_m: float = _f(2.2, "mean plant height", 0.05, 4.0, "m")
     plant_height_jitter: float = _f(0.1, "relative std of the plant height", 0.0, 0.5)
     stalk_diameter_m: float = _f(0.025, "stalk (stem) diameter at the base", 0.002, 0.06, "m")
     leaves_per_plant: int = _f(12, "leaves per plant (soybean: leaflets per clump)", 1, 60)
     leaf_length_m: float = _f(0.85, "mean leaf length", 0.02, 1.5, "m")
     leaf_width_m: float = _f(0.08, "mean leaf width", 0.005, 0.3, "m")
-    leaf_rise_deg: float = _f(40.0, "angle above horizontal at which a leaf leaves the stalk", 0.0, 90.0, "°")
-    leaf_droop: float = _f(0.7, "how far a leaf arches down towards its tip (0 straight, 1 to vertical)", 0.0, 1.5)
-    leaf_across_row: float = _f(0.6, "how much leaves point across the row, into the lanes (0 random, 1 all)", 0.0, 1.0)
+    leaf_rise_deg: float = _f(
+        40.0, "angle above horizontal at which a leaf leaves the stalk", 0.0, 90.0, "°"
+    )
+    leaf_droop: float = _f(
+        0.7, "how far a leaf arches down towards its tip (0 straight, 1 to vertical)", 0.0, 1.5
+    )
+    leaf_across_row: float = _f(
+        0.6, "how much leaves point across the row, into the lanes (0 random, 1 all)", 0.0, 1.0
+    )
 
 
 @dataclass(frozen=True)
 class RowSpec:
     length_m: float = _f(60.0, "length of the rows", 5.0, 1000.0, "m")
     count: int = _f(4, "rows in the field; the robot drives the middle lane", 2, 12)
-    shape: str = _f("straight", "shape of the rows' centre line", choices=("straight", "arc", "s-curve"))
-    curve_radius_m: float = _f(30.0, "radius of an arc, or the tightest radius of an S-curve", 2.0, 10000.0, "m")
-    s_period_m: float = _f(40.0, "length of one full left-right period of an S-curve", 5.0, 1000.0, "m")
+    shape: str = _f(
+        "straight", "shape of the rows' centre line", choices=("straight", "arc", "s-curve")
+    )
+    curve_radius_m: float = _f(
+        30.0, "radius of an arc, or the tightest radius of an S-curve", 2.0, 10000.0, "m"
+    )
+    s_period_m: float = _f(
+        40.0, "length of one full left-right period of an S-curve", 5.0, 1000.0, "m"
+    )
 
 
 @dataclass(frozen=True)
 class GapSpec:
-    rate_per_m: float = _f(0.05, "emergence gaps (missing plants) per metre of row", 0.0, 2.0, "1/m")
+    rate_per_m: float = _f(
+        0.05, "emergence gaps (missing plants) per metre of row", 0.0, 2.0, "1/m"
+    )
     length_min_m: float = _f(0.3, "shortest gap", 0.0, 20.0, "m")
     length_max_m: float = _f(0.9, "longest gap", 0.0, 20.0, "m")
     long_rate_per_m: float = _f(0.0, "long gaps (several metres) per metre of row", 0.0, 0.5, "1/m")
@@ -82,7 +110,9 @@ class GroundSpec:
 @dataclass(frozen=True)
 class LightingSpec:
     sun_elevation_deg: float = _f(45.0, "sun above the horizon", 0.0, 90.0, "°")
-    sun_azimuth_deg: float = _f(30.0, "sun direction relative to the rows, counter-clockwise", -180.0, 180.0, "°")
+    sun_azimuth_deg: float = _f(
+        30.0, "sun direction relative to the rows, counter-clockwise", -180.0, 180.0, "°"
+    )
     overcast: float = _f(0.2, "0 clear sky with hard shadows, 1 fully overcast", 0.0, 1.0)
     canopy_darkness: float = _f(0.0, "how much a closed canopy darkens the lane", 0.0, 1.0)
     exposure_jitter: float = _f(0.1, "relative std of frame-to-frame exposure", 0.0, 1.0)
@@ -96,7 +126,9 @@ class CameraSpec:
     fps: float = _f(15.0, "frame rate", 0.5, 60.0, "Hz")
     noise_std: float = _f(3.0, "std of the sensor's pixel noise, in 8-bit grey levels", 0.0, 40.0)
     motion_blur: float = _f(0.5, "blur per unit of motion (0 none, 1 a 1/30 s exposure)", 0.0, 3.0)
-    leaf_over_lens_per_min: float = _f(0.0, "leaves brushing over the lens per minute of driving", 0.0, 60.0, "1/min")
+    leaf_over_lens_per_min: float = _f(
+        0.0, "leaves brushing over the lens per minute of driving", 0.0, 60.0, "1/min"
+    )
 
 
 @dataclass(frozen=True)
@@ -104,7 +136,7 @@ class SensorSpec:
     gyro_noise_radps: float = _f(0.005, "std of gyro white noise", 0.0, 0.5, "rad/s")
     gyro_bias_walk_radps: float = _f(0.0005, "gyro bias random walk per √s", 0.0, 0.05, "rad/s/√s")
     encoder_noise_mps: float = _f(0.01, "std of each wheel speed reading", 0.0, 0.5, "m/s")
-    lidar_height_m: float = _f(0.30, "height of the LiDAR scan plane", 0.02, 2.0, "m")
+    lidar_height_m: float = _f(0.50, "height of the LiDAR scan plane", 0.02, 2.0, "m")
     lidar_noise_m: float = _f(0.01, "std of LiDAR range noise", 0.0, 0.2, "m")
 
 
@@ -133,7 +165,9 @@ class Scenario:
     def canopy_closed(self) -> bool:
         """Late corn: the leaves of neighbouring rows meet over the lane and hide the sky."""
         c = self.crop
-        return c.kind == "corn" and c.plant_height_m > 1.5 and c.leaf_length_m > 0.5 * c.row_spacing_m
+        return (
+            c.kind == "corn" and c.plant_height_m > 1.5 and c.leaf_length_m > 0.5 * c.row_spacing_m
+        )
 
     def with_seed(self, seed: int) -> Scenario:
         return replace(self, seed=seed)
@@ -160,7 +194,11 @@ def _suggest(key: str, allowed: list[str]) -> str:
 def _value(section: str, spec: Any, key: str, value: Any, source: str) -> Any:
     meta = spec.metadata
     where = f"{source}: {section}.{key}" if section else f"{source}: {key}"
-    kind = spec.type if isinstance(spec.type, type) else {"float": float, "int": int, "str": str}[spec.type]
+    kind = (
+        spec.type
+        if isinstance(spec.type, type)
+        else {"float": float, "int": int, "str": str}[spec.type]
+    )
     if kind is str:
         if not isinstance(value, str):
             raise ScenarioError(f"{where} must be a string, got {value!r}")
@@ -188,13 +226,17 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario", _depth: i
         raise ScenarioError(f"{source}: a scenario is a TOML table")
     unknown = [k for k in data if k not in TOP_KEYS and k not in SECTIONS]
     if unknown:
-        raise ScenarioError(f"{source}: unknown key {unknown[0]!r}" + _suggest(unknown[0], [*TOP_KEYS, *SECTIONS]))
+        raise ScenarioError(
+            f"{source}: unknown key {unknown[0]!r}" + _suggest(unknown[0], [*TOP_KEYS, *SECTIONS])
+        )
     if "base" in data:
         if _depth > 8:
             raise ScenarioError(f"{source}: 'base' scenarios nest too deep (a cycle?)")
         base = data["base"]
         if not isinstance(base, str):
-            raise ScenarioError(f"{source}: base must be the name of a shipped scenario, got {base!r}")
+            raise ScenarioError(
+                f"{source}: base must be the name of a shipped scenario, got {base!r}"
+            )
         scenario = scenario_from_dict(_named_dict(base), f"scenario {base!r}", _depth + 1)
     else:
         scenario = Scenario()
@@ -218,7 +260,9 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario", _depth: i
         specs = {f.name: f for f in fields(cls)}
         for key in table:
             if key not in specs:
-                raise ScenarioError(f"{source}: unknown key '{name}.{key}'" + _suggest(key, list(specs)))
+                raise ScenarioError(
+                    f"{source}: unknown key '{name}.{key}'" + _suggest(key, list(specs))
+                )
         values = {k: _value(name, specs[k], k, v, source) for k, v in table.items()}
         sections[name] = replace(getattr(scenario, name), **values)
     result = replace(scenario, **top, **sections)
@@ -229,7 +273,9 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario", _depth: i
 def _check_consistency(s: Scenario, source: str) -> None:
     g = s.gaps
     if g.length_min_m > g.length_max_m:
-        raise ScenarioError(f"{source}: gaps.length_min_m ({g.length_min_m:g}) exceeds gaps.length_max_m ({g.length_max_m:g})")
+        raise ScenarioError(
+            f"{source}: gaps.length_min_m ({g.length_min_m:g}) exceeds gaps.length_max_m ({g.length_max_m:g})"
+        )
     if g.long_length_min_m > g.long_length_max_m:
         raise ScenarioError(
             f"{source}: gaps.long_length_min_m ({g.long_length_min_m:g}) exceeds gaps.long_length_max_m ({g.long_length_max_m:g})"
@@ -262,18 +308,26 @@ def _named_dict(name: str) -> dict[str, Any]:
     root = resources.files("sim") / SCENARIO_DIR
     candidate = root / f"{name}.toml"
     if not candidate.is_file():
-        raise ScenarioError(f"no shipped scenario named {name!r}; shipped: {', '.join(scenario_names())}")
+        raise ScenarioError(
+            f"no shipped scenario named {name!r}; shipped: {', '.join(scenario_names())}"
+        )
     return tomllib.loads(candidate.read_text(encoding="utf-8"))
 
 
 def scenario_names() -> list[str]:
     root = resources.files("sim") / SCENARIO_DIR
-    return sorted(p.name[: -len(".toml")] for p in root.iterdir() if p.name.endswith(".toml") and p.name != "suites.toml")
+    return sorted(
+        p.name[: -len(".toml")]
+        for p in root.iterdir()
+        if p.name.endswith(".toml") and p.name != "suites.toml"
+    )
 
 
 def suite(name: str) -> list[Scenario]:
     """The scenarios of a named suite (``standard``)."""
-    data = tomllib.loads((resources.files("sim") / SCENARIO_DIR / "suites.toml").read_text(encoding="utf-8"))
+    data = tomllib.loads(
+        (resources.files("sim") / SCENARIO_DIR / "suites.toml").read_text(encoding="utf-8")
+    )
     if name not in data:
         raise ScenarioError(f"no suite named {name!r}; suites: {', '.join(sorted(data))}")
     return [load_scenario(n) for n in data[name]["scenarios"]]
@@ -290,5 +344,7 @@ def schema_markdown() -> str:
         for f in fields(cls):
             m = f.metadata
             rng = " / ".join(m["choices"]) if m["choices"] else f"{m['lo']:g} – {m['hi']:g}"
-            out.append(f"| `{section}.{f.name}` | `{f.default}` | {rng} | {m['unit']} | {m['doc']} |")
+            out.append(
+                f"| `{section}.{f.name}` | `{f.default}` | {rng} | {m['unit']} | {m['doc']} |"
+            )
     return "\n".join(out) + "\n"

@@ -1,0 +1,216 @@
+"""Training data: drive rows the way the paper's data was collected and keep labelled frames.
+
+Each *run* is one drive down a freshly generated field of one scenario: a zig-zag driver
+(a person with a remote) weaves across the lane, so headings spread to about ±30° and the
+ratio d to about 0.1–0.9, and a frame is kept every ``frame_spacing_m`` of travel. Contact
+with plants is not an intervention here: a teleoperated robot brushing leaves is data.
+Every kept frame gets its label from the simulator's pose and an annotation drawn by
+``cropfollow.rows.annotation_from_pose``. Runs are independent and seeded, so the output is
+the same for the same seed whatever the number of worker processes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from sim.scenario import Scenario
+from sim.world import SimWorld
+
+LABEL_COLUMNS = (
+    "image",
+    "heading_deg",
+    "distance_ratio",
+    "run",
+    "crop",
+    "growth_stage",
+    "scenario",
+    "s_m",
+    "lane_width_m",
+    "roll_deg",
+    "pitch_deg",
+)
+FRAME_SPACING_M = 0.25  # travel between kept frames
+MAX_HEADING_DEG = 30.0  # issue 3: heading spread to ±30°
+MAX_LATERAL_M = 0.24  # body-centre weave; with the camera ahead of it d spans ~0.1–0.9
+DATA_PHYSICS_HZ = 50.0
+
+
+class DatasetError(ValueError):
+    """A dataset that cannot be written where asked; the message says why."""
+
+
+@dataclass
+class ZigZagDriver:
+    """Weaves across the lane: legs towards alternating lateral targets at capped headings."""
+
+    rng: np.random.Generator
+    speed_mps: float
+    target_m: float = 0.0
+    heading_cap_rad: float = math.radians(15.0)
+
+    def command(self, lateral_m: float, heading_rad: float) -> tuple[float, float]:
+        if abs(lateral_m - self.target_m) < 0.03 or self.target_m == 0.0:
+            side = -1.0 if self.target_m > 0 else 1.0
+            self.target_m = side * float(self.rng.uniform(0.03, MAX_LATERAL_M))
+            self.heading_cap_rad = math.radians(float(self.rng.uniform(5.0, MAX_HEADING_DEG)))
+        want = float(
+            np.clip(4.0 * (self.target_m - lateral_m), -self.heading_cap_rad, self.heading_cap_rad)
+        )
+        return self.speed_mps, 3.0 * (want - heading_rad) + 0.1 * float(self.rng.standard_normal())
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    run: int
+    scenario: Scenario
+    frames: int
+    out_dir: str
+    image_format: str
+
+
+def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
+    """Drive one run; write its images; return (label row, annotation) per kept frame."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    sc = spec.scenario
+    rng = np.random.default_rng([sc.seed, 99])
+    world = SimWorld(sc, physics_hz=DATA_PHYSICS_HZ, interventions=False, render_frames=False)
+    driver = ZigZagDriver(rng, speed_mps=float(rng.uniform(0.4, 0.9)))
+    rows: list[tuple[dict[str, str], dict]] = []
+    next_keep = float(rng.uniform(0.5, 1.5))
+    image_dir = Path(spec.out_dir) / "images"
+    params = (
+        [cv2.IMWRITE_JPEG_QUALITY, 92]
+        if spec.image_format == "jpg"
+        else [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    )
+    while len(rows) < spec.frames and not world.done:
+        _, e, heading = world.lane_position()
+        world.drive.command(*driver.command(e, heading))
+        world.step()
+        if world.distance_m < next_keep:
+            continue
+        next_keep += FRAME_SPACING_M
+        pose = world.camera_pose()
+        truth = world.truth(pose)
+        if truth.annotation is None:
+            continue  # the camera is outside the lane or a row is out of view
+        name = f"images/r{spec.run:04d}_f{len(rows):05d}.{spec.image_format}"
+        frame = world.render(pose, dt_s=FRAME_SPACING_M / max(driver.speed_mps, 0.1))
+        if not cv2.imwrite(str(image_dir / Path(name).name), frame, params):
+            raise DatasetError(f"could not write {image_dir / Path(name).name}")
+        ann = truth.annotation.to_dict()
+        ann["image"] = name
+        rows.append(
+            (
+                {
+                    "image": name,
+                    "heading_deg": f"{truth.heading_deg:.4f}",
+                    "distance_ratio": f"{truth.distance_ratio:.5f}",
+                    "run": str(spec.run),
+                    "crop": sc.crop.kind,
+                    "growth_stage": sc.crop.growth_stage,
+                    "scenario": sc.name,
+                    "s_m": f"{truth.s_m:.3f}",
+                    "lane_width_m": f"{truth.d_left_m + truth.d_right_m:.4f}",
+                    "roll_deg": f"{truth.roll_deg:.4f}",
+                    "pitch_deg": f"{truth.pitch_deg:.4f}",
+                },
+                ann,
+            )
+        )
+    return rows
+
+
+def plan_runs(
+    scenarios: list[Scenario],
+    count: int,
+    seed: int,
+    frames_per_run: int,
+    out_dir: Path,
+    image_format: str,
+) -> list[RunSpec]:
+    """Runs cycle through the scenarios; each gets its own field seed."""
+    runs = []
+    made = 0
+    i = 0
+    while made < count:
+        frames = min(frames_per_run, count - made)
+        base = scenarios[i % len(scenarios)]
+        runs.append(
+            RunSpec(i, base.with_seed(seed * 100_003 + i), frames, str(out_dir), image_format)
+        )
+        made += frames
+        i += 1
+    return runs
+
+
+def write_dataset(
+    scenarios: list[Scenario],
+    count: int,
+    out_dir: Path,
+    seed: int,
+    *,
+    workers: int | None = None,
+    frames_per_run: int = 200,
+    image_format: str = "jpg",
+    progress: Callable[[int], None] | None = None,
+) -> int:
+    """Write ``count`` labelled frames to ``out_dir``; return how many were written.
+
+    Refuses a folder that already holds a dataset, so nothing stored is overwritten.
+    """
+    if count <= 0:
+        raise DatasetError(f"--count must be positive, got {count}")
+    if image_format not in ("jpg", "png"):
+        raise DatasetError(f"image format must be jpg or png, got {image_format!r}")
+    if (out_dir / "labels.csv").exists() or (out_dir / "images").exists():
+        raise DatasetError(
+            f"{out_dir} already holds a dataset; choose a new folder (nothing was changed)"
+        )
+    (out_dir / "images").mkdir(parents=True, exist_ok=True)
+    runs = plan_runs(scenarios, count, seed, frames_per_run, out_dir, image_format)
+    workers = max(1, min(workers or os.cpu_count() or 1, len(runs)))
+    results: dict[int, list[tuple[dict[str, str], dict]]] = {}
+    if workers == 1:
+        for spec in runs:
+            results[spec.run] = _drive_run(spec)
+            if progress:
+                progress(len(results[spec.run]))
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(_drive_run, spec): spec.run for spec in runs}
+            from concurrent.futures import as_completed
+
+            for fut in as_completed(futures):
+                results[futures[fut]] = fut.result()
+                if progress:
+                    progress(len(results[futures[fut]]))
+    labels_tmp = out_dir / "labels.csv.partial"
+    ann_tmp = out_dir / "annotations.jsonl.partial"
+    written = 0
+    with (
+        labels_tmp.open("w", newline="", encoding="utf-8") as lf,
+        ann_tmp.open("w", encoding="utf-8") as af,
+    ):
+        writer = csv.DictWriter(lf, fieldnames=LABEL_COLUMNS, lineterminator="\n")
+        writer.writeheader()
+        for run in sorted(results):
+            for row, ann in results[run]:
+                writer.writerow(row)
+                af.write(json.dumps(ann) + "\n")
+                written += 1
+    labels_tmp.replace(out_dir / "labels.csv")
+    ann_tmp.replace(out_dir / "annotations.jsonl")
+    return written

@@ -1,0 +1,120 @@
+"""A skid-steer body the size of TerraSentia, with actuator lag, limits and slip.
+
+State: pose (x, y, yaw) in the world, and the actuated forward speed v and yaw rate ω. The
+drive follows commanded (v, ω) through first-order lags with acceleration and speed limits.
+Skid steering loses part of the commanded turn (``yaw_slip``) and wheels slip forwards
+(``speed_slip``), so wheel odometry over-reads both; a slowly varying disturbance (ruts,
+stalks brushing the wheels) adds yaw rate and sideways drift.
+
+    ẋ = v_t cos ψ − u_t sin ψ      ẏ = v_t sin ψ + u_t cos ψ      ψ̇ = ω_t
+    v_t = v (1 − speed_slip)       ω_t = ω (1 − yaw_slip) + w_ω    u_t = w_u
+
+with w_ω, w_u Ornstein–Uhlenbeck disturbances.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+TRACK_M = 0.26  # issue 3: TerraSentia track width
+WHEELBASE_M = 0.29  # issue 3: TerraSentia wheelbase
+BODY_LENGTH_M = 0.54  # TerraSentia footprint, approximate
+BODY_WIDTH_M = 0.32  # TerraSentia footprint with wheels, approximate
+SKID_FACTOR = 1.5  # effective track / geometric track for a 4-wheel skid-steer on soil
+TAU_SPEED_S = 0.20  # actuator lag on forward speed
+TAU_YAW_RATE_S = 0.12  # actuator lag on yaw rate
+MAX_SPEED_MPS = 1.2
+MAX_YAW_RATE_RADPS = 2.0
+MAX_ACCEL_MPS2 = 1.5
+MAX_YAW_ACCEL_RADPS2 = 6.0
+DISTURBANCE_YAW_RADPS = 0.04  # std of the yaw-rate disturbance
+DISTURBANCE_LATERAL_MPS = 0.01  # std of the sideways drift
+DISTURBANCE_TAU_S = 0.8  # correlation time of both disturbances
+
+
+@dataclass
+class BodyState:
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    speed_mps: float = 0.0
+    yaw_rate_radps: float = 0.0
+    true_speed_mps: float = 0.0
+    true_yaw_rate_radps: float = 0.0
+
+
+@dataclass
+class SkidSteer:
+    """The body; ``step`` advances it by dt under the current command."""
+
+    state: BodyState
+    yaw_slip: float = 0.1
+    speed_slip: float = 0.03
+    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+    command_speed_mps: float = 0.0
+    command_yaw_rate_radps: float = 0.0
+    _w_yaw: float = 0.0
+    _w_lat: float = 0.0
+
+    def command(self, speed_mps: float, yaw_rate_radps: float) -> None:
+        if not (math.isfinite(speed_mps) and math.isfinite(yaw_rate_radps)):
+            raise ValueError(f"drive command must be finite, got ({speed_mps}, {yaw_rate_radps})")
+        self.command_speed_mps = float(np.clip(speed_mps, -MAX_SPEED_MPS, MAX_SPEED_MPS))
+        self.command_yaw_rate_radps = float(
+            np.clip(yaw_rate_radps, -MAX_YAW_RATE_RADPS, MAX_YAW_RATE_RADPS)
+        )
+
+    def step(self, dt_s: float) -> None:
+        s = self.state
+        dv = (self.command_speed_mps - s.speed_mps) * (1 - math.exp(-dt_s / TAU_SPEED_S))
+        dw = (self.command_yaw_rate_radps - s.yaw_rate_radps) * (
+            1 - math.exp(-dt_s / TAU_YAW_RATE_S)
+        )
+        s.speed_mps += float(np.clip(dv, -MAX_ACCEL_MPS2 * dt_s, MAX_ACCEL_MPS2 * dt_s))
+        s.yaw_rate_radps += float(
+            np.clip(dw, -MAX_YAW_ACCEL_RADPS2 * dt_s, MAX_YAW_ACCEL_RADPS2 * dt_s)
+        )
+        # Disturbances: Ornstein–Uhlenbeck, scaled with speed (a parked robot does not drift).
+        a = math.exp(-dt_s / DISTURBANCE_TAU_S)
+        b = math.sqrt(1 - a * a)
+        self._w_yaw = a * self._w_yaw + b * DISTURBANCE_YAW_RADPS * self.rng.standard_normal()
+        self._w_lat = a * self._w_lat + b * DISTURBANCE_LATERAL_MPS * self.rng.standard_normal()
+        moving = min(1.0, abs(s.speed_mps) / 0.2)
+        s.true_speed_mps = s.speed_mps * (1 - self.speed_slip)
+        s.true_yaw_rate_radps = s.yaw_rate_radps * (1 - self.yaw_slip) + moving * self._w_yaw
+        lateral = moving * self._w_lat
+        mid_yaw = s.yaw_rad + 0.5 * s.true_yaw_rate_radps * dt_s
+        s.x_m += (s.true_speed_mps * math.cos(mid_yaw) - lateral * math.sin(mid_yaw)) * dt_s
+        s.y_m += (s.true_speed_mps * math.sin(mid_yaw) + lateral * math.cos(mid_yaw)) * dt_s
+        s.yaw_rad = math.atan2(
+            math.sin(s.yaw_rad + s.true_yaw_rate_radps * dt_s),
+            math.cos(s.yaw_rad + s.true_yaw_rate_radps * dt_s),
+        )
+
+    def wheel_speeds_mps(self) -> tuple[float, float]:
+        """(left, right) wheel surface speeds: what the motors turn, not what the body does."""
+        s = self.state
+        half = 0.5 * SKID_FACTOR * TRACK_M
+        return s.speed_mps - s.yaw_rate_radps * half, s.speed_mps + s.yaw_rate_radps * half
+
+    def place(self, x_m: float, y_m: float, yaw_rad: float) -> None:
+        """Put the robot down at a pose, standing still (what a person does at an intervention)."""
+        self.state = BodyState(x_m, y_m, yaw_rad)
+        self.command_speed_mps = self.command_yaw_rate_radps = 0.0
+        self._w_yaw = self._w_lat = 0.0
+
+    def footprint_contains(
+        self, points_xy: np.ndarray, margin_m: np.ndarray | float = 0.0
+    ) -> np.ndarray:
+        """Which world points (N, 2) lie within the body footprint grown by ``margin_m``."""
+        s = self.state
+        c, sn = math.cos(s.yaw_rad), math.sin(s.yaw_rad)
+        d = np.asarray(points_xy, float) - np.array([s.x_m, s.y_m])
+        fwd = d[:, 0] * c + d[:, 1] * sn
+        left = -d[:, 0] * sn + d[:, 1] * c
+        return (np.abs(fwd) <= 0.5 * BODY_LENGTH_M + margin_m) & (
+            np.abs(left) <= 0.5 * BODY_WIDTH_M + margin_m
+        )

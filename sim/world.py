@@ -1,0 +1,375 @@
+"""The simulated world in lock-step: field, body, sensors, interventions, and the hardware ports.
+
+``SimWorld.step()`` advances physics by one tick (``physics_hz``). Sensors sample on their own
+clocks (camera at the scenario's fps, LiDAR at 40 Hz, gyro and encoders every tick) and
+stamp each sample with the time its data was measured. The ports ``camera``, ``imu``,
+``odometry``, ``lidar``, ``drive`` and ``clock`` implement ``robot_agent.hardware``'s
+Protocols, so the agent drives the simulator exactly as it drives a robot.
+
+An intervention is what a person walking behind would have had to do: the body touched a
+stalk, or its centre left the lane (crossed a row line, e.g. through a gap). It is recorded
+with time, distance along the row and cause, and the robot is put back at the lane centre,
+aligned with the row, standing still.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cropfollow.camera import Camera, CameraPose
+from cropfollow.rows import Annotation, annotation_from_pose
+from robot_agent.hardware import CameraFrame, ImuSample, LidarScan, OdometrySample
+from sim.field import Field, generate_field
+from sim.render import CameraWorldPose, Renderer
+from sim.robot import BodyState, SkidSteer
+from sim.scenario import Scenario
+from sim.sensors import (
+    LIDAR_FORWARD_M,
+    LIDAR_FOV_RAD,
+    LIDAR_RANGE_M,
+    LIDAR_RATE_HZ,
+    LIDAR_STEP_RAD,
+    CameraEffects,
+    Encoders,
+    Gyro,
+    lidar_obstacles,
+    lidar_scan,
+)
+
+PHYSICS_HZ = 100.0
+START_S_M = 0.5  # where a run starts, along the row
+END_MARGIN_M = 1.0  # a run ends this far before the row's end
+CONTACT_WINDOW_M = 0.6  # stalks this far along the row from the body are checked for contact
+
+STALK_CONTACT = "stalk_contact"
+LANE_DEPARTURE = "lane_departure"
+
+
+@dataclass(frozen=True)
+class Intervention:
+    t_s: float
+    s_m: float  # distance along the row where it happened
+    cause: str  # STALK_CONTACT or LANE_DEPARTURE
+    x_m: float
+    y_m: float
+
+
+@dataclass(frozen=True)
+class FrameTruth:
+    """Where the camera really is relative to the lane, and what an annotator would draw."""
+
+    s_m: float
+    lateral_m: float  # left of the lane centre line, m
+    heading_deg: float
+    distance_ratio: float
+    d_left_m: float
+    d_right_m: float
+    roll_deg: float
+    pitch_deg: float
+    height_m: float
+    annotation: Annotation | None  # None when a row is out of view or the camera left the lane
+
+
+def wrap(angle_rad: float) -> float:
+    return math.atan2(math.sin(angle_rad), math.cos(angle_rad))
+
+
+class SimWorld:
+    def __init__(
+        self,
+        scenario: Scenario,
+        camera: Camera | None = None,
+        *,
+        field: Field | None = None,
+        physics_hz: float = PHYSICS_HZ,
+        start_s_m: float = START_S_M,
+        interventions: bool = True,
+        render_frames: bool = True,
+        lidar: bool = False,
+    ) -> None:
+        self.scenario = scenario
+        self.camera_model = camera or Camera.default()
+        self.field = field or generate_field(scenario)
+        self.dt_s = 1.0 / physics_hz
+        self.check_interventions = interventions
+        self.render_frames = render_frames
+        self.lidar_enabled = lidar
+        self.renderer = Renderer(self.field, self.camera_model) if render_frames else None
+        x, y, h = self.field.centre.at(start_s_m)
+        self.body = SkidSteer(
+            BodyState(float(x), float(y), float(h)),
+            yaw_slip=scenario.robot.yaw_slip,
+            speed_slip=scenario.robot.speed_slip,
+            rng=np.random.default_rng([scenario.seed, 2]),
+        )
+        sens = scenario.sensors
+        self.gyro = Gyro(
+            sens.gyro_noise_radps,
+            sens.gyro_bias_walk_radps,
+            np.random.default_rng([scenario.seed, 3]),
+        )
+        self.encoders = Encoders(sens.encoder_noise_mps, np.random.default_rng([scenario.seed, 4]))
+        self.effects = CameraEffects(
+            scenario,
+            self.camera_model.fx,
+            self.camera_model.fy,
+            np.random.default_rng([scenario.seed, 5]),
+        )
+        self._lidar_rng = np.random.default_rng([scenario.seed, 6])
+        self._obstacles = (
+            lidar_obstacles(self.field, scenario.sensors.lidar_height_m) if lidar else None
+        )
+        self.t_s = 0.0
+        self.interventions: list[Intervention] = []
+        self.distance_m = 0.0  # driven along the row (progress in s)
+        self._frame_seq = 0
+        self._next_frame_s = 0.0
+        self._next_scan_s = 0.0
+        self._last_pitch = self._terrain()[1]
+        self._last_frame_s = 0.0
+        self._frame: CameraFrame | None = None
+        self._frame_read = True
+        self._imu: ImuSample | None = None
+        self._odom: OdometrySample | None = None
+        self._scan: LidarScan | None = None
+        self._scan_read = True
+        self._s_m = start_s_m
+        # Hardware ports (robot_agent.hardware Protocols).
+        self.camera = _CameraPort(self)
+        self.imu = _ImuPort(self)
+        self.odometry = _OdometryPort(self)
+        self.lidar = _LidarPort(self)
+        self.drive = _DrivePort(self)
+        self.clock = _ClockPort(self)
+        self._sample_sensors()
+
+    # -- geometry -------------------------------------------------------------------------
+
+    def lane_position(self) -> tuple[float, float, float]:
+        """(s, lateral offset e, heading error) of the body centre."""
+        st = self.body.state
+        s, e, tangent = self.field.centre.locate(st.x_m, st.y_m)
+        return s, e, wrap(st.yaw_rad - tangent)
+
+    def _terrain(self) -> tuple[float, float]:
+        st = self.body.state
+        s, e, _ = self.field.centre.locate(st.x_m, st.y_m)
+        return self.field.terrain.attitude(s, e)
+
+    def camera_pose(self) -> CameraWorldPose:
+        st = self.body.state
+        roll, pitch = self._terrain()
+        f = self.scenario.camera.forward_m
+        return CameraWorldPose(
+            x_m=st.x_m + f * math.cos(st.yaw_rad),
+            y_m=st.y_m + f * math.sin(st.yaw_rad),
+            z_m=self.scenario.camera.height_m,
+            yaw_rad=st.yaw_rad,
+            pitch_rad=math.radians(self.scenario.camera.pitch_deg) + pitch,
+            roll_rad=roll,
+        )
+
+    def truth(self, pose: CameraWorldPose | None = None) -> FrameTruth:
+        """The ground truth of the camera at ``pose`` (default: now)."""
+        p = pose or self.camera_pose()
+        s, e, tangent = self.field.centre.locate(p.x_m, p.y_m)
+        d_left, d_right = self.field.lane_distances(s, e)
+        heading = wrap(p.yaw_rad - tangent)
+        width = d_left + d_right
+        ratio = d_left / width
+        annotation = None
+        if 0.0 < ratio < 1.0:
+            cam_pose = CameraPose(
+                p.z_m, math.degrees(p.roll_rad), math.degrees(p.pitch_rad), math.degrees(heading)
+            )
+            try:
+                annotation = annotation_from_pose(
+                    self.camera_model,
+                    cam_pose,
+                    width,
+                    ratio,
+                    horizon_visible=not self.scenario.canopy_closed,
+                )
+            except ValueError:
+                annotation = None
+        return FrameTruth(
+            s_m=s,
+            lateral_m=e,
+            heading_deg=math.degrees(heading),
+            distance_ratio=ratio,
+            d_left_m=d_left,
+            d_right_m=d_right,
+            roll_deg=math.degrees(p.roll_rad),
+            pitch_deg=math.degrees(p.pitch_rad),
+            height_m=p.z_m,
+            annotation=annotation,
+        )
+
+    def render(self, pose: CameraWorldPose | None = None, dt_s: float | None = None):  # type: ignore[no-untyped-def]
+        """Render the camera's view now (with this frame's effects)."""
+        if self.renderer is None:
+            self.renderer = Renderer(self.field, self.camera_model)
+        p = pose or self.camera_pose()
+        dt = (
+            dt_s
+            if dt_s is not None
+            else max(self.t_s - self._last_frame_s, 1.0 / self.scenario.camera.fps)
+        )
+        pitch = p.pitch_rad - math.radians(self.scenario.camera.pitch_deg)
+        pitch_rate = (pitch - self._last_pitch) / max(dt, 1e-3)
+        self._last_pitch = pitch
+        self._last_frame_s = self.t_s
+        effects = self.effects.next(self.t_s, dt, self.body.state.true_yaw_rate_radps, pitch_rate)
+        return self.renderer.render(p, effects)
+
+    # -- time -----------------------------------------------------------------------------
+
+    @property
+    def done(self) -> bool:
+        return self._s_m >= self.field.row_end_m - END_MARGIN_M
+
+    def step(self) -> None:
+        """Advance one physics tick."""
+        dt = self.dt_s
+        s_before = self._s_m
+        self.body.step(dt)
+        self.t_s += dt
+        s, e, _ = self.lane_position()
+        self._s_m = s
+        self.distance_m += max(0.0, s - s_before)
+        if self.check_interventions:
+            self._check_intervention(s, e)
+        self._sample_sensors()
+
+    def run_for(self, seconds: float) -> None:
+        for _ in range(max(1, round(seconds / self.dt_s))):
+            self.step()
+
+    def _check_intervention(self, s: float, e: float) -> None:
+        f = self.field
+        lo, hi = np.searchsorted(f.stalk_s, [s - CONTACT_WINDOW_M, s + CONTACT_WINDOW_M])
+        cause = None
+        if hi > lo and bool(
+            np.any(self.body.footprint_contains(f.stalk_xy[lo:hi], f.stalk_radius_m[lo:hi]))
+        ):
+            cause = STALK_CONTACT
+        elif e > float(f.row_offset(f.left_row, s)) or e < float(f.row_offset(f.right_row, s)):
+            cause = LANE_DEPARTURE
+        if cause is None:
+            return
+        st = self.body.state
+        self.interventions.append(Intervention(self.t_s, s, cause, st.x_m, st.y_m))
+        centre = 0.5 * (float(f.row_offset(f.left_row, s)) + float(f.row_offset(f.right_row, s)))
+        x, y, h = f.centre.at(s)
+        self.body.place(float(x - centre * math.sin(h)), float(y + centre * math.cos(h)), float(h))
+
+    def _sample_sensors(self) -> None:
+        st = self.body.state
+        t = self.t_s
+        self._imu = ImuSample(t, self.gyro.measure(st.true_yaw_rate_radps, self.dt_s))
+        left, right = self.encoders.measure(*self.body.wheel_speeds_mps())
+        self._odom = OdometrySample(t, left, right)
+        if self.render_frames and t + 1e-9 >= self._next_frame_s:
+            self._next_frame_s += 1.0 / self.scenario.camera.fps
+            self._frame = CameraFrame(self.render(), t, self._frame_seq)
+            self._frame_seq += 1
+            self._frame_read = False
+        if self.lidar_enabled and t + 1e-9 >= self._next_scan_s:
+            self._next_scan_s += 1.0 / LIDAR_RATE_HZ
+            self._scan = self.scan()
+            self._scan_read = False
+
+    def scan(self) -> LidarScan:
+        st = self.body.state
+        if self._obstacles is None:
+            self._obstacles = lidar_obstacles(self.field, self.scenario.sensors.lidar_height_m)
+        centres, radii = self._obstacles.near(self._s_m)
+        origin = (
+            st.x_m + LIDAR_FORWARD_M * math.cos(st.yaw_rad),
+            st.y_m + LIDAR_FORWARD_M * math.sin(st.yaw_rad),
+        )
+        ranges = lidar_scan(
+            origin, st.yaw_rad, centres, radii, self.scenario.sensors.lidar_noise_m, self._lidar_rng
+        )
+        return LidarScan(self.t_s, -0.5 * LIDAR_FOV_RAD, LIDAR_STEP_RAD, LIDAR_RANGE_M, ranges)
+
+
+class _CameraPort:
+    def __init__(self, world: SimWorld) -> None:
+        self._w = world
+
+    def read(self) -> CameraFrame | None:
+        w = self._w
+        if w._frame is None or w._frame_read:
+            return None
+        w._frame_read = True
+        return w._frame
+
+
+class _ImuPort:
+    def __init__(self, world: SimWorld) -> None:
+        self._w = world
+
+    def read(self) -> ImuSample | None:
+        return self._w._imu
+
+
+class _OdometryPort:
+    def __init__(self, world: SimWorld) -> None:
+        self._w = world
+
+    def read(self) -> OdometrySample | None:
+        return self._w._odom
+
+
+class _LidarPort:
+    def __init__(self, world: SimWorld) -> None:
+        self._w = world
+
+    def read(self) -> LidarScan | None:
+        w = self._w
+        if w._scan is None or w._scan_read:
+            return None
+        w._scan_read = True
+        return w._scan
+
+
+class _DrivePort:
+    def __init__(self, world: SimWorld) -> None:
+        self._w = world
+
+    def command(self, speed_mps: float, yaw_rate_radps: float) -> None:
+        self._w.body.command(speed_mps, yaw_rate_radps)
+
+    def stop(self) -> None:
+        self._w.body.command(0.0, 0.0)
+
+
+class _ClockPort:
+    def __init__(self, world: SimWorld) -> None:
+        self._w = world
+
+    def now(self) -> float:
+        return self._w.t_s
+
+
+def pose_in_lane(
+    field: Field, s_m: float, distance_ratio: float, heading_deg: float, roll_deg: float = 0.0
+) -> CameraWorldPose:
+    """The camera at arc length s, ratio d across the lane and heading φ, at its mount height."""
+    sc = field.scenario
+    left = float(field.row_offset(field.left_row, s_m))
+    right = float(field.row_offset(field.right_row, s_m))
+    e = left - distance_ratio * (left - right)
+    x, y, h = field.centre.at(s_m)
+    return CameraWorldPose(
+        x_m=float(x - e * math.sin(h)),
+        y_m=float(y + e * math.cos(h)),
+        z_m=sc.camera.height_m,
+        yaw_rad=float(h) + math.radians(heading_deg),
+        pitch_rad=math.radians(sc.camera.pitch_deg),
+        roll_rad=math.radians(roll_deg),
+    )

@@ -1,0 +1,148 @@
+"""The renderer: determinism, what changes with stage, light and effects, and agreement with labels."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from cropfollow.camera import Camera
+from cropfollow.rows import label_from_annotation
+from sim.field import generate_field
+from sim.render import FrameEffects, LensLeaf, Renderer, render
+from sim.scenario import load_scenario, scenario_from_dict
+from sim.world import SimWorld, pose_in_lane
+
+CAM = Camera.default()
+
+
+def _frame(
+    name: str,
+    overrides: dict | None = None,
+    effects: FrameEffects | None = None,
+    ratio: float = 0.5,
+    heading: float = 0.0,
+) -> np.ndarray:
+    data = {"base": name, "rows": {"length_m": 25.0}}
+    for k, v in (overrides or {}).items():
+        data.setdefault(k, {}).update(v)
+    field = generate_field(scenario_from_dict(data))
+    return Renderer(field, CAM).render(pose_in_lane(field, 10.0, ratio, heading), effects)
+
+
+def test_frame_shape_and_determinism() -> None:
+    a = _frame("late-straight")
+    assert a.shape == (240, 320, 3) and a.dtype == np.uint8
+    np.testing.assert_array_equal(a, _frame("late-straight"))
+    field = generate_field(load_scenario("early-straight"))
+    pose = pose_in_lane(field, 5.0, 0.5, 0.0)
+    np.testing.assert_array_equal(render(CAM, pose, field), Renderer(field, CAM).render(pose))
+    assert not np.array_equal(a, _frame("late-straight", ratio=0.4))
+
+
+def test_sky_shows_early_and_is_hidden_late() -> None:
+    early = _frame("early-straight").astype(float)
+    late = _frame("late-straight").astype(float)
+    top_early, top_late = early[:25], late[:25]
+    # Early: blue sky at the top (B > R, bright). Late: green canopy (G > B) and darker.
+    assert top_early[..., 0].mean() > top_early[..., 2].mean() + 20
+    assert top_early.mean() > 150
+    assert top_late[..., 1].mean() > top_late[..., 0].mean()
+    assert top_late.mean() < top_early.mean() - 60
+    assert late.mean() < early.mean()
+
+
+def test_lighting_changes_brightness() -> None:
+    bright = _frame("early-straight", {"lighting": {"sun_elevation_deg": 60.0, "overcast": 0.0}})
+    dull = _frame("early-straight", {"lighting": {"sun_elevation_deg": 8.0, "overcast": 1.0}})
+    dark = _frame("late-straight", {"lighting": {"canopy_darkness": 1.0}})
+    light = _frame("late-straight", {"lighting": {"canopy_darkness": 0.0}})
+    assert bright.mean() > dull.mean() * 1.15
+    assert light.mean() > dark.mean() * 1.3
+
+
+def test_effects_blur_noise_exposure_and_lens_leaf() -> None:
+    quiet = {"camera": {"noise_std": 0.0}}
+    sharp = _frame("early-straight", quiet).astype(float)
+    blurred = _frame("early-straight", quiet, FrameEffects(blur_x_px=9.0)).astype(float)
+    assert np.abs(np.diff(blurred, axis=1)).mean() < 0.6 * np.abs(np.diff(sharp, axis=1)).mean()
+    noisy = _frame("early-straight", {"camera": {"noise_std": 12.0}}).astype(float)
+    assert np.abs(np.diff(noisy, axis=1)).mean() > 1.5 * np.abs(np.diff(sharp, axis=1)).mean()
+    brighter = _frame("early-straight", quiet, FrameEffects(gain=1.3)).astype(float)
+    assert brighter.mean() > sharp.mean() * 1.15
+    leaf = LensLeaf(cx=0.5, cy=0.5, angle_deg=20, length=1.0, width=0.4, opacity=0.95)
+    covered = _frame("early-straight", quiet, FrameEffects(lens_leaf=leaf)).astype(float)
+    centre = (slice(100, 140), slice(140, 180))
+    assert covered[centre].mean() < 0.7 * sharp[centre].mean()
+    assert covered[centre][..., 1].mean() > covered[centre][..., 2].mean()  # green-dark
+
+
+def test_annotated_rows_run_along_the_rendered_plants() -> None:
+    # The label's row lines must lie on the plants in the picture and the lane between them
+    # must be soil: the renderer and the ground truth agree on where the rows are.
+    sc = scenario_from_dict(
+        {
+            "base": "early-straight",
+            "rows": {"length_m": 25.0},
+            "camera": {"noise_std": 0.0},
+            "gaps": {"rate_per_m": 0.0},
+        }
+    )
+    world = SimWorld(sc, render_frames=False)
+    for ratio, heading in ((0.5, 0.0), (0.35, 12.0), (0.65, -15.0)):
+        pose = pose_in_lane(world.field, 8.0, ratio, heading)
+        frame = (
+            world.renderer.render(pose)
+            if world.renderer
+            else Renderer(world.field, CAM).render(pose)
+        )
+        truth = world.truth(pose)
+        assert truth.distance_ratio == pytest.approx(ratio, abs=0.03)
+        assert truth.heading_deg == pytest.approx(heading, abs=1.0)
+        ann = truth.annotation
+        green = frame[..., 1].astype(int) > frame[..., 2].astype(int) + 15
+        green = cv2.dilate(green.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0  # within 2 px
+
+        def share_green(p, q, green=green) -> float:
+            t = np.linspace(0.0, 0.6, 60)  # the near part of each line, from the image edge
+            xs = np.clip(np.rint(p[0] + t * (q[0] - p[0])).astype(int), 0, 319)
+            ys = np.clip(np.rint(p[1] + t * (q[1] - p[1])).astype(int), 0, 239)
+            return float(green[ys, xs].mean())
+
+        # The lane's centre line on the ground 0.8–2.5 m ahead, projected independently.
+        f = world.field
+        s_ahead = 8.0 + np.linspace(0.8, 2.5, 60)
+        mid = 0.5 * (f.row_offset(f.left_row, s_ahead) + f.row_offset(f.right_row, s_ahead))
+        x, y, h = f.centre.at(s_ahead)
+        ground = np.column_stack([x - mid * np.sin(h), y + mid * np.cos(h), np.zeros_like(x)])
+        cam_pts = (ground - [pose.x_m, pose.y_m, pose.z_m]) @ pose.camera_from_world().T
+        px = np.rint(CAM.project(cam_pts)).astype(int)
+        inside = (px[:, 0] >= 0) & (px[:, 0] < 320) & (px[:, 1] >= 0) & (px[:, 1] < 240)
+        lane = float(green[px[inside, 1], px[inside, 0]].mean())
+        rows = 0.5 * (share_green(*ann.left_row) + share_green(*ann.right_row))
+        assert inside.sum() > 20
+        assert rows > 0.25 and rows > lane + 0.2, (ratio, heading, rows, lane)
+
+
+def test_labels_from_annotations_match_pose_labels() -> None:
+    # Issue 3: labels recovered from the generated annotations match the simulator's own.
+    for name in ("early-straight", "late-straight", "late-curved", "bumpy", "soybean-mid"):
+        world = SimWorld(
+            scenario_from_dict({"base": name, "rows": {"length_m": 25.0}}), render_frames=False
+        )
+        rng = np.random.default_rng(1)
+        for _ in range(10):
+            pose = pose_in_lane(
+                world.field,
+                float(rng.uniform(2, 20)),
+                float(rng.uniform(0.15, 0.85)),
+                float(rng.uniform(-30, 30)),
+                float(rng.normal(0, 3)),
+            )
+            truth = world.truth(pose)
+            label = label_from_annotation(truth.annotation.to_dict(), CAM)
+            assert label.heading_deg == pytest.approx(truth.heading_deg, abs=0.05)
+            assert label.distance_ratio == pytest.approx(truth.distance_ratio, abs=0.002)
+            assert label.roll_deg == pytest.approx(truth.roll_deg, abs=0.05)
+            assert label.pitch_deg == pytest.approx(truth.pitch_deg, abs=0.05)
+            assert (truth.annotation.horizon is None) == world.scenario.canopy_closed

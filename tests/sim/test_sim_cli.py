@@ -1,0 +1,84 @@
+"""The simulator's commands: scenarios, schema, preview, dataset, bench render."""
+
+from __future__ import annotations
+
+import csv
+
+import cv2
+
+from cropfollow.cli import main
+
+
+def test_sim_scenarios_and_schema(capsys) -> None:
+    assert main(["sim", "scenarios"]) == 0
+    out = capsys.readouterr().out
+    assert "late-weeds-occlusion" in out and "suite standard:" in out
+    assert main(["sim", "schema"]) == 0
+    assert "`crop.row_spacing_m`" in capsys.readouterr().out
+
+
+def test_sim_preview_writes_a_contact_sheet(tmp_path) -> None:
+    out = tmp_path / "sheet.png"
+    assert (
+        main(
+            [
+                "sim",
+                "preview",
+                "--scenario",
+                "early-straight",
+                "--scenario",
+                "soybean-mid",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    sheet = cv2.imread(str(out))
+    assert sheet.shape[1] == 6 * 320 and sheet.shape[0] > 2 * 240
+    top, bottom = sheet[: sheet.shape[0] // 2], sheet[sheet.shape[0] // 2 :]
+    assert abs(float(top.mean()) - float(bottom.mean())) > 1.0  # two different scenarios
+
+
+def test_sim_dataset_command_and_bad_scenario(tmp_path, capsys) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[crop]\nkind = 'rice'\n")
+    assert (
+        main(
+            ["sim", "dataset", "--scenario", str(bad), "--count", "2", "--out", str(tmp_path / "x")]
+        )
+        == 2
+    )
+    assert "crop.kind = 'rice' is not one of corn, soybean" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+    small = tmp_path / "small.toml"
+    small.write_text('base = "early-straight"\n[rows]\nlength_m = 10.0\n')
+    out = tmp_path / "ds"
+    assert (
+        main(
+            [
+                "sim",
+                "dataset",
+                "--scenario",
+                str(small),
+                "--count",
+                "5",
+                "--out",
+                str(out),
+                "--workers",
+                "1",
+            ]
+        )
+        == 0
+    )
+    assert len(list(csv.DictReader((out / "labels.csv").open()))) == 5
+    assert (
+        main(["sim", "dataset", "--scenario", str(small), "--count", "5", "--out", str(out)]) == 2
+    )
+    assert "already holds a dataset" in capsys.readouterr().err
+
+
+def test_bench_render_runs(capsys) -> None:
+    assert main(["bench", "render", "--frames", "5", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "early-straight" in out and "frames/s" in out
