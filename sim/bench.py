@@ -29,7 +29,7 @@ class RenderBench:
 
 def driving_poses(scenario: Scenario, count: int, seed: int) -> list[CameraWorldPose]:
     """Poses a robot driving the lane sees: weaving ±0.2 m and ±25° along the row."""
-    field_len = scenario.rows.length_m
+    field_len = scenario.rows.row_length_m
     rng = np.random.default_rng(seed)
     from sim.field import centre_line
 

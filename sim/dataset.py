@@ -86,7 +86,7 @@ def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
     sc = spec.scenario
     rng = np.random.default_rng([sc.seed, 99])
     world = SimWorld(sc, physics_hz=DATA_PHYSICS_HZ, interventions=False, render_frames=False)
-    driver = ZigZagDriver(rng, speed_mps=float(rng.uniform(0.4, 0.9)))
+    driver = ZigZagDriver(rng, speed_mps=sc.robot.speed_mps * float(rng.uniform(0.7, 1.3)))
     rows: list[tuple[dict[str, str], dict]] = []
     next_keep = float(rng.uniform(0.5, 1.5))
     image_dir = Path(spec.out_dir) / "images"

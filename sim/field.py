@@ -106,7 +106,7 @@ class CentreLine:
 
 def centre_line(scenario: Scenario) -> CentreLine:
     rows = scenario.rows
-    s = np.arange(ROW_START_M - 1.0, rows.length_m + 5.0 + CENTRE_DS_M, CENTRE_DS_M)
+    s = np.arange(ROW_START_M - 1.0, rows.row_length_m + 5.0 + CENTRE_DS_M, CENTRE_DS_M)
     if rows.shape == "straight":
         kappa = np.zeros_like(s)
     elif rows.shape == "arc":
@@ -207,7 +207,7 @@ class Field:
 
     @property
     def row_end_m(self) -> float:
-        return self.scenario.rows.length_m
+        return self.scenario.rows.row_length_m
 
 
 def _plant_positions(
@@ -223,13 +223,13 @@ def _gap_mask(s: FloatArray, scenario: Scenario, rng: np.random.Generator) -> ND
     """True where a plant survives (outside every emergence gap)."""
     g = scenario.gaps
     keep = np.ones(len(s), dtype=bool)
-    length = scenario.rows.length_m - ROW_START_M
+    length = scenario.rows.row_length_m - ROW_START_M
     for rate, lo, hi in (
         (g.rate_per_m, g.length_min_m, g.length_max_m),
         (g.long_rate_per_m, g.long_length_min_m, g.long_length_max_m),
     ):
         count = rng.poisson(rate * length)
-        starts = rng.uniform(ROW_START_M, scenario.rows.length_m, count)
+        starts = rng.uniform(ROW_START_M, scenario.rows.row_length_m, count)
         lengths = rng.uniform(lo, hi, count)
         for a, b in zip(starts, starts + lengths, strict=True):
             keep &= ~((s >= a) & (s < b))
@@ -311,7 +311,7 @@ def generate_field(scenario: Scenario) -> Field:
 
     for row in range(k):
         s = _plant_positions(
-            crop.plant_spacing_m, crop.plant_spacing_jitter, ROW_START_M, rows.length_m, rng
+            crop.plant_spacing_m, crop.plant_spacing_jitter, ROW_START_M, rows.row_length_m, rng
         )
         s = s[_gap_mask(s, scenario, rng)]
         n = len(s)
@@ -374,7 +374,8 @@ def generate_field(scenario: Scenario) -> Field:
                 attach.reshape(-1, 3), az.ravel(), length.ravel(), rise.ravel(), droop.ravel()
             )
             # Higher leaves catch more light.
-            shade = np.clip((frac.ravel() * 3.2 + rng.normal(0, 0.7, n * m)).astype(int), 0, 3)
+            shade = (frac.ravel() * 3.2 + rng.normal(0, 0.7, n * m)).astype(int)
+            shade = np.clip(shade + _sun_side(az.ravel(), scenario), 0, 3)
             yellow = rng.random(n * m) < 0.04
             colour = np.where(yellow, CORN_LEAF[4], np.asarray(CORN_LEAF)[shade])
             width = crop.leaf_width_m * np.clip(1 + 0.15 * rng.standard_normal(n * m), 0.5, 1.5)
@@ -422,18 +423,17 @@ def generate_field(scenario: Scenario) -> Field:
             b = (centre_pts + half[:, :, None] * d).reshape(-1, 3)
             spines = _straight(a, b)
             spines[:, :, 2] = np.maximum(spines[:, :, 2], 0.005)
-            shade = np.clip(
-                (z / (height[:, None] + 1e-9) * 3.0 + rng.normal(0, 0.6, (n, m))).astype(int), 0, 3
-            ).ravel()
+            shade = (z / (height[:, None] + 1e-9) * 3.0 + rng.normal(0, 0.6, (n, m))).astype(int)
+            shade = np.clip(shade.ravel() + _sun_side(az.ravel(), scenario), 0, 3)
             width = crop.leaf_width_m * np.clip(1 + 0.2 * rng.standard_normal(n * m), 0.5, 1.5)
             add(spines, width, np.asarray(SOY_LEAF)[shade], np.repeat(s, m), row)
 
     # Weeds: low rosettes in the lanes.
     g = scenario.ground
-    lane_area = (rows.length_m - ROW_START_M) * crop.row_spacing_m * max(k - 1, 1)
+    lane_area = (rows.row_length_m - ROW_START_M) * crop.row_spacing_m * max(k - 1, 1)
     n_weeds = rng.poisson(g.weeds_per_m2 * lane_area)
     if n_weeds:
-        s = rng.uniform(ROW_START_M, rows.length_m, n_weeds)
+        s = rng.uniform(ROW_START_M, rows.row_length_m, n_weeds)
         lane = rng.integers(0, max(k - 1, 1), n_weeds)
         mid = 0.5 * (offsets[lane] + offsets[np.minimum(lane + 1, k - 1)])
         lateral = mid + rng.uniform(-0.32, 0.32, n_weeds) * crop.row_spacing_m
@@ -488,14 +488,38 @@ def generate_field(scenario: Scenario) -> Field:
     )
 
 
-def _periodic_noise(rng: np.random.Generator, size: int, scale_px: float) -> NDArray[np.float32]:
-    """Zero-mean, unit-std noise smoothed over ``scale_px``, periodic over the tile."""
+def _periodic_noise(
+    rng: np.random.Generator,
+    size: int,
+    scale_px: float,
+    stretch: float = 1.0,
+    angle_rad: float = 0.0,
+) -> NDArray[np.float32]:
+    """Zero-mean, unit-std noise smoothed over ``scale_px``, periodic over the tile.
+
+    ``stretch`` elongates the blobs by that factor along ``angle_rad`` (from the tile's +u
+    axis, which is world +x, towards +v, world +y).
+    """
     white = rng.standard_normal((size, size))
     f = np.fft.fftfreq(size)
     kx, ky = np.meshgrid(f, f)
-    filt = np.exp(-0.5 * (kx**2 + ky**2) * (2 * np.pi * scale_px) ** 2)
+    along = kx * math.cos(angle_rad) + ky * math.sin(angle_rad)
+    across = -kx * math.sin(angle_rad) + ky * math.cos(angle_rad)
+    filt = np.exp(-0.5 * ((along * stretch) ** 2 + across**2) * (2 * np.pi * scale_px) ** 2)
     out = np.real(np.fft.ifft2(np.fft.fft2(white) * filt))
     return ((out - out.mean()) / (out.std() + 1e-12)).astype(np.float32)
+
+
+def sun_strength(scenario: Scenario) -> float:
+    """0 (overcast or sun on the horizon) to 1 (clear sky, sun above 30°): hard light."""
+    light = scenario.lighting
+    return (1.0 - light.overcast) * min(1.0, light.sun_elevation_deg / 30.0)
+
+
+def _sun_side(azimuth: NDArray[np.float64], scenario: Scenario) -> NDArray[np.int_]:
+    """+1 for a leaf pointing towards the sun in hard light, −1 away from it, else 0."""
+    toward = np.cos(azimuth - math.radians(scenario.lighting.sun_azimuth_deg))
+    return np.rint(sun_strength(scenario) * 1.4 * toward).astype(int)
 
 
 def ground_texture(scenario: Scenario, rng: np.random.Generator) -> NDArray[np.uint8]:
@@ -534,10 +558,17 @@ def ground_texture(scenario: Scenario, rng: np.random.Generator) -> NDArray[np.u
                 cv2.line(
                     img, (int(x0 + ox), int(y0 + oy)), (int(x1 + ox), int(y1 + oy)), colour, thick
                 )
-    # Shadows of leaves on the ground: dappled in sun, soft under cloud.
-    sun = (1.0 - light.overcast) * min(1.0, light.sun_elevation_deg / 30.0)
-    if scenario.canopy_closed or scenario.crop.growth_stage != "early":
-        mask = _periodic_noise(rng, size, 10) + 0.5 * _periodic_noise(rng, size, 3)
-        shadow = 1.0 - 0.45 * sun * (mask > 0.2)
+    # Shadows of leaves on the ground: dappled in sun, faint under cloud, long and cast along
+    # the sun's azimuth when it is low; early plants cast only small ones.
+    sun = sun_strength(scenario)
+    stretch = float(
+        np.clip(1.0 / math.tan(math.radians(max(light.sun_elevation_deg, 5.0))), 1.0, 4.0)
+    )
+    azimuth = math.radians(light.sun_azimuth_deg)
+    early = scenario.crop.growth_stage == "early" and not scenario.canopy_closed
+    if sun > 0.05:
+        mask = _periodic_noise(rng, size, 6 if early else 10, stretch, azimuth)
+        mask += 0.5 * _periodic_noise(rng, size, 3, stretch, azimuth)
+        shadow = 1.0 - 0.45 * sun * (mask > (1.3 if early else 0.2))
         img = np.clip(img.astype(np.float32) * shadow[:, :, None], 0, 255).astype(np.uint8)
     return img

@@ -71,7 +71,7 @@ class CropSpec:
 
 @dataclass(frozen=True)
 class RowSpec:
-    length_m: float = _f(60.0, "length of the rows", 5.0, 1000.0, "m")
+    row_length_m: float = _f(60.0, "length of the rows", 5.0, 1000.0, "m")
     count: int = _f(4, "rows in the field; the robot drives the middle lane", 2, 12)
     shape: str = _f(
         "straight", "shape of the rows' centre line", choices=("straight", "arc", "s-curve")

@@ -16,8 +16,8 @@ from sim.scenario import scenario_from_dict
 
 def _scenarios():
     return [
-        scenario_from_dict({"base": "early-straight", "rows": {"length_m": 12.0}}),
-        scenario_from_dict({"base": "late-curved", "rows": {"length_m": 12.0}}),
+        scenario_from_dict({"base": "early-straight", "rows": {"row_length_m": 12.0}}),
+        scenario_from_dict({"base": "late-curved", "rows": {"row_length_m": 12.0}}),
     ]
 
 

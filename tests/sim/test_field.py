@@ -12,7 +12,7 @@ from sim.scenario import load_scenario, scenario_from_dict
 
 
 def _small(**sections) -> object:
-    data = {"seed": 3, "rows": {"length_m": 20.0}}
+    data = {"seed": 3, "rows": {"row_length_m": 20.0}}
     for k, v in sections.items():
         data.setdefault(k, {}).update(v)
     return scenario_from_dict(data)
@@ -66,7 +66,9 @@ def test_gaps_remove_plants() -> None:
 
 
 def test_arc_centre_line_has_constant_radius() -> None:
-    sc = scenario_from_dict({"rows": {"shape": "arc", "curve_radius_m": 15.0, "length_m": 20.0}})
+    sc = scenario_from_dict(
+        {"rows": {"shape": "arc", "curve_radius_m": 15.0, "row_length_m": 20.0}}
+    )
     c = centre_line(sc)
     k = (c.s > 1) & (c.s < 19)
     # Points on an arc of radius R around (0, R).

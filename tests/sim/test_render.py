@@ -23,7 +23,7 @@ def _frame(
     ratio: float = 0.5,
     heading: float = 0.0,
 ) -> np.ndarray:
-    data = {"base": name, "rows": {"length_m": 25.0}}
+    data = {"base": name, "rows": {"row_length_m": 25.0}}
     for k, v in (overrides or {}).items():
         data.setdefault(k, {}).update(v)
     field = generate_field(scenario_from_dict(data))
@@ -83,7 +83,7 @@ def test_annotated_rows_run_along_the_rendered_plants() -> None:
     sc = scenario_from_dict(
         {
             "base": "early-straight",
-            "rows": {"length_m": 25.0},
+            "rows": {"row_length_m": 25.0},
             "camera": {"noise_std": 0.0},
             "gaps": {"rate_per_m": 0.0},
         }
@@ -128,7 +128,7 @@ def test_labels_from_annotations_match_pose_labels() -> None:
     # Issue 3: labels recovered from the generated annotations match the simulator's own.
     for name in ("early-straight", "late-straight", "late-curved", "bumpy", "soybean-mid"):
         world = SimWorld(
-            scenario_from_dict({"base": name, "rows": {"length_m": 25.0}}), render_frames=False
+            scenario_from_dict({"base": name, "rows": {"row_length_m": 25.0}}), render_frames=False
         )
         rng = np.random.default_rng(1)
         for _ in range(10):
@@ -146,3 +146,15 @@ def test_labels_from_annotations_match_pose_labels() -> None:
             assert label.roll_deg == pytest.approx(truth.roll_deg, abs=0.05)
             assert label.pitch_deg == pytest.approx(truth.pitch_deg, abs=0.05)
             assert (truth.annotation.horizon is None) == world.scenario.canopy_closed
+
+
+def test_sun_azimuth_lights_the_leaves_that_face_it() -> None:
+    def balance(azimuth: float) -> float:
+        light = {"sun_azimuth_deg": azimuth, "overcast": 0.0, "sun_elevation_deg": 40.0}
+        img = _frame("early-straight", {"lighting": light, "camera": {"noise_std": 0.0}}).astype(
+            float
+        )
+        return float(img[:, :160].mean() - img[:, 160:].mean())
+
+    # Sun from the left: the right row's leaves, reaching left into the lane, face it.
+    assert balance(90.0) < balance(-90.0) - 5.0

@@ -52,7 +52,7 @@ def test_sim_dataset_command_and_bad_scenario(tmp_path, capsys) -> None:
     assert "crop.kind = 'rice' is not one of corn, soybean" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
     small = tmp_path / "small.toml"
-    small.write_text('base = "early-straight"\n[rows]\nlength_m = 10.0\n')
+    small.write_text('base = "early-straight"\n[rows]\nrow_length_m = 10.0\n')
     out = tmp_path / "ds"
     assert (
         main(

@@ -14,7 +14,7 @@ from sim.world import LANE_DEPARTURE, STALK_CONTACT, SimWorld
 
 
 def _scenario(base: str = "late-straight", **sections):
-    data = {"base": base, "rows": {"length_m": 30.0}}
+    data = {"base": base, "rows": {"row_length_m": 30.0}}
     for k, v in sections.items():
         data.setdefault(k, {}).update(v)
     return scenario_from_dict(data)
