@@ -191,6 +191,51 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(handler=_cmd_sim_dataset)
 
+    p = sub.add_parser(
+        "train",
+        help="train the perception model on a labelled folder",
+        description=(
+            "Train the paper's ResNet-18 perception model on DATA (images + labels.csv), split "
+            "by run 83/17. Defaults are the paper's recipe: L2 loss, Adam at 1e-4, ×0.1 at "
+            "epochs 40 and 45 of 50 (scaled with --epochs). Writes RUN/checkpoint.pt (resumable), "
+            "RUN/best.pt, RUN/history.jsonl. Runs under torchrun with DistributedDataParallel."
+        ),
+    )
+    p.add_argument("--data", type=Path, required=True, metavar="DIR")
+    p.add_argument("--out", type=Path, required=True, metavar="RUN")
+    p.add_argument(
+        "--model",
+        choices=("separate", "combined"),
+        default="separate",
+        help="default: separate (the paper's best)",
+    )
+    p.add_argument("--epochs", type=int, default=50, help="default 50 (the paper)")
+    p.add_argument("--batch-size", type=int, default=32, help="default 32")
+    p.add_argument(
+        "--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4, the paper)"
+    )
+    p.add_argument(
+        "--init",
+        type=Path,
+        metavar="PATH",
+        help="torchvision ResNet-18 ImageNet weights (resnet18-f37072fd.pth)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="default 0")
+    p.add_argument(
+        "--input-size", default="320x240", metavar="WxH", help="network input (default 320x240)"
+    )
+    p.add_argument(
+        "--sigma", action="store_true", help="also predict σ per output (Gaussian NLL loss)"
+    )
+    p.add_argument(
+        "--max-images", type=int, help="train on a random subset of this many training frames"
+    )
+    p.add_argument(
+        "--no-augment", action="store_true", help="turn the field-camera augmentations off"
+    )
+    p.add_argument("--resume", action="store_true", help="continue RUN from its checkpoint")
+    p.set_defaults(handler=_cmd_train)
+
     bench = sub.add_parser(
         "bench",
         help="benchmarks (median and spread over repeats)",
@@ -519,6 +564,36 @@ def _cmd_bench_render(args: argparse.Namespace) -> int:
     print(
         f"slowest scenario median: {worst:.0f} frames/s ({'meets' if worst >= TARGET_FPS else 'MISSES'} the target)"
     )
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from training.model import ModelConfig
+    from training.train import TrainConfig, train
+
+    w, h = _parse_size(args.input_size)
+    config = TrainConfig(
+        data=str(args.data),
+        out=str(args.out),
+        model=ModelConfig(args.model, w, h, args.sigma),
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        init=str(args.init) if args.init else None,
+        max_images=args.max_images,
+        augment=not args.no_augment,
+    )
+
+    def log(m: dict) -> None:
+        print(
+            f"epoch {m['epoch']}: loss {m['train_loss']:.4f}, val heading L1 {m['val_heading_l1_deg']:.2f}°, "
+            f"d L1 {m['val_distance_l1']:.4f} ({m['seconds']:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    train(config, resume=args.resume, log=log)
     return 0
 
 

@@ -1,0 +1,262 @@
+"""The training recipe (paper, "Perception Model" and "Offline Evaluation"), resumable.
+
+Defaults are the paper's: L2 loss, Adam, learning rate 1e-4 dropped ×0.1 at epochs 40 and 45
+of 50 (milestones scale with ``epochs``), all layers trained. With ``sigma`` the loss is the
+heteroscedastic Gaussian negative log-likelihood ½((y − μ)/σ)² + log σ on normalised targets.
+
+A run folder holds ``config.json``, ``checkpoint.pt`` (model, optimiser, scheduler, epoch,
+config and metrics: enough to resume or export), ``best.pt`` (lowest validation error) and
+``history.jsonl``. Under ``torchrun`` (WORLD_SIZE > 1) it trains with
+DistributedDataParallel on the gloo backend; rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from cropfollow.preprocess import InputSpec
+from training.data import (
+    FrameSet,
+    augment,
+    load_frames,
+    read_labels,
+    split_by_run,
+    to_input,
+    to_input_float,
+)
+from training.model import ModelConfig, PerceptionModel, load_imagenet_trunk, normalise_targets
+
+PAPER_EPOCHS = 50  # paper: 50 epochs
+PAPER_MILESTONES = (40, 45)  # paper: lr ×0.1 at epochs 40 and 45
+PAPER_LR = 1e-4  # paper: Adam, 1e-4
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: str
+    out: str
+    model: ModelConfig = field(default_factory=ModelConfig)
+    epochs: int = PAPER_EPOCHS
+    batch_size: int = 32
+    lr: float = PAPER_LR
+    seed: int = 0
+    init: str | None = None
+    max_images: int | None = None
+    augment: bool = True
+    threads: int | None = None
+
+    def milestones(self) -> list[int]:
+        return sorted({max(1, round(m * self.epochs / PAPER_EPOCHS)) for m in PAPER_MILESTONES})
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["model"] = self.model.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        d = dict(d)
+        d["model"] = ModelConfig(**d["model"])
+        return cls(**d)
+
+
+def loss_fn(mean: Tensor, log_sigma: Tensor | None, heading: Tensor, ratio: Tensor) -> Tensor:
+    """L2 on normalised targets, or the Gaussian NLL when the model predicts log σ."""
+    target = normalise_targets(heading, ratio)
+    if log_sigma is None:
+        return torch.mean((mean - target) ** 2)
+    log_sigma = log_sigma.clamp(-7.0, 5.0)
+    return torch.mean(0.5 * ((target - mean) * torch.exp(-log_sigma)) ** 2 + log_sigma)
+
+
+class _Normalised(nn.Module):
+    """The model's normalised outputs as its forward, so DistributedDataParallel sees the call."""
+
+    def __init__(self, model: PerceptionModel) -> None:
+        super().__init__()
+        self.inner = model
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
+        return self.inner.normalised(x)
+
+
+@torch.no_grad()
+def predict(
+    model: PerceptionModel, frames: FrameSet, spec: InputSpec, batch_size: int = 64
+) -> dict[str, np.ndarray]:
+    """Physical-unit predictions for every frame (eval mode)."""
+    was = model.training
+    model.eval()
+    outs: list[list[np.ndarray]] = []
+    for a in range(0, len(frames), batch_size):
+        x = to_input(torch.from_numpy(frames.images[a : a + batch_size]), spec)
+        outs.append([o.numpy() for o in model(x)])
+    model.train(was)
+    cols = list(zip(*outs, strict=True))
+    names = model.output_names()
+    return {n: np.concatenate(c) for n, c in zip(names, cols, strict=True)}
+
+
+def l1(pred: dict[str, np.ndarray], frames: FrameSet) -> dict[str, float]:
+    return {
+        "heading_l1_deg": float(np.mean(np.abs(pred["heading_deg"] - frames.heading_deg))),
+        "distance_l1": float(np.mean(np.abs(pred["distance_ratio"] - frames.distance_ratio))),
+    }
+
+
+def _rank() -> tuple[int, int]:
+    return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[str, Any]:
+    """Train per ``config``; returns the final metrics. Writes the run folder."""
+    from tqdm import tqdm
+
+    rank, world = _rank()
+    out = Path(config.out)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    if ckpt_path.exists() and not resume:
+        raise FileExistsError(
+            f"{out} already holds a training run; pass --resume to continue it or choose a new --out"
+        )
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.init_process_group("gloo")
+    torch.manual_seed(config.seed + rank)
+    np.random.seed(config.seed)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    spec = InputSpec(config.model.input_width, config.model.input_height)
+    root = Path(config.data)
+    rows = read_labels(root)
+    train_rows, val_rows = split_by_run(rows, config.seed)
+    if config.max_images is not None and len(train_rows) > config.max_images:
+        pick = np.random.default_rng(config.seed).choice(
+            len(train_rows), config.max_images, replace=False
+        )
+        train_rows = [train_rows[i] for i in sorted(pick)]
+    train_set = load_frames(root, train_rows, spec)
+    val_set = load_frames(root, val_rows, spec) if val_rows else train_set
+    model = PerceptionModel(config.model)
+    if config.init:
+        load_imagenet_trunk(model, config.init)
+    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(
+        optimiser, milestones=config.milestones(), gamma=0.1
+    )
+    start_epoch, best = 0, math.inf
+    if resume and ckpt_path.exists():
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        saved = TrainConfig.from_dict(state["config"])
+        if saved.model != config.model:
+            raise ValueError(f"cannot resume {out}: it trains {saved.model}, not {config.model}")
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimiser"])
+        scheduler.load_state_dict(state["scheduler"])
+        start_epoch, best = state["epoch"], state.get("best", math.inf)
+    if rank == 0:
+        (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+    net: nn.Module = _Normalised(model)
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(net)
+    gen = torch.Generator().manual_seed(config.seed * 7919 + rank)
+    metrics: dict[str, Any] = {}
+    n = len(train_set)
+    for epoch in range(start_epoch, config.epochs):
+        model.train()
+        order = torch.randperm(
+            n, generator=torch.Generator().manual_seed(config.seed * 1000 + epoch)
+        ).numpy()
+        order = order[rank::world]
+        steps = max(1, len(order) // config.batch_size)
+        total, started = 0.0, time.perf_counter()
+        bar = tqdm(
+            range(steps),
+            desc=f"epoch {epoch + 1}/{config.epochs}",
+            disable=None if rank == 0 else True,
+            file=sys.stderr,
+        )
+        for step in bar:
+            idx = np.sort(order[step * config.batch_size : (step + 1) * config.batch_size])
+            imgs = torch.from_numpy(train_set.images[idx])
+            heading = torch.from_numpy(train_set.heading_deg[idx])
+            ratio = torch.from_numpy(train_set.distance_ratio[idx])
+            if config.augment:
+                imgs_f, heading, ratio = augment(imgs, heading, ratio, gen)
+                x = to_input_float(imgs_f, spec)
+            else:
+                x = to_input(imgs, spec)
+            mean, log_sigma = net(x)
+            loss = loss_fn(mean, log_sigma, heading, ratio)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            total += float(loss.detach())
+            bar.set_postfix(loss=f"{total / (step + 1):.4f}")
+        scheduler.step()
+        if rank != 0:
+            continue
+        val = l1(predict(model, val_set, spec), val_set)
+        metrics = {
+            "epoch": epoch + 1,
+            "train_loss": total / steps,
+            "lr": optimiser.param_groups[0]["lr"],
+            "seconds": time.perf_counter() - started,
+            **{f"val_{k}": v for k, v in val.items()},
+            "train_images": n,
+            "val_images": len(val_set),
+        }
+        score = val["heading_l1_deg"] / 10.0 + val["distance_l1"] / 0.1
+        state = {
+            "model": model.state_dict(),
+            "optimiser": optimiser.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "epoch": epoch + 1,
+            "config": config.to_dict(),
+            "metrics": metrics,
+            "best": min(best, score),
+            "val_runs": sorted({r.run for r in val_rows}),
+        }
+        torch.save(state, out / "checkpoint.pt.partial")
+        (out / "checkpoint.pt.partial").replace(ckpt_path)
+        if score < best:
+            best = score
+            torch.save(state, out / "best.pt")
+        with (out / "history.jsonl").open("a") as f:
+            f.write(json.dumps(metrics) + "\n")
+        if log:
+            log(metrics)
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.destroy_process_group()
+    return metrics
+
+
+def load_checkpoint(path: str | Path) -> tuple[PerceptionModel, TrainConfig, dict[str, Any]]:
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or "model" not in state or "config" not in state:
+        raise ValueError(f"{path} is not a CropFollow training checkpoint")
+    config = TrainConfig.from_dict(state["config"])
+    model = PerceptionModel(config.model)
+    model.load_state_dict(state["model"])
+    model.eval()
+    return model, config, state
+
+
+def with_overrides(config: TrainConfig, **kw: Any) -> TrainConfig:
+    return replace(config, **{k: v for k, v in kw.items() if v is not None})
