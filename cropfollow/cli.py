@@ -236,6 +236,110 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue RUN from its checkpoint")
     p.set_defaults(handler=_cmd_train)
 
+    p = sub.add_parser(
+        "evaluate",
+        help="the paper's L1 table for a model against the median baseline",
+        description=(
+            "Evaluate a checkpoint or a model package on DATA: mean, median and p95 L1 error in "
+            "heading and d for the median baseline and the model, by growth stage and crop, σ "
+            "calibration, and plots; writes REPORT/report.md, metrics.json and PNGs."
+        ),
+    )
+    p.add_argument("--model", type=Path, required=True, metavar="PACKAGE_OR_CHECKPOINT")
+    p.add_argument("--data", type=Path, required=True, metavar="DIR")
+    p.add_argument("--report", type=Path, required=True, metavar="DIR")
+    p.add_argument(
+        "--key", type=Path, action="append", metavar="NAME.pub", help="trusted key for a package"
+    )
+    p.add_argument(
+        "--split",
+        choices=("auto", "val", "all"),
+        default="auto",
+        help="auto: the model's validation runs when DATA holds them, else all frames",
+    )
+    p.set_defaults(handler=_cmd_evaluate)
+
+    keys = sub.add_parser(
+        "keys",
+        help="model-signing keys",
+        description="Ed25519 keys that sign model packages (the private key stays with the ML engineer).",
+    )
+    keys_sub = keys.add_subparsers(dest="keys_command", metavar="ACTION", required=True)
+    p = keys_sub.add_parser(
+        "generate",
+        help="make a new Ed25519 signing key pair",
+        description="Write DIR/NAME.key (private, owner-only) and DIR/NAME.pub. Never overwrites a key.",
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("--name", default="signing", help="file stem (default: signing)")
+    p.set_defaults(handler=_cmd_keys_generate)
+
+    model = sub.add_parser(
+        "model",
+        help="export, pack, verify and inspect model packages",
+        description="Model packages: one signed file with the ONNX network and its manifest.",
+    )
+    model_sub = model.add_subparsers(dest="model_command", metavar="ACTION", required=True)
+    p = model_sub.add_parser(
+        "export",
+        help="export a checkpoint to ONNX FP32 and INT8, with self-checks",
+        description=(
+            "Export CHECKPOINT to OUT/model.fp32.onnx and OUT/model.int8.onnx (static QDQ, "
+            "per-channel, calibrated on training frames of DATA) and check: torch vs "
+            "onnxruntime, and INT8 vs FP32 on validation frames (≤ 0.1° and ≤ 0.005 mean L1)."
+        ),
+    )
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument(
+        "--data", type=Path, required=True, metavar="DIR", help="the training data folder"
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument(
+        "--frames", type=int, default=300, help="validation frames for the checks (default 300)"
+    )
+    p.set_defaults(handler=_cmd_model_export)
+    p = model_sub.add_parser(
+        "pack",
+        help="sign an export into one package file",
+        description="Pack OUT of an export folder: the network, manifest.json and an Ed25519 signature.",
+    )
+    p.add_argument("--export", type=Path, required=True, metavar="DIR")
+    p.add_argument("--key", type=Path, required=True, metavar="NAME.key")
+    p.add_argument("--version", required=True, help="the package version, e.g. 2026.12.13-1")
+    p.add_argument("--name", default="cropfollow-perception")
+    p.add_argument("--precision", choices=("int8", "fp32"), default="int8")
+    p.add_argument("--metrics", type=Path, help="evaluation metrics JSON to record in the manifest")
+    p.add_argument("--out", type=Path, required=True, metavar="MODEL.cfpkg")
+    p.set_defaults(handler=_cmd_model_pack)
+    p = model_sub.add_parser(
+        "verify",
+        help="verify a package: signature, checksums, manifest, network input",
+        description=(
+            "Check PACKAGE against the trusted public key(s): signature, every checksum, a "
+            "complete manifest, and that the network loads, takes the declared input and gives "
+            "finite outputs. Exit 1 with the reason when any check fails."
+        ),
+    )
+    p.add_argument("package", type=Path, metavar="PACKAGE")
+    p.add_argument(
+        "--key",
+        type=Path,
+        action="append",
+        required=True,
+        metavar="NAME.pub",
+        help="trusted public key (repeatable)",
+    )
+    p.set_defaults(handler=_cmd_model_verify)
+    p = model_sub.add_parser(
+        "info",
+        help="print a package's manifest (after verifying it)",
+        description="Verify PACKAGE and print its version, variant, input, outputs, training data and metrics.",
+    )
+    p.add_argument("package", type=Path, metavar="PACKAGE")
+    p.add_argument("--key", type=Path, action="append", required=True, metavar="NAME.pub")
+    p.add_argument("--json", action="store_true", help="print the whole manifest as JSON")
+    p.set_defaults(handler=_cmd_model_info)
+
     bench = sub.add_parser(
         "bench",
         help="benchmarks (median and spread over repeats)",
@@ -264,6 +368,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=200, help="frames per repeat (default 200)")
     p.add_argument("--repeats", type=int, default=5, help="repeats (default 5)")
     p.set_defaults(handler=_cmd_bench_render)
+    p = bench_sub.add_parser(
+        "perception",
+        help="perception latency p50/p95, FP32 and INT8",
+        description=(
+            "Time one frame through preprocessing and the network (both outputs) with "
+            "onnxruntime on THREADS threads, for the FP32 and INT8 networks of an export "
+            "folder or a package. Target: ≤ 20 ms p50 with INT8 on 2 cores."
+        ),
+    )
+    p.add_argument(
+        "--export",
+        type=Path,
+        metavar="DIR",
+        help="an export folder (model.fp32.onnx, model.int8.onnx)",
+    )
+    p.add_argument("--frames", type=int, default=200, help="timed frames per network (default 200)")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default 2)")
+    p.set_defaults(handler=_cmd_bench_perception)
     return parser
 
 
@@ -594,6 +716,118 @@ def _cmd_train(args: argparse.Namespace) -> int:
         )
 
     train(config, resume=args.resume, log=log)
+    return 0
+
+
+def _cmd_keys_generate(args: argparse.Namespace) -> int:
+    from cropfollow.modelpack import key_id, load_public_key, write_keypair
+
+    private, public = write_keypair(args.out, args.name)
+    print(
+        f"wrote {private} (keep it secret) and {public}; key id {key_id(load_public_key(public))}"
+    )
+    return 0
+
+
+def _cmd_model_export(args: argparse.Namespace) -> int:
+    from training.export import export
+
+    r = export(args.checkpoint, args.data, args.out, frames=args.frames)
+    d = r.report["int8_vs_fp32_mean_l1"]
+    print(
+        f"exported {r.fp32} ({r.report['fp32_bytes'] / 1e6:.1f} MB) and {r.int8} ({r.report['int8_bytes'] / 1e6:.1f} MB); "
+        f"torch vs onnxruntime max |Δ| {max(r.report['torch_vs_onnxruntime_max_abs'].values()):.1e}; "
+        f"INT8 vs FP32 mean L1 {d['heading_deg']:.3f}° and {d['distance_ratio']:.4f}"
+    )
+    return 0
+
+
+def _cmd_model_pack(args: argparse.Namespace) -> int:
+    from training.packaging import pack_export
+
+    data = pack_export(
+        args.export,
+        args.key,
+        name=args.name,
+        version=args.version,
+        precision=args.precision,
+        metrics_path=args.metrics,
+    )
+    tmp = args.out.with_name(args.out.name + ".partial")
+    tmp.write_bytes(data)
+    tmp.replace(args.out)
+    print(f"wrote {args.out} ({len(data) / 1e6:.1f} MB)")
+    return 0
+
+
+def _verified(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from robot_agent.perception import Perception
+
+    return Perception.from_file(args.package, args.key, threads=1)
+
+
+def _cmd_model_verify(args: argparse.Namespace) -> int:
+    from cropfollow.modelpack import PackageError
+
+    try:
+        perception = _verified(args)
+    except PackageError as exc:
+        print(f"cropfollow model verify: REFUSED {args.package}: {exc}", file=sys.stderr)
+        return 1
+    m = perception.package.manifest
+    print(
+        f"OK {args.package}: {m.name} {m.version} ({m.variant}, {m.precision}), signed by {m.signer}"
+    )
+    return 0
+
+
+def _cmd_model_info(args: argparse.Namespace) -> int:
+    import json
+
+    from cropfollow.modelpack import PackageError
+
+    try:
+        m = _verified(args).package.manifest
+    except PackageError as exc:
+        print(f"cropfollow model info: REFUSED {args.package}: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(m.model_dump(), indent=2))
+        return 0
+    inp = m.input
+    print(
+        f"{m.name} {m.version}  ({m.architecture}; {m.variant}, {m.precision}), created {m.created_utc}, signer {m.signer}"
+    )
+    print(
+        f"input  {m.input_name}: RGB {inp['width']}x{inp['height']}, mean {inp['mean_rgb']}, std {inp['std_rgb']}"
+    )
+    print("outputs " + ", ".join(f"{o.name} [{o.unit}]" for o in m.outputs))
+    print(f"training data {m.training.get('data')}, epochs {m.training.get('epochs_trained')}")
+    for k, v in m.metrics.items():
+        print(f"metric {k}: {v}")
+    return 0
+
+
+def _cmd_bench_perception(args: argparse.Namespace) -> int:
+    from robot_agent.perception_bench import bench_perception
+
+    if args.export is None:
+        raise ValueError("give --export DIR (a folder written by `cropfollow model export`)")
+    for line in bench_perception(args.export, args.frames, args.threads):
+        print(line)
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from training.evaluate import evaluate
+
+    m = evaluate(args.model, args.data, args.report, keys=args.key, split=args.split)
+    r = m["baseline_over_model_mean_l1"]
+    h, d = m["model_l1"]["heading_deg"], m["model_l1"]["distance_ratio"]
+    print(
+        f"{m['frames']} frames ({m['split']}): heading L1 mean {h['mean']:.2f}°, d L1 mean {d['mean']:.4f}; "
+        f"baseline/model {r['heading_deg']:.1f}x and {r['distance_ratio']:.1f}x; report in {args.report / 'report.md'}"
+    )
     return 0
 
 

@@ -20,8 +20,11 @@ ALLOWED_PROJECT = {
 }
 # Third-party packages that only one package may import.
 OWNED_BY = {"torch": "training", "fastapi": "app", "starlette": "app", "uvicorn": "app"}
-# The domain package stays light: the standard library, numpy and pydantic.
-DOMAIN_THIRD_PARTY = {"numpy", "pydantic", "pydantic_core", "typing_extensions"}
+# The domain package stays light: the standard library, numpy and pydantic, and
+# cryptography for model-package signatures (DESIGN.md names numpy + pydantic only, but the
+# robot and the server must both verify Ed25519 signatures, and hand-written curve
+# arithmetic would be a security liability).
+DOMAIN_THIRD_PARTY = {"numpy", "pydantic", "pydantic_core", "typing_extensions", "cryptography"}
 # cropfollow/cli.py may import anything, but only inside functions (lazily).
 LAZY_MODULES = {"cropfollow/cli.py"}
 

@@ -44,9 +44,9 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.variant not in ("separate", "combined"):
             raise ValueError(f"model variant must be separate or combined, got {self.variant!r}")
-        if self.input_width < 32 or self.input_height < 32:
+        if self.input_width < 16 or self.input_height < 16:
             raise ValueError(
-                f"input size {self.input_width}x{self.input_height} is too small (≥ 32x32)"
+                f"input size {self.input_width}x{self.input_height} is too small (≥ 16x16)"
             )
 
     def trunk_cells(self) -> tuple[int, int]:

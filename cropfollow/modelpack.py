@@ -1,0 +1,250 @@
+"""Model packages: one signed file with the ONNX network(s) and a manifest.
+
+A package is a zip archive holding ``manifest.json``, ``manifest.sig`` (an Ed25519 signature
+over the manifest's exact bytes) and the files the manifest lists with their sha256. It is
+refused, with a message that says which, when it is truncated or not a package, when the
+signature is missing, wrong, or from a key that is not trusted, when the manifest is
+incomplete, or when a file is missing, extra, or fails its checksum. Whether the network
+takes the declared input is checked where onnxruntime lives (``robot_agent.perception``).
+
+Keys are Ed25519, stored as PEM; a key's id is the first 16 hex digits of the sha256 of its
+raw public bytes. Signing uses the maintained ``cryptography`` library rather than our own
+curve arithmetic.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+SIGNATURE = "manifest.sig"
+PACKAGE_SUFFIX = ".cfpkg"
+
+
+class PackageError(ValueError):
+    """A package that must not be used; the message says why."""
+
+
+class OutputSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    unit: str
+    description: str = ""
+
+
+class FileEntry(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    bytes: int = Field(ge=0)
+
+
+class Manifest(BaseModel):
+    """What a package holds and how to feed its network (DESIGN.md, "Model packages")."""
+
+    model_config = ConfigDict(extra="forbid")
+    format_version: int
+    name: str = Field(min_length=1)
+    version: str = Field(min_length=1)
+    created_utc: str
+    architecture: str
+    variant: Literal["separate", "combined"]
+    precision: Literal["fp32", "int8"]
+    network: str  # the ONNX file to run
+    input: dict[str, Any]  # cropfollow.preprocess.InputSpec.to_dict()
+    input_name: str
+    outputs: list[OutputSpec]
+    training: dict[str, Any]
+    metrics: dict[str, Any]
+    files: dict[str, FileEntry]
+    signer: str  # key id
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+# -- keys ------------------------------------------------------------------------------------
+
+
+def generate_keypair() -> tuple[bytes, bytes]:
+    """(private PEM, public PEM) of a new Ed25519 key."""
+    key = Ed25519PrivateKey.generate()
+    private = key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+    public = key.public_key().public_bytes(
+        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
+    )
+    return private, public
+
+
+def write_keypair(directory: Path, name: str = "signing") -> tuple[Path, Path]:
+    """Write NAME.key (owner-only) and NAME.pub; refuse to overwrite an existing key."""
+    directory.mkdir(parents=True, exist_ok=True)
+    private_path, public_path = directory / f"{name}.key", directory / f"{name}.pub"
+    for p in (private_path, public_path):
+        if p.exists():
+            raise PackageError(
+                f"{p} exists; a signing key is never overwritten (choose another --name or folder)"
+            )
+    private, public = generate_keypair()
+    fd = os.open(private_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(private)
+    public_path.write_bytes(public)
+    return private_path, public_path
+
+
+def load_private_key(path: Path) -> Ed25519PrivateKey:
+    try:
+        key = serialization.load_pem_private_key(path.read_bytes(), password=None)
+    except (OSError, ValueError, TypeError) as exc:
+        raise PackageError(f"cannot read the Ed25519 private key {path}: {exc}") from exc
+    if not isinstance(key, Ed25519PrivateKey):
+        raise PackageError(f"{path} is not an Ed25519 private key")
+    return key
+
+
+def load_public_key(path: Path) -> Ed25519PublicKey:
+    try:
+        key = serialization.load_pem_public_key(path.read_bytes())
+    except (OSError, ValueError, TypeError) as exc:
+        raise PackageError(f"cannot read the Ed25519 public key {path}: {exc}") from exc
+    if not isinstance(key, Ed25519PublicKey):
+        raise PackageError(f"{path} is not an Ed25519 public key")
+    return key
+
+
+def key_id(public: Ed25519PublicKey) -> str:
+    raw = public.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    return sha256_hex(raw)[:16]
+
+
+# -- packing and opening ----------------------------------------------------------------------
+
+
+def pack(
+    manifest_fields: dict[str, Any], files: dict[str, bytes], private_key: Ed25519PrivateKey
+) -> bytes:
+    """Build a signed package; ``manifest_fields`` is the manifest less ``files`` and ``signer``."""
+    for name in files:
+        if name in (MANIFEST, SIGNATURE) or "/" in name or name.startswith("."):
+            raise PackageError(f"file name {name!r} is not allowed in a package")
+    fields = dict(manifest_fields)
+    fields["files"] = {
+        n: {"sha256": sha256_hex(b), "bytes": len(b)} for n, b in sorted(files.items())
+    }
+    fields["signer"] = key_id(private_key.public_key())
+    fields.setdefault("format_version", FORMAT_VERSION)
+    try:
+        manifest = Manifest.model_validate(fields)
+    except ValidationError as exc:
+        raise PackageError(f"manifest is incomplete or wrong: {_describe(exc)}") from exc
+    if manifest.network not in files:
+        raise PackageError(
+            f"the manifest's network {manifest.network!r} is not among the packed files"
+        )
+    manifest_bytes = json.dumps(manifest.model_dump(), indent=2, sort_keys=True).encode() + b"\n"
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr(MANIFEST, manifest_bytes)
+        z.writestr(SIGNATURE, private_key.sign(manifest_bytes).hex() + "\n")
+        for name, data in sorted(files.items()):
+            z.writestr(name, data)
+    return buf.getvalue()
+
+
+@dataclass(frozen=True)
+class Package:
+    manifest: Manifest
+    files: dict[str, bytes]
+
+    def network_bytes(self) -> bytes:
+        return self.files[self.manifest.network]
+
+
+def _describe(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors()[:5]:
+        where = ".".join(str(p) for p in err["loc"])
+        parts.append(f"{where}: {'missing' if err['type'] == 'missing' else err['msg']}")
+    return "; ".join(parts)
+
+
+def open_package(data: bytes | Path, trusted: list[Ed25519PublicKey]) -> Package:
+    """Verify and read a package; raise PackageError saying what is wrong."""
+    raw = data.read_bytes() if isinstance(data, Path) else data
+    try:
+        z = zipfile.ZipFile(io.BytesIO(raw))
+        names = set(z.namelist())
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise PackageError("not a model package, or truncated: the archive cannot be read") from exc
+    with z:
+        if MANIFEST not in names:
+            raise PackageError("the package has no manifest.json")
+        if SIGNATURE not in names:
+            raise PackageError("the package is not signed (no manifest.sig)")
+        try:
+            manifest_bytes = z.read(MANIFEST)
+            signature = bytes.fromhex(z.read(SIGNATURE).decode().strip())
+        except (zipfile.BadZipFile, ValueError, OSError) as exc:
+            raise PackageError(f"the package is damaged: {exc}") from exc
+        if not trusted:
+            raise PackageError(
+                "no trusted public key was given, so the signature cannot be checked"
+            )
+        for key in trusted:
+            try:
+                key.verify(signature, manifest_bytes)
+                signer = key
+                break
+            except InvalidSignature:
+                continue
+        else:
+            raise PackageError(
+                "the signature does not verify with any trusted key: the package was signed by "
+                "another key or its manifest was changed after signing"
+            )
+        try:
+            manifest = Manifest.model_validate_json(manifest_bytes)
+        except ValidationError as exc:
+            raise PackageError(f"manifest is incomplete or wrong: {_describe(exc)}") from exc
+        if manifest.signer != key_id(signer):
+            raise PackageError(
+                f"manifest names signer {manifest.signer} but was signed by {key_id(signer)}"
+            )
+        listed = set(manifest.files)
+        extra = names - listed - {MANIFEST, SIGNATURE}
+        if extra:
+            raise PackageError(
+                f"the package holds files its manifest does not list: {', '.join(sorted(extra))}"
+            )
+        files = {}
+        for name, entry in manifest.files.items():
+            if name not in names:
+                raise PackageError(f"{name} is listed in the manifest but missing from the package")
+            try:
+                body = z.read(name)
+            except (zipfile.BadZipFile, OSError) as exc:
+                raise PackageError(
+                    f"{name} cannot be read from the package (damaged or truncated): {exc}"
+                ) from exc
+            if len(body) != entry.bytes or sha256_hex(body) != entry.sha256:
+                raise PackageError(f"checksum of {name} is wrong: the file was changed or damaged")
+            files[name] = body
+        if manifest.network not in files:
+            raise PackageError(f"the manifest's network {manifest.network!r} is not in the package")
+    return Package(manifest, files)

@@ -1,0 +1,130 @@
+"""Perception on the robot: a verified model package run with onnxruntime on a small CPU.
+
+``Perception.predict(frame)`` preprocesses exactly as training did (``cropfollow.preprocess``
+with the input spec read from the manifest) and returns heading φ, ratio d, their σ when the
+model has them, and the frame's capture time (not when inference finished). The package is
+verified (signature, checksums, manifest) before anything runs, the network must take the
+declared input and give the declared outputs, and a smoke test on a blank frame must give
+finite numbers; otherwise the package is refused with a message that says why.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cropfollow.modelpack import Package, PackageError, load_public_key, open_package
+from cropfollow.preprocess import InputSpec, prepare
+
+DEFAULT_THREADS = 2  # the robot's NUC-class CPU; the paper's ran the model at about 20 FPS
+REQUIRED_OUTPUTS = ("heading_deg", "distance_ratio")
+
+
+@dataclass(frozen=True)
+class PerceptionResult:
+    heading_deg: float
+    distance_ratio: float
+    heading_sigma_deg: float | None
+    distance_ratio_sigma: float | None
+    stamp_s: float  # capture time of the frame
+    model_version: str
+
+
+def make_session(network: bytes, threads: int = DEFAULT_THREADS) -> Any:
+    """An onnxruntime session for a small CPU: fixed thread counts, no spinning."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Spinning threads burn the cores that the estimator and controller need between frames.
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    return ort.InferenceSession(network, so, providers=["CPUExecutionProvider"])
+
+
+def check_network(package: Package, session: Any) -> InputSpec:
+    """Refuse a network that does not take the manifest's input or lacks its outputs."""
+    m = package.manifest
+    try:
+        spec = InputSpec.from_dict(m.input)
+    except (ValueError, TypeError) as exc:
+        raise PackageError(f"the manifest's input is not usable: {exc}") from exc
+    inputs = session.get_inputs()
+    if len(inputs) != 1 or inputs[0].name != m.input_name:
+        raise PackageError(
+            f"the network's input is {[i.name for i in inputs]}, the manifest declares {m.input_name!r}"
+        )
+    shape = inputs[0].shape
+    want = [3, spec.height, spec.width]
+    if len(shape) != 4 or [int(s) if isinstance(s, int) else s for s in shape[1:]] != want:
+        raise PackageError(
+            f"the network takes input of shape {shape}, the manifest declares (N, {', '.join(map(str, want))})"
+        )
+    names = {o.name for o in session.get_outputs()}
+    declared = {o.name for o in m.outputs}
+    missing = (declared | set(REQUIRED_OUTPUTS)) - names
+    if missing:
+        raise PackageError(
+            f"the network lacks the output(s) {', '.join(sorted(missing))} that the manifest declares"
+        )
+    return spec
+
+
+class Perception:
+    """One verb: ``predict(frame) → PerceptionResult``."""
+
+    def __init__(self, package: Package, threads: int = DEFAULT_THREADS) -> None:
+        self.package = package
+        try:
+            self.session = make_session(package.network_bytes(), threads)
+        except Exception as exc:  # onnxruntime raises its own types for a bad graph
+            raise PackageError(
+                f"the network {package.manifest.network} does not load: {exc}"
+            ) from exc
+        self.spec = check_network(package, self.session)
+        self.version = package.manifest.version
+        self.output_names = [o.name for o in self.session.get_outputs()]
+        blank = self.predict_image(np.zeros((self.spec.height, self.spec.width, 3), np.uint8), 0.0)
+        if not (math.isfinite(blank.heading_deg) and math.isfinite(blank.distance_ratio)):
+            raise PackageError(
+                "smoke test failed: the network gives non-finite outputs on a blank frame"
+            )
+
+    @classmethod
+    def from_file(
+        cls, path: Path, trusted_keys: list[Path], threads: int = DEFAULT_THREADS
+    ) -> Perception:
+        keys = [load_public_key(k) for k in trusted_keys]
+        return cls(open_package(path, keys), threads)
+
+    def predict_image(self, image_bgr: NDArray[np.uint8], stamp_s: float) -> PerceptionResult:
+        x = prepare(image_bgr, self.spec)
+        out = dict(
+            zip(
+                self.output_names,
+                self.session.run(self.output_names, {self.package.manifest.input_name: x}),
+                strict=True,
+            )
+        )
+        hs = out.get("heading_sigma_deg")
+        ds = out.get("distance_ratio_sigma")
+        return PerceptionResult(
+            heading_deg=float(out["heading_deg"][0]),
+            distance_ratio=float(out["distance_ratio"][0]),
+            heading_sigma_deg=None if hs is None else float(hs[0]),
+            distance_ratio_sigma=None if ds is None else float(ds[0]),
+            stamp_s=stamp_s,
+            model_version=self.version,
+        )
+
+    def predict(self, frame: Any) -> PerceptionResult:
+        """A ``robot_agent.hardware.CameraFrame`` → its result, stamped with its capture time."""
+        return self.predict_image(frame.image, frame.stamp_s)

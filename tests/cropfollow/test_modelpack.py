@@ -1,0 +1,151 @@
+"""Model packages: signing, verification, and refusal of every kind of bad package."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+
+import pytest
+
+from cropfollow.modelpack import (
+    PackageError,
+    generate_keypair,
+    key_id,
+    load_private_key,
+    load_public_key,
+    open_package,
+    pack,
+    write_keypair,
+)
+
+NETWORK = b"\x08\x07fake-onnx-bytes" * 100
+
+
+def _fields(**over) -> dict:
+    base = {
+        "name": "test",
+        "version": "1.0.0",
+        "created_utc": "2026-12-13T00:00:00Z",
+        "architecture": "resnet18",
+        "variant": "combined",
+        "precision": "int8",
+        "network": "model.int8.onnx",
+        "input": {
+            "width": 32,
+            "height": 24,
+            "channel_order": "RGB",
+            "layout": "NCHW",
+            "scale": "x / 255",
+            "mean_rgb": [0.485, 0.456, 0.406],
+            "std_rgb": [0.229, 0.224, 0.225],
+        },
+        "input_name": "image",
+        "outputs": [
+            {"name": "heading_deg", "unit": "deg"},
+            {"name": "distance_ratio", "unit": "1"},
+        ],
+        "training": {"data": "sim"},
+        "metrics": {},
+    }
+    base.update(over)
+    return base
+
+
+@pytest.fixture()
+def keys(tmp_path):
+    private, public = write_keypair(tmp_path)
+    return load_private_key(private), load_public_key(public)
+
+
+def _rezip(data: bytes, change) -> bytes:
+    src = zipfile.ZipFile(io.BytesIO(data))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as z:
+        for name in src.namelist():
+            body = change(name, src.read(name))
+            if body is not None:
+                z.writestr(name, body)
+    return out.getvalue()
+
+
+def test_pack_and_open_round_trip(keys) -> None:
+    private, public = keys
+    data = pack(_fields(), {"model.int8.onnx": NETWORK}, private)
+    package = open_package(data, [public])
+    assert package.network_bytes() == NETWORK
+    assert package.manifest.signer == key_id(public)
+    assert package.manifest.files["model.int8.onnx"].bytes == len(NETWORK)
+
+
+def test_tampered_network_is_refused_by_checksum(keys) -> None:
+    private, public = keys
+    data = pack(_fields(), {"model.int8.onnx": NETWORK}, private)
+    bad = _rezip(data, lambda n, b: b[:-1] + b"X" if n == "model.int8.onnx" else b)
+    with pytest.raises(PackageError, match=r"checksum of model.int8.onnx is wrong"):
+        open_package(bad, [public])
+
+
+def test_tampered_manifest_is_refused_by_signature(keys) -> None:
+    private, public = keys
+    data = pack(_fields(), {"model.int8.onnx": NETWORK}, private)
+
+    def edit(name, body):
+        if name == "manifest.json":
+            m = json.loads(body)
+            m["version"] = "9.9.9"
+            return json.dumps(m).encode()
+        return body
+
+    with pytest.raises(PackageError, match="signature does not verify"):
+        open_package(_rezip(data, edit), [public])
+
+
+def test_wrong_key_truncation_missing_signature_and_extra_files(keys) -> None:
+    private, public = keys
+    data = pack(_fields(), {"model.int8.onnx": NETWORK}, private)
+    _, other_pem = generate_keypair()
+    from cryptography.hazmat.primitives import serialization
+
+    other = serialization.load_pem_public_key(other_pem)
+    with pytest.raises(PackageError, match="signature does not verify with any trusted key"):
+        open_package(data, [other])
+    with pytest.raises(PackageError, match="truncated"):
+        open_package(data[: len(data) // 2], [public])
+    with pytest.raises(PackageError, match="not signed"):
+        open_package(_rezip(data, lambda n, b: None if n == "manifest.sig" else b), [public])
+    extra = _rezip(data, lambda n, b: b)
+    buf = io.BytesIO(extra)
+    with zipfile.ZipFile(buf, "a") as z:
+        z.writestr("payload.sh", b"rm -rf /")
+    with pytest.raises(PackageError, match=r"does not list: payload.sh"):
+        open_package(buf.getvalue(), [public])
+    with pytest.raises(PackageError, match="no trusted public key"):
+        open_package(data, [])
+
+
+def test_incomplete_manifest_is_refused(keys) -> None:
+    private, public = keys
+    fields = _fields()
+    del fields["input"]
+    with pytest.raises(PackageError, match="manifest is incomplete or wrong: input: missing"):
+        pack(fields, {"model.int8.onnx": NETWORK}, private)
+    with pytest.raises(PackageError, match=r"network 'other.onnx' is not among"):
+        pack(_fields(network="other.onnx"), {"model.int8.onnx": NETWORK}, private)
+    # A signed manifest that lacks a field (made by hand, signed by the right key).
+    manifest = json.dumps({"format_version": 1, "name": "x"}).encode()
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        z.writestr("manifest.json", manifest)
+        z.writestr("manifest.sig", private.sign(manifest).hex())
+    with pytest.raises(PackageError, match="manifest is incomplete"):
+        open_package(buf.getvalue(), [public])
+
+
+def test_keys_are_never_overwritten(tmp_path) -> None:
+    write_keypair(tmp_path)
+    before = (tmp_path / "signing.key").read_bytes()
+    with pytest.raises(PackageError, match="never overwritten"):
+        write_keypair(tmp_path)
+    assert (tmp_path / "signing.key").read_bytes() == before
+    assert (tmp_path / "signing.key").stat().st_mode & 0o077 == 0

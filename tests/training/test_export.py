@@ -1,0 +1,105 @@
+"""Export: torch ↔ onnxruntime round trip, INT8, packing, and the robot runtime on the result."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cropfollow.modelpack import (
+    PackageError,
+    load_private_key,
+    load_public_key,
+    open_package,
+    pack,
+    write_keypair,
+)
+from cropfollow.preprocess import InputSpec, prepare, resize_rgb
+from robot_agent.hardware import CameraFrame
+from robot_agent.perception import Perception
+from training.data import to_input
+from training.export import export
+from training.packaging import manifest_fields, pack_export
+
+
+@pytest.fixture(scope="module")
+def exported(tiny_run, tiny_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("export")
+    result = export(tiny_run / "best.pt", tiny_data, out, frames=24)
+    return out, result
+
+
+@pytest.fixture(scope="module")
+def signing(tmp_path_factory):
+    d = tmp_path_factory.mktemp("keys")
+    private, public = write_keypair(d)
+    return private, public
+
+
+def test_export_round_trip_and_int8(exported) -> None:
+    out, _ = exported
+    report = json.loads((out / "export.json").read_text())
+    assert max(report["torch_vs_onnxruntime_max_abs"].values()) < 1e-3
+    assert report["int8_within_target"]
+    assert report["int8_bytes"] < 0.4 * report["fp32_bytes"]
+    import onnx
+
+    model = onnx.load(str(out / "model.int8.onnx"))
+    ops = {n.op_type for n in model.graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops  # QDQ format
+
+
+def test_package_runs_on_the_robot_runtime(exported, signing, tmp_path) -> None:
+    out, _ = exported
+    private, public = signing
+    path = tmp_path / "m.cfpkg"
+    path.write_bytes(pack_export(out, private, name="t", version="0.1"))
+    perception = Perception.from_file(path, [public], threads=1)
+    frame = CameraFrame(
+        np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8), 12.5, 3
+    )
+    result = perception.predict(frame)
+    assert result.stamp_s == 12.5 and result.model_version == "0.1"
+    assert (
+        np.isfinite(result.heading_deg)
+        and result.heading_sigma_deg is not None
+        and result.heading_sigma_deg > 0
+    )
+
+
+def test_network_that_does_not_take_the_declared_input_is_refused(exported, signing) -> None:
+    out, _ = exported
+    private, public = signing
+    report = json.loads((out / "export.json").read_text())
+    report["input"] = {**report["input"], "width": 320, "height": 240}  # the network takes 32x24
+    fields = manifest_fields(
+        report, name="t", version="bad", precision="int8", network="model.int8.onnx", metrics={}
+    )
+    data = pack(
+        fields,
+        {"model.int8.onnx": (out / "model.int8.onnx").read_bytes()},
+        load_private_key(private),
+    )
+    package = open_package(data, [load_public_key(public)])
+    with pytest.raises(PackageError, match="takes input of shape"):
+        Perception(package, threads=1)
+    fields = manifest_fields(
+        report, name="t", version="bad", precision="int8", network="model.int8.onnx", metrics={}
+    )
+    data = pack(fields, {"model.int8.onnx": b"not an onnx graph"}, load_private_key(private))
+    with pytest.raises(PackageError, match="does not load"):
+        Perception(open_package(data, [load_public_key(public)]), threads=1)
+
+
+def test_preprocessing_parity_between_training_and_robot() -> None:
+    spec = InputSpec(160, 120)
+    frame = np.random.default_rng(1).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    robot = prepare(frame, spec)
+    training = to_input(torch.from_numpy(resize_rgb(frame, 160, 120)[None]), spec).numpy()
+    np.testing.assert_allclose(robot, training, atol=1e-6)
+    # The block average is what it says: one output pixel is the mean of a 2x2 block (BGR → RGB).
+    assert (
+        resize_rgb(frame, 160, 120)[0, 0, 0] == (int(frame[:2, :2, 2].astype(int).sum()) + 2) // 4
+    )

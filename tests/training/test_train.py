@@ -1,0 +1,97 @@
+"""Training: the loss falls, checkpoints hold their config, resume and seeds work, DDP runs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from training.train import TrainConfig, load_checkpoint, train
+
+from .conftest import TINY
+
+
+def test_tiny_model_trains_and_its_loss_falls(tiny_data, tmp_path) -> None:
+    out = tmp_path / "run"
+    train(
+        TrainConfig(
+            str(tiny_data), str(out), TINY, epochs=3, batch_size=16, lr=1e-3, seed=1, augment=False
+        )
+    )
+    history = [json.loads(line) for line in (out / "history.jsonl").read_text().splitlines()]
+    assert [h["epoch"] for h in history] == [1, 2, 3]
+    assert history[-1]["train_loss"] < history[0]["train_loss"] - 0.1
+    _, config, state = load_checkpoint(out / "checkpoint.pt")
+    assert config.model == TINY and state["epoch"] == 3 and state["val_runs"]
+    assert (out / "best.pt").is_file() and json.loads((out / "config.json").read_text())["model"][
+        "variant"
+    ] == "combined"
+
+
+def test_milestones_scale_with_epochs() -> None:
+    assert TrainConfig("d", "o").milestones() == [40, 45]
+    assert TrainConfig("d", "o", epochs=10).milestones() == [8, 9]
+
+
+def test_resume_continues_and_refuses_a_different_model(tiny_data, tiny_run, tmp_path) -> None:
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(TrainConfig(str(tiny_data), str(tiny_run), TINY, epochs=3, batch_size=16, lr=1e-3))
+    out = tmp_path / "run"
+    base = TrainConfig(str(tiny_data), str(out), TINY, epochs=1, batch_size=16, lr=1e-3, seed=2)
+    train(base)
+    train(TrainConfig(**{**base.__dict__, "epochs": 2}), resume=True)
+    assert load_checkpoint(out / "checkpoint.pt")[2]["epoch"] == 2
+    other = TrainConfig(
+        **{**base.__dict__, "epochs": 3, "model": type(TINY)("separate", 32, 24, True)}
+    )
+    with pytest.raises(ValueError, match="cannot resume"):
+        train(other, resume=True)
+
+
+def test_same_seed_same_weights(tiny_data, tmp_path) -> None:
+    def weights(name: str):
+        out = tmp_path / name
+        train(TrainConfig(str(tiny_data), str(out), TINY, epochs=1, batch_size=16, lr=1e-3, seed=7))
+        return load_checkpoint(out / "checkpoint.pt")[0].state_dict()
+
+    a, b = weights("a"), weights("b")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_torchrun_ddp_with_two_cpu_processes(tiny_data, tmp_path) -> None:
+    out = tmp_path / "ddp"
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        "29533",
+        "-m",
+        "cropfollow.cli",
+        "train",
+        "--data",
+        str(tiny_data),
+        "--out",
+        str(out),
+        "--model",
+        "combined",
+        "--epochs",
+        "1",
+        "--batch-size",
+        "8",
+        "--input-size",
+        "32x24",
+        "--lr",
+        "1e-3",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr[-2000:]
+    history = [json.loads(line) for line in (out / "history.jsonl").read_text().splitlines()]
+    assert len(history) == 1  # rank 0 alone writes

@@ -1,0 +1,243 @@
+"""Offline evaluation: the paper's table (mean, median, 95th percentile of L1 error in heading
+and d) for the median-predictor baseline and the model, broken down by growth stage and crop,
+with σ calibration and plots, written as a markdown report.
+
+The model is a training checkpoint (torch) or a model package (onnxruntime, exactly the
+network the robot runs). The frames are the validation runs recorded with the model when
+the data folder has them (``split="auto"``), else the whole folder. The baseline predicts
+the median label of the folder's other frames (its training frames), as the paper's
+"median" row does.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cropfollow.modelpack import load_public_key, open_package
+from cropfollow.preprocess import InputSpec
+from training.data import FrameSet, LabelRow, load_frames, read_labels, to_input
+
+
+@dataclass(frozen=True)
+class L1Stats:
+    mean: float
+    median: float
+    p95: float
+
+    @classmethod
+    def of(cls, err: np.ndarray) -> L1Stats:
+        e = np.abs(err)
+        return cls(float(e.mean()), float(np.median(e)), float(np.percentile(e, 95)))
+
+
+def l1_table(
+    pred_h: np.ndarray, pred_d: np.ndarray, true_h: np.ndarray, true_d: np.ndarray
+) -> dict[str, L1Stats]:
+    return {
+        "heading_deg": L1Stats.of(pred_h - true_h),
+        "distance_ratio": L1Stats.of(pred_d - true_d),
+    }
+
+
+def calibration(err: np.ndarray, sigma: np.ndarray) -> dict[str, float]:
+    """Share of |error| within 1σ and 2σ (a calibrated Gaussian: 68.3% and 95.4%)."""
+    z = np.abs(err) / np.maximum(sigma, 1e-12)
+    return {"within_1sigma": float(np.mean(z <= 1.0)), "within_2sigma": float(np.mean(z <= 2.0))}
+
+
+class Predictor:
+    """Predictions in physical units from a checkpoint or a package."""
+
+    def __init__(self, source: Path, keys: list[Path] | None = None) -> None:
+        self.source = source
+        self.validation_runs: list[str] = []
+        if source.suffix == ".cfpkg":
+            from training.export import run_onnx, session
+
+            package = open_package(source, [load_public_key(k) for k in keys or []])
+            self.spec = InputSpec.from_dict(package.manifest.input)
+            self._sess = session(package.network_bytes())
+            self._run_onnx = run_onnx
+            self.validation_runs = list(package.manifest.training.get("validation_runs", []))
+            self.name = (
+                f"{package.manifest.name} {package.manifest.version} ({package.manifest.precision})"
+            )
+            self._torch = None
+        else:
+            from training.train import load_checkpoint
+
+            model, config, state = load_checkpoint(source)
+            self._torch = model
+            self.spec = InputSpec(config.model.input_width, config.model.input_height)
+            self.validation_runs = list(state.get("val_runs", []))
+            self.name = f"checkpoint {source} (epoch {state.get('epoch')})"
+
+    def __call__(self, frames: FrameSet) -> dict[str, np.ndarray]:
+        x = to_input(torch.from_numpy(frames.images), self.spec)
+        if self._torch is not None:
+            from training.train import predict
+
+            return predict(self._torch, frames, self.spec)
+        return self._run_onnx(self._sess, x.numpy())
+
+
+def _fmt(s: L1Stats, digits: int) -> str:
+    return f"{s.mean:.{digits}f} / {s.median:.{digits}f} / {s.p95:.{digits}f}"
+
+
+def evaluate(
+    source: Path,
+    data: Path,
+    report_dir: Path,
+    *,
+    keys: list[Path] | None = None,
+    split: str = "auto",
+) -> dict[str, Any]:
+    """Write report.md, metrics.json and plots to ``report_dir``; return the metrics."""
+    predictor = Predictor(source, keys)
+    rows = read_labels(data)
+    val_runs = set(predictor.validation_runs)
+    if split == "auto":
+        split = "val" if val_runs and any(r.run in val_runs for r in rows) else "all"
+    if split == "val":
+        eval_rows = [r for r in rows if r.run in val_runs]
+        other = [r for r in rows if r.run not in val_runs]
+        if not eval_rows:
+            raise ValueError(f"none of the model's validation runs are in {data}; use --split all")
+    else:
+        eval_rows, other = rows, []
+    frames = load_frames(data, eval_rows, predictor.spec)
+    pred = predictor(frames)
+    base_rows: list[LabelRow] = other or eval_rows
+    median_h = float(np.median([r.heading_deg for r in base_rows]))
+    median_d = float(np.median([r.distance_ratio for r in base_rows]))
+    th, td = frames.heading_deg, frames.distance_ratio
+    model_tab = l1_table(pred["heading_deg"], pred["distance_ratio"], th, td)
+    base_tab = l1_table(np.full_like(th, median_h), np.full_like(td, median_d), th, td)
+    metrics: dict[str, Any] = {
+        "model": predictor.name,
+        "data": str(data),
+        "split": split,
+        "frames": len(frames),
+        "model_l1": {k: v.__dict__ for k, v in model_tab.items()},
+        "median_baseline_l1": {k: v.__dict__ for k, v in base_tab.items()},
+        "baseline_over_model_mean_l1": {
+            k: base_tab[k].mean / max(model_tab[k].mean, 1e-12) for k in model_tab
+        },
+        "breakdown": {},
+    }
+    groups: dict[str, dict[str, np.ndarray]] = {}
+    for attr in ("growth_stage", "crop"):
+        for value in sorted({getattr(r, attr) for r in eval_rows if getattr(r, attr)}):
+            mask = np.array([getattr(r, attr) == value for r in eval_rows])
+            groups[f"{attr}={value}"] = mask
+    for name, mask in groups.items():
+        tab = l1_table(pred["heading_deg"][mask], pred["distance_ratio"][mask], th[mask], td[mask])
+        metrics["breakdown"][name] = {
+            "frames": int(mask.sum()),
+            **{k: v.__dict__ for k, v in tab.items()},
+        }
+    if "heading_sigma_deg" in pred:
+        metrics["sigma_calibration"] = {
+            "heading_deg": calibration(pred["heading_deg"] - th, pred["heading_sigma_deg"]),
+            "distance_ratio": calibration(
+                pred["distance_ratio"] - td, pred["distance_ratio_sigma"]
+            ),
+        }
+    report_dir.mkdir(parents=True, exist_ok=True)
+    _plots(report_dir, pred, th, td)
+    (report_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (report_dir / "report.md").write_text(_markdown(metrics))
+    return metrics
+
+
+def _plots(report_dir: Path, pred: dict[str, np.ndarray], th: np.ndarray, td: np.ndarray) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    eh = pred["heading_deg"] - th
+    ed = pred["distance_ratio"] - td
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+    ax[0].hist(eh, bins=60, color="#3a7d44")
+    ax[0].set_xlabel("heading error (°)")
+    ax[1].hist(ed, bins=60, color="#3a5a7d")
+    ax[1].set_xlabel("ratio d error")
+    for a in ax:
+        a.set_ylabel("frames")
+    fig.tight_layout()
+    fig.savefig(report_dir / "error_histograms.png", dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+    ax[0].scatter(th, np.abs(eh), s=3, alpha=0.4, color="#3a7d44")
+    ax[0].set_xlabel("true heading (°)")
+    ax[0].set_ylabel("|heading error| (°)")
+    ax[1].scatter(td, np.abs(ed), s=3, alpha=0.4, color="#3a5a7d")
+    ax[1].set_xlabel("true d")
+    ax[1].set_ylabel("|d error|")
+    fig.tight_layout()
+    fig.savefig(report_dir / "error_vs_truth.png", dpi=110)
+    plt.close(fig)
+
+
+def _markdown(m: dict[str, Any]) -> str:
+    mh, md = m["model_l1"]["heading_deg"], m["model_l1"]["distance_ratio"]
+    bh, bd = m["median_baseline_l1"]["heading_deg"], m["median_baseline_l1"]["distance_ratio"]
+    lines = [
+        "# Perception evaluation",
+        "",
+        f"Model: {m['model']}  ",
+        f"Data: `{m['data']}` ({m['split']} split, {m['frames']} frames)",
+        "",
+        "L1 error (the paper's table): mean | median | 95th percentile",
+        "",
+        "| predictor | heading ° (mean / median / p95) | d (mean / median / p95) |",
+        "|---|---|---|",
+        f"| median baseline | {_fmt(L1Stats(**bh), 2)} | {_fmt(L1Stats(**bd), 4)} |",
+        f"| model | {_fmt(L1Stats(**mh), 2)} | {_fmt(L1Stats(**md), 4)} |",
+        "",
+        f"Baseline / model mean L1: heading {m['baseline_over_model_mean_l1']['heading_deg']:.1f}x, "
+        f"d {m['baseline_over_model_mean_l1']['distance_ratio']:.1f}x (paper: 5.7x and 12x).",
+        "",
+    ]
+    if m["breakdown"]:
+        lines += [
+            "## By growth stage and crop",
+            "",
+            "| subset | frames | heading ° mean / median / p95 | d mean / median / p95 |",
+            "|---|---|---|---|",
+        ]
+        for name, b in m["breakdown"].items():
+            lines.append(
+                f"| {name} | {b['frames']} | {_fmt(L1Stats(**b['heading_deg']), 2)} | {_fmt(L1Stats(**b['distance_ratio']), 4)} |"
+            )
+        lines.append("")
+    if "sigma_calibration" in m:
+        c = m["sigma_calibration"]
+        lines += [
+            "## Calibration of σ",
+            "",
+            "Share of errors within 1σ and 2σ (a calibrated Gaussian: 68.3% and 95.4%).",
+            "",
+            "| output | within 1σ | within 2σ |",
+            "|---|---|---|",
+            f"| heading | {c['heading_deg']['within_1sigma']:.1%} | {c['heading_deg']['within_2sigma']:.1%} |",
+            f"| d | {c['distance_ratio']['within_1sigma']:.1%} | {c['distance_ratio']['within_2sigma']:.1%} |",
+            "",
+        ]
+    lines += [
+        "## Plots",
+        "",
+        "![error histograms](error_histograms.png)",
+        "",
+        "![error against truth](error_vs_truth.png)",
+        "",
+    ]
+    return "\n".join(lines)
