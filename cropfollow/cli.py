@@ -259,6 +259,42 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(handler=_cmd_evaluate)
 
+    study = sub.add_parser(
+        "study",
+        help="the paper's studies: data efficiency, growth stage, crop transfer",
+        description=(
+            "Train and evaluate the models of one of the paper's studies on DATA and write "
+            "OUT/table.md, OUT/study.json and OUT/study.png (models and reports in OUT/models). "
+            "Models already trained in OUT are reused, so an interrupted study picks up again."
+        ),
+    )
+    study_sub = study.add_subparsers(dest="study_command", metavar="STUDY", required=True)
+    for name, text in (
+        ("data-efficiency", "train on 100, 1000 and all images, thinned by frames and by runs"),
+        ("growth-stage", "train on early, late and both; test on early and late"),
+        ("crop-transfer", "corn → soybean: zero-shot, fine-tuned with k images, and from scratch"),
+    ):
+        p = study_sub.add_parser(name, help=text, description=f"Study: {text}.")
+        p.add_argument("--data", type=Path, required=True, metavar="DIR")
+        p.add_argument("--out", type=Path, required=True, metavar="DIR")
+        p.add_argument("--model", choices=("separate", "combined"), default="separate")
+        p.add_argument("--epochs", type=int, default=50)
+        p.add_argument("--batch-size", type=int, default=32)
+        p.add_argument("--lr", type=float, default=1e-4)
+        p.add_argument("--input-size", default="320x240", metavar="WxH")
+        p.add_argument("--sigma", action="store_true")
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--init", type=Path, metavar="PATH", help="ImageNet ResNet-18 weights")
+        if name == "data-efficiency":
+            p.add_argument(
+                "--sizes", default="100,1000,all", help="training-set sizes (default 100,1000,all)"
+            )
+        if name == "crop-transfer":
+            p.add_argument(
+                "--k", default="100,1000", help="soybean images for fine-tuning (default 100,1000)"
+            )
+        p.set_defaults(handler=_cmd_study, study=name)
+
     keys = sub.add_parser(
         "keys",
         help="model-signing keys",
@@ -829,6 +865,33 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         f"baseline/model {r['heading_deg']:.1f}x and {r['distance_ratio']:.1f}x; report in {args.report / 'report.md'}"
     )
     return 0
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
+    from training import studies
+    from training.model import ModelConfig
+    from training.train import TrainConfig
+
+    w, h = _parse_size(args.input_size)
+    base = TrainConfig(
+        data=str(args.data),
+        out="",
+        model=ModelConfig(args.model, w, h, args.sigma),
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        init=str(args.init) if args.init else None,
+    )
+    if args.study == "data-efficiency":
+        sizes = [None if v.strip() == "all" else int(v) for v in args.sizes.split(",")]
+        rows = studies.data_efficiency(base, args.out, sizes)
+    elif args.study == "growth-stage":
+        rows = studies.growth_stage(base, args.out)
+    else:
+        rows = studies.crop_transfer(base, args.out, [int(v) for v in args.k.split(",")])
+    print((args.out / "table.md").read_text())
+    return 0 if rows else 1
 
 
 def main(argv: Sequence[str] | None = None) -> int:

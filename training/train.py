@@ -28,6 +28,7 @@ from torch import Tensor, nn
 from cropfollow.preprocess import InputSpec
 from training.data import (
     FrameSet,
+    LabelRow,
     augment,
     load_frames,
     read_labels,
@@ -53,6 +54,10 @@ class TrainConfig:
     seed: int = 0
     init: str | None = None
     max_images: int | None = None
+    subsample: str = "frames"  # how max_images thins the training set: "frames" or "runs"
+    crops: tuple[str, ...] | None = None  # train (and validate) on these crops only
+    stages: tuple[str, ...] | None = None  # ... and these growth stages only
+    init_checkpoint: str | None = None  # fine-tune: start from a CropFollow checkpoint's weights
     augment: bool = True
     threads: int | None = None
 
@@ -68,6 +73,9 @@ class TrainConfig:
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         d = dict(d)
         d["model"] = ModelConfig(**d["model"])
+        for key in ("crops", "stages"):
+            if d.get(key) is not None:
+                d[key] = tuple(d[key])
         return cls(**d)
 
 
@@ -115,6 +123,34 @@ def l1(pred: dict[str, np.ndarray], frames: FrameSet) -> dict[str, float]:
     }
 
 
+def _wanted(row: LabelRow, config: TrainConfig) -> bool:
+    return (config.crops is None or row.crop in config.crops) and (
+        config.stages is None or row.growth_stage in config.stages
+    )
+
+
+def select_rows(rows: list[LabelRow], config: TrainConfig) -> list[LabelRow]:
+    """The training frames a config asks for: filtered by crop and stage, then thinned to
+    ``max_images`` either by frames (a random subset) or by runs (whole runs, at random,
+    until the count is reached) — the paper's two sub-sampling schemes."""
+    rows = [r for r in rows if _wanted(r, config)]
+    if config.max_images is None or len(rows) <= config.max_images:
+        return rows
+    rng = np.random.default_rng(config.seed)
+    if config.subsample == "runs":
+        runs = sorted({r.run for r in rows})
+        chosen: list[LabelRow] = []
+        for i in rng.permutation(len(runs)):
+            chosen += [r for r in rows if r.run == runs[i]]
+            if len(chosen) >= config.max_images:
+                break
+        return chosen[: config.max_images]
+    if config.subsample != "frames":
+        raise ValueError(f"subsample must be frames or runs, got {config.subsample!r}")
+    pick = rng.choice(len(rows), config.max_images, replace=False)
+    return [rows[i] for i in sorted(pick)]
+
+
 def _rank() -> tuple[int, int]:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
 
@@ -144,16 +180,25 @@ def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[st
     root = Path(config.data)
     rows = read_labels(root)
     train_rows, val_rows = split_by_run(rows, config.seed)
-    if config.max_images is not None and len(train_rows) > config.max_images:
-        pick = np.random.default_rng(config.seed).choice(
-            len(train_rows), config.max_images, replace=False
+    train_rows = select_rows(train_rows, config)
+    split_val_runs = sorted({r.run for r in val_rows})  # recorded whole, for evaluation
+    val_rows = [r for r in val_rows if _wanted(r, config)] or val_rows
+    if not train_rows:
+        raise ValueError(
+            f"no training frames in {root} match crops={config.crops} stages={config.stages}"
         )
-        train_rows = [train_rows[i] for i in sorted(pick)]
     train_set = load_frames(root, train_rows, spec)
     val_set = load_frames(root, val_rows, spec) if val_rows else train_set
     model = PerceptionModel(config.model)
     if config.init:
         load_imagenet_trunk(model, config.init)
+    if config.init_checkpoint:
+        donor, donor_config, _ = load_checkpoint(config.init_checkpoint)
+        if donor_config.model != config.model:
+            raise ValueError(
+                f"{config.init_checkpoint} holds {donor_config.model}, not {config.model}"
+            )
+        model.load_state_dict(donor.state_dict())
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(
         optimiser, milestones=config.milestones(), gamma=0.1
@@ -229,7 +274,7 @@ def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[st
             "config": config.to_dict(),
             "metrics": metrics,
             "best": min(best, score),
-            "val_runs": sorted({r.run for r in val_rows}),
+            "val_runs": split_val_runs,
         }
         torch.save(state, out / "checkpoint.pt.partial")
         (out / "checkpoint.pt.partial").replace(ckpt_path)

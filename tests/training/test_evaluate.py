@@ -41,3 +41,24 @@ def test_evaluate_writes_the_report(tiny_run, tiny_data, tmp_path) -> None:
     assert json.loads((tmp_path / "metrics.json").read_text())["frames"] == m["frames"]
     full = evaluate(tiny_run / "checkpoint.pt", tiny_data, tmp_path / "all", split="all")
     assert full["frames"] == 72
+
+
+@pytest.mark.slow  # trains five tiny models
+def test_studies_write_their_tables(tiny_data, tmp_path) -> None:
+    from training import studies
+    from training.train import TrainConfig
+
+    from .conftest import TINY
+
+    base = TrainConfig(
+        str(tiny_data), "", TINY, epochs=1, batch_size=16, lr=1e-3, seed=0, augment=False
+    )
+    rows = studies.data_efficiency(base, tmp_path / "eff", [20, None])
+    assert [r["subsample"] for r in rows] == ["frames", "all", "runs", "all"]
+    assert rows[0]["images"] == 20 and rows[1]["images"] > 20
+    assert (tmp_path / "eff" / "table.md").read_text().startswith("# Study: data-efficiency")
+    assert (tmp_path / "eff" / "study.png").is_file()
+    rows = studies.growth_stage(base, tmp_path / "gs")
+    assert {(r["train"], r["test"]) for r in rows} == {
+        (a, b) for a in ("early", "late", "early+late") for b in ("early", "late")
+    }

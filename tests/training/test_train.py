@@ -32,6 +32,25 @@ def test_tiny_model_trains_and_its_loss_falls(tiny_data, tmp_path) -> None:
     ] == "combined"
 
 
+def test_select_rows_thins_by_frames_or_by_whole_runs() -> None:
+    from training.data import LabelRow
+    from training.train import select_rows
+
+    rows = [
+        LabelRow(f"r{r}_{i}", 0.0, 0.5, str(r), "corn" if r % 2 else "soybean", "late")
+        for r in range(10)
+        for i in range(10)
+    ]
+    base = TrainConfig("d", "o", max_images=25)
+    by_frames = select_rows(rows, base)
+    by_runs = select_rows(rows, TrainConfig("d", "o", max_images=25, subsample="runs"))
+    assert len(by_frames) == len(by_runs) == 25
+    assert len({r.run for r in by_frames}) > 5  # frames from nearly every run
+    assert len({r.run for r in by_runs}) == 3  # whole runs (the last one cut at the count)
+    soy = select_rows(rows, TrainConfig("d", "o", crops=("soybean",)))
+    assert len(soy) == 50 and {r.crop for r in soy} == {"soybean"}
+
+
 def test_milestones_scale_with_epochs() -> None:
     assert TrainConfig("d", "o").milestones() == [40, 45]
     assert TrainConfig("d", "o", epochs=10).milestones() == [8, 9]
