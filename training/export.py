@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from cropfollow.preprocess import InputSpec
-from training.data import FrameSet, load_frames, read_labels, split_by_run, to_input
+from training.data import load_frames, read_labels, split_by_run, to_input
 from training.model import PerceptionModel
 from training.train import TrainConfig, load_checkpoint
 
@@ -202,10 +202,3 @@ def _training_summary(config: TrainConfig, state: dict[str, Any], data: Path) ->
         "validation_runs": state.get("val_runs", []),
         "final_metrics": state.get("metrics", {}),
     }
-
-
-def frames_for(data: Path, spec: InputSpec, count: int, seed: int = 0) -> FrameSet:
-    rows = read_labels(data)
-    rng = np.random.default_rng(seed)
-    pick = sorted(rng.choice(len(rows), min(count, len(rows)), replace=False))
-    return load_frames(data, [rows[i] for i in pick], spec)

@@ -46,7 +46,7 @@ def data_efficiency(base: TrainConfig, out: Path, sizes: list[int | None]) -> li
             rows.append(
                 {
                     "subsample": scheme if n is not None else "all",
-                    "images": m_images(out / "models" / name),
+                    "images": _train_images(out / "models" / name),
                     "heading_l1_deg": m["model_l1"]["heading_deg"]["mean"],
                     "distance_l1": m["model_l1"]["distance_ratio"]["mean"],
                 }
@@ -56,7 +56,8 @@ def data_efficiency(base: TrainConfig, out: Path, sizes: list[int | None]) -> li
     return rows
 
 
-def m_images(run: Path) -> int:
+def _train_images(run: Path) -> int:
+    """How many frames the run at ``run`` trained on (from its history)."""
     history = (run / "history.jsonl").read_text().splitlines()
     return int(json.loads(history[-1])["train_images"])
 

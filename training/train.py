@@ -17,7 +17,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -301,7 +301,3 @@ def load_checkpoint(path: str | Path) -> tuple[PerceptionModel, TrainConfig, dic
     model.load_state_dict(state["model"])
     model.eval()
     return model, config, state
-
-
-def with_overrides(config: TrainConfig, **kw: Any) -> TrainConfig:
-    return replace(config, **{k: v for k, v in kw.items() if v is not None})
