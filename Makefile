@@ -5,6 +5,8 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-dev
 DEMO   := out/demo
+MODEL  := models/cropfollow-perception-sim-0.1.cfpkg
+MODEL_KEY := models/cropfollow-dev.pub
 
 .PHONY: test demo bench lint format clean
 
@@ -35,6 +37,9 @@ demo: $(STAMP)  ## the main job, end to end on embedded defaults
 		--out $(DEMO)/dataset
 	$(BIN)/cropfollow label $(DEMO)/dataset/annotations.jsonl --camera $(DEMO)/camera.json \
 		--out $(DEMO)/dataset/relabelled.csv
+	$(BIN)/cropfollow model verify $(MODEL) --key $(MODEL_KEY)
+	$(BIN)/cropfollow evaluate --model $(MODEL) --key $(MODEL_KEY) --data $(DEMO)/dataset \
+		--split all --report $(DEMO)/perception
 	@echo "demo outputs are in $(DEMO)/"
 
 bench: $(STAMP)  ## benchmarks and slow tests

@@ -26,7 +26,11 @@ INPUT_NAME = "image"
 ORT_TOL = 1e-3  # torch vs onnxruntime FP32, max abs difference in output units
 INT8_HEADING_TOL_DEG = 0.1  # DESIGN.md: INT8 vs FP32 ≤ 0.1° heading mean L1 difference
 INT8_RATIO_TOL = 0.005  # DESIGN.md: ≤ 0.005 ratio
-CALIBRATION_FRAMES = 256
+CALIBRATION_FRAMES = 512
+QUANTIZED_OPS = ["Conv"]
+# Activation ranges from the 99.99th percentile rather than min/max: a few extreme pixels in
+# the calibration frames would otherwise stretch the range and coarsen every step.
+CALIBRATION_PERCENTILE = 99.999
 OUTPUT_UNITS = {
     "heading_deg": ("deg", "heading φ, counter-clockwise positive"),
     "distance_ratio": ("1", "d = d_L / (d_L + d_R)"),
@@ -79,6 +83,7 @@ def run_onnx(sess: Any, x: np.ndarray, batch: int = 32) -> dict[str, np.ndarray]
 def quantize_int8(fp32: Path, out: Path, calibration: np.ndarray) -> None:
     from onnxruntime.quantization import (
         CalibrationDataReader,
+        CalibrationMethod,
         QuantFormat,
         QuantType,
         quantize_static,
@@ -96,6 +101,8 @@ def quantize_int8(fp32: Path, out: Path, calibration: np.ndarray) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         prepared = Path(tmp) / "prepared.onnx"
         quant_pre_process(str(fp32), str(prepared), skip_symbolic_shape=True)
+        # Convolutions carry nearly all the compute; the fully connected head and the output
+        # scaling stay in float, where a quantisation step would land directly on φ and d.
         quantize_static(
             str(prepared),
             str(out),
@@ -104,6 +111,9 @@ def quantize_int8(fp32: Path, out: Path, calibration: np.ndarray) -> None:
             per_channel=True,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
+            op_types_to_quantize=QUANTIZED_OPS,
+            calibrate_method=CalibrationMethod.Percentile,
+            extra_options={"CalibPercentile": CALIBRATION_PERCENTILE},
         )
 
 
