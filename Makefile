@@ -32,8 +32,8 @@ demo: $(STAMP)  ## the main job, end to end on embedded defaults
 	$(BIN)/cropfollow gt figure --camera $(DEMO)/camera.json --out $(DEMO)/ground_truthing.png
 	$(BIN)/cropfollow gt check --count 500 --noise-px 1 --seed 0
 	$(BIN)/cropfollow sim preview --suite standard --out $(DEMO)/scenarios.png
-	rm -rf $(DEMO)/dataset
-	$(BIN)/cropfollow sim dataset --suite standard --count 400 --frames-per-run 50 --seed 0 \
+	rm -rf $(DEMO)/dataset  # seed 7: fields the shipped model never trained on (it saw seed 0's)
+	$(BIN)/cropfollow sim dataset --suite standard --count 400 --frames-per-run 50 --seed 7 \
 		--out $(DEMO)/dataset
 	$(BIN)/cropfollow label $(DEMO)/dataset/annotations.jsonl --camera $(DEMO)/camera.json \
 		--out $(DEMO)/dataset/relabelled.csv

@@ -38,7 +38,7 @@ BAND_RATIO = 1.4  # depth bands grow geometrically: each is 40% deeper than the 
 # primitives is drawn, each widened by the inverse square root of that share, so that distant
 # rows keep their look at a fraction of the cost. L is set per field so that about
 # PRIMITIVE_BUDGET primitives are in play (≈ 3·L·density of primitives per metre).
-PRIMITIVE_BUDGET = 1200
+PRIMITIVE_BUDGET = 1050
 LOD_RANGE_M = (0.7, 2.5)
 # Under a closed canopy the rows beyond the lane's two are mostly hidden behind them: draw
 # this share of their primitives (widened to match).
