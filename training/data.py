@@ -119,10 +119,7 @@ def load_frames(root: Path, rows: list[LabelRow], spec: InputSpec) -> FrameSet:
 
 def to_input(batch_uint8: Tensor, spec: InputSpec) -> Tensor:
     """(N, H, W, 3) uint8 → (N, 3, H, W) float, normalised as ``cropfollow.preprocess``."""
-    x = batch_uint8.permute(0, 3, 1, 2).float() * (1.0 / 255.0)
-    mean = torch.tensor(spec.mean_rgb, dtype=x.dtype).view(1, 3, 1, 1)
-    std = torch.tensor(spec.std_rgb, dtype=x.dtype).view(1, 3, 1, 1)
-    return (x - mean) / std
+    return to_input_float(batch_uint8.float(), spec)
 
 
 def augment(
