@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from cropfollow.camera import Camera
-from sim.field import generate_field
+from sim.field import Field, generate_field
 from sim.render import CameraWorldPose, FrameEffects, Renderer
 from sim.scenario import Scenario
 
@@ -27,25 +27,22 @@ class RenderBench:
     frame_ms_p99: float
 
 
-def driving_poses(scenario: Scenario, count: int, seed: int) -> list[CameraWorldPose]:
+def driving_poses(field: Field, count: int, seed: int) -> list[CameraWorldPose]:
     """Poses a robot driving the lane sees: weaving ±0.2 m and ±25° along the row."""
-    field_len = scenario.rows.row_length_m
+    sc = field.scenario
     rng = np.random.default_rng(seed)
-    from sim.field import centre_line
-
-    centre = centre_line(scenario)
     poses = []
     for i in range(count):
-        s = 2.0 + (field_len - 20.0) * i / max(count - 1, 1)
+        s = 2.0 + (field.row_end_m - 20.0) * i / max(count - 1, 1)
         e = 0.2 * math.sin(0.7 * s) + rng.normal(0, 0.03)
-        x, y, h = centre.at(s)
+        x, y, h = field.centre.at(s)
         poses.append(
             CameraWorldPose(
                 float(x - e * math.sin(h)),
                 float(y + e * math.cos(h)),
-                scenario.camera.height_m,
+                sc.camera.height_m,
                 float(h + math.radians(25.0) * math.cos(0.7 * s) + rng.normal(0, 0.02)),
-                math.radians(scenario.camera.pitch_deg + rng.normal(0, 1.0)),
+                math.radians(sc.camera.pitch_deg + rng.normal(0, 1.0)),
                 math.radians(rng.normal(0, 1.0)),
             )
         )
@@ -58,7 +55,7 @@ def bench_render(
     cv2.setNumThreads(1)  # the target is per core
     field = generate_field(scenario)
     renderer = Renderer(field, camera)
-    poses = driving_poses(scenario, frames, seed)
+    poses = driving_poses(field, frames, seed)
     effects = [
         FrameEffects(
             gain=1.0 + 0.05 * math.sin(i), blur_x_px=2.0 * (i % 3 == 0), noise_offset=(7 * i, 3 * i)

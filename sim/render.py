@@ -132,7 +132,13 @@ class Renderer:
 
     # -- layers ---------------------------------------------------------------------------
 
-    def _ground(self, r: NDArray[np.float64], c: NDArray[np.float64], out: Image) -> None:
+    def _ground(
+        self,
+        r: NDArray[np.float64],
+        c: NDArray[np.float64],
+        horizon: NDArray[np.float64],
+        out: Image,
+    ) -> None:
         cam = self.camera
         tile_m = TEXTURE_PX * TEXTURE_RES_M
         ox = math.floor(c[0] / tile_m) * tile_m
@@ -142,7 +148,7 @@ class Renderer:
         image_from_world = cam.K @ np.column_stack([r[:, 0], r[:, 1], -r @ c])
         h = image_from_world @ world_from_tex
         # Only the rows below the highest point of the horizon show ground.
-        top = self._ground_top(r)
+        top = self._ground_top(horizon)
         if top >= cam.height:
             return
         # Warp at half resolution and scale up: the soil is soft at this range anyway, and the
@@ -162,19 +168,18 @@ class Renderer:
             small, (cam.width, cam.height - top), dst=out[top:], interpolation=cv2.INTER_LINEAR
         )
 
-    def _ground_top(self, r: NDArray[np.float64]) -> int:
+    def _ground_top(self, horizon: NDArray[np.float64]) -> int:
         """The first image row that can show ground (the horizon's highest point, clamped)."""
         cam = self.camera
-        a, b, c = horizon_from_gravity(r @ np.array([0.0, 0.0, -1.0]), cam)
+        a, b, c = horizon
         if abs(b) < 1e-9:
             return 0
         ys = [-(a * x + c) / b for x in (-0.5, cam.width - 0.5)]
         return int(np.clip(math.floor(min(ys)) - 1, 0, cam.height))
 
-    def _sky(self, r: NDArray[np.float64], out: Image) -> None:
+    def _sky(self, line: NDArray[np.float64], out: Image) -> None:
+        """Fill the image above the horizon ``line`` (l·p < 0 there) with the sky gradient."""
         cam = self.camera
-        down = r @ np.array([0.0, 0.0, -1.0])
-        line = horizon_from_gravity(down, cam)  # l·p < 0 above the horizon
         corners = np.array(
             [[-1, -1], [cam.width, -1], [cam.width, cam.height], [-1, cam.height]], float
         )
@@ -303,8 +308,10 @@ class Renderer:
         c = np.array([pose.x_m, pose.y_m, pose.z_m])
         s_cam, _, _ = self.field.centre.locate(pose.x_m, pose.y_m)
         out = np.empty((cam.height, cam.width, 3), np.uint8)
-        self._ground(r, c, out)
-        self._sky(r, out)
+        # The horizon: the vanishing line of the ground, from gravity in the camera frame.
+        horizon = horizon_from_gravity(r @ np.array([0.0, 0.0, -1.0]), cam)
+        self._ground(r, c, horizon, out)
+        self._sky(horizon, out)
         self._plants(r, c, s_cam, out)
         gain = self.lane_gain * fx.gain
         if abs(gain - 1.0) > 1e-3:

@@ -143,12 +143,18 @@ def _write(out: Path, title: str, rows: list[dict[str, Any]], columns: list[str]
     (out / "table.md").write_text("\n".join(lines))
 
 
-def _plot_efficiency(out: Path, rows: list[dict[str, Any]]) -> None:
+def _pyplot():  # type: ignore[no-untyped-def]
+    """matplotlib's pyplot on the file-only Agg backend (no display on a training box)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _plot_efficiency(out: Path, rows: list[dict[str, Any]]) -> None:
+    plt = _pyplot()
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
     full = [r for r in rows if r["subsample"] == "all"]
     for scheme, style in (("frames", "o-"), ("runs", "s--")):
@@ -169,11 +175,7 @@ def _plot_efficiency(out: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def _plot_bars(out: Path, rows: list[dict[str, Any]], group: str, sub: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     labels = [f"{r[group]} / {r[sub]}" for r in rows]
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     ax[0].barh(labels, [r["heading_l1_deg"] for r in rows], color="#3a7d44")
