@@ -45,6 +45,7 @@ demo: $(STAMP)  ## the main job, end to end on embedded defaults
 bench: $(STAMP)  ## benchmarks and slow tests
 	$(BIN)/cropfollow bench render
 	$(BIN)/cropfollow bench label
+	$(BIN)/cropfollow bench train
 	$(BIN)/python -m pytest -m slow; rc=$$?; [ $$rc -eq 0 ] || [ $$rc -eq 5 ]
 
 lint: $(STAMP)

@@ -233,6 +233,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-augment", action="store_true", help="turn the field-camera augmentations off"
     )
+    p.add_argument(
+        "--init-checkpoint",
+        type=Path,
+        metavar="CKPT",
+        help="fine-tune: start from the weights of a CropFollow checkpoint of the same model",
+    )
+    p.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16"),
+        default="auto",
+        help="auto (default): bf16 autocast where the CPU runs bf16 natively, else fp32",
+    )
     p.add_argument("--resume", action="store_true", help="continue RUN from its checkpoint")
     p.set_defaults(handler=_cmd_train)
 
@@ -422,6 +434,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=200, help="timed frames per network (default 200)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default 2)")
     p.set_defaults(handler=_cmd_bench_perception)
+    p = bench_sub.add_parser(
+        "train",
+        help="training speed, fp32 against bf16 autocast",
+        description=(
+            "Time training steps (forward, backward, Adam) of the perception model on random "
+            "images, fp32 and bf16 autocast interleaved; print median, min and max ms per image "
+            "and their ratio."
+        ),
+    )
+    p.add_argument("--model", choices=("separate", "combined"), default="combined")
+    p.add_argument("--input-size", default="160x120", metavar="WxH", help="default 160x120")
+    p.add_argument("--batch-size", type=int, default=32, help="default 32")
+    p.add_argument("--steps", type=int, default=3, help="steps per repeat (default 3)")
+    p.add_argument("--repeats", type=int, default=5, help="repeats (default 5)")
+    p.set_defaults(handler=_cmd_bench_train)
     return parser
 
 
@@ -741,6 +768,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         init=str(args.init) if args.init else None,
         max_images=args.max_images,
         augment=not args.no_augment,
+        init_checkpoint=str(args.init_checkpoint) if args.init_checkpoint else None,
+        precision=args.precision,
     )
 
     def log(m: dict) -> None:
@@ -850,6 +879,19 @@ def _cmd_bench_perception(args: argparse.Namespace) -> int:
     if args.export is None:
         raise ValueError("give --export DIR (a folder written by `cropfollow model export`)")
     for line in bench_perception(args.export, args.frames, args.threads):
+        print(line)
+    return 0
+
+
+def _cmd_bench_train(args: argparse.Namespace) -> int:
+    from training.bench import bench_train
+    from training.model import ModelConfig
+
+    w, h = _parse_size(args.input_size)
+    lines = bench_train(
+        ModelConfig(args.model, w, h, True), args.batch_size, args.steps, args.repeats
+    )
+    for line in lines:
         print(line)
     return 0
 

@@ -43,6 +43,8 @@ FRAME_SPACING_M = 0.25  # travel between kept frames
 MAX_HEADING_DEG = 30.0  # issue 3: heading spread to ±30°
 MAX_LATERAL_M = 0.24  # body-centre weave; with the camera ahead of it d spans ~0.1–0.9
 DATA_PHYSICS_HZ = 50.0
+STRAIGHT_SHARE = 0.2  # share of legs that are straight stretches rather than weaves
+STRAIGHT_STRETCH_M = (0.5, 1.5)  # length of a straight stretch, uniform
 
 
 class DatasetError(ValueError):
@@ -51,22 +53,36 @@ class DatasetError(ValueError):
 
 @dataclass
 class ZigZagDriver:
-    """Weaves across the lane: legs towards alternating lateral targets at capped headings."""
+    """Weaves across the lane: legs towards alternating lateral targets at capped headings,
+    and now and then a straight stretch at the current offset — the near-zero headings a
+    controlled robot spends most of its time at, which pure weaving samples too thinly."""
 
     rng: np.random.Generator
     speed_mps: float
     target_m: float = 0.0
     heading_cap_rad: float = math.radians(15.0)
+    hold_steps: int = 0  # physics steps left on a straight stretch
 
-    def command(self, lateral_m: float, heading_rad: float) -> tuple[float, float]:
+    def command(self, lateral_m: float, heading_rad: float, dt_s: float) -> tuple[float, float]:
+        noise = 0.1 * float(self.rng.standard_normal())
+        if self.hold_steps > 0:
+            self.hold_steps -= 1
+            return self.speed_mps, 3.0 * (0.0 - heading_rad) + 2.0 * (
+                self.target_m - lateral_m
+            ) + noise
         if abs(lateral_m - self.target_m) < 0.03 or self.target_m == 0.0:
+            if self.target_m != 0.0 and self.rng.uniform() < STRAIGHT_SHARE:
+                stretch_m = float(self.rng.uniform(*STRAIGHT_STRETCH_M))
+                self.hold_steps = round(stretch_m / max(self.speed_mps, 0.1) / dt_s)
+                self.target_m = lateral_m
+                return self.speed_mps, 3.0 * (0.0 - heading_rad) + noise
             side = -1.0 if self.target_m > 0 else 1.0
             self.target_m = side * float(self.rng.uniform(0.03, MAX_LATERAL_M))
             self.heading_cap_rad = math.radians(float(self.rng.uniform(5.0, MAX_HEADING_DEG)))
         want = float(
             np.clip(4.0 * (self.target_m - lateral_m), -self.heading_cap_rad, self.heading_cap_rad)
         )
-        return self.speed_mps, 3.0 * (want - heading_rad) + 0.1 * float(self.rng.standard_normal())
+        return self.speed_mps, 3.0 * (want - heading_rad) + noise
 
 
 @dataclass(frozen=True)
@@ -97,7 +113,7 @@ def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
     )
     while len(rows) < spec.frames and not world.done:
         _, e, heading = world.lane_position()
-        world.drive.command(*driver.command(e, heading))
+        world.drive.command(*driver.command(e, heading, 1.0 / DATA_PHYSICS_HZ))
         world.step()
         if world.distance_m < next_keep:
             continue

@@ -41,6 +41,16 @@ from training.model import ModelConfig, PerceptionModel, load_imagenet_trunk, no
 PAPER_EPOCHS = 50  # paper: 50 epochs
 PAPER_MILESTONES = (40, 45)  # paper: lr ×0.1 at epochs 40 and 45
 PAPER_LR = 1e-4  # paper: Adam, 1e-4
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def cpu_has_bf16() -> bool:
+    """True where oneDNN runs bf16 natively (AVX512-BF16 or AMX): about 2x faster training on
+    this project's CPU (see docs/perception.md); elsewhere bf16 is emulated and slower."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 @dataclass(frozen=True)
@@ -60,6 +70,14 @@ class TrainConfig:
     init_checkpoint: str | None = None  # fine-tune: start from a CropFollow checkpoint's weights
     augment: bool = True
     threads: int | None = None
+    precision: str = "auto"  # "fp32", "bf16" (CPU autocast) or "auto": bf16 where the CPU has it
+
+    def uses_bf16(self) -> bool:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.precision == "auto":
+            return cpu_has_bf16()
+        return self.precision == "bf16"
 
     def milestones(self) -> list[int]:
         return sorted({max(1, round(m * self.epochs / PAPER_EPOCHS)) for m in PAPER_MILESTONES})
@@ -199,6 +217,7 @@ def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[st
                 f"{config.init_checkpoint} holds {donor_config.model}, not {config.model}"
             )
         model.load_state_dict(donor.state_dict())
+    bf16 = config.uses_bf16()
     optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(
         optimiser, milestones=config.milestones(), gamma=0.1
@@ -245,7 +264,11 @@ def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[st
                 x = to_input_float(imgs_f, spec)
             else:
                 x = to_input(imgs, spec)
-            mean, log_sigma = net(x)
+            # bf16 autocast runs the convolutions in bf16 with fp32 weights; the loss is fp32
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                mean, log_sigma = net(x)
+            mean = mean.float()
+            log_sigma = None if log_sigma is None else log_sigma.float()
             loss = loss_fn(mean, log_sigma, heading, ratio)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()

@@ -66,3 +66,24 @@ def test_refuses_to_overwrite_a_dataset(tmp_path) -> None:
     assert (out / "labels.csv").read_text() == before
     with pytest.raises(DatasetError, match="--count must be positive"):
         write_dataset(_scenarios(), 0, tmp_path / "x", seed=1)
+
+
+def test_zigzag_driver_weaves_and_also_drives_straight() -> None:
+    import math
+
+    from sim.dataset import MAX_HEADING_DEG, ZigZagDriver
+
+    rng = np.random.default_rng(5)
+    driver = ZigZagDriver(rng, speed_mps=0.6)
+    dt, lateral, heading = 0.02, 0.0, 0.0
+    headings, laterals = [], []
+    for _ in range(60_000):  # 720 m of a kinematic unicycle
+        v, omega = driver.command(lateral, heading, dt)
+        heading += omega * dt
+        lateral += v * math.sin(heading) * dt
+        headings.append(math.degrees(heading))
+        laterals.append(lateral)
+    h = np.abs(np.array(headings))
+    assert h.max() <= MAX_HEADING_DEG + 3.0 and np.percentile(h, 95) > 12.0  # it weaves wide
+    assert np.mean(h < 2.5) > 0.12  # and spends real time near straight, not just crossing 0°
+    assert np.max(np.abs(laterals)) < 0.3

@@ -114,3 +114,37 @@ def test_torchrun_ddp_with_two_cpu_processes(tiny_data, tmp_path) -> None:
     assert result.returncode == 0, result.stderr[-2000:]
     history = [json.loads(line) for line in (out / "history.jsonl").read_text().splitlines()]
     assert len(history) == 1  # rank 0 alone writes
+
+
+def test_precision_switch_is_validated_and_changes_the_arithmetic(tiny_data, tmp_path) -> None:
+    with pytest.raises(ValueError, match="precision must be one of"):
+        TrainConfig("d", "o", precision="fp16").uses_bf16()
+    assert TrainConfig("d", "o", precision="fp32").uses_bf16() is False
+    assert TrainConfig("d", "o", precision="bf16").uses_bf16() is True
+
+    def weights(precision: str):
+        out = tmp_path / precision
+        cfg = TrainConfig(
+            str(tiny_data),
+            str(out),
+            TINY,
+            epochs=1,
+            batch_size=16,
+            lr=1e-3,
+            seed=7,
+            precision=precision,
+        )
+        train(cfg)
+        assert json.loads((out / "config.json").read_text())["precision"] == precision
+        return load_checkpoint(out / "checkpoint.pt")[0].state_dict()
+
+    a, b = weights("fp32"), weights("bf16")
+    assert any(not torch.equal(a[k], b[k]) for k in a if a[k].is_floating_point())
+
+
+def test_bench_train_reports_both_precisions_and_their_ratio() -> None:
+    from training.bench import bench_train
+
+    lines = bench_train(TINY, batch_size=4, steps=1, repeats=2)
+    assert lines[1].startswith("fp32: median") and lines[2].startswith("bf16: median")
+    assert lines[3].startswith("fp32 / bf16 median:") and float(lines[3].split()[-1][:-1]) > 0
