@@ -46,6 +46,7 @@ bench: $(STAMP)  ## benchmarks and slow tests
 	$(BIN)/cropfollow bench render
 	$(BIN)/cropfollow bench label
 	$(BIN)/cropfollow bench train
+	$(BIN)/cropfollow bench control
 	$(BIN)/python -m pytest -m slow; rc=$$?; [ $$rc -eq 0 ] || [ $$rc -eq 5 ]
 
 lint: $(STAMP)

@@ -435,6 +435,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default 2)")
     p.set_defaults(handler=_cmd_bench_perception)
     p = bench_sub.add_parser(
+        "control",
+        help="MPC step p50/p99 and its cost gap to the exact nonlinear optimum",
+        description=(
+            "Run the MPC along a drive-like sequence of STEPS filtered states; print p50/p99 "
+            "of one step and the gap of its cost to the exact optimum from scipy (SLSQP). "
+            "Targets: ≤ 5 ms p99, gap ≤ 1%."
+        ),
+    )
+    p.add_argument("--steps", type=int, default=1000, help="MPC steps timed (default 1000)")
+    p.add_argument(
+        "--gap-states", type=int, default=100, help="steps also solved exactly (default 100)"
+    )
+    p.add_argument("--backend", choices=("osqp", "cvxpy"), default="osqp", help="default osqp")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(handler=_cmd_bench_control)
+    p = bench_sub.add_parser(
         "train",
         help="training speed, fp32 against bf16 autocast",
         description=(
@@ -879,6 +895,15 @@ def _cmd_bench_perception(args: argparse.Namespace) -> int:
     if args.export is None:
         raise ValueError("give --export DIR (a folder written by `cropfollow model export`)")
     for line in bench_perception(args.export, args.frames, args.threads):
+        print(line)
+    return 0
+
+
+def _cmd_bench_control(args: argparse.Namespace) -> int:
+    from robot_agent.control_bench import bench_control
+
+    lines, _ = bench_control(args.steps, args.gap_states, args.seed, args.backend)
+    for line in lines:
         print(line)
     return 0
 

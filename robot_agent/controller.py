@@ -1,0 +1,364 @@
+"""Waypoints → MPC on curvature ρ → PID on yaw rate (paper, supplementary "Model Predictive
+Control").
+
+Robot frame: x forward, y left, heading 0. The reference is the lane centre, a straight line
+built from the filtered (dL, dR, φ): the robot sits e = (dR − dL)/2 left of the centre with
+heading φ to the row, so the line passes through p₀ = (−e sin φ, −e cos φ) with direction
+ψ = −φ, and waypoints wpᵢ = p₀ + i·Δs·(cos ψ, sin ψ).
+
+Model (the paper's unicycle in arc length, Euler): xᵢ₊₁ = xᵢ + cos θᵢ Δs,
+yᵢ₊₁ = yᵢ + sin θᵢ Δs, θᵢ₊₁ = θᵢ + ρᵢ Δs. Cost over i = 1..N:
+
+    Σ w_d,i d_e,i² + Σ w_φ,i (θᵢ − ψ)² + Σ w_Δρ (ρᵢ − ρᵢ₋₁)²,  |ρᵢ| ≤ 1/R_min
+
+with d_e,i = R_U sin(φ_wp − φ_U) — the signed distance of (xᵢ, yᵢ) from the line through the
+waypoints, which for a straight reference is −sin ψ (xᵢ − p₀ₓ) + cos ψ (yᵢ − p₀ᵧ). (The paper
+writes the heading error as atan2 of the waypoint increments alone, which is constant; the
+robot's own θᵢ must enter, θᵢ − φ_wp.) ρ₋₁ is the curvature applied last step, so the
+smoothness term also holds between steps.
+
+θ is linear in ρ exactly (θ = Δs·L·ρ, L lower-triangular ones); only the positions are not.
+Each iteration linearises d_e(ρ) around ρ̄ (the previous solution shifted one step, then each
+new solution) and solves the QP over ρ alone, warm-started, until the change in ρ is below a
+tolerance or an iteration cap. The QP is written once in cvxpy with Parameters (DPP) and once
+condensed by hand for OSQP's in-place updates; the two agree (tests) and the second is fast
+enough for the 5 ms budget.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cvxpy as cp
+import numpy as np
+from numpy.typing import NDArray
+
+from robot_agent.estimator import EstimatorState
+
+HORIZON = 20  # paper: N = 20
+DS_M = 0.2  # paper: Δs = 0.2 m
+R_MIN_M = 0.7  # paper: R_min = 0.7 m, so |ρ| ≤ 1/0.7 1/m
+W_CROSS_TRACK = 120.0  # paper, supplementary eq. (parameters), i = 1..19
+W_CROSS_TRACK_TERMINAL = 1200.0  # i = 20
+W_HEADING = 100.0  # i = 1..19
+W_HEADING_TERMINAL = 1000.0  # i = 20
+W_DELTA_RHO = 1000.0  # every i
+MAX_ITERATIONS = 4  # successive linearisations per step
+RHO_TOLERANCE = 1e-4  # [1/m] max |Δρ| between iterations that counts as converged
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    horizon: int = HORIZON
+    ds_m: float = DS_M
+    r_min_m: float = R_MIN_M
+    w_cross_track: float = W_CROSS_TRACK
+    w_cross_track_terminal: float = W_CROSS_TRACK_TERMINAL
+    w_heading: float = W_HEADING
+    w_heading_terminal: float = W_HEADING_TERMINAL
+    w_delta_rho: float = W_DELTA_RHO
+    max_iterations: int = MAX_ITERATIONS
+    rho_tolerance: float = RHO_TOLERANCE
+
+    def weights(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        wd = np.full(self.horizon, self.w_cross_track)
+        wh = np.full(self.horizon, self.w_heading)
+        wd[-1], wh[-1] = self.w_cross_track_terminal, self.w_heading_terminal
+        return wd, wh
+
+
+@dataclass(frozen=True)
+class ReferenceLine:
+    """The lane centre in the robot frame: through (px, py) with heading psi_rad."""
+
+    px_m: float
+    py_m: float
+    psi_rad: float
+
+    @classmethod
+    def from_state(cls, heading_rad: float, left_offset_m: float) -> ReferenceLine:
+        s, c = math.sin(heading_rad), math.cos(heading_rad)
+        return cls(-left_offset_m * s, -left_offset_m * c, -heading_rad)
+
+    @classmethod
+    def from_estimate(cls, state: EstimatorState) -> ReferenceLine:
+        return cls.from_state(state.heading_rad, state.left_offset_m)
+
+    def waypoints(self, n: int, ds_m: float) -> NDArray[np.float64]:
+        i = np.arange(n + 1)[:, None] * ds_m
+        return np.array([self.px_m, self.py_m]) + i * np.array(
+            [math.cos(self.psi_rad), math.sin(self.psi_rad)]
+        )
+
+
+def rollout(
+    rho: NDArray[np.float64], ds_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """States 1..N of the unicycle from the origin under curvatures ρ₀..ρ_{N−1}."""
+    theta_all = np.concatenate([[0.0], np.cumsum(rho) * ds_m])  # θ₀..θ_N
+    x = np.cumsum(np.cos(theta_all[:-1])) * ds_m
+    y = np.cumsum(np.sin(theta_all[:-1])) * ds_m
+    return x, y, theta_all[1:]
+
+
+def cross_track(
+    x: NDArray[np.float64], y: NDArray[np.float64], line: ReferenceLine
+) -> NDArray[np.float64]:
+    s, c = math.sin(line.psi_rad), math.cos(line.psi_rad)
+    return -s * (x - line.px_m) + c * (y - line.py_m)
+
+
+def nonlinear_cost(
+    rho: NDArray[np.float64], line: ReferenceLine, rho_prev: float, config: MpcConfig
+) -> float:
+    """The supplementary's cost, evaluated exactly (no linearisation)."""
+    wd, wh = config.weights()
+    x, y, theta = rollout(rho, config.ds_m)
+    de = cross_track(x, y, line)
+    dh = theta - line.psi_rad
+    drho = np.diff(np.concatenate([[rho_prev], rho]))
+    return float(wd @ de**2 + wh @ dh**2 + config.w_delta_rho * drho @ drho)
+
+
+def cross_track_jacobian(
+    rho: NDArray[np.float64], line: ReferenceLine, ds_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """d_e(ρ̄) and ∂d_e/∂ρ at ρ̄: ∂xᵢ/∂ρⱼ = −Δs² Σ_{j<k<i} sin θₖ (and cos for y)."""
+    n = len(rho)
+    x, y, _ = rollout(rho, ds_m)
+    theta_all = np.concatenate([[0.0], np.cumsum(rho) * ds_m])
+    s_t, c_t = np.sin(theta_all[:n]), np.cos(theta_all[:n])  # θ₀..θ_{N−1}, used by steps
+    # positions i = 1..N use θ_0..θ_{i-1}; θ_k depends on ρ_j for j < k
+    cs_s, cs_c = np.cumsum(s_t), np.cumsum(c_t)  # prefix sums over k
+    i = np.arange(1, n + 1)[:, None]  # position index
+    j = np.arange(n)[None, :]  # curvature index
+    # Σ_{k=j+1}^{i-1} f_k = F[i-1] - F[j]   (empty when j + 1 > i - 1)
+    mask = j < i - 1
+    dx = -(ds_m**2) * np.where(mask, cs_s[i - 1] - cs_s[j], 0.0)
+    dy = (ds_m**2) * np.where(mask, cs_c[i - 1] - cs_c[j], 0.0)
+    s, c = math.sin(line.psi_rad), math.cos(line.psi_rad)
+    return cross_track(x, y, line), -s * dx + c * dy
+
+
+@dataclass(frozen=True)
+class MpcResult:
+    rho: NDArray[np.float64]  # the planned curvatures [1/m]
+    iterations: int
+    converged: bool
+    cost: float  # exact nonlinear cost of the plan
+    solve_ms: float
+    status: str
+
+    @property
+    def rho_now(self) -> float:
+        return float(self.rho[0])
+
+
+class _CvxpyQp:
+    """The QP over ρ as a cvxpy Problem with Parameters, compiled once (DPP)."""
+
+    def __init__(self, config: MpcConfig) -> None:
+        n, ds = config.horizon, config.ds_m
+        wd, wh = config.weights()
+        self.rho = cp.Variable(n)
+        self.jac = cp.Parameter((n, n))
+        self.offset = cp.Parameter(n)  # d_e(ρ̄) − J ρ̄
+        self.psi = cp.Parameter()
+        self.rho_prev = cp.Parameter()
+        lower = np.tril(np.ones((n, n))) * ds  # θ₁..θ_N = Δs L ρ
+        de = self.jac @ self.rho + self.offset
+        dh = lower @ self.rho - self.psi
+        drho = cp.hstack([self.rho[0] - self.rho_prev, cp.diff(self.rho)])
+        cost = (
+            cp.sum(cp.multiply(wd, cp.square(de)))
+            + cp.sum(cp.multiply(wh, cp.square(dh)))
+            + config.w_delta_rho * cp.sum_squares(drho)
+        )
+        limit = 1.0 / config.r_min_m
+        self.problem = cp.Problem(cp.Minimize(cost), [cp.abs(self.rho) <= limit])
+        if not self.problem.is_dpp():
+            raise RuntimeError("the MPC problem must be DPP so that it compiles once")
+
+    def solve(
+        self,
+        jac: NDArray[np.float64],
+        offset: NDArray[np.float64],
+        psi: float,
+        rho_prev: float,
+        guess: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64] | None, str]:
+        self.jac.value, self.offset.value = jac, offset
+        self.psi.value, self.rho_prev.value = psi, rho_prev
+        self.rho.value = guess
+        self.problem.solve(solver=cp.OSQP, warm_start=True, eps_abs=1e-8, eps_rel=1e-8)
+        value = None if self.rho.value is None else np.asarray(self.rho.value, dtype=float)
+        return value, str(self.problem.status)
+
+
+class _OsqpQp:
+    """The same QP condensed by hand, ½ρᵀPρ + qᵀρ with box bounds, set up in OSQP once and
+    updated in place: cvxpy's per-solve overhead (about 2.4 ms measured, see docs/control.md)
+    would alone break the 5 ms budget once linearisation takes two iterations."""
+
+    def __init__(self, config: MpcConfig) -> None:
+        import osqp
+        from scipy import sparse
+
+        n, ds = config.horizon, config.ds_m
+        self.wd, self.wh = config.weights()
+        self.lower = np.tril(np.ones((n, n))) * ds
+        diff = np.eye(n) - np.eye(n, k=-1)  # (ρᵢ − ρᵢ₋₁), with ρ₋₁ entering through q
+        self.fixed = 2.0 * (self.lower.T @ (self.wh[:, None] * self.lower))
+        self.fixed += 2.0 * config.w_delta_rho * diff.T @ diff
+        self.w_delta_rho = config.w_delta_rho
+        self.triu = np.triu_indices(n)
+        # CSC of the upper triangle, column by column: the order OSQP's Px update expects
+        order = np.lexsort((self.triu[0], self.triu[1]))
+        self.rows, self.cols = self.triu[0][order], self.triu[1][order]
+        p0 = sparse.csc_matrix((np.ones(len(self.rows)), (self.rows, self.cols)), shape=(n, n))
+        limit = 1.0 / config.r_min_m
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            p0,
+            np.zeros(n),
+            sparse.identity(n, format="csc"),
+            np.full(n, -limit),
+            np.full(n, limit),
+            eps_abs=1e-9,
+            eps_rel=1e-9,
+            polishing=False,
+            verbose=False,
+            max_iter=20000,
+        )
+
+    def solve(
+        self,
+        jac: NDArray[np.float64],
+        offset: NDArray[np.float64],
+        psi: float,
+        rho_prev: float,
+        guess: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64] | None, str]:
+        p = self.fixed + 2.0 * jac.T @ (self.wd[:, None] * jac)
+        q = 2.0 * jac.T @ (self.wd * offset) - 2.0 * psi * self.lower.T @ self.wh
+        q[0] -= 2.0 * self.w_delta_rho * rho_prev
+        self.solver.update(Px=p[self.rows, self.cols], q=q)
+        self.solver.warm_start(x=guess)
+        res = self.solver.solve(raise_error=False)
+        status = str(res.info.status)
+        if res.x is None or not np.all(np.isfinite(res.x)) or "solved" not in status:
+            return None, status
+        return np.asarray(res.x, dtype=float), "optimal"
+
+
+@dataclass
+class Mpc:
+    """Successive linearisation around the shifted previous plan; ``solve`` per control step.
+    backend "osqp" (default) is the condensed QP in OSQP; "cvxpy" the same problem compiled
+    by cvxpy with Parameters — kept as the readable reference that tests compare against."""
+
+    config: MpcConfig = field(default_factory=MpcConfig)
+    backend: str = "osqp"
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("osqp", "cvxpy"):
+            raise ValueError(f"MPC backend must be osqp or cvxpy, got {self.backend!r}")
+        self._qp = _OsqpQp(self.config) if self.backend == "osqp" else _CvxpyQp(self.config)
+        self._previous: NDArray[np.float64] | None = None
+
+    def reset(self) -> None:
+        self._previous = None
+
+    def solve(self, line: ReferenceLine, rho_prev: float = 0.0) -> MpcResult:
+        t0 = time.perf_counter()
+        cfg, limit = self.config, 1.0 / self.config.r_min_m
+        if self._previous is None:
+            guess = np.zeros(cfg.horizon)
+        else:  # the previous plan, shifted by one step
+            guess = np.concatenate([self._previous[1:], self._previous[-1:]])
+        rho = np.clip(guess, -limit, limit)
+        converged, status, iterations = False, "not solved", 0
+        for _ in range(cfg.max_iterations):
+            iterations += 1
+            de0, jac = cross_track_jacobian(rho, line, cfg.ds_m)
+            new, status = self._qp.solve(jac, de0 - jac @ rho, line.psi_rad, rho_prev, rho)
+            if new is None:
+                break
+            new = np.clip(new, -limit, limit)
+            step = float(np.max(np.abs(new - rho)))
+            rho = new
+            if step < cfg.rho_tolerance:
+                converged = True
+                break
+        self._previous = rho
+        return MpcResult(
+            rho,
+            iterations,
+            converged,
+            nonlinear_cost(rho, line, rho_prev, cfg),
+            (time.perf_counter() - t0) * 1e3,
+            status,
+        )
+
+
+def exact_optimum(
+    line: ReferenceLine, rho_prev: float, config: MpcConfig, starts: list[NDArray[np.float64]]
+) -> tuple[NDArray[np.float64], float]:
+    """The nonlinear problem solved independently (scipy SLSQP, exact rollout, several starts)."""
+    from scipy.optimize import minimize
+
+    limit = 1.0 / config.r_min_m
+    best: tuple[NDArray[np.float64], float] | None = None
+    for x0 in starts:
+        res = minimize(
+            nonlinear_cost,
+            np.clip(x0, -limit, limit),
+            args=(line, rho_prev, config),
+            method="SLSQP",
+            bounds=[(-limit, limit)] * config.horizon,
+            options={"maxiter": 500, "ftol": 1e-12},
+        )
+        cost = nonlinear_cost(res.x, line, rho_prev, config)
+        if best is None or cost < best[1]:
+            best = (np.asarray(res.x), cost)
+    assert best is not None
+    return best
+
+
+# ---- low level: yaw-rate PID ------------------------------------------------------------
+YAW_KP = 0.8  # tuned on the simulator's skid-steer (actuator lag, slip); see docs/control.md
+YAW_KI = 2.0  # [1/s]
+YAW_KD = 0.0
+YAW_RATE_LIMIT_RADPS = 1.5  # the drive's command range
+
+
+@dataclass
+class YawRatePid:
+    """ω_cmd = ω_ref + Kp e + Ki ∫e + Kd ė, e = ω_ref − ω_gyro (the paper's low-level loop).
+    Output limited; the integrator stops while the output is saturated in the direction of
+    the error (conditional integration, anti-windup)."""
+
+    kp: float = YAW_KP
+    ki: float = YAW_KI
+    kd: float = YAW_KD
+    limit_radps: float = YAW_RATE_LIMIT_RADPS
+    integral: float = 0.0
+    _last_error: float | None = None
+
+    def reset(self) -> None:
+        self.integral, self._last_error = 0.0, None
+
+    def step(self, reference_radps: float, measured_radps: float, dt_s: float) -> float:
+        error = reference_radps - measured_radps
+        deriv = 0.0 if self._last_error is None or dt_s <= 0 else (error - self._last_error) / dt_s
+        self._last_error = error
+        candidate = self.integral + error * dt_s
+        raw = reference_radps + self.kp * error + self.ki * candidate + self.kd * deriv
+        out = max(-self.limit_radps, min(self.limit_radps, raw))
+        if out == raw or (raw > out) != (error > 0):  # not saturated, or error unwinds it
+            self.integral = candidate
+            raw = reference_radps + self.kp * error + self.ki * self.integral + self.kd * deriv
+            out = max(-self.limit_radps, min(self.limit_radps, raw))
+        return out
