@@ -1,0 +1,210 @@
+"""Watchdogs and the e-stop latch: explicit states, each with the reasons that put it there.
+
+States, most severe first:
+- ESTOP: latched by an operator or a fault handler; only ``reset()`` clears it.
+- HELP: perception has been unhealthy (σ or innovation too large, or its outputs invalid)
+  for too long; the robot stops and asks a person. Latched until ``reset()``: a model that
+  has lost the row does not get to decide on its own that it has found it again.
+- STOP: a sensor is missing (camera disconnected or frozen, IMU or encoders silent, perception
+  stale for long); clears by itself once the sensor is back.
+- SLOW: perception is late but not yet stale; drive at reduced speed.
+- NOMINAL.
+
+The agent feeds observations as they happen (``observe_*``) and asks ``check(now_s)`` once
+per control step; ``check`` returns the decision and records every state change as an event.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+NOMINAL = "nominal"
+SLOW = "slow"
+STOP = "stop"
+HELP = "help"
+ESTOP = "estop"
+SEVERITY = {NOMINAL: 0, SLOW: 1, STOP: 2, HELP: 3, ESTOP: 4}
+
+PERCEPTION_SLOW_AFTER_S = 0.3  # six frames missed at 20 FPS
+PERCEPTION_STOP_AFTER_S = 1.0  # at 0.6 m/s, 0.6 m driven blind
+CAMERA_TIMEOUT_S = 0.5  # no frame at all: disconnected
+CAMERA_FROZEN_FRAMES = 15  # identical frames in a row: a frozen driver repeats its buffer
+IMU_TIMEOUT_S = 0.2  # the gyro runs at 100 Hz
+ODOMETRY_TIMEOUT_S = 0.2  # encoders at 50–100 Hz
+MAX_SIGMA_HEADING_DEG = 8.0  # the model says it does not know
+MAX_SIGMA_RATIO = 0.12
+MAX_HEADING_DEG = 60.0  # beyond the training range (±30°) by a wide margin
+RATIO_RANGE = (-0.2, 1.2)  # d outside the lane by more than a fifth of it
+UNHEALTHY_WINDOW_S = 2.0  # perception health is judged over this window
+UNHEALTHY_SHARE = 0.8  # ... and is unhealthy when this share of its results are
+SLOW_SPEED_SCALE = 0.5
+MIN_HEALTH_RESULTS = 5  # judge health on at least this many results
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    perception_slow_after_s: float = PERCEPTION_SLOW_AFTER_S
+    perception_stop_after_s: float = PERCEPTION_STOP_AFTER_S
+    camera_timeout_s: float = CAMERA_TIMEOUT_S
+    camera_frozen_frames: int = CAMERA_FROZEN_FRAMES
+    imu_timeout_s: float = IMU_TIMEOUT_S
+    odometry_timeout_s: float = ODOMETRY_TIMEOUT_S
+    max_sigma_heading_deg: float = MAX_SIGMA_HEADING_DEG
+    max_sigma_ratio: float = MAX_SIGMA_RATIO
+    unhealthy_window_s: float = UNHEALTHY_WINDOW_S
+    unhealthy_share: float = UNHEALTHY_SHARE
+    slow_speed_scale: float = SLOW_SPEED_SCALE
+    use_imu: bool = True
+
+
+@dataclass(frozen=True)
+class SafetyDecision:
+    state: str
+    reasons: tuple[str, ...]
+    speed_scale: float  # multiply the cruise speed by this (0 when stopped)
+
+    @property
+    def may_drive(self) -> bool:
+        return self.speed_scale > 0.0
+
+
+@dataclass(frozen=True)
+class SafetyEvent:
+    stamp_s: float
+    previous: str
+    state: str
+    reasons: tuple[str, ...]
+
+
+def output_problem(
+    heading_deg: float, ratio: float, sigma_heading_deg: float | None, sigma_ratio: float | None
+) -> str | None:
+    """Why a perception output cannot be used at all, or None."""
+    values = [heading_deg, ratio] + [v for v in (sigma_heading_deg, sigma_ratio) if v is not None]
+    if not all(math.isfinite(v) for v in values):
+        return "perception output is NaN or infinite"
+    if abs(heading_deg) > MAX_HEADING_DEG:
+        return f"perception heading {heading_deg:.0f}° is beyond ±{MAX_HEADING_DEG:.0f}°"
+    if not RATIO_RANGE[0] <= ratio <= RATIO_RANGE[1]:
+        return f"perception ratio {ratio:.2f} is outside {RATIO_RANGE}"
+    return None
+
+
+@dataclass
+class Safety:
+    config: SafetyConfig = field(default_factory=SafetyConfig)
+    start_s: float = 0.0
+    events: list[SafetyEvent] = field(default_factory=list)
+    _state: str = field(init=False, default=NOMINAL)
+    _latched: tuple[str, tuple[str, ...]] | None = field(init=False, default=None)
+    _last_frame_s: float | None = field(init=False, default=None)
+    _last_digest: bytes | None = field(init=False, default=None)
+    _same_frames: int = field(init=False, default=0)
+    _last_good_perception_s: float | None = field(init=False, default=None)
+    _health: deque[tuple[float, bool]] = field(init=False, default_factory=deque)
+    _last_imu_s: float | None = field(init=False, default=None)
+    _last_odometry_s: float | None = field(init=False, default=None)
+
+    # ---- observations -----------------------------------------------------------------
+    def observe_frame(self, stamp_s: float, digest: bytes) -> None:
+        """A camera frame arrived; ``digest`` is a hash of (a sample of) its pixels."""
+        self._same_frames = self._same_frames + 1 if digest == self._last_digest else 0
+        self._last_digest, self._last_frame_s = digest, stamp_s
+
+    def observe_perception(
+        self,
+        stamp_s: float,
+        heading_deg: float,
+        ratio: float,
+        sigma_heading_deg: float | None = None,
+        sigma_ratio: float | None = None,
+        gated: bool = False,
+    ) -> str | None:
+        """A perception result (``gated``: the estimator rejected it). Returns why the output
+        is unusable, or None when it may be fused."""
+        problem = output_problem(heading_deg, ratio, sigma_heading_deg, sigma_ratio)
+        confident = (
+            sigma_heading_deg is None or sigma_heading_deg <= self.config.max_sigma_heading_deg
+        ) and (sigma_ratio is None or sigma_ratio <= self.config.max_sigma_ratio)
+        healthy = problem is None and confident and not gated
+        self._health.append((stamp_s, healthy))
+        if problem is None:
+            self._last_good_perception_s = stamp_s
+        return problem
+
+    def observe_imu(self, stamp_s: float) -> None:
+        self._last_imu_s = stamp_s
+
+    def observe_odometry(self, stamp_s: float) -> None:
+        self._last_odometry_s = stamp_s
+
+    # ---- operator ---------------------------------------------------------------------
+    def estop(self, now_s: float, reason: str = "e-stop pressed") -> SafetyDecision:
+        self._latched = (ESTOP, (reason,))
+        return self.check(now_s)
+
+    def reset(self, now_s: float) -> SafetyDecision:
+        """Clear a latched e-stop or help request (an explicit operator action)."""
+        self._latched = None
+        self._health.clear()
+        return self.check(now_s)
+
+    # ---- decision ---------------------------------------------------------------------
+    def _since(self, stamp: float | None, now_s: float) -> float:
+        return now_s - (self.start_s if stamp is None else stamp)
+
+    def check(self, now_s: float) -> SafetyDecision:
+        cfg = self.config
+        found: list[tuple[str, str]] = []
+        if self._since(self._last_frame_s, now_s) > cfg.camera_timeout_s:
+            found.append(
+                (
+                    STOP,
+                    "camera disconnected: no frame for "
+                    f"{self._since(self._last_frame_s, now_s):.2f} s",
+                )
+            )
+        elif self._same_frames >= cfg.camera_frozen_frames:
+            found.append((STOP, f"camera frozen: {self._same_frames + 1} identical frames"))
+        stale = self._since(self._last_good_perception_s, now_s)
+        if stale > cfg.perception_stop_after_s:
+            found.append((STOP, f"perception stale: no usable result for {stale:.2f} s"))
+        elif stale > cfg.perception_slow_after_s:
+            found.append((SLOW, f"perception late: {stale:.2f} s since the last result"))
+        if cfg.use_imu and self._since(self._last_imu_s, now_s) > cfg.imu_timeout_s:
+            found.append((STOP, f"IMU silent for {self._since(self._last_imu_s, now_s):.2f} s"))
+        if self._since(self._last_odometry_s, now_s) > cfg.odometry_timeout_s:
+            found.append(
+                (STOP, f"encoders silent for {self._since(self._last_odometry_s, now_s):.2f} s")
+            )
+        while self._health and self._health[0][0] < now_s - cfg.unhealthy_window_s:
+            self._health.popleft()
+        if (
+            len(self._health) >= MIN_HEALTH_RESULTS
+            and self._since(None, now_s) >= cfg.unhealthy_window_s
+        ):
+            bad = sum(1 for _, ok in self._health if not ok) / len(self._health)
+            if bad >= cfg.unhealthy_share:
+                self._latched = self._latched or (
+                    HELP,
+                    (
+                        f"perception unhealthy: {bad:.0%} of results in {cfg.unhealthy_window_s:.0f} s "
+                        "were invalid, uncertain or rejected",
+                    ),
+                )
+        if self._latched is not None:
+            found.append((self._latched[0], self._latched[1][0]))
+        state = max((s for s, _ in found), key=SEVERITY.__getitem__, default=NOMINAL)
+        reasons = tuple(r for s, r in found if s == state) or ()
+        all_reasons = tuple(r for _, r in sorted(found, key=lambda f: -SEVERITY[f[0]]))
+        if state != self._state:
+            self.events.append(SafetyEvent(now_s, self._state, state, all_reasons))
+            self._state = state
+        scale = {NOMINAL: 1.0, SLOW: cfg.slow_speed_scale}.get(state, 0.0)
+        return SafetyDecision(state, reasons or all_reasons, scale)
+
+    @property
+    def state(self) -> str:
+        return self._state

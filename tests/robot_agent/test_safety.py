@@ -1,0 +1,114 @@
+"""Safety: every transition, its reasons, the latches and what clears them."""
+
+from __future__ import annotations
+
+import math
+
+from robot_agent.safety import ESTOP, HELP, NOMINAL, SLOW, STOP, Safety, SafetyConfig
+
+DT = 0.05
+
+
+def _feed(
+    safety: Safety,
+    t0: float,
+    t1: float,
+    *,
+    frames=True,
+    perception=True,
+    imu=True,
+    odo=True,
+    heading=0.0,
+    sigma=1.0,
+    gated=False,
+    frozen=False,
+):
+    t = t0
+    decision = None
+    k = 0
+    while t < t1 - 1e-9:
+        t += DT
+        k += 1
+        if frames:
+            safety.observe_frame(t, b"same" if frozen else k.to_bytes(4, "little"))
+        if perception:
+            safety.observe_perception(t, heading, 0.5, sigma, 0.03, gated=gated)
+        if imu:
+            safety.observe_imu(t)
+        if odo:
+            safety.observe_odometry(t)
+        decision = safety.check(t)
+    return t, decision
+
+
+def test_nominal_when_everything_arrives() -> None:
+    s = Safety()
+    _, d = _feed(s, 0.0, 3.0)
+    assert d.state == NOMINAL and d.speed_scale == 1.0 and d.may_drive and not s.events
+
+
+def test_late_perception_slows_then_stops_then_recovers() -> None:
+    s = Safety()
+    t, _ = _feed(s, 0.0, 1.0)
+    t, d = _feed(s, t, t + 0.5, perception=False)
+    assert d.state == SLOW and d.speed_scale == 0.5 and "perception late" in d.reasons[0]
+    t, d = _feed(s, t, t + 0.7, perception=False)
+    assert d.state == STOP and not d.may_drive and "perception stale" in d.reasons[0]
+    t, d = _feed(s, t, t + 0.2)
+    assert d.state == NOMINAL  # a sensor that comes back clears a STOP by itself
+    assert [e.state for e in s.events] == [SLOW, STOP, NOMINAL]
+
+
+def test_camera_disconnected_and_frozen() -> None:
+    s = Safety()
+    t, _ = _feed(s, 0.0, 1.0)
+    t, d = _feed(s, t, t + 0.6, frames=False)
+    assert d.state == STOP and any("camera disconnected" in r for r in d.reasons)
+    s2 = Safety()
+    t, d = _feed(s2, 0.0, 1.0, frozen=True)
+    assert d.state == STOP and any("camera frozen" in r for r in d.reasons)
+
+
+def test_imu_and_encoder_timeouts_and_the_no_imu_variant() -> None:
+    s = Safety()
+    t, _ = _feed(s, 0.0, 1.0)
+    _, d = _feed(s, t, t + 0.3, imu=False)
+    assert d.state == STOP and "IMU silent" in d.reasons[0]
+    s = Safety(SafetyConfig(use_imu=False))
+    _, d = _feed(s, 0.0, 1.0, imu=False)
+    assert d.state == NOMINAL  # w/o IMU the gyro is not watched
+    _, d = _feed(s, 1.0, 1.5, odo=False)
+    assert d.state == STOP and "encoders silent" in d.reasons[0]
+
+
+def test_invalid_outputs_are_refused_and_count_as_stale() -> None:
+    s = Safety()
+    assert s.observe_perception(0.0, math.nan, 0.5) == "perception output is NaN or infinite"
+    assert "beyond" in s.observe_perception(0.0, 75.0, 0.5)
+    assert "outside" in s.observe_perception(0.0, 0.0, 1.7)
+    assert s.observe_perception(0.0, 5.0, 0.4, 2.0, 0.03) is None
+
+
+def test_unhealthy_perception_asks_for_help_and_stays_latched() -> None:
+    s = Safety()
+    t, _ = _feed(s, 0.0, 2.5)
+    t, d = _feed(s, t, t + 1.0, sigma=20.0)  # 1 s of uncertain results: not yet
+    assert d.state == NOMINAL
+    t, d = _feed(s, t, t + 1.5, sigma=20.0)
+    assert d.state == HELP and "perception unhealthy" in d.reasons[0] and not d.may_drive
+    t, d = _feed(s, t, t + 3.0)  # healthy again: still waiting for a person
+    assert d.state == HELP
+    assert s.reset(t).state == NOMINAL
+    t, d = _feed(s, t, t + 3.0, gated=True)  # the estimator rejecting everything is unhealthy too
+    assert d.state == HELP
+
+
+def test_estop_latches_over_everything_until_reset() -> None:
+    s = Safety()
+    t, _ = _feed(s, 0.0, 1.0)
+    d = s.estop(t, "operator e-stop from tablet")
+    assert d.state == ESTOP and d.reasons == ("operator e-stop from tablet",) and d.speed_scale == 0
+    t, d = _feed(s, t, t + 5.0)
+    assert d.state == ESTOP
+    assert s.reset(t).state == NOMINAL
+    assert [e.state for e in s.events] == [ESTOP, NOMINAL]
