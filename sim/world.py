@@ -44,6 +44,7 @@ START_S_M = 0.5  # where a run starts, along the row
 END_MARGIN_M = 1.0  # a run ends this far before the row's end
 CONTACT_WINDOW_M = 0.6  # stalks this far along the row from the body are checked for contact
 
+NO_PIXELS = np.zeros((0, 0, 3), np.uint8)  # a frame event's image when frames are not rendered
 STALK_CONTACT = "stalk_contact"
 LANE_DEPARTURE = "lane_departure"
 
@@ -89,6 +90,7 @@ class SimWorld:
         interventions: bool = True,
         render_frames: bool = True,
         lidar: bool = False,
+        frame_events: bool = False,
     ) -> None:
         self.scenario = scenario
         self.camera_model = camera or Camera.default()
@@ -96,6 +98,9 @@ class SimWorld:
         self.dt_s = 1.0 / physics_hz
         self.check_interventions = interventions
         self.render_frames = render_frames
+        # frames without pixels at the camera's rate: for perception error models that need
+        # the capture times but not the images (fast closed-loop runs)
+        self.frame_events = frame_events and not render_frames
         self.lidar_enabled = lidar
         self.renderer = Renderer(self.field, self.camera_model) if render_frames else None
         x, y, h = self.field.centre.at(start_s_m)
@@ -272,9 +277,10 @@ class SimWorld:
         self._imu = ImuSample(t, self.gyro.measure(st.true_yaw_rate_radps, self.dt_s))
         left, right = self.encoders.measure(*self.body.wheel_speeds_mps())
         self._odom = OdometrySample(t, left, right)
-        if self.render_frames and t + 1e-9 >= self._next_frame_s:
+        if (self.render_frames or self.frame_events) and t + 1e-9 >= self._next_frame_s:
             self._next_frame_s += 1.0 / self.scenario.camera.fps
-            self._frame = CameraFrame(self.render(), t, self._frame_seq)
+            image = self.render() if self.render_frames else NO_PIXELS
+            self._frame = CameraFrame(image, t, self._frame_seq)
             self._frame_seq += 1
             self._frame_read = False
         if self.lidar_enabled and t + 1e-9 >= self._next_scan_s:

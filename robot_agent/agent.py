@@ -1,0 +1,403 @@
+"""The agent: perception → estimator → controller → drive, watched by safety, behind the
+hardware Protocols.
+
+One class, ``Agent``, owns the wiring and the timing; the stages own nothing but their maths.
+Two clocks drive it (DESIGN.md, "The agent loop"):
+
+- lock-step: the simulator calls ``tick()`` after every physics step. A frame's perception
+  result is computed at once but released ``perception_latency_s`` after the frame's capture
+  (one inference at a time; frames that arrive while it is busy are dropped, as on the
+  robot), so runs are deterministic and latency is modelled explicitly.
+- real time: ``run_realtime`` starts a perception thread (camera rate) and a control thread
+  (estimator predict, safety, MPC at ``control_hz``; yaw-rate PID at ``pid_hz``) on the
+  hardware's clock.
+
+Either way the estimator predicts at the control rate with v from the wheel encoders and ω
+from the gyro (or, without an IMU, from the wheel-speed difference over the effective skid
+track), fuses each perception result at its capture time, and the PID tracks ω = ρ·v.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from robot_agent.controller import Mpc, MpcConfig, ReferenceLine, YawRatePid
+from robot_agent.estimator import (
+    ControlInput,
+    Estimator,
+    EstimatorConfig,
+    EstimatorState,
+    Measurement,
+    UpdateResult,
+)
+from robot_agent.hardware import (
+    Camera,
+    CameraFrame,
+    Clock,
+    Drive,
+    Imu,
+    Lidar,
+    LidarScan,
+    Odometry,
+)
+from robot_agent.lidar_rows import RowPrior, fit_rows
+from robot_agent.run_log import RunLog
+from robot_agent.safety import Safety, SafetyConfig, SafetyDecision
+
+CRUISE_SPEED_MPS = 0.6  # the paper's field trials ran at about this speed
+CONTROL_HZ = 20.0  # DESIGN.md: control at 20 Hz
+PID_HZ = 100.0  # the gyro's rate
+PERCEPTION_LATENCY_S = 0.03  # lock-step: capture → result (INT8 p50 ≈ 12 ms + frame transfer)
+EFFECTIVE_TRACK_M = 0.39  # skid-steer effective track of TerraSentia (1.5 × 0.26 m geometric)
+LIDAR_FORWARD_M = 0.2  # scanner ahead of the body centre
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What perception (camera model or LiDAR fit) reports for one capture."""
+
+    heading_deg: float
+    distance_ratio: float
+    sigma_heading_deg: float | None
+    sigma_ratio: float | None
+    stamp_s: float
+    source: str
+
+
+class FramePerceiver(Protocol):
+    def __call__(self, frame: CameraFrame) -> Observation | None: ...
+
+
+def model_perceiver(perception: object) -> FramePerceiver:
+    """Wrap ``robot_agent.perception.Perception`` (the shipped ONNX model)."""
+
+    def run(frame: CameraFrame) -> Observation:
+        r = perception.predict(frame)  # type: ignore[attr-defined]
+        return Observation(
+            r.heading_deg,
+            r.distance_ratio,
+            r.heading_sigma_deg,
+            r.distance_ratio_sigma,
+            frame.stamp_s,
+            f"model {r.model_version}",
+        )
+
+    return run
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    system: str = "cropfollow"  # "cropfollow" (camera model) or "lidar"
+    use_imu: bool = True
+    cruise_speed_mps: float = CRUISE_SPEED_MPS
+    control_hz: float = CONTROL_HZ
+    pid_hz: float = PID_HZ
+    perception_latency_s: float = PERCEPTION_LATENCY_S
+    lane_width_m: float = 0.76
+    effective_track_m: float = EFFECTIVE_TRACK_M
+    lidar_forward_m: float = LIDAR_FORWARD_M
+    mpc_backend: str = "osqp"
+    log_frame_every: int = 20  # keep one frame in this many in the run log
+
+    def __post_init__(self) -> None:
+        if self.system not in ("cropfollow", "lidar"):
+            raise ValueError(f"system must be cropfollow or lidar, got {self.system!r}")
+        if self.cruise_speed_mps <= 0 or self.control_hz <= 0 or self.pid_hz <= 0:
+            raise ValueError("cruise speed, control and PID rates must be positive")
+
+
+@dataclass
+class Hardware:
+    camera: Camera
+    imu: Imu
+    odometry: Odometry
+    drive: Drive
+    clock: Clock
+    lidar: Lidar | None = None
+
+
+@dataclass
+class ControlRecord:
+    stamp_s: float
+    state: EstimatorState
+    decision: SafetyDecision
+    rho_per_m: float
+    yaw_rate_ref_radps: float
+    speed_mps: float
+    mpc_ms: float
+
+
+@dataclass
+class Agent:
+    hardware: Hardware
+    perceiver: FramePerceiver | None = None  # required for the cropfollow system
+    config: AgentConfig = field(default_factory=AgentConfig)
+    log: RunLog | None = None
+    estimator: Estimator = field(init=False)
+    safety: Safety = field(init=False)
+    mpc: Mpc = field(init=False)
+    pid: YawRatePid = field(init=False)
+    control_ms: list[float] = field(init=False, default_factory=list)
+    updates: list[UpdateResult] = field(init=False, default_factory=list)
+
+    def __post_init__(self) -> None:
+        cfg = self.config
+        if cfg.system == "cropfollow" and self.perceiver is None:
+            raise ValueError("the cropfollow system needs a perceiver (the model or a noise model)")
+        if cfg.system == "lidar" and self.hardware.lidar is None:
+            raise ValueError("the lidar system needs hardware.lidar")
+        now = self.hardware.clock.now()
+        self.estimator = Estimator(EstimatorConfig(lane_width_m=cfg.lane_width_m), stamp_s=now)
+        self.safety = Safety(SafetyConfig(use_imu=cfg.use_imu), start_s=now)
+        self.mpc = Mpc(MpcConfig(), backend=cfg.mpc_backend)
+        self.pid = YawRatePid()
+        self._pending: deque[tuple[float, Observation | None]] = deque()
+        self._next_control_s = now
+        self._last_predict_s = now
+        self._last_pid_s = now
+        self._yaw_ref = 0.0
+        self._rho = 0.0
+        self._speed_cmd = 0.0
+        self._frames = 0
+        self._logged_events = 0
+        self._lock = threading.Lock()
+        self.last_record: ControlRecord | None = None
+
+    # ---- sensor reading ------------------------------------------------------------------
+    def _yaw_rate(self) -> tuple[float, float | None]:
+        """(speed from the encoders, yaw rate from the gyro or the encoders)."""
+        odo = self.hardware.odometry.read()
+        imu = self.hardware.imu.read()
+        if odo is not None:
+            self.safety.observe_odometry(odo.stamp_s)
+        if imu is not None:
+            self.safety.observe_imu(imu.stamp_s)
+        v = 0.0 if odo is None else odo.speed_mps
+        if self.config.use_imu:
+            return v, None if imu is None else imu.yaw_rate_radps
+        if odo is None:
+            return v, None
+        return v, (odo.right_wheel_mps - odo.left_wheel_mps) / self.config.effective_track_m
+
+    def _digest(self, frame: CameraFrame) -> bytes:
+        if frame.image.size == 0:  # a frame event without pixels (the simulator's noise mode)
+            return frame.seq.to_bytes(8, "little", signed=True)
+        return hashlib.blake2b(frame.image[::8, ::8].tobytes(), digest_size=8).digest()
+
+    def _perceive_frame(self, frame: CameraFrame) -> Observation | None:
+        assert self.perceiver is not None
+        obs = self.perceiver(frame)
+        if self.log is not None and self._frames % self.config.log_frame_every == 0:
+            self.log.frame(frame)
+        self._frames += 1
+        return obs
+
+    def _perceive_scan(self, scan: LidarScan) -> Observation | None:
+        st = self.estimator.state
+        prior = (
+            RowPrior(st.heading_deg, st.d_left_m)
+            if st.initialised and st.covariance[0, 0] < 0.01
+            else None
+        )
+        fit = fit_rows(scan, self.config.lane_width_m, self.config.lidar_forward_m, prior)
+        if fit is None:
+            return None
+        return Observation(
+            fit.heading_deg,
+            fit.distance_ratio,
+            fit.sigma_heading_deg,
+            fit.sigma_ratio,
+            scan.stamp_s,
+            "lidar",
+        )
+
+    def _fuse(self, obs: Observation) -> None:
+        problem = self.safety.observe_perception(
+            obs.stamp_s, obs.heading_deg, obs.distance_ratio, obs.sigma_heading_deg, obs.sigma_ratio
+        )
+        if problem is not None:
+            if self.log is not None:
+                self.log.perception(obs, None, problem)
+            return
+        m = Measurement(obs.heading_deg, obs.distance_ratio, obs.sigma_heading_deg, obs.sigma_ratio)
+        result = self.estimator.update(m, obs.stamp_s)
+        self.updates.append(result)
+        if result.outcome == "gated":
+            # the estimator's verdict feeds perception health (a rejected result is unhealthy)
+            self.safety.observe_perception(
+                obs.stamp_s,
+                obs.heading_deg,
+                obs.distance_ratio,
+                obs.sigma_heading_deg,
+                obs.sigma_ratio,
+                gated=True,
+            )
+        if self.log is not None:
+            self.log.perception(obs, result, None)
+
+    # ---- the control law -----------------------------------------------------------------
+    def _control(self, now: float, v: float, omega: float | None) -> ControlRecord:
+        t0 = time.perf_counter()
+        dt = max(0.0, now - self._last_predict_s)
+        self._last_predict_s = now
+        u = ControlInput(v, 0.0 if omega is None else omega)
+        if self.log is not None:
+            self.log.input(now, u, dt)
+        state = self.estimator.predict(u, dt)
+        decision = self.safety.check(now)
+        self._log_safety_events()
+        rho = 0.0
+        mpc_ms = 0.0
+        if decision.may_drive and state.initialised:
+            speed = self.config.cruise_speed_mps * decision.speed_scale
+            result = self.mpc.solve(ReferenceLine.from_estimate(state), self._rho)
+            rho, mpc_ms = result.rho_now, result.solve_ms
+            self._speed_cmd, self._yaw_ref, self._rho = speed, rho * speed, rho
+        else:
+            self._speed_cmd, self._yaw_ref, self._rho = 0.0, 0.0, 0.0
+            self.mpc.reset()
+            self.pid.reset()
+        record = ControlRecord(now, state, decision, rho, self._yaw_ref, self._speed_cmd, mpc_ms)
+        self.control_ms.append((time.perf_counter() - t0) * 1e3)
+        if self.log is not None:
+            self.log.control(record)
+        self.last_record = record
+        return record
+
+    def _log_safety_events(self) -> None:
+        if self.log is None:
+            self._logged_events = len(self.safety.events)
+            return
+        for ev in self.safety.events[self._logged_events :]:
+            self.log.safety_event(ev.stamp_s, ev.previous, ev.state, ev.reasons)
+        self._logged_events = len(self.safety.events)
+
+    def _pid(self, now: float, omega: float | None) -> None:
+        dt = max(0.0, now - self._last_pid_s)
+        self._last_pid_s = now
+        if self._speed_cmd <= 0.0:
+            self.hardware.drive.stop()
+            return
+        measured = self._yaw_ref if omega is None else omega
+        self.hardware.drive.command(self._speed_cmd, self.pid.step(self._yaw_ref, measured, dt))
+
+    # ---- lock-step ------------------------------------------------------------------------
+    def tick(self) -> None:
+        """One simulator step: read what arrived, release due perception, control, PID."""
+        hw, cfg = self.hardware, self.config
+        now = hw.clock.now()
+        frame = hw.camera.read()
+        if frame is not None:
+            self.safety.observe_frame(frame.stamp_s, self._digest(frame))
+            if cfg.system == "cropfollow" and not self._pending:  # one inference at a time
+                self._pending.append(
+                    (frame.stamp_s + cfg.perception_latency_s, self._perceive_frame(frame))
+                )
+        if cfg.system == "lidar" and hw.lidar is not None:
+            scan = hw.lidar.read()
+            if scan is not None:  # the scanner is the primary sensor: watch it like a camera
+                self.safety.observe_frame(scan.stamp_s, scan.ranges_m[::16].tobytes())
+            if scan is not None and not self._pending:
+                self._pending.append(
+                    (scan.stamp_s + cfg.perception_latency_s, self._perceive_scan(scan))
+                )
+        while self._pending and self._pending[0][0] <= now + 1e-9:
+            _, obs = self._pending.popleft()
+            if obs is not None:
+                self._fuse(obs)
+        v, omega = self._yaw_rate()
+        if now + 1e-9 >= self._next_control_s:
+            self._next_control_s += 1.0 / cfg.control_hz
+            self._control(now, v, omega)
+        self._pid(now, omega)
+
+    def estop(self, reason: str = "e-stop") -> None:
+        self.safety.estop(self.hardware.clock.now(), reason)
+        self._speed_cmd = 0.0
+        self.hardware.drive.stop()
+
+    def reset_safety(self, reason: str = "operator reset") -> None:
+        """What a person does after an intervention: clear the latches, forget the estimate."""
+        now = self.hardware.clock.now()
+        self.safety.reset(now)
+        self._log_safety_events()
+        if self.log is not None:
+            self.log.safety_event(now, self.safety.state, "reset", (reason,))
+        self.estimator = Estimator(
+            EstimatorConfig(lane_width_m=self.config.lane_width_m), stamp_s=now
+        )
+        self._last_predict_s = now
+        self._pending.clear()
+        self.mpc.reset()
+        self.pid.reset()
+
+    # ---- real time ------------------------------------------------------------------------
+    def run_realtime(self, duration_s: float, stop: threading.Event | None = None) -> None:
+        """Perception thread at camera rate, control thread on the clock; returns after
+        ``duration_s`` or when ``stop`` is set. Stops the drive on the way out."""
+        stop = stop or threading.Event()
+        hw, cfg = self.hardware, self.config
+        end = hw.clock.now() + duration_s
+        errors: list[BaseException] = []
+
+        def perception_loop() -> None:
+            try:
+                while not stop.is_set():
+                    obs = None
+                    if cfg.system == "lidar" and hw.lidar is not None:
+                        scan = hw.lidar.read()
+                        got = scan is not None
+                        if scan is not None:
+                            with self._lock:
+                                self.safety.observe_frame(
+                                    scan.stamp_s, scan.ranges_m[::16].tobytes()
+                                )
+                            obs = self._perceive_scan(scan)
+                    else:
+                        frame = hw.camera.read()
+                        got = frame is not None
+                        if frame is not None:
+                            with self._lock:
+                                self.safety.observe_frame(frame.stamp_s, self._digest(frame))
+                            obs = self._perceive_frame(frame)
+                    if obs is not None:
+                        with self._lock:
+                            self._fuse(obs)
+                    if not got:
+                        time.sleep(0.002)
+            except BaseException as exc:  # surfaced by the caller
+                errors.append(exc)
+                stop.set()
+
+        worker = threading.Thread(target=perception_loop, name="perception", daemon=True)
+        worker.start()
+        period = 1.0 / cfg.pid_hz
+        try:
+            while not stop.is_set() and hw.clock.now() < end:
+                now = hw.clock.now()
+                with self._lock:
+                    v, omega = self._yaw_rate()
+                    if now + 1e-9 >= self._next_control_s:
+                        self._next_control_s = max(self._next_control_s + 1.0 / cfg.control_hz, now)
+                        self._control(now, v, omega)
+                    self._pid(now, omega)
+                time.sleep(max(0.0, period - (hw.clock.now() - now)))
+        finally:
+            stop.set()
+            worker.join(timeout=2.0)
+            hw.drive.stop()
+        if errors:
+            raise errors[0]
+
+
+def wall_clock() -> Clock:
+    class _Wall:
+        def now(self) -> float:
+            return time.monotonic()
+
+    return _Wall()

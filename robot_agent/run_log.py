@@ -1,0 +1,202 @@
+"""A run recorded as MCAP (JSON messages with JSON schemas; opens in Foxglove).
+
+Topics: ``/camera`` (every Nth frame as foxglove.CompressedImage, PNG — lossless, so that a
+replay sees the pixels the model saw), ``/perception`` (each result, what the estimator made of
+it), ``/input`` (each estimator prediction's u and Δt), ``/control`` (EKF state, safety
+decision, curvature and commands per control step), ``/safety`` (state changes). Every
+message carries ``seq``, the order the agent produced them in, so a replay can feed them back
+exactly; log times are the measurement stamps in nanoseconds.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, BinaryIO
+
+if TYPE_CHECKING:
+    from robot_agent.agent import ControlRecord, Observation
+    from robot_agent.estimator import ControlInput, UpdateResult
+    from robot_agent.hardware import CameraFrame
+
+_OBJECT = {"type": "object"}
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "/camera": {
+        "title": "foxglove.CompressedImage",
+        "type": "object",
+        "properties": {
+            "timestamp": {
+                "type": "object",
+                "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+            },
+            "frame_id": {"type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+            "format": {"type": "string"},
+        },
+    },
+    "/perception": {"title": "cropfollow.Perception", **_OBJECT},
+    "/input": {"title": "cropfollow.EstimatorInput", **_OBJECT},
+    "/control": {"title": "cropfollow.Control", **_OBJECT},
+    "/safety": {"title": "cropfollow.SafetyEvent", **_OBJECT},
+    "/meta": {"title": "cropfollow.RunMeta", **_OBJECT},
+}
+
+
+def _ns(stamp_s: float) -> int:
+    return max(0, round(stamp_s * 1e9))
+
+
+def _num(v: float | None) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+class RunLog:
+    """Writes one run. Use as a context manager, or call ``close()``."""
+
+    def __init__(self, path: Path, meta: dict[str, Any] | None = None) -> None:
+        from mcap.writer import Writer
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: BinaryIO = self.path.open("wb")
+        self._writer = Writer(self._file)
+        self._writer.start(profile="", library="cropfollow")
+        self._channels: dict[str, int] = {}
+        for topic, schema in SCHEMAS.items():
+            sid = self._writer.register_schema(
+                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
+            )
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=sid
+            )
+        self._seq = 0
+        self._safety_events = 0
+        self._write("/meta", 0.0, meta or {})
+
+    def _write(self, topic: str, stamp_s: float, payload: dict[str, Any]) -> None:
+        payload = {"seq": self._seq, **payload}
+        self._seq += 1
+        t = _ns(stamp_s)
+        self._writer.add_message(
+            channel_id=self._channels[topic],
+            log_time=t,
+            publish_time=t,
+            data=json.dumps(payload, allow_nan=False).encode(),
+        )
+
+    def frame(self, frame: CameraFrame) -> None:
+        if frame.image.size == 0:
+            return
+        import cv2
+
+        ok, png = cv2.imencode(".png", frame.image)
+        if not ok:
+            return
+        ns = _ns(frame.stamp_s)
+        self._write(
+            "/camera",
+            frame.stamp_s,
+            {
+                "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
+                "frame_id": "camera",
+                "format": "png",
+                "data": base64.b64encode(png.tobytes()).decode(),
+                "stamp_s": frame.stamp_s,
+                "frame_seq": frame.seq,
+            },
+        )
+
+    def perception(
+        self, obs: Observation, result: UpdateResult | None, problem: str | None
+    ) -> None:
+        self._write(
+            "/perception",
+            obs.stamp_s,
+            {
+                "stamp_s": obs.stamp_s,
+                "source": obs.source,
+                "heading_deg": _num(obs.heading_deg),
+                "distance_ratio": _num(obs.distance_ratio),
+                "sigma_heading_deg": _num(obs.sigma_heading_deg),
+                "sigma_ratio": _num(obs.sigma_ratio),
+                "outcome": None if result is None else result.outcome,
+                "nis": None if result is None else _num(result.nis),
+                "refused": problem,
+            },
+        )
+
+    def input(self, stamp_s: float, u: ControlInput, dt_s: float) -> None:
+        self._write(
+            "/input",
+            stamp_s,
+            {
+                "stamp_s": stamp_s,
+                "speed_mps": u.speed_mps,
+                "yaw_rate_radps": u.yaw_rate_radps,
+                "dt_s": dt_s,
+            },
+        )
+
+    def control(self, rec: ControlRecord, safety_events: list[Any] | None = None) -> None:
+        st = rec.state
+        self._write(
+            "/control",
+            rec.stamp_s,
+            {
+                "stamp_s": rec.stamp_s,
+                "d_left_m": st.d_left_m,
+                "d_right_m": st.d_right_m,
+                "heading_deg": st.heading_deg,
+                "distance_ratio": st.distance_ratio,
+                "yaw_rate_radps": st.yaw_rate_radps,
+                "sigma_heading_deg": math.degrees(math.sqrt(max(st.covariance[2, 2], 0.0))),
+                "initialised": st.initialised,
+                "safety": rec.decision.state,
+                "reasons": list(rec.decision.reasons),
+                "rho_per_m": rec.rho_per_m,
+                "yaw_rate_ref_radps": rec.yaw_rate_ref_radps,
+                "speed_mps": rec.speed_mps,
+                "mpc_ms": rec.mpc_ms,
+            },
+        )
+
+    def safety_event(
+        self, stamp_s: float, previous: str, state: str, reasons: tuple[str, ...]
+    ) -> None:
+        self._write(
+            "/safety",
+            stamp_s,
+            {"stamp_s": stamp_s, "previous": previous, "state": state, "reasons": list(reasons)},
+        )
+
+    def close(self) -> None:
+        if self._file.closed:
+            return
+        self._writer.finish()
+        self._file.close()
+
+    def __enter__(self) -> RunLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def read_log(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    """Every message of a run log as (topic, payload), in the order the agent wrote them."""
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such run log")
+    out: list[tuple[str, dict[str, Any]]] = []
+    with path.open("rb") as f:
+        try:
+            for _, channel, message in make_reader(f).iter_messages():
+                out.append((channel.topic, json.loads(message.data)))
+        except Exception as exc:  # mcap raises several types for a damaged file
+            raise ValueError(f"{path} is not a readable MCAP run log: {exc}") from exc
+    out.sort(key=lambda tm: tm[1]["seq"])
+    return out

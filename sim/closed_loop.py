@@ -1,0 +1,392 @@
+"""Closed-loop runs: the real agent (robot_agent.Agent) drives the simulated robot down rows,
+and the run is scored as the paper scores field trials — distance per intervention.
+
+An intervention is what a person would have had to do: the world records stalk contacts and
+lane departures and puts the robot back in the lane centre; a robot that safety has kept
+standing for ``STALL_S`` has also needed a person (it is reset where it stands). After every
+intervention the agent is reset as a person would reset it. A run chains fresh rows of the
+scenario (new field seeds) until it has driven ``distance_m``, or gives up at
+``MAX_TIME_FACTOR`` times the time that distance needs at cruise speed.
+
+Systems: ``cropfollow`` (camera perception — the shipped model on rendered frames, or its
+error model on frame events), ``lidar`` (the LiDAR baseline's row fit on simulated scans),
+``oracle`` (the true pose with small σ: what the estimator and controller do with perfect
+perception). All use the same EKF, MPC, PID and safety.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot_agent.agent import Agent, AgentConfig, Hardware, Observation, model_perceiver
+from robot_agent.hardware import CameraFrame
+from robot_agent.run_log import RunLog
+from sim.noise_perception import ErrorModel, NoisePerceiver
+from sim.scenario import Scenario
+from sim.world import SimWorld
+
+SYSTEMS = ("cropfollow", "lidar", "oracle")
+PERCEPTION_MODES = ("noise", "model")
+STALL_S = 5.0  # stopped by safety this long: a person has had to come
+MAX_TIME_FACTOR = 4.0  # give up at this multiple of distance / cruise speed
+TRACE_HZ = 10.0  # trajectory samples per second kept for metrics and plots
+ORACLE_SIGMA_HEADING_DEG = 0.5
+ORACLE_SIGMA_RATIO = 0.01
+DEFAULT_METRICS = Path("models/report-sim-0.1/metrics.json")  # the shipped model's errors
+DEFAULT_MODEL = Path("models/cropfollow-perception-sim-0.1.cfpkg")
+DEFAULT_KEY = Path("models/cropfollow-dev.pub")
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    scenario: Scenario
+    system: str = "cropfollow"
+    use_imu: bool = True
+    fps: float | None = None  # None: the scenario's camera rate
+    speed_mps: float | None = None  # None: the scenario's cruise speed
+    distance_m: float = 100.0
+    seed: int = 0
+    perception: str = "noise"
+    model_path: Path = DEFAULT_MODEL
+    key_paths: tuple[Path, ...] = (DEFAULT_KEY,)
+    metrics_path: Path = DEFAULT_METRICS
+    log_path: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.system not in SYSTEMS:
+            raise ValueError(f"--system must be one of {', '.join(SYSTEMS)}, got {self.system!r}")
+        if self.perception not in PERCEPTION_MODES:
+            raise ValueError(
+                f"--perception must be one of {', '.join(PERCEPTION_MODES)}, got {self.perception!r}"
+            )
+        if not self.distance_m > 0:
+            raise ValueError(f"--distance must be positive, got {self.distance_m}")
+        if self.fps is not None and not 0.5 <= self.fps <= 60:
+            raise ValueError(f"--fps must lie in 0.5–60, got {self.fps}")
+        if self.speed_mps is not None and not 0.05 <= self.speed_mps <= 2.0:
+            raise ValueError(f"--speed must lie in 0.05–2.0 m/s, got {self.speed_mps}")
+
+
+@dataclass
+class LoopResult:
+    spec: LoopSpec
+    distance_m: float
+    interventions: list[dict[str, Any]]
+    trace: dict[str, list[float]]
+    control_ms: list[float]
+    updates: dict[str, int]
+    sim_time_s: float
+    wall_s: float
+    completed: bool
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+
+def poisson_interval(count: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Exact (Garwood) interval on a Poisson mean given ``count`` events."""
+    from scipy.stats import chi2
+
+    a = 1.0 - confidence
+    lo = 0.0 if count == 0 else float(chi2.ppf(a / 2, 2 * count) / 2)
+    hi = float(chi2.ppf(1 - a / 2, 2 * count + 2) / 2)
+    return lo, hi
+
+
+def _oracle(world: SimWorld):  # type: ignore[no-untyped-def]
+    def run(frame: CameraFrame) -> Observation | None:
+        t = world.truth()
+        if not 0.0 < t.distance_ratio < 1.0:
+            return None
+        return Observation(
+            t.heading_deg,
+            t.distance_ratio,
+            ORACLE_SIGMA_HEADING_DEG,
+            ORACLE_SIGMA_RATIO,
+            frame.stamp_s,
+            "oracle",
+        )
+
+    return run
+
+
+def _scenario_for(spec: LoopSpec, row: int) -> Scenario:
+    sc = spec.scenario
+    cam = sc.camera if spec.fps is None else replace(sc.camera, fps=spec.fps)
+    robot = sc.robot if spec.speed_mps is None else replace(sc.robot, speed_mps=spec.speed_mps)
+    # a different field per (seed, row), the same for every system: paired comparisons
+    return replace(sc, camera=cam, robot=robot, seed=sc.seed * 1_000_003 + spec.seed * 1009 + row)
+
+
+def run_loop(spec: LoopSpec) -> LoopResult:
+    wall0 = time.perf_counter()
+    perception_model = None
+    error_model = None
+    if spec.system == "cropfollow":
+        if spec.perception == "model":
+            from robot_agent.perception import Perception
+
+            perception_model = Perception.from_file(spec.model_path, list(spec.key_paths))
+        else:
+            error_model = ErrorModel.from_metrics(spec.metrics_path)
+    speed = spec.speed_mps or spec.scenario.robot.speed_mps
+    time_limit = MAX_TIME_FACTOR * spec.distance_m / speed
+    log = (
+        RunLog(
+            spec.log_path,
+            {
+                "scenario": spec.scenario.name,
+                "system": spec.system,
+                "use_imu": spec.use_imu,
+                "seed": spec.seed,
+                "lane_width_m": spec.scenario.crop.row_spacing_m,
+            },
+        )
+        if spec.log_path
+        else None
+    )
+    trace: dict[str, list[float]] = {
+        "distance_m": [],
+        "offset_m": [],
+        "heading_deg": [],
+        "half_width_m": [],
+    }
+    interventions: list[dict[str, Any]] = []
+    control_ms: list[float] = []
+    updates: dict[str, int] = {}
+    done_m, sim_t, row = 0.0, 0.0, 0
+    rng = np.random.default_rng([spec.seed, 17])
+    try:
+        while done_m < spec.distance_m - 1e-6 and sim_t < time_limit:
+            sc = _scenario_for(spec, row)
+            world = SimWorld(
+                sc,
+                render_frames=spec.system == "cropfollow" and spec.perception == "model",
+                frame_events=spec.system != "lidar",
+                lidar=spec.system == "lidar",
+            )
+            if spec.system == "cropfollow":
+                perceiver = (
+                    model_perceiver(perception_model)
+                    if perception_model is not None
+                    else NoisePerceiver(world, error_model, rng)  # type: ignore[arg-type]
+                )
+            elif spec.system == "oracle":
+                perceiver = _oracle(world)
+            else:
+                perceiver = None
+            hw = Hardware(
+                world.camera,
+                world.imu,
+                world.odometry,
+                world.drive,
+                world.clock,
+                world.lidar if spec.system == "lidar" else None,
+            )
+            agent = Agent(
+                hw,
+                perceiver,
+                AgentConfig(
+                    system="lidar" if spec.system == "lidar" else "cropfollow",
+                    use_imu=spec.use_imu,
+                    cruise_speed_mps=speed,
+                    lane_width_m=sc.crop.row_spacing_m,
+                ),
+                log,
+            )
+            seen, stalled_since = 0, None
+            trace_every = max(1, round(1.0 / (TRACE_HZ * world.dt_s)))
+            step = 0
+            row_start = done_m
+            while (
+                not world.done
+                and row_start + world.distance_m < spec.distance_m
+                and sim_t + world.t_s < time_limit
+            ):
+                world.step()
+                agent.tick()
+                step += 1
+                if len(world.interventions) > seen:
+                    for iv in world.interventions[seen:]:
+                        interventions.append(
+                            {
+                                "s_m": row_start + world.distance_m,
+                                "cause": iv.cause,
+                                "row": row,
+                                "t_s": sim_t + iv.t_s,
+                            }
+                        )
+                    seen = len(world.interventions)
+                    agent.reset_safety("intervention: put back in the lane")
+                    stalled_since = None
+                rec = agent.last_record
+                if rec is not None and not rec.decision.may_drive:
+                    stalled_since = world.t_s if stalled_since is None else stalled_since
+                    if world.t_s - stalled_since >= STALL_S:
+                        why = (
+                            rec.decision.reasons[0] if rec.decision.reasons else rec.decision.state
+                        )
+                        interventions.append(
+                            {
+                                "s_m": row_start + world.distance_m,
+                                "cause": f"stopped: {why}",
+                                "row": row,
+                                "t_s": sim_t + world.t_s,
+                            }
+                        )
+                        agent.reset_safety("intervention: stopped robot restarted")
+                        stalled_since = None
+                else:
+                    stalled_since = None
+                if step % trace_every == 0:
+                    s, e, heading = world.lane_position()
+                    dl, dr = world.field.lane_distances(s, e)
+                    trace["distance_m"].append(row_start + world.distance_m)
+                    trace["offset_m"].append(0.5 * (dr - dl))
+                    trace["heading_deg"].append(math.degrees(heading))
+                    trace["half_width_m"].append(0.5 * (dl + dr))
+            done_m = row_start + world.distance_m
+            sim_t += world.t_s
+            control_ms += agent.control_ms
+            for u in agent.updates:
+                updates[u.outcome] = updates.get(u.outcome, 0) + 1
+            row += 1
+    finally:
+        if log is not None:
+            log.close()
+    result = LoopResult(
+        spec,
+        done_m,
+        interventions,
+        trace,
+        control_ms,
+        updates,
+        sim_t,
+        time.perf_counter() - wall0,
+        done_m >= spec.distance_m - 1e-6,
+    )
+    result.metrics = loop_metrics(result)
+    return result
+
+
+def loop_metrics(r: LoopResult) -> dict[str, Any]:
+    n = len(r.interventions)
+    lo, hi = poisson_interval(n)
+    offsets = np.asarray(r.trace["offset_m"]) if r.trace["offset_m"] else np.zeros(1)
+    headings = np.asarray(r.trace["heading_deg"]) if r.trace["heading_deg"] else np.zeros(1)
+    causes: dict[str, int] = {}
+    for iv in r.interventions:
+        key = iv["cause"].split(":")[0]
+        causes[key] = causes.get(key, 0) + 1
+    ms = np.asarray(r.control_ms) if r.control_ms else np.zeros(1)
+    total_updates = sum(r.updates.values())
+    return {
+        "scenario": r.spec.scenario.name,
+        "system": r.spec.system,
+        "imu": r.spec.use_imu,
+        "perception": r.spec.perception if r.spec.system == "cropfollow" else r.spec.system,
+        "fps": r.spec.fps or r.spec.scenario.camera.fps,
+        "speed_mps": r.spec.speed_mps or r.spec.scenario.robot.speed_mps,
+        "seed": r.spec.seed,
+        "distance_m": r.distance_m,
+        "completed": r.completed,
+        "interventions": n,
+        "m_per_intervention": r.distance_m / n if n else math.inf,
+        # distance per intervention, 95% (Garwood): D / upper rate … D / lower rate
+        "m_per_intervention_95": [r.distance_m / hi, r.distance_m / lo if lo > 0 else math.inf],
+        "interventions_by_cause": causes,
+        "cross_track_rmse_m": float(np.sqrt(np.mean(offsets**2))),
+        "cross_track_p95_m": float(np.percentile(np.abs(offsets), 95)),
+        "heading_rmse_deg": float(np.sqrt(np.mean(headings**2))),
+        "control_p50_ms": float(np.median(ms)),
+        "control_p99_ms": float(np.percentile(ms, 99)),
+        "perception_updates": total_updates,
+        "perception_gated_share": r.updates.get("gated", 0) / total_updates
+        if total_updates
+        else 0.0,
+        "sim_time_s": r.sim_time_s,
+        "wall_s": r.wall_s,
+        "realtime_factor": r.sim_time_s / max(r.wall_s, 1e-9),
+    }
+
+
+def trajectory_plot(r: LoopResult, path: Path) -> None:
+    """Lateral offset from the lane centre against distance, lane edges, interventions."""
+    import cv2
+
+    w, h, pad = 900, 300, 40
+    img = np.full((h, w, 3), 255, np.uint8)
+    d = np.asarray(r.trace["distance_m"])
+    off = np.asarray(r.trace["offset_m"])
+    half = np.asarray(r.trace["half_width_m"])
+    span = max(float(d.max()) if len(d) else 1.0, 1.0)
+    ymax = 0.5
+
+    def px(x: np.ndarray | float, y: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        return (
+            (pad + np.asarray(x) / span * (w - 2 * pad)).astype(np.int32),
+            (h / 2 - np.asarray(y) / ymax * (h / 2 - pad)).astype(np.int32),
+        )
+
+    cv2.rectangle(img, (pad, pad), (w - pad, h - pad), (200, 200, 200), 1)
+    for sign in (1, -1):
+        if len(d):
+            xs, ys = px(d, sign * half)
+            cv2.polylines(img, [np.stack([xs, ys], 1)], False, (60, 140, 60), 1)
+    xs, ys = px(np.array([0, span]), np.array([0, 0]))
+    cv2.line(img, (int(xs[0]), int(ys[0])), (int(xs[1]), int(ys[1])), (180, 180, 180), 1)
+    if len(d):
+        xs, ys = px(d, off)
+        cv2.polylines(img, [np.stack([xs, ys], 1)], False, (200, 80, 20), 1, cv2.LINE_AA)
+    for iv in r.interventions:
+        x, _ = px(iv["s_m"], 0.0)
+        cv2.line(img, (int(x), pad), (int(x), h - pad), (0, 0, 220), 1)
+    m = r.metrics
+    title = (
+        f"{m['scenario']} / {m['system']}{'' if m['imu'] else ' w/o IMU'} / {m['perception']}: "
+        f"{m['distance_m']:.0f} m, {m['interventions']} interventions, "
+        f"cross-track RMSE {m['cross_track_rmse_m'] * 100:.1f} cm"
+    )
+    cv2.putText(img, title, (pad, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(
+        img,
+        "lateral offset (m), +0.5 .. -0.5; red: interventions",
+        (pad, h - 12),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.4,
+        (80, 80, 80),
+        1,
+        cv2.LINE_AA,
+    )
+    cv2.putText(
+        img,
+        f"{span:.0f} m",
+        (w - pad - 40, h - 12),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.4,
+        (80, 80, 80),
+        1,
+        cv2.LINE_AA,
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), img):
+        raise OSError(f"could not write {path}")
+
+
+def write_json(metrics: dict[str, Any], path: Path) -> None:
+    def clean(v: Any) -> Any:
+        if isinstance(v, float) and not math.isfinite(v):
+            return None  # JSON has no infinity: no intervention → no finite distance per one
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return v
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(clean(metrics), indent=2) + "\n")
