@@ -191,6 +191,79 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(handler=_cmd_sim_dataset)
 
+    p = sim_sub.add_parser(
+        "run",
+        help="drive rows in closed loop and count interventions",
+        description=(
+            "Drive DISTANCE metres of a scenario's rows with the real agent (EKF, MPC, PID, "
+            "safety) in lock-step with the simulator, and report distance, interventions (by "
+            "cause), metres per intervention with a 95%% Poisson interval, cross-track and "
+            "heading RMSE and control step latency; write a trajectory plot next to --json. "
+            "--perception model runs the shipped ONNX model on rendered frames; noise uses an "
+            "error model fitted to the model's evaluation report (fast)."
+        ),
+    )
+    p.add_argument("--scenario", required=True, metavar="NAME|FILE")
+    p.add_argument("--system", choices=("cropfollow", "lidar", "oracle"), default="cropfollow")
+    p.add_argument("--no-imu", action="store_true", help="the paper's w/o IMU variant")
+    p.add_argument("--fps", type=float, help="camera frame rate (default: the scenario's)")
+    p.add_argument("--speed", type=float, help="cruise speed m/s (default: the scenario's)")
+    p.add_argument("--distance", type=float, default=100.0, metavar="M", help="default 100")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--perception", choices=("noise", "model"), default="noise")
+    p.add_argument("--model", type=Path, metavar="PACKAGE", help="default: the shipped model")
+    p.add_argument("--key", type=Path, action="append", metavar="NAME.pub")
+    p.add_argument(
+        "--metrics", type=Path, metavar="metrics.json", help="error model source (noise mode)"
+    )
+    p.add_argument("--json", type=Path, metavar="OUT.json", help="write the metrics here")
+    p.add_argument("--log", type=Path, metavar="RUN.mcap", help="record the run (MCAP)")
+    p.set_defaults(handler=_cmd_sim_run)
+    p = sim_sub.add_parser(
+        "eval",
+        help="the paper's closed-loop tables in simulation",
+        description=(
+            "Paired-seed closed-loop runs across systems, IMU, frame rates (22/10/5/2.3 FPS), "
+            "speeds (0.6/1.0/1.4 m/s) and gap crossing; writes REPORT/report.md, metrics.json "
+            "and trajectory plots."
+        ),
+    )
+    p.add_argument("--suite", default="standard", metavar="NAME")
+    p.add_argument("--scenario", action="append", metavar="NAME|FILE", help="instead of a suite")
+    p.add_argument("--report", type=Path, required=True, metavar="DIR")
+    p.add_argument("--seeds", type=int, default=2, help="paired seeds per cell (default 2)")
+    p.add_argument(
+        "--distance", type=float, default=100.0, metavar="M", help="per run (default 100)"
+    )
+    p.add_argument("--perception", choices=("noise", "model"), default="noise")
+    p.add_argument(
+        "--studies",
+        default="systems,fps,speed,gaps",
+        help="comma-separated subset of systems,fps,speed,gaps (default: all)",
+    )
+    p.set_defaults(handler=_cmd_sim_eval)
+
+    agent = sub.add_parser(
+        "agent",
+        help="the onboard agent: replay recorded runs",
+        description="Tools for the onboard agent's run logs.",
+    )
+    agent_sub = agent.add_subparsers(dest="agent_command", metavar="ACTION", required=True)
+    p = agent_sub.add_parser(
+        "replay",
+        help="re-run estimation (and perception) on a run log and diff",
+        description=(
+            "Feed a run log's estimator inputs and perception results through the estimator "
+            "again and diff the states against the log (process replay); with --model, also "
+            "re-run perception on the logged frames and diff its outputs. Exit 1 when the "
+            "estimation differs."
+        ),
+    )
+    p.add_argument("log", type=Path, metavar="LOG.mcap")
+    p.add_argument("--model", type=Path, metavar="PACKAGE", help="re-run this model on the frames")
+    p.add_argument("--key", type=Path, action="append", metavar="NAME.pub")
+    p.set_defaults(handler=_cmd_agent_replay)
+
     p = sub.add_parser(
         "train",
         help="train the perception model on a labelled folder",
@@ -919,6 +992,98 @@ def _cmd_bench_train(args: argparse.Namespace) -> int:
     for line in lines:
         print(line)
     return 0
+
+
+def _cmd_sim_run(args: argparse.Namespace) -> int:
+    from sim.closed_loop import (
+        DEFAULT_KEY,
+        DEFAULT_METRICS,
+        DEFAULT_MODEL,
+        LoopSpec,
+        run_loop,
+        trajectory_plot,
+        write_json,
+    )
+    from sim.scenario import load_scenario
+
+    spec = LoopSpec(
+        load_scenario(args.scenario),
+        system=args.system,
+        use_imu=not args.no_imu,
+        fps=args.fps,
+        speed_mps=args.speed,
+        distance_m=args.distance,
+        seed=args.seed,
+        perception=args.perception,
+        model_path=args.model or DEFAULT_MODEL,
+        key_paths=tuple(args.key or [DEFAULT_KEY]),
+        metrics_path=args.metrics or DEFAULT_METRICS,
+        log_path=args.log,
+    )
+    result = run_loop(spec)
+    m = result.metrics
+    lo, hi = m["m_per_intervention_95"]
+    print(
+        f"{m['scenario']} / {m['system']}{'' if m['imu'] else ' w/o IMU'} / {m['perception']}, "
+        f"{m['fps']:g} FPS, {m['speed_mps']:g} m/s, seed {m['seed']}: {m['distance_m']:.1f} m"
+        f"{'' if m['completed'] else ' (gave up: time limit)'}"
+    )
+    causes = ", ".join(f"{k} {v}" for k, v in m["interventions_by_cause"].items()) or "none"
+    print(
+        f"interventions: {m['interventions']} ({causes}); m per intervention "
+        f"{m['m_per_intervention']:.0f} (95%: {lo:.0f}–{hi:.0f})"
+    )
+    print(
+        f"cross-track RMSE {m['cross_track_rmse_m'] * 100:.1f} cm, p95 "
+        f"{m['cross_track_p95_m'] * 100:.1f} cm; heading RMSE {m['heading_rmse_deg']:.2f}°; "
+        f"control step p50 {m['control_p50_ms']:.2f} ms, p99 {m['control_p99_ms']:.2f} ms; "
+        f"{m['realtime_factor']:.1f}x real time"
+    )
+    if args.json:
+        write_json(m, args.json)
+        trajectory_plot(result, args.json.with_suffix(".png"))
+        print(f"wrote {args.json} and {args.json.with_suffix('.png')}")
+    return 0
+
+
+def _cmd_sim_eval(args: argparse.Namespace) -> int:
+    from sim.evaluation import EvalConfig, run_eval
+    from sim.scenario import load_scenario, suite
+
+    scenarios = [load_scenario(s) for s in args.scenario] if args.scenario else suite(args.suite)
+    studies = tuple(s.strip() for s in args.studies.split(",") if s.strip())
+    unknown = set(studies) - {"systems", "fps", "speed", "gaps"}
+    if unknown:
+        raise ValueError(f"unknown --studies {sorted(unknown)}; choose from systems,fps,speed,gaps")
+    if args.seeds < 1:
+        raise ValueError("--seeds must be at least 1")
+    config = EvalConfig(
+        tuple(scenarios),
+        seeds=tuple(range(args.seeds)),
+        distance_m=args.distance,
+        perception=args.perception,
+        studies=studies,
+    )
+    run_eval(config, args.report, progress=lambda line: print(line, file=sys.stderr, flush=True))
+    print((args.report / "report.md").read_text())
+    return 0
+
+
+def _cmd_agent_replay(args: argparse.Namespace) -> int:
+    from robot_agent.replay import replay
+
+    perceiver = None
+    if args.model:
+        from robot_agent.agent import model_perceiver
+        from robot_agent.perception import Perception
+
+        if not args.key:
+            raise ValueError("--model needs --key NAME.pub (the key that signed the package)")
+        perceiver = model_perceiver(Perception.from_file(args.model, args.key, threads=1))
+    report = replay(args.log, perceiver)
+    for line in report.lines():
+        print(line)
+    return 0 if report.identical else 1
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:

@@ -100,7 +100,7 @@ def poisson_interval(count: int, confidence: float = 0.95) -> tuple[float, float
 
 def _oracle(world: SimWorld):  # type: ignore[no-untyped-def]
     def run(frame: CameraFrame) -> Observation | None:
-        t = world.truth()
+        t = world.truth(annotation=False)
         if not 0.0 < t.distance_ratio < 1.0:
             return None
         return Observation(

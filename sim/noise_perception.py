@@ -26,11 +26,9 @@ FRAME_CORRELATION = 0.6  # AR(1) coefficient of the error between consecutive fr
 HALF_NORMAL_MEDIAN = 0.6745  # median of |N(0, 1)|
 
 
-def _p95_abs(sigma: float, share: float, n: int = 200_000) -> float:
-    rng = np.random.default_rng(0)
-    wide = rng.uniform(size=n) < share
-    e = rng.standard_normal(n) * np.where(wide, WIDE_FACTOR * sigma, sigma)
-    return float(np.percentile(np.abs(e), 95))
+def _tail(t: float, sigma: float) -> float:
+    """P(|e| > t) for e ~ N(0, σ²)."""
+    return math.erfc(t / (sigma * math.sqrt(2.0)))
 
 
 @dataclass(frozen=True)
@@ -40,20 +38,14 @@ class ErrorComponent:
 
     @classmethod
     def fit(cls, median_l1: float, p95_l1: float) -> ErrorComponent:
-        """Core σ from the median; the wide share by bisection so that the p95 matches."""
+        """Core σ from the median; the wide share p from the p95 in closed form: P(|e| > p95)
+        = (1 − p)·T(σ) + p·T(4σ) = 0.05, with T the two-sided Gaussian tail."""
         if not (median_l1 > 0 and p95_l1 >= median_l1):
             raise ValueError(f"need 0 < median ≤ p95, got {median_l1}, {p95_l1}")
         sigma = median_l1 / HALF_NORMAL_MEDIAN
-        lo, hi = 0.0, 0.5
-        if _p95_abs(sigma, lo) >= p95_l1:
-            return cls(sigma, 0.0)
-        for _ in range(30):
-            mid = 0.5 * (lo + hi)
-            if _p95_abs(sigma, mid) < p95_l1:
-                lo = mid
-            else:
-                hi = mid
-        return cls(sigma, 0.5 * (lo + hi))
+        core, wide = _tail(p95_l1, sigma), _tail(p95_l1, WIDE_FACTOR * sigma)
+        share = (0.05 - core) / (wide - core) if wide > core else 0.0
+        return cls(sigma, min(max(share, 0.0), 0.5))
 
 
 @dataclass(frozen=True)
@@ -97,7 +89,7 @@ class NoisePerceiver:
         return self._state[i], sigma
 
     def __call__(self, frame: CameraFrame) -> Observation | None:
-        truth = self.world.truth()  # type: ignore[attr-defined]
+        truth = self.world.truth(annotation=False)  # type: ignore[attr-defined]
         if not 0.0 < truth.distance_ratio < 1.0:
             return None  # outside the lane: the model's output would be meaningless
         eh, sh = self._draw(self.model.heading_deg, 0)

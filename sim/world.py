@@ -177,21 +177,22 @@ class SimWorld:
             roll_rad=roll,
         )
 
-    def truth(self, pose: CameraWorldPose | None = None) -> FrameTruth:
-        """The ground truth of the camera at ``pose`` (default: now)."""
+    def truth(self, pose: CameraWorldPose | None = None, annotation: bool = True) -> FrameTruth:
+        """The ground truth of the camera at ``pose`` (default: now); ``annotation=False``
+        skips projecting the synthetic row annotation (the costly part)."""
         p = pose or self.camera_pose()
         s, e, tangent = self.field.centre.locate(p.x_m, p.y_m)
         d_left, d_right = self.field.lane_distances(s, e)
         heading = wrap(p.yaw_rad - tangent)
         width = d_left + d_right
         ratio = d_left / width
-        annotation = None
-        if 0.0 < ratio < 1.0:
+        ann = None
+        if annotation and 0.0 < ratio < 1.0:
             cam_pose = CameraPose(
                 p.z_m, math.degrees(p.roll_rad), math.degrees(p.pitch_rad), math.degrees(heading)
             )
             try:
-                annotation = annotation_from_pose(
+                ann = annotation_from_pose(
                     self.camera_model,
                     cam_pose,
                     width,
@@ -199,7 +200,7 @@ class SimWorld:
                     horizon_visible=not self.scenario.canopy_closed,
                 )
             except ValueError:
-                annotation = None
+                ann = None
         return FrameTruth(
             s_m=s,
             lateral_m=e,
@@ -210,7 +211,7 @@ class SimWorld:
             roll_deg=math.degrees(p.roll_rad),
             pitch_deg=math.degrees(p.pitch_rad),
             height_m=p.z_m,
-            annotation=annotation,
+            annotation=ann,
         )
 
     def render(self, pose: CameraWorldPose | None = None, dt_s: float | None = None):  # type: ignore[no-untyped-def]

@@ -1,0 +1,122 @@
+"""Process replay (after openpilot's): feed a recorded run back through one stage and diff.
+
+Estimation: every logged estimator input and every fused perception result, in the order the
+agent produced them, go through a fresh ``Estimator``; the state after each control step is
+compared with the logged one. With the same code the difference is zero; a change to the
+estimator shows up as a non-zero diff and a changed accept/reject count.
+
+Perception (optional): each logged frame (PNG, lossless) goes through a perceiver — the
+shipped model or a new one — and its output is compared with the logged result for that frame.
+"""
+
+from __future__ import annotations
+
+import base64
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot_agent.estimator import ControlInput, Estimator, EstimatorConfig, Measurement
+from robot_agent.hardware import CameraFrame
+from robot_agent.run_log import read_log
+
+
+@dataclass
+class ReplayReport:
+    control_steps: int = 0
+    fused: int = 0
+    outcome_changes: int = 0
+    max_heading_diff_deg: float = 0.0
+    max_ratio_diff: float = 0.0
+    frames: int = 0
+    perception_heading_diff_deg: list[float] = field(default_factory=list)
+    perception_ratio_diff: list[float] = field(default_factory=list)
+
+    def lines(self) -> list[str]:
+        out = [
+            f"estimation: {self.control_steps} control steps, {self.fused} perception results "
+            f"re-fused; max |Δheading| {self.max_heading_diff_deg:.3g}°, max |Δd| "
+            f"{self.max_ratio_diff:.3g}; {self.outcome_changes} accept/reject decisions changed",
+        ]
+        if self.frames:
+            h = np.abs(self.perception_heading_diff_deg)
+            d = np.abs(self.perception_ratio_diff)
+            out.append(
+                f"perception: {self.frames} logged frames re-run; |Δheading| mean {h.mean():.3g}° "
+                f"max {h.max():.3g}°, |Δd| mean {d.mean():.3g} max {d.max():.3g}"
+            )
+        return out
+
+    @property
+    def identical(self) -> bool:
+        return (
+            self.outcome_changes == 0
+            and self.max_heading_diff_deg < 1e-9
+            and self.max_ratio_diff < 1e-9
+        )
+
+
+def _decode(payload: dict[str, Any]) -> CameraFrame:
+    import cv2
+
+    png = np.frombuffer(base64.b64decode(payload["data"]), np.uint8)
+    image = cv2.imdecode(png, cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError("a logged frame does not decode as PNG")
+    return CameraFrame(image, float(payload["stamp_s"]), int(payload["frame_seq"]))
+
+
+def replay(path: Path, perceiver: Any | None = None) -> ReplayReport:
+    msgs = read_log(path)
+    if not msgs or msgs[0][0] != "/meta":
+        raise ValueError(f"{path} has no /meta record: not a CropFollow run log")
+    meta = msgs[0][1]
+    config = EstimatorConfig(lane_width_m=float(meta.get("lane_width_m", 0.76)))
+    est: Estimator | None = None
+    report = ReplayReport()
+    perception_at: dict[float, dict[str, Any]] = {}
+    frames: list[dict[str, Any]] = []
+    for topic, m in msgs:
+        if topic == "/input":
+            if est is None:
+                est = Estimator(config, stamp_s=float(m["stamp_s"]) - float(m["dt_s"]))
+            est.predict(ControlInput(m["speed_mps"], m["yaw_rate_radps"]), m["dt_s"])
+        elif topic == "/perception":
+            perception_at[float(m["stamp_s"])] = m
+            if m["outcome"] is None:
+                continue  # refused before the estimator (invalid output)
+            if est is None:
+                est = Estimator(config, stamp_s=float(m["stamp_s"]))
+            meas = Measurement(
+                m["heading_deg"], m["distance_ratio"], m["sigma_heading_deg"], m["sigma_ratio"]
+            )
+            r = est.update(meas, m["stamp_s"])
+            report.fused += 1
+            report.outcome_changes += int(r.outcome != m["outcome"])
+        elif topic == "/control" and est is not None:
+            st = est.state
+            report.control_steps += 1
+            report.max_heading_diff_deg = max(
+                report.max_heading_diff_deg, abs(st.heading_deg - m["heading_deg"])
+            )
+            report.max_ratio_diff = max(
+                report.max_ratio_diff, abs(st.distance_ratio - m["distance_ratio"])
+            )
+        elif topic == "/safety" and m["state"] == "reset":
+            est = Estimator(config, stamp_s=float(m["stamp_s"]))
+        elif topic == "/camera":
+            frames.append(m)
+    if perceiver is not None:
+        for m in frames:
+            logged = perception_at.get(float(m["stamp_s"]))
+            if logged is None or logged["heading_deg"] is None:
+                continue
+            obs = perceiver(_decode(m))
+            if obs is None:
+                continue
+            report.frames += 1
+            report.perception_heading_diff_deg.append(obs.heading_deg - logged["heading_deg"])
+            report.perception_ratio_diff.append(obs.distance_ratio - logged["distance_ratio"])
+    return report

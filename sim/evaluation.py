@@ -1,0 +1,230 @@
+"""The paper's field evaluation, in simulation: paired seeds across systems, four tables.
+
+(i) interventions by growth stage × system (LiDAR, CropFollow) × with/without IMU;
+(ii) CropFollow at 22, 10, 5 and 2.3 frames/s, with and without IMU;
+(iii) CropFollow at 0.6, 1.0 and 1.4 m/s;
+(iv) gap crossing (the suite's gap scenarios) for every system.
+Every cell sums paired runs — the same seeds and therefore the same fields for every system —
+and reports distance, interventions, metres per intervention with its 95% Poisson interval,
+and cross-track RMSE. The markdown report names the perception mode: "noise" cells use the
+model's error model, "model" cells the shipped network on rendered frames.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sim.closed_loop import LoopSpec, poisson_interval, run_loop, trajectory_plot, write_json
+from sim.scenario import Scenario
+
+PAPER_FPS = (22.0, 10.0, 5.0, 2.3)  # paper: frame-rate study
+PAPER_SPEEDS_MPS = (0.6, 1.0, 1.4)  # paper: speed study
+TARGET_M_PER_INTERVENTION = 2000.0  # issue 5: ≥ 2 km per intervention (shipped model, 0.6 m/s)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    scenarios: tuple[Scenario, ...]
+    seeds: tuple[int, ...] = (0, 1)
+    distance_m: float = 100.0
+    perception: str = "noise"
+    fps: float = 20.0  # the paper ran at about 20 FPS
+    speed_mps: float = 0.6
+    studies: tuple[str, ...] = ("systems", "fps", "speed", "gaps")
+
+
+@dataclass
+class Cell:
+    label: dict[str, Any]
+    runs: list[dict[str, Any]]
+
+    def summary(self) -> dict[str, Any]:
+        dist = sum(r["distance_m"] for r in self.runs)
+        n = sum(r["interventions"] for r in self.runs)
+        lo, hi = poisson_interval(n)
+        rmse = math.sqrt(
+            sum(r["cross_track_rmse_m"] ** 2 * r["distance_m"] for r in self.runs) / max(dist, 1e-9)
+        )
+        causes: dict[str, int] = {}
+        for r in self.runs:
+            for k, v in r["interventions_by_cause"].items():
+                causes[k] = causes.get(k, 0) + v
+        return {
+            **self.label,
+            "runs": len(self.runs),
+            "distance_m": dist,
+            "interventions": n,
+            "m_per_intervention": dist / n if n else math.inf,
+            "m_per_intervention_95": [dist / hi, dist / lo if lo > 0 else math.inf],
+            "causes": causes,
+            "cross_track_rmse_m": rmse,
+            "completed": all(r["completed"] for r in self.runs),
+        }
+
+
+def _fmt_m(v: float) -> str:
+    return "∞" if not math.isfinite(v) else f"{v:,.0f}"
+
+
+def _row(s: dict[str, Any], keys: list[str]) -> str:
+    lo, hi = s["m_per_intervention_95"]
+    causes = ", ".join(f"{k} {v}" for k, v in sorted(s["causes"].items())) or "—"
+    cells = [str(s[k]) for k in keys] + [
+        f"{s['distance_m']:,.0f}",
+        str(s["interventions"]),
+        f"{_fmt_m(s['m_per_intervention'])} ({_fmt_m(lo)}–{_fmt_m(hi)})",
+        f"{s['cross_track_rmse_m'] * 100:.1f}",
+        causes,
+    ]
+    return "| " + " | ".join(cells) + " |"
+
+
+def _table(title: str, keys: list[str], summaries: list[dict[str, Any]]) -> list[str]:
+    head = [
+        *keys,
+        "distance (m)",
+        "interventions",
+        "m / intervention (95%)",
+        "cross-track RMSE (cm)",
+        "causes",
+    ]
+    return (
+        [f"### {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        + [_row(s, keys) for s in summaries]
+        + [""]
+    )
+
+
+def run_eval(
+    config: EvalConfig, report: Path, progress: Callable[[str], None] | None = None
+) -> dict[str, Any]:
+    report.mkdir(parents=True, exist_ok=True)
+    say = progress or (lambda _m: None)
+    results: dict[str, list[dict[str, Any]]] = {}
+
+    def cells(
+        name: str, specs: Iterable[tuple[dict[str, Any], Scenario, dict[str, Any]]]
+    ) -> list[dict[str, Any]]:
+        grouped: dict[tuple, Cell] = {}
+        for label, sc, kw in specs:
+            for seed in config.seeds:
+                spec = LoopSpec(
+                    sc,
+                    distance_m=config.distance_m,
+                    seed=seed,
+                    perception=config.perception,
+                    fps=kw.get("fps", config.fps),
+                    speed_mps=kw.get("speed_mps", config.speed_mps),
+                    system=kw.get("system", "cropfollow"),
+                    use_imu=kw.get("use_imu", True),
+                )
+                r = run_loop(spec)
+                key = tuple(sorted(label.items()))
+                grouped.setdefault(key, Cell(label, [])).runs.append(r.metrics)
+                tag = "_".join(str(v) for v in label.values()).replace(" ", "-").replace("/", "-")
+                if seed == config.seeds[0]:
+                    trajectory_plot(r, report / "trajectories" / f"{name}_{tag}_{sc.name}.png")
+                say(
+                    f"{name} {label} {sc.name} seed {seed}: {r.metrics['distance_m']:.0f} m, "
+                    f"{r.metrics['interventions']} interventions ({r.wall_s:.0f} s)"
+                )
+        out = [c.summary() for c in grouped.values()]
+        results[name] = out
+        return out
+
+    lines = [
+        "# Closed-loop evaluation in simulation",
+        "",
+        f"Scenarios: {', '.join(s.name for s in config.scenarios)}; seeds {list(config.seeds)} "
+        f"(paired: every system drives the same fields); {config.distance_m:.0f} m per run; "
+        f"CropFollow perception: **{config.perception}**; {config.fps:g} FPS and "
+        f"{config.speed_mps:g} m/s unless a table varies them. Intervals are exact 95% Poisson "
+        "intervals on the intervention rate. Everything here is measured in the simulator.",
+        "",
+    ]
+    if "systems" in config.studies:
+        specs = []
+        for sc in config.scenarios:
+            for system in ("lidar", "cropfollow"):
+                for imu in (True, False):
+                    label = {
+                        "stage": sc.crop.growth_stage,
+                        "system": system,
+                        "IMU": "with" if imu else "without",
+                    }
+                    specs.append((label, sc, {"system": system, "use_imu": imu}))
+        lines += _table(
+            "(i) Interventions by growth stage, system and IMU",
+            ["stage", "system", "IMU"],
+            cells("systems", specs),
+        )
+    if "fps" in config.studies:
+        specs = [
+            ({"fps": fps, "IMU": "with" if imu else "without"}, sc, {"fps": fps, "use_imu": imu})
+            for sc in config.scenarios
+            for fps in PAPER_FPS
+            for imu in (True, False)
+        ]
+        lines += _table("(ii) CropFollow across frame rates", ["fps", "IMU"], cells("fps", specs))
+    if "speed" in config.studies:
+        specs = [
+            ({"speed_mps": v}, sc, {"speed_mps": v})
+            for sc in config.scenarios
+            for v in PAPER_SPEEDS_MPS
+        ]
+        lines += _table("(iii) CropFollow across speeds", ["speed_mps"], cells("speed", specs))
+    if "gaps" in config.studies:
+        gap_scenarios = [s for s in config.scenarios if s.gaps.long_rate_per_m > 0] or list(
+            config.scenarios
+        )
+        specs = [
+            ({"scenario": sc.name, "system": system}, sc, {"system": system})
+            for sc in gap_scenarios
+            for system in ("lidar", "cropfollow", "oracle")
+        ]
+        lines += _table("(iv) Gap crossing", ["scenario", "system"], cells("gaps", specs))
+    headline = None
+    if "systems" in results:
+        cf = [s for s in results["systems"] if s["system"] == "cropfollow" and s["IMU"] == "with"]
+        if cf:
+            dist = sum(s["distance_m"] for s in cf)
+            n = sum(s["interventions"] for s in cf)
+            lo, hi = poisson_interval(n)
+            headline = {
+                "distance_m": dist,
+                "interventions": n,
+                "m_per_intervention": dist / n if n else math.inf,
+                "m_per_intervention_95": [dist / hi, dist / lo if lo > 0 else math.inf],
+                "target_m": TARGET_M_PER_INTERVENTION,
+            }
+            met = headline["m_per_intervention"] >= TARGET_M_PER_INTERVENTION
+            lines += [
+                "## Headline",
+                "",
+                f"CropFollow with IMU over all scenarios: {dist:,.0f} m, {n} interventions: "
+                f"{_fmt_m(headline['m_per_intervention'])} m per intervention "
+                f"(95%: {_fmt_m(headline['m_per_intervention_95'][0])}–"
+                f"{_fmt_m(headline['m_per_intervention_95'][1])}); target ≥ "
+                f"{TARGET_M_PER_INTERVENTION:,.0f} m: **{'met' if met else 'not shown'}** "
+                "(a claim of ≥ 2 km needs a lower interval bound above it, so enough distance).",
+                "",
+            ]
+    (report / "report.md").write_text("\n".join(lines) + "\n")
+    metrics = {
+        "config": {
+            "scenarios": [s.name for s in config.scenarios],
+            "seeds": list(config.seeds),
+            "distance_m": config.distance_m,
+            "perception": config.perception,
+            "fps": config.fps,
+            "speed_mps": config.speed_mps,
+        },
+        "tables": results,
+        "headline": headline,
+    }
+    write_json(metrics, report / "metrics.json")
+    return metrics
