@@ -26,6 +26,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Protocol
 
+import numpy as np
+
 from robot_agent.controller import Mpc, MpcConfig, ReferenceLine, YawRatePid
 from robot_agent.estimator import (
     ControlInput,
@@ -88,6 +90,15 @@ def model_perceiver(perception: object) -> FramePerceiver:
         )
 
     return run
+
+
+def _scan_digest(scan: LidarScan) -> bytes:
+    """Identical digests mean a frozen driver; a scan with no returns at all (nothing in the
+    scan plane) is a live sensor seeing nothing, so it hashes its stamp instead."""
+    finite = np.isfinite(scan.ranges_m)
+    if not finite.any():
+        return np.float64(scan.stamp_s).tobytes()
+    return hashlib.blake2b(scan.ranges_m[finite].tobytes(), digest_size=8).digest()
 
 
 @dataclass(frozen=True)
@@ -153,7 +164,8 @@ class Agent:
             raise ValueError("the lidar system needs hardware.lidar")
         now = self.hardware.clock.now()
         self.estimator = Estimator(EstimatorConfig(lane_width_m=cfg.lane_width_m), stamp_s=now)
-        self.safety = Safety(SafetyConfig(use_imu=cfg.use_imu), start_s=now)
+        sensor = "LiDAR" if cfg.system == "lidar" else "camera"
+        self.safety = Safety(SafetyConfig(use_imu=cfg.use_imu, sensor_name=sensor), start_s=now)
         self.mpc = Mpc(MpcConfig(), backend=cfg.mpc_backend)
         self.pid = YawRatePid()
         self._pending: deque[tuple[float, Observation | None]] = deque()
@@ -301,7 +313,7 @@ class Agent:
         if cfg.system == "lidar" and hw.lidar is not None:
             scan = hw.lidar.read()
             if scan is not None:  # the scanner is the primary sensor: watch it like a camera
-                self.safety.observe_frame(scan.stamp_s, scan.ranges_m[::16].tobytes())
+                self.safety.observe_frame(scan.stamp_s, _scan_digest(scan))
             if scan is not None and not self._pending:
                 self._pending.append(
                     (scan.stamp_s + cfg.perception_latency_s, self._perceive_scan(scan))

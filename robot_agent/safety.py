@@ -57,6 +57,7 @@ class SafetyConfig:
     unhealthy_share: float = UNHEALTHY_SHARE
     slow_speed_scale: float = SLOW_SPEED_SCALE
     use_imu: bool = True
+    sensor_name: str = "camera"  # the primary sensor (the LiDAR baseline watches its scanner)
 
 
 @dataclass(frozen=True)
@@ -162,12 +163,14 @@ class Safety:
             found.append(
                 (
                     STOP,
-                    "camera disconnected: no frame for "
+                    f"{cfg.sensor_name} disconnected: no frame for "
                     f"{self._since(self._last_frame_s, now_s):.2f} s",
                 )
             )
         elif self._same_frames >= cfg.camera_frozen_frames:
-            found.append((STOP, f"camera frozen: {self._same_frames + 1} identical frames"))
+            found.append(
+                (STOP, f"{cfg.sensor_name} frozen: {self._same_frames + 1} identical frames")
+            )
         stale = self._since(self._last_good_perception_s, now_s)
         if stale > cfg.perception_stop_after_s:
             found.append((STOP, f"perception stale: no usable result for {stale:.2f} s"))

@@ -38,14 +38,26 @@ class ErrorComponent:
 
     @classmethod
     def fit(cls, median_l1: float, p95_l1: float) -> ErrorComponent:
-        """Core σ from the median; the wide share p from the p95 in closed form: P(|e| > p95)
-        = (1 − p)·T(σ) + p·T(4σ) = 0.05, with T the two-sided Gaussian tail."""
+        """σ and the wide share p such that the mixture's median and 95th percentile of |e|
+        are the model's: P(|e| > t) = (1 − p)·T(t/σ) + p·T(t/4σ), T the two-sided Gaussian
+        tail. Alternates p from the p95 (closed form) and σ from the median (bisection)."""
         if not (median_l1 > 0 and p95_l1 >= median_l1):
             raise ValueError(f"need 0 < median ≤ p95, got {median_l1}, {p95_l1}")
-        sigma = median_l1 / HALF_NORMAL_MEDIAN
-        core, wide = _tail(p95_l1, sigma), _tail(p95_l1, WIDE_FACTOR * sigma)
-        share = (0.05 - core) / (wide - core) if wide > core else 0.0
-        return cls(sigma, min(max(share, 0.0), 0.5))
+
+        def tail(t: float, sigma: float, share: float) -> float:
+            return (1 - share) * _tail(t, sigma) + share * _tail(t, WIDE_FACTOR * sigma)
+
+        sigma, share = median_l1 / HALF_NORMAL_MEDIAN, 0.0
+        for _ in range(30):
+            core, wide = _tail(p95_l1, sigma), _tail(p95_l1, WIDE_FACTOR * sigma)
+            share = (0.05 - core) / (wide - core) if wide > core else 0.0
+            share = min(max(share, 0.0), 0.5)
+            lo, hi = 1e-9, median_l1 / HALF_NORMAL_MEDIAN
+            for _ in range(60):  # the median falls as σ falls: bisect for tail = 0.5
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if tail(median_l1, mid, share) < 0.5 else (lo, mid)
+            sigma = 0.5 * (lo + hi)
+        return cls(sigma, share)
 
 
 @dataclass(frozen=True)

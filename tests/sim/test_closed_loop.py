@@ -1,0 +1,184 @@
+"""The agent in lock-step with the simulator: determinism, lane keeping on straight and curved
+rows, an intervention it must record, LiDAR in early season, the run log and its replay,
+real-time mode."""
+
+from __future__ import annotations
+
+import pytest
+
+from robot_agent.replay import replay
+from robot_agent.run_log import read_log
+from sim.closed_loop import LoopSpec, run_loop
+from sim.noise_perception import ErrorComponent
+from sim.scenario import load_scenario, scenario_from_dict
+
+
+def _metrics(tmp_path, component_h=(3.0, 0.05), component_d=(0.04, 0.04)) -> object:
+    """A small metrics.json in the shape `cropfollow evaluate` writes."""
+    import json
+
+    h, d = ErrorComponent(*component_h), ErrorComponent(*component_d)
+    path = tmp_path / "metrics.json"
+    path.write_text(
+        json.dumps(
+            {
+                "model_l1": {
+                    "heading_deg": {"median": h.sigma * 0.6745, "p95": h.sigma * 2.2},
+                    "distance_ratio": {"median": d.sigma * 0.6745, "p95": d.sigma * 2.2},
+                }
+            }
+        )
+    )
+    return path
+
+
+def test_same_seed_same_run_and_stays_in_lane_on_a_straight_row(tmp_path) -> None:
+    sc = load_scenario("late-straight")
+    spec = LoopSpec(sc, distance_m=15.0, seed=3, metrics_path=_metrics(tmp_path), fps=20.0)
+    a, b = run_loop(spec), run_loop(spec)
+    assert a.trace["offset_m"] == b.trace["offset_m"]  # lock-step is deterministic
+    assert a.metrics["interventions"] == 0 and a.completed
+    assert a.metrics["cross_track_rmse_m"] < 0.08
+    assert a.metrics["distance_m"] == pytest.approx(15.0, abs=0.1)
+
+
+def test_stays_in_lane_on_a_curved_row(tmp_path) -> None:
+    spec = LoopSpec(
+        load_scenario("late-curved"), distance_m=15.0, seed=1, metrics_path=_metrics(tmp_path)
+    )
+    r = run_loop(spec)
+    assert r.metrics["interventions"] == 0 and r.metrics["cross_track_p95_m"] < 0.15
+
+
+def test_a_blind_robot_must_record_interventions(tmp_path) -> None:
+    # perception errors of ~30° and half a lane: no controller can keep this robot in the lane
+    metrics = _metrics(tmp_path, (30.0, 0.3), (0.4, 0.3))
+    r = run_loop(LoopSpec(load_scenario("late-straight"), distance_m=10.0, metrics_path=metrics))
+    assert r.metrics["interventions"] >= 1
+    assert set(r.metrics["interventions_by_cause"]) <= {
+        "stalk_contact",
+        "lane_departure",
+        "stopped",
+    }
+
+
+def test_lidar_cannot_drive_early_season_and_says_why() -> None:
+    r = run_loop(LoopSpec(load_scenario("early-straight"), system="lidar", distance_m=5.0))
+    assert not r.completed and r.metrics["distance_m"] < 1.0
+    assert r.metrics["interventions_by_cause"].get("stopped", 0) >= 1
+    assert "perception stale" in r.interventions[0]["cause"]
+
+
+def test_lidar_drives_late_season_rows() -> None:
+    sc = scenario_from_dict({"base": "late-straight", "seed": 5})
+    r = run_loop(LoopSpec(sc, system="lidar", distance_m=6.0))
+    assert r.metrics["distance_m"] > 5.0 and r.metrics["perception_updates"] > 100
+
+
+def test_run_log_replays_identically(tmp_path) -> None:
+    log = tmp_path / "run.mcap"
+    run_loop(
+        LoopSpec(
+            load_scenario("late-straight"),
+            distance_m=6.0,
+            metrics_path=_metrics(tmp_path),
+            log_path=log,
+        )
+    )
+    topics = {t for t, _ in read_log(log)}
+    assert {"/meta", "/input", "/perception", "/control"} <= topics
+    report = replay(log)
+    assert report.identical and report.control_steps > 100 and report.fused > 50
+
+
+def test_replay_notices_a_changed_estimator(tmp_path, monkeypatch) -> None:
+    log = tmp_path / "run.mcap"
+    run_loop(
+        LoopSpec(
+            load_scenario("late-straight"),
+            distance_m=4.0,
+            metrics_path=_metrics(tmp_path),
+            log_path=log,
+        )
+    )
+    import robot_agent.replay as rp
+    from robot_agent.estimator import EstimatorConfig
+
+    def changed(**kw):  # the same filter with ten times the process noise
+        return EstimatorConfig(q_per_step=(0.01, 0.01, 0.1, 0.1), **kw)
+
+    monkeypatch.setattr(rp, "EstimatorConfig", changed)
+    report = replay(log)
+    assert not report.identical and report.max_heading_diff_deg > 1e-6
+
+
+def test_bad_log_is_refused_with_a_message(tmp_path) -> None:
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file")
+    with pytest.raises(ValueError, match="not a readable MCAP"):
+        replay(bad)
+    with pytest.raises(ValueError, match="no such run log"):
+        replay(tmp_path / "missing.mcap")
+
+
+def test_real_time_mode_drives_with_threads_on_a_wall_clock(tmp_path) -> None:
+    """The world advances in its own thread at real time; the agent runs its perception and
+    control threads against the world's clock and keeps the robot in the lane."""
+    import threading
+    import time
+
+    from robot_agent.agent import Agent, AgentConfig, Hardware
+    from sim.noise_perception import NoisePerceiver
+    from sim.world import SimWorld
+
+    world = SimWorld(load_scenario("late-straight"), render_frames=False, frame_events=True)
+    model = ErrorModel_from(tmp_path)
+    lock = threading.Lock()
+    stop = threading.Event()
+
+    def physics() -> None:
+        t0 = time.monotonic()
+        while not stop.is_set():
+            with lock:
+                world.step()
+            time.sleep(max(0.0, t0 + world.t_s - time.monotonic()))
+
+    class Locked:
+        def __init__(self, port):
+            self.port = port
+
+        def __getattr__(self, name):
+            fn = getattr(self.port, name)
+
+            def call(*a, **kw):
+                with lock:
+                    return fn(*a, **kw)
+
+            return call
+
+    hw = Hardware(
+        *(Locked(p) for p in (world.camera, world.imu, world.odometry, world.drive, world.clock))
+    )
+    perceiver = NoisePerceiver(world, model)
+    agent = Agent(hw, lambda f: Locked_call(lock, perceiver, f), AgentConfig())
+    t = threading.Thread(target=physics, daemon=True)
+    t.start()
+    try:
+        agent.run_realtime(3.0)
+    finally:
+        stop.set()
+        t.join(2.0)
+    assert world.distance_m > 1.0 and not world.interventions
+    assert len(agent.control_ms) > 40  # ~20 Hz for 3 s
+    assert agent.safety.state in ("nominal", "slow")
+
+
+def ErrorModel_from(tmp_path):  # noqa: N802 - a fixture-like helper
+    from sim.noise_perception import ErrorModel
+
+    return ErrorModel.from_metrics(_metrics(tmp_path))
+
+
+def Locked_call(lock, fn, frame):  # noqa: N802
+    with lock:
+        return fn(frame)
