@@ -40,6 +40,10 @@ demo: $(STAMP)  ## the main job, end to end on embedded defaults
 	$(BIN)/cropfollow model verify $(MODEL) --key $(MODEL_KEY)
 	$(BIN)/cropfollow evaluate --model $(MODEL) --key $(MODEL_KEY) --data $(DEMO)/dataset \
 		--split all --report $(DEMO)/perception
+	$(BIN)/cropfollow sim run --scenario late-curved --perception model --model $(MODEL) \
+		--key $(MODEL_KEY) --fps 20 --distance 20 --json $(DEMO)/closed-loop.json \
+		--log $(DEMO)/closed-loop.mcap
+	$(BIN)/cropfollow agent replay $(DEMO)/closed-loop.mcap
 	@echo "demo outputs are in $(DEMO)/"
 
 bench: $(STAMP)  ## benchmarks and slow tests
