@@ -117,6 +117,24 @@ def quantize_int8(fp32: Path, out: Path, calibration: np.ndarray) -> None:
         )
 
 
+SIGMA_COVERAGE = 0.6827  # a calibrated Gaussian σ covers 68.27% of errors
+
+
+@torch.no_grad()
+def calibrate_sigma(model: PerceptionModel, x: np.ndarray, frames: Any) -> dict[str, float]:
+    """Scale each σ so that it covers 68.27% of the errors on held-out frames, and bake the
+    scale into the model (its ``sigma_scale`` buffer) before export. Training's Gaussian NLL
+    with augmentation leaves σ over-cautious; the estimator takes σ as its R, so the scale
+    matters. Returns the scales applied."""
+    model.eval()
+    model.sigma_scale.fill_(1.0)
+    heading, ratio, s_h, s_d = (t.numpy() for t in model(torch.from_numpy(x)))
+    k_h = float(np.quantile(np.abs(heading - frames.heading_deg) / s_h, SIGMA_COVERAGE))
+    k_d = float(np.quantile(np.abs(ratio - frames.distance_ratio) / s_d, SIGMA_COVERAGE))
+    model.sigma_scale.copy_(torch.tensor([k_h, k_d]))
+    return {"heading": k_h, "distance_ratio": k_d}
+
+
 @dataclass(frozen=True)
 class ExportResult:
     fp32: Path
@@ -151,6 +169,7 @@ def export(checkpoint: Path, data: Path, out: Path, *, frames: int = 300) -> Exp
     x_val = to_input(torch.from_numpy(val.images), spec).numpy()
     x_cal = to_input(torch.from_numpy(cal.images), spec).numpy()
 
+    sigma_scale = calibrate_sigma(model, x_val, val) if config.model.sigma else None
     fp32, int8 = out / "model.fp32.onnx", out / "model.int8.onnx"
     export_onnx(model, spec, fp32)
     with torch.no_grad():
@@ -180,6 +199,7 @@ def export(checkpoint: Path, data: Path, out: Path, *, frames: int = 300) -> Exp
         "epoch": state.get("epoch"),
         "variant": config.model.variant,
         "sigma": config.model.sigma,
+        "sigma_scale": sigma_scale,
         "input": spec.to_dict(),
         "input_name": INPUT_NAME,
         "outputs": [

@@ -148,6 +148,8 @@ class PerceptionModel(nn.Module):
             self.distance_net = RowNet(config, 1)
         else:
             self.net = RowNet(config, 2)
+        # σ calibration (heading, d), set at export from held-out errors; not a trained weight
+        self.register_buffer("sigma_scale", torch.ones(2), persistent=False)
 
     def normalised(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
         """(N, 2) normalised predictions and (N, 2) log σ (None without σ)."""
@@ -167,7 +169,7 @@ class PerceptionModel(nn.Module):
         ratio = RATIO_CENTRE + mean[:, 1] * RATIO_SCALE
         if log_sigma is None:
             return heading, ratio
-        sigma = torch.exp(log_sigma.clamp(-7.0, 5.0))
+        sigma = torch.exp(log_sigma.clamp(-7.0, 5.0)) * self.sigma_scale
         return heading, ratio, sigma[:, 0] * HEADING_SCALE_DEG, sigma[:, 1] * RATIO_SCALE
 
     def output_names(self) -> tuple[str, ...]:

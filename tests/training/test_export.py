@@ -103,3 +103,20 @@ def test_preprocessing_parity_between_training_and_robot() -> None:
     assert (
         resize_rgb(frame, 160, 120)[0, 0, 0] == (int(frame[:2, :2, 2].astype(int).sum()) + 2) // 4
     )
+
+
+def test_sigma_calibration_is_baked_into_the_exported_network(exported, tiny_data) -> None:
+    """The exported σ covers 68% of the check frames' errors, whatever the trained σ was."""
+    out, result = exported
+    scale = result.report["sigma_scale"]
+    assert scale["heading"] > 0 and scale["distance_ratio"] > 0
+    from training.data import load_frames, read_labels
+    from training.export import run_onnx, session
+
+    spec = InputSpec.from_dict(result.report["input"])
+    rows = read_labels(tiny_data)
+    frames = load_frames(tiny_data, rows, spec)
+    x = to_input(torch.from_numpy(frames.images), spec).numpy()
+    y = run_onnx(session(out / "model.fp32.onnx"), x)
+    cover = np.mean(np.abs(y["heading_deg"] - frames.heading_deg) <= y["heading_sigma_deg"])
+    assert 0.35 < cover < 0.95  # calibrated on a subset: near 68%, far from the raw σ's
