@@ -35,6 +35,11 @@ DISTURBANCE_LATERAL_MPS = 0.01  # std of the sideways drift
 DISTURBANCE_TAU_S = 0.8  # correlation time of both disturbances
 
 
+def _clamp(v: float, lo: float, hi: float) -> float:
+    """np.clip for one float, without numpy's per-call overhead (hot in closed-loop runs)."""
+    return float(lo if v < lo else hi if v > hi else v)
+
+
 @dataclass
 class BodyState:
     x_m: float
@@ -62,9 +67,9 @@ class SkidSteer:
     def command(self, speed_mps: float, yaw_rate_radps: float) -> None:
         if not (math.isfinite(speed_mps) and math.isfinite(yaw_rate_radps)):
             raise ValueError(f"drive command must be finite, got ({speed_mps}, {yaw_rate_radps})")
-        self.command_speed_mps = float(np.clip(speed_mps, -MAX_SPEED_MPS, MAX_SPEED_MPS))
-        self.command_yaw_rate_radps = float(
-            np.clip(yaw_rate_radps, -MAX_YAW_RATE_RADPS, MAX_YAW_RATE_RADPS)
+        self.command_speed_mps = _clamp(speed_mps, -MAX_SPEED_MPS, MAX_SPEED_MPS)
+        self.command_yaw_rate_radps = _clamp(
+            yaw_rate_radps, -MAX_YAW_RATE_RADPS, MAX_YAW_RATE_RADPS
         )
 
     def step(self, dt_s: float) -> None:
@@ -73,10 +78,8 @@ class SkidSteer:
         dw = (self.command_yaw_rate_radps - s.yaw_rate_radps) * (
             1 - math.exp(-dt_s / TAU_YAW_RATE_S)
         )
-        s.speed_mps += float(np.clip(dv, -MAX_ACCEL_MPS2 * dt_s, MAX_ACCEL_MPS2 * dt_s))
-        s.yaw_rate_radps += float(
-            np.clip(dw, -MAX_YAW_ACCEL_RADPS2 * dt_s, MAX_YAW_ACCEL_RADPS2 * dt_s)
-        )
+        s.speed_mps += _clamp(dv, -MAX_ACCEL_MPS2 * dt_s, MAX_ACCEL_MPS2 * dt_s)
+        s.yaw_rate_radps += _clamp(dw, -MAX_YAW_ACCEL_RADPS2 * dt_s, MAX_YAW_ACCEL_RADPS2 * dt_s)
         # Disturbances: Ornstein–Uhlenbeck, scaled with speed (a parked robot does not drift).
         a = math.exp(-dt_s / DISTURBANCE_TAU_S)
         b = math.sqrt(1 - a * a)
