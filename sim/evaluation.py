@@ -213,6 +213,11 @@ def run_eval(
                 "(a claim of ≥ 2 km needs a lower interval bound above it, so enough distance).",
                 "",
             ]
+    plots = sorted((report / "trajectories").glob("*.png"))
+    if plots:
+        lines += ["## Trajectories (first seed of each cell)", ""]
+        lines += [f"![{p.stem}](trajectories/{p.name})" for p in plots]
+        lines.append("")
     (report / "report.md").write_text("\n".join(lines) + "\n")
     metrics = {
         "config": {

@@ -1,0 +1,29 @@
+"""The evaluation writes the paper's tables from paired runs, with intervals and plots."""
+
+from __future__ import annotations
+
+import json
+
+from sim.evaluation import EvalConfig, run_eval
+from sim.scenario import scenario_from_dict
+
+
+def test_eval_tables_pair_systems_on_the_same_fields(tmp_path) -> None:
+    sc = scenario_from_dict({"base": "late-straight", "rows": {"row_length_m": 8.0}})
+    config = EvalConfig((sc,), seeds=(0,), distance_m=4.0, studies=("systems", "gaps"))
+    metrics = run_eval(config, tmp_path)
+    report = (tmp_path / "report.md").read_text()
+    assert "(i) Interventions by growth stage" in report and "(iv) Gap crossing" in report
+    cells = metrics["tables"]["systems"]
+    assert {(c["system"], c["IMU"]) for c in cells} == {
+        ("lidar", "with"),
+        ("lidar", "without"),
+        ("cropfollow", "with"),
+        ("cropfollow", "without"),
+    }
+    for c in cells:
+        lo, hi = c["m_per_intervention_95"]
+        assert lo <= c["m_per_intervention"] <= hi
+    assert metrics["headline"]["distance_m"] > 3.5
+    assert list((tmp_path / "trajectories").glob("*.png")) and "![" in report
+    json.loads((tmp_path / "metrics.json").read_text())  # infinities written as null: valid JSON
