@@ -82,3 +82,41 @@ def test_bench_render_runs(capsys) -> None:
     assert main(["bench", "render", "--frames", "5", "--repeats", "1"]) == 0
     out = capsys.readouterr().out
     assert "early-straight" in out and "frames/s" in out
+
+
+def test_sim_run_writes_metrics_plot_and_a_replayable_log(tmp_path, capsys) -> None:
+    import json
+
+    out = tmp_path / "run.json"
+    log = tmp_path / "run.mcap"
+    rc = main(
+        [
+            "sim",
+            "run",
+            "--scenario",
+            "late-straight",
+            "--system",
+            "oracle",
+            "--distance",
+            "5",
+            "--json",
+            str(out),
+            "--log",
+            str(log),
+        ]
+    )
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "interventions: 0" in text and "cross-track RMSE" in text
+    m = json.loads(out.read_text())
+    assert m["system"] == "oracle" and m["distance_m"] >= 4.9 and m["m_per_intervention"] is None
+    assert out.with_suffix(".png").stat().st_size > 1000
+    assert main(["agent", "replay", str(log)]) == 0
+    assert "0 accept/reject decisions changed" in capsys.readouterr().out
+
+
+def test_sim_run_refuses_bad_arguments_with_a_message(capsys) -> None:
+    assert main(["sim", "run", "--scenario", "late-straight", "--distance", "-3"]) == 2
+    assert "--distance must be positive" in capsys.readouterr().err
+    assert main(["sim", "run", "--scenario", "late-straight", "--fps", "200"]) == 2
+    assert "--fps must lie in" in capsys.readouterr().err
