@@ -3,7 +3,8 @@ and the run is scored as the paper scores field trials — distance per interven
 
 An intervention is what a person would have had to do: the world records stalk contacts and
 lane departures and puts the robot back in the lane centre; a robot that safety has kept
-standing for ``STALL_S`` has also needed a person (it is reset where it stands). After every
+standing for ``STALL_S`` has also needed a person (who drives it ``STALL_PUSH_M`` on, past
+the spot, and restarts it). After every
 intervention the agent is reset as a person would reset it. A run chains fresh rows of the
 scenario (new field seeds) until it has driven ``distance_m``, or gives up at
 ``MAX_TIME_FACTOR`` times the time that distance needs at cruise speed.
@@ -35,6 +36,7 @@ from sim.world import SimWorld
 SYSTEMS = ("cropfollow", "lidar", "oracle")
 PERCEPTION_MODES = ("noise", "model")
 STALL_S = 5.0  # stopped by safety this long: a person has had to come
+STALL_PUSH_M = 1.0  # ... and moves it on this far along the row before restarting it
 MAX_TIME_FACTOR = 4.0  # give up at this multiple of distance / cruise speed
 TRACE_HZ = 10.0  # trajectory samples per second kept for metrics and plots
 ORACLE_SIGMA_HEADING_DEG = 0.5
@@ -239,7 +241,10 @@ def run_loop(spec: LoopSpec) -> LoopResult:
                                 "t_s": sim_t + world.t_s,
                             }
                         )
-                        agent.reset_safety("intervention: stopped robot restarted")
+                        # the person drives it past the spot it stopped at, then restarts it
+                        s_now, _, _ = world.lane_position()
+                        world.place_in_lane(s_now + STALL_PUSH_M)
+                        agent.reset_safety("intervention: stopped robot moved on and restarted")
                         stalled_since = None
                 else:
                     stalled_since = None

@@ -268,8 +268,16 @@ class SimWorld:
             return
         st = self.body.state
         self.interventions.append(Intervention(self.t_s, s, cause, st.x_m, st.y_m))
-        centre = 0.5 * (float(f.row_offset(f.left_row, s)) + float(f.row_offset(f.right_row, s)))
-        x, y, h = f.centre.at(s)
+        self.place_in_lane(s)
+
+    def place_in_lane(self, s_m: float) -> None:
+        """Put the robot down in the lane centre at arc length s, along the row, standing."""
+        f = self.field
+        s_m = min(s_m, f.row_end_m - END_MARGIN_M)
+        centre = 0.5 * (
+            float(f.row_offset(f.left_row, s_m)) + float(f.row_offset(f.right_row, s_m))
+        )
+        x, y, h = f.centre.at(s_m)
         self.body.place(float(x - centre * math.sin(h)), float(y + centre * math.cos(h)), float(h))
 
     def _sample_sensors(self) -> None:

@@ -63,10 +63,13 @@ def test_a_blind_robot_must_record_interventions(tmp_path) -> None:
 
 
 def test_lidar_cannot_drive_early_season_and_says_why() -> None:
-    r = run_loop(LoopSpec(load_scenario("early-straight"), system="lidar", distance_m=5.0))
-    assert not r.completed and r.metrics["distance_m"] < 1.0
-    assert r.metrics["interventions_by_cause"].get("stopped", 0) >= 1
-    assert "perception stale" in r.interventions[0]["cause"]
+    """Early plants do not reach the scan plane: the robot stops, and every metre is a person
+    moving it on."""
+    r = run_loop(LoopSpec(load_scenario("early-straight"), system="lidar", distance_m=4.0))
+    assert r.metrics["interventions"] >= 3
+    assert r.metrics["interventions_by_cause"] == {"stopped": r.metrics["interventions"]}
+    assert all("perception stale" in iv["cause"] for iv in r.interventions)
+    assert r.metrics["m_per_intervention"] <= 1.5
 
 
 def test_lidar_drives_late_season_rows() -> None:
