@@ -237,6 +237,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--perception", choices=("noise", "model"), default="noise")
     p.add_argument(
+        "--metrics", type=Path, metavar="metrics.json", help="error model source (noise mode)"
+    )
+    p.add_argument("--model", type=Path, metavar="PACKAGE", help="network (model mode)")
+    p.add_argument("--key", type=Path, action="append", metavar="NAME.pub")
+    p.add_argument(
         "--studies",
         default="systems,fps,speed,gaps",
         help="comma-separated subset of systems,fps,speed,gaps (default: all)",
@@ -1057,12 +1062,17 @@ def _cmd_sim_eval(args: argparse.Namespace) -> int:
         raise ValueError(f"unknown --studies {sorted(unknown)}; choose from systems,fps,speed,gaps")
     if args.seeds < 1:
         raise ValueError("--seeds must be at least 1")
+    from sim.closed_loop import DEFAULT_KEY, DEFAULT_METRICS, DEFAULT_MODEL
+
     config = EvalConfig(
         tuple(scenarios),
         seeds=tuple(range(args.seeds)),
         distance_m=args.distance,
         perception=args.perception,
         studies=studies,
+        metrics_path=args.metrics or DEFAULT_METRICS,
+        model_path=args.model or DEFAULT_MODEL,
+        key_paths=tuple(args.key or [DEFAULT_KEY]),
     )
     run_eval(config, args.report, progress=lambda line: print(line, file=sys.stderr, flush=True))
     print((args.report / "report.md").read_text())

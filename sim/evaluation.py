@@ -18,7 +18,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sim.closed_loop import LoopSpec, poisson_interval, run_loop, trajectory_plot, write_json
+from sim.closed_loop import (
+    DEFAULT_KEY,
+    DEFAULT_METRICS,
+    DEFAULT_MODEL,
+    LoopSpec,
+    poisson_interval,
+    run_loop,
+    trajectory_plot,
+    write_json,
+)
 from sim.scenario import Scenario
 
 PAPER_FPS = (22.0, 10.0, 5.0, 2.3)  # paper: frame-rate study
@@ -35,6 +44,9 @@ class EvalConfig:
     fps: float = 20.0  # the paper ran at about 20 FPS
     speed_mps: float = 0.6
     studies: tuple[str, ...] = ("systems", "fps", "speed", "gaps")
+    metrics_path: Path = DEFAULT_METRICS  # the error model's source (noise perception)
+    model_path: Path = DEFAULT_MODEL  # the network (model perception)
+    key_paths: tuple[Path, ...] = (DEFAULT_KEY,)
 
 
 @dataclass
@@ -121,6 +133,9 @@ def run_eval(
                     speed_mps=kw.get("speed_mps", config.speed_mps),
                     system=kw.get("system", "cropfollow"),
                     use_imu=kw.get("use_imu", True),
+                    metrics_path=config.metrics_path,
+                    model_path=config.model_path,
+                    key_paths=config.key_paths,
                 )
                 r = run_loop(spec)
                 key = tuple(sorted(label.items()))
@@ -141,7 +156,9 @@ def run_eval(
         "",
         f"Scenarios: {', '.join(s.name for s in config.scenarios)}; seeds {list(config.seeds)} "
         f"(paired: every system drives the same fields); {config.distance_m:.0f} m per run; "
-        f"CropFollow perception: **{config.perception}**; {config.fps:g} FPS and "
+        f"CropFollow perception: **{config.perception}** ("
+        f"{config.metrics_path if config.perception == 'noise' else config.model_path}); "
+        f"{config.fps:g} FPS and "
         f"{config.speed_mps:g} m/s unless a table varies them. Intervals are exact 95% Poisson "
         "intervals on the intervention rate. Everything here is measured in the simulator.",
         "",
