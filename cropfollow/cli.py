@@ -513,6 +513,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default 2)")
     p.set_defaults(handler=_cmd_bench_perception)
     p = bench_sub.add_parser(
+        "agent",
+        help="frame-to-command latency of the agent in real-time mode",
+        description=(
+            "Run the agent in real-time mode (perception thread, control loop on the wall "
+            "clock) against the simulator stepping at real time in its own thread, for SECONDS; "
+            "print p50/p99 of frame capture → motor command and of the control step. "
+            "Target: ≤ 50 ms p99 with the shipped model."
+        ),
+    )
+    p.add_argument("--scenario", default="late-straight", metavar="NAME|FILE")
+    p.add_argument("--seconds", type=float, default=20.0, help="default 20")
+    p.add_argument("--perception", choices=("model", "noise"), default="model")
+    p.add_argument("--model", type=Path, metavar="PACKAGE", help="default: the shipped model")
+    p.add_argument("--key", type=Path, action="append", metavar="NAME.pub")
+    p.add_argument("--metrics", type=Path, metavar="metrics.json", help="noise mode's source")
+    p.set_defaults(handler=_cmd_bench_agent)
+    p = bench_sub.add_parser(
         "control",
         help="MPC step p50/p99 and its cost gap to the exact nonlinear optimum",
         description=(
@@ -973,6 +990,26 @@ def _cmd_bench_perception(args: argparse.Namespace) -> int:
     if args.export is None:
         raise ValueError("give --export DIR (a folder written by `cropfollow model export`)")
     for line in bench_perception(args.export, args.frames, args.threads):
+        print(line)
+    return 0
+
+
+def _cmd_bench_agent(args: argparse.Namespace) -> int:
+    from sim.closed_loop import DEFAULT_KEY, DEFAULT_METRICS, DEFAULT_MODEL
+    from sim.realtime import bench_agent
+    from sim.scenario import load_scenario
+
+    if args.seconds <= 0:
+        raise ValueError("--seconds must be positive")
+    lines = bench_agent(
+        load_scenario(args.scenario),
+        args.seconds,
+        args.perception,
+        args.model or DEFAULT_MODEL,
+        args.key or [DEFAULT_KEY],
+        args.metrics or DEFAULT_METRICS,
+    )
+    for line in lines:
         print(line)
     return 0
 

@@ -12,7 +12,9 @@ Two clocks drive it (DESIGN.md, "The agent loop"):
   (estimator predict, safety, MPC at ``control_hz``; yaw-rate PID at ``pid_hz``) on the
   hardware's clock.
 
-Either way the estimator predicts at the control rate with v from the wheel encoders and ω
+A control step also runs at once when a perception result has just been fused, so a frame
+reaches the motors after its inference, not after the next 20 Hz slot (DESIGN.md's ≤ 50 ms
+frame-to-command budget). Either way the estimator predicts at the control rate with v from the wheel encoders and ω
 from the gyro (or, without an IMU, from the wheel-speed difference over the effective skid
 track), fuses each perception result at its capture time, and the PID tracks ω = ρ·v.
 """
@@ -154,6 +156,8 @@ class Agent:
     mpc: Mpc = field(init=False)
     pid: YawRatePid = field(init=False)
     control_ms: list[float] = field(init=False, default_factory=list)
+    # capture → the first motor command computed with that frame's result, per fused frame
+    command_latency_ms: list[float] = field(init=False, default_factory=list)
     updates: list[UpdateResult] = field(init=False, default_factory=list)
 
     def __post_init__(self) -> None:
@@ -177,6 +181,8 @@ class Agent:
         self._speed_cmd = 0.0
         self._frames = 0
         self._logged_events = 0
+        self._fused_stamps: list[float] = []  # fused, not yet seen by a control step
+        self._controlled_stamps: list[float] = []  # seen by a control step, not yet commanded
         self._lock = threading.Lock()
         self.last_record: ControlRecord | None = None
 
@@ -239,6 +245,8 @@ class Agent:
         m = Measurement(obs.heading_deg, obs.distance_ratio, obs.sigma_heading_deg, obs.sigma_ratio)
         result = self.estimator.update(m, obs.stamp_s)
         self.updates.append(result)
+        if result.used:
+            self._fused_stamps.append(obs.stamp_s)
         if result.outcome == "gated":
             # the estimator's verdict feeds perception health (a rejected result is unhealthy)
             self.safety.observe_perception(
@@ -255,6 +263,8 @@ class Agent:
     # ---- the control law -----------------------------------------------------------------
     def _control(self, now: float, v: float, omega: float | None) -> ControlRecord:
         t0 = time.perf_counter()
+        self._controlled_stamps += self._fused_stamps
+        self._fused_stamps = []
         dt = max(0.0, now - self._last_predict_s)
         self._last_predict_s = now
         u = ControlInput(v, 0.0 if omega is None else omega)
@@ -292,6 +302,9 @@ class Agent:
     def _pid(self, now: float, omega: float | None) -> None:
         dt = max(0.0, now - self._last_pid_s)
         self._last_pid_s = now
+        if self._controlled_stamps:
+            self.command_latency_ms += [(now - s) * 1e3 for s in self._controlled_stamps]
+            self._controlled_stamps = []
         if self._speed_cmd <= 0.0:
             self.hardware.drive.stop()
             return
@@ -323,8 +336,10 @@ class Agent:
             if obs is not None:
                 self._fuse(obs)
         v, omega = self._yaw_rate()
-        if now + 1e-9 >= self._next_control_s:
+        due = now + 1e-9 >= self._next_control_s
+        if due:
             self._next_control_s += 1.0 / cfg.control_hz
+        if due or self._fused_stamps:  # a fresh result is acted on at once, not at the next slot
             self._control(now, v, omega)
         self._pid(now, omega)
 
@@ -394,8 +409,10 @@ class Agent:
                 now = hw.clock.now()
                 with self._lock:
                     v, omega = self._yaw_rate()
-                    if now + 1e-9 >= self._next_control_s:
+                    due = now + 1e-9 >= self._next_control_s
+                    if due:
                         self._next_control_s = max(self._next_control_s + 1.0 / cfg.control_hz, now)
+                    if due or self._fused_stamps:
                         self._control(now, v, omega)
                     self._pid(now, omega)
                 time.sleep(max(0.0, period - (hw.clock.now() - now)))

@@ -125,63 +125,24 @@ def test_bad_log_is_refused_with_a_message(tmp_path) -> None:
 
 
 def test_real_time_mode_drives_with_threads_on_a_wall_clock(tmp_path) -> None:
-    """The world advances in its own thread at real time; the agent runs its perception and
-    control threads against the world's clock and keeps the robot in the lane."""
-    import threading
-    import time
+    """The world steps at real time in its own thread; the agent runs its perception thread
+    and control loop on the world's clock and keeps the robot in the lane."""
+    from sim.noise_perception import ErrorModel, NoisePerceiver
+    from sim.realtime import run_realtime
 
-    from robot_agent.agent import Agent, AgentConfig, Hardware
-    from sim.noise_perception import NoisePerceiver
-    from sim.world import SimWorld
+    errors = ErrorModel.from_metrics(_metrics(tmp_path))
 
-    world = SimWorld(load_scenario("late-straight"), render_frames=False, frame_events=True)
-    model = ErrorModel_from(tmp_path)
-    lock = threading.Lock()
-    stop = threading.Event()
+    def make(world, lock):
+        noise = NoisePerceiver(world, errors)
 
-    def physics() -> None:
-        t0 = time.monotonic()
-        while not stop.is_set():
+        def run(frame):
             with lock:
-                world.step()
-            time.sleep(max(0.0, t0 + world.t_s - time.monotonic()))
+                return noise(frame)
 
-    class Locked:
-        def __init__(self, port):
-            self.port = port
+        return run
 
-        def __getattr__(self, name):
-            fn = getattr(self.port, name)
-
-            def call(*a, **kw):
-                with lock:
-                    return fn(*a, **kw)
-
-            return call
-
-    hw = Hardware(
-        *(Locked(p) for p in (world.camera, world.imu, world.odometry, world.drive, world.clock))
-    )
-    perceiver = NoisePerceiver(world, model)
-    agent = Agent(hw, lambda f: Locked_call(lock, perceiver, f), AgentConfig())
-    t = threading.Thread(target=physics, daemon=True)
-    t.start()
-    try:
-        agent.run_realtime(3.0)
-    finally:
-        stop.set()
-        t.join(2.0)
-    assert world.distance_m > 1.0 and not world.interventions
-    assert len(agent.control_ms) > 40  # ~20 Hz for 3 s
-    assert agent.safety.state in ("nominal", "slow")
-
-
-def ErrorModel_from(tmp_path):  # noqa: N802 - a fixture-like helper
-    from sim.noise_perception import ErrorModel
-
-    return ErrorModel.from_metrics(_metrics(tmp_path))
-
-
-def Locked_call(lock, fn, frame):  # noqa: N802
-    with lock:
-        return fn(frame)
+    r = run_realtime(load_scenario("late-straight"), make, 3.0, render_frames=False)
+    assert r.world.distance_m > 1.0 and not r.world.interventions
+    assert len(r.agent.control_ms) > 40  # ≥ 20 Hz for 3 s
+    assert r.agent.command_latency_ms  # frames reached the motors
+    assert r.agent.safety.state in ("nominal", "slow")
