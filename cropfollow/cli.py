@@ -530,6 +530,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metrics", type=Path, metavar="metrics.json", help="noise mode's source")
     p.set_defaults(handler=_cmd_bench_agent)
     p = bench_sub.add_parser(
+        "lidar",
+        help="accuracy and speed of the LiDAR baseline's row fit",
+        description=(
+            "Place the robot at COUNT random poses in each scenario's field, scan, fit the rows "
+            "with and without a prior (as the estimator gives it) and print the mean L1 error "
+            "in heading and d against the truth, failures, and milliseconds per fit."
+        ),
+    )
+    p.add_argument("--scenario", action="append", metavar="NAME|FILE", help="(repeatable)")
+    p.add_argument("--count", type=int, default=40, help="poses per scenario (default 40)")
+    p.set_defaults(handler=_cmd_bench_lidar)
+    p = bench_sub.add_parser(
         "control",
         help="MPC step p50/p99 and its cost gap to the exact nonlinear optimum",
         description=(
@@ -1011,6 +1023,17 @@ def _cmd_bench_agent(args: argparse.Namespace) -> int:
     )
     for line in lines:
         print(line)
+    return 0
+
+
+def _cmd_bench_lidar(args: argparse.Namespace) -> int:
+    from sim.lidar_check import lidar_check
+    from sim.scenario import load_scenario
+
+    names = args.scenario or ["late-straight", "late-curved", "late-gaps", "late-weeds-occlusion"]
+    for name in names:
+        for line in lidar_check(load_scenario(name), args.count):
+            print(line)
     return 0
 
 

@@ -43,7 +43,7 @@ PRIOR_OFFSET_WINDOW_M = 0.12  # ... and the left row within this of where it was
 SIGMA_FLOOR_HEADING_DEG = (
     4.0  # measured: late-season fits with a prior err 2.5–4.8° mean L1 (docs/control.md)
 )
-SIGMA_FLOOR_RATIO = 0.06  # ... and 0.045–0.076 in d
+SIGMA_FLOOR_RATIO = 0.06  # ... and 0.03–0.06 in d (mean L1)
 
 
 @dataclass(frozen=True)

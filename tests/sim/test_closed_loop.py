@@ -146,3 +146,10 @@ def test_real_time_mode_drives_with_threads_on_a_wall_clock(tmp_path) -> None:
     assert len(r.agent.control_ms) > 40  # ≥ 20 Hz for 3 s
     assert r.agent.command_latency_ms  # frames reached the motors
     assert r.agent.safety.state in ("nominal", "slow")
+
+
+def test_lidar_check_reports_both_modes() -> None:
+    from sim.lidar_check import lidar_check
+
+    lines = lidar_check(load_scenario("late-straight"), count=4)
+    assert lines[1].startswith("without prior: heading") and lines[2].startswith("with prior")
