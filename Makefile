@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-dev
 DEMO   := out/demo
-MODEL  := models/cropfollow-perception-sim-0.1.cfpkg
+MODEL  := models/cropfollow-perception-sim-0.2.cfpkg
 MODEL_KEY := models/cropfollow-dev.pub
 
 .PHONY: test demo bench lint format clean

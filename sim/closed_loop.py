@@ -41,8 +41,8 @@ MAX_TIME_FACTOR = 4.0  # give up at this multiple of distance / cruise speed
 TRACE_HZ = 10.0  # trajectory samples per second kept for metrics and plots
 ORACLE_SIGMA_HEADING_DEG = 0.5
 ORACLE_SIGMA_RATIO = 0.01
-DEFAULT_METRICS = Path("models/report-sim-0.1/metrics.json")  # the shipped model's errors
-DEFAULT_MODEL = Path("models/cropfollow-perception-sim-0.1.cfpkg")
+DEFAULT_METRICS = Path("models/report-sim-0.2/metrics.json")  # the shipped model's errors
+DEFAULT_MODEL = Path("models/cropfollow-perception-sim-0.2.cfpkg")
 DEFAULT_KEY = Path("models/cropfollow-dev.pub")
 
 
