@@ -218,7 +218,18 @@ def run_eval(
                 "m_per_intervention_95": [dist / hi, dist / lo if lo > 0 else math.inf],
                 "target_m": TARGET_M_PER_INTERVENTION,
             }
-            met = headline["m_per_intervention"] >= TARGET_M_PER_INTERVENTION
+            low = headline["m_per_intervention_95"][0]
+            if low >= TARGET_M_PER_INTERVENTION:
+                verdict = "**shown**: the interval's lower bound is above it"
+            elif headline["m_per_intervention"] >= TARGET_M_PER_INTERVENTION:
+                verdict = (
+                    "**not yet shown**: the point estimate meets it but the lower bound does not "
+                    f"(it would take ≥ {TARGET_M_PER_INTERVENTION * 3.689:,.0f} m without an "
+                    "intervention)"
+                )
+            else:
+                verdict = "**missed**"
+            headline["verdict"] = verdict.replace("*", "")
             lines += [
                 "## Headline",
                 "",
@@ -226,8 +237,7 @@ def run_eval(
                 f"{_fmt_m(headline['m_per_intervention'])} m per intervention "
                 f"(95%: {_fmt_m(headline['m_per_intervention_95'][0])}–"
                 f"{_fmt_m(headline['m_per_intervention_95'][1])}); target ≥ "
-                f"{TARGET_M_PER_INTERVENTION:,.0f} m: **{'met' if met else 'not shown'}** "
-                "(a claim of ≥ 2 km needs a lower interval bound above it, so enough distance).",
+                f"{TARGET_M_PER_INTERVENTION:,.0f} m: {verdict}.",
                 "",
             ]
     plots = sorted((report / "trajectories").glob("*.png"))
