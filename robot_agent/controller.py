@@ -199,8 +199,8 @@ class _CvxpyQp:
 
 class _OsqpQp:
     """The same QP condensed by hand, ½ρᵀPρ + qᵀρ with box bounds, set up in OSQP once and
-    updated in place: cvxpy's per-solve overhead (about 2.4 ms measured, see docs/control.md)
-    would alone break the 5 ms budget once linearisation takes two iterations."""
+    updated in place: with cvxpy's per-solve overhead a step takes p50 6.2 ms (`cropfollow
+    bench control --backend cvxpy`), beyond the 5 ms budget; this backend p50 0.47 ms."""
 
     def __init__(self, config: MpcConfig) -> None:
         import osqp

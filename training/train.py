@@ -45,8 +45,9 @@ PRECISIONS = ("auto", "fp32", "bf16")
 
 
 def cpu_has_bf16() -> bool:
-    """True where oneDNN runs bf16 natively (AVX512-BF16 or AMX): about 2x faster training on
-    this project's CPU (see docs/perception.md); elsewhere bf16 is emulated and slower."""
+    """True where oneDNN runs bf16 natively (AVX512-BF16 or AMX): faster training on this
+    project's CPU (`cropfollow bench train` measures by how much); elsewhere bf16 is
+    emulated and slower."""
     try:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
