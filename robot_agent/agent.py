@@ -53,10 +53,10 @@ from robot_agent.lidar_rows import RowPrior, fit_rows
 from robot_agent.run_log import RunLog
 from robot_agent.safety import Safety, SafetyConfig, SafetyDecision
 
-CRUISE_SPEED_MPS = 0.6  # the paper's field trials ran at about this speed
+CRUISE_SPEED_MPS = 0.6  # issue 5's target speed; the paper's speed study starts here
 CONTROL_HZ = 20.0  # DESIGN.md: control at 20 Hz
 PID_HZ = 100.0  # the gyro's rate
-PERCEPTION_LATENCY_S = 0.03  # lock-step: capture → result (INT8 p50 ≈ 12 ms + frame transfer)
+PERCEPTION_LATENCY_S = 0.03  # lock-step: capture → result (`cropfollow bench perception`: INT8 p50 7.4 ms, p95 11.4 ms; plus frame transfer and margin)
 EFFECTIVE_TRACK_M = 0.39  # skid-steer effective track of TerraSentia (1.5 × 0.26 m geometric)
 LIDAR_FORWARD_M = 0.2  # scanner ahead of the body centre
 

@@ -328,7 +328,7 @@ def exact_optimum(
 
 
 # ---- low level: yaw-rate PID ------------------------------------------------------------
-YAW_KP = 0.8  # tuned on the simulator's skid-steer (actuator lag, slip); see docs/control.md
+YAW_KP = 0.8  # for a skid-steer with ~0.12 s yaw lag and ~10% yaw slip (the simulator's body)
 YAW_KI = 2.0  # [1/s]
 YAW_KD = 0.0
 YAW_RATE_LIMIT_RADPS = 1.5  # the drive's command range
