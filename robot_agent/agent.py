@@ -32,6 +32,7 @@ import numpy as np
 
 from robot_agent.controller import Mpc, MpcConfig, ReferenceLine, YawRatePid
 from robot_agent.estimator import (
+    GATED,
     ControlInput,
     Estimator,
     EstimatorConfig,
@@ -51,7 +52,7 @@ from robot_agent.hardware import (
 )
 from robot_agent.lidar_rows import RowPrior, fit_rows
 from robot_agent.run_log import RunLog
-from robot_agent.safety import Safety, SafetyConfig, SafetyDecision
+from robot_agent.safety import Safety, SafetyConfig, SafetyDecision, output_problem
 
 CRUISE_SPEED_MPS = 0.6  # issue 5's target speed; the paper's speed study starts here
 CONTROL_HZ = 20.0  # DESIGN.md: control at 20 Hz
@@ -235,30 +236,21 @@ class Agent:
         )
 
     def _fuse(self, obs: Observation) -> None:
-        problem = self.safety.observe_perception(
-            obs.stamp_s, obs.heading_deg, obs.distance_ratio, obs.sigma_heading_deg, obs.sigma_ratio
+        values = (obs.heading_deg, obs.distance_ratio, obs.sigma_heading_deg, obs.sigma_ratio)
+        problem = output_problem(*values)
+        result = None
+        if problem is None:
+            m = Measurement(*values)
+            result = self.estimator.update(m, obs.stamp_s)
+            self.updates.append(result)
+            if result.used:
+                self._fused_stamps.append(obs.stamp_s)
+        # one health record per result, with the estimator's verdict (a rejected one is unhealthy)
+        self.safety.observe_perception(
+            obs.stamp_s, *values, gated=result is not None and result.outcome == GATED
         )
-        if problem is not None:
-            if self.log is not None:
-                self.log.perception(obs, None, problem)
-            return
-        m = Measurement(obs.heading_deg, obs.distance_ratio, obs.sigma_heading_deg, obs.sigma_ratio)
-        result = self.estimator.update(m, obs.stamp_s)
-        self.updates.append(result)
-        if result.used:
-            self._fused_stamps.append(obs.stamp_s)
-        if result.outcome == "gated":
-            # the estimator's verdict feeds perception health (a rejected result is unhealthy)
-            self.safety.observe_perception(
-                obs.stamp_s,
-                obs.heading_deg,
-                obs.distance_ratio,
-                obs.sigma_heading_deg,
-                obs.sigma_ratio,
-                gated=True,
-            )
         if self.log is not None:
-            self.log.perception(obs, result, None)
+            self.log.perception(obs, result, problem)
 
     # ---- the control law -----------------------------------------------------------------
     def _control(self, now: float, v: float, omega: float | None) -> ControlRecord:

@@ -34,12 +34,11 @@ def lidar_check(scenario: Scenario, count: int = 40, seed: int = 0) -> list[str]
             left, right = float(f.row_offset(f.left_row, s)), float(f.row_offset(f.right_row, s))
             e = left - d * (left - right)
             x, y, hh = f.centre.at(s)
-            world.body.place(
+            world.place_body(
                 float(x - e * math.sin(hh)),
                 float(y + e * math.cos(hh)),
                 float(hh) + math.radians(h),
             )
-            world._s_m = s  # the scan looks up obstacles near the robot's arc length
             scan = world.scan()
             prior = (
                 RowPrior(

@@ -270,6 +270,12 @@ class SimWorld:
         self.interventions.append(Intervention(self.t_s, s, cause, st.x_m, st.y_m))
         self.place_in_lane(s)
 
+    def place_body(self, x_m: float, y_m: float, yaw_rad: float) -> None:
+        """Put the robot down at a world pose, standing, and look up where that is along the
+        row (for tools that sample poses; a run's interventions use ``place_in_lane``)."""
+        self.body.place(x_m, y_m, yaw_rad)
+        self._s_m = self.lane_position()[0]
+
     def place_in_lane(self, s_m: float) -> None:
         """Put the robot down in the lane centre at arc length s, along the row, standing."""
         f = self.field
