@@ -15,7 +15,7 @@ $(BIN)/python:
 
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,sim,train]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,server,sim,train]'
 	touch $@
 
 test: $(STAMP)  ## the tests (CPU, seconds each); slow ones are left to `make bench`

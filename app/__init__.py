@@ -1,4 +1,1 @@
-"""The fleet server: FastAPI app, SQLite storage, auth, robot link, metrics, registry.
-
-Imports ``cropfollow`` only; never robot_agent, torch or sim (DESIGN.md). Built in issue 6.
-"""
+"""The fleet server: FastAPI over SQLite (DESIGN.md, "The fleet server")."""

@@ -28,6 +28,8 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from cropfollow.preprocess import InputSpec
+
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 SIGNATURE = "manifest.sig"
@@ -248,3 +250,38 @@ def open_package(data: bytes | Path, trusted: list[Ed25519PublicKey]) -> Package
         if manifest.network not in files:
             raise PackageError(f"the manifest's network {manifest.network!r} is not in the package")
     return Package(manifest, files)
+
+
+REQUIRED_OUTPUTS = ("heading_deg", "distance_ratio")  # what the estimator needs
+
+
+def check_network(package: Package, session: Any) -> InputSpec:
+    """Refuse a network that does not take the manifest's input or lacks its outputs.
+
+    ``session`` is an onnxruntime InferenceSession (duck-typed: this module does not import
+    onnxruntime), so the robot and the server refuse a package for the same reasons.
+    """
+    m = package.manifest
+    try:
+        spec = InputSpec.from_dict(m.input)
+    except (ValueError, TypeError) as exc:
+        raise PackageError(f"the manifest's input is not usable: {exc}") from exc
+    inputs = session.get_inputs()
+    if len(inputs) != 1 or inputs[0].name != m.input_name:
+        raise PackageError(
+            f"the network's input is {[i.name for i in inputs]}, the manifest declares {m.input_name!r}"
+        )
+    shape = inputs[0].shape
+    want = [3, spec.height, spec.width]
+    if len(shape) != 4 or [int(s) if isinstance(s, int) else s for s in shape[1:]] != want:
+        raise PackageError(
+            f"the network takes input of shape {shape}, the manifest declares (N, {', '.join(map(str, want))})"
+        )
+    names = {o.name for o in session.get_outputs()}
+    declared = {o.name for o in m.outputs}
+    missing = (declared | set(REQUIRED_OUTPUTS)) - names
+    if missing:
+        raise PackageError(
+            f"the network lacks the output(s) {', '.join(sorted(missing))} that the manifest declares"
+        )
+    return spec

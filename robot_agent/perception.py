@@ -18,11 +18,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cropfollow.modelpack import Package, PackageError, load_public_key, open_package
-from cropfollow.preprocess import InputSpec, prepare
+from cropfollow.modelpack import (
+    Package,
+    PackageError,
+    check_network,
+    load_public_key,
+    open_package,
+)
+from cropfollow.preprocess import prepare
 
 DEFAULT_THREADS = 2  # the robot's NUC-class CPU; the paper's ran the model at about 20 FPS
-REQUIRED_OUTPUTS = ("heading_deg", "distance_ratio")
 
 
 @dataclass(frozen=True)
@@ -48,34 +53,6 @@ def make_session(network: bytes, threads: int = DEFAULT_THREADS) -> Any:
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")
     return ort.InferenceSession(network, so, providers=["CPUExecutionProvider"])
-
-
-def check_network(package: Package, session: Any) -> InputSpec:
-    """Refuse a network that does not take the manifest's input or lacks its outputs."""
-    m = package.manifest
-    try:
-        spec = InputSpec.from_dict(m.input)
-    except (ValueError, TypeError) as exc:
-        raise PackageError(f"the manifest's input is not usable: {exc}") from exc
-    inputs = session.get_inputs()
-    if len(inputs) != 1 or inputs[0].name != m.input_name:
-        raise PackageError(
-            f"the network's input is {[i.name for i in inputs]}, the manifest declares {m.input_name!r}"
-        )
-    shape = inputs[0].shape
-    want = [3, spec.height, spec.width]
-    if len(shape) != 4 or [int(s) if isinstance(s, int) else s for s in shape[1:]] != want:
-        raise PackageError(
-            f"the network takes input of shape {shape}, the manifest declares (N, {', '.join(map(str, want))})"
-        )
-    names = {o.name for o in session.get_outputs()}
-    declared = {o.name for o in m.outputs}
-    missing = (declared | set(REQUIRED_OUTPUTS)) - names
-    if missing:
-        raise PackageError(
-            f"the network lacks the output(s) {', '.join(sorted(missing))} that the manifest declares"
-        )
-    return spec
 
 
 class Perception:

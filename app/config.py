@@ -1,0 +1,65 @@
+"""Server settings, read from ``CROPFOLLOW_*`` environment variables (or a ``.env`` file)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEV_SECRET = "dev-insecure-secret"  # accepted only with dev_mode on
+PLACEHOLDERS = {"", "changeme", "change-me", "secret", "placeholder", "todo", DEV_SECRET}
+MIN_SECRET_CHARS = 32  # 32 characters of a token_urlsafe secret carry ~190 bits
+
+
+class SettingsError(ValueError):
+    """Settings that must not be run with; the message says which and how to fix it."""
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CROPFOLLOW_", env_file=".env", extra="ignore")
+
+    db: Path = Field(default=Path("cropfollow.db"), description="the SQLite database file")
+    data_dir: Path | None = Field(
+        default=None, description="where model packages are kept (default: beside the database)"
+    )
+    trusted_keys: list[Path] = Field(
+        default_factory=list,
+        description="model-signing public keys (PEM files) whose packages may be uploaded",
+    )
+    secret: str = Field(
+        default=DEV_SECRET,
+        description="keys the hashes of access tokens and robot keys; keep it secret",
+    )
+    dev_mode: bool = Field(default=False, description="allow the development secret")
+    token_ttl_s: int = Field(default=12 * 3600, ge=60, description="access-token lifetime")
+    stale_after_s: float = Field(default=10.0, gt=0, description="robot seen within: online")
+    offline_after_s: float = Field(default=60.0, gt=0, description="robot unseen longer: offline")
+    max_upload_bytes: int = Field(default=200 * 1024 * 1024, ge=1024)
+
+    @model_validator(mode="after")
+    def _check(self) -> Settings:
+        if not self.dev_mode and (
+            self.secret.strip().lower() in PLACEHOLDERS or len(self.secret) < MIN_SECRET_CHARS
+        ):
+            raise SettingsError(
+                "CROPFOLLOW_SECRET is unset or a placeholder; set it to a long random value, "
+                'e.g. `export CROPFOLLOW_SECRET=$(python -c "import secrets; '
+                'print(secrets.token_urlsafe(32))")`, or set CROPFOLLOW_DEV_MODE=1 on a laptop'
+            )
+        if self.offline_after_s <= self.stale_after_s:
+            raise SettingsError(
+                f"CROPFOLLOW_OFFLINE_AFTER_S ({self.offline_after_s}) must exceed "
+                f"CROPFOLLOW_STALE_AFTER_S ({self.stale_after_s})"
+            )
+        for key in self.trusted_keys:
+            if not key.is_file():
+                raise SettingsError(
+                    f"trusted key {key} (CROPFOLLOW_TRUSTED_KEYS) does not exist; give the path "
+                    "of a public key made by `cropfollow keys generate`"
+                )
+        return self
+
+    @property
+    def models_dir(self) -> Path:
+        return (self.data_dir or self.db.resolve().parent / "models").resolve()

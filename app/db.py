@@ -1,0 +1,103 @@
+"""SQLite in WAL mode: one writer connection behind a lock, a fresh reader per request.
+
+WAL lets readers run beside the single writer; ``synchronous=NORMAL`` keeps a commit to an
+append to the WAL (durable across a process crash, which is what an at-least-once link
+needs; an OS crash may lose the last commits, which robots resend because they were never
+acknowledged — an ack is sent only after its commit).
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from datetime import UTC, datetime
+from pathlib import Path
+
+import sqlite_utils
+
+from migrations import migrations
+
+BUSY_TIMEOUT_MS = 5000  # a reader waits this long for a checkpoint rather than failing
+
+
+def now_utc() -> str:
+    return iso_utc(datetime.now(UTC))
+
+
+def iso_utc(t: datetime) -> str:
+    """One text form for every stored time, so that text order is time order."""
+    return t.astimezone(UTC).isoformat(timespec="milliseconds")
+
+
+def connect(path: Path) -> sqlite3.Connection:
+    conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=5.0)
+    conn.row_factory = sqlite3.Row
+    conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+    conn.execute("PRAGMA journal_mode = WAL")
+    conn.execute("PRAGMA synchronous = NORMAL")
+    conn.execute("PRAGMA foreign_keys = ON")
+    return conn
+
+
+def pending_migrations(path: Path) -> list[str]:
+    db = sqlite_utils.Database(connect(path))
+    try:
+        return [m.name for m in migrations().pending(db)]
+    finally:
+        db.conn.close()
+
+
+def migrate(path: Path, stop_before: str | None = None) -> list[str]:
+    """Apply pending migrations (each in its own transaction); return the names applied."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    conn = connect(path)
+    db = sqlite_utils.Database(conn)
+    try:
+        before = pending_migrations(path)
+        migrations().apply(db, stop_before=stop_before)
+        after = set(pending_migrations(path))
+        return [name for name in before if name not in after]
+    finally:
+        conn.close()
+
+
+class Database:
+    """The server's database: ``write()`` for the one writer, ``read()`` for readers."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._writer = connect(path)
+        self._lock = threading.Lock()
+
+    @contextmanager
+    def write(self) -> Iterator[sqlite3.Connection]:
+        """One transaction on the writer connection; rolled back if the block raises."""
+        with self._lock:
+            self._writer.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._writer
+            except BaseException:
+                self._writer.execute("ROLLBACK")
+                raise
+            self._writer.execute("COMMIT")
+
+    @contextmanager
+    def read(self) -> Iterator[sqlite3.Connection]:
+        conn = connect(self.path)
+        try:
+            yield conn
+        finally:
+            conn.close()
+
+    def close(self) -> None:
+        with self._lock:
+            self._writer.close()
+
+
+def iso_param(t: datetime | None) -> str | None:
+    """A query's time bound in the stored form (a naive time is taken as UTC)."""
+    if t is None:
+        return None
+    return iso_utc(t if t.tzinfo else t.replace(tzinfo=UTC))

@@ -1,0 +1,53 @@
+"""``limit`` / ``offset`` for every list endpoint, and the page they answer with."""
+
+from __future__ import annotations
+
+import sqlite3
+from typing import Annotated, Any
+
+from fastapi import Depends, Query
+from pydantic import BaseModel
+
+MAX_LIMIT = 500
+
+
+class PageParams(BaseModel):
+    limit: int
+    offset: int
+
+
+def page_params(
+    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT, description="items per page")] = 100,
+    offset: Annotated[int, Query(ge=0, description="items to skip")] = 0,
+) -> PageParams:
+    return PageParams(limit=limit, offset=offset)
+
+
+Paging = Annotated[PageParams, Depends(page_params)]
+
+
+def page(
+    conn: sqlite3.Connection,
+    table_sql: str,
+    where: list[str],
+    args: list[Any],
+    order: str,
+    paging: PageParams,
+    columns: str = "*",
+) -> dict[str, Any]:
+    """One page of ``SELECT columns FROM table_sql WHERE … ORDER BY order`` and the total."""
+    clause = " AND ".join(where) if where else "1 = 1"
+    total = conn.execute(f"SELECT COUNT(*) FROM {table_sql} WHERE {clause}", args).fetchone()[0]
+    rows = conn.execute(
+        f"SELECT {columns} FROM {table_sql} WHERE {clause} ORDER BY {order} LIMIT ? OFFSET ?",
+        [*args, paging.limit, paging.offset],
+    ).fetchall()
+    return {"items": [dict(r) for r in rows], "total": total, "limit": paging.limit,
+            "offset": paging.offset}
+
+
+def filters(*conditions: tuple[str, Any]) -> tuple[list[str], list[Any]]:
+    """``("robot_id = ?", value)`` pairs → WHERE terms and arguments, skipping None values."""
+    where = [sql for sql, value in conditions if value is not None]
+    args = [value for _, value in conditions if value is not None]
+    return where, args

@@ -1,0 +1,118 @@
+"""Model registry: upload (verified), list, download with HTTP Range, aliases with history."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.responses import FileResponse
+from pydantic import BaseModel, ConfigDict
+
+from app.deps import Admin, Anyone, Config, Db, Viewer, audit, not_found
+from app.pagination import Paging, page
+from app.services import registry
+
+router = APIRouter(tags=["models"])
+
+
+class AliasMove(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    version: str
+
+
+@router.get("/models")
+def list_models(db: Db, who: Viewer, paging: Paging) -> dict[str, Any]:
+    with db.read() as conn:
+        result = page(conn, "models", [], [], "uploaded_utc DESC", paging)
+    result["items"] = [registry.public(r) for r in result["items"]]  # type: ignore[arg-type]
+    return result
+
+
+@router.post(
+    "/models", status_code=201,
+    openapi_extra={"requestBody": {"required": True, "content": {
+        "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}},
+)
+async def upload_model(request: Request, db: Db, who: Admin, settings: Config) -> dict[str, Any]:
+    """Upload a package made by `cropfollow model pack` as the request body.
+
+    Refused (422, saying why) when the signature is not from a trusted key, a checksum is
+    wrong, the manifest is incomplete, or the network does not run on its declared input;
+    409 when the version exists with other contents (versions are immutable)."""
+    data = bytearray()
+    async for chunk in request.stream():
+        data += chunk
+        if len(data) > settings.max_upload_bytes:
+            raise HTTPException(413, f"a package may be at most {settings.max_upload_bytes} bytes")
+    from starlette.concurrency import run_in_threadpool
+
+    try:
+        package = await run_in_threadpool(registry.verify, bytes(data), settings.trusted_keys)
+    except registry.RegistryError as exc:
+        raise HTTPException(exc.status, str(exc)) from exc
+
+    def keep() -> tuple[dict[str, Any], bool]:
+        with db.write() as conn:
+            row, created = registry.store(conn, settings.models_dir, bytes(data), package, who.label)
+            if created:
+                audit(conn, who, "model.upload", f"model:{row['version']}", sha256=row["sha256"])
+            return row, created
+
+    try:
+        row, created = await run_in_threadpool(keep)
+    except registry.RegistryError as exc:
+        raise HTTPException(exc.status, str(exc)) from exc
+    return {**row, "created": created}
+
+
+@router.get("/models/{version}")
+def get_model(version: str, db: Db, who: Viewer) -> dict[str, Any]:
+    with db.read() as conn:
+        row = conn.execute("SELECT * FROM models WHERE version = ?", (version,)).fetchone()
+    if row is None:
+        raise not_found(f"model version {version}")
+    return registry.public(row)
+
+
+@router.get("/models/{version}/download", response_class=FileResponse)
+def download_model(version: str, db: Db, who: Anyone, settings: Config) -> FileResponse:
+    """The package file; supports HTTP Range, so a robot resumes an interrupted download."""
+    with db.read() as conn:
+        row = conn.execute("SELECT file, sha256 FROM models WHERE version = ?", (version,)).fetchone()
+    if row is None:
+        raise not_found(f"model version {version}")
+    path = settings.models_dir / row["file"]
+    if not path.is_file():
+        raise HTTPException(500, f"the stored file of {version} is missing from {settings.models_dir}")
+    return FileResponse(
+        path, media_type="application/octet-stream", filename=f"cropfollow-{version}.cfpkg",
+        headers={"ETag": f'"{row["sha256"]}"'},
+    )
+
+
+@router.get("/aliases")
+def list_aliases(db: Db, who: Viewer) -> list[dict[str, Any]]:
+    with db.read() as conn:
+        return [dict(r) for r in conn.execute("SELECT * FROM aliases ORDER BY alias")]
+
+
+@router.put("/aliases/{alias}")
+def move_alias(
+    alias: Literal["stable", "canary"], body: AliasMove, db: Db, who: Admin, request: Request
+) -> dict[str, Any]:
+    with db.write() as conn:
+        try:
+            moved = registry.move_alias(conn, alias, body.version, who.label)
+        except registry.RegistryError as exc:
+            raise HTTPException(exc.status, str(exc)) from exc
+        audit(conn, who, "alias.move", f"alias:{alias}", version=body.version,
+              previous=moved["previous"])
+    return moved
+
+
+@router.get("/aliases/{alias}/history")
+def alias_history(
+    alias: Literal["stable", "canary"], db: Db, who: Viewer, paging: Paging
+) -> dict[str, Any]:
+    with db.read() as conn:
+        return page(conn, "alias_history", ["alias = ?"], [alias], "id DESC", paging)

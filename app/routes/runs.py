@@ -1,0 +1,133 @@
+"""Runs (started from a tablet, ended by the robot) and interventions."""
+
+from __future__ import annotations
+
+import uuid
+from datetime import datetime
+from typing import Any, Literal
+
+from fastapi import APIRouter, HTTPException, Request, status
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.db import iso_param, now_utc
+from app.deps import Agronomist, Db, Viewer, audit, not_found
+from app.pagination import Paging, filters, page
+from app.routes.robots import robot_row, send
+from app.services import commands
+from cropfollow.messages import InterventionCause, StartRunArgs
+
+router = APIRouter(tags=["runs"])
+
+
+class RunCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    field_id: int
+    row: str = Field(min_length=1, max_length=100)
+    speed_mps: float = Field(gt=0, le=2.0)
+    growth_stage: Literal["early", "late"]
+    system: str = Field(default="cropfollow", min_length=1, max_length=100)
+
+
+class InterventionCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    distance_along_row_m: float = Field(ge=0)
+    cause: InterventionCause = "operator"
+    note: str = Field(default="", max_length=2000)
+
+
+@router.post("/robots/{robot_id}/runs", status_code=201)
+def start_run(
+    robot_id: int, body: RunCreate, request: Request, db: Db, who: Agronomist
+) -> dict[str, Any]:
+    """Record a run and send the robot ``start_run``; the robot ends it (run_ended)."""
+    with db.write() as conn:
+        robot = robot_row(conn, robot_id)
+        if conn.execute("SELECT 1 FROM fields WHERE id = ?", (body.field_id,)).fetchone() is None:
+            raise HTTPException(422, f"field {body.field_id} does not exist; add it first")
+        if robot["estop"]:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"robot {robot['name']} is e-stopped; reset the e-stop before starting a run",
+            )
+        active = conn.execute(
+            "SELECT id FROM runs WHERE robot_id = ? AND ended_utc IS NULL", (robot_id,)
+        ).fetchone()
+        if active is not None:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"robot {robot['name']} is on run {active['id']}; stop it first",
+            )
+        run_id = uuid.uuid4().hex
+        conn.execute(
+            "INSERT INTO runs (id, robot_id, field_id, row, growth_stage, system, speed_mps, "
+            "model_version, started_utc, started_by) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (run_id, robot_id, body.field_id, body.row, body.growth_stage, body.system,
+             body.speed_mps, robot["model_version"], now_utc(), who.label),
+        )
+        args = StartRunArgs(run_id=run_id, **body.model_dump()).model_dump()
+        cmd = commands.issue(conn, robot_id, "start_run", args, who.label)
+        audit(conn, who, "run.start", f"robot:{robot['name']}", run_id=run_id, command_id=cmd["id"])
+        run = dict(conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone())
+    send(request, robot_id, ("commands", cmd), ("runs", run))
+    return {**run, "command": cmd}
+
+
+@router.get("/runs")
+def list_runs(
+    db: Db, who: Viewer, paging: Paging,
+    robot_id: int | None = None, field_id: int | None = None, model_version: str | None = None,
+    growth_stage: Literal["early", "late"] | None = None,
+    since: datetime | None = None, until: datetime | None = None,
+) -> dict[str, Any]:
+    with db.read() as conn:
+        where, args = filters(
+            ("robot_id = ?", robot_id), ("field_id = ?", field_id),
+            ("model_version = ?", model_version), ("growth_stage = ?", growth_stage),
+            ("started_utc >= ?", iso_param(since)), ("started_utc < ?", iso_param(until)),
+        )
+        return page(conn, "runs", where, args, "started_utc DESC", paging)
+
+
+@router.get("/runs/{run_id}")
+def get_run(run_id: str, db: Db, who: Viewer) -> dict[str, Any]:
+    with db.read() as conn:
+        row = conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
+        if row is None:
+            raise not_found(f"run {run_id}")
+        n = conn.execute("SELECT COUNT(*) FROM interventions WHERE run_id = ?", (run_id,)).fetchone()[0]
+    return {**dict(row), "interventions": n}
+
+
+@router.post("/runs/{run_id}/interventions", status_code=201)
+def log_intervention(
+    run_id: str, body: InterventionCreate, request: Request, db: Db, who: Agronomist
+) -> dict[str, Any]:
+    """An intervention logged by a person at the field edge."""
+    with db.write() as conn:
+        run = conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
+        if run is None:
+            raise not_found(f"run {run_id}")
+        cur = conn.execute(
+            "INSERT INTO interventions (run_id, robot_id, distance_along_row_m, time_utc, cause, "
+            "initiated_by, model_version, note) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (run_id, run["robot_id"], body.distance_along_row_m, now_utc(), body.cause,
+             who.label, run["model_version"], body.note),
+        )
+        audit(conn, who, "intervention.log", f"run:{run_id}", cause=body.cause)
+        row = dict(conn.execute("SELECT * FROM interventions WHERE id = ?", (cur.lastrowid,)).fetchone())
+    request.app.state.broker.publish("interventions", row)
+    return row
+
+
+@router.get("/interventions")
+def list_interventions(
+    db: Db, who: Viewer, paging: Paging,
+    run_id: str | None = None, robot_id: int | None = None, model_version: str | None = None,
+    since: datetime | None = None, until: datetime | None = None,
+) -> dict[str, Any]:
+    with db.read() as conn:
+        where, args = filters(
+            ("run_id = ?", run_id), ("robot_id = ?", robot_id), ("model_version = ?", model_version),
+            ("time_utc >= ?", iso_param(since)), ("time_utc < ?", iso_param(until)),
+        )
+        return page(conn, "interventions", where, args, "time_utc DESC", paging)

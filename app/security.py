@@ -1,0 +1,58 @@
+"""Passwords (argon2id), access tokens and robot keys.
+
+Passwords are chosen by people and so may be weak: argon2id, the memory-hard hash, through
+argon2-cffi. Tokens and robot keys are 256-bit random strings made here, so a fast keyed hash
+(HMAC-SHA256 with the server secret) is enough at rest and keeps the robot link's
+authentication cheap; a stolen database alone cannot be used to forge either.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+
+from argon2 import PasswordHasher
+from argon2.exceptions import InvalidHashError, VerificationError
+
+ROLES = ("viewer", "agronomist", "admin")  # each role may do what the ones before it may
+TOKEN_PREFIX = "cft_"
+ROBOT_KEY_PREFIX = "cfr_"
+MIN_PASSWORD_CHARS = 10
+
+
+def role_rank(role: str) -> int:
+    return ROLES.index(role)
+
+
+def hash_password(password: str) -> str:
+    if len(password) < MIN_PASSWORD_CHARS:
+        raise ValueError(f"a password needs at least {MIN_PASSWORD_CHARS} characters")
+    return PasswordHasher().hash(password)
+
+
+def verify_password(stored_hash: str, password: str) -> bool:
+    try:
+        return PasswordHasher().verify(stored_hash, password)
+    except (VerificationError, InvalidHashError):
+        return False
+
+
+def keyed_hash(secret: str, value: str) -> str:
+    return hmac.new(secret.encode(), value.encode(), hashlib.sha256).hexdigest()
+
+
+def new_token() -> str:
+    return TOKEN_PREFIX + secrets.token_urlsafe(32)
+
+
+def new_robot_key(robot_id: int) -> str:
+    """``cfr_<robot id>_<secret>``: the id lets a request name its robot before the check."""
+    return f"{ROBOT_KEY_PREFIX}{robot_id}_{secrets.token_urlsafe(32)}"
+
+
+def robot_id_of_key(key: str) -> int | None:
+    if not key.startswith(ROBOT_KEY_PREFIX):
+        return None
+    head, _, rest = key[len(ROBOT_KEY_PREFIX) :].partition("_")
+    return int(head) if head.isdigit() and rest else None

@@ -1,0 +1,1 @@
+"""What the routes call: ingest, commands, metrics, the model registry, rollouts, live streams."""

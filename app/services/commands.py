@@ -1,0 +1,79 @@
+"""Commands down to a robot: queued here, sent over its link, acknowledged by the robot.
+
+A command's state only moves forward (queued → sent → received → done | failed | rejected),
+so a late or repeated acknowledgement never undoes a later one.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import uuid
+from typing import Any
+
+from app.db import now_utc
+
+ORDER = {"queued": 0, "sent": 1, "received": 2, "done": 3, "failed": 3, "rejected": 3, "cancelled": 3}
+OPEN_STATES = ("queued", "sent", "received")
+
+
+def issue(
+    conn: sqlite3.Connection, robot_id: int, name: str, args: dict[str, Any], who: str
+) -> dict[str, Any]:
+    now = now_utc()
+    cid = uuid.uuid4().hex
+    conn.execute(
+        "INSERT INTO commands (id, robot_id, name, args, state, issued_by, created_utc, "
+        "updated_utc) VALUES (?, ?, ?, ?, 'queued', ?, ?, ?)",
+        (cid, robot_id, name, json.dumps(args), who, now, now),
+    )
+    return get(conn, cid)  # type: ignore[return-value]
+
+
+def public(row: sqlite3.Row) -> dict[str, Any]:
+    d = dict(row)
+    d["args"] = json.loads(d["args"])
+    return d
+
+
+def get(conn: sqlite3.Connection, command_id: str) -> dict[str, Any] | None:
+    row = conn.execute("SELECT * FROM commands WHERE id = ?", (command_id,)).fetchone()
+    return public(row) if row else None
+
+
+def to_send(conn: sqlite3.Connection, robot_id: int) -> list[dict[str, Any]]:
+    """Queued commands, and sent ones never acknowledged (the robot dedupes by id).
+
+    An e-stop goes first whatever its age."""
+    rows = conn.execute(
+        "SELECT * FROM commands WHERE robot_id = ? AND state IN ('queued', 'sent') "
+        "ORDER BY name != 'estop', created_utc",
+        (robot_id,),
+    ).fetchall()
+    return [public(r) for r in rows]
+
+
+def set_state(
+    conn: sqlite3.Connection, command_id: str, state: str, detail: str = "",
+    robot_id: int | None = None,
+) -> dict[str, Any] | None:
+    """Move a command forward; returns it when it moved, None when the move was stale."""
+    row = conn.execute("SELECT * FROM commands WHERE id = ?", (command_id,)).fetchone()
+    if row is None or (robot_id is not None and row["robot_id"] != robot_id):
+        return None
+    if ORDER[state] <= ORDER[row["state"]]:
+        return None
+    conn.execute(
+        "UPDATE commands SET state = ?, detail = ?, updated_utc = ? WHERE id = ?",
+        (state, detail or row["detail"], now_utc(), command_id),
+    )
+    return get(conn, command_id)
+
+
+def cancel_open(conn: sqlite3.Connection, robot_id: int, name: str, reason: str) -> int:
+    cur = conn.execute(
+        "UPDATE commands SET state = 'cancelled', detail = ?, updated_utc = ? "
+        "WHERE robot_id = ? AND name = ? AND state = 'queued'",
+        (reason, now_utc(), robot_id, name),
+    )
+    return cur.rowcount

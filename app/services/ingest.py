@@ -1,0 +1,148 @@
+"""Robot messages into the database, each sequence number stored exactly once.
+
+A batch is one transaction: for every envelope the (robot, seq) pair goes into ``received``
+with INSERT OR IGNORE; only when it is new is the body applied. The caller acknowledges the
+batch after the commit, so a crash before it means the robot resends and the dedupe drops
+what had been stored — at-least-once delivery, exactly-once storage.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from dataclasses import dataclass, field
+from typing import Any
+
+from app.db import Database, iso_utc, now_utc
+from app.services import commands, rollouts
+from cropfollow.messages import (
+    CommandAckBody,
+    Envelope,
+    EventBody,
+    InterventionBody,
+    RunEndedBody,
+    StatusBody,
+    TelemetryBody,
+)
+
+TELEMETRY_COLUMNS = (
+    "run_id", "distance_along_row_m", "speed_mps", "heading_deg", "distance_ratio",
+    "sigma_heading_deg", "sigma_ratio", "yaw_rate_dps", "safety",
+)  # fmt: skip
+STATUS_COLUMNS = (
+    "mode", "run_id", "distance_along_row_m", "battery_pct", "estop", "model_version",
+    "target_model_version", "model_healthy", "agent_version", "outbox_depth",
+)  # fmt: skip
+
+
+@dataclass
+class IngestResult:
+    up_to_seq: int
+    stored: int
+    duplicates: int
+    published: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
+    wake: list[int] = field(default_factory=list)
+
+
+def _apply(
+    conn: sqlite3.Connection, robot_id: int, env: Envelope, out: IngestResult, steps: set[int]
+) -> None:
+    body, t = env.body, iso_utc(env.time_utc)
+    if isinstance(body, TelemetryBody):
+        conn.execute(
+            f"INSERT INTO telemetry (robot_id, seq, time_utc, {', '.join(TELEMETRY_COLUMNS)}) "
+            f"VALUES (?, ?, ?{', ?' * len(TELEMETRY_COLUMNS)})",
+            (robot_id, env.seq, t, *(getattr(body, c) for c in TELEMETRY_COLUMNS)),
+        )
+        if body.run_id is not None and body.distance_along_row_m is not None:
+            conn.execute(
+                "UPDATE runs SET distance_m = MAX(distance_m, ?) WHERE id = ? AND robot_id = ? "
+                "AND ended_utc IS NULL",
+                (body.distance_along_row_m, body.run_id, robot_id),
+            )
+        out.published.append(
+            (f"telemetry:{robot_id}", {"robot_id": robot_id, "seq": env.seq, "time_utc": t,
+                                       **body.model_dump(exclude={"kind"})})
+        )
+    elif isinstance(body, StatusBody):
+        cur = conn.execute(
+            f"UPDATE robots SET {', '.join(f'{c} = ?' for c in STATUS_COLUMNS)}, status_seq = ? "
+            "WHERE id = ? AND status_seq < ?",
+            (*(getattr(body, c) for c in STATUS_COLUMNS), env.seq, robot_id, env.seq),
+        )
+        if cur.rowcount:  # a status older than the one stored is kept but not the latest
+            steps.add(robot_id)
+            out.published.append(("fleet", {"robot_id": robot_id, "time_utc": t,
+                                            **body.model_dump(exclude={"kind"})}))
+    elif isinstance(body, InterventionBody):
+        run = conn.execute(
+            "SELECT model_version FROM runs WHERE id = ? AND robot_id = ?",
+            (body.run_id, robot_id),
+        ).fetchone()
+        if run is None:  # stored as an event so that nothing a robot sends is lost
+            _event(conn, robot_id, t, "warning", "intervention_for_unknown_run",
+                   body.model_dump(exclude={"kind"}))
+            return
+        cur = conn.execute(
+            "INSERT INTO interventions (run_id, robot_id, distance_along_row_m, time_utc, cause, "
+            "initiated_by, model_version, note) VALUES (?, ?, ?, ?, ?, 'robot', ?, ?)",
+            (body.run_id, robot_id, body.distance_along_row_m, t, body.cause,
+             run["model_version"], body.note),
+        )
+        out.published.append(("interventions", {"id": cur.lastrowid, "robot_id": robot_id,
+                                                "time_utc": t, **body.model_dump(exclude={"kind"})}))
+    elif isinstance(body, RunEndedBody):
+        conn.execute(
+            "UPDATE runs SET ended_utc = ?, distance_m = ?, end_reason = ? WHERE id = ? "
+            "AND robot_id = ? AND ended_utc IS NULL",
+            (t, body.distance_driven_m, body.end_reason, body.run_id, robot_id),
+        )
+        out.published.append(("runs", {"robot_id": robot_id, "time_utc": t,
+                                       **body.model_dump(exclude={"kind"})}))
+    elif isinstance(body, EventBody):
+        _event(conn, robot_id, t, body.level, body.name, body.detail)
+    elif isinstance(body, CommandAckBody):
+        moved = commands.set_state(conn, body.command_id, body.state, body.detail, robot_id)
+        if moved is not None:
+            steps.add(robot_id)
+            out.published.append(("commands", moved))
+
+
+def _event(
+    conn: sqlite3.Connection, robot_id: int, t: str, level: str, name: str, detail: dict[str, Any]
+) -> None:
+    conn.execute(
+        "INSERT INTO events (robot_id, time_utc, level, name, detail) VALUES (?, ?, ?, ?, ?)",
+        (robot_id, t, level, name, json.dumps(detail, default=str)),
+    )
+
+
+def ingest(db: Database, robot_id: int, envelopes: list[Envelope]) -> IngestResult:
+    out = IngestResult(max(e.seq for e in envelopes), 0, 0)
+    steps: set[int] = set()
+    with db.write() as conn:
+        for env in envelopes:
+            new = conn.execute(
+                "INSERT OR IGNORE INTO received (robot_id, seq) VALUES (?, ?)", (robot_id, env.seq)
+            ).rowcount
+            if not new:
+                out.duplicates += 1
+                continue
+            out.stored += 1
+            _apply(conn, robot_id, env, out, steps)
+        conn.execute(
+            "UPDATE robots SET last_seen_utc = ?, stored_seq = MAX(stored_seq, ?) WHERE id = ?",
+            (now_utc(), out.up_to_seq, robot_id),
+        )
+        for rid in steps:
+            out.wake += rollouts.step_for_robot(conn, rid)
+    return out
+
+
+def touch(db: Database, robot_id: int) -> int:
+    """Mark a robot seen (it connected); returns the highest sequence stored for it."""
+    with db.write() as conn:
+        conn.execute("UPDATE robots SET last_seen_utc = ? WHERE id = ?", (now_utc(), robot_id))
+        return int(
+            conn.execute("SELECT stored_seq FROM robots WHERE id = ?", (robot_id,)).fetchone()[0]
+        )

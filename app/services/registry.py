@@ -1,0 +1,122 @@
+"""The model registry: verified uploads, immutable versions, aliases that move with history."""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.db import now_utc
+from cropfollow.modelpack import (
+    Package,
+    PackageError,
+    check_network,
+    load_public_key,
+    open_package,
+    sha256_hex,
+)
+
+ALIASES = ("stable", "canary")
+
+
+class RegistryError(ValueError):
+    """An upload or alias move that is refused; ``status`` is the HTTP status to answer."""
+
+    def __init__(self, message: str, status: int = 422) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def verify(data: bytes, trusted_keys: list[Path]) -> Package:
+    """Signature, checksums, manifest, and the network loads and runs with its declared input."""
+    if not trusted_keys:
+        raise RegistryError(
+            "the server trusts no model-signing key, so no package can be verified; set "
+            'CROPFOLLOW_TRUSTED_KEYS=\'["path/to/key.pub"]\' and restart',
+            status=503,
+        )
+    try:
+        package = open_package(data, [load_public_key(p) for p in trusted_keys])
+    except PackageError as exc:
+        raise RegistryError(f"package refused: {exc}") from exc
+    import onnxruntime as ort
+
+    try:
+        session = ort.InferenceSession(package.network_bytes(), providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own untyped errors
+        raise RegistryError(f"package refused: the ONNX network does not load: {exc}") from exc
+    try:
+        spec = check_network(package, session)
+        blank = np.zeros((1, 3, spec.height, spec.width), np.float32)
+        outputs = session.run(None, {package.manifest.input_name: blank})
+    except PackageError as exc:
+        raise RegistryError(f"package refused: {exc}") from exc
+    except Exception as exc:
+        raise RegistryError(
+            f"package refused: the network fails on its declared input: {exc}"
+        ) from exc
+    if not all(np.all(np.isfinite(o)) for o in outputs):
+        raise RegistryError("package refused: the network gives non-finite outputs on a blank frame")
+    return package
+
+
+def store(
+    conn: sqlite3.Connection, models_dir: Path, data: bytes, package: Package, who: str
+) -> tuple[dict[str, Any], bool]:
+    """Keep a verified package; returns (row, created). Same version, same bytes: not created."""
+    m = package.manifest
+    digest = sha256_hex(data)
+    old = conn.execute("SELECT * FROM models WHERE version = ?", (m.version,)).fetchone()
+    if old is not None:
+        if old["sha256"] == digest:
+            return public(old), False
+        raise RegistryError(
+            f"version {m.version} already exists with other contents; versions are immutable, "
+            "so pack this model with a new --version",
+            status=409,
+        )
+    models_dir.mkdir(parents=True, exist_ok=True)
+    path = models_dir / f"{digest}.cfpkg"
+    tmp = path.with_suffix(".part")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)  # atomic: a reader never sees half a package
+    conn.execute(
+        "INSERT INTO models (version, name, sha256, bytes, file, manifest, uploaded_by, "
+        "uploaded_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        (m.version, m.name, digest, len(data), path.name, m.model_dump_json(), who, now_utc()),
+    )
+    return public(conn.execute("SELECT * FROM models WHERE version = ?", (m.version,)).fetchone()), True
+
+
+def public(row: sqlite3.Row) -> dict[str, Any]:
+    d = dict(row)
+    d.pop("file", None)
+    manifest = json.loads(d.pop("manifest"))
+    d["manifest"] = {k: manifest[k] for k in manifest if k != "files"}
+    d["metrics"] = manifest.get("metrics", {})
+    return d
+
+
+def move_alias(conn: sqlite3.Connection, alias: str, version: str, who: str) -> dict[str, Any]:
+    if alias not in ALIASES:
+        raise RegistryError(f"unknown alias {alias!r}; the aliases are {', '.join(ALIASES)}", 404)
+    if conn.execute("SELECT 1 FROM models WHERE version = ?", (version,)).fetchone() is None:
+        raise RegistryError(f"model version {version!r} is not in the registry", 404)
+    now = now_utc()
+    old = conn.execute("SELECT version FROM aliases WHERE alias = ?", (alias,)).fetchone()
+    conn.execute(
+        "INSERT INTO aliases (alias, version, moved_utc) VALUES (?, ?, ?) ON CONFLICT(alias) "
+        "DO UPDATE SET version = excluded.version, moved_utc = excluded.moved_utc",
+        (alias, version, now),
+    )
+    conn.execute(
+        "INSERT INTO alias_history (alias, version, previous, moved_by, moved_utc) "
+        "VALUES (?, ?, ?, ?, ?)",
+        (alias, version, old["version"] if old else None, who, now),
+    )
+    return {"alias": alias, "version": version, "previous": old["version"] if old else None,
+            "moved_utc": now}

@@ -1,0 +1,287 @@
+"""Staged rollouts of a model version: canary robots first, then groups.
+
+State lives in the database (``rollouts``, ``rollout_robots``), so a restart picks up where
+it stopped; ``step`` is called whenever a robot in a rollout reports (status, command ack)
+and after every operator action, and moves the rollout as far as the facts allow:
+
+- a robot of the current stage that is ``pending`` gets a ``deploy_model`` command and is
+  ``deploying``; it is ``installed`` once its status reports the version loaded and healthy,
+  ``failed`` when it refuses or fails the command, reports the model faulted, or reports
+  another version after saying done (its updater rolled back). An offline robot simply stays
+  ``deploying``: it is waiting, not failed.
+- when every robot of the stage is installed the next stage starts; after the last one the
+  rollout is ``completed``.
+- when failures exceed ``max_failures`` the rollout is ``halted``: no new deploys until an
+  operator resumes (the failed robots are then tried again) or rolls back.
+- ``rollback`` sends each robot that took part its previous version and ends ``rolled_back``
+  when they all report it.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from typing import Any
+
+from app.db import now_utc
+from app.services import commands
+
+ACTIVE = ("running", "rolling_back")
+ACTIONS = {
+    "pause": ({"running"}, "paused"),
+    "resume": ({"paused", "halted"}, "running"),
+    "abort": ({"running", "paused", "halted"}, "aborted"),
+    "rollback": ({"running", "paused", "halted", "completed", "aborted"}, "rolling_back"),
+}
+
+
+class RolloutError(ValueError):
+    """A rollout that cannot be made or an action it cannot take; the message says why."""
+
+
+def deploy_args(conn: sqlite3.Connection, version: str, rollout_id: int | None) -> dict[str, Any]:
+    m = conn.execute("SELECT sha256, bytes FROM models WHERE version = ?", (version,)).fetchone()
+    if m is None:
+        raise RolloutError(f"model version {version!r} is not in the registry")
+    return {
+        "version": version,
+        "sha256": m["sha256"],
+        "bytes": m["bytes"],
+        "url": f"/api/v1/models/{version}/download",
+        "rollout_id": rollout_id,
+    }
+
+
+def create(
+    conn: sqlite3.Connection, version: str, stages: list[list[int]], max_failures: int, who: str
+) -> int:
+    if conn.execute("SELECT 1 FROM models WHERE version = ?", (version,)).fetchone() is None:
+        raise RolloutError(f"model version {version!r} is not in the registry; upload it first")
+    seen: set[int] = set()
+    for group in stages:
+        if not group:
+            raise RolloutError("every stage needs at least one robot")
+        for rid in group:
+            if rid in seen:
+                raise RolloutError(f"robot {rid} is in more than one stage")
+            seen.add(rid)
+            if conn.execute("SELECT 1 FROM robots WHERE id = ?", (rid,)).fetchone() is None:
+                raise RolloutError(f"robot {rid} does not exist")
+    busy = conn.execute(
+        "SELECT rr.robot_id, r.id FROM rollout_robots rr JOIN rollouts r ON r.id = rr.rollout_id "
+        f"WHERE r.state IN ('running', 'paused', 'halted', 'rolling_back') "
+        f"AND rr.robot_id IN ({','.join('?' * len(seen))})",
+        sorted(seen),
+    ).fetchone()
+    if busy is not None:
+        raise RolloutError(
+            f"robot {busy[0]} is already in rollout {busy[1]}; finish, abort or roll it back first"
+        )
+    now = now_utc()
+    cur = conn.execute(
+        "INSERT INTO rollouts (version, state, stage, stages, max_failures, created_by, "
+        "created_utc, updated_utc) VALUES (?, 'running', 0, ?, ?, ?, ?, ?)",
+        (version, len(stages), max_failures, who, now, now),
+    )
+    rollout_id = int(cur.lastrowid or 0)
+    for k, group in enumerate(stages):
+        for rid in group:
+            conn.execute(
+                "INSERT INTO rollout_robots (rollout_id, robot_id, stage, updated_utc) "
+                "VALUES (?, ?, ?, ?)",
+                (rollout_id, rid, k, now),
+            )
+    return rollout_id
+
+
+def get(conn: sqlite3.Connection, rollout_id: int) -> dict[str, Any] | None:
+    r = conn.execute("SELECT * FROM rollouts WHERE id = ?", (rollout_id,)).fetchone()
+    if r is None:
+        return None
+    out = dict(r)
+    out["robots"] = [
+        dict(x)
+        for x in conn.execute(
+            "SELECT rr.robot_id, rb.name, rr.stage, rr.state, rr.previous_version, rr.command_id, "
+            "rr.detail, rr.updated_utc FROM rollout_robots rr JOIN robots rb ON rb.id = rr.robot_id "
+            "WHERE rr.rollout_id = ? ORDER BY rr.stage, rr.robot_id",
+            (rollout_id,),
+        )
+    ]
+    return out
+
+
+def _set_robot(conn: sqlite3.Connection, rid: int, robot_id: int, **values: Any) -> None:
+    values["updated_utc"] = now_utc()
+    sets = ", ".join(f"{k} = ?" for k in values)
+    conn.execute(
+        f"UPDATE rollout_robots SET {sets} WHERE rollout_id = ? AND robot_id = ?",
+        (*values.values(), rid, robot_id),
+    )
+
+
+def _set(conn: sqlite3.Connection, rid: int, **values: Any) -> None:
+    values["updated_utc"] = now_utc()
+    sets = ", ".join(f"{k} = ?" for k in values)
+    conn.execute(f"UPDATE rollouts SET {sets} WHERE id = ?", (*values.values(), rid))
+
+
+def _observe(conn: sqlite3.Connection, rid: int, want_of: dict[str, str], version: str) -> None:
+    """Update each robot's state in the rollout from its last status and command acks."""
+    rows = conn.execute(
+        "SELECT rr.*, rb.model_version AS running, rb.model_healthy, rb.target_model_version, "
+        "c.state AS command_state, c.detail AS command_detail FROM rollout_robots rr "
+        "JOIN robots rb ON rb.id = rr.robot_id LEFT JOIN commands c ON c.id = rr.command_id "
+        "WHERE rr.rollout_id = ? AND rr.state IN ('deploying', 'rolling_back')",
+        (rid,),
+    ).fetchall()
+    for r in rows:
+        want = version if r["state"] == "deploying" else r["previous_version"]
+        done_state = want_of[r["state"]]
+        if r["running"] == want and r["model_healthy"]:
+            _set_robot(conn, rid, r["robot_id"], state=done_state, detail="")
+        elif r["command_state"] in ("failed", "rejected"):
+            _set_robot(
+                conn, rid, r["robot_id"], state="failed",
+                detail=f"robot {r['command_state']} the deploy: {r['command_detail']}",
+            )
+        elif r["running"] == want and not r["model_healthy"]:
+            _set_robot(conn, rid, r["robot_id"], state="failed", detail="model loaded but faulted")
+        elif (
+            r["command_state"] == "done"
+            and r["running"] != want
+            and r["target_model_version"] != want
+        ):
+            _set_robot(
+                conn, rid, r["robot_id"], state="failed",
+                detail=f"robot reported done but runs {r['running']} (its updater rolled back)",
+            )
+
+
+def step(conn: sqlite3.Connection, rollout_id: int) -> list[int]:
+    """Advance the rollout as far as the facts allow; returns robots with new commands."""
+    r = conn.execute("SELECT * FROM rollouts WHERE id = ?", (rollout_id,)).fetchone()
+    if r is None or r["state"] not in ACTIVE:
+        return []
+    version, woken = r["version"], []
+    _observe(conn, rollout_id, {"deploying": "installed", "rolling_back": "rolled_back"}, version)
+    if r["state"] == "rolling_back":
+        left = conn.execute(
+            "SELECT COUNT(*) FROM rollout_robots WHERE rollout_id = ? AND state = 'rolling_back'",
+            (rollout_id,),
+        ).fetchone()[0]
+        if left == 0:
+            _set(conn, rollout_id, state="rolled_back", detail="every robot runs its previous version")
+        return []
+    failures = conn.execute(
+        "SELECT COUNT(*) FROM rollout_robots WHERE rollout_id = ? AND state = 'failed'",
+        (rollout_id,),
+    ).fetchone()[0]
+    if failures > r["max_failures"]:
+        _set(
+            conn, rollout_id, state="halted",
+            detail=f"{failures} robot(s) failed, more than the {r['max_failures']} allowed",
+        )
+        return []
+    stage = r["stage"]
+    while stage < r["stages"]:
+        robots = conn.execute(
+            "SELECT rr.robot_id, rr.state, rb.model_version FROM rollout_robots rr "
+            "JOIN robots rb ON rb.id = rr.robot_id WHERE rr.rollout_id = ? AND rr.stage = ?",
+            (rollout_id, stage),
+        ).fetchall()
+        for x in robots:
+            if x["state"] != "pending":
+                continue
+            if x["model_version"] == version:
+                _set_robot(conn, rollout_id, x["robot_id"], state="installed",
+                           previous_version=version, detail="already ran this version")
+                continue
+            cmd = commands.issue(
+                conn, x["robot_id"], "deploy_model", deploy_args(conn, version, rollout_id),
+                f"rollout:{rollout_id}",
+            )
+            conn.execute(
+                "UPDATE robots SET target_model_version = ? WHERE id = ?", (version, x["robot_id"])
+            )
+            _set_robot(conn, rollout_id, x["robot_id"], state="deploying",
+                       previous_version=x["model_version"], command_id=cmd["id"])
+            woken.append(x["robot_id"])
+        states = {
+            s for (s,) in conn.execute(
+                "SELECT state FROM rollout_robots WHERE rollout_id = ? AND stage = ?",
+                (rollout_id, stage),
+            )
+        }
+        # A stage with failures within the threshold still advances once the rest installed.
+        if states <= {"installed", "failed"}:
+            stage += 1
+            _set(conn, rollout_id, stage=stage)
+            continue
+        break
+    if stage >= r["stages"]:
+        _set(conn, rollout_id, state="completed", detail="every stage installed")
+    return woken
+
+
+def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
+    """pause, resume, abort or rollback; returns robots with new commands."""
+    r = conn.execute("SELECT * FROM rollouts WHERE id = ?", (rollout_id,)).fetchone()
+    if r is None:
+        raise RolloutError(f"rollout {rollout_id} not found")
+    allowed, new_state = ACTIONS[action]
+    if r["state"] not in allowed:
+        raise RolloutError(
+            f"cannot {action} a rollout that is {r['state']} (only one that is "
+            f"{' or '.join(sorted(allowed))})"
+        )
+    _set(conn, rollout_id, state=new_state, detail=f"{action} by an operator")
+    woken: list[int] = []
+    if action == "resume":
+        conn.execute(
+            "UPDATE rollout_robots SET state = 'pending', detail = 'retried after resume' "
+            "WHERE rollout_id = ? AND state = 'failed'",
+            (rollout_id,),
+        )
+    if action in ("abort", "rollback"):
+        for (rid,) in conn.execute(
+            "SELECT robot_id FROM rollout_robots WHERE rollout_id = ?", (rollout_id,)
+        ).fetchall():
+            commands.cancel_open(conn, rid, "deploy_model", f"rollout {rollout_id} {action}")
+    if action == "rollback":
+        rows = conn.execute(
+            "SELECT rr.robot_id, rr.state, rr.previous_version, rb.model_version FROM "
+            "rollout_robots rr JOIN robots rb ON rb.id = rr.robot_id WHERE rr.rollout_id = ?",
+            (rollout_id,),
+        ).fetchall()
+        for x in rows:
+            if x["state"] == "pending" or x["model_version"] == x["previous_version"]:
+                _set_robot(conn, rollout_id, x["robot_id"], state="rolled_back",
+                           detail="never ran the new version")
+                continue
+            if x["previous_version"] is None:
+                _set_robot(conn, rollout_id, x["robot_id"], state="rollback_impossible",
+                           detail="the robot had no model before this rollout")
+                continue
+            cmd = commands.issue(
+                conn, x["robot_id"], "deploy_model",
+                deploy_args(conn, x["previous_version"], rollout_id), f"rollout:{rollout_id}",
+            )
+            conn.execute(
+                "UPDATE robots SET target_model_version = ? WHERE id = ?",
+                (x["previous_version"], x["robot_id"]),
+            )
+            _set_robot(conn, rollout_id, x["robot_id"], state="rolling_back", command_id=cmd["id"])
+            woken.append(x["robot_id"])
+    return woken + step(conn, rollout_id)
+
+
+def step_for_robot(conn: sqlite3.Connection, robot_id: int) -> list[int]:
+    """Step every active rollout the robot takes part in."""
+    woken: list[int] = []
+    for (rid,) in conn.execute(
+        "SELECT r.id FROM rollouts r JOIN rollout_robots rr ON rr.rollout_id = r.id "
+        "WHERE rr.robot_id = ? AND r.state IN ('running', 'rolling_back')",
+        (robot_id,),
+    ).fetchall():
+        woken += step(conn, rid)
+    return woken

@@ -1,0 +1,104 @@
+"""Exact (Garwood) confidence intervals on a Poisson count, and metres per intervention.
+
+Pure standard library, so the server, the simulator's evaluation and the notes all quote the
+same figures. The interval on the mean μ of a Poisson count k at confidence 1 − α is
+
+    lower: P(X ≥ k | μ) = α/2   (0 when k = 0)
+    upper: P(X ≤ k | μ) = α/2
+
+solved here by bisection on the Poisson CDF (the chi-square form χ²(α/2, 2k)/2 is the same).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+CONFIDENCE = 0.95  # the interval every report quotes (DESIGN.md, "The fleet server")
+
+
+def poisson_cdf(k: int, mu: float) -> float:
+    """P(X ≤ k) for X ~ Poisson(mu), summed in log space so large k and mu do not overflow."""
+    if mu <= 0.0:
+        return 1.0
+    log_terms = [i * math.log(mu) - mu - math.lgamma(i + 1) for i in range(k + 1)]
+    top = max(log_terms)
+    return min(1.0, math.exp(top) * sum(math.exp(t - top) for t in log_terms))
+
+
+def _solve(f, target: float, lo: float, hi: float) -> float:  # type: ignore[no-untyped-def]
+    """The μ in [lo, hi] where the decreasing function f(μ) equals target."""
+    while f(hi) > target:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if f(mid) > target:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-12 * max(1.0, hi):
+            break
+    return 0.5 * (lo + hi)
+
+
+def poisson_interval(count: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Exact (Garwood) interval on a Poisson mean given ``count`` events."""
+    if count < 0:
+        raise ValueError(f"a count cannot be negative, got {count}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    a = (1.0 - confidence) / 2.0
+    upper = _solve(lambda mu: poisson_cdf(count, mu), a, 0.0, count + 10.0)
+    if count == 0:
+        return 0.0, upper
+    # P(X ≥ k | μ) = 1 − P(X ≤ k − 1 | μ) rises with μ; solve 1 − that, which falls.
+    lower = _solve(lambda mu: poisson_cdf(count - 1, mu), 1.0 - a, 0.0, float(count))
+    return lower, upper
+
+
+@dataclass(frozen=True)
+class PerIntervention:
+    """Metres per intervention with its count, distance and 95% interval.
+
+    ``low_m`` / ``high_m`` bound the distance between interventions: distance over the upper
+    and lower ends of the Poisson interval on the count. With no interventions the point value
+    and the upper bound are unbounded (None) and the lower bound is the rule of three's,
+    distance / 3 (one-sided 95%: e⁻³ ≈ 0.05).
+    """
+
+    distance_m: float
+    interventions: int
+    per_intervention_m: float | None
+    low_m: float | None
+    high_m: float | None
+    method: str
+
+    def as_dict(self) -> dict[str, float | int | str | None]:
+        return {
+            "distance_m": self.distance_m,
+            "interventions": self.interventions,
+            "m_per_intervention": self.per_intervention_m,
+            "ci95_low_m": self.low_m,
+            "ci95_high_m": self.high_m,
+            "interval": self.method,
+        }
+
+
+RULE_OF_THREE = 3.0  # −ln(0.05) ≈ 3.0: the one-sided 95% upper bound on a count of zero
+
+
+def per_intervention(distance_m: float, interventions: int) -> PerIntervention:
+    if distance_m < 0:
+        raise ValueError(f"distance cannot be negative, got {distance_m} m")
+    if interventions == 0:
+        low = distance_m / RULE_OF_THREE if distance_m > 0 else None
+        return PerIntervention(distance_m, 0, None, low, None, "rule of three")
+    lo, hi = poisson_interval(interventions)
+    return PerIntervention(
+        distance_m,
+        interventions,
+        distance_m / interventions,
+        distance_m / hi,
+        distance_m / lo,
+        "Garwood exact Poisson",
+    )
