@@ -63,3 +63,17 @@ class Settings(BaseSettings):
     @property
     def models_dir(self) -> Path:
         return (self.data_dir or self.db.resolve().parent / "models").resolve()
+
+
+def load_settings(**overrides: object) -> Settings:
+    """Settings from the environment and ``overrides``; SettingsError with plain messages."""
+    from pydantic import ValidationError
+
+    try:
+        return Settings(**overrides)  # type: ignore[arg-type]
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg'].removeprefix('Value error, ')}"
+            for e in exc.errors()
+        )
+        raise SettingsError(problems) from None

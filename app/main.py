@@ -7,7 +7,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from app.config import Settings
+from app.config import Settings, load_settings
 from app.db import Database, migrate
 from app.routes import (
     audit,
@@ -29,7 +29,7 @@ API = "/api/v1"
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    settings = settings or Settings()
+    settings = settings or load_settings()
     migrate(settings.db)  # pending migrations, each in its own transaction
 
     @asynccontextmanager

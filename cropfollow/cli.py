@@ -270,6 +270,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler=_cmd_agent_replay)
 
     p = sub.add_parser(
+        "merge-datasets",
+        help="one training folder from several, keeping the first one's validation runs",
+        description=(
+            "Write OUT/labels.csv listing the frames of BASE and of each --add folder, with a "
+            "split column: BASE's frames split as `cropfollow train --seed SEED` would split "
+            "them, every added frame in training. A model trained on OUT is therefore scored on "
+            "the same validation frames as one trained on BASE. Images are linked, not copied."
+        ),
+    )
+    p.add_argument("base", type=Path, metavar="BASE")
+    p.add_argument(
+        "--add",
+        type=Path,
+        action="append",
+        required=True,
+        metavar="DIR",
+        help="a dataset folder to add to training (repeatable)",
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="OUT")
+    p.add_argument("--seed", type=int, default=0, help="the training seed whose split to keep")
+    p.set_defaults(handler=_cmd_merge_datasets)
+
+    p = sub.add_parser(
         "train",
         help="train the perception model on a labelled folder",
         description=(
@@ -872,6 +895,14 @@ def _cmd_bench_render(args: argparse.Namespace) -> int:
     print(
         f"slowest scenario median: {worst:.0f} frames/s ({'meets' if worst >= TARGET_FPS else 'MISSES'} the target)"
     )
+    return 0
+
+
+def _cmd_merge_datasets(args: argparse.Namespace) -> int:
+    from training.data import merge_datasets
+
+    n_train, n_val = merge_datasets(args.base, args.add, args.out, args.seed)
+    print(f"{args.out}: {n_train} training and {n_val} validation frames (from {args.base})")
     return 0
 
 

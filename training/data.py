@@ -28,6 +28,9 @@ from cropfollow.preprocess import InputSpec, resize_rgb
 VALIDATION_SHARE = 0.17  # paper: 83% training, 17% validation, split by video
 
 
+SPLITS = ("", "train", "val")
+
+
 class DataError(ValueError):
     """A dataset folder that cannot be read; the message says what and where."""
 
@@ -40,6 +43,7 @@ class LabelRow:
     run: str
     crop: str
     growth_stage: str
+    split: str = ""  # "train" / "val" when the dataset fixes its own split, else ""
 
 
 def read_labels(root: Path) -> list[LabelRow]:
@@ -66,20 +70,37 @@ def read_labels(root: Path) -> list[LabelRow]:
             if not (math.isfinite(heading) and math.isfinite(ratio)):
                 raise DataError(f"{path}:{n}: labels must be finite")
             run = r.get("run") or r["image"].rsplit("_", 1)[0]
+            split = r.get("split") or ""
+            if split not in SPLITS:
+                raise DataError(f"{path}:{n}: split must be train or val (or empty), got {split!r}")
             rows.append(
                 LabelRow(
-                    r["image"], heading, ratio, run, r.get("crop", ""), r.get("growth_stage", "")
+                    r["image"],
+                    heading,
+                    ratio,
+                    run,
+                    r.get("crop", ""),
+                    r.get("growth_stage", ""),
+                    split,
                 )
             )
     if not rows:
         raise DataError(f"{path} has no labelled frames")
+    if any(r.split for r in rows) and not all(r.split for r in rows):
+        raise DataError(f"{path}: the split column is set on some rows only; set it on every row")
     return rows
 
 
 def split_by_run(
     rows: list[LabelRow], seed: int, validation_share: float = VALIDATION_SHARE
 ) -> tuple[list[LabelRow], list[LabelRow]]:
-    """(train, validation): whole runs go to one side; the share is of runs, by seed."""
+    """(train, validation): whole runs go to one side; the share is of runs, by seed.
+
+    A dataset whose labels.csv has a ``split`` column keeps that split instead (a dataset
+    grown from another keeps the first one's validation runs, so figures stay comparable).
+    """
+    if rows and rows[0].split:
+        return [r for r in rows if r.split == "train"], [r for r in rows if r.split == "val"]
     runs = sorted({r.run for r in rows})
     order = np.random.default_rng(seed).permutation(len(runs))
     n_val = max(1, round(validation_share * len(runs))) if len(runs) > 1 else 0
@@ -162,3 +183,42 @@ def to_input_float(batch_float: Tensor, spec: InputSpec) -> Tensor:
     mean = torch.tensor(spec.mean_rgb, dtype=x.dtype).view(1, 3, 1, 1)
     std = torch.tensor(spec.std_rgb, dtype=x.dtype).view(1, 3, 1, 1)
     return (x - mean) / std
+
+
+def merge_datasets(base: Path, added: list[Path], out: Path, seed: int = 0) -> tuple[int, int]:
+    """One dataset from several, keeping ``base``'s validation runs as the validation set.
+
+    ``out/labels.csv`` lists every frame with a ``split`` column: base's frames split as
+    ``split_by_run(seed)`` splits them (so a model trained on the merge is scored on the same
+    frames as one trained on base alone), every added frame ``train``. Images are not copied:
+    ``out/d0``, ``out/d1``, … link to the source folders. Returns (train, val) frame counts.
+    """
+    if out.exists() and any(out.iterdir()):
+        raise DataError(f"{out} exists and is not empty; give a new folder")
+    sources = [base, *added]
+    tables = []
+    for src in sources:
+        read_labels(src)  # refuse a broken source before writing anything
+        with (src / "labels.csv").open(newline="", encoding="utf-8") as f:
+            tables.append(list(csv.DictReader(f)))
+    _, val = split_by_run(read_labels(base), seed)
+    val_images = {r.image for r in val}
+    out.mkdir(parents=True, exist_ok=True)
+    columns: list[str] = []
+    for table in tables:
+        columns += [c for c in table[0] if c not in columns and c != "split"]
+    columns.append("split")
+    counts = {"train": 0, "val": 0}
+    with (out / "labels.csv").open("w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, columns)
+        writer.writeheader()
+        for k, (src, table) in enumerate(zip(sources, tables, strict=True)):
+            (out / f"d{k}").symlink_to(src.resolve(), target_is_directory=True)
+            for r in table:
+                split = "val" if k == 0 and r["image"] in val_images else "train"
+                counts[split] += 1
+                run = r.get("run") or r["image"].rsplit("_", 1)[0]
+                writer.writerow(
+                    {**r, "image": f"d{k}/{r['image']}", "run": f"d{k}:{run}", "split": split}
+                )
+    return counts["train"], counts["val"]

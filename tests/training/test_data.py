@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -55,3 +57,44 @@ def test_bad_folders_say_what_is_wrong(tmp_path) -> None:
     (tmp_path / "labels.csv").write_text("image,heading_deg,distance_ratio\nrunA_1.jpg,1,0.5\n")
     assert read_labels(tmp_path)[0].run == "runA"
     assert np.isfinite(read_labels(tmp_path)[0].heading_deg)
+
+
+def test_a_split_column_fixes_the_split(tmp_path: Path) -> None:
+    lines = ["image,heading_deg,distance_ratio,run,split"]
+    lines += [f"a{i}.jpg,0,0.5,{i % 4},{'val' if i % 4 == 1 else 'train'}" for i in range(12)]
+    (tmp_path / "labels.csv").write_text("\n".join(lines) + "\n")
+    train, val = split_by_run(read_labels(tmp_path), seed=0)
+    assert {r.run for r in val} == {"1"} and len(train) == 9
+    assert split_by_run(read_labels(tmp_path), seed=5) == (train, val)  # the seed is ignored
+
+
+def test_a_split_column_on_some_rows_only_is_refused(tmp_path: Path) -> None:
+    lines = ["image,heading_deg,distance_ratio,run,split", "a.jpg,0,0.5,0,val", "b.jpg,0,0.5,1,"]
+    (tmp_path / "labels.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match="some rows only"):
+        read_labels(tmp_path)
+    (tmp_path / "labels.csv").write_text(
+        "image,heading_deg,distance_ratio,split\na.jpg,0,0.5,test\n"
+    )
+    with pytest.raises(DataError, match="train or val"):
+        read_labels(tmp_path)
+
+
+def test_merge_keeps_the_base_validation_runs(tmp_path: Path) -> None:
+    from training.data import merge_datasets
+
+    for name, runs in (("a", 6), ("b", 3)):
+        (tmp_path / name).mkdir()
+        lines = ["image,heading_deg,distance_ratio,run"]
+        lines += [f"images/{name}{r}_{i}.jpg,{i},0.5,{r}" for r in range(runs) for i in range(2)]
+        (tmp_path / name / "labels.csv").write_text("\n".join(lines) + "\n")
+    _, base_val = split_by_run(read_labels(tmp_path / "a"), seed=0)
+    n_train, n_val = merge_datasets(tmp_path / "a", [tmp_path / "b"], tmp_path / "m", seed=0)
+    merged = read_labels(tmp_path / "m")
+    train, val = split_by_run(merged, seed=99)
+    assert (n_train, n_val) == (len(train), len(val)) == (12 + 6 - len(base_val), len(base_val))
+    assert sorted(r.image for r in val) == sorted(f"d0/{r.image}" for r in base_val)
+    assert len({r.run for r in merged}) == 9  # run 0 of a and run 0 of b stay apart
+    assert (tmp_path / "m" / "d1").resolve() == (tmp_path / "b").resolve()
+    with pytest.raises(DataError, match="not empty"):
+        merge_datasets(tmp_path / "a", [tmp_path / "b"], tmp_path / "m")

@@ -1,0 +1,218 @@
+"""The robot's side of the fleet link: a durable outbox and a WebSocket client.
+
+``Outbox`` is a SQLite file on the robot: ``put`` gives each message the next sequence
+number (AUTOINCREMENT, so a number is never reused even after its row is deleted), and a
+row is deleted only when the server has acknowledged it. A crash, a reboot or a day without
+signal therefore loses nothing; the server drops what it already has.
+
+``LinkClient.run`` keeps a link up: connect (with backoff), hello, welcome (the server says
+the highest sequence it stored, which the outbox drops), then send batches from the outbox
+with up to ``WINDOW`` unacknowledged, and hand each command down to ``on_command``, whose
+acknowledgements go back through the outbox like any other message.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import sqlite3
+import threading
+from collections.abc import Callable
+from datetime import UTC, datetime
+from pathlib import Path
+
+from pydantic import TypeAdapter
+
+from cropfollow.messages import (
+    MAX_BATCH,
+    PROTOCOL,
+    Ack,
+    Batch,
+    Body,
+    Command,
+    CommandAckBody,
+    Envelope,
+    Hello,
+    LinkError,
+    Welcome,
+    down_adapter,
+)
+
+WINDOW = 4  # batches in flight before the sender waits for an ack
+BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 5.0)  # reconnect delays; the last repeats
+
+
+class Outbox:
+    def __init__(self, path: Path) -> None:
+        self._conn = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
+        self._conn.execute("PRAGMA journal_mode = WAL")
+        self._conn.execute("PRAGMA synchronous = NORMAL")
+        self._conn.execute(
+            "CREATE TABLE IF NOT EXISTS outbox (seq INTEGER PRIMARY KEY AUTOINCREMENT, "
+            "time_utc TEXT NOT NULL, body TEXT NOT NULL)"
+        )
+        self._lock = threading.Lock()
+        self._body = TypeAdapter(Body)
+
+    def put(self, body: Body, time_utc: datetime | None = None) -> int:
+        return self.put_many([body], time_utc)[-1]
+
+    def put_many(self, bodies: list[Body], time_utc: datetime | None = None) -> list[int]:
+        t = (time_utc or datetime.now(UTC)).isoformat()
+        with self._lock:
+            self._conn.execute("BEGIN")
+            seqs = [
+                int(self._conn.execute(
+                    "INSERT INTO outbox (time_utc, body) VALUES (?, ?)", (t, b.model_dump_json())
+                ).lastrowid or 0)
+                for b in bodies
+            ]
+            self._conn.execute("COMMIT")
+        return seqs
+
+    def pending(self, after_seq: int = 0, limit: int = MAX_BATCH) -> list[Envelope]:
+        with self._lock:
+            rows = self._conn.execute(
+                "SELECT seq, time_utc, body FROM outbox WHERE seq > ? ORDER BY seq LIMIT ?",
+                (after_seq, limit),
+            ).fetchall()
+        return [
+            Envelope(seq=s, time_utc=datetime.fromisoformat(t),
+                     body=self._body.validate_python(json.loads(b)))
+            for s, t, b in rows
+        ]
+
+    def ack(self, up_to_seq: int) -> int:
+        with self._lock:
+            return self._conn.execute("DELETE FROM outbox WHERE seq <= ?", (up_to_seq,)).rowcount
+
+    def depth(self) -> int:
+        with self._lock:
+            return int(self._conn.execute("SELECT COUNT(*) FROM outbox").fetchone()[0])
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+
+CommandHandler = Callable[[Command], CommandAckBody | None]
+
+
+class LinkClient:
+    """Keeps one robot's link to the server up until ``stop`` is set."""
+
+    def __init__(
+        self,
+        url: str,  # ws://host:port (the path is added)
+        robot_id: int,
+        key: str,
+        outbox: Outbox,
+        on_command: CommandHandler | None = None,
+        batch_size: int = 200,
+        agent_version: str = "",
+    ) -> None:
+        if not 1 <= batch_size <= MAX_BATCH:
+            raise ValueError(f"batch_size must lie in 1..{MAX_BATCH}, got {batch_size}")
+        self.url = f"{url.rstrip('/')}/api/v1/robots/{robot_id}/link"
+        self.key, self.outbox, self.on_command = key, outbox, on_command
+        self.batch_size, self.agent_version = batch_size, agent_version
+        self.acked_seq = 0
+        self.connects = 0
+        self.last_error = ""
+        self.commands_seen: set[str] = set()  # a resent command is acknowledged, not redone
+
+    async def run(self, stop: asyncio.Event) -> None:
+        attempt = 0
+        while not stop.is_set():
+            try:
+                await self._session(stop)
+                attempt = 0
+            except (TimeoutError, OSError, ConnectionError) as exc:
+                self.last_error = f"{type(exc).__name__}: {exc}"
+            except Exception as exc:  # websockets' ConnectionClosed and InvalidStatus
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                if "4401" in str(exc) or "4403" in str(exc):
+                    raise PermissionError(f"the server refused this robot's key: {exc}") from exc
+            if stop.is_set():
+                return
+            delay = BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)]
+            attempt += 1
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(stop.wait(), delay)
+
+    async def _session(self, stop: asyncio.Event) -> None:
+        import websockets
+
+        down = down_adapter()
+        async with websockets.connect(
+            self.url, additional_headers={"Authorization": f"Bearer {self.key}"},
+            max_size=8 * 1024 * 1024,
+        ) as ws:
+            await ws.send(Hello(protocol=PROTOCOL, agent_version=self.agent_version).model_dump_json())
+            welcome = down.validate_json(await asyncio.wait_for(ws.recv(), 10.0))
+            if isinstance(welcome, LinkError):
+                raise ConnectionError(f"server refused the hello: {welcome.message}")
+            assert isinstance(welcome, Welcome)
+            self.connects += 1
+            self.outbox.ack(welcome.stored_seq)
+            self.acked_seq = welcome.stored_seq
+            sent_upto = self.acked_seq
+            in_flight: list[int] = []
+            credit = asyncio.Event()
+            credit.set()
+            more = asyncio.Event()
+            more.set()
+
+            async def sender() -> None:
+                nonlocal sent_upto
+                while not stop.is_set():
+                    if len(in_flight) >= WINDOW:
+                        credit.clear()
+                        await credit.wait()
+                        continue
+                    batch = self.outbox.pending(sent_upto, self.batch_size)
+                    if not batch:
+                        more.clear()
+                        with contextlib.suppress(asyncio.TimeoutError):
+                            await asyncio.wait_for(more.wait(), 0.05)
+                        continue
+                    await ws.send(Batch(messages=batch).model_dump_json())
+                    sent_upto = batch[-1].seq
+                    in_flight.append(sent_upto)
+
+            async def receiver() -> None:
+                async for text in ws:
+                    frame = down.validate_json(text)
+                    if isinstance(frame, Ack):
+                        self.outbox.ack(frame.up_to_seq)
+                        self.acked_seq = max(self.acked_seq, frame.up_to_seq)
+                        while in_flight and in_flight[0] <= frame.up_to_seq:
+                            in_flight.pop(0)
+                        credit.set()
+                    elif isinstance(frame, Command):
+                        self._handle(frame)
+                        more.set()
+                    elif isinstance(frame, LinkError):
+                        self.last_error = frame.message
+
+            tasks = [asyncio.create_task(sender()), asyncio.create_task(receiver()),
+                     asyncio.create_task(stop.wait())]
+            done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+            for t in pending:
+                t.cancel()
+            for t in done:
+                if t.exception() is not None:
+                    raise t.exception()  # type: ignore[misc]
+
+    def _handle(self, cmd: Command) -> None:
+        if cmd.id in self.commands_seen:
+            self.outbox.put(CommandAckBody(command_id=cmd.id, state="received",
+                                           detail="already have it"))
+            return
+        self.commands_seen.add(cmd.id)
+        self.outbox.put(CommandAckBody(command_id=cmd.id, state="received"))
+        if self.on_command is not None:
+            ack = self.on_command(cmd)
+            if ack is not None:
+                self.outbox.put(ack)
