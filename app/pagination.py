@@ -42,8 +42,12 @@ def page(
         f"SELECT {columns} FROM {table_sql} WHERE {clause} ORDER BY {order} LIMIT ? OFFSET ?",
         [*args, paging.limit, paging.offset],
     ).fetchall()
-    return {"items": [dict(r) for r in rows], "total": total, "limit": paging.limit,
-            "offset": paging.offset}
+    return {
+        "items": [dict(r) for r in rows],
+        "total": total,
+        "limit": paging.limit,
+        "offset": paging.offset,
+    }
 
 
 def filters(*conditions: tuple[str, Any]) -> tuple[list[str], list[Any]]:

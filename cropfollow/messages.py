@@ -24,7 +24,9 @@ PROTOCOL = 1
 MAX_BATCH = 1000  # envelopes per batch: bounds one transaction and one WebSocket frame
 
 RobotMode = Literal["idle", "running", "paused", "slow", "stopped", "help", "estop", "updating"]
-CommandName = Literal["start_run", "pause", "resume", "stop", "estop", "reset_estop", "deploy_model"]
+CommandName = Literal[
+    "start_run", "pause", "resume", "stop", "estop", "reset_estop", "deploy_model"
+]
 # queued → sent → received → done | failed | rejected; cancelled before delivery.
 CommandState = Literal["queued", "sent", "received", "done", "failed", "rejected", "cancelled"]
 InterventionCause = Literal[

@@ -63,9 +63,13 @@ class Outbox:
         with self._lock:
             self._conn.execute("BEGIN")
             seqs = [
-                int(self._conn.execute(
-                    "INSERT INTO outbox (time_utc, body) VALUES (?, ?)", (t, b.model_dump_json())
-                ).lastrowid or 0)
+                int(
+                    self._conn.execute(
+                        "INSERT INTO outbox (time_utc, body) VALUES (?, ?)",
+                        (t, b.model_dump_json()),
+                    ).lastrowid
+                    or 0
+                )
                 for b in bodies
             ]
             self._conn.execute("COMMIT")
@@ -78,8 +82,11 @@ class Outbox:
                 (after_seq, limit),
             ).fetchall()
         return [
-            Envelope(seq=s, time_utc=datetime.fromisoformat(t),
-                     body=self._body.validate_python(json.loads(b)))
+            Envelope(
+                seq=s,
+                time_utc=datetime.fromisoformat(t),
+                body=self._body.validate_python(json.loads(b)),
+            )
             for s, t, b in rows
         ]
 
@@ -146,10 +153,13 @@ class LinkClient:
 
         down = down_adapter()
         async with websockets.connect(
-            self.url, additional_headers={"Authorization": f"Bearer {self.key}"},
+            self.url,
+            additional_headers={"Authorization": f"Bearer {self.key}"},
             max_size=8 * 1024 * 1024,
         ) as ws:
-            await ws.send(Hello(protocol=PROTOCOL, agent_version=self.agent_version).model_dump_json())
+            await ws.send(
+                Hello(protocol=PROTOCOL, agent_version=self.agent_version).model_dump_json()
+            )
             welcome = down.validate_json(await asyncio.wait_for(ws.recv(), 10.0))
             if isinstance(welcome, LinkError):
                 raise ConnectionError(f"server refused the hello: {welcome.message}")
@@ -196,8 +206,11 @@ class LinkClient:
                     elif isinstance(frame, LinkError):
                         self.last_error = frame.message
 
-            tasks = [asyncio.create_task(sender()), asyncio.create_task(receiver()),
-                     asyncio.create_task(stop.wait())]
+            tasks = [
+                asyncio.create_task(sender()),
+                asyncio.create_task(receiver()),
+                asyncio.create_task(stop.wait()),
+            ]
             done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
             for t in pending:
                 t.cancel()
@@ -207,8 +220,9 @@ class LinkClient:
 
     def _handle(self, cmd: Command) -> None:
         if cmd.id in self.commands_seen:
-            self.outbox.put(CommandAckBody(command_id=cmd.id, state="received",
-                                           detail="already have it"))
+            self.outbox.put(
+                CommandAckBody(command_id=cmd.id, state="received", detail="already have it")
+            )
             return
         self.commands_seen.add(cmd.id)
         self.outbox.put(CommandAckBody(command_id=cmd.id, state="received"))

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from cropfollow.stats import poisson_interval
 from robot_agent.agent import Agent, AgentConfig, Hardware, Observation, model_perceiver
 from robot_agent.hardware import CameraFrame
 from robot_agent.run_log import RunLog
@@ -88,16 +89,6 @@ class LoopResult:
     wall_s: float
     completed: bool
     metrics: dict[str, Any] = field(default_factory=dict)
-
-
-def poisson_interval(count: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Exact (Garwood) interval on a Poisson mean given ``count`` events."""
-    from scipy.stats import chi2
-
-    a = 1.0 - confidence
-    lo = 0.0 if count == 0 else float(chi2.ppf(a / 2, 2 * count) / 2)
-    hi = float(chi2.ppf(1 - a / 2, 2 * count + 2) / 2)
-    return lo, hi
 
 
 def _oracle(world: SimWorld):  # type: ignore[no-untyped-def]

@@ -18,12 +18,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cropfollow.stats import poisson_interval
 from sim.closed_loop import (
     DEFAULT_KEY,
     DEFAULT_METRICS,
     DEFAULT_MODEL,
     LoopSpec,
-    poisson_interval,
     run_loop,
     trajectory_plot,
     write_json,

@@ -14,14 +14,20 @@ router = APIRouter(tags=["audit"])
 
 @router.get("/audit")
 def list_audit(
-    db: Db, who: Admin, paging: Paging,
-    actor: str | None = None, action: str | None = None,
-    since: datetime | None = None, until: datetime | None = None,
+    db: Db,
+    who: Admin,
+    paging: Paging,
+    actor: str | None = None,
+    action: str | None = None,
+    since: datetime | None = None,
+    until: datetime | None = None,
 ) -> dict[str, Any]:
     """Who did what: commands, e-stops, model uploads, alias moves, rollouts, users, robots."""
     with db.read() as conn:
         where, args = filters(
-            ("actor = ?", actor), ("action = ?", action),
-            ("time_utc >= ?", iso_param(since)), ("time_utc < ?", iso_param(until)),
+            ("actor = ?", actor),
+            ("action = ?", action),
+            ("time_utc >= ?", iso_param(since)),
+            ("time_utc < ?", iso_param(until)),
         )
         return page(conn, "audit", where, args, "id DESC", paging)

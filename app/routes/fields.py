@@ -57,11 +57,18 @@ def add_field(body: FieldCreate, db: Db, who: Agronomist) -> dict[str, Any]:
         cur = conn.execute(
             "INSERT INTO fields (name, crop, row_spacing_m, rows_geojson, created_utc) "
             "VALUES (?, ?, ?, ?, ?)",
-            (body.name, body.crop, body.row_spacing_m,
-             json.dumps(body.rows_geojson) if body.rows_geojson else None, now_utc()),
+            (
+                body.name,
+                body.crop,
+                body.row_spacing_m,
+                json.dumps(body.rows_geojson) if body.rows_geojson else None,
+                now_utc(),
+            ),
         )
         audit(conn, who, "field.create", f"field:{body.name}")
-        return public(conn.execute("SELECT * FROM fields WHERE id = ?", (cur.lastrowid,)).fetchone())
+        return public(
+            conn.execute("SELECT * FROM fields WHERE id = ?", (cur.lastrowid,)).fetchone()
+        )
 
 
 @router.get("/fields/{field_id}")

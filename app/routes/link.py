@@ -42,16 +42,20 @@ def _publish(app: Any, result: IngestResult) -> None:
         app.state.links.wake(rid)
 
 
-def _take_commands(db: Database, robot_id: int) -> list[Command]:
+def _take_commands(db: Database, robot_id: int, resend: bool) -> list[Command]:
     """Commands to send now, marked sent in the same transaction."""
     with db.write() as conn:
         out = []
-        for c in commands.to_send(conn, robot_id):
+        for c in commands.to_send(conn, robot_id, resend):
             commands.set_state(conn, c["id"], "sent")
-            out.append(Command(
-                id=c["id"], name=c["name"], args=c["args"],
-                issued_utc=datetime.fromisoformat(c["created_utc"]).astimezone(UTC),
-            ))
+            out.append(
+                Command(
+                    id=c["id"],
+                    name=c["name"],
+                    args=c["args"],
+                    issued_utc=datetime.fromisoformat(c["created_utc"]).astimezone(UTC),
+                )
+            )
         return out
 
 
@@ -95,7 +99,9 @@ async def link(ws: WebSocket, robot_id: int) -> None:
             await ws.close(CLOSE_BAD_HELLO)
         return
     if not isinstance(hello, Hello) or hello.protocol != PROTOCOL:
-        await send(LinkError(message=f"this server speaks protocol {PROTOCOL}; send a hello with it"))
+        await send(
+            LinkError(message=f"this server speaks protocol {PROTOCOL}; send a hello with it")
+        )
         await ws.close(CLOSE_BAD_HELLO)
         return
     live = app.state.links.attach(robot_id)
@@ -104,9 +110,11 @@ async def link(ws: WebSocket, robot_id: int) -> None:
     app.state.broker.publish("fleet", {"robot_id": robot_id, "link": "online"})
 
     async def downlink() -> None:
+        resend = True  # a new link: what the last one sent may never have arrived
         while not live.replaced:
-            for cmd in await run_in_threadpool(_take_commands, db, robot_id):
+            for cmd in await run_in_threadpool(_take_commands, db, robot_id, resend):
                 await send(cmd)
+            resend = False
             await live.wake.wait()
             live.wake.clear()
         await ws.close(CLOSE_REPLACED, "a newer link for this robot replaced this one")
@@ -123,8 +131,9 @@ async def link(ws: WebSocket, robot_id: int) -> None:
             if isinstance(frame, Hello):
                 continue
             result = await run_in_threadpool(ingest, db, robot_id, frame.messages)
-            await send(Ack(up_to_seq=result.up_to_seq, stored=result.stored,
-                           duplicates=result.duplicates))
+            await send(
+                Ack(up_to_seq=result.up_to_seq, stored=result.stored, duplicates=result.duplicates)
+            )
             _publish(app, result)
     except (WebSocketDisconnect, RuntimeError):
         pass

@@ -29,9 +29,16 @@ def list_models(db: Db, who: Viewer, paging: Paging) -> dict[str, Any]:
 
 
 @router.post(
-    "/models", status_code=201,
-    openapi_extra={"requestBody": {"required": True, "content": {
-        "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}},
+    "/models",
+    status_code=201,
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}
+            },
+        }
+    },
 )
 async def upload_model(request: Request, db: Db, who: Admin, settings: Config) -> dict[str, Any]:
     """Upload a package made by `cropfollow model pack` as the request body.
@@ -53,7 +60,9 @@ async def upload_model(request: Request, db: Db, who: Admin, settings: Config) -
 
     def keep() -> tuple[dict[str, Any], bool]:
         with db.write() as conn:
-            row, created = registry.store(conn, settings.models_dir, bytes(data), package, who.label)
+            row, created = registry.store(
+                conn, settings.models_dir, bytes(data), package, who.label
+            )
             if created:
                 audit(conn, who, "model.upload", f"model:{row['version']}", sha256=row["sha256"])
             return row, created
@@ -78,14 +87,20 @@ def get_model(version: str, db: Db, who: Viewer) -> dict[str, Any]:
 def download_model(version: str, db: Db, who: Anyone, settings: Config) -> FileResponse:
     """The package file; supports HTTP Range, so a robot resumes an interrupted download."""
     with db.read() as conn:
-        row = conn.execute("SELECT file, sha256 FROM models WHERE version = ?", (version,)).fetchone()
+        row = conn.execute(
+            "SELECT file, sha256 FROM models WHERE version = ?", (version,)
+        ).fetchone()
     if row is None:
         raise not_found(f"model version {version}")
     path = settings.models_dir / row["file"]
     if not path.is_file():
-        raise HTTPException(500, f"the stored file of {version} is missing from {settings.models_dir}")
+        raise HTTPException(
+            500, f"the stored file of {version} is missing from {settings.models_dir}"
+        )
     return FileResponse(
-        path, media_type="application/octet-stream", filename=f"cropfollow-{version}.cfpkg",
+        path,
+        media_type="application/octet-stream",
+        filename=f"cropfollow-{version}.cfpkg",
         headers={"ETag": f'"{row["sha256"]}"'},
     )
 
@@ -105,8 +120,14 @@ def move_alias(
             moved = registry.move_alias(conn, alias, body.version, who.label)
         except registry.RegistryError as exc:
             raise HTTPException(exc.status, str(exc)) from exc
-        audit(conn, who, "alias.move", f"alias:{alias}", version=body.version,
-              previous=moved["previous"])
+        audit(
+            conn,
+            who,
+            "alias.move",
+            f"alias:{alias}",
+            version=body.version,
+            previous=moved["previous"],
+        )
     return moved
 
 

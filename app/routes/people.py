@@ -63,13 +63,13 @@ def create_user(conn: sqlite3.Connection, name: str, role: str, password: str) -
         "INSERT INTO users (name, role, password_hash, created_utc) VALUES (?, ?, ?, ?)",
         (name, role, hash_password(password), now_utc()),
     )
-    return dict(conn.execute(f"SELECT {USER_COLUMNS} FROM users WHERE id = ?", (cur.lastrowid,)).fetchone())
+    return dict(
+        conn.execute(f"SELECT {USER_COLUMNS} FROM users WHERE id = ?", (cur.lastrowid,)).fetchone()
+    )
 
 
 @router.post("/auth/token")
-def login(
-    form: Annotated[OAuth2PasswordRequestForm, Depends()], db: Db, settings: Config
-) -> Token:
+def login(form: Annotated[OAuth2PasswordRequestForm, Depends()], db: Db, settings: Config) -> Token:
     """Exchange a user name and password for a bearer token (OAuth2 password flow)."""
     with db.read() as conn:
         row = conn.execute(
@@ -77,7 +77,8 @@ def login(
         ).fetchone()
     if row is None or row["disabled"] or not verify_password(row["password_hash"], form.password):
         raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED, "wrong user name or password",
+            status.HTTP_401_UNAUTHORIZED,
+            "wrong user name or password",
             headers={"WWW-Authenticate": "Bearer"},
         )
     token = new_token()
@@ -136,8 +137,13 @@ def update_user(user_id: int, body: UserUpdate, db: Db, who: Admin) -> UserPubli
                 (hash_password(body.password), user_id),
             )
             conn.execute("DELETE FROM tokens WHERE user_id = ?", (user_id,))
-        audit(conn, who, "user.update", f"user:{row['name']}",
-              **body.model_dump(exclude_none=True, exclude={"password"}),
-              password_changed=body.password is not None)
+        audit(
+            conn,
+            who,
+            "user.update",
+            f"user:{row['name']}",
+            **body.model_dump(exclude_none=True, exclude={"password"}),
+            password_changed=body.password is not None,
+        )
         user = conn.execute(f"SELECT {USER_COLUMNS} FROM users WHERE id = ?", (user_id,)).fetchone()
     return UserPublic(**dict(user))

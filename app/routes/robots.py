@@ -72,7 +72,9 @@ def create_robot(conn: sqlite3.Connection, name: str, secret: str) -> tuple[dict
     rid = int(cur.lastrowid or 0)
     key = new_robot_key(rid)
     conn.execute("UPDATE robots SET key_hash = ? WHERE id = ?", (keyed_hash(secret, key), rid))
-    return dict(conn.execute(f"SELECT {ROBOT_COLUMNS} FROM robots WHERE id = ?", (rid,)).fetchone()), key
+    return dict(
+        conn.execute(f"SELECT {ROBOT_COLUMNS} FROM robots WHERE id = ?", (rid,)).fetchone()
+    ), key
 
 
 def robot_row(conn: sqlite3.Connection, robot_id: int) -> sqlite3.Row:
@@ -91,7 +93,10 @@ def send(request: Request, robot_id: int, *published: tuple[str, dict[str, Any]]
 
 @router.get("/robots")
 def list_robots(
-    request: Request, db: Db, who: Viewer, paging: Paging,
+    request: Request,
+    db: Db,
+    who: Viewer,
+    paging: Paging,
     link: Annotated[Literal["online", "stale", "offline"] | None, Query()] = None,
 ) -> dict[str, Any]:
     """Every robot with its last status; ``link`` is derived from when it was last heard."""
@@ -104,7 +109,9 @@ def list_robots(
 
 
 @router.post("/robots", status_code=201)
-def add_robot(body: RobotCreate, db: Db, who: Admin, settings: Config, request: Request) -> dict[str, Any]:
+def add_robot(
+    body: RobotCreate, db: Db, who: Admin, settings: Config, request: Request
+) -> dict[str, Any]:
     """Register a robot. Its key is in this answer only: put it on the robot now."""
     with db.write() as conn:
         try:
@@ -139,7 +146,8 @@ def rotate_key(robot_id: int, db: Db, who: Admin, settings: Config) -> dict[str,
         row = robot_row(conn, robot_id)
         key = new_robot_key(robot_id)
         conn.execute(
-            "UPDATE robots SET key_hash = ? WHERE id = ?", (keyed_hash(settings.secret, key), robot_id)
+            "UPDATE robots SET key_hash = ? WHERE id = ?",
+            (keyed_hash(settings.secret, key), robot_id),
         )
         audit(conn, who, "robot.rotate_key", f"robot:{row['name']}")
     return {"id": robot_id, "name": row["name"], "key": key}
@@ -147,7 +155,10 @@ def rotate_key(robot_id: int, db: Db, who: Admin, settings: Config) -> dict[str,
 
 @router.get("/robots/{robot_id}/telemetry")
 def telemetry(
-    robot_id: int, db: Db, who: Viewer, paging: Paging,
+    robot_id: int,
+    db: Db,
+    who: Viewer,
+    paging: Paging,
     run_id: str | None = None,
     since: Annotated[datetime | None, Query(description="ISO time, inclusive")] = None,
     until: Annotated[datetime | None, Query(description="ISO time, exclusive")] = None,
@@ -155,8 +166,10 @@ def telemetry(
     with db.read() as conn:
         robot_row(conn, robot_id)
         where, args = filters(
-            ("robot_id = ?", robot_id), ("run_id = ?", run_id),
-            ("time_utc >= ?", iso_param(since)), ("time_utc < ?", iso_param(until)),
+            ("robot_id = ?", robot_id),
+            ("run_id = ?", run_id),
+            ("time_utc >= ?", iso_param(since)),
+            ("time_utc < ?", iso_param(until)),
         )
         return page(conn, "telemetry", where, args, "time_utc DESC, seq DESC", paging)
 
@@ -203,9 +216,12 @@ def estop(robot_id: int, request: Request, db: Db, who: Agronomist) -> dict[str,
 
 @router.get("/commands")
 def list_commands(
-    db: Db, who: Viewer, paging: Paging,
+    db: Db,
+    who: Viewer,
+    paging: Paging,
     robot_id: int | None = None,
-    state: Literal["queued", "sent", "received", "done", "failed", "rejected", "cancelled"] | None = None,
+    state: Literal["queued", "sent", "received", "done", "failed", "rejected", "cancelled"]
+    | None = None,
 ) -> dict[str, Any]:
     with db.read() as conn:
         where, args = filters(("robot_id = ?", robot_id), ("state = ?", state))
@@ -225,7 +241,9 @@ def get_command(command_id: str, db: Db, who: Viewer) -> dict[str, Any]:
 
 @router.get("/events")
 def list_events(
-    db: Db, who: Viewer, paging: Paging,
+    db: Db,
+    who: Viewer,
+    paging: Paging,
     robot_id: int | None = None,
     level: Literal["info", "warning", "error"] | None = None,
     since: datetime | None = None,
@@ -233,7 +251,9 @@ def list_events(
 ) -> dict[str, Any]:
     with db.read() as conn:
         where, args = filters(
-            ("robot_id = ?", robot_id), ("level = ?", level),
-            ("time_utc >= ?", iso_param(since)), ("time_utc < ?", iso_param(until)),
+            ("robot_id = ?", robot_id),
+            ("level = ?", level),
+            ("time_utc >= ?", iso_param(since)),
+            ("time_utc < ?", iso_param(until)),
         )
         return page(conn, "events", where, args, "time_utc DESC", paging)

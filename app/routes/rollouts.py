@@ -44,8 +44,15 @@ def create_rollout(body: RolloutCreate, request: Request, db: Db, who: Admin) ->
         except rollouts.RolloutError as exc:
             raise HTTPException(422, str(exc)) from exc
         woken = rollouts.step(conn, rid)
-        audit(conn, who, "rollout.create", f"rollout:{rid}", version=body.version,
-              stages=body.stages, max_failures=body.max_failures)
+        audit(
+            conn,
+            who,
+            "rollout.create",
+            f"rollout:{rid}",
+            version=body.version,
+            stages=body.stages,
+            max_failures=body.max_failures,
+        )
         out = rollouts.get(conn, rid)
     _wake(request, woken, out)
     return out  # type: ignore[return-value]
@@ -62,8 +69,11 @@ def get_rollout(rollout_id: int, db: Db, who: Viewer) -> dict[str, Any]:
 
 @router.post("/rollouts/{rollout_id}/{action}")
 def rollout_action(
-    rollout_id: int, action: Literal["pause", "resume", "abort", "rollback"],
-    request: Request, db: Db, who: Admin,
+    rollout_id: int,
+    action: Literal["pause", "resume", "abort", "rollback"],
+    request: Request,
+    db: Db,
+    who: Admin,
 ) -> dict[str, Any]:
     with db.write() as conn:
         if rollouts.get(conn, rollout_id) is None:

@@ -61,8 +61,18 @@ def start_run(
         conn.execute(
             "INSERT INTO runs (id, robot_id, field_id, row, growth_stage, system, speed_mps, "
             "model_version, started_utc, started_by) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (run_id, robot_id, body.field_id, body.row, body.growth_stage, body.system,
-             body.speed_mps, robot["model_version"], now_utc(), who.label),
+            (
+                run_id,
+                robot_id,
+                body.field_id,
+                body.row,
+                body.growth_stage,
+                body.system,
+                body.speed_mps,
+                robot["model_version"],
+                now_utc(),
+                who.label,
+            ),
         )
         args = StartRunArgs(run_id=run_id, **body.model_dump()).model_dump()
         cmd = commands.issue(conn, robot_id, "start_run", args, who.label)
@@ -74,16 +84,24 @@ def start_run(
 
 @router.get("/runs")
 def list_runs(
-    db: Db, who: Viewer, paging: Paging,
-    robot_id: int | None = None, field_id: int | None = None, model_version: str | None = None,
+    db: Db,
+    who: Viewer,
+    paging: Paging,
+    robot_id: int | None = None,
+    field_id: int | None = None,
+    model_version: str | None = None,
     growth_stage: Literal["early", "late"] | None = None,
-    since: datetime | None = None, until: datetime | None = None,
+    since: datetime | None = None,
+    until: datetime | None = None,
 ) -> dict[str, Any]:
     with db.read() as conn:
         where, args = filters(
-            ("robot_id = ?", robot_id), ("field_id = ?", field_id),
-            ("model_version = ?", model_version), ("growth_stage = ?", growth_stage),
-            ("started_utc >= ?", iso_param(since)), ("started_utc < ?", iso_param(until)),
+            ("robot_id = ?", robot_id),
+            ("field_id = ?", field_id),
+            ("model_version = ?", model_version),
+            ("growth_stage = ?", growth_stage),
+            ("started_utc >= ?", iso_param(since)),
+            ("started_utc < ?", iso_param(until)),
         )
         return page(conn, "runs", where, args, "started_utc DESC", paging)
 
@@ -94,7 +112,9 @@ def get_run(run_id: str, db: Db, who: Viewer) -> dict[str, Any]:
         row = conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
         if row is None:
             raise not_found(f"run {run_id}")
-        n = conn.execute("SELECT COUNT(*) FROM interventions WHERE run_id = ?", (run_id,)).fetchone()[0]
+        n = conn.execute(
+            "SELECT COUNT(*) FROM interventions WHERE run_id = ?", (run_id,)
+        ).fetchone()[0]
     return {**dict(row), "interventions": n}
 
 
@@ -110,24 +130,42 @@ def log_intervention(
         cur = conn.execute(
             "INSERT INTO interventions (run_id, robot_id, distance_along_row_m, time_utc, cause, "
             "initiated_by, model_version, note) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-            (run_id, run["robot_id"], body.distance_along_row_m, now_utc(), body.cause,
-             who.label, run["model_version"], body.note),
+            (
+                run_id,
+                run["robot_id"],
+                body.distance_along_row_m,
+                now_utc(),
+                body.cause,
+                who.label,
+                run["model_version"],
+                body.note,
+            ),
         )
         audit(conn, who, "intervention.log", f"run:{run_id}", cause=body.cause)
-        row = dict(conn.execute("SELECT * FROM interventions WHERE id = ?", (cur.lastrowid,)).fetchone())
+        row = dict(
+            conn.execute("SELECT * FROM interventions WHERE id = ?", (cur.lastrowid,)).fetchone()
+        )
     request.app.state.broker.publish("interventions", row)
     return row
 
 
 @router.get("/interventions")
 def list_interventions(
-    db: Db, who: Viewer, paging: Paging,
-    run_id: str | None = None, robot_id: int | None = None, model_version: str | None = None,
-    since: datetime | None = None, until: datetime | None = None,
+    db: Db,
+    who: Viewer,
+    paging: Paging,
+    run_id: str | None = None,
+    robot_id: int | None = None,
+    model_version: str | None = None,
+    since: datetime | None = None,
+    until: datetime | None = None,
 ) -> dict[str, Any]:
     with db.read() as conn:
         where, args = filters(
-            ("run_id = ?", run_id), ("robot_id = ?", robot_id), ("model_version = ?", model_version),
-            ("time_utc >= ?", iso_param(since)), ("time_utc < ?", iso_param(until)),
+            ("run_id = ?", run_id),
+            ("robot_id = ?", robot_id),
+            ("model_version = ?", model_version),
+            ("time_utc >= ?", iso_param(since)),
+            ("time_utc < ?", iso_param(until)),
         )
         return page(conn, "interventions", where, args, "time_utc DESC", paging)

@@ -21,8 +21,12 @@ KEEPALIVE_S = 15.0  # a comment line this often keeps proxies from closing an id
 @router.get("/stream", response_class=StreamingResponse)
 async def stream(
     request: Request,
-    topics: Annotated[str, Query(description=f"comma-separated: {', '.join(TOPICS)}, telemetry:<robot id>")] = "fleet",
-    access_token: Annotated[str | None, Query(description="for EventSource, which cannot set headers")] = None,
+    topics: Annotated[
+        str, Query(description=f"comma-separated: {', '.join(TOPICS)}, telemetry:<robot id>")
+    ] = "fleet",
+    access_token: Annotated[
+        str | None, Query(description="for EventSource, which cannot set headers")
+    ] = None,
     max_events: Annotated[int | None, Query(ge=1, description="close after this many")] = None,
 ) -> StreamingResponse:
     """``text/event-stream``: one event per update, ``event:`` the topic, ``data:`` JSON."""
@@ -35,7 +39,8 @@ async def stream(
     bad = sorted(t for t in wanted if not topic_valid(t))
     if not wanted or bad:
         raise HTTPException(
-            422, f"unknown topic(s) {', '.join(bad) or '(none given)'}; topics are "
+            422,
+            f"unknown topic(s) {', '.join(bad) or '(none given)'}; topics are "
             f"{', '.join(TOPICS)} or telemetry:<robot id>",
         )
     broker = request.app.state.broker
@@ -62,6 +67,7 @@ async def stream(
             broker.unsubscribe(sub)
 
     return StreamingResponse(
-        events(), media_type="text/event-stream",
+        events(),
+        media_type="text/event-stream",
         headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
     )

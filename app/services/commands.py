@@ -13,7 +13,15 @@ from typing import Any
 
 from app.db import now_utc
 
-ORDER = {"queued": 0, "sent": 1, "received": 2, "done": 3, "failed": 3, "rejected": 3, "cancelled": 3}
+ORDER = {
+    "queued": 0,
+    "sent": 1,
+    "received": 2,
+    "done": 3,
+    "failed": 3,
+    "rejected": 3,
+    "cancelled": 3,
+}
 OPEN_STATES = ("queued", "sent", "received")
 
 
@@ -41,12 +49,12 @@ def get(conn: sqlite3.Connection, command_id: str) -> dict[str, Any] | None:
     return public(row) if row else None
 
 
-def to_send(conn: sqlite3.Connection, robot_id: int) -> list[dict[str, Any]]:
-    """Queued commands, and sent ones never acknowledged (the robot dedupes by id).
-
-    An e-stop goes first whatever its age."""
+def to_send(conn: sqlite3.Connection, robot_id: int, resend: bool) -> list[dict[str, Any]]:
+    """Queued commands; with ``resend`` (a new link) also those sent but never acknowledged,
+    which the robot dedupes by id. An e-stop goes first whatever its age."""
+    states = "('queued', 'sent')" if resend else "('queued')"
     rows = conn.execute(
-        "SELECT * FROM commands WHERE robot_id = ? AND state IN ('queued', 'sent') "
+        f"SELECT * FROM commands WHERE robot_id = ? AND state IN {states} "
         "ORDER BY name != 'estop', created_utc",
         (robot_id,),
     ).fetchall()
@@ -54,7 +62,10 @@ def to_send(conn: sqlite3.Connection, robot_id: int) -> list[dict[str, Any]]:
 
 
 def set_state(
-    conn: sqlite3.Connection, command_id: str, state: str, detail: str = "",
+    conn: sqlite3.Connection,
+    command_id: str,
+    state: str,
+    detail: str = "",
     robot_id: int | None = None,
 ) -> dict[str, Any] | None:
     """Move a command forward; returns it when it moved, None when the move was stale."""

@@ -61,8 +61,15 @@ def _apply(
                 (body.distance_along_row_m, body.run_id, robot_id),
             )
         out.published.append(
-            (f"telemetry:{robot_id}", {"robot_id": robot_id, "seq": env.seq, "time_utc": t,
-                                       **body.model_dump(exclude={"kind"})})
+            (
+                f"telemetry:{robot_id}",
+                {
+                    "robot_id": robot_id,
+                    "seq": env.seq,
+                    "time_utc": t,
+                    **body.model_dump(exclude={"kind"}),
+                },
+            )
         )
     elif isinstance(body, StatusBody):
         cur = conn.execute(
@@ -72,33 +79,60 @@ def _apply(
         )
         if cur.rowcount:  # a status older than the one stored is kept but not the latest
             steps.add(robot_id)
-            out.published.append(("fleet", {"robot_id": robot_id, "time_utc": t,
-                                            **body.model_dump(exclude={"kind"})}))
+            out.published.append(
+                (
+                    "fleet",
+                    {"robot_id": robot_id, "time_utc": t, **body.model_dump(exclude={"kind"})},
+                )
+            )
     elif isinstance(body, InterventionBody):
         run = conn.execute(
             "SELECT model_version FROM runs WHERE id = ? AND robot_id = ?",
             (body.run_id, robot_id),
         ).fetchone()
         if run is None:  # stored as an event so that nothing a robot sends is lost
-            _event(conn, robot_id, t, "warning", "intervention_for_unknown_run",
-                   body.model_dump(exclude={"kind"}))
+            _event(
+                conn,
+                robot_id,
+                t,
+                "warning",
+                "intervention_for_unknown_run",
+                body.model_dump(exclude={"kind"}),
+            )
             return
         cur = conn.execute(
             "INSERT INTO interventions (run_id, robot_id, distance_along_row_m, time_utc, cause, "
             "initiated_by, model_version, note) VALUES (?, ?, ?, ?, ?, 'robot', ?, ?)",
-            (body.run_id, robot_id, body.distance_along_row_m, t, body.cause,
-             run["model_version"], body.note),
+            (
+                body.run_id,
+                robot_id,
+                body.distance_along_row_m,
+                t,
+                body.cause,
+                run["model_version"],
+                body.note,
+            ),
         )
-        out.published.append(("interventions", {"id": cur.lastrowid, "robot_id": robot_id,
-                                                "time_utc": t, **body.model_dump(exclude={"kind"})}))
+        out.published.append(
+            (
+                "interventions",
+                {
+                    "id": cur.lastrowid,
+                    "robot_id": robot_id,
+                    "time_utc": t,
+                    **body.model_dump(exclude={"kind"}),
+                },
+            )
+        )
     elif isinstance(body, RunEndedBody):
         conn.execute(
             "UPDATE runs SET ended_utc = ?, distance_m = ?, end_reason = ? WHERE id = ? "
             "AND robot_id = ? AND ended_utc IS NULL",
             (t, body.distance_driven_m, body.end_reason, body.run_id, robot_id),
         )
-        out.published.append(("runs", {"robot_id": robot_id, "time_utc": t,
-                                       **body.model_dump(exclude={"kind"})}))
+        out.published.append(
+            ("runs", {"robot_id": robot_id, "time_utc": t, **body.model_dump(exclude={"kind"})})
+        )
     elif isinstance(body, EventBody):
         _event(conn, robot_id, t, body.level, body.name, body.detail)
     elif isinstance(body, CommandAckBody):

@@ -36,7 +36,7 @@ def verify(data: bytes, trusted_keys: list[Path]) -> Package:
     if not trusted_keys:
         raise RegistryError(
             "the server trusts no model-signing key, so no package can be verified; set "
-            'CROPFOLLOW_TRUSTED_KEYS=\'["path/to/key.pub"]\' and restart',
+            "CROPFOLLOW_TRUSTED_KEYS='[\"path/to/key.pub\"]' and restart",
             status=503,
         )
     try:
@@ -60,7 +60,9 @@ def verify(data: bytes, trusted_keys: list[Path]) -> Package:
             f"package refused: the network fails on its declared input: {exc}"
         ) from exc
     if not all(np.all(np.isfinite(o)) for o in outputs):
-        raise RegistryError("package refused: the network gives non-finite outputs on a blank frame")
+        raise RegistryError(
+            "package refused: the network gives non-finite outputs on a blank frame"
+        )
     return package
 
 
@@ -89,7 +91,9 @@ def store(
         "uploaded_utc) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
         (m.version, m.name, digest, len(data), path.name, m.model_dump_json(), who, now_utc()),
     )
-    return public(conn.execute("SELECT * FROM models WHERE version = ?", (m.version,)).fetchone()), True
+    return public(
+        conn.execute("SELECT * FROM models WHERE version = ?", (m.version,)).fetchone()
+    ), True
 
 
 def public(row: sqlite3.Row) -> dict[str, Any]:
@@ -118,5 +122,9 @@ def move_alias(conn: sqlite3.Connection, alias: str, version: str, who: str) -> 
         "VALUES (?, ?, ?, ?, ?)",
         (alias, version, old["version"] if old else None, who, now),
     )
-    return {"alias": alias, "version": version, "previous": old["version"] if old else None,
-            "moved_utc": now}
+    return {
+        "alias": alias,
+        "version": version,
+        "previous": old["version"] if old else None,
+        "moved_utc": now,
+    }

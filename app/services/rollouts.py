@@ -85,10 +85,11 @@ def create(
     rollout_id = int(cur.lastrowid or 0)
     for k, group in enumerate(stages):
         for rid in group:
+            # what it ran before this rollout: the version a rollback returns it to
             conn.execute(
-                "INSERT INTO rollout_robots (rollout_id, robot_id, stage, updated_utc) "
-                "VALUES (?, ?, ?, ?)",
-                (rollout_id, rid, k, now),
+                "INSERT INTO rollout_robots (rollout_id, robot_id, stage, previous_version, "
+                "updated_utc) VALUES (?, ?, ?, (SELECT model_version FROM robots WHERE id = ?), ?)",
+                (rollout_id, rid, k, rid, now),
             )
     return rollout_id
 
@@ -141,7 +142,10 @@ def _observe(conn: sqlite3.Connection, rid: int, want_of: dict[str, str], versio
             _set_robot(conn, rid, r["robot_id"], state=done_state, detail="")
         elif r["command_state"] in ("failed", "rejected"):
             _set_robot(
-                conn, rid, r["robot_id"], state="failed",
+                conn,
+                rid,
+                r["robot_id"],
+                state="failed",
                 detail=f"robot {r['command_state']} the deploy: {r['command_detail']}",
             )
         elif r["running"] == want and not r["model_healthy"]:
@@ -152,7 +156,10 @@ def _observe(conn: sqlite3.Connection, rid: int, want_of: dict[str, str], versio
             and r["target_model_version"] != want
         ):
             _set_robot(
-                conn, rid, r["robot_id"], state="failed",
+                conn,
+                rid,
+                r["robot_id"],
+                state="failed",
                 detail=f"robot reported done but runs {r['running']} (its updater rolled back)",
             )
 
@@ -170,7 +177,12 @@ def step(conn: sqlite3.Connection, rollout_id: int) -> list[int]:
             (rollout_id,),
         ).fetchone()[0]
         if left == 0:
-            _set(conn, rollout_id, state="rolled_back", detail="every robot runs its previous version")
+            _set(
+                conn,
+                rollout_id,
+                state="rolled_back",
+                detail="every robot runs its previous version",
+            )
         return []
     failures = conn.execute(
         "SELECT COUNT(*) FROM rollout_robots WHERE rollout_id = ? AND state = 'failed'",
@@ -178,36 +190,46 @@ def step(conn: sqlite3.Connection, rollout_id: int) -> list[int]:
     ).fetchone()[0]
     if failures > r["max_failures"]:
         _set(
-            conn, rollout_id, state="halted",
+            conn,
+            rollout_id,
+            state="halted",
             detail=f"{failures} robot(s) failed, more than the {r['max_failures']} allowed",
         )
         return []
     stage = r["stage"]
     while stage < r["stages"]:
         robots = conn.execute(
-            "SELECT rr.robot_id, rr.state, rb.model_version FROM rollout_robots rr "
+            "SELECT rr.robot_id, rr.state, rb.model_version, rb.model_healthy FROM rollout_robots rr "
             "JOIN robots rb ON rb.id = rr.robot_id WHERE rr.rollout_id = ? AND rr.stage = ?",
             (rollout_id, stage),
         ).fetchall()
         for x in robots:
             if x["state"] != "pending":
                 continue
-            if x["model_version"] == version:
-                _set_robot(conn, rollout_id, x["robot_id"], state="installed",
-                           previous_version=version, detail="already ran this version")
+            if x["model_version"] == version and x["model_healthy"]:
+                _set_robot(
+                    conn,
+                    rollout_id,
+                    x["robot_id"],
+                    state="installed",
+                    detail="already ran this version",
+                )
                 continue
             cmd = commands.issue(
-                conn, x["robot_id"], "deploy_model", deploy_args(conn, version, rollout_id),
+                conn,
+                x["robot_id"],
+                "deploy_model",
+                deploy_args(conn, version, rollout_id),
                 f"rollout:{rollout_id}",
             )
             conn.execute(
                 "UPDATE robots SET target_model_version = ? WHERE id = ?", (version, x["robot_id"])
             )
-            _set_robot(conn, rollout_id, x["robot_id"], state="deploying",
-                       previous_version=x["model_version"], command_id=cmd["id"])
+            _set_robot(conn, rollout_id, x["robot_id"], state="deploying", command_id=cmd["id"])
             woken.append(x["robot_id"])
         states = {
-            s for (s,) in conn.execute(
+            s
+            for (s,) in conn.execute(
                 "SELECT state FROM rollout_robots WHERE rollout_id = ? AND stage = ?",
                 (rollout_id, stage),
             )
@@ -255,16 +277,29 @@ def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
         ).fetchall()
         for x in rows:
             if x["state"] == "pending" or x["model_version"] == x["previous_version"]:
-                _set_robot(conn, rollout_id, x["robot_id"], state="rolled_back",
-                           detail="never ran the new version")
+                _set_robot(
+                    conn,
+                    rollout_id,
+                    x["robot_id"],
+                    state="rolled_back",
+                    detail="never ran the new version",
+                )
                 continue
             if x["previous_version"] is None:
-                _set_robot(conn, rollout_id, x["robot_id"], state="rollback_impossible",
-                           detail="the robot had no model before this rollout")
+                _set_robot(
+                    conn,
+                    rollout_id,
+                    x["robot_id"],
+                    state="rollback_impossible",
+                    detail="the robot had no model before this rollout",
+                )
                 continue
             cmd = commands.issue(
-                conn, x["robot_id"], "deploy_model",
-                deploy_args(conn, x["previous_version"], rollout_id), f"rollout:{rollout_id}",
+                conn,
+                x["robot_id"],
+                "deploy_model",
+                deploy_args(conn, x["previous_version"], rollout_id),
+                f"rollout:{rollout_id}",
             )
             conn.execute(
                 "UPDATE robots SET target_model_version = ? WHERE id = ?",

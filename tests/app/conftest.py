@@ -41,7 +41,7 @@ class Fleet:
 
 
 def make_settings(tmp_path: Path, **extra: object) -> Settings:
-    private, public = write_keypair(tmp_path / "keys", "signing")
+    _private, public = write_keypair(tmp_path / "keys", "signing")
     return Settings(db=tmp_path / "fleet.db", secret=SECRET, trusted_keys=[public], **extra)  # type: ignore[arg-type]
 
 
@@ -61,8 +61,16 @@ def fleet(tmp_path: Path) -> Iterator[Fleet]:
             r = client.post("/api/v1/auth/token", data={"username": role, "password": PASSWORD})
             assert r.status_code == 200, r.text
             tokens[role] = r.json()["access_token"]
-        yield Fleet(client, settings, tokens, robot["id"], key, other["id"], other_key,
-                    tmp_path / "keys" / "signing.key")
+        yield Fleet(
+            client,
+            settings,
+            tokens,
+            robot["id"],
+            key,
+            other["id"],
+            other_key,
+            tmp_path / "keys" / "signing.key",
+        )
 
 
 def tiny_network(width: int = 32, height: int = 24, input_name: str = "image") -> bytes:
@@ -71,15 +79,17 @@ def tiny_network(width: int = 32, height: int = 24, input_name: str = "image") -
     from onnx import TensorProto, helper
 
     x = helper.make_tensor_value_info(input_name, TensorProto.FLOAT, ["N", 3, height, width])
-    outs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N"]) for n in
-            ("heading_deg", "distance_ratio")]
+    outs = [
+        helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N"])
+        for n in ("heading_deg", "distance_ratio")
+    ]
     axes = helper.make_tensor("axes", TensorProto.INT64, [3], [1, 2, 3])
     nodes = [
         helper.make_node("ReduceMean", [input_name, "axes"], ["heading_deg"], keepdims=0),
         helper.make_node("Sigmoid", ["heading_deg"], ["distance_ratio"]),
     ]
     graph = helper.make_graph(nodes, "tiny", [x], outs, initializer=[axes])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     model.ir_version = 8
     onnx.checker.check_model(model)
     return model.SerializeToString()
@@ -91,15 +101,29 @@ def package_bytes(
     from cropfollow.modelpack import load_private_key, pack
 
     fields = {
-        "name": "cropfollow-perception", "version": version, "created_utc": "2026-12-13T00:00:00Z",
-        "architecture": "test", "variant": "combined", "precision": "fp32",
+        "name": "cropfollow-perception",
+        "version": version,
+        "created_utc": "2026-12-13T00:00:00Z",
+        "architecture": "test",
+        "variant": "combined",
+        "precision": "fp32",
         "network": "model.onnx",
-        "input": {"width": 32, "height": 24, "channel_order": "RGB", "layout": "NCHW",
-                  "scale": "x / 255", "mean_rgb": [0.485, 0.456, 0.406],
-                  "std_rgb": [0.229, 0.224, 0.225]},
+        "input": {
+            "width": 32,
+            "height": 24,
+            "channel_order": "RGB",
+            "layout": "NCHW",
+            "scale": "x / 255",
+            "mean_rgb": [0.485, 0.456, 0.406],
+            "std_rgb": [0.229, 0.224, 0.225],
+        },
         "input_name": "image",
-        "outputs": [{"name": "heading_deg", "unit": "deg"}, {"name": "distance_ratio", "unit": "1"}],
-        "training": {"data": "test"}, "metrics": {"val_heading_l1_deg": 2.0},
+        "outputs": [
+            {"name": "heading_deg", "unit": "deg"},
+            {"name": "distance_ratio", "unit": "1"},
+        ],
+        "training": {"data": "test"},
+        "metrics": {"val_heading_l1_deg": 2.0},
     }
     fields.update(manifest)
     net = tiny_network() if network is None else network

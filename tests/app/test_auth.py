@@ -105,8 +105,12 @@ def test_login_wrong_password_and_disabled_user(fleet: Fleet) -> None:
     assert c.get("/api/v1/me", headers=fleet.auth("viewer")).json()["role"] == "viewer"
     users = c.get("/api/v1/users", headers=fleet.auth("admin")).json()["items"]
     vid = next(u["id"] for u in users if u["name"] == "viewer")
-    assert c.patch(f"/api/v1/users/{vid}", json={"disabled": True},
-                   headers=fleet.auth("admin")).status_code == 200
+    assert (
+        c.patch(
+            f"/api/v1/users/{vid}", json={"disabled": True}, headers=fleet.auth("admin")
+        ).status_code
+        == 200
+    )
     assert c.get("/api/v1/me", headers=fleet.auth("viewer")).status_code == 401  # token revoked
     r = c.post("/api/v1/auth/token", data={"username": "viewer", "password": PASSWORD})
     assert r.status_code == 401
@@ -123,21 +127,34 @@ def test_expired_token_is_refused(fleet: Fleet) -> None:
 
 
 def test_a_robot_key_acts_only_as_its_own_robot(fleet: Fleet) -> None:
-    batch = {"messages": [{"seq": 1, "time_utc": "2026-12-13T10:00:00Z",
-                           "body": {"kind": "status", "mode": "idle"}}]}
+    batch = {
+        "messages": [
+            {
+                "seq": 1,
+                "time_utc": "2026-12-13T10:00:00Z",
+                "body": {"kind": "status", "mode": "idle"},
+            }
+        ]
+    }
     c = fleet.client
     own = c.post(f"/api/v1/robots/{fleet.robot_id}/batch", json=batch, headers=fleet.auth("robot"))
     assert own.status_code == 200 and own.json()["stored"] == 1
-    other = c.post(f"/api/v1/robots/{fleet.other_robot_id}/batch", json=batch,
-                   headers=fleet.auth("robot"))
+    other = c.post(
+        f"/api/v1/robots/{fleet.other_robot_id}/batch", json=batch, headers=fleet.auth("robot")
+    )
     assert other.status_code == 403 and "belongs to robot" in other.text
     forged = fleet.robot_key[:-4] + "AAAA"
-    r = c.post(f"/api/v1/robots/{fleet.robot_id}/batch", json=batch,
-               headers={"Authorization": f"Bearer {forged}"})
+    r = c.post(
+        f"/api/v1/robots/{fleet.robot_id}/batch",
+        json=batch,
+        headers={"Authorization": f"Bearer {forged}"},
+    )
     assert r.status_code == 401
     with fleet.db.read() as conn:
         assert conn.execute("SELECT COUNT(*) FROM received").fetchone()[0] == 1
-        stored = conn.execute("SELECT key_hash FROM robots WHERE id = ?", (fleet.robot_id,)).fetchone()[0]
+        stored = conn.execute(
+            "SELECT key_hash FROM robots WHERE id = ?", (fleet.robot_id,)
+        ).fetchone()[0]
     assert fleet.robot_key not in stored  # hashed at rest
 
 

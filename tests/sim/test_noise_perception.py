@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from sim.closed_loop import poisson_interval
+from cropfollow.stats import poisson_interval
 from sim.noise_perception import ErrorComponent, ErrorModel
 
 

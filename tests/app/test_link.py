@@ -1,0 +1,244 @@
+"""The robot link over the WebSocket: hello/welcome, batches acknowledged, duplicates dropped
+across reconnects, commands down with their acks visible to operators."""
+
+from __future__ import annotations
+
+import pytest
+from starlette.websockets import WebSocketDisconnect
+
+from cropfollow.messages import PROTOCOL
+from tests.app.conftest import Fleet
+
+
+def _telemetry(seq: int, run_id: str | None = None, d: float = 1.0) -> dict:
+    return {
+        "seq": seq,
+        "time_utc": f"2026-12-13T10:00:{seq % 60:02d}Z",
+        "body": {
+            "kind": "telemetry",
+            "run_id": run_id,
+            "distance_along_row_m": d,
+            "heading_deg": 1.5,
+            "distance_ratio": 0.5,
+        },
+    }
+
+
+def _connect(fleet: Fleet, key: str | None = None, robot_id: int | None = None):  # type: ignore[no-untyped-def]
+    rid = fleet.robot_id if robot_id is None else robot_id
+    return fleet.client.websocket_connect(
+        f"/api/v1/robots/{rid}/link",
+        headers={"Authorization": f"Bearer {key or fleet.robot_key}"},
+    )
+
+
+def _hello(ws) -> dict:  # type: ignore[no-untyped-def]
+    ws.send_json({"type": "hello", "protocol": PROTOCOL, "agent_version": "test"})
+    welcome = ws.receive_json()
+    assert welcome["type"] == "welcome", welcome
+    return welcome
+
+
+def _count(fleet: Fleet, table: str) -> int:
+    with fleet.db.read() as conn:
+        return conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
+
+
+def test_batches_are_acked_and_duplicates_dropped_across_reconnects(fleet: Fleet) -> None:
+    with _connect(fleet) as ws:
+        assert _hello(ws)["stored_seq"] == 0
+        ws.send_json({"type": "batch", "messages": [_telemetry(s) for s in range(1, 51)]})
+        assert ws.receive_json() == {"type": "ack", "up_to_seq": 50, "stored": 50, "duplicates": 0}
+    # the robot lost the ack of 41..50 and resends them, with new ones, on a new link
+    with _connect(fleet) as ws:
+        assert _hello(ws)["stored_seq"] == 50
+        ws.send_json({"type": "batch", "messages": [_telemetry(s) for s in range(41, 81)]})
+        assert ws.receive_json() == {"type": "ack", "up_to_seq": 80, "stored": 30, "duplicates": 10}
+    # and the backlog endpoint dedupes against the same sequence numbers
+    r = fleet.client.post(
+        f"/api/v1/robots/{fleet.robot_id}/batch",
+        headers=fleet.auth("robot"),
+        json={"messages": [_telemetry(s) for s in range(75, 101)]},
+    )
+    assert r.json() == {"type": "ack", "up_to_seq": 100, "stored": 20, "duplicates": 6}
+    assert _count(fleet, "telemetry") == 100
+    with fleet.db.read() as conn:
+        seqs = [r[0] for r in conn.execute("SELECT seq FROM telemetry ORDER BY seq")]
+    assert seqs == list(range(1, 101))
+    page = fleet.client.get(
+        f"/api/v1/robots/{fleet.robot_id}/telemetry?limit=5", headers=fleet.auth("viewer")
+    ).json()
+    assert page["total"] == 100 and len(page["items"]) == 5
+
+
+def test_a_bad_frame_stores_nothing_and_the_link_stays_up(fleet: Fleet) -> None:
+    with _connect(fleet) as ws:
+        _hello(ws)
+        bad = [_telemetry(1), {**_telemetry(2), "body": {"kind": "status", "mode": "flying"}}]
+        ws.send_json({"type": "batch", "messages": bad})
+        err = ws.receive_json()
+        assert (
+            err["type"] == "error"
+            and "nothing stored" in err["message"]
+            and "mode" in err["message"]
+        )
+        ws.send_json({"type": "batch", "messages": [_telemetry(1)]})
+        assert ws.receive_json()["stored"] == 1
+    assert _count(fleet, "telemetry") == 1
+
+
+def test_refused_links(fleet: Fleet) -> None:
+    with pytest.raises(WebSocketDisconnect) as e, _connect(fleet, key="cfr_1_forged") as ws:
+        ws.receive_json()
+    assert e.value.code == 4401
+    with (
+        pytest.raises(WebSocketDisconnect) as e,
+        _connect(fleet, robot_id=fleet.other_robot_id) as ws,
+    ):
+        ws.receive_json()
+    assert e.value.code == 4403
+    with _connect(fleet) as ws:
+        ws.send_json({"type": "hello", "protocol": PROTOCOL + 1})
+        assert "speaks protocol" in ws.receive_json()["message"]
+
+
+def test_status_updates_the_robot_and_an_older_status_does_not_win(fleet: Fleet) -> None:
+    status = {
+        "kind": "status",
+        "mode": "running",
+        "battery_pct": 80,
+        "model_version": "m1",
+        "outbox_depth": 3,
+    }
+    with _connect(fleet) as ws:
+        _hello(ws)
+        ws.send_json(
+            {
+                "type": "batch",
+                "messages": [
+                    {"seq": 2, "time_utc": "2026-12-13T10:00:02Z", "body": status},
+                    {
+                        "seq": 1,
+                        "time_utc": "2026-12-13T10:00:01Z",
+                        "body": {**status, "mode": "idle", "battery_pct": 90},
+                    },
+                ],
+            }
+        )
+        assert ws.receive_json()["stored"] == 2
+        robot = fleet.client.get(
+            f"/api/v1/robots/{fleet.robot_id}", headers=fleet.auth("viewer")
+        ).json()
+        assert robot["link"] == "online"
+    assert (robot["mode"], robot["battery_pct"], robot["outbox_depth"]) == ("running", 80, 3)
+    robots = fleet.client.get("/api/v1/robots", headers=fleet.auth("viewer")).json()["items"]
+    never = next(r for r in robots if r["id"] == fleet.other_robot_id)
+    assert never["link"] == "offline"  # never seen: shown, and shown offline
+
+
+def test_commands_go_down_and_their_acks_come_back(fleet: Fleet) -> None:
+    c, viewer = fleet.client, fleet.auth("viewer")
+    field = c.post(
+        "/api/v1/fields",
+        headers=fleet.auth("agronomist"),
+        json={"name": "north", "crop": "corn", "row_spacing_m": 0.76},
+    ).json()
+    # queued while the robot is away: a pause, then an e-stop, which must go first
+    pause = c.post(
+        f"/api/v1/robots/{fleet.robot_id}/commands",
+        json={"name": "pause"},
+        headers=fleet.auth("agronomist"),
+    ).json()
+    estop = c.post(
+        f"/api/v1/robots/{fleet.robot_id}/estop", headers=fleet.auth("agronomist")
+    ).json()
+    assert pause["state"] == estop["state"] == "queued"
+    with _connect(fleet) as ws:
+        _hello(ws)
+        first, second = ws.receive_json(), ws.receive_json()
+        assert (first["id"], second["id"]) == (estop["id"], pause["id"])
+        assert c.get(f"/api/v1/commands/{estop['id']}", headers=viewer).json()["state"] == "sent"
+        ws.send_json(
+            {
+                "type": "batch",
+                "messages": [
+                    {
+                        "seq": 1,
+                        "time_utc": "2026-12-13T10:00:01Z",
+                        "body": {"kind": "command_ack", "command_id": estop["id"], "state": "done"},
+                    },
+                    {
+                        "seq": 2,
+                        "time_utc": "2026-12-13T10:00:02Z",
+                        "body": {
+                            "kind": "command_ack",
+                            "command_id": estop["id"],
+                            "state": "received",
+                        },
+                    },
+                ],
+            }
+        )
+        ws.receive_json()
+        assert c.get(f"/api/v1/commands/{estop['id']}", headers=viewer).json()["state"] == "done"
+        # a run started while connected goes down at once, with its run id
+        run = c.post(
+            f"/api/v1/robots/{fleet.robot_id}/runs",
+            headers=fleet.auth("agronomist"),
+            json={"field_id": field["id"], "row": "12", "speed_mps": 0.5, "growth_stage": "late"},
+        ).json()
+        cmd = ws.receive_json()
+        assert cmd["name"] == "start_run" and cmd["args"]["run_id"] == run["id"]
+        ws.send_json(
+            {
+                "type": "batch",
+                "messages": [
+                    _telemetry(3, run["id"], 12.5),
+                    {
+                        "seq": 4,
+                        "time_utc": "2026-12-13T10:00:04Z",
+                        "body": {
+                            "kind": "intervention",
+                            "run_id": run["id"],
+                            "distance_along_row_m": 12.5,
+                            "cause": "stalk_contact",
+                        },
+                    },
+                    {
+                        "seq": 5,
+                        "time_utc": "2026-12-13T10:00:05Z",
+                        "body": {
+                            "kind": "run_ended",
+                            "run_id": run["id"],
+                            "distance_driven_m": 30.0,
+                            "end_reason": "completed",
+                        },
+                    },
+                ],
+            }
+        )
+        assert ws.receive_json()["stored"] == 3
+    got = c.get(f"/api/v1/runs/{run['id']}", headers=viewer).json()
+    assert (got["distance_m"], got["end_reason"], got["interventions"]) == (30.0, "completed", 1)
+    audit = [
+        a["action"] for a in c.get("/api/v1/audit", headers=fleet.auth("admin")).json()["items"]
+    ]
+    assert {"command.pause", "command.estop", "run.start"} <= set(audit)
+
+
+def test_start_run_is_refused_while_another_runs(fleet: Fleet) -> None:
+    c, agro = fleet.client, fleet.auth("agronomist")
+    field = c.post(
+        "/api/v1/fields", headers=agro, json={"name": "f", "crop": "corn", "row_spacing_m": 0.76}
+    ).json()
+    body = {"field_id": field["id"], "row": "1", "speed_mps": 0.5, "growth_stage": "early"}
+    assert (
+        c.post(f"/api/v1/robots/{fleet.robot_id}/runs", json=body, headers=agro).status_code == 201
+    )
+    r = c.post(f"/api/v1/robots/{fleet.robot_id}/runs", json=body, headers=agro)
+    assert r.status_code == 409 and "stop it first" in r.text
+    r = c.post(
+        f"/api/v1/robots/{fleet.robot_id}/runs", json={**body, "field_id": 999}, headers=agro
+    )
+    assert r.status_code == 422 and "does not exist" in r.text
+    assert _count(fleet, "runs") == 1

@@ -1,0 +1,36 @@
+"""Poisson intervals against scipy's chi-square form, and metres per intervention."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from cropfollow.stats import per_intervention, poisson_cdf, poisson_interval
+
+
+@pytest.mark.parametrize("k", [0, 1, 2, 5, 17, 100, 1000])
+def test_garwood_matches_the_chi_square_form(k: int) -> None:
+    chi2 = pytest.importorskip("scipy.stats").chi2
+    lo, hi = poisson_interval(k)
+    assert lo == pytest.approx(0.0 if k == 0 else chi2.ppf(0.025, 2 * k) / 2, rel=1e-9, abs=1e-12)
+    assert hi == pytest.approx(chi2.ppf(0.975, 2 * k + 2) / 2, rel=1e-9)
+
+
+def test_cdf_and_known_values() -> None:
+    assert poisson_cdf(0, 2.0) == pytest.approx(math.exp(-2.0))
+    assert poisson_interval(0)[1] == pytest.approx(3.6889, abs=1e-4)  # the textbook 3.69
+    with pytest.raises(ValueError, match="negative"):
+        poisson_interval(-1)
+
+
+def test_metres_per_intervention() -> None:
+    none = per_intervention(900.0, 0)
+    assert (none.per_intervention_m, none.low_m, none.high_m) == (None, 300.0, None)
+    assert none.method == "rule of three"
+    some = per_intervention(1000.0, 4)
+    lo, hi = poisson_interval(4)
+    assert some.per_intervention_m == 250.0
+    assert (some.low_m, some.high_m) == pytest.approx((1000.0 / hi, 1000.0 / lo))
+    assert some.low_m < 250.0 < some.high_m
+    assert per_intervention(0.0, 0).low_m is None
