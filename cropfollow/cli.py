@@ -408,6 +408,10 @@ def build_parser() -> argparse.ArgumentParser:
             )
         p.set_defaults(handler=_cmd_study, study=name)
 
+    from app.cli import add_parsers as add_server_parsers  # argparse only: no server import yet
+
+    add_server_parsers(sub)
+
     keys = sub.add_parser(
         "keys",
         help="model-signing keys",

@@ -137,10 +137,14 @@ class LinkClient:
                 attempt = 0
             except (TimeoutError, OSError, ConnectionError) as exc:
                 self.last_error = f"{type(exc).__name__}: {exc}"
-            except Exception as exc:  # websockets' ConnectionClosed and InvalidStatus
+            except Exception as exc:  # websockets' ConnectionClosed, InvalidStatus, …
                 self.last_error = f"{type(exc).__name__}: {exc}"
-                if "4401" in str(exc) or "4403" in str(exc):
-                    raise PermissionError(f"the server refused this robot's key: {exc}") from exc
+                status = getattr(getattr(exc, "response", None), "status_code", None)
+                if status in (401, 403):  # a refused handshake: retrying cannot help
+                    raise PermissionError(
+                        f"the server refused this robot's key at {self.url} (HTTP {status}); "
+                        "check the key `cropfollow server add-robot` printed"
+                    ) from exc
             if stop.is_set():
                 return
             delay = BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)]

@@ -7,7 +7,7 @@ from datetime import UTC, datetime, timedelta
 
 import pytest
 
-from tests.app.conftest import PASSWORD, Fleet
+from tests.fleet import PASSWORD, Fleet
 
 # Who may call each route: the lowest role, or "public", "robot" (its own key only) or
 # "anyone" (a person of any role or a robot). A route missing here fails the test, so a new

@@ -7,7 +7,7 @@ import pytest
 from starlette.websockets import WebSocketDisconnect
 
 from cropfollow.messages import PROTOCOL
-from tests.app.conftest import Fleet
+from tests.fleet import Fleet
 
 
 def _telemetry(seq: int, run_id: str | None = None, d: float = 1.0) -> dict:

@@ -6,7 +6,7 @@ import pytest
 
 from app.db import now_utc
 from cropfollow.stats import per_intervention
-from tests.app.conftest import Fleet
+from tests.fleet import Fleet
 
 
 def _seed(fleet: Fleet) -> None:

@@ -6,7 +6,7 @@ import io
 import zipfile
 
 from cropfollow.modelpack import write_keypair
-from tests.app.conftest import Fleet, package_bytes, tiny_network
+from tests.fleet import Fleet, package_bytes, tiny_network
 
 OCTET = {"Content-Type": "application/octet-stream"}
 

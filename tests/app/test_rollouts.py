@@ -6,7 +6,7 @@ from __future__ import annotations
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from tests.app.conftest import Fleet, package_bytes
+from tests.fleet import Fleet, package_bytes
 
 OCTET = {"Content-Type": "application/octet-stream"}
 

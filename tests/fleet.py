@@ -1,0 +1,183 @@
+"""The fleet server for tests: a real server on a real SQLite file per test, with one user of
+each role and two robots; helpers that make real model packages; a live uvicorn server."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.config import Settings
+from app.db import Database
+from app.main import create_app
+from app.routes.people import create_user
+from app.routes.robots import create_robot
+from cropfollow.modelpack import write_keypair
+
+SECRET = "test-secret-" + "x" * 40
+PASSWORD = "correct horse battery"
+
+
+@dataclass
+class Fleet:
+    client: TestClient
+    settings: Settings
+    tokens: dict[str, str]  # role → bearer token
+    robot_id: int
+    robot_key: str
+    other_robot_id: int
+    other_robot_key: str
+    signing_key: Path  # private key trusted by this server
+
+    def auth(self, role: str) -> dict[str, str]:
+        token = {"robot": self.robot_key}.get(role) or self.tokens.get(role)
+        return {"Authorization": f"Bearer {token}"} if token else {}
+
+    @property
+    def db(self) -> Database:
+        return self.client.app.state.db  # type: ignore[attr-defined]
+
+
+def make_settings(tmp_path: Path, **extra: object) -> Settings:
+    _private, public = write_keypair(tmp_path / "keys", "signing")
+    return Settings(db=tmp_path / "fleet.db", secret=SECRET, trusted_keys=[public], **extra)  # type: ignore[arg-type]
+
+
+@pytest.fixture
+def fleet(tmp_path: Path) -> Iterator[Fleet]:
+    settings = make_settings(tmp_path)
+    app = create_app(settings)
+    with TestClient(app) as client:
+        db: Database = app.state.db
+        with db.write() as conn:
+            for role in ("admin", "agronomist", "viewer"):
+                create_user(conn, role, role, PASSWORD)
+            robot, key = create_robot(conn, "r1", SECRET)
+            other, other_key = create_robot(conn, "r2", SECRET)
+        tokens = {}
+        for role in ("admin", "agronomist", "viewer"):
+            r = client.post("/api/v1/auth/token", data={"username": role, "password": PASSWORD})
+            assert r.status_code == 200, r.text
+            tokens[role] = r.json()["access_token"]
+        yield Fleet(
+            client,
+            settings,
+            tokens,
+            robot["id"],
+            key,
+            other["id"],
+            other_key,
+            tmp_path / "keys" / "signing.key",
+        )
+
+
+def tiny_network(width: int = 32, height: int = 24, input_name: str = "image") -> bytes:
+    """A real ONNX network with the package's declared input and the two outputs."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info(input_name, TensorProto.FLOAT, ["N", 3, height, width])
+    outs = [
+        helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N"])
+        for n in ("heading_deg", "distance_ratio")
+    ]
+    axes = helper.make_tensor("axes", TensorProto.INT64, [3], [1, 2, 3])
+    nodes = [
+        helper.make_node("ReduceMean", [input_name, "axes"], ["heading_deg"], keepdims=0),
+        helper.make_node("Sigmoid", ["heading_deg"], ["distance_ratio"]),
+    ]
+    graph = helper.make_graph(nodes, "tiny", [x], outs, initializer=[axes])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    return model.SerializeToString()
+
+
+def package_bytes(
+    private_key_path: Path, version: str, network: bytes | None = None, **manifest: object
+) -> bytes:
+    from cropfollow.modelpack import load_private_key, pack
+
+    fields = {
+        "name": "cropfollow-perception",
+        "version": version,
+        "created_utc": "2026-12-13T00:00:00Z",
+        "architecture": "test",
+        "variant": "combined",
+        "precision": "fp32",
+        "network": "model.onnx",
+        "input": {
+            "width": 32,
+            "height": 24,
+            "channel_order": "RGB",
+            "layout": "NCHW",
+            "scale": "x / 255",
+            "mean_rgb": [0.485, 0.456, 0.406],
+            "std_rgb": [0.229, 0.224, 0.225],
+        },
+        "input_name": "image",
+        "outputs": [
+            {"name": "heading_deg", "unit": "deg"},
+            {"name": "distance_ratio", "unit": "1"},
+        ],
+        "training": {"data": "test"},
+        "metrics": {"val_heading_l1_deg": 2.0},
+    }
+    fields.update(manifest)
+    net = tiny_network() if network is None else network
+    return pack(fields, {"model.onnx": net}, load_private_key(private_key_path))
+
+
+class LiveServer:
+    """The app under uvicorn on a free loopback port, in a thread (for streams and the
+    robot-side link client, which need a real socket)."""
+
+    def __init__(self, settings: Settings, port: int = 0) -> None:
+        import socket
+        import threading
+
+        import uvicorn
+
+        self.app = create_app(settings)
+        self.sock = socket.socket()
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind(("127.0.0.1", port))
+        self.port = self.sock.getsockname()[1]
+        self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", lifespan="on"))
+        self.thread = threading.Thread(
+            target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True
+        )
+
+    @property
+    def http(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def ws(self) -> str:
+        return f"ws://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> LiveServer:
+        import time
+
+        self.thread.start()
+        deadline = time.monotonic() + 10
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError("the test server did not start")
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(10)
+        self.sock.close()
+
+
+@pytest.fixture
+def live(fleet: Fleet) -> Iterator[LiveServer]:
+    """A second app on the same database as ``fleet`` (its users, tokens and robots)."""
+    with LiveServer(fleet.settings) as server:
+        yield server
