@@ -5,7 +5,8 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
 
 from app.config import Settings, load_settings
 from app.db import Database, migrate
@@ -47,6 +48,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db = Database(settings.db)
     app.state.broker = Broker()
     app.state.links = Links()
+
+    @app.exception_handler(OverflowError)
+    async def _too_large(request: Request, exc: OverflowError) -> JSONResponse:
+        # sqlite3 refuses integers beyond 64 bits; such an id or offset matches nothing stored
+        return JSONResponse({"detail": "a number in the request is too large (max 2^63 - 1)"}, 422)
+
     for module in (health, people, robots, fields, runs, metrics, models, rollouts, audit,
                    stream, link):  # fmt: skip
         app.include_router(module.router, prefix=API)
