@@ -32,7 +32,7 @@ def test_no_server_errors(fleet: Fleet) -> None:
         def run(case) -> None:  # type: ignore[no-untyped-def]
             r = case.call(headers=fleet.auth("admin"))
             if r.status_code >= 500:
-                errors.append(f"{op.method.upper()} {op.path}: {r.status_code} {r.text[:200]}")
+                errors.append(f"{case.method} {case.path}: {r.status_code} {r.text[:200]}")
 
         run()
         checked += 1
