@@ -585,6 +585,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(handler=_cmd_bench_control)
     p = bench_sub.add_parser(
+        "ingest",
+        help="telemetry ingest: many robot links on loopback, with a server restart",
+        description=(
+            "Start a fleet server process on a temporary database, connect ROBOTS robot links "
+            "(each with a durable outbox) and a tablet event stream, offer RATE telemetry "
+            "messages/s for SECONDS, kill and restart the server halfway, then drain. Prints "
+            "acked messages/s (median, min, max per second), outbox-to-storage latency "
+            "p50/p95/p99, and the lost and duplicated counts read from the database."
+        ),
+    )
+    p.add_argument("--robots", type=int, default=20, help="robot links (default 20)")
+    p.add_argument("--rate", type=float, default=6000.0, help="messages/s offered (default 6000)")
+    p.add_argument("--seconds", type=float, default=20.0, help="producing time (default 20)")
+    p.add_argument("--no-restart", action="store_true", help="do not restart the server")
+    p.add_argument("--json", type=Path, metavar="OUT.json", help="also write the figures here")
+    p.set_defaults(handler=_cmd_bench_ingest)
+    p = bench_sub.add_parser(
         "train",
         help="training speed, fp32 against bf16 autocast",
         description=(
@@ -1079,6 +1096,20 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
     for line in lines:
         print(line)
     return 0
+
+
+def _cmd_bench_ingest(args: argparse.Namespace) -> int:
+    import json
+
+    from robot_agent.link_bench import bench_ingest
+
+    lines, out = bench_ingest(args.robots, args.rate, args.seconds, not args.no_restart)
+    for line in lines:
+        print(line)
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+    ok = all(run["lost"] == 0 and run["duplicates"] == 0 for run in out.values())
+    return 0 if ok else 1
 
 
 def _cmd_bench_train(args: argparse.Namespace) -> int:

@@ -118,12 +118,14 @@ class LinkClient:
         on_command: CommandHandler | None = None,
         batch_size: int = 200,
         agent_version: str = "",
+        on_ack: Callable[[int], None] | None = None,
     ) -> None:
         if not 1 <= batch_size <= MAX_BATCH:
             raise ValueError(f"batch_size must lie in 1..{MAX_BATCH}, got {batch_size}")
         self.url = f"{url.rstrip('/')}/api/v1/robots/{robot_id}/link"
         self.key, self.outbox, self.on_command = key, outbox, on_command
         self.batch_size, self.agent_version = batch_size, agent_version
+        self.on_ack = on_ack  # called with each ack's up_to_seq (benchmarks time storage)
         self.acked_seq = 0
         self.connects = 0
         self.last_error = ""
@@ -171,6 +173,8 @@ class LinkClient:
             self.connects += 1
             self.outbox.ack(welcome.stored_seq)
             self.acked_seq = welcome.stored_seq
+            if self.on_ack is not None and welcome.stored_seq:
+                self.on_ack(welcome.stored_seq)  # stored before the link dropped
             sent_upto = self.acked_seq
             in_flight: list[int] = []
             credit = asyncio.Event()
@@ -201,6 +205,8 @@ class LinkClient:
                     if isinstance(frame, Ack):
                         self.outbox.ack(frame.up_to_seq)
                         self.acked_seq = max(self.acked_seq, frame.up_to_seq)
+                        if self.on_ack is not None:
+                            self.on_ack(frame.up_to_seq)
                         while in_flight and in_flight[0] <= frame.up_to_seq:
                             in_flight.pop(0)
                         credit.set()

@@ -242,3 +242,56 @@ def test_start_run_is_refused_while_another_runs(fleet: Fleet) -> None:
     )
     assert r.status_code == 422 and "does not exist" in r.text
     assert _count(fleet, "runs") == 1
+
+
+def test_a_new_link_replaces_the_old_one(fleet: Fleet) -> None:
+    with _connect(fleet) as old:
+        _hello(old)
+        with _connect(fleet) as new:
+            _hello(new)
+            with pytest.raises(WebSocketDisconnect) as e:
+                old.receive_json()
+            assert e.value.code == 4409
+            new.send_json({"type": "batch", "messages": [_telemetry(1)]})
+            assert new.receive_json()["stored"] == 1
+
+
+def test_an_intervention_for_an_unknown_run_is_kept_as_an_event(fleet: Fleet) -> None:
+    r = fleet.client.post(
+        f"/api/v1/robots/{fleet.robot_id}/batch",
+        headers=fleet.auth("robot"),
+        json={
+            "messages": [
+                {
+                    "seq": 1,
+                    "time_utc": "2026-12-13T10:00:00Z",
+                    "body": {
+                        "kind": "intervention",
+                        "run_id": "nope",
+                        "distance_along_row_m": 3.0,
+                        "cause": "stalled",
+                    },
+                }
+            ]
+        },
+    )
+    assert r.json()["stored"] == 1
+    events = fleet.client.get("/api/v1/events", headers=fleet.auth("viewer")).json()["items"]
+    assert events[0]["name"] == "intervention_for_unknown_run" and '"nope"' in events[0]["detail"]
+    assert _count(fleet, "interventions") == 0
+
+
+def test_link_state_goes_stale_then_offline(fleet: Fleet) -> None:
+    from datetime import UTC, datetime, timedelta
+
+    from app.db import iso_utc
+
+    def link_after(seconds: float) -> str:
+        seen = iso_utc(datetime.now(UTC) - timedelta(seconds=seconds))
+        with fleet.db.write() as conn:
+            conn.execute("UPDATE robots SET last_seen_utc = ? WHERE id = ?", (seen, fleet.robot_id))
+        return fleet.client.get(
+            f"/api/v1/robots/{fleet.robot_id}", headers=fleet.auth("viewer")
+        ).json()["link"]
+
+    assert [link_after(s) for s in (1, 30, 600)] == ["online", "stale", "offline"]

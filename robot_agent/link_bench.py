@@ -1,0 +1,344 @@
+"""`cropfollow bench ingest`: a fleet of robot links on loopback against a real server.
+
+The server runs as its own process (`cropfollow server run`, SQLite in a temporary folder);
+this process plays ROBOTS robots, each with its own durable outbox and ``LinkClient``,
+producing telemetry at RATE messages/s in all (20 Hz ticks), while a tablet holds a
+server-sent-events stream of the fleet. Halfway through, the server is killed (SIGKILL)
+and started again. At the end every outbox must be empty and the database must hold each
+robot's sequence numbers 1..N exactly once.
+
+Reported: acked messages/s per second of the run (median, min, max; restart included),
+latency from a message entering the outbox to its ack (the ack follows the commit, so this
+is latency to storage) as p50/p95/p99, and the loss / duplicate counts read from the
+database file.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cropfollow.messages import StatusBody, TelemetryBody
+from robot_agent.link import LinkClient, Outbox
+
+TICK_S = 0.05  # the agent's 20 Hz loop puts its telemetry in the outbox once per tick
+ADMIN_PASSWORD = "bench-password-1"
+
+
+@dataclass
+class RobotLoad:
+    robot_id: int
+    key: str
+    outbox: Outbox
+    put_s: dict[int, float] = field(default_factory=dict)
+    latencies_s: list[float] = field(default_factory=list)
+    acked_upto: int = 0
+    produced: int = 0
+    ack_times: list[tuple[float, int]] = field(default_factory=list)  # (time, newly acked)
+
+    def on_ack(self, up_to: int) -> None:
+        now = time.perf_counter()
+        for seq in range(self.acked_upto + 1, up_to + 1):
+            t = self.put_s.pop(seq, None)
+            if t is not None:
+                self.latencies_s.append(now - t)
+        if up_to > self.acked_upto:
+            self.ack_times.append((now, up_to - self.acked_upto))
+            self.acked_upto = up_to
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _request(url: str, data: bytes | None = None, headers: dict[str, str] | None = None) -> Any:
+    req = urllib.request.Request(url, data=data, headers=headers or {})
+    with urllib.request.urlopen(req, timeout=30) as r:
+        return json.loads(r.read())
+
+
+class ServerProcess:
+    def __init__(self, db: Path, port: int) -> None:
+        self.db, self.port = db, port
+        self.env = {**os.environ, "CROPFOLLOW_DEV_MODE": "1", "CROPFOLLOW_DB": str(db)}
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def cli(self, *args: str, env: dict[str, str] | None = None) -> str:
+        return subprocess.run(
+            [sys.executable, "-m", "cropfollow.cli", "server", *args],
+            env={**self.env, **(env or {})},
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "cropfollow.cli",
+                "server",
+                "run",
+                "--port",
+                str(self.port),
+                "--log-level",
+                "warning",
+            ],
+            env=self.env,
+        )
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                _request(f"http://127.0.0.1:{self.port}/api/v1/health")
+                return
+            except OSError:
+                if time.monotonic() > deadline or self.proc.poll() is not None:
+                    raise RuntimeError("the server did not start") from None
+                time.sleep(0.05)
+
+    def kill(self) -> None:
+        if self.proc is not None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait()
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(10)
+
+
+def _tablet(url: str, token: str, stop: threading.Event, counts: dict[str, int]) -> None:
+    """A tablet's event stream; reconnects across the restart as EventSource does."""
+    while not stop.is_set():
+        try:
+            req = urllib.request.Request(url, headers={"Authorization": f"Bearer {token}"})
+            with urllib.request.urlopen(req, timeout=5) as r:
+                for line in r:
+                    if line.startswith(b"event: "):
+                        counts["events"] += 1
+                    if stop.is_set():
+                        return
+        except OSError:
+            time.sleep(0.2)
+
+
+def _check_storage(db: Path, loads: list[RobotLoad]) -> dict[str, int]:
+    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        rows = {
+            r[0]: r[1:]
+            for r in conn.execute(
+                "SELECT robot_id, COUNT(*), COUNT(DISTINCT seq), MIN(seq), MAX(seq) FROM telemetry "
+                "GROUP BY robot_id"
+            )
+        }
+        statuses = dict(conn.execute("SELECT id, status_seq FROM robots").fetchall())
+    finally:
+        conn.close()
+    sent = stored = duplicates = lost = 0
+    for load in loads:
+        n_sent = load.produced
+        count, distinct, _lo, _hi = rows.get(load.robot_id, (0, 0, None, None))
+        n_status = 1 if statuses.get(load.robot_id) else 0  # one status message per robot
+        sent += n_sent
+        stored += count + n_status
+        duplicates += count - distinct
+        lost += n_sent - distinct - n_status
+    return {"sent": sent, "stored": stored, "duplicates": duplicates, "lost": lost}
+
+
+async def _drive(
+    url: str,
+    loads: list[RobotLoad],
+    rate: float,
+    seconds: float,
+    restart_at_s: float | None,
+    server: ServerProcess,
+) -> dict[str, float]:
+    stops = [asyncio.Event() for _ in loads]
+    clients = [
+        LinkClient(url, ld.robot_id, ld.key, ld.outbox, batch_size=500, on_ack=ld.on_ack)
+        for ld in loads
+    ]
+    tasks = [asyncio.create_task(c.run(s)) for c, s in zip(clients, stops, strict=True)]
+    per_tick = rate * TICK_S / len(loads)
+    owed = [0.0] * len(loads)
+    t0 = time.perf_counter()
+    restart_task: asyncio.Task[float] | None = None
+    tick = 0
+
+    async def bounce() -> float:  # the robots keep producing while the server is down
+        k0 = time.perf_counter()
+        await asyncio.to_thread(server.kill)
+        await asyncio.to_thread(server.start)
+        return time.perf_counter() - k0
+
+    for ld in loads:
+        ld.put_s[ld.outbox.put(StatusBody(mode="running", agent_version="bench"))] = t0
+        ld.produced += 1
+    while (now := time.perf_counter()) - t0 < seconds:
+        for i, ld in enumerate(loads):
+            owed[i] += per_tick
+            n = int(owed[i])
+            owed[i] -= n
+            if n:
+                bodies = [
+                    TelemetryBody(
+                        run_id=None,
+                        distance_along_row_m=tick * 0.025,
+                        heading_deg=1.0,
+                        distance_ratio=0.5,
+                    )
+                    for _ in range(n)
+                ]
+                for seq in ld.outbox.put_many(bodies):  # type: ignore[arg-type]
+                    ld.put_s[seq] = now
+                ld.produced += n
+        if restart_at_s is not None and now - t0 >= restart_at_s:
+            restart_at_s = None
+            restart_task = asyncio.create_task(bounce())
+        tick += 1
+        await asyncio.sleep(max(0.0, t0 + tick * TICK_S - time.perf_counter()))
+    produce_s = time.perf_counter() - t0
+    restarted_s = await restart_task if restart_task is not None else float("nan")
+    deadline = time.perf_counter() + 60
+    while any(ld.outbox.depth() for ld in loads) and time.perf_counter() < deadline:
+        await asyncio.sleep(0.05)
+    drain_s = time.perf_counter() - t0 - produce_s
+    for s in stops:
+        s.set()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    return {
+        "produce_s": produce_s,
+        "drain_s": drain_s,
+        "restart_s": restarted_s,
+        "t0": t0,
+        "reconnects": float(sum(c.connects for c in clients) - len(clients)),
+    }
+
+
+def bench_ingest(
+    robots: int = 20, rate: float = 6000.0, seconds: float = 20.0, restart: bool = True
+) -> tuple[list[str], dict[str, Any]]:
+    """A steady run (throughput and latency), then, with ``restart``, the same load with the
+    server killed halfway (the exactly-once counts; its latency includes the outage)."""
+    lines, steady = _once(robots, rate, seconds, False)
+    out: dict[str, Any] = {"steady": steady}
+    if restart:
+        more, out["restart"] = _once(robots, rate, seconds, True)
+        lines += more
+    return lines, out
+
+
+def _once(
+    robots: int, rate: float, seconds: float, restart: bool
+) -> tuple[list[str], dict[str, Any]]:
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        server = ServerProcess(root / "fleet.db", _free_port())
+        server.cli(
+            "add-user",
+            "bench-admin",
+            "--role",
+            "admin",
+            env={"CROPFOLLOW_NEW_PASSWORD": ADMIN_PASSWORD},
+        )
+        server.start()
+        base = f"http://127.0.0.1:{server.port}/api/v1"
+        token = _request(
+            f"{base}/auth/token", data=f"username=bench-admin&password={ADMIN_PASSWORD}".encode()
+        )["access_token"]
+        auth = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
+        loads = []
+        for i in range(robots):
+            r = _request(f"{base}/robots", json.dumps({"name": f"bench-{i}"}).encode(), auth)
+            loads.append(RobotLoad(r["id"], r["key"], Outbox(root / f"outbox-{i}.db")))
+        stop_tablet, tablet = threading.Event(), {"events": 0}
+        reader = threading.Thread(
+            target=_tablet,
+            daemon=True,
+            args=(
+                f"{base}/stream?topics=fleet,telemetry:{loads[0].robot_id}",
+                token,
+                stop_tablet,
+                tablet,
+            ),
+        )
+        reader.start()
+        try:
+            run = asyncio.run(
+                _drive(
+                    f"ws://127.0.0.1:{server.port}",
+                    loads,
+                    rate,
+                    seconds,
+                    seconds / 2 if restart else None,
+                    server,
+                )
+            )
+        finally:
+            stop_tablet.set()
+            server.stop()
+        storage = _check_storage(server.db, loads)
+        for ld in loads:
+            ld.outbox.close()
+    lat_ms = np.array([x for ld in loads for x in ld.latencies_s]) * 1e3
+    t0 = run["t0"]
+    span = run["produce_s"] + run["drain_s"]
+    per_s = np.zeros(int(np.ceil(span)) + 1)
+    for ld in loads:
+        for t, n in ld.ack_times:
+            per_s[min(int(t - t0), len(per_s) - 1)] += n
+    full = per_s[: int(run["produce_s"])]  # whole seconds of the producing window
+    total_rate = storage["stored"] / span
+    out = {
+        "robots": robots,
+        "offered_per_s": rate,
+        "seconds": seconds,
+        "restart": restart,
+        "acked_per_s_median": float(np.median(full)),
+        "acked_per_s_min": float(full.min()),
+        "acked_per_s_max": float(full.max()),
+        "overall_per_s": total_rate,
+        "latency_ms_p50": float(np.percentile(lat_ms, 50)),
+        "latency_ms_p95": float(np.percentile(lat_ms, 95)),
+        "latency_ms_p99": float(np.percentile(lat_ms, 99)),
+        "tablet_events": tablet["events"],
+        **storage,
+        **{k: v for k, v in run.items() if k != "t0"},
+    }
+    lines = [
+        f"ingest: {robots} robot links on loopback, {rate:.0f} messages/s offered for {seconds:.0f} s"
+        + (
+            f", server killed and restarted at {seconds / 2:.0f} s (back in {run['restart_s']:.1f} s)"
+            if restart
+            else ""
+        ),
+        f"acked messages/s per second: median {out['acked_per_s_median']:.0f}, "
+        f"min {out['acked_per_s_min']:.0f}, max {out['acked_per_s_max']:.0f}; overall "
+        f"{total_rate:.0f}/s over {span:.1f} s (drain after producing {run['drain_s']:.1f} s)",
+        f"outbox → stored (acked) latency: p50 {out['latency_ms_p50']:.1f} ms, "
+        f"p95 {out['latency_ms_p95']:.1f} ms, p99 {out['latency_ms_p99']:.1f} ms",
+        f"messages: {storage['sent']} sent, {storage['stored']} stored, {storage['lost']} lost, "
+        f"{storage['duplicates']} duplicated; {int(run['reconnects'])} reconnects; "
+        f"tablet stream saw {tablet['events']} events",
+    ]
+    return lines, out
