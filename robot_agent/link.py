@@ -41,6 +41,7 @@ from cropfollow.messages import (
 
 WINDOW = 4  # batches in flight before the sender waits for an ack
 BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 5.0)  # reconnect delays; the last repeats
+IDLE_POLL_S = 0.05  # an idle sender looks at the outbox this often without a notify()
 
 
 class Outbox:
@@ -130,6 +131,15 @@ class LinkClient:
         self.connects = 0
         self.last_error = ""
         self.commands_seen: set[str] = set()  # a resent command is acknowledged, not redone
+        self._wake: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
+
+    def notify(self) -> None:
+        """Say the outbox has new messages (from any thread): the sender goes at once
+        rather than at its next poll."""
+        if self._wake is not None:
+            loop, more = self._wake
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(more.set)
 
     async def run(self, stop: asyncio.Event) -> None:
         attempt = 0
@@ -181,6 +191,7 @@ class LinkClient:
             credit.set()
             more = asyncio.Event()
             more.set()
+            self._wake = (asyncio.get_running_loop(), more)
 
             async def sender() -> None:
                 nonlocal sent_upto
@@ -193,7 +204,7 @@ class LinkClient:
                     if not batch:
                         more.clear()
                         with contextlib.suppress(asyncio.TimeoutError):
-                            await asyncio.wait_for(more.wait(), 0.05)
+                            await asyncio.wait_for(more.wait(), IDLE_POLL_S)
                         continue
                     await ws.send(Batch(messages=batch).model_dump_json())
                     sent_upto = batch[-1].seq

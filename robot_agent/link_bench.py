@@ -16,6 +16,7 @@ database file.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
@@ -33,10 +34,11 @@ from typing import Any
 
 import numpy as np
 
-from cropfollow.messages import StatusBody, TelemetryBody
+from cropfollow.messages import Command, CommandAckBody, StatusBody, TelemetryBody
 from robot_agent.link import LinkClient, Outbox
 
 TICK_S = 0.05  # the agent's 20 Hz loop puts its telemetry in the outbox once per tick
+ESTOP_EVERY_S = 0.5  # the tablet presses e-stop this often during the load
 ADMIN_PASSWORD = "bench-password-1"
 
 
@@ -172,12 +174,45 @@ async def _drive(
     seconds: float,
     restart_at_s: float | None,
     server: ServerProcess,
+    token: str,
+    estop_ms: list[float],
 ) -> dict[str, float]:
     stops = [asyncio.Event() for _ in loads]
+    posted: dict[str, float] = {}  # e-stop command id → when the tablet's POST was sent
+    seen: dict[str, float] = {}
+
+    def on_command(cmd: Command) -> CommandAckBody:
+        seen.setdefault(cmd.id, time.perf_counter())
+        return CommandAckBody(command_id=cmd.id, state="done")
+
     clients = [
-        LinkClient(url, ld.robot_id, ld.key, ld.outbox, batch_size=500, on_ack=ld.on_ack)
-        for ld in loads
+        LinkClient(
+            url,
+            ld.robot_id,
+            ld.key,
+            ld.outbox,
+            batch_size=500,
+            on_ack=ld.on_ack,
+            on_command=on_command if i == 0 else None,
+        )
+        for i, ld in enumerate(loads)
     ]
+    base = url.replace("ws://", "http://") + "/api/v1"
+
+    def press_estop() -> None:
+        t = time.perf_counter()
+        cmd = _request(
+            f"{base}/robots/{loads[0].robot_id}/estop", b"", {"Authorization": f"Bearer {token}"}
+        )
+        posted[cmd["id"]] = t
+
+    async def tablet_estops() -> None:  # an agronomist pressing e-stop every ESTOP_EVERY_S
+        while True:
+            await asyncio.sleep(ESTOP_EVERY_S)
+            with contextlib.suppress(OSError):  # the server is restarting: press again later
+                await asyncio.to_thread(press_estop)
+
+    presser = asyncio.create_task(tablet_estops())
     tasks = [asyncio.create_task(c.run(s)) for c, s in zip(clients, stops, strict=True)]
     per_tick = rate * TICK_S / len(loads)
     owed = [0.0] * len(loads)
@@ -212,12 +247,14 @@ async def _drive(
                 for seq in ld.outbox.put_many(bodies):  # type: ignore[arg-type]
                     ld.put_s[seq] = now
                 ld.produced += n
+                clients[i].notify()
         if restart_at_s is not None and now - t0 >= restart_at_s:
             restart_at_s = None
             restart_task = asyncio.create_task(bounce())
         tick += 1
         await asyncio.sleep(max(0.0, t0 + tick * TICK_S - time.perf_counter()))
     produce_s = time.perf_counter() - t0
+    presser.cancel()
     restarted_s = await restart_task if restart_task is not None else float("nan")
     deadline = time.perf_counter() + 60
     while any(ld.outbox.depth() for ld in loads) and time.perf_counter() < deadline:
@@ -226,6 +263,7 @@ async def _drive(
     for s in stops:
         s.set()
     await asyncio.gather(*tasks, return_exceptions=True)
+    estop_ms += [(seen[c] - t) * 1e3 for c, t in posted.items() if c in seen]
     return {
         "produce_s": produce_s,
         "drain_s": drain_s,
@@ -283,6 +321,7 @@ def _once(
             ),
         )
         reader.start()
+        estop_ms: list[float] = []
         try:
             run = asyncio.run(
                 _drive(
@@ -292,6 +331,8 @@ def _once(
                     seconds,
                     seconds / 2 if restart else None,
                     server,
+                    token,
+                    estop_ms,
                 )
             )
         finally:
@@ -322,6 +363,10 @@ def _once(
         "latency_ms_p95": float(np.percentile(lat_ms, 95)),
         "latency_ms_p99": float(np.percentile(lat_ms, 99)),
         "tablet_events": tablet["events"],
+        "estops": len(estop_ms),
+        "estop_ms_p50": float(np.percentile(estop_ms, 50)) if estop_ms else None,
+        "estop_ms_p99": float(np.percentile(estop_ms, 99)) if estop_ms else None,
+        "estop_ms_max": float(max(estop_ms)) if estop_ms else None,
         **storage,
         **{k: v for k, v in run.items() if k != "t0"},
     }
@@ -341,4 +386,10 @@ def _once(
         f"{storage['duplicates']} duplicated; {int(run['reconnects'])} reconnects; "
         f"tablet stream saw {tablet['events']} events",
     ]
+    if estop_ms:
+        lines.append(
+            f"e-stop, tablet POST → robot's handler, under this load: {len(estop_ms)} presses, "
+            f"p50 {out['estop_ms_p50']:.1f} ms, p99 {out['estop_ms_p99']:.1f} ms, "
+            f"max {out['estop_ms_max']:.1f} ms"
+        )
     return lines, out
