@@ -44,6 +44,7 @@ demo: $(STAMP)  ## the main job, end to end on embedded defaults
 		--key $(MODEL_KEY) --fps 20 --distance 20 --json $(DEMO)/closed-loop.json \
 		--log $(DEMO)/closed-loop.mcap
 	$(BIN)/cropfollow agent replay $(DEMO)/closed-loop.mcap
+	$(BIN)/cropfollow sim fleet-demo --out $(DEMO)/fleet --robots 2 --runs 2 --row-length 30
 	@echo "demo outputs are in $(DEMO)/"
 
 bench: $(STAMP)  ## benchmarks and slow tests
@@ -51,6 +52,7 @@ bench: $(STAMP)  ## benchmarks and slow tests
 	$(BIN)/cropfollow bench label
 	$(BIN)/cropfollow bench train
 	$(BIN)/cropfollow bench control
+	$(BIN)/cropfollow bench ingest
 	$(BIN)/python -m pytest -m slow; rc=$$?; [ $$rc -eq 0 ] || [ $$rc -eq 5 ]
 
 lint: $(STAMP)

@@ -248,6 +248,56 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(handler=_cmd_sim_eval)
 
+    p = sim_sub.add_parser(
+        "robot",
+        help="a simulated robot that connects to a fleet server and drives the runs it is given",
+        description=(
+            "Connect to the fleet server as robot ID (key from --key-file or CROPFOLLOW_ROBOT_KEY), "
+            "report status, and drive each run an agronomist starts (POST /api/v1/robots/ID/runs) "
+            "in the simulator with the real agent: telemetry, interventions and the run's end go "
+            "to the server through a durable outbox; pause, resume, stop and e-stop are obeyed. "
+            "The row is the shipped scenario of the run's growth stage (early-straight, "
+            "late-curved)."
+        ),
+    )
+    p.add_argument("--server", required=True, metavar="URL", help="e.g. http://127.0.0.1:8000")
+    p.add_argument("--robot-id", type=int, required=True)
+    p.add_argument("--key-file", type=Path, help="file holding the robot's key")
+    p.add_argument("--outbox", type=Path, default=Path("outbox.db"), help="default outbox.db")
+    p.add_argument(
+        "--perception",
+        choices=("noise", "model"),
+        default="noise",
+        help="noise (default): the model's fitted error model; model: render and run it",
+    )
+    p.add_argument("--model", type=Path, help="model package (default: the shipped one)")
+    p.add_argument("--key", type=Path, action="append", help="trusted public key (repeatable)")
+    p.add_argument("--row-length", type=float, default=50.0, help="metres per row (default 50)")
+    p.add_argument("--runs", type=int, help="exit after this many runs (default: serve until ^C)")
+    p.set_defaults(handler=_cmd_sim_robot)
+
+    p = sim_sub.add_parser(
+        "fleet-demo",
+        help="the whole system: a fleet server, simulated robots, runs, metrics",
+        description=(
+            "Start a fleet server process on OUT/fleet.db, connect ROBOTS simulated robots, "
+            "start RUNS rows on each through the HTTP API (alternating early and late season), "
+            "and print the server's metres per intervention by robot, growth stage and model "
+            "version (also OUT/fleet-metrics.json)."
+        ),
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("--robots", type=int, default=2, help="default 2")
+    p.add_argument("--runs", type=int, default=2, help="rows per robot (default 2)")
+    p.add_argument("--row-length", type=float, default=30.0, help="metres per row (default 30)")
+    p.add_argument(
+        "--perception",
+        choices=("noise", "model"),
+        default="noise",
+        help="noise (default) or model (renders frames and runs the shipped model)",
+    )
+    p.set_defaults(handler=_cmd_sim_fleet_demo)
+
     agent = sub.add_parser(
         "agent",
         help="the onboard agent: replay recorded runs",
@@ -1202,6 +1252,54 @@ def _cmd_sim_eval(args: argparse.Namespace) -> int:
     )
     run_eval(config, args.report, progress=lambda line: print(line, file=sys.stderr, flush=True))
     print((args.report / "report.md").read_text())
+    return 0
+
+
+def _cmd_sim_robot(args: argparse.Namespace) -> int:
+    import os
+
+    from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL
+    from sim.fleet_robot import SimRobotSpec, serve
+
+    key = (
+        args.key_file.read_text().strip()
+        if args.key_file
+        else os.environ.get("CROPFOLLOW_ROBOT_KEY")
+    )
+    if not key:
+        raise ValueError("give the robot's key with --key-file or CROPFOLLOW_ROBOT_KEY")
+    spec = SimRobotSpec(
+        server=args.server,
+        robot_id=args.robot_id,
+        key=key,
+        outbox=args.outbox,
+        perception=args.perception,
+        model_path=args.model or DEFAULT_MODEL,
+        key_paths=tuple(args.key or [DEFAULT_KEY]),
+        row_length_m=args.row_length,
+        runs=args.runs,
+    )
+    try:
+        runs = serve(spec, log=lambda m: print(m, flush=True))
+    except KeyboardInterrupt:
+        return 0
+    except PermissionError as exc:
+        raise ValueError(str(exc)) from exc
+    print(f"served {runs} run(s)")
+    return 0
+
+
+def _cmd_sim_fleet_demo(args: argparse.Namespace) -> int:
+    from sim.fleet_demo import fleet_demo
+
+    fleet_demo(
+        args.out,
+        args.robots,
+        args.runs,
+        args.row_length,
+        args.perception,
+        log=lambda m: print(m, flush=True),
+    )
     return 0
 
 

@@ -18,12 +18,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import os
-import signal
-import socket
 import sqlite3
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -36,6 +31,7 @@ import numpy as np
 
 from cropfollow.messages import Command, CommandAckBody, StatusBody, TelemetryBody
 from robot_agent.link import LinkClient, Outbox
+from robot_agent.local_server import ServerProcess, free_port, request_json
 
 TICK_S = 0.05  # the agent's 20 Hz loop puts its telemetry in the outbox once per tick
 ESTOP_EVERY_S = 0.5  # the tablet presses e-stop this often during the load
@@ -62,69 +58,6 @@ class RobotLoad:
         if up_to > self.acked_upto:
             self.ack_times.append((now, up_to - self.acked_upto))
             self.acked_upto = up_to
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _request(url: str, data: bytes | None = None, headers: dict[str, str] | None = None) -> Any:
-    req = urllib.request.Request(url, data=data, headers=headers or {})
-    with urllib.request.urlopen(req, timeout=30) as r:
-        return json.loads(r.read())
-
-
-class ServerProcess:
-    def __init__(self, db: Path, port: int) -> None:
-        self.db, self.port = db, port
-        self.env = {**os.environ, "CROPFOLLOW_DEV_MODE": "1", "CROPFOLLOW_DB": str(db)}
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    def cli(self, *args: str, env: dict[str, str] | None = None) -> str:
-        return subprocess.run(
-            [sys.executable, "-m", "cropfollow.cli", "server", *args],
-            env={**self.env, **(env or {})},
-            check=True,
-            capture_output=True,
-            text=True,
-        ).stdout
-
-    def start(self) -> None:
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "cropfollow.cli",
-                "server",
-                "run",
-                "--port",
-                str(self.port),
-                "--log-level",
-                "warning",
-            ],
-            env=self.env,
-        )
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                _request(f"http://127.0.0.1:{self.port}/api/v1/health")
-                return
-            except OSError:
-                if time.monotonic() > deadline or self.proc.poll() is not None:
-                    raise RuntimeError("the server did not start") from None
-                time.sleep(0.05)
-
-    def kill(self) -> None:
-        if self.proc is not None:
-            self.proc.send_signal(signal.SIGKILL)
-            self.proc.wait()
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(10)
 
 
 def _tablet(url: str, token: str, stop: threading.Event, counts: dict[str, int]) -> None:
@@ -201,7 +134,7 @@ async def _drive(
 
     def press_estop() -> None:
         t = time.perf_counter()
-        cmd = _request(
+        cmd = request_json(
             f"{base}/robots/{loads[0].robot_id}/estop", b"", {"Authorization": f"Bearer {token}"}
         )
         posted[cmd["id"]] = t
@@ -291,7 +224,7 @@ def _once(
 ) -> tuple[list[str], dict[str, Any]]:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        server = ServerProcess(root / "fleet.db", _free_port())
+        server = ServerProcess(root / "fleet.db", free_port())
         server.cli(
             "add-user",
             "bench-admin",
@@ -301,13 +234,13 @@ def _once(
         )
         server.start()
         base = f"http://127.0.0.1:{server.port}/api/v1"
-        token = _request(
+        token = request_json(
             f"{base}/auth/token", data=f"username=bench-admin&password={ADMIN_PASSWORD}".encode()
         )["access_token"]
         auth = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
         loads = []
         for i in range(robots):
-            r = _request(f"{base}/robots", json.dumps({"name": f"bench-{i}"}).encode(), auth)
+            r = request_json(f"{base}/robots", json.dumps({"name": f"bench-{i}"}).encode(), auth)
             loads.append(RobotLoad(r["id"], r["key"], Outbox(root / f"outbox-{i}.db")))
         stop_tablet, tablet = threading.Event(), {"events": 0}
         reader = threading.Thread(

@@ -28,6 +28,7 @@ import numpy as np
 
 from cropfollow.stats import poisson_interval
 from robot_agent.agent import Agent, AgentConfig, Hardware, Observation, model_perceiver
+from robot_agent.fleet import FleetReporter
 from robot_agent.hardware import CameraFrame
 from robot_agent.run_log import RunLog
 from sim.noise_perception import ErrorModel, NoisePerceiver
@@ -40,6 +41,7 @@ STALL_S = 5.0  # stopped by safety this long: a person has had to come
 STALL_PUSH_M = 1.0  # ... and moves it on this far along the row before restarting it
 MAX_TIME_FACTOR = 4.0  # give up at this multiple of distance / cruise speed
 TRACE_HZ = 10.0  # trajectory samples per second kept for metrics and plots
+PAUSE_POLL_S = 0.05  # a paused run looks for resume or stop this often (wall clock)
 ORACLE_SIGMA_HEADING_DEG = 0.5
 ORACLE_SIGMA_RATIO = 0.01
 DEFAULT_METRICS = Path("models/report-sim-0.2/metrics.json")  # the shipped model's errors
@@ -89,6 +91,7 @@ class LoopResult:
     wall_s: float
     completed: bool
     metrics: dict[str, Any] = field(default_factory=dict)
+    end_reason: str = ""  # completed, stopped, estop (a fleet command), fault (time limit)
 
 
 def _oracle(world: SimWorld):  # type: ignore[no-untyped-def]
@@ -108,6 +111,17 @@ def _oracle(world: SimWorld):  # type: ignore[no-untyped-def]
     return run
 
 
+def _obey(fleet: FleetReporter, agent: Agent, now_s: float, distance_m: float) -> str:
+    """Report this step and apply the fleet's commands; a pause holds the world still."""
+    last_status = 0.0
+    while fleet.paused():
+        if time.monotonic() - last_status >= 1.0:
+            fleet.status(distance_m)
+            last_status = time.monotonic()
+        time.sleep(PAUSE_POLL_S)
+    return fleet.step(now_s, agent, distance_m) or ""
+
+
 def _scenario_for(spec: LoopSpec, row: int) -> Scenario:
     sc = spec.scenario
     cam = sc.camera if spec.fps is None else replace(sc.camera, fps=spec.fps)
@@ -116,8 +130,14 @@ def _scenario_for(spec: LoopSpec, row: int) -> Scenario:
     return replace(sc, camera=cam, robot=robot, seed=sc.seed * 1_000_003 + spec.seed * 1009 + row)
 
 
-def run_loop(spec: LoopSpec) -> LoopResult:
+def run_loop(spec: LoopSpec, fleet: FleetReporter | None = None) -> LoopResult:
+    """Drive the agent in the simulated field until ``spec.distance_m`` is covered.
+
+    With ``fleet``, the run reports to the fleet server as a robot would (telemetry, status,
+    interventions) and obeys its commands: a pause holds the simulation still, a stop or an
+    e-stop ends the run early (``LoopResult.end_reason``)."""
     wall0 = time.perf_counter()
+    end_reason = ""
     perception_model = None
     error_model = None
     if spec.system == "cropfollow":
@@ -204,6 +224,12 @@ def run_loop(spec: LoopSpec) -> LoopResult:
                 world.step()
                 agent.tick()
                 step += 1
+                if fleet is not None:
+                    end_reason = _obey(
+                        fleet, agent, sim_t + world.t_s, row_start + world.distance_m
+                    )
+                    if end_reason:
+                        break
                 if len(world.interventions) > seen:
                     for iv in world.interventions[seen:]:
                         interventions.append(
@@ -214,6 +240,8 @@ def run_loop(spec: LoopSpec) -> LoopResult:
                                 "t_s": sim_t + iv.t_s,
                             }
                         )
+                        if fleet is not None:
+                            fleet.intervention(row_start + world.distance_m, iv.cause)
                     seen = len(world.interventions)
                     agent.reset_safety("intervention: put back in the lane")
                     stalled_since = None
@@ -232,6 +260,8 @@ def run_loop(spec: LoopSpec) -> LoopResult:
                                 "t_s": sim_t + world.t_s,
                             }
                         )
+                        if fleet is not None:
+                            fleet.intervention(row_start + world.distance_m, "stalled", why)
                         # the person drives it past the spot it stopped at, then restarts it
                         s_now, _, _ = world.lane_position()
                         world.place_in_lane(s_now + STALL_PUSH_M)
@@ -252,6 +282,8 @@ def run_loop(spec: LoopSpec) -> LoopResult:
             for u in agent.updates:
                 updates[u.outcome] = updates.get(u.outcome, 0) + 1
             row += 1
+            if end_reason:
+                break
     finally:
         if log is not None:
             log.close()
@@ -265,6 +297,7 @@ def run_loop(spec: LoopSpec) -> LoopResult:
         sim_t,
         time.perf_counter() - wall0,
         done_m >= spec.distance_m - 1e-6,
+        end_reason=end_reason or ("completed" if done_m >= spec.distance_m - 1e-6 else "fault"),
     )
     result.metrics = loop_metrics(result)
     return result
