@@ -42,21 +42,26 @@ def _publish(app: Any, result: IngestResult) -> None:
         app.state.links.wake(rid)
 
 
-def _take_commands(db: Database, robot_id: int, resend: bool) -> list[Command]:
-    """Commands to send now, marked sent in the same transaction."""
-    with db.write() as conn:
-        out = []
-        for c in commands.to_send(conn, robot_id, resend):
-            commands.set_state(conn, c["id"], "sent")
-            out.append(
-                Command(
-                    id=c["id"],
-                    name=c["name"],
-                    args=c["args"],
-                    issued_utc=datetime.fromisoformat(c["created_utc"]).astimezone(UTC),
-                )
+def _due_commands(db: Database, robot_id: int, resend: bool) -> list[Command]:
+    """Commands to send now, read without the write lock (an e-stop must not queue behind a
+    telemetry batch); they are marked sent after sending, so one sent just before a crash is
+    sent again (the robot dedupes by id)."""
+    with db.read() as conn:
+        return [
+            Command(
+                id=c["id"],
+                name=c["name"],
+                args=c["args"],
+                issued_utc=datetime.fromisoformat(c["created_utc"]).astimezone(UTC),
             )
-        return out
+            for c in commands.to_send(conn, robot_id, resend)
+        ]
+
+
+def _mark_sent(db: Database, ids: list[str]) -> None:
+    with db.write() as conn:
+        for cid in ids:
+            commands.set_state(conn, cid, "sent")
 
 
 @router.post("/robots/{robot_id}/batch")
@@ -112,8 +117,11 @@ async def link(ws: WebSocket, robot_id: int) -> None:
     async def downlink() -> None:
         resend = True  # a new link: what the last one sent may never have arrived
         while not live.replaced:
-            for cmd in await run_in_threadpool(_take_commands, db, robot_id, resend):
+            due = await run_in_threadpool(_due_commands, db, robot_id, resend)
+            for cmd in due:
                 await send(cmd)
+            if due:
+                await run_in_threadpool(_mark_sent, db, [c.id for c in due])
             resend = False
             await live.wake.wait()
             live.wake.clear()
