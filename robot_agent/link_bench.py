@@ -302,6 +302,7 @@ def _once(
         "estop_ms_max": float(max(estop_ms)) if estop_ms else None,
         **storage,
         **{k: v for k, v in run.items() if k != "t0"},
+        "restart_s": run["restart_s"] if restart else None,  # (NaN is not JSON)
     }
     lines = [
         f"ingest: {robots} robot links on loopback, {rate:.0f} messages/s offered for {seconds:.0f} s"
