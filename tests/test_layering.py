@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("cropfollow", "robot_agent", "sim", "training", "app")
+PACKAGES = ("cropfollow", "robot_agent", "sim", "training", "app", "migrations")
 
 # Which project packages each package may import (DESIGN.md, "Layout and layering").
 ALLOWED_PROJECT = {
@@ -16,7 +16,8 @@ ALLOWED_PROJECT = {
     "robot_agent": {"cropfollow"},
     "sim": {"cropfollow", "robot_agent"},
     "training": {"cropfollow"},
-    "app": {"cropfollow"},
+    "app": {"cropfollow", "migrations"},  # the server applies its schema at start-up
+    "migrations": set(),  # schema changes: sqlite-utils only
 }
 # Third-party packages that only one package may import.
 OWNED_BY = {"torch": "training", "fastapi": "app", "starlette": "app", "uvicorn": "app"}
@@ -112,6 +113,7 @@ def test_checker_catches_each_kind_of_violation() -> None:
     assert violations("app", "app/x.py", "import torch\n")
     assert violations("sim", "sim/x.py", "from training import model\n")
     assert violations("training", "training/x.py", "import app\n")
+    assert violations("migrations", "migrations/x.py", "from app.db import now_utc\n")
     # ... and let through what is allowed.
     assert not violations("cropfollow", "cropfollow/cli.py", "def f():\n    import sim\n")
     assert violations("cropfollow", "cropfollow/cli.py", "import sim\n")
