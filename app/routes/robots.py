@@ -99,13 +99,19 @@ def list_robots(
     paging: Paging,
     link: Annotated[Literal["online", "stale", "offline"] | None, Query()] = None,
 ) -> dict[str, Any]:
-    """Every robot with its last status; ``link`` is derived from when it was last heard."""
+    """Every robot with its last status; ``link`` is derived from when it was last heard
+    (so the filter runs here, before the page is cut: a fleet is tens of robots, not millions)."""
     with db.read() as conn:
-        result = page(conn, "robots", [], [], "id", paging, ROBOT_COLUMNS)
-    result["items"] = [describe(r, request) for r in result["items"]]
+        rows = conn.execute(f"SELECT {ROBOT_COLUMNS} FROM robots ORDER BY id").fetchall()
+    items = [describe(r, request) for r in rows]
     if link is not None:
-        result["items"] = [r for r in result["items"] if r["link"] == link]
-    return result
+        items = [r for r in items if r["link"] == link]
+    return {
+        "items": items[paging.offset : paging.offset + paging.limit],
+        "total": len(items),
+        "limit": paging.limit,
+        "offset": paging.offset,
+    }
 
 
 @router.post("/robots", status_code=201)

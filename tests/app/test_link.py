@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 from starlette.websockets import WebSocketDisconnect
 
+from app.db import now_utc
 from cropfollow.messages import PROTOCOL
 from tests.fleet import Fleet
 
@@ -295,3 +296,16 @@ def test_link_state_goes_stale_then_offline(fleet: Fleet) -> None:
         ).json()["link"]
 
     assert [link_after(s) for s in (1, 30, 600)] == ["online", "stale", "offline"]
+
+
+def test_the_link_filter_counts_before_paging(fleet: Fleet) -> None:
+    with fleet.db.write() as conn:
+        conn.execute(
+            "UPDATE robots SET last_seen_utc = ? WHERE id = ?", (now_utc(), fleet.other_robot_id)
+        )
+    page = fleet.client.get(
+        "/api/v1/robots?link=online&limit=1", headers=fleet.auth("viewer")
+    ).json()
+    assert page["total"] == 1 and [r["name"] for r in page["items"]] == ["r2"]
+    offline = fleet.client.get("/api/v1/robots?link=offline", headers=fleet.auth("viewer")).json()
+    assert [r["name"] for r in offline["items"]] == ["r1"]
