@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from app.deps import Admin, Db, Viewer, audit, not_found
 from app.pagination import Paging, page
+from app.routes.robots import liveness
 from app.services import rollouts
 
 router = APIRouter(tags=["rollouts"])
@@ -59,11 +60,21 @@ def create_rollout(body: RolloutCreate, request: Request, db: Db, who: Admin) ->
 
 
 @router.get("/rollouts/{rollout_id}")
-def get_rollout(rollout_id: int, db: Db, who: Viewer) -> dict[str, Any]:
+def get_rollout(rollout_id: int, request: Request, db: Db, who: Viewer) -> dict[str, Any]:
+    """The rollout and each robot's state in it, with its link: a robot ``deploying`` while
+    not online is ``waiting`` (offline robots wait; they do not fail)."""
     with db.read() as conn:
         out = rollouts.get(conn, rollout_id)
-    if out is None:
-        raise not_found(f"rollout {rollout_id}")
+        if out is None:
+            raise not_found(f"rollout {rollout_id}")
+        seen = dict(conn.execute("SELECT id, last_seen_utc FROM robots").fetchall())
+    for r in out["robots"]:
+        r["link"] = liveness(
+            {"last_seen_utc": seen.get(r["robot_id"])},
+            request.app.state.settings,
+            request.app.state.links.connected(r["robot_id"]),
+        )
+        r["waiting"] = r["state"] in ("deploying", "rolling_back") and r["link"] != "online"
     return out
 
 

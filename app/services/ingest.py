@@ -169,7 +169,9 @@ def ingest(db: Database, robot_id: int, envelopes: list[Envelope]) -> IngestResu
             (now_utc(), out.up_to_seq, robot_id),
         )
         for rid in steps:
-            out.wake += rollouts.step_for_robot(conn, rid)
+            woken, stepped = rollouts.step_for_robot(conn, rid)
+            out.wake += woken
+            out.published += [("rollouts", rollouts.get(conn, r)) for r in stepped]  # type: ignore[misc]
     return out
 
 

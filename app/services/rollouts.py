@@ -310,13 +310,18 @@ def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
     return woken + step(conn, rollout_id)
 
 
-def step_for_robot(conn: sqlite3.Connection, robot_id: int) -> list[int]:
-    """Step every active rollout the robot takes part in."""
+def step_for_robot(conn: sqlite3.Connection, robot_id: int) -> tuple[list[int], list[int]]:
+    """Step every active rollout the robot takes part in; returns (robots with new commands,
+    the rollouts stepped)."""
     woken: list[int] = []
-    for (rid,) in conn.execute(
-        "SELECT r.id FROM rollouts r JOIN rollout_robots rr ON rr.rollout_id = r.id "
-        "WHERE rr.robot_id = ? AND r.state IN ('running', 'rolling_back')",
-        (robot_id,),
-    ).fetchall():
+    stepped = [
+        rid
+        for (rid,) in conn.execute(
+            "SELECT r.id FROM rollouts r JOIN rollout_robots rr ON rr.rollout_id = r.id "
+            "WHERE rr.robot_id = ? AND r.state IN ('running', 'rolling_back')",
+            (robot_id,),
+        ).fetchall()
+    ]
+    for rid in stepped:
         woken += step(conn, rid)
-    return woken
+    return woken, stepped

@@ -79,6 +79,16 @@ def test_canary_then_group_halt_rollback_and_restart(fleet: Fleet) -> None:
     fleet.client.__exit__(None, None, None)
     with TestClient(create_app(fleet.settings)) as c2:
         assert _states(c2, rid, admin) == ("running", {"r1": "installed", "r2": "deploying"})
+        with c2.app.state.db.write() as conn:  # type: ignore[attr-defined]  # r2: heard long ago
+            conn.execute(
+                "UPDATE robots SET last_seen_utc = '2026-01-01T00:00:00.000+00:00' WHERE id = ?",
+                (r2.id,),
+            )
+        shown = c2.get(f"/api/v1/rollouts/{rid}", headers=admin).json()["robots"]
+        assert [(x["name"], x["link"], x["waiting"]) for x in shown] == [
+            ("r1", "online", False),
+            ("r2", "offline", True),
+        ]
         robots = {x["name"]: x for x in c2.get("/api/v1/robots", headers=admin).json()["items"]}
         assert robots["r2"]["target_model_version"] == "v2"
         # r2 comes back and fails the deploy: one failure is more than the 0 allowed
