@@ -6,7 +6,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse
 
 from app.config import Settings, load_settings
 from app.db import Database, migrate
@@ -29,6 +29,32 @@ from app.services.links import Links
 API = "/api/v1"
 
 
+def _local_docs(app: FastAPI) -> None:
+    """/docs with Swagger UI's files served by this server, not fetched from a CDN."""
+    import swagger_ui_bundle
+    from fastapi.openapi.docs import get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
+    from fastapi.staticfiles import StaticFiles
+
+    app.mount(
+        "/static/swagger", StaticFiles(directory=swagger_ui_bundle.swagger_ui_path), name="swagger"
+    )
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=app.openapi_url or "/openapi.json",
+            title=f"{app.title}: API",
+            swagger_js_url="/static/swagger/swagger-ui-bundle.js",
+            swagger_css_url="/static/swagger/swagger-ui.css",
+            swagger_favicon_url="/static/swagger/favicon-32x32.png",
+            oauth2_redirect_url="/docs/oauth2-redirect",
+        )
+
+    @app.get("/docs/oauth2-redirect", include_in_schema=False)
+    async def oauth2_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or load_settings()
     migrate(settings.db)  # pending migrations, each in its own transaction
@@ -43,7 +69,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="1",
         description="Robots, runs, telemetry, interventions per metre, models and rollouts.",
         lifespan=lifespan,
+        docs_url=None,  # served below from the local Swagger UI bundle: a farm may be offline
+        redoc_url=None,
     )
+    _local_docs(app)
     app.state.settings = settings
     app.state.db = Database(settings.db)
     app.state.broker = Broker()

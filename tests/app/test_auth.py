@@ -164,3 +164,11 @@ def test_rotating_a_robot_key_locks_out_the_old_one(fleet: Fleet) -> None:
     url = "/api/v1/models/none/download"
     assert c.get(url, headers=fleet.auth("robot")).status_code == 401
     assert c.get(url, headers={"Authorization": f"Bearer {new}"}).status_code == 404
+
+
+def test_docs_work_offline(fleet: Fleet) -> None:
+    page = fleet.client.get("/docs")
+    assert page.status_code == 200 and "/static/swagger/swagger-ui-bundle.js" in page.text
+    assert "cdn" not in page.text.lower()
+    js = fleet.client.get("/static/swagger/swagger-ui-bundle.js")
+    assert js.status_code == 200 and len(js.content) > 100_000
