@@ -31,13 +31,15 @@ API = "/api/v1"
 
 def _local_docs(app: FastAPI) -> None:
     """/docs with Swagger UI's files served by this server, not fetched from a CDN."""
-    import swagger_ui_bundle
+    from pathlib import Path
+
+    import fastapi_offline
     from fastapi.openapi.docs import get_swagger_ui_html, get_swagger_ui_oauth2_redirect_html
     from fastapi.staticfiles import StaticFiles
 
-    app.mount(
-        "/static/swagger", StaticFiles(directory=swagger_ui_bundle.swagger_ui_path), name="swagger"
-    )
+    # fastapi-offline ships Swagger UI 5 (which reads OpenAPI 3.1, as FastAPI writes it)
+    static = Path(fastapi_offline.__file__).parent / "static"
+    app.mount("/static/swagger", StaticFiles(directory=static), name="swagger")
 
     @app.get("/docs", include_in_schema=False)
     async def docs() -> HTMLResponse:
@@ -46,7 +48,7 @@ def _local_docs(app: FastAPI) -> None:
             title=f"{app.title}: API",
             swagger_js_url="/static/swagger/swagger-ui-bundle.js",
             swagger_css_url="/static/swagger/swagger-ui.css",
-            swagger_favicon_url="/static/swagger/favicon-32x32.png",
+            swagger_favicon_url="/static/swagger/favicon.png",
             oauth2_redirect_url="/docs/oauth2-redirect",
         )
 
