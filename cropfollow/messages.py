@@ -129,12 +129,17 @@ class Welcome(_Wire):
     type: Literal["welcome"] = "welcome"
     protocol: int = PROTOCOL
     robot_id: int
-    stored_seq: int = Field(description="the highest sequence number stored for this robot")
+    stored_seq: int = Field(
+        description="every message of this robot up to this sequence number is stored"
+    )
 
 
 class Ack(_Wire):
     type: Literal["ack"] = "ack"
-    up_to_seq: int = Field(description="every message of the batch, up to this seq, is stored")
+    up_to_seq: int = Field(
+        description="every message of this robot up to this seq is stored: drop them from the "
+        "outbox (below the batch's highest seq if an earlier one is still missing)"
+    )
     stored: int = Field(description="how many of the batch were new")
     duplicates: int
 

@@ -25,6 +25,7 @@ from cropfollow.messages import (
     TelemetryBody,
 )
 
+CHUNK = 200  # envelopes per transaction (an operator's write waits for one chunk at most)
 TELEMETRY_COLUMNS = (
     "run_id", "distance_along_row_m", "speed_mps", "heading_deg", "distance_ratio",
     "sigma_heading_deg", "sigma_ratio", "yaw_rate_dps", "safety",
@@ -152,27 +153,50 @@ def _event(
 
 
 def ingest(db: Database, robot_id: int, envelopes: list[Envelope]) -> IngestResult:
-    out = IngestResult(max(e.seq for e in envelopes), 0, 0)
+    """Store a batch; ``up_to_seq`` of the result is the robot's contiguous stored sequence:
+    every message up to it is stored, so the robot may drop them from its outbox.
+
+    The batch is committed in chunks of ``CHUNK`` so that an operator's write (an e-stop)
+    never waits behind a whole backlog; the ack follows the last chunk, and a crash between
+    chunks only makes the robot resend what the dedupe then drops."""
+    out = IngestResult(0, 0, 0)
     steps: set[int] = set()
-    with db.write() as conn:
-        for env in envelopes:
-            new = conn.execute(
-                "INSERT OR IGNORE INTO received (robot_id, seq) VALUES (?, ?)", (robot_id, env.seq)
-            ).rowcount
-            if not new:
-                out.duplicates += 1
-                continue
-            out.stored += 1
-            _apply(conn, robot_id, env, out, steps)
-        conn.execute(
-            "UPDATE robots SET last_seen_utc = ?, stored_seq = MAX(stored_seq, ?) WHERE id = ?",
-            (now_utc(), out.up_to_seq, robot_id),
-        )
-        for rid in steps:
-            woken, stepped = rollouts.step_for_robot(conn, rid)
-            out.wake += woken
-            out.published += [("rollouts", rollouts.get(conn, r)) for r in stepped]  # type: ignore[misc]
+    for start in range(0, len(envelopes), CHUNK):
+        with db.write() as conn:
+            for env in envelopes[start : start + CHUNK]:
+                new = conn.execute(
+                    "INSERT OR IGNORE INTO received (robot_id, seq) VALUES (?, ?)",
+                    (robot_id, env.seq),
+                ).rowcount
+                if not new:
+                    out.duplicates += 1
+                    continue
+                out.stored += 1
+                _apply(conn, robot_id, env, out, steps)
+            out.up_to_seq = _advance_stored_seq(conn, robot_id)
+            if start + CHUNK >= len(envelopes):
+                for rid in steps:
+                    woken, stepped = rollouts.step_for_robot(conn, rid)
+                    out.wake += woken
+                    out.published += [("rollouts", rollouts.get(conn, r)) for r in stepped]  # type: ignore[misc]
     return out
+
+
+def _advance_stored_seq(conn: sqlite3.Connection, robot_id: int) -> int:
+    """Move the robot's stored_seq over every sequence number now stored without a gap."""
+    cur = int(conn.execute("SELECT stored_seq FROM robots WHERE id = ?", (robot_id,)).fetchone()[0])
+    ahead = conn.execute(
+        "SELECT seq FROM received WHERE robot_id = ? AND seq > ? ORDER BY seq", (robot_id, cur)
+    )
+    for (seq,) in ahead:
+        if seq != cur + 1:
+            break
+        cur = seq
+    conn.execute(
+        "UPDATE robots SET last_seen_utc = ?, stored_seq = ? WHERE id = ?",
+        (now_utc(), cur, robot_id),
+    )
+    return cur
 
 
 def touch(db: Database, robot_id: int) -> int:

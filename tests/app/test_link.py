@@ -309,3 +309,19 @@ def test_the_link_filter_counts_before_paging(fleet: Fleet) -> None:
     assert page["total"] == 1 and [r["name"] for r in page["items"]] == ["r2"]
     offline = fleet.client.get("/api/v1/robots?link=offline", headers=fleet.auth("viewer")).json()
     assert [r["name"] for r in offline["items"]] == ["r1"]
+
+
+def test_acks_never_run_ahead_of_a_gap(fleet: Fleet) -> None:
+    """A backlog that arrives before the messages it follows is stored, but the ack (what the
+    robot may delete) stops below the gap until the gap is filled."""
+    url, robot = f"/api/v1/robots/{fleet.robot_id}/batch", fleet.auth("robot")
+    post = lambda seqs: fleet.client.post(  # noqa: E731
+        url, headers=robot, json={"messages": [_telemetry(s) for s in seqs]}
+    ).json()
+    assert post(range(1, 11))["up_to_seq"] == 10
+    ahead = post(range(21, 31))
+    assert (ahead["up_to_seq"], ahead["stored"]) == (10, 10)
+    with _connect(fleet) as ws:
+        assert _hello(ws)["stored_seq"] == 10  # the robot must still send 11..20
+    assert post(range(11, 21))["up_to_seq"] == 30
+    assert _count(fleet, "telemetry") == 30
