@@ -28,6 +28,7 @@ def test_upload_list_download_with_range(fleet: Fleet) -> None:
     url = "/api/v1/models/1.0.0/download"
     whole = fleet.client.get(url, headers=fleet.auth("robot"))
     assert whole.status_code == 200 and whole.content == data
+    assert whole.headers["etag"] == f'"{r.json()["sha256"]}"'
     part = fleet.client.get(url, headers={**fleet.auth("robot"), "Range": "bytes=100-"})
     assert part.status_code == 206 and part.content == data[100:]
     assert part.headers["content-range"] == f"bytes 100-{len(data) - 1}/{len(data)}"
