@@ -42,7 +42,8 @@ class SimRobotSpec:
     battery_pct: float = 100.0
 
 
-def _model_version(spec: SimRobotSpec) -> str:
+def model_version(spec: SimRobotSpec) -> str:
+    """The version this robot reports: the package's, marked when the error model stands in."""
     from cropfollow.modelpack import load_public_key, open_package
 
     pkg = open_package(spec.model_path, [load_public_key(p) for p in spec.key_paths])

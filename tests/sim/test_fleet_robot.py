@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from sim.fleet_robot import SimRobotSpec, serve
+from sim.fleet_robot import SimRobotSpec, model_version, serve
 from tests.fleet import Fleet, LiveServer
 
 
@@ -51,7 +51,9 @@ def test_a_run_started_from_the_tablet_is_driven_and_reported(
             and r
         )
     )
-    assert me["model_version"] == "sim-0.2+noise-model" and me["link"] == "online"
+    shipped = model_version(SimRobotSpec("http://x", 1, "k", Path("unused")))
+    assert shipped.endswith("+noise-model")
+    assert me["model_version"] == shipped and me["link"] == "online"
     field = httpx.post(
         f"{api}/fields", headers=agro, json={"name": "north", "crop": "corn", "row_spacing_m": 0.76}
     ).json()
@@ -66,7 +68,7 @@ def test_a_run_started_from_the_tablet_is_driven_and_reported(
         )
     )
     assert done["end_reason"] == "completed" and done["distance_m"] == pytest.approx(8.0, abs=0.3)
-    assert done["model_version"] == "sim-0.2+noise-model"
+    assert done["model_version"] == shipped
     tel = httpx.get(
         f"{api}/robots/{fleet.robot_id}/telemetry?run_id={run['id']}", headers=viewer
     ).json()
