@@ -64,7 +64,7 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
     stop = stop or threading.Event()
     outbox = Outbox(spec.outbox)
     reporter = FleetReporter(
-        outbox, _model_version(spec), f"cropfollow-sim {__version__}", battery_pct=spec.battery_pct
+        outbox, model_version(spec), f"cropfollow-sim {__version__}", battery_pct=spec.battery_pct
     )
     client = LinkClient(
         _ws_url(spec.server),
