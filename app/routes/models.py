@@ -7,6 +7,7 @@ from typing import Any, Literal
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict
+from starlette.concurrency import run_in_threadpool
 
 from app.deps import Admin, Anyone, Config, Db, Viewer, audit, not_found
 from app.pagination import Paging, page
@@ -51,8 +52,6 @@ async def upload_model(request: Request, db: Db, who: Admin, settings: Config) -
         data += chunk
         if len(data) > settings.max_upload_bytes:
             raise HTTPException(413, f"a package may be at most {settings.max_upload_bytes} bytes")
-    from starlette.concurrency import run_in_threadpool
-
     try:
         package = await run_in_threadpool(registry.verify, bytes(data), settings.trusted_keys)
     except registry.RegistryError as exc:

@@ -60,10 +60,6 @@ class Broker:
             if sub in self._subs:
                 self._subs.remove(sub)
 
-    def wants(self, topic: str) -> bool:
-        with self._lock:
-            return any(s.wants(topic) for s in self._subs)
-
     def publish(self, topic: str, data: dict[str, Any]) -> None:
         with self._lock:
             targets = [s for s in self._subs if s.wants(topic)]

@@ -22,7 +22,6 @@ ORDER = {
     "rejected": 3,
     "cancelled": 3,
 }
-OPEN_STATES = ("queued", "sent", "received")
 
 
 def issue(
