@@ -61,9 +61,10 @@ class PerIntervention:
     """Metres per intervention with its count, distance and 95% interval.
 
     ``low_m`` / ``high_m`` bound the distance between interventions: distance over the upper
-    and lower ends of the Poisson interval on the count. With no interventions the point value
-    and the upper bound are unbounded (None) and the lower bound is the rule of three's,
-    distance / 3 (one-sided 95%: e⁻³ ≈ 0.05).
+    and lower ends of the exact (Garwood) Poisson interval on the count. The same two-sided
+    interval holds at zero: the point value and the upper bound are unbounded (None) and the
+    lower bound is distance / 3.689 (the interval's upper end for a count of 0). One convention
+    everywhere: the server's metrics, the simulator's runs and its evaluation tables.
     """
 
     distance_m: float
@@ -71,7 +72,7 @@ class PerIntervention:
     per_intervention_m: float | None
     low_m: float | None
     high_m: float | None
-    method: str
+    method: str = "Garwood exact Poisson"
 
     def as_dict(self) -> dict[str, float | int | str | None]:
         return {
@@ -83,22 +84,26 @@ class PerIntervention:
             "interval": self.method,
         }
 
+    def point_or_inf_m(self) -> float:
+        """The point value, infinite where there were no interventions (the simulator's
+        reports print it as ∞)."""
+        return math.inf if self.per_intervention_m is None else self.per_intervention_m
 
-RULE_OF_THREE = 3.0  # −ln(0.05) ≈ 3.0: the one-sided 95% upper bound on a count of zero
+    def interval_or_inf_m(self) -> tuple[float, float]:
+        """(low, high) with an unbounded end as infinity and no distance as 0."""
+        low = 0.0 if self.low_m is None else self.low_m
+        return low, math.inf if self.high_m is None else self.high_m
 
 
 def per_intervention(distance_m: float, interventions: int) -> PerIntervention:
+    """Distance per intervention with the exact 95% Poisson interval on the count."""
     if distance_m < 0:
         raise ValueError(f"distance cannot be negative, got {distance_m} m")
-    if interventions == 0:
-        low = distance_m / RULE_OF_THREE if distance_m > 0 else None
-        return PerIntervention(distance_m, 0, None, low, None, "rule of three")
     lo, hi = poisson_interval(interventions)
+    if interventions == 0:
+        return PerIntervention(
+            distance_m, 0, None, distance_m / hi if distance_m > 0 else None, None
+        )
     return PerIntervention(
-        distance_m,
-        interventions,
-        distance_m / interventions,
-        distance_m / hi,
-        distance_m / lo,
-        "Garwood exact Poisson",
+        distance_m, interventions, distance_m / interventions, distance_m / hi, distance_m / lo
     )

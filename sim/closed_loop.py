@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from cropfollow.stats import poisson_interval
+from cropfollow.stats import per_intervention
 from robot_agent.agent import Agent, AgentConfig, Hardware, Observation, model_perceiver
 from robot_agent.fleet import FleetReporter
 from robot_agent.hardware import CameraFrame
@@ -305,7 +305,7 @@ def run_loop(spec: LoopSpec, fleet: FleetReporter | None = None) -> LoopResult:
 
 def loop_metrics(r: LoopResult) -> dict[str, Any]:
     n = len(r.interventions)
-    lo, hi = poisson_interval(n)
+    per = per_intervention(r.distance_m, n)
     offsets = np.asarray(r.trace["offset_m"]) if r.trace["offset_m"] else np.zeros(1)
     headings = np.asarray(r.trace["heading_deg"]) if r.trace["heading_deg"] else np.zeros(1)
     causes: dict[str, int] = {}
@@ -325,9 +325,9 @@ def loop_metrics(r: LoopResult) -> dict[str, Any]:
         "distance_m": r.distance_m,
         "completed": r.completed,
         "interventions": n,
-        "m_per_intervention": r.distance_m / n if n else math.inf,
+        "m_per_intervention": per.point_or_inf_m(),
         # distance per intervention, 95% (Garwood): D / upper rate … D / lower rate
-        "m_per_intervention_95": [r.distance_m / hi, r.distance_m / lo if lo > 0 else math.inf],
+        "m_per_intervention_95": list(per.interval_or_inf_m()),
         "interventions_by_cause": causes,
         "cross_track_rmse_m": float(np.sqrt(np.mean(offsets**2))),
         "cross_track_p95_m": float(np.percentile(np.abs(offsets), 95)),

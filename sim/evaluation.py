@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cropfollow.stats import poisson_interval
+from cropfollow.stats import per_intervention, poisson_interval
 from sim.closed_loop import (
     DEFAULT_KEY,
     DEFAULT_METRICS,
@@ -57,7 +57,7 @@ class Cell:
     def summary(self) -> dict[str, Any]:
         dist = sum(r["distance_m"] for r in self.runs)
         n = sum(r["interventions"] for r in self.runs)
-        lo, hi = poisson_interval(n)
+        per = per_intervention(dist, n)
         rmse = math.sqrt(
             sum(r["cross_track_rmse_m"] ** 2 * r["distance_m"] for r in self.runs) / max(dist, 1e-9)
         )
@@ -70,8 +70,8 @@ class Cell:
             "runs": len(self.runs),
             "distance_m": dist,
             "interventions": n,
-            "m_per_intervention": dist / n if n else math.inf,
-            "m_per_intervention_95": [dist / hi, dist / lo if lo > 0 else math.inf],
+            "m_per_intervention": per.point_or_inf_m(),
+            "m_per_intervention_95": list(per.interval_or_inf_m()),
             "causes": causes,
             "cross_track_rmse_m": rmse,
             "completed": all(r["completed"] for r in self.runs),
@@ -210,12 +210,12 @@ def run_eval(
         if cf:
             dist = sum(s["distance_m"] for s in cf)
             n = sum(s["interventions"] for s in cf)
-            lo, hi = poisson_interval(n)
+            per = per_intervention(dist, n)
             headline = {
                 "distance_m": dist,
                 "interventions": n,
-                "m_per_intervention": dist / n if n else math.inf,
-                "m_per_intervention_95": [dist / hi, dist / lo if lo > 0 else math.inf],
+                "m_per_intervention": per.point_or_inf_m(),
+                "m_per_intervention_95": list(per.interval_or_inf_m()),
                 "target_m": TARGET_M_PER_INTERVENTION,
             }
             low = headline["m_per_intervention_95"][0]
@@ -224,7 +224,7 @@ def run_eval(
             elif headline["m_per_intervention"] >= TARGET_M_PER_INTERVENTION:
                 verdict = (
                     "**not yet shown**: the point estimate meets it but the lower bound does not "
-                    f"(it would take ≥ {TARGET_M_PER_INTERVENTION * 3.689:,.0f} m without an "
+                    f"(it would take ≥ {TARGET_M_PER_INTERVENTION * poisson_interval(0)[1]:,.0f} m without an "
                     "intervention)"
                 )
             else:

@@ -33,7 +33,8 @@ def m_per_intervention(
     """Distance driven, interventions, metres per intervention and its 95% interval per group.
 
     The interval is the exact (Garwood) Poisson one on the count; with no interventions the
-    point value and upper bound are null and the lower bound is the rule of three's."""
+    point value and upper bound are null and the lower bound is distance / 3.689, the same
+    interval's upper end at a count of zero."""
     with db.read() as conn:
         rows = per_metre(
             conn,

@@ -25,12 +25,21 @@ def test_cdf_and_known_values() -> None:
 
 
 def test_metres_per_intervention() -> None:
-    none = per_intervention(900.0, 0)
-    assert (none.per_intervention_m, none.low_m, none.high_m) == (None, 300.0, None)
-    assert none.method == "rule of three"
+    # zero interventions: the same exact two-sided interval as any other count, so
+    # 10,000 m clean is "≥ 2,711 m" from the server and the simulator alike
+    none = per_intervention(10_000.0, 0)
+    assert none.per_intervention_m is None and none.high_m is None
+    assert none.low_m == pytest.approx(10_000.0 / poisson_interval(0)[1])
+    assert round(none.low_m) == 2711
+    assert none.method == "Garwood exact Poisson"
+    assert none.point_or_inf_m() == math.inf
+    assert none.interval_or_inf_m() == (pytest.approx(2710.8, abs=0.1), math.inf)
     some = per_intervention(1000.0, 4)
     lo, hi = poisson_interval(4)
     assert some.per_intervention_m == 250.0
     assert (some.low_m, some.high_m) == pytest.approx((1000.0 / hi, 1000.0 / lo))
     assert some.low_m < 250.0 < some.high_m
+    assert some.interval_or_inf_m() == pytest.approx((1000.0 / hi, 1000.0 / lo))
     assert per_intervention(0.0, 0).low_m is None
+    with pytest.raises(ValueError, match="negative"):
+        per_intervention(-1.0, 0)
