@@ -16,7 +16,7 @@ once, so a resent batch is acknowledged again but never stored twice.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, TypeAdapter
 
@@ -32,6 +32,22 @@ CommandState = Literal["queued", "sent", "received", "done", "failed", "rejected
 InterventionCause = Literal[
     "stalk_contact", "lane_departure", "stalled", "operator", "safety_help", "other"
 ]
+INTERVENTION_CAUSES: tuple[InterventionCause, ...] = get_args(InterventionCause)
+# The onboard safety supervisor's states, least to most severe (robot_agent.safety).
+SafetyState = Literal["nominal", "slow", "stop", "help", "estop"]
+SAFETY_STATES: tuple[SafetyState, ...] = get_args(SafetyState)
+# What the fleet view shows for a driving robot in each safety state.
+MODE_OF_SAFETY: dict[SafetyState, RobotMode] = {
+    "nominal": "running",
+    "slow": "slow",
+    "stop": "stopped",
+    "help": "help",
+    "estop": "estop",
+}
+# The row-following systems: the camera model, the LiDAR baseline, and the simulator's
+# perfect-perception reference.
+System = Literal["cropfollow", "lidar", "oracle"]
+SYSTEMS: tuple[System, ...] = get_args(System)
 
 
 class _Wire(BaseModel):
