@@ -22,13 +22,15 @@ from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, TypeAdapter
 
 PROTOCOL = 1
 MAX_BATCH = 1000  # envelopes per batch: bounds one transaction and one WebSocket frame
+# The largest WebSocket frame either end accepts (uvicorn's ws_max_size, websockets' max_size).
+# A batch of MAX_BATCH envelopes is ~0.3 MB of telemetry (~300 bytes of JSON each) and ~2.3 MB
+# if every one carried a 2,000-character note; 8 MiB bounds a frame's memory with room above.
+MAX_FRAME_BYTES = 8 * 1024 * 1024
 
 RobotMode = Literal["idle", "running", "paused", "slow", "stopped", "help", "estop", "updating"]
 CommandName = Literal[
     "start_run", "pause", "resume", "stop", "estop", "reset_estop", "deploy_model"
 ]
-# queued → sent → received → done | failed | rejected; cancelled before delivery.
-CommandState = Literal["queued", "sent", "received", "done", "failed", "rejected", "cancelled"]
 InterventionCause = Literal[
     "stalk_contact", "lane_departure", "stalled", "operator", "safety_help", "other"
 ]
@@ -160,13 +162,19 @@ class Ack(_Wire):
     duplicates: int
 
 
-class StartRunArgs(_Wire):
-    run_id: str
+class RunSpec(_Wire):
+    """What a run is to do: the body of an operator's request to start one, and (with the
+    run's id) the ``start_run`` command's arguments."""
+
     field_id: int
     row: str = Field(min_length=1, max_length=100)
     speed_mps: float = Field(gt=0, le=2.0)
     growth_stage: Literal["early", "late"]
-    system: str
+    system: System = "cropfollow"
+
+
+class StartRunArgs(RunSpec):
+    run_id: str
 
 
 class DeployModelArgs(_Wire):
