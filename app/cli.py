@@ -1,4 +1,7 @@
-"""`cropfollow server …`: run the server, migrate its database, add users and robots."""
+"""`cropfollow server …`: run the server, migrate its database, add users and robots.
+
+argparse only at import time; each handler imports the server (FastAPI, uvicorn) when it runs.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +10,8 @@ import getpass
 import os
 import sys
 from pathlib import Path
+
+from cropfollow.cli import Groups, Subparsers
 
 
 def _settings(args: argparse.Namespace):  # type: ignore[no-untyped-def]
@@ -84,7 +89,7 @@ def cmd_add_robot(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parsers(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: Subparsers, groups: Groups) -> None:
     server = sub.add_parser(
         "server",
         help="the fleet server: run it, migrate its database, add users and robots",

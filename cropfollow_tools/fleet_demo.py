@@ -18,7 +18,7 @@ import urllib.parse
 from pathlib import Path
 from typing import Any
 
-from robot_agent.local_server import ServerProcess, free_port, request_json
+from cropfollow_tools.local_server import LocalServer, request_json
 from sim.fleet_robot import SimRobotSpec, serve
 
 ADMIN = "demo-admin"
@@ -49,7 +49,7 @@ def fleet_demo(
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("fleet.db*"):
         old.unlink()
-    server = ServerProcess(out / "fleet.db", free_port())
+    server = LocalServer(out / "fleet.db")
     server.cli(
         "add-user", ADMIN, "--role", "admin", env={"CROPFOLLOW_NEW_PASSWORD": ADMIN_PASSWORD}
     )

@@ -1,7 +1,9 @@
-"""A fleet server process on this machine, for benchmarks and demos.
+"""A fleet server process on this machine, for benchmarks, demos and tests.
 
-The robot side never imports the server (DESIGN.md's layering): it starts `cropfollow
-server …` as a child process and talks to it over HTTP and WebSocket, as robots do.
+`cropfollow server run` as a child process on a loopback port: a real process, so the
+ingest benchmark and the link tests can kill it as a power cut would, and the robot side
+talks to it over HTTP and WebSocket as robots do. The one way this project stands up a live
+server (tests/fleet.py configures it from a test's ``Settings``).
 """
 
 from __future__ import annotations
@@ -14,8 +16,14 @@ import subprocess
 import sys
 import time
 import urllib.request
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
+
+from app.config import Settings
+
+START_TIMEOUT_S = 30.0  # a cold start imports FastAPI and migrates; ~2 s on a loaded 2-core box
+STOP_TIMEOUT_S = 10.0
 
 
 def free_port() -> int:
@@ -30,17 +38,44 @@ def request_json(url: str, data: bytes | None = None, headers: dict[str, str] | 
         return json.loads(r.read())
 
 
-class ServerProcess:
-    """`cropfollow server run` as a child process on a loopback port, in dev mode."""
+def settings_env(settings: Settings) -> dict[str, str]:
+    """``settings`` as the CROPFOLLOW_* variables that make the server read the same ones."""
+    env = {}
+    for name, value in settings.model_dump(mode="json").items():
+        if value is None:
+            continue
+        text = json.dumps(value) if isinstance(value, list | dict | bool) else str(value)
+        env[f"CROPFOLLOW_{name.upper()}"] = text
+    return env
 
-    def __init__(self, db: Path, port: int) -> None:
-        self.db, self.port = db, port
-        self.env = {**os.environ, "CROPFOLLOW_DEV_MODE": "1", "CROPFOLLOW_DB": str(db)}
+
+class LocalServer:
+    """`cropfollow server run` on 127.0.0.1:PORT (a free one by default), on database ``db``.
+
+    ``env`` adds or overrides CROPFOLLOW_* settings; without a secret in it, dev mode is on.
+    It keeps its port across ``kill``/``stop`` and ``start``, so clients reconnect to it.
+    """
+
+    def __init__(self, db: Path, port: int = 0, env: Mapping[str, str] | None = None) -> None:
+        self.db = db
+        self.port = port or free_port()
+        extra = dict(env or {})
+        dev = {} if "CROPFOLLOW_SECRET" in extra else {"CROPFOLLOW_DEV_MODE": "1"}
+        self.env = {**os.environ, **dev, "CROPFOLLOW_DB": str(db), **extra}
         self.proc: subprocess.Popen[bytes] | None = None
 
+    @property
+    def http(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def ws(self) -> str:
+        return f"ws://127.0.0.1:{self.port}"
+
     def cli(self, *args: str, env: dict[str, str] | None = None) -> str:
+        """`cropfollow server ARGS…` on this server's database; its standard output."""
         return subprocess.run(
-            [sys.executable, "-m", "cropfollow.cli", "server", *args],
+            [sys.executable, "-m", "cropfollow_tools.cli", "server", *args],
             env={**self.env, **(env or {})},
             check=True,
             capture_output=True,
@@ -48,11 +83,14 @@ class ServerProcess:
         ).stdout
 
     def start(self) -> None:
+        """Start the process and return once /api/v1/health answers."""
+        if self.proc is not None and self.proc.poll() is None:
+            raise RuntimeError(f"the server on port {self.port} is already running")
         self.proc = subprocess.Popen(
             [
                 sys.executable,
                 "-m",
-                "cropfollow.cli",
+                "cropfollow_tools.cli",
                 "server",
                 "run",
                 "--port",
@@ -62,17 +100,21 @@ class ServerProcess:
             ],
             env=self.env,
         )
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + START_TIMEOUT_S
         while True:
             try:
-                request_json(f"http://127.0.0.1:{self.port}/api/v1/health")
+                request_json(f"{self.http}/api/v1/health")
                 return
             except OSError:
                 if time.monotonic() > deadline or self.proc.poll() is not None:
-                    raise RuntimeError("the server did not start") from None
+                    self.stop()
+                    raise RuntimeError(
+                        f"the server on port {self.port} did not start (its errors are above)"
+                    ) from None
                 time.sleep(0.05)
 
     def kill(self) -> None:
+        """SIGKILL: the server dies mid-write, as in a power cut."""
         if self.proc is not None:
             self.proc.send_signal(signal.SIGKILL)
             self.proc.wait()
@@ -80,4 +122,14 @@ class ServerProcess:
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
-            self.proc.wait(10)
+            try:
+                self.proc.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+    def __enter__(self) -> LocalServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

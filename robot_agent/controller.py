@@ -20,9 +20,13 @@ smoothness term also holds between steps.
 θ is linear in ρ exactly (θ = Δs·L·ρ, L lower-triangular ones); only the positions are not.
 Each iteration linearises d_e(ρ) around ρ̄ (the previous solution shifted one step, then each
 new solution) and solves the QP over ρ alone, warm-started, until the change in ρ is below a
-tolerance or an iteration cap. The QP is written once in cvxpy with Parameters (DPP) and once
-condensed by hand for OSQP's in-place updates; the two agree (tests) and the second is fast
-enough for the 5 ms budget.
+tolerance or an iteration cap. The QP is condensed by hand for OSQP's in-place updates, fast
+enough for the 5 ms budget; ``controller_reference`` writes it once more in cvxpy with
+Parameters (DPP), the readable reference the tests compare against, and holds the exact
+nonlinear optimum (scipy SLSQP) the benchmark measures the gap to. Neither is imported here
+until asked for: cvxpy was 3.4 s of the 3.8 s it took to import ``robot_agent.agent`` on
+the 2-core development machine (`python -X importtime -c "import robot_agent.agent"`), and a
+robot never needs it.
 """
 
 from __future__ import annotations
@@ -30,12 +34,15 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import cvxpy as cp
 import numpy as np
 from numpy.typing import NDArray
 
 from robot_agent.estimator import EstimatorState
+
+if TYPE_CHECKING:
+    from robot_agent.controller_reference import CvxpyQp
 
 HORIZON = 20  # paper: N = 20
 DS_M = 0.2  # paper: Δs = 0.2 m
@@ -156,47 +163,6 @@ class MpcResult:
         return float(self.rho[0])
 
 
-class _CvxpyQp:
-    """The QP over ρ as a cvxpy Problem with Parameters, compiled once (DPP)."""
-
-    def __init__(self, config: MpcConfig) -> None:
-        n, ds = config.horizon, config.ds_m
-        wd, wh = config.weights()
-        self.rho = cp.Variable(n)
-        self.jac = cp.Parameter((n, n))
-        self.offset = cp.Parameter(n)  # d_e(ρ̄) − J ρ̄
-        self.psi = cp.Parameter()
-        self.rho_prev = cp.Parameter()
-        lower = np.tril(np.ones((n, n))) * ds  # θ₁..θ_N = Δs L ρ
-        de = self.jac @ self.rho + self.offset
-        dh = lower @ self.rho - self.psi
-        drho = cp.hstack([self.rho[0] - self.rho_prev, cp.diff(self.rho)])
-        cost = (
-            cp.sum(cp.multiply(wd, cp.square(de)))
-            + cp.sum(cp.multiply(wh, cp.square(dh)))
-            + config.w_delta_rho * cp.sum_squares(drho)
-        )
-        limit = 1.0 / config.r_min_m
-        self.problem = cp.Problem(cp.Minimize(cost), [cp.abs(self.rho) <= limit])
-        if not self.problem.is_dpp():
-            raise RuntimeError("the MPC problem must be DPP so that it compiles once")
-
-    def solve(
-        self,
-        jac: NDArray[np.float64],
-        offset: NDArray[np.float64],
-        psi: float,
-        rho_prev: float,
-        guess: NDArray[np.float64],
-    ) -> tuple[NDArray[np.float64] | None, str]:
-        self.jac.value, self.offset.value = jac, offset
-        self.psi.value, self.rho_prev.value = psi, rho_prev
-        self.rho.value = guess
-        self.problem.solve(solver=cp.OSQP, warm_start=True, eps_abs=1e-8, eps_rel=1e-8)
-        value = None if self.rho.value is None else np.asarray(self.rho.value, dtype=float)
-        return value, str(self.problem.status)
-
-
 class _OsqpQp:
     """The same QP condensed by hand, ½ρᵀPρ + qᵀρ with box bounds, set up in OSQP once and
     updated in place: with cvxpy's per-solve overhead a step takes p50 6.2 ms (`cropfollow
@@ -256,8 +222,9 @@ class _OsqpQp:
 @dataclass
 class Mpc:
     """Successive linearisation around the shifted previous plan; ``solve`` per control step.
-    backend "osqp" (default) is the condensed QP in OSQP; "cvxpy" the same problem compiled
-    by cvxpy with Parameters — kept as the readable reference that tests compare against."""
+        backend "osqp" (default) is the condensed QP in OSQP; "cvxpy" the same problem compiled
+        by cvxpy with Parameters (``controller_reference``) — the readable reference that tests
+    compare against, imported only when chosen."""
 
     config: MpcConfig = field(default_factory=MpcConfig)
     backend: str = "osqp"
@@ -265,7 +232,12 @@ class Mpc:
     def __post_init__(self) -> None:
         if self.backend not in ("osqp", "cvxpy"):
             raise ValueError(f"MPC backend must be osqp or cvxpy, got {self.backend!r}")
-        self._qp = _OsqpQp(self.config) if self.backend == "osqp" else _CvxpyQp(self.config)
+        if self.backend == "osqp":
+            self._qp: _OsqpQp | CvxpyQp = _OsqpQp(self.config)
+        else:  # the reference: cvxpy is imported only when it is asked for
+            from robot_agent.controller_reference import CvxpyQp
+
+            self._qp = CvxpyQp(self.config)
         self._previous: NDArray[np.float64] | None = None
 
     def reset(self) -> None:
@@ -301,30 +273,6 @@ class Mpc:
             (time.perf_counter() - t0) * 1e3,
             status,
         )
-
-
-def exact_optimum(
-    line: ReferenceLine, rho_prev: float, config: MpcConfig, starts: list[NDArray[np.float64]]
-) -> tuple[NDArray[np.float64], float]:
-    """The nonlinear problem solved independently (scipy SLSQP, exact rollout, several starts)."""
-    from scipy.optimize import minimize
-
-    limit = 1.0 / config.r_min_m
-    best: tuple[NDArray[np.float64], float] | None = None
-    for x0 in starts:
-        res = minimize(
-            nonlinear_cost,
-            np.clip(x0, -limit, limit),
-            args=(line, rho_prev, config),
-            method="SLSQP",
-            bounds=[(-limit, limit)] * config.horizon,
-            options={"maxiter": 500, "ftol": 1e-12},
-        )
-        cost = nonlinear_cost(res.x, line, rho_prev, config)
-        if best is None or cost < best[1]:
-            best = (np.asarray(res.x), cost)
-    assert best is not None
-    return best
 
 
 # ---- low level: yaw-rate PID ------------------------------------------------------------

@@ -1,6 +1,6 @@
 """The simulator on a wall clock: physics in its own thread at real time, hardware ports
 behind one lock, so the agent's real-time mode (threads, wall clock) can drive it as it would
-drive a robot — and its frame-to-command latency can be measured.
+drive a robot; `cropfollow bench agent` measures its frame-to-command latency on it.
 """
 
 from __future__ import annotations
@@ -10,8 +10,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
-
-import numpy as np
 
 from robot_agent.agent import Agent, AgentConfig, FramePerceiver, Hardware
 from sim.scenario import Scenario
@@ -77,59 +75,3 @@ def run_realtime(
         stop.set()
         thread.join(2.0)
     return RealtimeResult(agent, world, overruns[0])
-
-
-def latency_summary(ms: list[float]) -> str:
-    if not ms:
-        return "no frame reached a motor command"
-    v = np.asarray(ms)
-    return (
-        f"frame → motor command: p50 {np.median(v):.1f} ms, p99 {np.percentile(v, 99):.1f} ms, "
-        f"max {v.max():.1f} ms over {len(v)} frames"
-    )
-
-
-def bench_agent(
-    scenario: Scenario,
-    seconds: float,
-    perception: str,
-    model_path: Any,
-    key_paths: list[Any],
-    metrics_path: Any,
-) -> list[str]:
-    """The agent in real-time mode on the simulator; frame → command latency and the run."""
-    from sim.noise_perception import ErrorModel, NoisePerceiver
-
-    if perception == "model":
-        from robot_agent.agent import model_perceiver
-        from robot_agent.perception import Perception
-
-        net = Perception.from_file(model_path, key_paths)
-
-        def make(world: SimWorld, lock: threading.Lock) -> FramePerceiver:
-            return model_perceiver(net)  # runs outside the lock: inference is the slow part
-
-    else:
-        errors = ErrorModel.from_metrics(metrics_path)
-
-        def make(world: SimWorld, lock: threading.Lock) -> FramePerceiver:
-            noise = NoisePerceiver(world, errors)
-
-            def run(frame: Any) -> Any:
-                with lock:  # reads the world's truth
-                    return noise(frame)
-
-            return run
-
-    r = run_realtime(scenario, make, seconds, render_frames=perception == "model")
-    a = r.agent
-    control = np.asarray(a.control_ms) if a.control_ms else np.zeros(1)
-    return [
-        f"bench agent: {scenario.name}, {perception} perception, real-time mode for "
-        f"{seconds:g} s (threads, wall clock; physics at 100 Hz in its own thread)",
-        latency_summary(a.command_latency_ms) + " (target p99 ≤ 50 ms)",
-        f"control step: p50 {np.median(control):.2f} ms, p99 {np.percentile(control, 99):.2f} ms "
-        f"over {len(a.control_ms)} steps",
-        f"drove {r.world.distance_m:.1f} m, {len(r.world.interventions)} interventions, safety "
-        f"{a.safety.state}; physics steps late: {r.physics_overruns}",
-    ]

@@ -1,5 +1,5 @@
 """The fleet server for tests: a real server on a real SQLite file per test, with one user of
-each role and two robots; helpers that make real model packages; a live uvicorn server."""
+each role and two robots; helpers that make real model packages; a live server process."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from app.main import create_app
 from app.routes.people import create_user
 from app.routes.robots import create_robot
 from cropfollow.modelpack import write_keypair
+from cropfollow_tools.local_server import LocalServer, settings_env
 
 SECRET = "test-secret-" + "x" * 40
 PASSWORD = "correct horse battery"
@@ -131,53 +132,18 @@ def package_bytes(
     return pack(fields, {"model.onnx": net}, load_private_key(private_key_path))
 
 
-class LiveServer:
-    """The app under uvicorn on a free loopback port, in a thread (for streams and the
-    robot-side link client, which need a real socket)."""
+class LiveServer(LocalServer):
+    """The server of a test's ``Settings`` (its database, secret and trusted keys) as a real
+    process on a free loopback port: for streams and the robot-side link client, which need
+    a real socket. The project's one launcher (``cropfollow_tools.local_server``), configured
+    from the settings the ``fleet`` fixture made."""
 
     def __init__(self, settings: Settings, port: int = 0) -> None:
-        import socket
-        import threading
-
-        import uvicorn
-
-        self.app = create_app(settings)
-        self.sock = socket.socket()
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind(("127.0.0.1", port))
-        self.port = self.sock.getsockname()[1]
-        self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", lifespan="on"))
-        self.thread = threading.Thread(
-            target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True
-        )
-
-    @property
-    def http(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    @property
-    def ws(self) -> str:
-        return f"ws://127.0.0.1:{self.port}"
-
-    def __enter__(self) -> LiveServer:
-        import time
-
-        self.thread.start()
-        deadline = time.monotonic() + 10
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("the test server did not start")
-            time.sleep(0.02)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(10)
-        self.sock.close()
+        super().__init__(settings.db, port, settings_env(settings))
 
 
 @pytest.fixture
 def live(fleet: Fleet) -> Iterator[LiveServer]:
-    """A second app on the same database as ``fleet`` (its users, tokens and robots)."""
+    """A server process on the same database as ``fleet`` (its users, tokens and robots)."""
     with LiveServer(fleet.settings) as server:
         yield server

@@ -1,13 +1,16 @@
-"""MPC step time and optimality on this machine: p50/p99 of one step along a drive-like
-sequence of states, and the gap of its cost to the exact nonlinear optimum (scipy SLSQP)."""
+"""`cropfollow bench control`: MPC step time and optimality on this machine — p50/p99 of one
+step along a drive-like sequence of states, and the gap of its cost to the exact nonlinear
+optimum (scipy SLSQP)."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from robot_agent.controller import Mpc, MpcConfig, ReferenceLine, exact_optimum
+from robot_agent.controller import Mpc, MpcConfig, ReferenceLine
+from robot_agent.controller_reference import exact_optimum
 
 TARGET_P99_MS = 5.0  # DESIGN.md: MPC step (N=20) ≤ 5 ms p99
 TARGET_GAP = 0.01  # DESIGN.md: cost within 1% of the exact nonlinear optimum
@@ -27,9 +30,41 @@ def drive_like_states(steps: int, seed: int) -> list[tuple[float, float]]:
     return out
 
 
+@dataclass(frozen=True)
+class ControlBench:
+    backend: str
+    horizon: int
+    ds_m: float
+    steps: int
+    gap_states: int  # steps also solved exactly
+    p50_ms: float
+    p99_ms: float
+    max_ms: float
+    gap_median: float  # (cost − exact optimum) / exact optimum
+    gap_max: float
+    iterations_mean: float  # linearisations per step
+
+    @property
+    def meets_targets(self) -> bool:
+        return self.p99_ms <= TARGET_P99_MS and self.gap_max <= TARGET_GAP
+
+    def lines(self) -> list[str]:
+        return [
+            f"bench control: MPC N={self.horizon}, Δs={self.ds_m} m, backend {self.backend}, "
+            f"{self.steps} steps of a drive-like state sequence; gap on {self.gap_states} of "
+            "them against scipy SLSQP",
+            f"step: p50 {self.p50_ms:.2f} ms, p99 {self.p99_ms:.2f} ms, max "
+            f"{self.max_ms:.2f} ms; {self.iterations_mean:.2f} linearisations per step",
+            f"cost gap to the exact optimum: median {self.gap_median * 100:.4f}%, max "
+            f"{self.gap_max * 100:.4f}%",
+            f"target p99 ≤ {TARGET_P99_MS:.0f} ms: {'met' if self.p99_ms <= TARGET_P99_MS else 'MISSED'}; "
+            f"gap ≤ {TARGET_GAP * 100:.0f}%: {'met' if self.gap_max <= TARGET_GAP else 'MISSED'}",
+        ]
+
+
 def bench_control(
     steps: int = 1000, gap_states: int = 100, seed: int = 0, backend: str = "osqp"
-) -> tuple[list[str], dict[str, float]]:
+) -> ControlBench:
     cfg = MpcConfig()
     mpc = Mpc(cfg, backend=backend)
     times, iters, gaps = [], [], []
@@ -46,22 +81,16 @@ def bench_control(
             gaps.append((result.cost - best) / max(best, 1e-12))
         rho_prev = result.rho_now
     t, g = np.asarray(times), np.asarray(gaps)
-    figures = {
-        "p50_ms": float(np.median(t)),
-        "p99_ms": float(np.percentile(t, 99)),
-        "max_ms": float(t.max()),
-        "gap_max": float(g.max()),
-        "gap_median": float(np.median(g)),
-        "iterations_mean": float(np.mean(iters)),
-    }
-    lines = [
-        f"bench control: MPC N={cfg.horizon}, Δs={cfg.ds_m} m, backend {backend}, {steps} steps "
-        f"of a drive-like state sequence; gap on {len(g)} of them against scipy SLSQP",
-        f"step: p50 {figures['p50_ms']:.2f} ms, p99 {figures['p99_ms']:.2f} ms, max "
-        f"{figures['max_ms']:.2f} ms; {figures['iterations_mean']:.2f} linearisations per step",
-        f"cost gap to the exact optimum: median {figures['gap_median'] * 100:.4f}%, max "
-        f"{figures['gap_max'] * 100:.4f}%",
-        f"target p99 ≤ {TARGET_P99_MS:.0f} ms: {'met' if figures['p99_ms'] <= TARGET_P99_MS else 'MISSED'}; "
-        f"gap ≤ {TARGET_GAP * 100:.0f}%: {'met' if figures['gap_max'] <= TARGET_GAP else 'MISSED'}",
-    ]
-    return lines, figures
+    return ControlBench(
+        backend=backend,
+        horizon=cfg.horizon,
+        ds_m=cfg.ds_m,
+        steps=steps,
+        gap_states=len(g),
+        p50_ms=float(np.median(t)),
+        p99_ms=float(np.percentile(t, 99)),
+        max_ms=float(t.max()),
+        gap_median=float(np.median(g)),
+        gap_max=float(g.max()),
+        iterations_mean=float(np.mean(iters)),
+    )

@@ -23,15 +23,15 @@ import tempfile
 import threading
 import time
 import urllib.request
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cropfollow.messages import Command, CommandAckBody, StatusBody, TelemetryBody
+from cropfollow_tools.local_server import LocalServer, request_json
 from robot_agent.link import LinkClient, Outbox
-from robot_agent.local_server import ServerProcess, free_port, request_json
 
 TICK_S = 0.05  # the agent's 20 Hz loop puts its telemetry in the outbox once per tick
 ESTOP_EVERY_S = 0.5  # the tablet presses e-stop this often during the load
@@ -106,7 +106,7 @@ async def _drive(
     rate: float,
     seconds: float,
     restart_at_s: float | None,
-    server: ServerProcess,
+    server: LocalServer,
     token: str,
     estop_ms: list[float],
 ) -> dict[str, float]:
@@ -206,25 +206,103 @@ async def _drive(
     }
 
 
+@dataclass(frozen=True)
+class IngestRun:
+    """One load run's figures (written as JSON by `cropfollow bench ingest --json`)."""
+
+    robots: int
+    offered_per_s: float
+    seconds: float
+    restart: bool  # the server was killed (SIGKILL) and restarted halfway
+    acked_per_s_median: float  # per whole second of the producing window
+    acked_per_s_min: float
+    acked_per_s_max: float
+    overall_per_s: float  # stored messages over producing + draining time
+    latency_ms_p50: float  # outbox put → ack (the ack follows the commit: latency to storage)
+    latency_ms_p95: float
+    latency_ms_p99: float
+    tablet_events: int
+    estops: int
+    estop_ms_p50: float | None  # tablet POST → the robot's command handler
+    estop_ms_p99: float | None
+    estop_ms_max: float | None
+    sent: int
+    stored: int
+    duplicates: int
+    lost: int
+    produce_s: float
+    drain_s: float
+    restart_s: float | None  # kill → healthy again (None without a restart; NaN is not JSON)
+    reconnects: float
+
+    @property
+    def exactly_once(self) -> bool:
+        return self.lost == 0 and self.duplicates == 0
+
+    def lines(self) -> list[str]:
+        span = self.produce_s + self.drain_s
+        lines = [
+            f"ingest: {self.robots} robot links on loopback, {self.offered_per_s:.0f} messages/s "
+            f"offered for {self.seconds:.0f} s"
+            + (
+                f", server killed and restarted at {self.seconds / 2:.0f} s (back in "
+                f"{self.restart_s:.1f} s)"
+                if self.restart and self.restart_s is not None
+                else ""
+            ),
+            f"acked messages/s per second: median {self.acked_per_s_median:.0f}, "
+            f"min {self.acked_per_s_min:.0f}, max {self.acked_per_s_max:.0f}; overall "
+            f"{self.overall_per_s:.0f}/s over {span:.1f} s (drain after producing {self.drain_s:.1f} s)",
+            f"outbox → stored (acked) latency: p50 {self.latency_ms_p50:.1f} ms, "
+            f"p95 {self.latency_ms_p95:.1f} ms, p99 {self.latency_ms_p99:.1f} ms",
+            f"messages: {self.sent} sent, {self.stored} stored, {self.lost} lost, "
+            f"{self.duplicates} duplicated; {int(self.reconnects)} reconnects; "
+            f"tablet stream saw {self.tablet_events} events",
+        ]
+        if self.estops:
+            lines.append(
+                f"e-stop, tablet POST → robot's handler, under this load: {self.estops} presses, "
+                f"p50 {self.estop_ms_p50:.1f} ms, p99 {self.estop_ms_p99:.1f} ms, "
+                f"max {self.estop_ms_max:.1f} ms"
+            )
+        return lines
+
+
+@dataclass(frozen=True)
+class IngestBench:
+    steady: IngestRun
+    restart: IngestRun | None  # the same load with the server killed halfway
+
+    @property
+    def runs(self) -> dict[str, IngestRun]:
+        return {"steady": self.steady} | ({"restart": self.restart} if self.restart else {})
+
+    @property
+    def exactly_once(self) -> bool:
+        return all(run.exactly_once for run in self.runs.values())
+
+    def lines(self) -> list[str]:
+        return [line for run in self.runs.values() for line in run.lines()]
+
+    def to_json(self) -> dict[str, Any]:
+        return {name: asdict(run) for name, run in self.runs.items()}
+
+
 def bench_ingest(
     robots: int = 20, rate: float = 6000.0, seconds: float = 20.0, restart: bool = True
-) -> tuple[list[str], dict[str, Any]]:
+) -> IngestBench:
     """A steady run (throughput and latency), then, with ``restart``, the same load with the
     server killed halfway (the exactly-once counts; its latency includes the outage)."""
-    lines, steady = _once(robots, rate, seconds, False)
-    out: dict[str, Any] = {"steady": steady}
-    if restart:
-        more, out["restart"] = _once(robots, rate, seconds, True)
-        lines += more
-    return lines, out
+    if robots < 1 or rate <= 0 or seconds <= 0:
+        raise ValueError("--robots must be at least 1, --rate and --seconds positive")
+    steady = _once(robots, rate, seconds, False)
+    return IngestBench(steady, _once(robots, rate, seconds, True) if restart else None)
 
 
-def _once(
-    robots: int, rate: float, seconds: float, restart: bool
-) -> tuple[list[str], dict[str, Any]]:
+def _once(robots: int, rate: float, seconds: float, restart: bool) -> IngestRun:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        server = ServerProcess(root / "fleet.db", free_port())
+        server = LocalServer(root / "fleet.db")
         server.cli(
             "add-user",
             "bench-admin",
@@ -282,48 +360,29 @@ def _once(
         for t, n in ld.ack_times:
             per_s[min(int(t - t0), len(per_s) - 1)] += n
     full = per_s[: int(run["produce_s"])]  # whole seconds of the producing window
-    total_rate = storage["stored"] / span
-    out = {
-        "robots": robots,
-        "offered_per_s": rate,
-        "seconds": seconds,
-        "restart": restart,
-        "acked_per_s_median": float(np.median(full)),
-        "acked_per_s_min": float(full.min()),
-        "acked_per_s_max": float(full.max()),
-        "overall_per_s": total_rate,
-        "latency_ms_p50": float(np.percentile(lat_ms, 50)),
-        "latency_ms_p95": float(np.percentile(lat_ms, 95)),
-        "latency_ms_p99": float(np.percentile(lat_ms, 99)),
-        "tablet_events": tablet["events"],
-        "estops": len(estop_ms),
-        "estop_ms_p50": float(np.percentile(estop_ms, 50)) if estop_ms else None,
-        "estop_ms_p99": float(np.percentile(estop_ms, 99)) if estop_ms else None,
-        "estop_ms_max": float(max(estop_ms)) if estop_ms else None,
-        **storage,
-        **{k: v for k, v in run.items() if k != "t0"},
-        "restart_s": run["restart_s"] if restart else None,  # (NaN is not JSON)
-    }
-    lines = [
-        f"ingest: {robots} robot links on loopback, {rate:.0f} messages/s offered for {seconds:.0f} s"
-        + (
-            f", server killed and restarted at {seconds / 2:.0f} s (back in {run['restart_s']:.1f} s)"
-            if restart
-            else ""
-        ),
-        f"acked messages/s per second: median {out['acked_per_s_median']:.0f}, "
-        f"min {out['acked_per_s_min']:.0f}, max {out['acked_per_s_max']:.0f}; overall "
-        f"{total_rate:.0f}/s over {span:.1f} s (drain after producing {run['drain_s']:.1f} s)",
-        f"outbox → stored (acked) latency: p50 {out['latency_ms_p50']:.1f} ms, "
-        f"p95 {out['latency_ms_p95']:.1f} ms, p99 {out['latency_ms_p99']:.1f} ms",
-        f"messages: {storage['sent']} sent, {storage['stored']} stored, {storage['lost']} lost, "
-        f"{storage['duplicates']} duplicated; {int(run['reconnects'])} reconnects; "
-        f"tablet stream saw {tablet['events']} events",
-    ]
-    if estop_ms:
-        lines.append(
-            f"e-stop, tablet POST → robot's handler, under this load: {len(estop_ms)} presses, "
-            f"p50 {out['estop_ms_p50']:.1f} ms, p99 {out['estop_ms_p99']:.1f} ms, "
-            f"max {out['estop_ms_max']:.1f} ms"
-        )
-    return lines, out
+    return IngestRun(
+        robots=robots,
+        offered_per_s=rate,
+        seconds=seconds,
+        restart=restart,
+        acked_per_s_median=float(np.median(full)),
+        acked_per_s_min=float(full.min()),
+        acked_per_s_max=float(full.max()),
+        overall_per_s=storage["stored"] / span,
+        latency_ms_p50=float(np.percentile(lat_ms, 50)),
+        latency_ms_p95=float(np.percentile(lat_ms, 95)),
+        latency_ms_p99=float(np.percentile(lat_ms, 99)),
+        tablet_events=tablet["events"],
+        estops=len(estop_ms),
+        estop_ms_p50=float(np.percentile(estop_ms, 50)) if estop_ms else None,
+        estop_ms_p99=float(np.percentile(estop_ms, 99)) if estop_ms else None,
+        estop_ms_max=float(max(estop_ms)) if estop_ms else None,
+        sent=storage["sent"],
+        stored=storage["stored"],
+        duplicates=storage["duplicates"],
+        lost=storage["lost"],
+        produce_s=run["produce_s"],
+        drain_s=run["drain_s"],
+        restart_s=run["restart_s"] if restart else None,
+        reconnects=run["reconnects"],
+    )

@@ -1,9 +1,11 @@
-"""Perception latency on this machine: preprocessing + network, FP32 against INT8."""
+"""`cropfollow bench perception`: perception latency on this machine, preprocessing +
+network, FP32 against INT8."""
 
 from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -13,21 +15,60 @@ from robot_agent.perception import make_session
 
 TARGET_P50_MS = 20.0  # DESIGN.md: INT8, both outputs, ≤ 20 ms p50 per frame on 2 cores
 FRAME_WIDTH, FRAME_HEIGHT = 320, 240  # the camera frames the robot gets
+PRECISIONS = ("fp32", "int8")  # the two networks of an export folder
 
 
-def bench_perception(export_dir: Path, frames: int = 200, threads: int = 2) -> list[str]:
+@dataclass(frozen=True)
+class Latency:
+    p50_ms: float
+    p95_ms: float
+    min_ms: float
+    max_ms: float
+
+
+@dataclass(frozen=True)
+class PerceptionBench:
+    variant: str
+    input_width: int
+    input_height: int
+    threads: int
+    frames: int
+    latency: dict[str, Latency]  # precision ("fp32", "int8") → per-frame latency
+
+    @property
+    def int8_over_fp32(self) -> float:
+        return self.latency["int8"].p50_ms / self.latency["fp32"].p50_ms
+
+    @property
+    def meets_target(self) -> bool:
+        return self.latency["int8"].p50_ms <= TARGET_P50_MS
+
+    def lines(self) -> list[str]:
+        lines = [
+            f"bench perception: {self.variant} model, input {self.input_width}x"
+            f"{self.input_height} from {FRAME_WIDTH}x{FRAME_HEIGHT} frames, {self.threads} "
+            f"onnxruntime thread(s), {self.frames} frames; target INT8 p50 ≤ {TARGET_P50_MS:.0f} ms"
+        ]
+        for precision, v in self.latency.items():
+            lines.append(
+                f"{precision}: p50 {v.p50_ms:.2f} ms, p95 {v.p95_ms:.2f} ms "
+                f"(min {v.min_ms:.2f}, max {v.max_ms:.2f})"
+            )
+        lines.append(
+            f"INT8 / FP32 p50: {self.int8_over_fp32:.2f}; INT8 p50 "
+            f"{'meets' if self.meets_target else 'MISSES'} the target"
+        )
+        return lines
+
+
+def bench_perception(export_dir: Path, frames: int = 200, threads: int = 2) -> PerceptionBench:
     report = json.loads((export_dir / "export.json").read_text())
     spec = InputSpec.from_dict(report["input"])
     name = report["input_name"]
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 256, (FRAME_HEIGHT, FRAME_WIDTH, 3), dtype=np.uint8)
-    lines = [
-        f"bench perception: {report['variant']} model, input {spec.width}x{spec.height} from "
-        f"{FRAME_WIDTH}x{FRAME_HEIGHT} frames, {threads} onnxruntime thread(s), {frames} frames; "
-        f"target INT8 p50 ≤ {TARGET_P50_MS:.0f} ms"
-    ]
-    medians = {}
-    for precision in ("fp32", "int8"):
+    latency = {}
+    for precision in PRECISIONS:
         sess = make_session((export_dir / f"model.{precision}.onnx").read_bytes(), threads)
         outputs = [o.name for o in sess.get_outputs()]
         for _ in range(10):
@@ -38,13 +79,7 @@ def bench_perception(export_dir: Path, frames: int = 200, threads: int = 2) -> l
             sess.run(outputs, {name: prepare(frame, spec)})
             ms.append((time.perf_counter() - t0) * 1e3)
         v = np.asarray(ms)
-        medians[precision] = float(np.median(v))
-        lines.append(
-            f"{precision}: p50 {np.median(v):.2f} ms, p95 {np.percentile(v, 95):.2f} ms "
-            f"(min {v.min():.2f}, max {v.max():.2f})"
+        latency[precision] = Latency(
+            float(np.median(v)), float(np.percentile(v, 95)), float(v.min()), float(v.max())
         )
-    lines.append(
-        f"INT8 / FP32 p50: {medians['int8'] / medians['fp32']:.2f}; INT8 p50 "
-        f"{'meets' if medians['int8'] <= TARGET_P50_MS else 'MISSES'} the target"
-    )
-    return lines
+    return PerceptionBench(report["variant"], spec.width, spec.height, threads, frames, latency)

@@ -1,4 +1,4 @@
-"""Renderer benchmark: frames per second on one core, per scenario of a suite."""
+"""`cropfollow bench render`: renderer frames per second on one core, per scenario of a suite."""
 
 from __future__ import annotations
 
@@ -25,6 +25,36 @@ class RenderBench:
     fps_max: float
     frame_ms_p50: float
     frame_ms_p99: float
+
+    def line(self) -> str:
+        return (
+            f"{self.scenario:22} {self.fps_median:6.0f} frames/s (min {self.fps_min:.0f}, max "
+            f"{self.fps_max:.0f})  frame p50 {self.frame_ms_p50:.2f} ms, p99 {self.frame_ms_p99:.2f} ms"
+        )
+
+
+@dataclass(frozen=True)
+class RenderSuiteBench:
+    frames: int
+    repeats: int
+    scenarios: list[RenderBench]
+
+    @property
+    def slowest_fps(self) -> float:
+        return min(b.fps_median for b in self.scenarios)
+
+    @property
+    def meets_target(self) -> bool:
+        return self.slowest_fps >= TARGET_FPS
+
+    def lines(self) -> list[str]:
+        return [
+            f"bench render: 320x240, one core, {self.frames} frames x {self.repeats} repeats per "
+            f"scenario; target ≥ {TARGET_FPS:.0f} frames/s",
+            *(b.line() for b in self.scenarios),
+            f"slowest scenario median: {self.slowest_fps:.0f} frames/s "
+            f"({'meets' if self.meets_target else 'MISSES'} the target)",
+        ]
 
 
 def driving_poses(field: Field, count: int, seed: int) -> list[CameraWorldPose]:
@@ -80,4 +110,14 @@ def bench_render(
         float(np.max(fps)),
         float(np.percentile(ms, 50)),
         float(np.percentile(ms, 99)),
+    )
+
+
+def bench_render_suite(
+    scenarios: list[Scenario], camera: Camera, frames: int = 200, repeats: int = 5
+) -> RenderSuiteBench:
+    if not scenarios:
+        raise ValueError("bench render needs at least one scenario")
+    return RenderSuiteBench(
+        frames, repeats, [bench_render(sc, camera, frames, repeats) for sc in scenarios]
     )

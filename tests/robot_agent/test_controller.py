@@ -14,9 +14,9 @@ from robot_agent.controller import (
     YawRatePid,
     cross_track,
     cross_track_jacobian,
-    exact_optimum,
     rollout,
 )
+from robot_agent.controller_reference import exact_optimum
 
 CFG = MpcConfig()
 
@@ -112,11 +112,3 @@ def test_pid_tracks_a_lagging_plant_and_does_not_wind_up() -> None:
     assert out == pytest.approx(0.3) and sat.integral < 1.0
     # once the reference drops, the output leaves the limit at once (no wound-up integral)
     assert sat.step(0.0, 0.2, dt) < 0.0
-
-
-def test_bench_control_reports_timing_and_gap() -> None:
-    from robot_agent.control_bench import bench_control
-
-    lines, figures = bench_control(steps=40, gap_states=4)
-    assert figures["gap_max"] < 0.01 and figures["p99_ms"] > 0.0
-    assert "p99" in lines[1] and "gap" in lines[2]

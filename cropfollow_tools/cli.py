@@ -1,0 +1,132 @@
+"""The `cropfollow` command: the root parser and ``main``.
+
+Each package registers its own subcommands (``register(sub, groups)`` in its ``cli.py``);
+this module assembles them, and adds the commands of the top layer — the benchmarks and the
+fleet demo — which use several packages at once. Nothing imports this package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+
+import app.cli
+import cropfollow.cli
+import robot_agent.cli
+import sim.cli
+import training.cli
+from cropfollow.cli import Handler, Subparsers
+from cropfollow_tools.bench import cli as bench_cli
+
+# Groups that several packages add actions to: name → (help, description). Each is made on
+# first use, so it appears in `cropfollow --help` where its first package registers.
+SHARED_GROUPS = {
+    "sim": (
+        "the simulator: scenarios, datasets, closed-loop runs, simulated robots",
+        "The simulated field: scenario files, contact sheets, training data, closed-loop runs "
+        "of the real agent, and simulated robots for a fleet server.",
+    ),
+    "model": (
+        "export, pack, verify and inspect model packages",
+        "Model packages: one signed file with the ONNX network and its manifest.",
+    ),
+}
+# The order of `cropfollow --help`: the domain, then each package up the layers, then the top.
+PACKAGES = (cropfollow.cli, sim.cli, training.cli, robot_agent.cli, app.cli, bench_cli)
+
+
+class _Groups(Mapping[str, Subparsers]):
+    """The shared groups' ACTION subparsers, made on first use."""
+
+    def __init__(self, sub: Subparsers) -> None:
+        self._sub = sub
+        self._made: dict[str, Subparsers] = {}
+
+    def __getitem__(self, name: str) -> Subparsers:
+        if name not in self._made:
+            if name not in SHARED_GROUPS:
+                raise KeyError(f"{name!r} is not a shared command group; add it to SHARED_GROUPS")
+            help_text, description = SHARED_GROUPS[name]
+            group = self._sub.add_parser(name, help=help_text, description=description)
+            self._made[name] = group.add_subparsers(
+                dest=f"{name}_command", metavar="ACTION", required=True
+            )
+        return self._made[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(SHARED_GROUPS)
+
+    def __len__(self) -> int:
+        return len(SHARED_GROUPS)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cropfollow",
+        description=(
+            "CropFollow: visual row following for under-canopy farm robots. "
+            "Run `cropfollow COMMAND --help` for each command."
+        ),
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    groups = _Groups(sub)
+    for package in PACKAGES:
+        package.register(sub, groups)
+    _register_fleet_demo(groups["sim"])
+    return parser
+
+
+def _register_fleet_demo(sim_sub: Subparsers) -> None:
+    p = sim_sub.add_parser(
+        "fleet-demo",
+        help="the whole system: a fleet server, simulated robots, runs, metrics",
+        description=(
+            "Start a fleet server process on OUT/fleet.db, connect ROBOTS simulated robots, "
+            "start RUNS rows on each through the HTTP API (alternating early and late season), "
+            "and print the server's metres per intervention by robot, growth stage and model "
+            "version (also OUT/fleet-metrics.json)."
+        ),
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("--robots", type=int, default=2, help="default 2")
+    p.add_argument("--runs", type=int, default=2, help="rows per robot (default 2)")
+    p.add_argument("--row-length", type=float, default=30.0, help="metres per row (default 30)")
+    p.add_argument(
+        "--perception",
+        choices=("noise", "model"),
+        default="noise",
+        help="noise (default) or model (renders frames and runs the shipped model)",
+    )
+    p.set_defaults(handler=_cmd_sim_fleet_demo)
+
+
+def _cmd_sim_fleet_demo(args: argparse.Namespace) -> int:
+    from cropfollow_tools.fleet_demo import fleet_demo
+
+    fleet_demo(
+        args.out,
+        args.robots,
+        args.runs,
+        args.row_length,
+        args.perception,
+        log=lambda m: print(m, flush=True),
+    )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handler: Handler = args.handler
+    try:
+        return handler(args)
+    except (ValueError, OSError) as exc:
+        # CameraError and AnnotationError are ValueErrors with messages written for people.
+        print(f"cropfollow {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,345 @@
+"""`cropfollow sim …`: scenarios, contact sheets, datasets, closed-loop runs and tables, and
+a simulated robot for a fleet server.
+
+argparse only at import time; each handler imports what it runs (the renderer, the agent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from cropfollow.cli import Groups, Subparsers
+
+
+def register(sub: Subparsers, groups: Groups) -> None:
+    sim_sub = groups["sim"]
+    p = sim_sub.add_parser(
+        "scenarios",
+        help="list the shipped scenarios and suites",
+        description="List the shipped scenarios (with their descriptions) and the suites.",
+    )
+    p.set_defaults(handler=_cmd_sim_scenarios)
+    p = sim_sub.add_parser(
+        "schema",
+        help="print the scenario file schema (markdown)",
+        description="Print every scenario key with its default, range, unit and meaning.",
+    )
+    p.set_defaults(handler=_cmd_sim_schema)
+    p = sim_sub.add_parser(
+        "preview",
+        help="render a contact sheet of scenarios across poses",
+        description=(
+            "Render each scenario from six poses (centred, off to each side, turned each way) "
+            "into one captioned PNG. Give --scenario (repeatable; a name or a TOML file) or "
+            "--suite; the default is the standard suite."
+        ),
+    )
+    p.add_argument(
+        "--scenario", action="append", metavar="NAME|FILE", help="a scenario (repeatable)"
+    )
+    p.add_argument("--suite", metavar="NAME", help="a suite of scenarios (default: standard)")
+    p.add_argument("--out", type=Path, required=True, metavar="sheet.png")
+    p.set_defaults(handler=_cmd_sim_preview)
+    p = sim_sub.add_parser(
+        "dataset",
+        help="drive zig-zag runs and write labelled frames",
+        description=(
+            "Write COUNT labelled frames to a new folder OUT: images/, labels.csv (image, "
+            "heading_deg, distance_ratio, run, crop, growth_stage, ...) and annotations.jsonl. "
+            "Each run drives one freshly generated field of a scenario with zig-zag manoeuvres; "
+            "split training and validation by run. Uses every core; the same seed gives the "
+            "same data."
+        ),
+    )
+    p.add_argument(
+        "--suite",
+        default=None,
+        metavar="NAME",
+        help="scenarios to cycle through (default: standard)",
+    )
+    p.add_argument(
+        "--scenario", action="append", metavar="NAME|FILE", help="instead of a suite (repeatable)"
+    )
+    p.add_argument("--count", type=int, required=True, help="frames to write")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="a new or empty folder")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--frames-per-run", type=int, default=200, help="frames per run (default 200)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
+    p.add_argument(
+        "--format", choices=("jpg", "png"), default="jpg", help="image format (default jpg)"
+    )
+    p.set_defaults(handler=_cmd_sim_dataset)
+
+    p = sim_sub.add_parser(
+        "run",
+        help="drive rows in closed loop and count interventions",
+        description=(
+            "Drive DISTANCE metres of a scenario's rows with the real agent (EKF, MPC, PID, "
+            "safety) in lock-step with the simulator, and report distance, interventions (by "
+            "cause), metres per intervention with a 95%% Poisson interval, cross-track and "
+            "heading RMSE and control step latency; write a trajectory plot next to --json. "
+            "--perception model runs the shipped ONNX model on rendered frames; noise uses an "
+            "error model fitted to the model's evaluation report (fast)."
+        ),
+    )
+    p.add_argument("--scenario", required=True, metavar="NAME|FILE")
+    p.add_argument("--system", choices=("cropfollow", "lidar", "oracle"), default="cropfollow")
+    p.add_argument("--no-imu", action="store_true", help="the paper's w/o IMU variant")
+    p.add_argument("--fps", type=float, help="camera frame rate (default: the scenario's)")
+    p.add_argument("--speed", type=float, help="cruise speed m/s (default: the scenario's)")
+    p.add_argument("--distance", type=float, default=100.0, metavar="M", help="default 100")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--perception", choices=("noise", "model"), default="noise")
+    p.add_argument("--model", type=Path, metavar="PACKAGE", help="default: the shipped model")
+    p.add_argument("--key", type=Path, action="append", metavar="NAME.pub")
+    p.add_argument(
+        "--metrics", type=Path, metavar="metrics.json", help="error model source (noise mode)"
+    )
+    p.add_argument("--json", type=Path, metavar="OUT.json", help="write the metrics here")
+    p.add_argument("--log", type=Path, metavar="RUN.mcap", help="record the run (MCAP)")
+    p.set_defaults(handler=_cmd_sim_run)
+    p = sim_sub.add_parser(
+        "eval",
+        help="the paper's closed-loop tables in simulation",
+        description=(
+            "Paired-seed closed-loop runs across systems, IMU, frame rates (22/10/5/2.3 FPS), "
+            "speeds (0.6/1.0/1.4 m/s) and gap crossing; writes REPORT/report.md, metrics.json "
+            "and trajectory plots."
+        ),
+    )
+    p.add_argument("--suite", default="standard", metavar="NAME")
+    p.add_argument("--scenario", action="append", metavar="NAME|FILE", help="instead of a suite")
+    p.add_argument("--report", type=Path, required=True, metavar="DIR")
+    p.add_argument("--seeds", type=int, default=2, help="paired seeds per cell (default 2)")
+    p.add_argument(
+        "--distance", type=float, default=100.0, metavar="M", help="per run (default 100)"
+    )
+    p.add_argument("--perception", choices=("noise", "model"), default="noise")
+    p.add_argument(
+        "--metrics", type=Path, metavar="metrics.json", help="error model source (noise mode)"
+    )
+    p.add_argument("--model", type=Path, metavar="PACKAGE", help="network (model mode)")
+    p.add_argument("--key", type=Path, action="append", metavar="NAME.pub")
+    p.add_argument(
+        "--studies",
+        default="systems,fps,speed,gaps",
+        help="comma-separated subset of systems,fps,speed,gaps (default: all)",
+    )
+    p.set_defaults(handler=_cmd_sim_eval)
+
+    p = sim_sub.add_parser(
+        "robot",
+        help="a simulated robot that connects to a fleet server and drives the runs it is given",
+        description=(
+            "Connect to the fleet server as robot ID (key from --key-file or CROPFOLLOW_ROBOT_KEY), "
+            "report status, and drive each run an agronomist starts (POST /api/v1/robots/ID/runs) "
+            "in the simulator with the real agent: telemetry, interventions and the run's end go "
+            "to the server through a durable outbox; pause, resume, stop and e-stop are obeyed. "
+            "The row is the shipped scenario of the run's growth stage (early-straight, "
+            "late-curved)."
+        ),
+    )
+    p.add_argument("--server", required=True, metavar="URL", help="e.g. http://127.0.0.1:8000")
+    p.add_argument("--robot-id", type=int, required=True)
+    p.add_argument("--key-file", type=Path, help="file holding the robot's key")
+    p.add_argument("--outbox", type=Path, default=Path("outbox.db"), help="default outbox.db")
+    p.add_argument(
+        "--perception",
+        choices=("noise", "model"),
+        default="noise",
+        help="noise (default): the model's fitted error model; model: render and run it",
+    )
+    p.add_argument("--model", type=Path, help="model package (default: the shipped one)")
+    p.add_argument("--key", type=Path, action="append", help="trusted public key (repeatable)")
+    p.add_argument("--row-length", type=float, default=50.0, help="metres per row (default 50)")
+    p.add_argument("--runs", type=int, help="exit after this many runs (default: serve until ^C)")
+    p.set_defaults(handler=_cmd_sim_robot)
+
+
+def _scenarios(names: list[str] | None, suite_name: str | None):  # type: ignore[no-untyped-def]
+    from sim.scenario import load_scenario, suite
+
+    if names and suite_name:
+        raise ValueError("give --scenario or --suite, not both")
+    if names:
+        return [load_scenario(n) for n in names]
+    return suite(suite_name or "standard")
+
+
+def _cmd_sim_scenarios(args: argparse.Namespace) -> int:
+    import tomllib
+    from importlib import resources
+
+    from sim.scenario import load_scenario, scenario_names
+
+    for name in scenario_names():
+        print(f"{name:22} {load_scenario(name).description}")
+    suites = tomllib.loads(
+        (resources.files("sim") / "scenarios" / "suites.toml").read_text(encoding="utf-8")
+    )
+    for name, body in suites.items():
+        print(f"suite {name}: {', '.join(body['scenarios'])}")
+    return 0
+
+
+def _cmd_sim_schema(args: argparse.Namespace) -> int:
+    from sim.scenario import schema_markdown
+
+    sys.stdout.write(schema_markdown())
+    return 0
+
+
+def _cmd_sim_preview(args: argparse.Namespace) -> int:
+    import cv2
+
+    from sim.preview import contact_sheet
+
+    sheet = contact_sheet(_scenarios(args.scenario, args.suite))
+    if not cv2.imwrite(str(args.out), sheet):
+        raise OSError(f"could not write {args.out}")
+    print(f"wrote {args.out} ({sheet.shape[1]}x{sheet.shape[0]})", file=sys.stderr)
+    return 0
+
+
+def _cmd_sim_dataset(args: argparse.Namespace) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from sim.dataset import write_dataset
+
+    scenarios = _scenarios(args.scenario, args.suite)
+    start = time.perf_counter()
+    with tqdm(total=args.count, unit="img", disable=None, file=sys.stderr) as bar:
+        written = write_dataset(
+            scenarios,
+            args.count,
+            args.out,
+            args.seed,
+            workers=args.workers,
+            frames_per_run=args.frames_per_run,
+            image_format=args.format,
+            progress=bar.update,
+        )
+    elapsed = time.perf_counter() - start
+    print(
+        f"wrote {written} frames to {args.out} in {elapsed:.1f} s ({written / elapsed:.0f} frames/s)",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _cmd_sim_run(args: argparse.Namespace) -> int:
+    from sim.closed_loop import (
+        DEFAULT_KEY,
+        DEFAULT_METRICS,
+        DEFAULT_MODEL,
+        LoopSpec,
+        run_loop,
+        trajectory_plot,
+        write_json,
+    )
+    from sim.scenario import load_scenario
+
+    spec = LoopSpec(
+        load_scenario(args.scenario),
+        system=args.system,
+        use_imu=not args.no_imu,
+        fps=args.fps,
+        speed_mps=args.speed,
+        distance_m=args.distance,
+        seed=args.seed,
+        perception=args.perception,
+        model_path=args.model or DEFAULT_MODEL,
+        key_paths=tuple(args.key or [DEFAULT_KEY]),
+        metrics_path=args.metrics or DEFAULT_METRICS,
+        log_path=args.log,
+    )
+    result = run_loop(spec)
+    m = result.metrics
+    lo, hi = m["m_per_intervention_95"]
+    print(
+        f"{m['scenario']} / {m['system']}{'' if m['imu'] else ' w/o IMU'} / {m['perception']}, "
+        f"{m['fps']:g} FPS, {m['speed_mps']:g} m/s, seed {m['seed']}: {m['distance_m']:.1f} m"
+        f"{'' if m['completed'] else ' (gave up: time limit)'}"
+    )
+    causes = ", ".join(f"{k} {v}" for k, v in m["interventions_by_cause"].items()) or "none"
+    print(
+        f"interventions: {m['interventions']} ({causes}); m per intervention "
+        f"{m['m_per_intervention']:.0f} (95%: {lo:.0f}–{hi:.0f})"
+    )
+    print(
+        f"cross-track RMSE {m['cross_track_rmse_m'] * 100:.1f} cm, p95 "
+        f"{m['cross_track_p95_m'] * 100:.1f} cm; heading RMSE {m['heading_rmse_deg']:.2f}°; "
+        f"control step p50 {m['control_p50_ms']:.2f} ms, p99 {m['control_p99_ms']:.2f} ms; "
+        f"{m['realtime_factor']:.1f}x real time"
+    )
+    if args.json:
+        write_json(m, args.json)
+        trajectory_plot(result, args.json.with_suffix(".png"))
+        print(f"wrote {args.json} and {args.json.with_suffix('.png')}")
+    return 0
+
+
+def _cmd_sim_eval(args: argparse.Namespace) -> int:
+    from sim.evaluation import EvalConfig, run_eval
+    from sim.scenario import load_scenario, suite
+
+    scenarios = [load_scenario(s) for s in args.scenario] if args.scenario else suite(args.suite)
+    studies = tuple(s.strip() for s in args.studies.split(",") if s.strip())
+    unknown = set(studies) - {"systems", "fps", "speed", "gaps"}
+    if unknown:
+        raise ValueError(f"unknown --studies {sorted(unknown)}; choose from systems,fps,speed,gaps")
+    if args.seeds < 1:
+        raise ValueError("--seeds must be at least 1")
+    from sim.closed_loop import DEFAULT_KEY, DEFAULT_METRICS, DEFAULT_MODEL
+
+    config = EvalConfig(
+        tuple(scenarios),
+        seeds=tuple(range(args.seeds)),
+        distance_m=args.distance,
+        perception=args.perception,
+        studies=studies,
+        metrics_path=args.metrics or DEFAULT_METRICS,
+        model_path=args.model or DEFAULT_MODEL,
+        key_paths=tuple(args.key or [DEFAULT_KEY]),
+    )
+    run_eval(config, args.report, progress=lambda line: print(line, file=sys.stderr, flush=True))
+    print((args.report / "report.md").read_text())
+    return 0
+
+
+def _cmd_sim_robot(args: argparse.Namespace) -> int:
+    import os
+
+    from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL
+    from sim.fleet_robot import SimRobotSpec, serve
+
+    key = (
+        args.key_file.read_text().strip()
+        if args.key_file
+        else os.environ.get("CROPFOLLOW_ROBOT_KEY")
+    )
+    if not key:
+        raise ValueError("give the robot's key with --key-file or CROPFOLLOW_ROBOT_KEY")
+    spec = SimRobotSpec(
+        server=args.server,
+        robot_id=args.robot_id,
+        key=key,
+        outbox=args.outbox,
+        perception=args.perception,
+        model_path=args.model or DEFAULT_MODEL,
+        key_paths=tuple(args.key or [DEFAULT_KEY]),
+        row_length_m=args.row_length,
+        runs=args.runs,
+    )
+    try:
+        runs = serve(spec, log=lambda m: print(m, flush=True))
+    except KeyboardInterrupt:
+        return 0
+    except PermissionError as exc:
+        raise ValueError(str(exc)) from exc
+    print(f"served {runs} run(s)")
+    return 0

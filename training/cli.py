@@ -1,0 +1,298 @@
+"""`cropfollow train`, `evaluate`, `study`, `merge-datasets` and `model export|pack`: the
+perception model's training side.
+
+argparse only at import time; each handler imports torch only when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from cropfollow.cli import Groups, Subparsers, parse_size
+
+
+def register(sub: Subparsers, groups: Groups) -> None:
+    p = sub.add_parser(
+        "merge-datasets",
+        help="one training folder from several, keeping the first one's validation runs",
+        description=(
+            "Write OUT/labels.csv listing the frames of BASE and of each --add folder, with a "
+            "split column: BASE's frames split as `cropfollow train --seed SEED` would split "
+            "them, every added frame in training. A model trained on OUT is therefore scored on "
+            "the same validation frames as one trained on BASE. Images are linked, not copied."
+        ),
+    )
+    p.add_argument("base", type=Path, metavar="BASE")
+    p.add_argument(
+        "--add",
+        type=Path,
+        action="append",
+        required=True,
+        metavar="DIR",
+        help="a dataset folder to add to training (repeatable)",
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="OUT")
+    p.add_argument("--seed", type=int, default=0, help="the training seed whose split to keep")
+    p.set_defaults(handler=_cmd_merge_datasets)
+
+    p = sub.add_parser(
+        "train",
+        help="train the perception model on a labelled folder",
+        description=(
+            "Train the paper's ResNet-18 perception model on DATA (images + labels.csv), split "
+            "by run 83/17. Defaults are the paper's recipe: L2 loss, Adam at 1e-4, ×0.1 at "
+            "epochs 40 and 45 of 50 (scaled with --epochs). Writes RUN/checkpoint.pt (resumable), "
+            "RUN/best.pt, RUN/history.jsonl. Runs under torchrun with DistributedDataParallel."
+        ),
+    )
+    p.add_argument("--data", type=Path, required=True, metavar="DIR")
+    p.add_argument("--out", type=Path, required=True, metavar="RUN")
+    p.add_argument(
+        "--model",
+        choices=("separate", "combined"),
+        default="separate",
+        help="default: separate (the paper's best)",
+    )
+    p.add_argument("--epochs", type=int, default=50, help="default 50 (the paper)")
+    p.add_argument("--batch-size", type=int, default=32, help="default 32")
+    p.add_argument(
+        "--lr", type=float, default=1e-4, help="Adam learning rate (default 1e-4, the paper)"
+    )
+    p.add_argument(
+        "--init",
+        type=Path,
+        metavar="PATH",
+        help="torchvision ResNet-18 ImageNet weights (resnet18-f37072fd.pth)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="default 0")
+    p.add_argument(
+        "--input-size", default="320x240", metavar="WxH", help="network input (default 320x240)"
+    )
+    p.add_argument(
+        "--sigma", action="store_true", help="also predict σ per output (Gaussian NLL loss)"
+    )
+    p.add_argument(
+        "--max-images", type=int, help="train on a random subset of this many training frames"
+    )
+    p.add_argument(
+        "--no-augment", action="store_true", help="turn the field-camera augmentations off"
+    )
+    p.add_argument(
+        "--init-checkpoint",
+        type=Path,
+        metavar="CKPT",
+        help="fine-tune: start from the weights of a CropFollow checkpoint of the same model",
+    )
+    p.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16"),
+        default="auto",
+        help="auto (default): bf16 autocast where the CPU runs bf16 natively, else fp32",
+    )
+    p.add_argument("--resume", action="store_true", help="continue RUN from its checkpoint")
+    p.set_defaults(handler=_cmd_train)
+
+    p = sub.add_parser(
+        "evaluate",
+        help="the paper's L1 table for a model against the median baseline",
+        description=(
+            "Evaluate a checkpoint or a model package on DATA: mean, median and p95 L1 error in "
+            "heading and d for the median baseline and the model, by growth stage and crop, σ "
+            "calibration, and plots; writes REPORT/report.md, metrics.json and PNGs."
+        ),
+    )
+    p.add_argument("--model", type=Path, required=True, metavar="PACKAGE_OR_CHECKPOINT")
+    p.add_argument("--data", type=Path, required=True, metavar="DIR")
+    p.add_argument("--report", type=Path, required=True, metavar="DIR")
+    p.add_argument(
+        "--key", type=Path, action="append", metavar="NAME.pub", help="trusted key for a package"
+    )
+    p.add_argument(
+        "--split",
+        choices=("auto", "val", "all"),
+        default="auto",
+        help="auto: the model's validation runs when DATA holds them, else all frames",
+    )
+    p.set_defaults(handler=_cmd_evaluate)
+
+    study = sub.add_parser(
+        "study",
+        help="the paper's studies: data efficiency, growth stage, crop transfer",
+        description=(
+            "Train and evaluate the models of one of the paper's studies on DATA and write "
+            "OUT/table.md, OUT/study.json and OUT/study.png (models and reports in OUT/models). "
+            "Models already trained in OUT are reused, so an interrupted study picks up again."
+        ),
+    )
+    study_sub = study.add_subparsers(dest="study_command", metavar="STUDY", required=True)
+    for name, text in (
+        ("data-efficiency", "train on 100, 1000 and all images, thinned by frames and by runs"),
+        ("growth-stage", "train on early, late and both; test on early and late"),
+        ("crop-transfer", "corn → soybean: zero-shot, fine-tuned with k images, and from scratch"),
+    ):
+        p = study_sub.add_parser(name, help=text, description=f"Study: {text}.")
+        p.add_argument("--data", type=Path, required=True, metavar="DIR")
+        p.add_argument("--out", type=Path, required=True, metavar="DIR")
+        p.add_argument("--model", choices=("separate", "combined"), default="separate")
+        p.add_argument("--epochs", type=int, default=50)
+        p.add_argument("--batch-size", type=int, default=32)
+        p.add_argument("--lr", type=float, default=1e-4)
+        p.add_argument("--input-size", default="320x240", metavar="WxH")
+        p.add_argument("--sigma", action="store_true")
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--init", type=Path, metavar="PATH", help="ImageNet ResNet-18 weights")
+        if name == "data-efficiency":
+            p.add_argument(
+                "--sizes", default="100,1000,all", help="training-set sizes (default 100,1000,all)"
+            )
+        if name == "crop-transfer":
+            p.add_argument(
+                "--k", default="100,1000", help="soybean images for fine-tuning (default 100,1000)"
+            )
+        p.set_defaults(handler=_cmd_study, study=name)
+
+    model_sub = groups["model"]
+    p = model_sub.add_parser(
+        "export",
+        help="export a checkpoint to ONNX FP32 and INT8, with self-checks",
+        description=(
+            "Export CHECKPOINT to OUT/model.fp32.onnx and OUT/model.int8.onnx (static QDQ, "
+            "per-channel, calibrated on training frames of DATA) and check: torch vs "
+            "onnxruntime, and INT8 vs FP32 on validation frames (≤ 0.1° and ≤ 0.005 mean L1)."
+        ),
+    )
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument(
+        "--data", type=Path, required=True, metavar="DIR", help="the training data folder"
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument(
+        "--frames", type=int, default=300, help="validation frames for the checks (default 300)"
+    )
+    p.set_defaults(handler=_cmd_model_export)
+    p = model_sub.add_parser(
+        "pack",
+        help="sign an export into one package file",
+        description="Pack OUT of an export folder: the network, manifest.json and an Ed25519 signature.",
+    )
+    p.add_argument("--export", type=Path, required=True, metavar="DIR")
+    p.add_argument("--key", type=Path, required=True, metavar="NAME.key")
+    p.add_argument("--version", required=True, help="the package version, e.g. 2026.12.13-1")
+    p.add_argument("--name", default="cropfollow-perception")
+    p.add_argument("--precision", choices=("int8", "fp32"), default="int8")
+    p.add_argument("--metrics", type=Path, help="evaluation metrics JSON to record in the manifest")
+    p.add_argument("--out", type=Path, required=True, metavar="MODEL.cfpkg")
+    p.set_defaults(handler=_cmd_model_pack)
+
+
+def _cmd_merge_datasets(args: argparse.Namespace) -> int:
+    from training.data import merge_datasets
+
+    n_train, n_val = merge_datasets(args.base, args.add, args.out, args.seed)
+    print(f"{args.out}: {n_train} training and {n_val} validation frames (from {args.base})")
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from training.model import ModelConfig
+    from training.train import TrainConfig, train
+
+    w, h = parse_size(args.input_size)
+    config = TrainConfig(
+        data=str(args.data),
+        out=str(args.out),
+        model=ModelConfig(args.model, w, h, args.sigma),
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        init=str(args.init) if args.init else None,
+        max_images=args.max_images,
+        augment=not args.no_augment,
+        init_checkpoint=str(args.init_checkpoint) if args.init_checkpoint else None,
+        precision=args.precision,
+    )
+
+    def log(m: dict) -> None:
+        print(
+            f"epoch {m['epoch']}: loss {m['train_loss']:.4f}, val heading L1 {m['val_heading_l1_deg']:.2f}°, "
+            f"d L1 {m['val_distance_l1']:.4f} ({m['seconds']:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    train(config, resume=args.resume, log=log)
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from training.evaluate import evaluate
+
+    m = evaluate(args.model, args.data, args.report, keys=args.key, split=args.split)
+    r = m["baseline_over_model_mean_l1"]
+    h, d = m["model_l1"]["heading_deg"], m["model_l1"]["distance_ratio"]
+    print(
+        f"{m['frames']} frames ({m['split']}): heading L1 mean {h['mean']:.2f}°, d L1 mean {d['mean']:.4f}; "
+        f"baseline/model {r['heading_deg']:.1f}x and {r['distance_ratio']:.1f}x; report in {args.report / 'report.md'}"
+    )
+    return 0
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
+    from training import studies
+    from training.model import ModelConfig
+    from training.train import TrainConfig
+
+    w, h = parse_size(args.input_size)
+    base = TrainConfig(
+        data=str(args.data),
+        out="",
+        model=ModelConfig(args.model, w, h, args.sigma),
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        init=str(args.init) if args.init else None,
+    )
+    if args.study == "data-efficiency":
+        sizes = [None if v.strip() == "all" else int(v) for v in args.sizes.split(",")]
+        rows = studies.data_efficiency(base, args.out, sizes)
+    elif args.study == "growth-stage":
+        rows = studies.growth_stage(base, args.out)
+    else:
+        rows = studies.crop_transfer(base, args.out, [int(v) for v in args.k.split(",")])
+    print((args.out / "table.md").read_text())
+    return 0 if rows else 1
+
+
+def _cmd_model_export(args: argparse.Namespace) -> int:
+    from training.export import export
+
+    r = export(args.checkpoint, args.data, args.out, frames=args.frames)
+    d = r.report["int8_vs_fp32_mean_l1"]
+    print(
+        f"exported {r.fp32} ({r.report['fp32_bytes'] / 1e6:.1f} MB) and {r.int8} ({r.report['int8_bytes'] / 1e6:.1f} MB); "
+        f"torch vs onnxruntime max |Δ| {max(r.report['torch_vs_onnxruntime_max_abs'].values()):.1e}; "
+        f"INT8 vs FP32 mean L1 {d['heading_deg']:.3f}° and {d['distance_ratio']:.4f}"
+    )
+    return 0
+
+
+def _cmd_model_pack(args: argparse.Namespace) -> int:
+    from training.packaging import pack_export
+
+    data = pack_export(
+        args.export,
+        args.key,
+        name=args.name,
+        version=args.version,
+        precision=args.precision,
+        metrics_path=args.metrics,
+    )
+    tmp = args.out.with_name(args.out.name + ".partial")
+    tmp.write_bytes(data)
+    tmp.replace(args.out)
+    print(f"wrote {args.out} ({len(data) / 1e6:.1f} MB)")
+    return 0
