@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -12,16 +13,11 @@ import torch
 
 from training.train import TrainConfig, load_checkpoint, train
 
-from .conftest import TINY
+from .conftest import SEEDED_RUN, TINY
 
 
-def test_tiny_model_trains_and_its_loss_falls(tiny_data, tmp_path) -> None:
-    out = tmp_path / "run"
-    train(
-        TrainConfig(
-            str(tiny_data), str(out), TINY, epochs=3, batch_size=16, lr=1e-3, seed=1, augment=False
-        )
-    )
+def test_tiny_model_trains_and_its_loss_falls(tiny_run) -> None:
+    out = tiny_run  # three epochs, no augmentation (conftest.TINY_RUN)
     history = [json.loads(line) for line in (out / "history.jsonl").read_text().splitlines()]
     assert [h["epoch"] for h in history] == [1, 2, 3]
     assert history[-1]["train_loss"] < history[0]["train_loss"] - 0.1
@@ -56,12 +52,15 @@ def test_milestones_scale_with_epochs() -> None:
     assert TrainConfig("d", "o", epochs=10).milestones() == [8, 9]
 
 
-def test_resume_continues_and_refuses_a_different_model(tiny_data, tiny_run, tmp_path) -> None:
+def test_resume_continues_and_refuses_a_different_model(
+    tiny_data, tiny_run, seeded_run, tmp_path
+) -> None:
     with pytest.raises(FileExistsError, match="--resume"):
         train(TrainConfig(str(tiny_data), str(tiny_run), TINY, epochs=3, batch_size=16, lr=1e-3))
     out = tmp_path / "run"
-    base = TrainConfig(str(tiny_data), str(out), TINY, epochs=1, batch_size=16, lr=1e-3, seed=2)
-    train(base)
+    shutil.copytree(seeded_run, out)  # a finished one-epoch run, resumed to a second epoch
+    base = TrainConfig(str(tiny_data), str(out), TINY, **SEEDED_RUN)
+    assert load_checkpoint(out / "checkpoint.pt")[2]["epoch"] == 1
     train(TrainConfig(**{**base.__dict__, "epochs": 2}), resume=True)
     assert load_checkpoint(out / "checkpoint.pt")[2]["epoch"] == 2
     other = TrainConfig(
@@ -71,13 +70,11 @@ def test_resume_continues_and_refuses_a_different_model(tiny_data, tiny_run, tmp
         train(other, resume=True)
 
 
-def test_same_seed_same_weights(tiny_data, tmp_path) -> None:
-    def weights(name: str):
-        out = tmp_path / name
-        train(TrainConfig(str(tiny_data), str(out), TINY, epochs=1, batch_size=16, lr=1e-3, seed=7))
-        return load_checkpoint(out / "checkpoint.pt")[0].state_dict()
-
-    a, b = weights("a"), weights("b")
+def test_same_seed_same_weights(tiny_data, seeded_run, tmp_path) -> None:
+    out = tmp_path / "again"
+    train(TrainConfig(str(tiny_data), str(out), TINY, **SEEDED_RUN))
+    a = load_checkpoint(seeded_run / "checkpoint.pt")[0].state_dict()
+    b = load_checkpoint(out / "checkpoint.pt")[0].state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
@@ -116,29 +113,19 @@ def test_torchrun_ddp_with_two_cpu_processes(tiny_data, tmp_path) -> None:
     assert len(history) == 1  # rank 0 alone writes
 
 
-def test_precision_switch_is_validated_and_changes_the_arithmetic(tiny_data, tmp_path) -> None:
+def test_precision_switch_is_validated_and_changes_the_arithmetic(
+    tiny_data, seeded_run, tmp_path
+) -> None:
     with pytest.raises(ValueError, match="precision must be one of"):
         TrainConfig("d", "o", precision="fp16").uses_bf16()
     assert TrainConfig("d", "o", precision="fp32").uses_bf16() is False
     assert TrainConfig("d", "o", precision="bf16").uses_bf16() is True
-
-    def weights(precision: str):
-        out = tmp_path / precision
-        cfg = TrainConfig(
-            str(tiny_data),
-            str(out),
-            TINY,
-            epochs=1,
-            batch_size=16,
-            lr=1e-3,
-            seed=7,
-            precision=precision,
-        )
-        train(cfg)
-        assert json.loads((out / "config.json").read_text())["precision"] == precision
-        return load_checkpoint(out / "checkpoint.pt")[0].state_dict()
-
-    a, b = weights("fp32"), weights("bf16")
+    out = tmp_path / "bf16"
+    train(TrainConfig(str(tiny_data), str(out), TINY, **{**SEEDED_RUN, "precision": "bf16"}))
+    assert json.loads((seeded_run / "config.json").read_text())["precision"] == "fp32"
+    assert json.loads((out / "config.json").read_text())["precision"] == "bf16"
+    a = load_checkpoint(seeded_run / "checkpoint.pt")[0].state_dict()
+    b = load_checkpoint(out / "checkpoint.pt")[0].state_dict()
     assert any(not torch.equal(a[k], b[k]) for k in a if a[k].is_floating_point())
 
 
