@@ -30,13 +30,14 @@ from typing import Protocol
 
 import numpy as np
 
+from cropfollow.messages import System
 from robot_agent.controller import Mpc, MpcConfig, ReferenceLine, YawRatePid
 from robot_agent.estimator import (
     GATED,
+    LANE_WIDTH_M,
     ControlInput,
     Estimator,
     EstimatorConfig,
-    EstimatorState,
     Measurement,
     UpdateResult,
 )
@@ -50,28 +51,16 @@ from robot_agent.hardware import (
     LidarScan,
     Odometry,
 )
-from robot_agent.lidar_rows import RowPrior, fit_rows
+from robot_agent.lidar_rows import LIDAR_FORWARD_M, RowPrior, fit_rows
+from robot_agent.records import ControlRecord, Observation
 from robot_agent.run_log import RunLog
-from robot_agent.safety import Safety, SafetyConfig, SafetyDecision, output_problem
+from robot_agent.safety import Safety, SafetyConfig, output_problem
 
 CRUISE_SPEED_MPS = 0.6  # issue 5's target speed; the paper's speed study starts here
 CONTROL_HZ = 20.0  # DESIGN.md: control at 20 Hz
 PID_HZ = 100.0  # the gyro's rate
 PERCEPTION_LATENCY_S = 0.03  # lock-step: capture → result (`cropfollow bench perception`: INT8 p50 7.4 ms, p95 11.4 ms; plus frame transfer and margin)
 EFFECTIVE_TRACK_M = 0.39  # skid-steer effective track of TerraSentia (1.5 × 0.26 m geometric)
-LIDAR_FORWARD_M = 0.2  # scanner ahead of the body centre
-
-
-@dataclass(frozen=True)
-class Observation:
-    """What perception (camera model or LiDAR fit) reports for one capture."""
-
-    heading_deg: float
-    distance_ratio: float
-    sigma_heading_deg: float | None
-    sigma_ratio: float | None
-    stamp_s: float
-    source: str
 
 
 class FramePerceiver(Protocol):
@@ -82,15 +71,7 @@ def model_perceiver(perception: object) -> FramePerceiver:
     """Wrap ``robot_agent.perception.Perception`` (the shipped ONNX model)."""
 
     def run(frame: CameraFrame) -> Observation:
-        r = perception.predict(frame)  # type: ignore[attr-defined]
-        return Observation(
-            r.heading_deg,
-            r.distance_ratio,
-            r.heading_sigma_deg,
-            r.distance_ratio_sigma,
-            frame.stamp_s,
-            f"model {r.model_version}",
-        )
+        return perception.predict(frame).observation()  # type: ignore[attr-defined, no-any-return]
 
     return run
 
@@ -106,13 +87,13 @@ def _scan_digest(scan: LidarScan) -> bytes:
 
 @dataclass(frozen=True)
 class AgentConfig:
-    system: str = "cropfollow"  # "cropfollow" (camera model) or "lidar"
+    system: System = "cropfollow"  # "cropfollow" (camera model) or "lidar"
     use_imu: bool = True
     cruise_speed_mps: float = CRUISE_SPEED_MPS
     control_hz: float = CONTROL_HZ
     pid_hz: float = PID_HZ
     perception_latency_s: float = PERCEPTION_LATENCY_S
-    lane_width_m: float = 0.76
+    lane_width_m: float = LANE_WIDTH_M
     effective_track_m: float = EFFECTIVE_TRACK_M
     lidar_forward_m: float = LIDAR_FORWARD_M
     mpc_backend: str = "osqp"
@@ -133,17 +114,6 @@ class Hardware:
     drive: Drive
     clock: Clock
     lidar: Lidar | None = None
-
-
-@dataclass
-class ControlRecord:
-    stamp_s: float
-    state: EstimatorState
-    decision: SafetyDecision
-    rho_per_m: float
-    yaw_rate_ref_radps: float
-    speed_mps: float
-    mpc_ms: float
 
 
 @dataclass
@@ -276,7 +246,9 @@ class Agent:
             self._speed_cmd, self._yaw_ref, self._rho = 0.0, 0.0, 0.0
             self.mpc.reset()
             self.pid.reset()
-        record = ControlRecord(now, state, decision, rho, self._yaw_ref, self._speed_cmd, mpc_ms)
+        record = ControlRecord(
+            now, state, decision, rho, self._yaw_ref, self._speed_cmd, mpc_ms, omega
+        )
         self.control_ms.append((time.perf_counter() - t0) * 1e3)
         if self.log is not None:
             self.log.control(record)
@@ -303,37 +275,53 @@ class Agent:
         measured = self._yaw_ref if omega is None else omega
         self.hardware.drive.command(self._speed_cmd, self.pid.step(self._yaw_ref, measured, dt))
 
+    # ---- the scheduling core, shared by both clocks ---------------------------------------
+    def _read_capture(self) -> CameraFrame | LidarScan | None:
+        """The primary sensor's newest capture (the scanner for the LiDAR system, else the
+        camera). Touches no agent state: real time calls it outside the lock, since a real
+        camera's read blocks until the next frame."""
+        hw = self.hardware
+        if self.config.system == "lidar":
+            return None if hw.lidar is None else hw.lidar.read()
+        return hw.camera.read()
+
+    def _observe_capture(self, capture: CameraFrame | LidarScan) -> None:
+        """Tell safety the primary sensor is alive, with a digest that shows a frozen driver."""
+        digest = _scan_digest(capture) if isinstance(capture, LidarScan) else self._digest(capture)
+        self.safety.observe_frame(capture.stamp_s, digest)
+
+    def _perceive(self, capture: CameraFrame | LidarScan) -> Observation | None:
+        if isinstance(capture, LidarScan):
+            return self._perceive_scan(capture)
+        return self._perceive_frame(capture)
+
+    def _control_slot(self, now: float) -> None:
+        """Read the gyro and encoders, run a control step when one is due (or a result was
+        just fused), then the yaw-rate PID."""
+        v, omega = self._yaw_rate()
+        due = now + 1e-9 >= self._next_control_s
+        if due:  # a late slot (real time) is not caught up with a burst of steps
+            self._next_control_s = max(self._next_control_s + 1.0 / self.config.control_hz, now)
+        if due or self._fused_stamps:  # a fresh result is acted on at once, not at the next slot
+            self._control(now, v, omega)
+        self._pid(now, omega)
+
     # ---- lock-step ------------------------------------------------------------------------
     def tick(self) -> None:
         """One simulator step: read what arrived, release due perception, control, PID."""
-        hw, cfg = self.hardware, self.config
-        now = hw.clock.now()
-        frame = hw.camera.read()
-        if frame is not None:
-            self.safety.observe_frame(frame.stamp_s, self._digest(frame))
-            if cfg.system == "cropfollow" and not self._pending:  # one inference at a time
+        now = self.hardware.clock.now()
+        capture = self._read_capture()
+        if capture is not None:
+            self._observe_capture(capture)
+            if not self._pending:  # one inference at a time
                 self._pending.append(
-                    (frame.stamp_s + cfg.perception_latency_s, self._perceive_frame(frame))
-                )
-        if cfg.system == "lidar" and hw.lidar is not None:
-            scan = hw.lidar.read()
-            if scan is not None:  # the scanner is the primary sensor: watch it like a camera
-                self.safety.observe_frame(scan.stamp_s, _scan_digest(scan))
-            if scan is not None and not self._pending:
-                self._pending.append(
-                    (scan.stamp_s + cfg.perception_latency_s, self._perceive_scan(scan))
+                    (capture.stamp_s + self.config.perception_latency_s, self._perceive(capture))
                 )
         while self._pending and self._pending[0][0] <= now + 1e-9:
             _, obs = self._pending.popleft()
             if obs is not None:
                 self._fuse(obs)
-        v, omega = self._yaw_rate()
-        due = now + 1e-9 >= self._next_control_s
-        if due:
-            self._next_control_s += 1.0 / cfg.control_hz
-        if due or self._fused_stamps:  # a fresh result is acted on at once, not at the next slot
-            self._control(now, v, omega)
-        self._pid(now, omega)
+        self._control_slot(now)
 
     def estop(self, reason: str = "e-stop") -> None:
         self.safety.estop(self.hardware.clock.now(), reason)
@@ -367,28 +355,16 @@ class Agent:
         def perception_loop() -> None:
             try:
                 while not stop.is_set():
-                    obs = None
-                    if cfg.system == "lidar" and hw.lidar is not None:
-                        scan = hw.lidar.read()
-                        got = scan is not None
-                        if scan is not None:
-                            with self._lock:
-                                self.safety.observe_frame(
-                                    scan.stamp_s, scan.ranges_m[::16].tobytes()
-                                )
-                            obs = self._perceive_scan(scan)
-                    else:
-                        frame = hw.camera.read()
-                        got = frame is not None
-                        if frame is not None:
-                            with self._lock:
-                                self.safety.observe_frame(frame.stamp_s, self._digest(frame))
-                            obs = self._perceive_frame(frame)
+                    capture = self._read_capture()  # outside the lock: it may block
+                    if capture is None:
+                        time.sleep(0.002)
+                        continue
+                    with self._lock:
+                        self._observe_capture(capture)
+                    obs = self._perceive(capture)  # outside the lock: inference is the slow part
                     if obs is not None:
                         with self._lock:
                             self._fuse(obs)
-                    if not got:
-                        time.sleep(0.002)
             except BaseException as exc:  # surfaced by the caller
                 errors.append(exc)
                 stop.set()
@@ -400,13 +376,7 @@ class Agent:
             while not stop.is_set() and hw.clock.now() < end:
                 now = hw.clock.now()
                 with self._lock:
-                    v, omega = self._yaw_rate()
-                    due = now + 1e-9 >= self._next_control_s
-                    if due:
-                        self._next_control_s = max(self._next_control_s + 1.0 / cfg.control_hz, now)
-                    if due or self._fused_stamps:
-                        self._control(now, v, omega)
-                    self._pid(now, omega)
+                    self._control_slot(now)
                 time.sleep(max(0.0, period - (hw.clock.now() - now)))
         finally:
             stop.set()
@@ -414,11 +384,3 @@ class Agent:
             hw.drive.stop()
         if errors:
             raise errors[0]
-
-
-def wall_clock() -> Clock:
-    class _Wall:
-        def now(self) -> float:
-            return time.monotonic()
-
-    return _Wall()

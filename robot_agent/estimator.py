@@ -39,7 +39,7 @@ PAPER_R = (0.05, 0.05, 0.05, 0.5)
 PAPER_Q_STEP_S = (
     0.05  # the paper's Q is per filter step; we take that step as the 20 Hz control period
 )
-LANE_WIDTH_M = 0.76  # DESIGN.md: corn default
+LANE_WIDTH_M = 0.76  # corn in 30-inch (0.762 m) rows, as in the paper's fields (DESIGN.md)
 LANE_WIDTH_SIGMA_M = 0.03  # row-to-row spacing varies by a few cm along a planted field
 GATE_CHI2_3DOF = 16.27  # χ²(3) at 0.999: a correct measurement is rejected once in 1,000
 MAX_CONSECUTIVE_REJECTIONS = 5  # then re-initialise from the measurement
@@ -123,6 +123,7 @@ class UpdateResult:
 
 
 def wrap(angle_rad: float) -> float:
+    """The angle in [-π, π)."""
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 

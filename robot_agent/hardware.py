@@ -7,6 +7,7 @@ was measured (``stamp_s``), not when it was read (DESIGN.md, "Conventions").
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -112,3 +113,10 @@ class Drive(Protocol):
     def stop(self) -> None:
         """Brake to standstill."""
         ...
+
+
+class MonotonicClock:
+    """A real robot's clock: ``time.monotonic()``, the time base every stamp uses."""
+
+    def now(self) -> float:
+        return time.monotonic()

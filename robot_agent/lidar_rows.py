@@ -21,11 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from robot_agent.estimator import LANE_WIDTH_M
 from robot_agent.hardware import LidarScan
 
 LOOKAHEAD_M = 1.2  # rows are fitted on points this far ahead (late season hides more)
 BEHIND_M = 0.3
-LANE_WIDTH_M = 0.76  # DESIGN.md: corn default
+LIDAR_FORWARD_M = 0.2  # the scanner's mount ahead of the body centre (the simulated robot's too)
 MAX_TAN_HEADING = math.tan(
     math.radians(20.0)
 )  # slopes searched without a prior: a robot starts aligned with its row

@@ -11,7 +11,6 @@ finite numbers; otherwise the package is refused with a message that says why.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,18 +25,9 @@ from cropfollow.modelpack import (
     open_package,
 )
 from cropfollow.preprocess import prepare
+from robot_agent.records import PerceptionResult
 
 DEFAULT_THREADS = 2  # the robot's NUC-class CPU; the paper's ran the model at about 20 FPS
-
-
-@dataclass(frozen=True)
-class PerceptionResult:
-    heading_deg: float
-    distance_ratio: float
-    heading_sigma_deg: float | None
-    distance_ratio_sigma: float | None
-    stamp_s: float  # capture time of the frame
-    model_version: str
 
 
 def make_session(network: bytes, threads: int = DEFAULT_THREADS) -> Any:
@@ -91,13 +81,15 @@ class Perception:
                 strict=True,
             )
         )
+        # the network's output names are the exporter's (training/export.py); the records'
+        # σ names are the wire's (robot_agent.records)
         hs = out.get("heading_sigma_deg")
         ds = out.get("distance_ratio_sigma")
         return PerceptionResult(
             heading_deg=float(out["heading_deg"][0]),
             distance_ratio=float(out["distance_ratio"][0]),
-            heading_sigma_deg=None if hs is None else float(hs[0]),
-            distance_ratio_sigma=None if ds is None else float(ds[0]),
+            sigma_heading_deg=None if hs is None else float(hs[0]),
+            sigma_ratio=None if ds is None else float(ds[0]),
             stamp_s=stamp_s,
             model_version=self.version,
         )

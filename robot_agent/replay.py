@@ -20,6 +20,14 @@ import numpy as np
 
 from robot_agent.estimator import ControlInput, Estimator, EstimatorConfig, Measurement
 from robot_agent.hardware import CameraFrame
+from robot_agent.records import (
+    CameraRecord,
+    ControlLogRecord,
+    InputRecord,
+    PerceptionRecord,
+    RunMeta,
+    SafetyRecord,
+)
 from robot_agent.run_log import read_log
 
 
@@ -58,65 +66,62 @@ class ReplayReport:
         )
 
 
-def _decode(payload: dict[str, Any]) -> CameraFrame:
+def _decode(rec: CameraRecord) -> CameraFrame:
     import cv2
 
-    png = np.frombuffer(base64.b64decode(payload["data"]), np.uint8)
+    png = np.frombuffer(base64.b64decode(rec.data), np.uint8)
     image = cv2.imdecode(png, cv2.IMREAD_COLOR)
     if image is None:
         raise ValueError("a logged frame does not decode as PNG")
-    return CameraFrame(image, float(payload["stamp_s"]), int(payload["frame_seq"]))
+    return CameraFrame(image, rec.stamp_s, rec.frame_seq)
 
 
 def replay(path: Path, perceiver: Any | None = None) -> ReplayReport:
     msgs = read_log(path)
-    if not msgs or msgs[0][0] != "/meta":
+    if not msgs or not isinstance(msgs[0][1], RunMeta):
         raise ValueError(f"{path} has no /meta record: not a CropFollow run log")
-    meta = msgs[0][1]
-    config = EstimatorConfig(lane_width_m=float(meta.get("lane_width_m", 0.76)))
+    config = EstimatorConfig(lane_width_m=msgs[0][1].lane_width_m)
     est: Estimator | None = None
     report = ReplayReport()
-    perception_at: dict[float, dict[str, Any]] = {}
-    frames: list[dict[str, Any]] = []
-    for topic, m in msgs:
-        if topic == "/input":
+    perception_at: dict[float, PerceptionRecord] = {}
+    frames: list[CameraRecord] = []
+    for _, m in msgs:
+        if isinstance(m, InputRecord):
             if est is None:
-                est = Estimator(config, stamp_s=float(m["stamp_s"]) - float(m["dt_s"]))
-            est.predict(ControlInput(m["speed_mps"], m["yaw_rate_radps"]), m["dt_s"])
-        elif topic == "/perception":
-            perception_at[float(m["stamp_s"])] = m
-            if m["outcome"] is None:
+                est = Estimator(config, stamp_s=m.stamp_s - m.dt_s)
+            est.predict(ControlInput(m.speed_mps, m.yaw_rate_radps), m.dt_s)
+        elif isinstance(m, PerceptionRecord):
+            perception_at[m.stamp_s] = m
+            if m.outcome is None or m.heading_deg is None or m.distance_ratio is None:
                 continue  # refused before the estimator (invalid output)
             if est is None:
-                est = Estimator(config, stamp_s=float(m["stamp_s"]))
-            meas = Measurement(
-                m["heading_deg"], m["distance_ratio"], m["sigma_heading_deg"], m["sigma_ratio"]
-            )
-            r = est.update(meas, m["stamp_s"])
+                est = Estimator(config, stamp_s=m.stamp_s)
+            meas = Measurement(m.heading_deg, m.distance_ratio, m.sigma_heading_deg, m.sigma_ratio)
+            r = est.update(meas, m.stamp_s)
             report.fused += 1
-            report.outcome_changes += int(r.outcome != m["outcome"])
-        elif topic == "/control" and est is not None:
+            report.outcome_changes += int(r.outcome != m.outcome)
+        elif isinstance(m, ControlLogRecord) and est is not None:
             st = est.state
             report.control_steps += 1
             report.max_heading_diff_deg = max(
-                report.max_heading_diff_deg, abs(st.heading_deg - m["heading_deg"])
+                report.max_heading_diff_deg, abs(st.heading_deg - m.heading_deg)
             )
             report.max_ratio_diff = max(
-                report.max_ratio_diff, abs(st.distance_ratio - m["distance_ratio"])
+                report.max_ratio_diff, abs(st.distance_ratio - m.distance_ratio)
             )
-        elif topic == "/safety" and m["state"] == "reset":
-            est = Estimator(config, stamp_s=float(m["stamp_s"]))
-        elif topic == "/camera":
+        elif isinstance(m, SafetyRecord) and m.state == "reset":
+            est = Estimator(config, stamp_s=m.stamp_s)
+        elif isinstance(m, CameraRecord):
             frames.append(m)
     if perceiver is not None:
-        for m in frames:
-            logged = perception_at.get(float(m["stamp_s"]))
-            if logged is None or logged["heading_deg"] is None:
+        for f in frames:
+            logged = perception_at.get(f.stamp_s)
+            if logged is None or logged.heading_deg is None or logged.distance_ratio is None:
                 continue
-            obs = perceiver(_decode(m))
+            obs = perceiver(_decode(f))
             if obs is None:
                 continue
             report.frames += 1
-            report.perception_heading_diff_deg.append(obs.heading_deg - logged["heading_deg"])
-            report.perception_ratio_diff.append(obs.distance_ratio - logged["distance_ratio"])
+            report.perception_heading_diff_deg.append(obs.heading_deg - logged.heading_deg)
+            report.perception_ratio_diff.append(obs.distance_ratio - logged.distance_ratio)
     return report

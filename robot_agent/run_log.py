@@ -1,6 +1,8 @@
 """A run recorded as MCAP (JSON messages with JSON schemas; opens in Foxglove).
 
-Topics: ``/camera`` (every Nth frame as foxglove.CompressedImage, PNG — lossless, so that a
+Each topic's messages are one record type of ``robot_agent.records`` (pydantic): the writer
+builds them, the file stores their JSON schemas, and ``read_log`` validates through them.
+Topics: ``/meta`` (the run: lane width, system, …), ``/camera`` (every Nth frame as foxglove.CompressedImage, PNG — lossless, so that a
 replay sees the pixels the model saw), ``/perception`` (each result, what the estimator made of
 it), ``/input`` (each estimator prediction's u and Δt), ``/control`` (EKF state, safety
 decision, curvature and commands per control step), ``/safety`` (state changes). Every
@@ -13,35 +15,18 @@ from __future__ import annotations
 import base64
 import json
 import math
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO
 
+from pydantic import ValidationError
+
+from robot_agent.records import TOPICS, LogRecord, RunMeta, Timestamp, topic_schema
+
 if TYPE_CHECKING:
-    from robot_agent.agent import ControlRecord, Observation
     from robot_agent.estimator import ControlInput, UpdateResult
     from robot_agent.hardware import CameraFrame
-
-_OBJECT = {"type": "object"}
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "/camera": {
-        "title": "foxglove.CompressedImage",
-        "type": "object",
-        "properties": {
-            "timestamp": {
-                "type": "object",
-                "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
-            },
-            "frame_id": {"type": "string"},
-            "data": {"type": "string", "contentEncoding": "base64"},
-            "format": {"type": "string"},
-        },
-    },
-    "/perception": {"title": "cropfollow.Perception", **_OBJECT},
-    "/input": {"title": "cropfollow.EstimatorInput", **_OBJECT},
-    "/control": {"title": "cropfollow.Control", **_OBJECT},
-    "/safety": {"title": "cropfollow.SafetyEvent", **_OBJECT},
-    "/meta": {"title": "cropfollow.RunMeta", **_OBJECT},
-}
+    from robot_agent.records import ControlRecord, Observation
 
 
 def _ns(stamp_s: float) -> int:
@@ -53,18 +38,26 @@ def _num(v: float | None) -> float | None:
 
 
 class RunLog:
-    """Writes one run. Use as a context manager, or call ``close()``."""
+    """Writes one run. Use as a context manager, or call ``close()``.
 
-    def __init__(self, path: Path, meta: dict[str, Any] | None = None) -> None:
+    Safe to call from several threads (real-time mode writes frames from the perception
+    thread and control steps from the control thread): one lock orders ``seq`` and the file.
+    """
+
+    def __init__(self, path: Path, meta: RunMeta | dict[str, Any] | None = None) -> None:
         from mcap.writer import Writer
 
+        if not isinstance(meta, RunMeta):
+            meta = RunMeta.model_validate({"seq": 0, **(meta or {})})
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
         self._file: BinaryIO = self.path.open("wb")
         self._writer = Writer(self._file)
         self._writer.start(profile="", library="cropfollow")
         self._channels: dict[str, int] = {}
-        for topic, schema in SCHEMAS.items():
+        for topic in TOPICS:
+            schema = topic_schema(topic)
             sid = self._writer.register_schema(
                 name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
             )
@@ -72,19 +65,22 @@ class RunLog:
                 topic=topic, message_encoding="json", schema_id=sid
             )
         self._seq = 0
-        self._safety_events = 0
-        self._write("/meta", 0.0, meta or {})
+        self.meta = meta
+        self._write("/meta", 0.0, meta.model_dump(exclude={"seq"}))
 
-    def _write(self, topic: str, stamp_s: float, payload: dict[str, Any]) -> None:
-        payload = {"seq": self._seq, **payload}
-        self._seq += 1
+    def _write(self, topic: str, stamp_s: float, fields: dict[str, Any]) -> None:
         t = _ns(stamp_s)
-        self._writer.add_message(
-            channel_id=self._channels[topic],
-            log_time=t,
-            publish_time=t,
-            data=json.dumps(payload, allow_nan=False).encode(),
-        )
+        with self._lock:
+            if self._file.closed:
+                return  # a thread that outlived the run: its late messages are dropped
+            record = TOPICS[topic](seq=self._seq, **fields)
+            self._seq += 1
+            self._writer.add_message(
+                channel_id=self._channels[topic],
+                log_time=t,
+                publish_time=t,
+                data=record.model_dump_json().encode(),
+            )
 
     def frame(self, frame: CameraFrame) -> None:
         if frame.image.size == 0:
@@ -99,7 +95,7 @@ class RunLog:
             "/camera",
             frame.stamp_s,
             {
-                "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
+                "timestamp": Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000),
                 "frame_id": "camera",
                 "format": "png",
                 "data": base64.b64encode(png.tobytes()).decode(),
@@ -139,7 +135,7 @@ class RunLog:
             },
         )
 
-    def control(self, rec: ControlRecord, safety_events: list[Any] | None = None) -> None:
+    def control(self, rec: ControlRecord) -> None:
         st = rec.state
         self._write(
             "/control",
@@ -159,6 +155,7 @@ class RunLog:
                 "yaw_rate_ref_radps": rec.yaw_rate_ref_radps,
                 "speed_mps": rec.speed_mps,
                 "mpc_ms": rec.mpc_ms,
+                "measured_yaw_rate_radps": _num(rec.measured_yaw_rate_radps),
             },
         )
 
@@ -172,10 +169,11 @@ class RunLog:
         )
 
     def close(self) -> None:
-        if self._file.closed:
-            return
-        self._writer.finish()
-        self._file.close()
+        with self._lock:
+            if self._file.closed:
+                return
+            self._writer.finish()
+            self._file.close()
 
     def __enter__(self) -> RunLog:
         return self
@@ -184,19 +182,31 @@ class RunLog:
         self.close()
 
 
-def read_log(path: Path) -> list[tuple[str, dict[str, Any]]]:
-    """Every message of a run log as (topic, payload), in the order the agent wrote them."""
+def read_log(path: Path) -> list[tuple[str, LogRecord]]:
+    """Every message of a run log as (topic, typed record), in the order the agent wrote
+    them; a message that does not match its topic's record type is refused, naming both."""
     from mcap.reader import make_reader
 
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such run log")
-    out: list[tuple[str, dict[str, Any]]] = []
+    out: list[tuple[str, LogRecord]] = []
     with path.open("rb") as f:
         try:
-            for _, channel, message in make_reader(f).iter_messages():
-                out.append((channel.topic, json.loads(message.data)))
+            messages = list(make_reader(f).iter_messages())
         except Exception as exc:  # mcap raises several types for a damaged file
             raise ValueError(f"{path} is not a readable MCAP run log: {exc}") from exc
-    out.sort(key=lambda tm: tm[1]["seq"])
+    for _, channel, message in messages:
+        kind = TOPICS.get(channel.topic)
+        if kind is None:
+            raise ValueError(
+                f"{path}: unknown topic {channel.topic!r}; a run log has {', '.join(TOPICS)}"
+            )
+        try:
+            out.append((channel.topic, kind.model_validate_json(message.data)))
+        except ValidationError as exc:
+            raise ValueError(
+                f"{path}: a {channel.topic} message is not a {kind.__name__}: {exc}"
+            ) from exc
+    out.sort(key=lambda tm: tm[1].seq)
     return out

@@ -20,12 +20,14 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
-NOMINAL = "nominal"
-SLOW = "slow"
-STOP = "stop"
-HELP = "help"
-ESTOP = "estop"
-SEVERITY = {NOMINAL: 0, SLOW: 1, STOP: 2, HELP: 3, ESTOP: 4}
+from cropfollow.messages import SAFETY_STATES, SafetyState
+
+NOMINAL: SafetyState = "nominal"
+SLOW: SafetyState = "slow"
+STOP: SafetyState = "stop"
+HELP: SafetyState = "help"
+ESTOP: SafetyState = "estop"
+SEVERITY: dict[SafetyState, int] = {s: i for i, s in enumerate(SAFETY_STATES)}
 
 PERCEPTION_SLOW_AFTER_S = 0.3  # six frames missed at 20 FPS
 PERCEPTION_STOP_AFTER_S = 1.0  # at 0.6 m/s, 0.6 m driven blind
@@ -62,7 +64,7 @@ class SafetyConfig:
 
 @dataclass(frozen=True)
 class SafetyDecision:
-    state: str
+    state: SafetyState
     reasons: tuple[str, ...]
     speed_scale: float  # multiply the cruise speed by this (0 when stopped)
 
@@ -74,8 +76,8 @@ class SafetyDecision:
 @dataclass(frozen=True)
 class SafetyEvent:
     stamp_s: float
-    previous: str
-    state: str
+    previous: SafetyState
+    state: SafetyState
     reasons: tuple[str, ...]
 
 
@@ -98,7 +100,7 @@ class Safety:
     config: SafetyConfig = field(default_factory=SafetyConfig)
     start_s: float = 0.0
     events: list[SafetyEvent] = field(default_factory=list)
-    _state: str = field(init=False, default=NOMINAL)
+    _state: SafetyState = field(init=False, default=NOMINAL)
     _latched: tuple[str, tuple[str, ...]] | None = field(init=False, default=None)
     _last_frame_s: float | None = field(init=False, default=None)
     _last_digest: bytes | None = field(init=False, default=None)
@@ -209,5 +211,5 @@ class Safety:
         return SafetyDecision(state, reasons or all_reasons, scale)
 
     @property
-    def state(self) -> str:
+    def state(self) -> SafetyState:
         return self._state

@@ -27,9 +27,10 @@ from typing import Any
 import numpy as np
 
 from cropfollow.stats import per_intervention
-from robot_agent.agent import Agent, AgentConfig, Hardware, Observation, model_perceiver
+from robot_agent.agent import Agent, AgentConfig, Hardware, model_perceiver
 from robot_agent.fleet import FleetReporter
 from robot_agent.hardware import CameraFrame
+from robot_agent.records import Observation
 from robot_agent.run_log import RunLog
 from sim.noise_perception import ErrorModel, NoisePerceiver
 from sim.scenario import Scenario

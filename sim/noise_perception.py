@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from robot_agent.agent import Observation
 from robot_agent.hardware import CameraFrame
+from robot_agent.records import Observation
 
 WIDE_FACTOR = 4.0  # the wide component's σ relative to the core's
 FRAME_CORRELATION = 0.6  # AR(1) coefficient of the error between consecutive frames

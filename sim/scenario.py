@@ -16,6 +16,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from robot_agent.estimator import LANE_WIDTH_M
+
 SCENARIO_DIR = "scenarios"
 
 
@@ -40,7 +42,7 @@ def _f(
 class CropSpec:
     kind: str = _f("corn", "crop species", choices=("corn", "soybean"))
     growth_stage: str = _f("late", "growth stage", choices=("early", "mid", "late"))
-    row_spacing_m: float = _f(0.76, "distance between neighbouring rows", 0.3, 1.5, "m")
+    row_spacing_m: float = _f(LANE_WIDTH_M, "distance between neighbouring rows", 0.3, 1.5, "m")
     row_spacing_jitter_m: float = _f(
         0.02, "std of each row's offset from its nominal place", 0.0, 0.15, "m"
     )

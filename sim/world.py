@@ -21,13 +21,14 @@ import numpy as np
 
 from cropfollow.camera import Camera, CameraPose
 from cropfollow.rows import Annotation, annotation_from_pose
+from robot_agent.estimator import wrap
 from robot_agent.hardware import CameraFrame, ImuSample, LidarScan, OdometrySample
+from robot_agent.lidar_rows import LIDAR_FORWARD_M
 from sim.field import Field, generate_field
 from sim.render import CameraWorldPose, Renderer
 from sim.robot import BodyState, SkidSteer
 from sim.scenario import Scenario
 from sim.sensors import (
-    LIDAR_FORWARD_M,
     LIDAR_FOV_RAD,
     LIDAR_RANGE_M,
     LIDAR_RATE_HZ,
@@ -72,10 +73,6 @@ class FrameTruth:
     pitch_deg: float
     height_m: float
     annotation: Annotation | None  # None when a row is out of view or the camera left the lane
-
-
-def wrap(angle_rad: float) -> float:
-    return math.atan2(math.sin(angle_rad), math.cos(angle_rad))
 
 
 class SimWorld:

@@ -64,8 +64,8 @@ def test_package_runs_on_the_robot_runtime(exported, signing, tmp_path) -> None:
     assert result.stamp_s == 12.5 and result.model_version == "0.1"
     assert (
         np.isfinite(result.heading_deg)
-        and result.heading_sigma_deg is not None
-        and result.heading_sigma_deg > 0
+        and result.sigma_heading_deg is not None
+        and result.sigma_heading_deg > 0
     )
 
 
