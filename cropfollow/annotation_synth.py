@@ -24,12 +24,12 @@ from cropfollow.rows import (
     label_from_annotation,
 )
 
-ROLL_RANGE_DEG = (-10.0, 10.0)  # issue 2: bumpy terrain
-PITCH_RANGE_DEG = (0.0, 30.0)  # issue 2: camera mount and terrain
-HEADING_RANGE_DEG = (-35.0, 35.0)  # issue 2; the paper's zig-zag data reach about this far
-RATIO_RANGE = (0.1, 0.9)  # issue 2
-LANE_WIDTH_RANGE_M = (0.5, 1.0)  # issue 2; corn is 0.76 m
-CAMERA_HEIGHT_RANGE_M = (0.2, 0.6)  # issue 2; TerraSentia's camera sits near 0.3 m
+ROLL_RANGE_DEG = (-10.0, 10.0)  # bumpy terrain tilts the robot about this far
+PITCH_RANGE_DEG = (0.0, 30.0)  # camera mount and terrain
+HEADING_RANGE_DEG = (-35.0, 35.0)  # the paper's zig-zag data reach about this far
+RATIO_RANGE = (0.1, 0.9)  # nearer a row than 0.1 of the lane is a collision
+LANE_WIDTH_RANGE_M = (0.5, 1.0)  # narrow soybean to wide corn; corn is 0.76 m
+CAMERA_HEIGHT_RANGE_M = (0.2, 0.6)  # small robots; TerraSentia's camera sits near 0.3 m
 
 Mode = Literal["horizon", "stalks"]
 

@@ -38,9 +38,9 @@ FloatArray = NDArray[np.float64]
 
 # TerraSentia's front OV2710 camera (720p), calibrated at 832x468 (16:9). Only fx, cx and cy
 # were reported; square pixels (fy = fx) are assumed. Lens distortion is not modelled.
-OV2710_832X468_FX_PX = 342.69  # issue 2, TerraSentia calibration
-OV2710_832X468_CX_PX = 407.9  # issue 2, TerraSentia calibration
-OV2710_832X468_CY_PX = 221.8  # issue 2, TerraSentia calibration
+OV2710_832X468_FX_PX = 342.69  # TerraSentia's OV2710 calibration at 832x468
+OV2710_832X468_CX_PX = 407.9  # TerraSentia's OV2710 calibration at 832x468
+OV2710_832X468_CY_PX = 221.8  # TerraSentia's OV2710 calibration at 832x468
 MODEL_INPUT_WIDTH_PX = 320  # paper, "Perception Model": 320 x 240 RGB
 MODEL_INPUT_HEIGHT_PX = 240  # paper, "Perception Model"
 

@@ -1,4 +1,4 @@
 """The simulator: fields, renderer, robot dynamics and sensors, scenarios, closed-loop runs.
 
-May import ``cropfollow`` and ``robot_agent`` (DESIGN.md). Built in issue 3.
+May import ``cropfollow`` and ``robot_agent`` (DESIGN.md).
 """

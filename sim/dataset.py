@@ -40,7 +40,7 @@ LABEL_COLUMNS = (
     "pitch_deg",
 )
 FRAME_SPACING_M = 0.25  # travel between kept frames
-MAX_HEADING_DEG = 30.0  # issue 3: heading spread to ±30°
+MAX_HEADING_DEG = 30.0  # zig-zag runs as the paper collected its data ("Data Collection and Ground Truthing"); ±30° covers its headings
 MAX_LATERAL_M = 0.24  # body-centre weave; with the camera ahead of it d spans ~0.1–0.9
 DATA_PHYSICS_HZ = 50.0
 STRAIGHT_SHARE = 0.2  # share of legs that are straight stretches rather than weaves

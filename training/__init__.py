@@ -1,4 +1,4 @@
 """Perception training off the robot: datasets, model, recipe, evaluation, ONNX export.
 
-May import ``cropfollow``; the only package that imports torch (DESIGN.md). Built in issue 4.
+May import ``cropfollow``; the only package that imports torch (DESIGN.md).
 """

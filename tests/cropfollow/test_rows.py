@@ -21,8 +21,8 @@ from cropfollow.rows import (
 CAMERA = Camera.default()  # fx ≠ fy: the resized 320x240 frames
 # The same sensor cropped to 4:3 before resizing: square pixels, a narrower view.
 SQUARE = Camera(342.69, 342.69, 407.9, 221.8, 832, 468).cropped(104, 0, 624, 468).resized(320, 240)
-HEADING_TOL_DEG = 0.05  # issue 2, noise-free round trip
-RATIO_TOL = 0.002  # issue 2
+HEADING_TOL_DEG = 0.05  # noise-free round trip: float arithmetic only, far below a label's worth
+RATIO_TOL = 0.002  # the same, in the ratio d
 
 
 def _check(camera: Camera, pose: CameraPose, width_m: float, d: float, horizon: bool) -> None:
