@@ -32,7 +32,7 @@ from sim.scenario import Scenario
 
 PAPER_FPS = (22.0, 10.0, 5.0, 2.3)  # paper: frame-rate study
 PAPER_SPEEDS_MPS = (0.6, 1.0, 1.4)  # paper: speed study
-TARGET_M_PER_INTERVENTION = 2000.0  # product target: ≥ 2 km per intervention (shipped model, 0.6 m/s, 20 FPS)
+TARGET_M_PER_INTERVENTION = 2000.0  # product target: ≥ 2 km per intervention at 0.6 m/s, 20 FPS
 
 
 @dataclass(frozen=True)
