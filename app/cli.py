@@ -25,10 +25,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from app.main import create_app
+    from cropfollow.messages import MAX_FRAME_BYTES
 
     app = create_app(_settings(args))
     uvicorn.run(
-        app, host=args.host, port=args.port, log_level=args.log_level, ws_max_size=8 * 1024 * 1024
+        app, host=args.host, port=args.port, log_level=args.log_level, ws_max_size=MAX_FRAME_BYTES
     )
     return 0
 
@@ -49,7 +50,7 @@ def cmd_migrate(args: argparse.Namespace) -> int:
 def cmd_add_user(args: argparse.Namespace) -> int:
     from app.db import Database, migrate
     from app.deps import audit
-    from app.routes.people import create_user
+    from app.services.people import create_user
 
     settings = _settings(args)
     password = os.environ.get("CROPFOLLOW_NEW_PASSWORD") or (
@@ -72,7 +73,7 @@ def cmd_add_user(args: argparse.Namespace) -> int:
 def cmd_add_robot(args: argparse.Namespace) -> int:
     from app.db import Database, migrate
     from app.deps import audit
-    from app.routes.robots import create_robot
+    from app.services.robots import create_robot
 
     settings = _settings(args)
     migrate(settings.db)

@@ -6,14 +6,14 @@ import hmac
 import json
 import sqlite3
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import OAuth2PasswordBearer
 
 from app.config import Settings
 from app.db import Database, now_utc
-from app.security import keyed_hash, robot_id_of_key, role_rank
+from app.security import Role, keyed_hash, robot_id_of_key, role_rank
 
 oauth2 = OAuth2PasswordBearer(tokenUrl="/api/v1/auth/token", auto_error=False)
 
@@ -22,10 +22,10 @@ oauth2 = OAuth2PasswordBearer(tokenUrl="/api/v1/auth/token", auto_error=False)
 class Principal:
     """A person (with a role) or a robot (acting only as itself)."""
 
-    kind: str  # "user" | "robot"
+    kind: Literal["user", "robot"]
     id: int
     name: str
-    role: str | None = None
+    role: Role | None = None  # people only
 
     @property
     def label(self) -> str:
@@ -87,7 +87,7 @@ def current_principal(
     return authenticate(db, settings, token)
 
 
-def require(role: str):  # type: ignore[no-untyped-def]
+def require(role: Role):  # type: ignore[no-untyped-def]
     """A dependency that admits people with ``role`` or a higher one (robots: never)."""
 
     def check(who: Annotated[Principal, Depends(current_principal)]) -> Principal:

@@ -25,6 +25,7 @@ from app.routes import (
 )
 from app.services.broker import Broker
 from app.services.links import Links
+from app.services.robots import RobotNotFoundError
 
 API = "/api/v1"
 
@@ -84,6 +85,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _too_large(request: Request, exc: OverflowError) -> JSONResponse:
         # sqlite3 refuses integers beyond 64 bits; such an id or offset matches nothing stored
         return JSONResponse({"detail": "a number in the request is too large (max 2^63 - 1)"}, 422)
+
+    @app.exception_handler(RobotNotFoundError)
+    async def _no_robot(request: Request, exc: RobotNotFoundError) -> JSONResponse:
+        return JSONResponse({"detail": f"{exc} not found"}, 404)
 
     for module in (health, people, robots, fields, runs, metrics, models, rollouts, audit,
                    stream, link):  # fmt: skip

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import sqlite3
-from typing import Annotated, Any
+from collections.abc import Callable
+from typing import Annotated, Any, Generic, TypeVar
 
 from fastapi import Depends, Query
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 MAX_LIMIT = 500
+T = TypeVar("T", bound=BaseModel)
 
 
 class PageParams(BaseModel):
@@ -26,6 +28,15 @@ def page_params(
 Paging = Annotated[PageParams, Depends(page_params)]
 
 
+class Page(BaseModel, Generic[T]):
+    """One page of a list and how many items match its filters over every page."""
+
+    items: list[T]
+    total: int = Field(description="items matching the filters, on every page")
+    limit: int
+    offset: int
+
+
 def page(
     conn: sqlite3.Connection,
     table_sql: str,
@@ -33,21 +44,24 @@ def page(
     args: list[Any],
     order: str,
     paging: PageParams,
+    item: type[T],
     columns: str = "*",
-) -> dict[str, Any]:
-    """One page of ``SELECT columns FROM table_sql WHERE … ORDER BY order`` and the total."""
+    convert: Callable[[sqlite3.Row], dict[str, Any]] = dict,
+) -> Page[T]:
+    """One page of ``SELECT columns FROM table_sql WHERE … ORDER BY order`` and the total;
+    each row through ``convert`` (JSON columns parsed, say) into an ``item``."""
     clause = " AND ".join(where) if where else "1 = 1"
     total = conn.execute(f"SELECT COUNT(*) FROM {table_sql} WHERE {clause}", args).fetchone()[0]
     rows = conn.execute(
         f"SELECT {columns} FROM {table_sql} WHERE {clause} ORDER BY {order} LIMIT ? OFFSET ?",
         [*args, paging.limit, paging.offset],
     ).fetchall()
-    return {
-        "items": [dict(r) for r in rows],
-        "total": total,
-        "limit": paging.limit,
-        "offset": paging.offset,
-    }
+    return Page[item](  # type: ignore[valid-type]
+        items=[item.model_validate(convert(r)) for r in rows],
+        total=total,
+        limit=paging.limit,
+        offset=paging.offset,
+    )
 
 
 def filters(*conditions: tuple[str, Any]) -> tuple[list[str], list[Any]]:

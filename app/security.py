@@ -11,17 +11,19 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+from typing import Literal, get_args
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 
-ROLES = ("viewer", "agronomist", "admin")  # each role may do what the ones before it may
+Role = Literal["viewer", "agronomist", "admin"]  # each may do what the ones before it may
+ROLES: tuple[Role, ...] = get_args(Role)
 TOKEN_PREFIX = "cft_"
 ROBOT_KEY_PREFIX = "cfr_"
 MIN_PASSWORD_CHARS = 10
 
 
-def role_rank(role: str) -> int:
+def role_rank(role: Role) -> int:
     return ROLES.index(role)
 
 

@@ -13,8 +13,8 @@ from fastapi.testclient import TestClient
 from app.config import Settings
 from app.db import Database
 from app.main import create_app
-from app.routes.people import create_user
-from app.routes.robots import create_robot
+from app.services.people import create_user
+from app.services.robots import create_robot
 from cropfollow.modelpack import write_keypair
 from cropfollow_tools.local_server import LocalServer, settings_env
 

@@ -1,13 +1,13 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
 
 from fastapi import APIRouter
 
 from app.db import iso_param
 from app.deps import Admin, Db
-from app.pagination import Paging, filters, page
+from app.pagination import Page, Paging, filters, page
+from app.schemas.audit import AuditEntry
 
 router = APIRouter(tags=["audit"])
 
@@ -21,7 +21,7 @@ def list_audit(
     action: str | None = None,
     since: datetime | None = None,
     until: datetime | None = None,
-) -> dict[str, Any]:
+) -> Page[AuditEntry]:
     """Who did what: commands, e-stops, model uploads, alias moves, rollouts, users, robots."""
     with db.read() as conn:
         where, args = filters(
@@ -30,4 +30,4 @@ def list_audit(
             ("time_utc >= ?", iso_param(since)),
             ("time_utc < ?", iso_param(until)),
         )
-        return page(conn, "audit", where, args, "id DESC", paging)
+        return page(conn, "audit", where, args, "id DESC", paging, AuditEntry)

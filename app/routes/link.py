@@ -14,6 +14,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.db import Database
 from app.deps import Robot, authenticate
+from app.schemas.stream import RobotLinkEvent
 from app.services import commands
 from app.services.ingest import IngestResult, ingest, touch
 from cropfollow.messages import (
@@ -49,10 +50,10 @@ def _due_commands(db: Database, robot_id: int, resend: bool) -> list[Command]:
     with db.read() as conn:
         return [
             Command(
-                id=c["id"],
-                name=c["name"],
-                args=c["args"],
-                issued_utc=datetime.fromisoformat(c["created_utc"]).astimezone(UTC),
+                id=c.id,
+                name=c.name,
+                args=c.args.model_dump(),
+                issued_utc=datetime.fromisoformat(c.created_utc).astimezone(UTC),
             )
             for c in commands.to_send(conn, robot_id, resend)
         ]
@@ -112,7 +113,7 @@ async def link(ws: WebSocket, robot_id: int) -> None:
     live = app.state.links.attach(robot_id)
     stored = await run_in_threadpool(touch, db, robot_id)
     await send(Welcome(robot_id=robot_id, stored_seq=stored))
-    app.state.broker.publish("fleet", {"robot_id": robot_id, "link": "online"})
+    app.state.broker.publish("fleet", RobotLinkEvent(robot_id=robot_id, link="online"))
 
     async def downlink() -> None:
         resend = True  # a new link: what the last one sent may never have arrived
@@ -150,4 +151,4 @@ async def link(ws: WebSocket, robot_id: int) -> None:
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await sender
         app.state.links.detach(live)
-        app.state.broker.publish("fleet", {"robot_id": robot_id, "link": "disconnected"})
+        app.state.broker.publish("fleet", RobotLinkEvent(robot_id=robot_id, link="disconnected"))

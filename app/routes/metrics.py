@@ -3,22 +3,21 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Literal
 
 from fastapi import APIRouter
 
 from app.db import iso_param
 from app.deps import Db, Viewer
+from app.schemas.metrics import Group, MetricsGroup, MetricsReport
 from app.services.metrics import per_metre
 from cropfollow.stats import CONFIDENCE
 
 router = APIRouter(tags=["metrics"])
-Group = Literal[
-    "run", "robot", "field", "growth_stage", "model_version", "system", "day", "week", "all"
-]
 
 
-@router.get("/metrics/m-per-intervention")
+# exclude_unset: a group carries only the key that ``group_by`` names
+@router.get("/metrics/m-per-intervention", response_model_exclude_unset=True)
 def m_per_intervention(
     db: Db,
     who: Viewer,
@@ -29,7 +28,7 @@ def m_per_intervention(
     growth_stage: Literal["early", "late"] | None = None,
     since: datetime | None = None,
     until: datetime | None = None,
-) -> dict[str, Any]:
+) -> MetricsReport:
     """Distance driven, interventions, metres per intervention and its 95% interval per group.
 
     The interval is the exact (Garwood) Poisson one on the count; with no interventions the
@@ -46,4 +45,6 @@ def m_per_intervention(
             since=iso_param(since),
             until=iso_param(until),
         )
-    return {"group_by": group_by, "confidence": CONFIDENCE, "groups": rows}
+    return MetricsReport(
+        group_by=group_by, confidence=CONFIDENCE, groups=[MetricsGroup(**r) for r in rows]
+    )

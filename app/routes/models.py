@@ -2,31 +2,41 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, ConfigDict
 from starlette.concurrency import run_in_threadpool
 
 from app.deps import Admin, Anyone, Config, Db, Viewer, audit, not_found
-from app.pagination import Paging, page
+from app.pagination import Page, Paging, page
+from app.schemas.models import (
+    Alias,
+    AliasHistoryEntry,
+    AliasMove,
+    AliasMoved,
+    AliasPublic,
+    ModelPublic,
+    ModelUploaded,
+)
 from app.services import registry
 
 router = APIRouter(tags=["models"])
 
 
-class AliasMove(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    version: str
-
-
 @router.get("/models")
-def list_models(db: Db, who: Viewer, paging: Paging) -> dict[str, Any]:
+def list_models(db: Db, who: Viewer, paging: Paging) -> Page[ModelPublic]:
     with db.read() as conn:
-        result = page(conn, "models", [], [], "uploaded_utc DESC", paging)
-    result["items"] = [registry.public(r) for r in result["items"]]  # type: ignore[arg-type]
-    return result
+        return page(
+            conn,
+            "models",
+            [],
+            [],
+            "uploaded_utc DESC",
+            paging,
+            ModelPublic,
+            convert=registry.public,
+        )
 
 
 @router.post(
@@ -41,7 +51,7 @@ def list_models(db: Db, who: Viewer, paging: Paging) -> dict[str, Any]:
         }
     },
 )
-async def upload_model(request: Request, db: Db, who: Admin, settings: Config) -> dict[str, Any]:
+async def upload_model(request: Request, db: Db, who: Admin, settings: Config) -> ModelUploaded:
     """Upload a package made by `cropfollow model pack` as the request body.
 
     Refused (422, saying why) when the signature is not from a trusted key, a checksum is
@@ -70,16 +80,16 @@ async def upload_model(request: Request, db: Db, who: Admin, settings: Config) -
         row, created = await run_in_threadpool(keep)
     except registry.RegistryError as exc:
         raise HTTPException(exc.status, str(exc)) from exc
-    return {**row, "created": created}
+    return ModelUploaded(**row, created=created)
 
 
 @router.get("/models/{version}")
-def get_model(version: str, db: Db, who: Viewer) -> dict[str, Any]:
+def get_model(version: str, db: Db, who: Viewer) -> ModelPublic:
     with db.read() as conn:
         row = conn.execute("SELECT * FROM models WHERE version = ?", (version,)).fetchone()
     if row is None:
         raise not_found(f"model version {version}")
-    return registry.public(row)
+    return ModelPublic(**registry.public(row))
 
 
 @router.get("/models/{version}/download", response_class=FileResponse)
@@ -105,15 +115,14 @@ def download_model(version: str, db: Db, who: Anyone, settings: Config) -> FileR
 
 
 @router.get("/aliases")
-def list_aliases(db: Db, who: Viewer) -> list[dict[str, Any]]:
+def list_aliases(db: Db, who: Viewer) -> list[AliasPublic]:
     with db.read() as conn:
-        return [dict(r) for r in conn.execute("SELECT * FROM aliases ORDER BY alias")]
+        rows = conn.execute("SELECT * FROM aliases ORDER BY alias").fetchall()
+    return [AliasPublic(**dict(r)) for r in rows]
 
 
 @router.put("/aliases/{alias}")
-def move_alias(
-    alias: Literal["stable", "canary"], body: AliasMove, db: Db, who: Admin, request: Request
-) -> dict[str, Any]:
+def move_alias(alias: Alias, body: AliasMove, db: Db, who: Admin, request: Request) -> AliasMoved:
     with db.write() as conn:
         try:
             moved = registry.move_alias(conn, alias, body.version, who.label)
@@ -125,14 +134,14 @@ def move_alias(
             "alias.move",
             f"alias:{alias}",
             version=body.version,
-            previous=moved["previous"],
+            previous=moved.previous,
         )
     return moved
 
 
 @router.get("/aliases/{alias}/history")
-def alias_history(
-    alias: Literal["stable", "canary"], db: Db, who: Viewer, paging: Paging
-) -> dict[str, Any]:
+def alias_history(alias: Alias, db: Db, who: Viewer, paging: Paging) -> Page[AliasHistoryEntry]:
     with db.read() as conn:
-        return page(conn, "alias_history", ["alias = ?"], [alias], "id DESC", paging)
+        return page(
+            conn, "alias_history", ["alias = ?"], [alias], "id DESC", paging, AliasHistoryEntry
+        )

@@ -2,70 +2,20 @@
 
 from __future__ import annotations
 
-import sqlite3
 from datetime import UTC, datetime, timedelta
-from typing import Annotated, Any, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, status
 from fastapi.security import OAuth2PasswordRequestForm
-from pydantic import BaseModel, ConfigDict, Field
 
 from app.db import iso_utc, now_utc
 from app.deps import Admin, Config, Db, Viewer, audit, not_found
-from app.pagination import Paging, page
-from app.security import (
-    MIN_PASSWORD_CHARS,
-    hash_password,
-    keyed_hash,
-    new_token,
-    verify_password,
-)
+from app.pagination import Page, Paging, page
+from app.schemas.people import Me, Token, UserCreate, UserPublic, UserUpdate
+from app.security import hash_password, keyed_hash, new_token, verify_password
+from app.services.people import USER_COLUMNS, create_user, user_row
 
 router = APIRouter(tags=["people"])
-Role = Literal["admin", "agronomist", "viewer"]
-USER_COLUMNS = "id, name, role, disabled, created_utc"
-
-
-class Token(BaseModel):
-    access_token: str
-    token_type: str = "bearer"
-    expires_utc: str
-    role: str
-
-
-class UserCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.@-]+$")
-    role: Role
-    password: str = Field(min_length=MIN_PASSWORD_CHARS, max_length=1000)
-
-
-class UserUpdate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    role: Role | None = None
-    disabled: bool | None = None
-    password: str | None = Field(default=None, min_length=MIN_PASSWORD_CHARS, max_length=1000)
-
-
-class UserPublic(BaseModel):
-    id: int
-    name: str
-    role: str
-    disabled: bool
-    created_utc: str
-
-
-def create_user(conn: sqlite3.Connection, name: str, role: str, password: str) -> dict[str, Any]:
-    """Insert a user; ValueError when the name is taken (the CLI and the API both call it)."""
-    if conn.execute("SELECT 1 FROM users WHERE name = ?", (name,)).fetchone():
-        raise ValueError(f"a user named {name!r} already exists")
-    cur = conn.execute(
-        "INSERT INTO users (name, role, password_hash, created_utc) VALUES (?, ?, ?, ?)",
-        (name, role, hash_password(password), now_utc()),
-    )
-    return dict(
-        conn.execute(f"SELECT {USER_COLUMNS} FROM users WHERE id = ?", (cur.lastrowid,)).fetchone()
-    )
 
 
 @router.post("/auth/token")
@@ -93,14 +43,14 @@ def login(form: Annotated[OAuth2PasswordRequestForm, Depends()], db: Db, setting
 
 
 @router.get("/me")
-def me(who: Viewer) -> dict[str, Any]:
-    return {"id": who.id, "name": who.name, "role": who.role}
+def me(who: Viewer) -> Me:
+    return Me(id=who.id, name=who.name, role=who.role)
 
 
 @router.get("/users")
-def list_users(db: Db, who: Admin, paging: Paging) -> dict[str, Any]:
+def list_users(db: Db, who: Admin, paging: Paging) -> Page[UserPublic]:
     with db.read() as conn:
-        return page(conn, "users", [], [], "id", paging, USER_COLUMNS)
+        return page(conn, "users", [], [], "id", paging, UserPublic, USER_COLUMNS)
 
 
 @router.post("/users", status_code=201)
@@ -145,5 +95,5 @@ def update_user(user_id: int, body: UserUpdate, db: Db, who: Admin) -> UserPubli
             **body.model_dump(exclude_none=True, exclude={"password"}),
             password_changed=body.password is not None,
         )
-        user = conn.execute(f"SELECT {USER_COLUMNS} FROM users WHERE id = ?", (user_id,)).fetchone()
-    return UserPublic(**dict(user))
+        user = user_row(conn, user_id)
+    return UserPublic(**user)

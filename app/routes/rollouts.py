@@ -2,29 +2,26 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 from fastapi import APIRouter, HTTPException, Request
-from pydantic import BaseModel, ConfigDict, Field
 
 from app.deps import Admin, Db, Viewer, audit, not_found
-from app.pagination import Paging, page
-from app.routes.robots import liveness
+from app.pagination import Page, Paging, page
+from app.schemas.rollouts import (
+    Rollout,
+    RolloutCreate,
+    RolloutLive,
+    RolloutRobotLive,
+    RolloutSummary,
+)
 from app.services import rollouts
+from app.services.robots import liveness
 
 router = APIRouter(tags=["rollouts"])
 
 
-class RolloutCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    version: str
-    stages: list[list[int]] = Field(
-        min_length=1, description="robot ids per stage: the canary robots first, then groups"
-    )
-    max_failures: int = Field(default=0, ge=0, description="failures tolerated before halting")
-
-
-def _wake(request: Request, robots: list[int], rollout: dict[str, Any] | None) -> None:
+def _wake(request: Request, robots: list[int], rollout: Rollout | None) -> None:
     for rid in robots:
         request.app.state.links.wake(rid)
     if rollout is not None:
@@ -32,13 +29,13 @@ def _wake(request: Request, robots: list[int], rollout: dict[str, Any] | None) -
 
 
 @router.get("/rollouts")
-def list_rollouts(db: Db, who: Viewer, paging: Paging) -> dict[str, Any]:
+def list_rollouts(db: Db, who: Viewer, paging: Paging) -> Page[RolloutSummary]:
     with db.read() as conn:
-        return page(conn, "rollouts", [], [], "id DESC", paging)
+        return page(conn, "rollouts", [], [], "id DESC", paging, RolloutSummary)
 
 
 @router.post("/rollouts", status_code=201)
-def create_rollout(body: RolloutCreate, request: Request, db: Db, who: Admin) -> dict[str, Any]:
+def create_rollout(body: RolloutCreate, request: Request, db: Db, who: Admin) -> Rollout:
     with db.write() as conn:
         try:
             rid = rollouts.create(conn, body.version, body.stages, body.max_failures, who.label)
@@ -60,7 +57,7 @@ def create_rollout(body: RolloutCreate, request: Request, db: Db, who: Admin) ->
 
 
 @router.get("/rollouts/{rollout_id}")
-def get_rollout(rollout_id: int, request: Request, db: Db, who: Viewer) -> dict[str, Any]:
+def get_rollout(rollout_id: int, request: Request, db: Db, who: Viewer) -> RolloutLive:
     """The rollout and each robot's state in it, with its link: a robot ``deploying`` while
     not online is ``waiting`` (offline robots wait; they do not fail)."""
     with db.read() as conn:
@@ -68,14 +65,16 @@ def get_rollout(rollout_id: int, request: Request, db: Db, who: Viewer) -> dict[
         if out is None:
             raise not_found(f"rollout {rollout_id}")
         seen = dict(conn.execute("SELECT id, last_seen_utc FROM robots").fetchall())
-    for r in out["robots"]:
-        r["link"] = liveness(
-            {"last_seen_utc": seen.get(r["robot_id"])},
+    robots = []
+    for r in out.robots:
+        link = liveness(
+            seen.get(r.robot_id),
             request.app.state.settings,
-            request.app.state.links.connected(r["robot_id"]),
+            request.app.state.links.connected(r.robot_id),
         )
-        r["waiting"] = r["state"] in ("deploying", "rolling_back") and r["link"] != "online"
-    return out
+        waiting = r.state in ("deploying", "rolling_back") and link != "online"
+        robots.append(RolloutRobotLive(**r.model_dump(), link=link, waiting=waiting))
+    return RolloutLive(**out.model_dump(exclude={"robots"}), robots=robots)
 
 
 @router.post("/rollouts/{rollout_id}/{action}")
@@ -85,7 +84,7 @@ def rollout_action(
     request: Request,
     db: Db,
     who: Admin,
-) -> dict[str, Any]:
+) -> Rollout:
     with db.write() as conn:
         if rollouts.get(conn, rollout_id) is None:
             raise not_found(f"rollout {rollout_id}")

@@ -4,41 +4,34 @@ from __future__ import annotations
 
 import uuid
 from datetime import datetime
-from typing import Any, Literal
+from typing import Literal
 
 from fastapi import APIRouter, HTTPException, Request, status
-from pydantic import BaseModel, ConfigDict, Field
 
 from app.db import iso_param, now_utc
 from app.deps import Agronomist, Db, Viewer, audit, not_found
-from app.pagination import Paging, filters, page
-from app.routes.robots import robot_row, send
+from app.pagination import Page, Paging, filters, page
+from app.routes.robots import send
+from app.schemas.runs import (
+    InterventionCreate,
+    InterventionPublic,
+    RunCreate,
+    RunDetail,
+    RunPublic,
+    RunStarted,
+)
 from app.services import commands
-from cropfollow.messages import InterventionCause, StartRunArgs
+from app.services.robots import robot_row
+from app.services.runs import find_run, record_intervention
+from cropfollow.messages import StartRunArgs
 
 router = APIRouter(tags=["runs"])
-
-
-class RunCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    field_id: int
-    row: str = Field(min_length=1, max_length=100)
-    speed_mps: float = Field(gt=0, le=2.0)
-    growth_stage: Literal["early", "late"]
-    system: str = Field(default="cropfollow", min_length=1, max_length=100)
-
-
-class InterventionCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    distance_along_row_m: float = Field(ge=0)
-    cause: InterventionCause = "operator"
-    note: str = Field(default="", max_length=2000)
 
 
 @router.post("/robots/{robot_id}/runs", status_code=201)
 def start_run(
     robot_id: int, body: RunCreate, request: Request, db: Db, who: Agronomist
-) -> dict[str, Any]:
+) -> RunStarted:
     """Record a run and send the robot ``start_run``; the robot ends it (run_ended)."""
     with db.write() as conn:
         robot = robot_row(conn, robot_id)
@@ -74,12 +67,13 @@ def start_run(
                 who.label,
             ),
         )
-        args = StartRunArgs(run_id=run_id, **body.model_dump()).model_dump()
+        args = StartRunArgs(run_id=run_id, **body.model_dump())
         cmd = commands.issue(conn, robot_id, "start_run", args, who.label)
-        audit(conn, who, "run.start", f"robot:{robot['name']}", run_id=run_id, command_id=cmd["id"])
-        run = dict(conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone())
+        audit(conn, who, "run.start", f"robot:{robot['name']}", run_id=run_id, command_id=cmd.id)
+        run = find_run(conn, run_id)
+    assert run is not None  # inserted above, in this transaction
     send(request, robot_id, ("commands", cmd), ("runs", run))
-    return {**run, "command": cmd}
+    return RunStarted(**run.model_dump(), command=cmd)
 
 
 @router.get("/runs")
@@ -93,7 +87,7 @@ def list_runs(
     growth_stage: Literal["early", "late"] | None = None,
     since: datetime | None = None,
     until: datetime | None = None,
-) -> dict[str, Any]:
+) -> Page[RunPublic]:
     with db.read() as conn:
         where, args = filters(
             ("robot_id = ?", robot_id),
@@ -103,48 +97,34 @@ def list_runs(
             ("started_utc >= ?", iso_param(since)),
             ("started_utc < ?", iso_param(until)),
         )
-        return page(conn, "runs", where, args, "started_utc DESC", paging)
+        return page(conn, "runs", where, args, "started_utc DESC", paging, RunPublic)
 
 
 @router.get("/runs/{run_id}")
-def get_run(run_id: str, db: Db, who: Viewer) -> dict[str, Any]:
+def get_run(run_id: str, db: Db, who: Viewer) -> RunDetail:
     with db.read() as conn:
-        row = conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
-        if row is None:
+        run = find_run(conn, run_id)
+        if run is None:
             raise not_found(f"run {run_id}")
         n = conn.execute(
             "SELECT COUNT(*) FROM interventions WHERE run_id = ?", (run_id,)
         ).fetchone()[0]
-    return {**dict(row), "interventions": n}
+    return RunDetail(**run.model_dump(), interventions=n)
 
 
 @router.post("/runs/{run_id}/interventions", status_code=201)
 def log_intervention(
     run_id: str, body: InterventionCreate, request: Request, db: Db, who: Agronomist
-) -> dict[str, Any]:
+) -> InterventionPublic:
     """An intervention logged by a person at the field edge."""
     with db.write() as conn:
-        run = conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone()
+        run = find_run(conn, run_id)
         if run is None:
             raise not_found(f"run {run_id}")
-        cur = conn.execute(
-            "INSERT INTO interventions (run_id, robot_id, distance_along_row_m, time_utc, cause, "
-            "initiated_by, model_version, note) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-            (
-                run_id,
-                run["robot_id"],
-                body.distance_along_row_m,
-                now_utc(),
-                body.cause,
-                who.label,
-                run["model_version"],
-                body.note,
-            ),
+        row = record_intervention(
+            conn, run, body.distance_along_row_m, now_utc(), body.cause, who.label, body.note
         )
         audit(conn, who, "intervention.log", f"run:{run_id}", cause=body.cause)
-        row = dict(
-            conn.execute("SELECT * FROM interventions WHERE id = ?", (cur.lastrowid,)).fetchone()
-        )
     request.app.state.broker.publish("interventions", row)
     return row
 
@@ -159,7 +139,7 @@ def list_interventions(
     model_version: str | None = None,
     since: datetime | None = None,
     until: datetime | None = None,
-) -> dict[str, Any]:
+) -> Page[InterventionPublic]:
     with db.read() as conn:
         where, args = filters(
             ("run_id = ?", run_id),
@@ -168,4 +148,4 @@ def list_interventions(
             ("time_utc >= ?", iso_param(since)),
             ("time_utc < ?", iso_param(until)),
         )
-        return page(conn, "interventions", where, args, "time_utc DESC", paging)
+        return page(conn, "interventions", where, args, "time_utc DESC", paging, InterventionPublic)

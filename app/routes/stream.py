@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import json
 from collections.abc import AsyncIterator
 from typing import Annotated
 
@@ -12,13 +11,29 @@ from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from app.deps import authenticate, oauth2, require
+from app.schemas.stream import Lagged, StreamMessage
 from app.services.broker import TOPICS, topic_valid
 
 router = APIRouter(tags=["stream"])
 KEEPALIVE_S = 15.0  # a comment line this often keeps proxies from closing an idle stream
 
 
-@router.get("/stream", response_class=StreamingResponse)
+class EventStreamResponse(StreamingResponse):
+    media_type = "text/event-stream"
+
+
+@router.get(
+    "/stream",
+    response_class=EventStreamResponse,
+    responses={
+        200: {
+            "model": StreamMessage,
+            "description": "Server-sent events. Each event's `event:` line is its topic and its "
+            "`data:` line the JSON of that topic's model: this schema describes one event as "
+            "`{event, data}`, one of the topics' messages.",
+        }
+    },
+)
 async def stream(
     request: Request,
     topics: Annotated[
@@ -54,19 +69,20 @@ async def stream(
                 if await request.is_disconnected():
                     return
                 try:
-                    topic, data = await asyncio.wait_for(sub.queue.get(), KEEPALIVE_S)
+                    topic, event = await asyncio.wait_for(sub.queue.get(), KEEPALIVE_S)
                 except TimeoutError:
                     yield ": keep-alive\n\n"
                     continue
                 if sub.lagged:
-                    yield f"event: lagged\ndata: {json.dumps({'dropped': sub.lagged})}\n\n"
+                    lagged = Lagged(dropped=sub.lagged).model_dump_json()
+                    yield f"event: lagged\ndata: {lagged}\n\n"
                     sub.lagged = 0
-                yield f"event: {topic}\ndata: {json.dumps(data, default=str)}\n\n"
+                yield f"event: {topic}\ndata: {event.model_dump_json()}\n\n"
                 sent += 1
         finally:
             broker.unsubscribe(sub)
 
-    return StreamingResponse(
+    return EventStreamResponse(
         events(),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},

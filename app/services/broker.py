@@ -6,7 +6,8 @@ falls more than ``QUEUE_DEPTH`` updates behind loses the oldest ones and is told
 ``lagged`` event with the count) rather than slowing ingest down.
 
 Topics: ``fleet`` (robot status), ``telemetry:<robot id>``, ``interventions``, ``commands``,
-``rollouts``, ``runs``. A subscription to ``telemetry`` takes every robot's telemetry.
+``rollouts``, ``runs``. A subscription to ``telemetry`` takes every robot's telemetry. Each
+topic's payload is a pydantic model, the one ``app.schemas.stream`` names for it.
 """
 
 from __future__ import annotations
@@ -14,10 +15,13 @@ from __future__ import annotations
 import asyncio
 import threading
 from dataclasses import dataclass, field
-from typing import Any
+
+from pydantic import BaseModel
+
+from app.schemas.stream import TOPIC_MESSAGES
 
 QUEUE_DEPTH = 1000  # updates a subscriber may fall behind before it loses the oldest
-TOPICS = ("fleet", "telemetry", "interventions", "commands", "rollouts", "runs")
+TOPICS = tuple(TOPIC_MESSAGES)
 
 
 def topic_valid(topic: str) -> bool:
@@ -29,7 +33,7 @@ def topic_valid(topic: str) -> bool:
 class Subscription:
     topics: frozenset[str]
     loop: asyncio.AbstractEventLoop
-    queue: asyncio.Queue[tuple[str, dict[str, Any]]] = field(
+    queue: asyncio.Queue[tuple[str, BaseModel]] = field(
         default_factory=lambda: asyncio.Queue(QUEUE_DEPTH)
     )
     lagged: int = 0
@@ -37,7 +41,7 @@ class Subscription:
     def wants(self, topic: str) -> bool:
         return topic in self.topics or topic.partition(":")[0] in self.topics
 
-    def offer(self, item: tuple[str, dict[str, Any]]) -> None:
+    def offer(self, item: tuple[str, BaseModel]) -> None:
         if self.queue.full():
             self.queue.get_nowait()
             self.lagged += 1
@@ -60,11 +64,11 @@ class Broker:
             if sub in self._subs:
                 self._subs.remove(sub)
 
-    def publish(self, topic: str, data: dict[str, Any]) -> None:
+    def publish(self, topic: str, event: BaseModel) -> None:
         with self._lock:
             targets = [s for s in self._subs if s.wants(topic)]
         for sub in targets:
             try:
-                sub.loop.call_soon_threadsafe(sub.offer, (topic, data))
+                sub.loop.call_soon_threadsafe(sub.offer, (topic, event))
             except RuntimeError:  # the subscriber's loop has closed
                 self.unsubscribe(sub)

@@ -12,8 +12,10 @@ import uuid
 from typing import Any
 
 from app.db import now_utc
+from app.schemas.robots import CommandPublic, CommandState
+from cropfollow.messages import DeployModelArgs, StartRunArgs
 
-ORDER = {
+ORDER: dict[CommandState, int] = {
     "queued": 0,
     "sent": 1,
     "received": 2,
@@ -25,30 +27,35 @@ ORDER = {
 
 
 def issue(
-    conn: sqlite3.Connection, robot_id: int, name: str, args: dict[str, Any], who: str
-) -> dict[str, Any]:
+    conn: sqlite3.Connection,
+    robot_id: int,
+    name: str,
+    args: StartRunArgs | DeployModelArgs | None,
+    who: str,
+) -> CommandPublic:
     now = now_utc()
     cid = uuid.uuid4().hex
     conn.execute(
         "INSERT INTO commands (id, robot_id, name, args, state, issued_by, created_utc, "
         "updated_utc) VALUES (?, ?, ?, ?, 'queued', ?, ?, ?)",
-        (cid, robot_id, name, json.dumps(args), who, now, now),
+        (cid, robot_id, name, args.model_dump_json() if args else "{}", who, now, now),
     )
     return get(conn, cid)  # type: ignore[return-value]
 
 
 def public(row: sqlite3.Row) -> dict[str, Any]:
+    """A stored row with its arguments parsed (the fields of ``CommandPublic``)."""
     d = dict(row)
     d["args"] = json.loads(d["args"])
     return d
 
 
-def get(conn: sqlite3.Connection, command_id: str) -> dict[str, Any] | None:
+def get(conn: sqlite3.Connection, command_id: str) -> CommandPublic | None:
     row = conn.execute("SELECT * FROM commands WHERE id = ?", (command_id,)).fetchone()
-    return public(row) if row else None
+    return CommandPublic.model_validate(public(row)) if row else None
 
 
-def to_send(conn: sqlite3.Connection, robot_id: int, resend: bool) -> list[dict[str, Any]]:
+def to_send(conn: sqlite3.Connection, robot_id: int, resend: bool) -> list[CommandPublic]:
     """Queued commands; with ``resend`` (a new link) also those sent but never acknowledged,
     which the robot dedupes by id. An e-stop goes first whatever its age."""
     states = "('queued', 'sent')" if resend else "('queued')"
@@ -57,16 +64,16 @@ def to_send(conn: sqlite3.Connection, robot_id: int, resend: bool) -> list[dict[
         "ORDER BY name != 'estop', created_utc",
         (robot_id,),
     ).fetchall()
-    return [public(r) for r in rows]
+    return [CommandPublic.model_validate(public(r)) for r in rows]
 
 
 def set_state(
     conn: sqlite3.Connection,
     command_id: str,
-    state: str,
+    state: CommandState,
     detail: str = "",
     robot_id: int | None = None,
-) -> dict[str, Any] | None:
+) -> CommandPublic | None:
     """Move a command forward; returns it when it moved, None when the move was stale."""
     row = conn.execute("SELECT * FROM commands WHERE id = ?", (command_id,)).fetchone()
     if row is None or (robot_id is not None and row["robot_id"] != robot_id):

@@ -13,8 +13,13 @@ import sqlite3
 from dataclasses import dataclass, field
 from typing import Any
 
+from pydantic import BaseModel
+
 from app.db import Database, iso_utc, now_utc
+from app.schemas.robots import TelemetrySample
+from app.schemas.stream import RobotStatusEvent
 from app.services import commands, rollouts
+from app.services.runs import find_run, record_intervention
 from cropfollow.messages import (
     CommandAckBody,
     Envelope,
@@ -26,14 +31,16 @@ from cropfollow.messages import (
 )
 
 CHUNK = 200  # envelopes per transaction (an operator's write waits for one chunk at most)
-TELEMETRY_COLUMNS = (
-    "run_id", "distance_along_row_m", "speed_mps", "heading_deg", "distance_ratio",
-    "sigma_heading_deg", "sigma_ratio", "yaw_rate_dps", "safety",
-)  # fmt: skip
-STATUS_COLUMNS = (
-    "mode", "run_id", "distance_along_row_m", "battery_pct", "estop", "model_version",
-    "target_model_version", "model_healthy", "agent_version", "outbox_depth",
-)  # fmt: skip
+
+
+def wire_fields(body: type[BaseModel]) -> tuple[str, ...]:
+    """A body's fields less its ``kind`` tag: the columns it is stored in (migrations add a
+    column for each; tests/app/test_migrations.py checks that none is missing)."""
+    return tuple(name for name in body.model_fields if name != "kind")
+
+
+TELEMETRY_COLUMNS = wire_fields(TelemetryBody)  # in the telemetry table
+STATUS_COLUMNS = wire_fields(StatusBody)  # the robot's last status, in the robots table
 
 
 @dataclass
@@ -41,7 +48,7 @@ class IngestResult:
     up_to_seq: int
     stored: int
     duplicates: int
-    published: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
+    published: list[tuple[str, BaseModel]] = field(default_factory=list)
     wake: list[int] = field(default_factory=list)
 
 
@@ -61,17 +68,11 @@ def _apply(
                 "AND ended_utc IS NULL",
                 (body.distance_along_row_m, body.run_id, robot_id),
             )
-        out.published.append(
-            (
-                f"telemetry:{robot_id}",
-                {
-                    "robot_id": robot_id,
-                    "seq": env.seq,
-                    "time_utc": t,
-                    **body.model_dump(exclude={"kind"}),
-                },
-            )
+        # built without validation: the fields were validated as the wire body
+        sample = TelemetrySample.model_construct(
+            robot_id=robot_id, seq=env.seq, time_utc=t, **body.model_dump(exclude={"kind"})
         )
+        out.published.append((f"telemetry:{robot_id}", sample))
     elif isinstance(body, StatusBody):
         cur = conn.execute(
             f"UPDATE robots SET {', '.join(f'{c} = ?' for c in STATUS_COLUMNS)}, status_seq = ? "
@@ -80,17 +81,12 @@ def _apply(
         )
         if cur.rowcount:  # a status older than the one stored is kept but not the latest
             steps.add(robot_id)
-            out.published.append(
-                (
-                    "fleet",
-                    {"robot_id": robot_id, "time_utc": t, **body.model_dump(exclude={"kind"})},
-                )
+            status = RobotStatusEvent.model_construct(
+                robot_id=robot_id, time_utc=t, **body.model_dump(exclude={"kind"})
             )
+            out.published.append(("fleet", status))
     elif isinstance(body, InterventionBody):
-        run = conn.execute(
-            "SELECT model_version FROM runs WHERE id = ? AND robot_id = ?",
-            (body.run_id, robot_id),
-        ).fetchone()
+        run = find_run(conn, body.run_id, robot_id)
         if run is None:  # stored as an event so that nothing a robot sends is lost
             _event(
                 conn,
@@ -101,39 +97,19 @@ def _apply(
                 body.model_dump(exclude={"kind"}),
             )
             return
-        cur = conn.execute(
-            "INSERT INTO interventions (run_id, robot_id, distance_along_row_m, time_utc, cause, "
-            "initiated_by, model_version, note) VALUES (?, ?, ?, ?, ?, 'robot', ?, ?)",
-            (
-                body.run_id,
-                robot_id,
-                body.distance_along_row_m,
-                t,
-                body.cause,
-                run["model_version"],
-                body.note,
-            ),
+        row = record_intervention(
+            conn, run, body.distance_along_row_m, t, body.cause, "robot", body.note
         )
-        out.published.append(
-            (
-                "interventions",
-                {
-                    "id": cur.lastrowid,
-                    "robot_id": robot_id,
-                    "time_utc": t,
-                    **body.model_dump(exclude={"kind"}),
-                },
-            )
-        )
+        out.published.append(("interventions", row))
     elif isinstance(body, RunEndedBody):
         conn.execute(
             "UPDATE runs SET ended_utc = ?, distance_m = ?, end_reason = ? WHERE id = ? "
             "AND robot_id = ? AND ended_utc IS NULL",
             (t, body.distance_driven_m, body.end_reason, body.run_id, robot_id),
         )
-        out.published.append(
-            ("runs", {"robot_id": robot_id, "time_utc": t, **body.model_dump(exclude={"kind"})})
-        )
+        ended = find_run(conn, body.run_id, robot_id)
+        if ended is not None:
+            out.published.append(("runs", ended))
     elif isinstance(body, EventBody):
         _event(conn, robot_id, t, body.level, body.name, body.detail)
     elif isinstance(body, CommandAckBody):

@@ -5,10 +5,11 @@ from __future__ import annotations
 import sqlite3
 from typing import Any
 
+from app.schemas.metrics import Group
 from cropfollow.stats import per_intervention
 
 # group name → SQL expression over runs r (joined to fields f and robots b)
-GROUPS = {
+GROUPS: dict[Group, str] = {
     "run": "r.id",
     "robot": "b.name",
     "field": "f.name",
@@ -23,7 +24,7 @@ GROUPS = {
 
 def per_metre(
     conn: sqlite3.Connection,
-    group_by: str,
+    group_by: Group,
     *,
     robot_id: int | None = None,
     field_id: int | None = None,

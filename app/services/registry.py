@@ -6,11 +6,12 @@ import json
 import os
 import sqlite3
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 
 from app.db import now_utc
+from app.schemas.models import Alias, AliasMoved
 from cropfollow.modelpack import (
     Package,
     PackageError,
@@ -20,7 +21,7 @@ from cropfollow.modelpack import (
     sha256_hex,
 )
 
-ALIASES = ("stable", "canary")
+ALIASES: tuple[Alias, ...] = get_args(Alias)
 
 
 class RegistryError(ValueError):
@@ -105,7 +106,7 @@ def public(row: sqlite3.Row) -> dict[str, Any]:
     return d
 
 
-def move_alias(conn: sqlite3.Connection, alias: str, version: str, who: str) -> dict[str, Any]:
+def move_alias(conn: sqlite3.Connection, alias: Alias, version: str, who: str) -> AliasMoved:
     if alias not in ALIASES:
         raise RegistryError(f"unknown alias {alias!r}; the aliases are {', '.join(ALIASES)}", 404)
     if conn.execute("SELECT 1 FROM models WHERE version = ?", (version,)).fetchone() is None:
@@ -122,9 +123,6 @@ def move_alias(conn: sqlite3.Connection, alias: str, version: str, who: str) -> 
         "VALUES (?, ?, ?, ?, ?)",
         (alias, version, old["version"] if old else None, who, now),
     )
-    return {
-        "alias": alias,
-        "version": version,
-        "previous": old["version"] if old else None,
-        "moved_utc": now,
-    }
+    return AliasMoved(
+        alias=alias, version=version, previous=old["version"] if old else None, moved_utc=now
+    )

@@ -23,7 +23,9 @@ import sqlite3
 from typing import Any
 
 from app.db import now_utc
+from app.schemas.rollouts import Rollout
 from app.services import commands
+from cropfollow.messages import DeployModelArgs
 
 ACTIVE = ("running", "rolling_back")
 ACTIONS = {
@@ -38,17 +40,17 @@ class RolloutError(ValueError):
     """A rollout that cannot be made or an action it cannot take; the message says why."""
 
 
-def deploy_args(conn: sqlite3.Connection, version: str, rollout_id: int | None) -> dict[str, Any]:
+def deploy_args(conn: sqlite3.Connection, version: str, rollout_id: int | None) -> DeployModelArgs:
     m = conn.execute("SELECT sha256, bytes FROM models WHERE version = ?", (version,)).fetchone()
     if m is None:
         raise RolloutError(f"model version {version!r} is not in the registry")
-    return {
-        "version": version,
-        "sha256": m["sha256"],
-        "bytes": m["bytes"],
-        "url": f"/api/v1/models/{version}/download",
-        "rollout_id": rollout_id,
-    }
+    return DeployModelArgs(
+        version=version,
+        sha256=m["sha256"],
+        bytes=m["bytes"],
+        url=f"/api/v1/models/{version}/download",
+        rollout_id=rollout_id,
+    )
 
 
 def create(
@@ -94,12 +96,11 @@ def create(
     return rollout_id
 
 
-def get(conn: sqlite3.Connection, rollout_id: int) -> dict[str, Any] | None:
+def get(conn: sqlite3.Connection, rollout_id: int) -> Rollout | None:
     r = conn.execute("SELECT * FROM rollouts WHERE id = ?", (rollout_id,)).fetchone()
     if r is None:
         return None
-    out = dict(r)
-    out["robots"] = [
+    robots = [
         dict(x)
         for x in conn.execute(
             "SELECT rr.robot_id, rb.name, rr.stage, rr.state, rr.previous_version, rr.command_id, "
@@ -108,7 +109,7 @@ def get(conn: sqlite3.Connection, rollout_id: int) -> dict[str, Any] | None:
             (rollout_id,),
         )
     ]
-    return out
+    return Rollout(**dict(r), robots=robots)
 
 
 def _set_robot(conn: sqlite3.Connection, rid: int, robot_id: int, **values: Any) -> None:
@@ -225,7 +226,7 @@ def step(conn: sqlite3.Connection, rollout_id: int) -> list[int]:
             conn.execute(
                 "UPDATE robots SET target_model_version = ? WHERE id = ?", (version, x["robot_id"])
             )
-            _set_robot(conn, rollout_id, x["robot_id"], state="deploying", command_id=cmd["id"])
+            _set_robot(conn, rollout_id, x["robot_id"], state="deploying", command_id=cmd.id)
             woken.append(x["robot_id"])
         states = {
             s
@@ -305,7 +306,7 @@ def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
                 "UPDATE robots SET target_model_version = ? WHERE id = ?",
                 (x["previous_version"], x["robot_id"]),
             )
-            _set_robot(conn, rollout_id, x["robot_id"], state="rolling_back", command_id=cmd["id"])
+            _set_robot(conn, rollout_id, x["robot_id"], state="rolling_back", command_id=cmd.id)
             woken.append(x["robot_id"])
     return woken + step(conn, rollout_id)
 
