@@ -130,6 +130,8 @@ class Agent:
     # capture → the first motor command computed with that frame's result, per fused frame
     command_latency_ms: list[float] = field(init=False, default_factory=list)
     updates: list[UpdateResult] = field(init=False, default_factory=list)
+    # while True (a fleet pause), the PID holds the drive stopped; the estimate runs on
+    held: bool = field(init=False, default=False)
 
     def __post_init__(self) -> None:
         cfg = self.config
@@ -269,7 +271,7 @@ class Agent:
         if self._controlled_stamps:
             self.command_latency_ms += [(now - s) * 1e3 for s in self._controlled_stamps]
             self._controlled_stamps = []
-        if self._speed_cmd <= 0.0:
+        if self._speed_cmd <= 0.0 or self.held:
             self.hardware.drive.stop()
             return
         measured = self._yaw_ref if omega is None else omega
@@ -324,24 +326,26 @@ class Agent:
         self._control_slot(now)
 
     def estop(self, reason: str = "e-stop") -> None:
-        self.safety.estop(self.hardware.clock.now(), reason)
-        self._speed_cmd = 0.0
-        self.hardware.drive.stop()
+        with self._lock:  # real time: called from the fleet's thread
+            self.safety.estop(self.hardware.clock.now(), reason)
+            self._speed_cmd = 0.0
+            self.hardware.drive.stop()
 
     def reset_safety(self, reason: str = "operator reset") -> None:
         """What a person does after an intervention: clear the latches, forget the estimate."""
-        now = self.hardware.clock.now()
-        self.safety.reset(now)
-        self._log_safety_events()
-        if self.log is not None:
-            self.log.safety_event(now, self.safety.state, "reset", (reason,))
-        self.estimator = Estimator(
-            EstimatorConfig(lane_width_m=self.config.lane_width_m), stamp_s=now
-        )
-        self._last_predict_s = now
-        self._pending.clear()
-        self.mpc.reset()
-        self.pid.reset()
+        with self._lock:
+            now = self.hardware.clock.now()
+            self.safety.reset(now)
+            self._log_safety_events()
+            if self.log is not None:
+                self.log.safety_event(now, self.safety.state, "reset", (reason,))
+            self.estimator = Estimator(
+                EstimatorConfig(lane_width_m=self.config.lane_width_m), stamp_s=now
+            )
+            self._last_predict_s = now
+            self._pending.clear()
+            self.mpc.reset()
+            self.pid.reset()
 
     # ---- real time ------------------------------------------------------------------------
     def run_realtime(self, duration_s: float, stop: threading.Event | None = None) -> None:

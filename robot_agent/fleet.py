@@ -18,25 +18,31 @@ Every command is answered with ``done`` or ``rejected`` (and a reason) through t
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import deque
 from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from cropfollow.messages import (
+    INTERVENTION_CAUSES,
+    MODE_OF_SAFETY,
+    Body,
     Command,
     CommandAckBody,
     InterventionBody,
+    InterventionCause,
     RunEndedBody,
     StartRunArgs,
     StatusBody,
     TelemetryBody,
 )
 from robot_agent.link import Outbox
+from robot_agent.records import state_sigmas
 
 TELEMETRY_HZ = 5.0  # enough for a tablet's live plot; the full rate lives in the run log
 STATUS_HZ = 1.0  # what the fleet view needs to show a robot online
-INTERVENTION_CAUSES = ("stalk_contact", "lane_departure", "stalled")
 
 
 @dataclass
@@ -74,8 +80,10 @@ class FleetReporter:
     def attach(self, notify: Any) -> None:
         self._on_wake = notify
 
-    def _put(self, body: Any) -> None:
-        self.outbox.put(body)
+    def _put(self, body: Body, age_s: float = 0.0) -> None:
+        """Into the outbox, stamped with when its data was measured: ``age_s`` before now
+        (DESIGN.md: every message carries the time of its measurement, not of sending)."""
+        self.outbox.put(body, datetime.now(UTC) - timedelta(seconds=max(0.0, age_s)))
         if self._on_wake is not None:
             self._on_wake()
 
@@ -146,16 +154,12 @@ class FleetReporter:
         if self._paused.is_set():
             self.mode = "paused"
         elif rec is not None:
-            self.mode = {
-                "nominal": "running",
-                "slow": "slow",
-                "stop": "stopped",
-                "help": "help",
-                "estop": "estop",
-            }.get(rec.decision.state, "running")
+            self.mode = MODE_OF_SAFETY[rec.decision.state]
         if now_s >= self._next_telemetry_s and rec is not None:
             self._next_telemetry_s = now_s + self.telemetry_period_s
             st = rec.state
+            sigma_heading_deg, sigma_ratio = state_sigmas(st)
+            measured = rec.measured_yaw_rate_radps
             self._put(
                 TelemetryBody(
                     run_id=self.run_id,
@@ -163,9 +167,12 @@ class FleetReporter:
                     speed_mps=rec.speed_mps,
                     heading_deg=st.heading_deg,
                     distance_ratio=st.distance_ratio,
-                    yaw_rate_dps=rec.yaw_rate_ref_radps * 57.29577951308232,
+                    sigma_heading_deg=sigma_heading_deg if st.initialised else None,
+                    sigma_ratio=sigma_ratio if st.initialised else None,
+                    yaw_rate_dps=None if measured is None else math.degrees(measured),
                     safety=rec.decision.state,
-                )
+                ),
+                age_s=now_s - rec.stamp_s,
             )
         if now_s >= self._next_status_s:
             self._next_status_s = now_s + self.status_period_s
@@ -190,22 +197,21 @@ class FleetReporter:
             )
         )
 
-    def intervention(self, distance_m: float, cause: str, note: str = "") -> None:
+    def intervention(self, distance_m: float, cause: InterventionCause, note: str = "") -> None:
+        if cause not in INTERVENTION_CAUSES:
+            raise ValueError(
+                f"unknown intervention cause {cause!r}: one of {', '.join(INTERVENTION_CAUSES)}"
+            )
         if self.run_id is None:
             return
-        known = (
-            cause
-            if cause in INTERVENTION_CAUSES
-            else ("stalled" if cause.startswith("stopped") else "other")
-        )
         self._put(
             InterventionBody(
                 run_id=self.run_id,
                 distance_along_row_m=max(0.0, distance_m),
-                cause=known,
+                cause=cause,
                 note=note or cause,
             )
-        )  # type: ignore[arg-type]
+        )
 
     def end_run(self, distance_m: float, reason: str) -> None:
         if self.run_id is None:

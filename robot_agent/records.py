@@ -11,6 +11,7 @@ in every shipped package); ``robot_agent.perception`` maps them once.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -72,6 +73,17 @@ class ControlRecord:
     # the yaw rate measured at this step (gyro, or the wheel-speed difference without an
     # IMU); None when the sensor had given nothing
     measured_yaw_rate_radps: float | None = None
+
+
+def state_sigmas(state: EstimatorState) -> tuple[float, float]:
+    """(σ of the heading φ in degrees, σ of the ratio d) from the EKF covariance; d's by
+    first-order propagation of d = dL / (dL + dR): ∂d/∂dL = dR / W², ∂d/∂dR = −dL / W²."""
+    p = state.covariance
+    sigma_heading_deg = math.degrees(math.sqrt(max(float(p[2, 2]), 0.0)))
+    w2 = max(state.lane_width_m, 1e-6) ** 2
+    j0, j1 = state.d_right_m / w2, -state.d_left_m / w2
+    var = j0 * j0 * p[0, 0] + 2.0 * j0 * j1 * p[0, 1] + j1 * j1 * p[1, 1]
+    return sigma_heading_deg, math.sqrt(max(float(var), 0.0))
 
 
 # ---- run-log records: one model per MCAP topic ------------------------------------------

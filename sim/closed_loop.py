@@ -26,34 +26,46 @@ from typing import Any
 
 import numpy as np
 
+from cropfollow.messages import SYSTEMS, System
 from cropfollow.stats import per_intervention
 from robot_agent.agent import Agent, AgentConfig, Hardware, model_perceiver
 from robot_agent.fleet import FleetReporter
 from robot_agent.hardware import CameraFrame
-from robot_agent.records import Observation
+from robot_agent.records import Observation, RunMeta
+from robot_agent.robot import fleet_step
 from robot_agent.run_log import RunLog
 from sim.noise_perception import ErrorModel, NoisePerceiver
 from sim.scenario import Scenario
 from sim.world import SimWorld
 
-SYSTEMS = ("cropfollow", "lidar", "oracle")
 PERCEPTION_MODES = ("noise", "model")
 STALL_S = 5.0  # stopped by safety this long: a person has had to come
 STALL_PUSH_M = 1.0  # ... and moves it on this far along the row before restarting it
 MAX_TIME_FACTOR = 4.0  # give up at this multiple of distance / cruise speed
 TRACE_HZ = 10.0  # trajectory samples per second kept for metrics and plots
-PAUSE_POLL_S = 0.05  # a paused run looks for resume or stop this often (wall clock)
 ORACLE_SIGMA_HEADING_DEG = 0.5
 ORACLE_SIGMA_RATIO = 0.01
-DEFAULT_METRICS = Path("models/report-sim-0.2/metrics.json")  # the shipped model's errors
-DEFAULT_MODEL = Path("models/cropfollow-perception-sim-0.2.cfpkg")
-DEFAULT_KEY = Path("models/cropfollow-dev.pub")
+# The shipped model, its key and its measured errors, in the repository's models/ (resolved
+# against this file, so that a run works from any directory).
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+DEFAULT_METRICS = MODELS_DIR / "report-sim-0.2" / "metrics.json"
+DEFAULT_MODEL = MODELS_DIR / "cropfollow-perception-sim-0.2.cfpkg"
+DEFAULT_KEY = MODELS_DIR / "cropfollow-dev.pub"
+
+
+def _need(path: Path, what: str, option: str) -> Path:
+    if not Path(path).is_file():
+        raise ValueError(
+            f"{what} {path} does not exist: give one with {option} (the shipped one lives in "
+            "the repository's models/ folder)"
+        )
+    return path
 
 
 @dataclass(frozen=True)
 class LoopSpec:
     scenario: Scenario
-    system: str = "cropfollow"
+    system: System = "cropfollow"
     use_imu: bool = True
     fps: float | None = None  # None: the scenario's camera rate
     speed_mps: float | None = None  # None: the scenario's cruise speed
@@ -112,17 +124,6 @@ def _oracle(world: SimWorld):  # type: ignore[no-untyped-def]
     return run
 
 
-def _obey(fleet: FleetReporter, agent: Agent, now_s: float, distance_m: float) -> str:
-    """Report this step and apply the fleet's commands; a pause holds the world still."""
-    last_status = 0.0
-    while fleet.paused():
-        if time.monotonic() - last_status >= 1.0:
-            fleet.status(distance_m)
-            last_status = time.monotonic()
-        time.sleep(PAUSE_POLL_S)
-    return fleet.step(now_s, agent, distance_m) or ""
-
-
 def _scenario_for(spec: LoopSpec, row: int) -> Scenario:
     sc = spec.scenario
     cam = sc.camera if spec.fps is None else replace(sc.camera, fps=spec.fps)
@@ -145,21 +146,26 @@ def run_loop(spec: LoopSpec, fleet: FleetReporter | None = None) -> LoopResult:
         if spec.perception == "model":
             from robot_agent.perception import Perception
 
-            perception_model = Perception.from_file(spec.model_path, list(spec.key_paths))
+            model = _need(spec.model_path, "the model package", "--model")
+            keys = [_need(k, "the trusted key", "--key") for k in spec.key_paths]
+            perception_model = Perception.from_file(model, keys)
         else:
-            error_model = ErrorModel.from_metrics(spec.metrics_path)
+            error_model = ErrorModel.from_metrics(
+                _need(spec.metrics_path, "the error model's metrics", "--metrics")
+            )
     speed = spec.speed_mps or spec.scenario.robot.speed_mps
     time_limit = MAX_TIME_FACTOR * spec.distance_m / speed
     log = (
         RunLog(
             spec.log_path,
-            {
-                "scenario": spec.scenario.name,
-                "system": spec.system,
-                "use_imu": spec.use_imu,
-                "seed": spec.seed,
-                "lane_width_m": spec.scenario.crop.row_spacing_m,
-            },
+            RunMeta(
+                seq=0,
+                scenario=spec.scenario.name,
+                system=spec.system,
+                use_imu=spec.use_imu,
+                seed=spec.seed,
+                lane_width_m=spec.scenario.crop.row_spacing_m,
+            ),
         )
         if spec.log_path
         else None
@@ -226,7 +232,8 @@ def run_loop(spec: LoopSpec, fleet: FleetReporter | None = None) -> LoopResult:
                 agent.tick()
                 step += 1
                 if fleet is not None:
-                    end_reason = _obey(
+                    # a pause holds the world still: fleet_step returns on resume or stop
+                    end_reason = fleet_step(
                         fleet, agent, sim_t + world.t_s, row_start + world.distance_m
                     )
                     if end_reason:
@@ -256,7 +263,8 @@ def run_loop(spec: LoopSpec, fleet: FleetReporter | None = None) -> LoopResult:
                         interventions.append(
                             {
                                 "s_m": row_start + world.distance_m,
-                                "cause": f"stopped: {why}",
+                                "cause": "stalled",
+                                "note": why,
                                 "row": row,
                                 "t_s": sim_t + world.t_s,
                             }

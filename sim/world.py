@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cropfollow.camera import Camera, CameraPose
+from cropfollow.messages import InterventionCause
 from cropfollow.rows import Annotation, annotation_from_pose
 from robot_agent.estimator import wrap
 from robot_agent.hardware import CameraFrame, ImuSample, LidarScan, OdometrySample
@@ -46,15 +47,15 @@ END_MARGIN_M = 1.0  # a run ends this far before the row's end
 CONTACT_WINDOW_M = 0.6  # stalks this far along the row from the body are checked for contact
 
 NO_PIXELS = np.zeros((0, 0, 3), np.uint8)  # a frame event's image when frames are not rendered
-STALK_CONTACT = "stalk_contact"
-LANE_DEPARTURE = "lane_departure"
+STALK_CONTACT: InterventionCause = "stalk_contact"
+LANE_DEPARTURE: InterventionCause = "lane_departure"
 
 
 @dataclass(frozen=True)
 class Intervention:
     t_s: float
     s_m: float  # distance along the row where it happened
-    cause: str  # STALK_CONTACT or LANE_DEPARTURE
+    cause: InterventionCause  # STALK_CONTACT or LANE_DEPARTURE
     x_m: float
     y_m: float
 
@@ -254,7 +255,7 @@ class SimWorld:
     def _check_intervention(self, s: float, e: float) -> None:
         f = self.field
         lo, hi = np.searchsorted(f.stalk_s, [s - CONTACT_WINDOW_M, s + CONTACT_WINDOW_M])
-        cause = None
+        cause: InterventionCause | None = None
         if hi > lo and bool(
             np.any(self.body.footprint_contains(f.stalk_xy[lo:hi], f.stalk_radius_m[lo:hi]))
         ):

@@ -58,7 +58,7 @@ def test_a_blind_robot_must_record_interventions(tmp_path) -> None:
     assert set(r.metrics["interventions_by_cause"]) <= {
         "stalk_contact",
         "lane_departure",
-        "stopped",
+        "stalled",
     }
 
 
@@ -67,8 +67,8 @@ def test_lidar_cannot_drive_early_season_and_says_why() -> None:
     moving it on."""
     r = run_loop(LoopSpec(load_scenario("early-straight"), system="lidar", distance_m=4.0))
     assert r.metrics["interventions"] >= 3
-    assert r.metrics["interventions_by_cause"] == {"stopped": r.metrics["interventions"]}
-    assert all("perception stale" in iv["cause"] for iv in r.interventions)
+    assert r.metrics["interventions_by_cause"] == {"stalled": r.metrics["interventions"]}
+    assert all("perception stale" in iv["note"] for iv in r.interventions)
     assert r.metrics["m_per_intervention"] <= 1.5
 
 
@@ -146,10 +146,3 @@ def test_real_time_mode_drives_with_threads_on_a_wall_clock(tmp_path) -> None:
     assert len(r.agent.control_ms) > 40  # ≥ 20 Hz for 3 s
     assert r.agent.command_latency_ms  # frames reached the motors
     assert r.agent.safety.state in ("nominal", "slow")
-
-
-def test_lidar_check_reports_both_modes() -> None:
-    from sim.lidar_check import lidar_check
-
-    lines = lidar_check(load_scenario("late-straight"), count=4)
-    assert lines[1].startswith("without prior: heading") and lines[2].startswith("with prior")

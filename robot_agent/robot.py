@@ -1,0 +1,228 @@
+"""The robot process: the agent, its fleet link, run orders and run logs over the hardware
+Protocols (DESIGN.md, "The agent loop"). A real robot (``cropfollow agent run``) and the
+simulator (``cropfollow sim robot``, closed-loop runs) both run it; the simulator supplies
+only hardware, and steps its world in lock-step.
+
+- ``FleetLink``: the durable outbox, the ``FleetReporter`` that fills it and obeys commands,
+  and the ``LinkClient`` that keeps the WebSocket up, on a thread of its own.
+- ``fleet_step``: once per control step of a run, report and apply the fleet's commands; a
+  pause holds the caller until resume or stop.
+- ``serve_runs``: wait for run orders (``start_run`` commands) and drive each with the
+  caller's ``drive`` function, then report the run's end.
+- ``drive_realtime``: one run of the agent in real time on real hardware (threads, wall
+  clock), with a run log, obeying the fleet when there is one.
+
+The over-the-air updater will live here too (DESIGN.md, "Model packages and OTA").
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from robot_agent.agent import Agent, AgentConfig, FramePerceiver, Hardware
+from robot_agent.fleet import FleetReporter, RunOrder
+from robot_agent.link import LinkClient, Outbox
+from robot_agent.records import RunMeta
+from robot_agent.run_log import RunLog
+
+PAUSE_POLL_S = 0.05  # a paused run looks for resume or stop this often (wall clock)
+PAUSED_STATUS_S = 1.0  # ... and tells the server it is alive this often
+IDLE_STATUS_S = 1.0  # an idle robot says it is alive this often
+DRAIN_TIMEOUT_S = 30.0  # at exit, wait this long for the outbox to reach the server
+SUPERVISE_HZ = 20.0  # real time: the fleet is stepped at the control rate
+
+
+def ws_url(server: str) -> str:
+    """The WebSocket base of a server's http(s) URL."""
+    if server.startswith("https://"):
+        return "wss://" + server[len("https://") :]
+    if server.startswith("http://"):
+        return "ws://" + server[len("http://") :]
+    raise ValueError(f"the server URL must start with http:// or https://, got {server!r}")
+
+
+class FleetLink:
+    """Outbox + reporter + WebSocket client on their own thread. Use as a context manager:
+    on exit the outbox is drained (up to ``drain_timeout_s``) and the link closed."""
+
+    def __init__(
+        self,
+        server: str,
+        robot_id: int,
+        key: str,
+        outbox_path: Path,
+        model_version: str | None,
+        agent_version: str,
+        battery_pct: float | None = None,
+        drain_timeout_s: float = DRAIN_TIMEOUT_S,
+        stop: threading.Event | None = None,  # set when the link gives up
+    ) -> None:
+        self.outbox = Outbox(outbox_path)
+        self.reporter = FleetReporter(
+            self.outbox, model_version, agent_version, battery_pct=battery_pct
+        )
+        self.client = LinkClient(
+            ws_url(server),
+            robot_id,
+            key,
+            self.outbox,
+            on_command=self.reporter.handle,
+            agent_version=agent_version,
+        )
+        self.reporter.attach(self.client.notify)
+        self.drain_timeout_s = drain_timeout_s
+        self.failed = threading.Event()  # set when the link gave up (a refused key)
+        self.failure: BaseException | None = None
+        self._stop = stop
+        self._loop = asyncio.new_event_loop()
+        self._link_stop = asyncio.Event()
+        self._thread = threading.Thread(target=self._run, name="fleet-link", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            self._loop.run_until_complete(self.client.run(self._link_stop))
+        except BaseException as exc:  # a refused key: the caller stops serving and says why
+            self.failure = exc
+            self.failed.set()
+            if self._stop is not None:
+                self._stop.set()
+
+    def __enter__(self) -> FleetLink:
+        self._thread.start()
+        self.reporter.status()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        deadline = time.monotonic() + self.drain_timeout_s
+        while self.outbox.depth() and time.monotonic() < deadline and not self.failed.is_set():
+            time.sleep(0.05)
+        self._loop.call_soon_threadsafe(self._link_stop.set)
+        self._thread.join(10)
+        self.outbox.close()
+
+    def raise_failure(self) -> None:
+        if self.failure is not None:
+            raise self.failure
+
+
+def fleet_step(fleet: FleetReporter, agent: Agent, now_s: float, distance_m: float) -> str:
+    """Report this step and apply the fleet's commands; returns why the run must end now
+    ("" to go on). A pause holds the caller here (the simulator's world stands still; a real
+    robot's agent holds its drive stopped) until resume or stop."""
+    last_status = 0.0
+    if fleet.paused():
+        agent.held = True
+        while fleet.paused():
+            if time.monotonic() - last_status >= PAUSED_STATUS_S:
+                fleet.status(distance_m)
+                last_status = time.monotonic()
+            time.sleep(PAUSE_POLL_S)
+        agent.held = False
+    return fleet.step(now_s, agent, distance_m) or ""
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    distance_m: float
+    end_reason: str  # RunEndedBody.end_reason: completed, stopped, estop, help, fault
+
+
+def serve_runs(
+    fleet: FleetReporter,
+    drive: Callable[[RunOrder], RunOutcome],
+    stop: threading.Event,
+    runs: int | None = None,
+    log: Callable[[str], Any] = print,
+) -> int:
+    """Take run orders from the fleet and drive each until ``runs`` are done or ``stop`` is
+    set; returns the runs driven. Idle, the robot reports its status every ``IDLE_STATUS_S``."""
+    done, last_status = 0, 0.0
+    while not stop.is_set() and (runs is None or done < runs):
+        order = fleet.take_run()
+        if order is None:
+            if time.monotonic() - last_status >= IDLE_STATUS_S:
+                fleet.status()
+                last_status = time.monotonic()
+            stop.wait(0.05)
+            continue
+        a = order.args
+        log(f"run {a.run_id}: row {a.row}, {a.growth_stage} stage, {a.speed_mps} m/s")
+        outcome = drive(order)
+        fleet.end_run(outcome.distance_m, outcome.end_reason)
+        done += 1
+        log(f"run {a.run_id}: {outcome.end_reason} after {outcome.distance_m:.1f} m")
+    return done
+
+
+@dataclass
+class RealtimeRun:
+    """What one real-time run did: the agent (its records and timings) and how it ended."""
+
+    agent: Agent
+    outcome: RunOutcome
+    log_path: Path | None
+
+
+def drive_realtime(
+    hardware: Hardware,
+    perceiver: FramePerceiver | None,
+    config: AgentConfig,
+    *,
+    duration_s: float | None = None,
+    log_path: Path | None = None,
+    meta: RunMeta | None = None,
+    fleet: FleetReporter | None = None,
+    stop: threading.Event | None = None,
+) -> RealtimeRun:
+    """One run in real time: the agent's threads drive the hardware while this thread
+    integrates the distance from the encoders and steps the fleet at ``SUPERVISE_HZ``.
+    Ends after ``duration_s`` ("completed"), when ``stop`` is set ("stopped"), or when the
+    fleet says so (stop, e-stop). The drive is stopped on the way out."""
+    stop = stop or threading.Event()
+    log = RunLog(log_path, meta) if log_path is not None else None
+    agent = Agent(hardware, perceiver, config, log)
+    agent_stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def run_agent() -> None:
+        try:
+            agent.run_realtime(float("inf"), agent_stop)
+        except BaseException as exc:  # surfaced below
+            errors.append(exc)
+
+    worker = threading.Thread(target=run_agent, name="agent", daemon=True)
+    start = hardware.clock.now()
+    distance_m, last = 0.0, start
+    reason = ""
+    worker.start()
+    try:
+        while worker.is_alive():
+            time.sleep(1.0 / SUPERVISE_HZ)
+            now = hardware.clock.now()
+            odo = hardware.odometry.read()
+            if odo is not None:
+                distance_m += max(0.0, odo.speed_mps) * (now - last)
+            last = now
+            if fleet is not None:
+                reason = fleet_step(fleet, agent, now, distance_m)
+            if stop.is_set():
+                reason = reason or "stopped"
+            if duration_s is not None and now - start >= duration_s:
+                reason = reason or "completed"
+            if reason:
+                break
+    finally:
+        agent_stop.set()
+        worker.join(5.0)
+        hardware.drive.stop()
+        if log is not None:
+            log.close()
+    if errors:
+        raise errors[0]
+    return RealtimeRun(agent, RunOutcome(distance_m, reason or "fault"), log_path)
