@@ -1,49 +1,16 @@
-"""The `cropfollow` command: help and docs for every subcommand, label, gt, camera."""
+"""The domain's commands: label, gt, camera (the whole command's checks are in
+tests/cropfollow_tools/test_cli.py)."""
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from cropfollow.cli import build_parser, main
 from cropfollow.drawing import read_png
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _leaf_commands(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()):
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            for name, sub in action.choices.items():
-                yield (*prefix, name), sub
-                yield from _leaf_commands(sub, (*prefix, name))
-
-
-def test_every_subcommand_has_help_and_is_documented() -> None:
-    docs = (ROOT / "docs" / "cli.md").read_text(encoding="utf-8")
-    commands = list(_leaf_commands(build_parser()))
-    assert len(commands) >= 8
-    for path, sub in commands:
-        assert sub.description, f"`cropfollow {' '.join(path)}` has no description"
-        assert f"cropfollow {' '.join(path)}" in docs, (
-            f"docs/cli.md lacks `cropfollow {' '.join(path)}`"
-        )
-
-
-def test_console_script_runs_help() -> None:
-    out = subprocess.run(
-        [sys.executable, "-m", "cropfollow.cli", "label", "--help"],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    assert "ANNOTATIONS.jsonl" in out.stdout
+from cropfollow_tools.cli import main
 
 
 def _camera_file(tmp_path: Path) -> Path:

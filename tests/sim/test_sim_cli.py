@@ -1,4 +1,4 @@
-"""The simulator's commands: scenarios, schema, preview, dataset, bench render."""
+"""The simulator's commands: scenarios, schema, preview, dataset, run."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import csv
 
 import cv2
 
-from cropfollow.cli import main
+from cropfollow_tools.cli import main
 
 
 def test_sim_scenarios_and_schema(capsys) -> None:
@@ -76,12 +76,6 @@ def test_sim_dataset_command_and_bad_scenario(tmp_path, capsys) -> None:
         main(["sim", "dataset", "--scenario", str(small), "--count", "5", "--out", str(out)]) == 2
     )
     assert "already holds a dataset" in capsys.readouterr().err
-
-
-def test_bench_render_runs(capsys) -> None:
-    assert main(["bench", "render", "--frames", "5", "--repeats", "1"]) == 0
-    out = capsys.readouterr().out
-    assert "early-straight" in out and "frames/s" in out
 
 
 def test_sim_run_writes_metrics_plot_and_a_replayable_log(tmp_path, capsys) -> None:
