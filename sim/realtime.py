@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from robot_agent.agent import Agent, AgentConfig, FramePerceiver, Hardware
+from robot_agent.run_log import RunLog
 from sim.scenario import Scenario
 from sim.world import SimWorld
 
@@ -46,6 +47,7 @@ def run_realtime(
     *,
     render_frames: bool,
     config: AgentConfig | None = None,
+    log: RunLog | None = None,
 ) -> RealtimeResult:
     world = SimWorld(scenario, render_frames=render_frames, frame_events=not render_frames)
     lock = threading.Lock()
@@ -66,7 +68,7 @@ def run_realtime(
 
     ports = (world.camera, world.imu, world.odometry, world.drive, world.clock)
     hw = Hardware(*(_Locked(p, lock) for p in ports))
-    agent = Agent(hw, make_perceiver(world, lock), config or AgentConfig())
+    agent = Agent(hw, make_perceiver(world, lock), config or AgentConfig(), log)
     thread = threading.Thread(target=physics, name="physics", daemon=True)
     thread.start()
     try:
