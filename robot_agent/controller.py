@@ -24,9 +24,9 @@ tolerance or an iteration cap. The QP is condensed by hand for OSQP's in-place u
 enough for the 5 ms budget; ``controller_reference`` writes it once more in cvxpy with
 Parameters (DPP), the readable reference the tests compare against, and holds the exact
 nonlinear optimum (scipy SLSQP) the benchmark measures the gap to. Neither is imported here
-until asked for: cvxpy was 3.4 s of the 3.8 s it took to import ``robot_agent.agent`` on
-the 2-core development machine (`python -X importtime -c "import robot_agent.agent"`), and a
-robot never needs it.
+until asked for: a robot never needs them, and cvxpy adds 0.3–0.4 s to the import of
+``robot_agent.agent`` on the 2-core development machine (`python -X importtime -c "import
+robot_agent.agent, cvxpy"`).
 """
 
 from __future__ import annotations
