@@ -26,6 +26,7 @@ from pydantic import TypeAdapter
 
 from cropfollow.messages import (
     MAX_BATCH,
+    MAX_FRAME_BYTES,
     PROTOCOL,
     Ack,
     Batch,
@@ -171,7 +172,7 @@ class LinkClient:
         async with websockets.connect(
             self.url,
             additional_headers={"Authorization": f"Bearer {self.key}"},
-            max_size=8 * 1024 * 1024,
+            max_size=MAX_FRAME_BYTES,
         ) as ws:
             await ws.send(
                 Hello(protocol=PROTOCOL, agent_version=self.agent_version).model_dump_json()
