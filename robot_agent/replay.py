@@ -76,11 +76,15 @@ def _decode(rec: CameraRecord) -> CameraFrame:
     return CameraFrame(image, rec.stamp_s, rec.frame_seq)
 
 
-def replay(path: Path, perceiver: Any | None = None) -> ReplayReport:
+def replay(
+    path: Path, perceiver: Any | None = None, config: EstimatorConfig | None = None
+) -> ReplayReport:
+    """Replay a run log; ``config`` replaces the estimator's configuration (default: the
+    shipped one at the logged lane width), to see what a change would have done."""
     msgs = read_log(path)
     if not msgs or not isinstance(msgs[0][1], RunMeta):
         raise ValueError(f"{path} has no /meta record: not a CropFollow run log")
-    config = EstimatorConfig(lane_width_m=msgs[0][1].lane_width_m)
+    config = config or EstimatorConfig(lane_width_m=msgs[0][1].lane_width_m)
     est: Estimator | None = None
     report = ReplayReport()
     perception_at: dict[float, PerceptionRecord] = {}

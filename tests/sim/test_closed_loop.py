@@ -94,7 +94,7 @@ def test_run_log_replays_identically(tmp_path) -> None:
     assert report.identical and report.control_steps > 100 and report.fused > 50
 
 
-def test_replay_notices_a_changed_estimator(tmp_path, monkeypatch) -> None:
+def test_replay_notices_a_changed_estimator(tmp_path) -> None:
     log = tmp_path / "run.mcap"
     run_loop(
         LoopSpec(
@@ -104,14 +104,11 @@ def test_replay_notices_a_changed_estimator(tmp_path, monkeypatch) -> None:
             log_path=log,
         )
     )
-    import robot_agent.replay as rp
     from robot_agent.estimator import EstimatorConfig
 
-    def changed(**kw):  # the same filter with ten times the process noise
-        return EstimatorConfig(q_per_step=(0.01, 0.01, 0.1, 0.1), **kw)
-
-    monkeypatch.setattr(rp, "EstimatorConfig", changed)
-    report = replay(log)
+    # the same filter with ten times the process noise
+    changed = EstimatorConfig(q_per_step=(0.01, 0.01, 0.1, 0.1), lane_width_m=0.76)
+    report = replay(log, config=changed)
     assert not report.identical and report.max_heading_diff_deg > 1e-6
 
 
