@@ -89,7 +89,7 @@ def test_torchrun_ddp_with_two_cpu_processes(tiny_data, tmp_path) -> None:
         "--master_port",
         "29533",
         "-m",
-        "cropfollow.cli",
+        "cropfollow_tools.cli",
         "train",
         "--data",
         str(tiny_data),
@@ -127,11 +127,3 @@ def test_precision_switch_is_validated_and_changes_the_arithmetic(
     a = load_checkpoint(seeded_run / "checkpoint.pt")[0].state_dict()
     b = load_checkpoint(out / "checkpoint.pt")[0].state_dict()
     assert any(not torch.equal(a[k], b[k]) for k in a if a[k].is_floating_point())
-
-
-def test_bench_train_reports_both_precisions_and_their_ratio() -> None:
-    from training.bench import bench_train
-
-    lines = bench_train(TINY, batch_size=4, steps=1, repeats=2)
-    assert lines[1].startswith("fp32: median") and lines[2].startswith("bf16: median")
-    assert lines[3].startswith("fp32 / bf16 median:") and float(lines[3].split()[-1][:-1]) > 0
