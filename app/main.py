@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.responses import HTMLResponse, JSONResponse
@@ -93,4 +94,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (health, people, robots, fields, runs, metrics, models, rollouts, audit,
                    stream, link):  # fmt: skip
         app.include_router(module.router, prefix=API)
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            stream.document(generate())  # generate() keeps its schema in app.openapi_schema
+        return app.openapi_schema  # type: ignore[return-value]
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app

@@ -92,7 +92,18 @@ def get_model(version: str, db: Db, who: Viewer) -> ModelPublic:
     return ModelPublic(**registry.public(row))
 
 
-@router.get("/models/{version}/download", response_class=FileResponse)
+@router.get(
+    "/models/{version}/download",
+    response_class=FileResponse,
+    responses={
+        200: {
+            "description": "The package file (206 with a Range header: the range asked for)",
+            "content": {
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}
+            },
+        }
+    },
+)
 def download_model(version: str, db: Db, who: Anyone, settings: Config) -> FileResponse:
     """The package file; supports HTTP Range, so a robot resumes an interrupted download."""
     with db.read() as conn:

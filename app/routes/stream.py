@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import AsyncIterator
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import StreamingResponse
@@ -20,6 +20,13 @@ KEEPALIVE_S = 15.0  # a comment line this often keeps proxies from closing an id
 
 class EventStreamResponse(StreamingResponse):
     media_type = "text/event-stream"
+
+
+def document(schema: dict[str, Any]) -> None:
+    """Leave the stream's events as the oneOf of their messages: FastAPI also marks any body
+    that is not JSON ``type: string``, which no event object satisfies."""
+    content = schema["paths"]["/api/v1/stream"]["get"]["responses"]["200"]["content"]
+    content["text/event-stream"]["schema"].pop("type", None)
 
 
 @router.get(
