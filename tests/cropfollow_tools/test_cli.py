@@ -96,7 +96,8 @@ def test_building_the_parser_imports_no_heavy_dependency() -> None:
         "import sys\n"
         "from cropfollow_tools.cli import build_parser\n"
         "build_parser()\n"
-        "heavy = {'torch', 'fastapi', 'uvicorn', 'cv2', 'onnxruntime', 'cvxpy', 'scipy'}\n"
+        "heavy = {'torch', 'fastapi', 'uvicorn', 'cv2', 'onnxruntime', 'cvxpy', 'scipy',\n"
+        "         'numpy', 'pydantic', 'sqlite_utils', 'websockets', 'filterpy', 'matplotlib'}\n"
         "print(sorted(heavy & set(sys.modules)))\n"
     )
     out = subprocess.run(
