@@ -159,6 +159,11 @@ class Agent:
         self._lock = threading.Lock()
         self.last_record: ControlRecord | None = None
 
+    @property
+    def frames_perceived(self) -> int:
+        """Camera frames given to perception so far."""
+        return self._frames
+
     # ---- sensor reading ------------------------------------------------------------------
     def _yaw_rate(self) -> tuple[float, float | None]:
         """(speed from the encoders, yaw rate from the gyro or the encoders)."""

@@ -15,8 +15,8 @@ from cropfollow.cli import Groups, Subparsers
 def register(sub: Subparsers, groups: Groups) -> None:
     agent = sub.add_parser(
         "agent",
-        help="the onboard agent: replay recorded runs",
-        description="Tools for the onboard agent's run logs.",
+        help="the onboard agent: run the robot process, replay recorded runs",
+        description="The onboard agent: run a real robot from its config, or replay run logs.",
     )
     agent_sub = agent.add_subparsers(dest="agent_command", metavar="ACTION", required=True)
     p = agent_sub.add_parser(
@@ -33,6 +33,25 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--model", type=Path, metavar="PACKAGE", help="re-run this model on the frames")
     p.add_argument("--key", type=Path, action="append", metavar="NAME.pub")
     p.set_defaults(handler=_cmd_agent_replay)
+    p = agent_sub.add_parser(
+        "run",
+        help="run the robot process on real hardware from a robot.toml",
+        description=(
+            "Run the robot process (robot_agent.robot) with the hardware adapters, model, "
+            "limits and fleet link that CONFIG names (docs/robot.md lists every key). Without "
+            "a [fleet] table it drives one run alone, for --duration seconds or until Ctrl-C; "
+            "with one it serves the fleet's run orders until Ctrl-C. Each run writes an MCAP "
+            "run log to [robot] log_dir."
+        ),
+    )
+    p.add_argument("--config", type=Path, required=True, metavar="ROBOT.toml")
+    p.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="alone: end the run after this many seconds (default: until Ctrl-C)",
+    )
+    p.set_defaults(handler=_cmd_agent_run)
 
     model_sub = groups["model"]
     p = model_sub.add_parser(
@@ -80,6 +99,30 @@ def _cmd_agent_replay(args: argparse.Namespace) -> int:
     for line in report.lines():
         print(line)
     return 0 if report.identical else 1
+
+
+def _cmd_agent_run(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from robot_agent.robot import run_configured
+    from robot_agent.robot_config import load_robot_config
+
+    if args.duration is not None and not args.duration > 0:
+        raise ValueError(f"--duration must be positive, got {args.duration}")
+    cfg = load_robot_config(args.config)
+    stop = threading.Event()
+    main = threading.current_thread() is threading.main_thread()
+    # Ctrl-C ends the run cleanly: the drive stopped, the run log closed, the outbox drained
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set()) if main else None
+    try:
+        report = run_configured(cfg, duration_s=args.duration, stop=stop)
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
+    for line in report.lines():
+        print(line)
+    return 0
 
 
 def _verified(args: argparse.Namespace):  # type: ignore[no-untyped-def]

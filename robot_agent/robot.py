@@ -11,6 +11,8 @@ only hardware, and steps its world in lock-step.
   caller's ``drive`` function, then report the run's end.
 - ``drive_realtime``: one run of the agent in real time on real hardware (threads, wall
   clock), with a run log, obeying the fleet when there is one.
+- ``run_configured``: all of it from a robot's config (``robot_agent.robot_config``), with
+  the hardware adapters it names (``robot_agent.adapters``).
 
 The over-the-air updater will live here too (DESIGN.md, "Model packages and OTA").
 """
@@ -21,15 +23,18 @@ import asyncio
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from robot_agent.agent import Agent, AgentConfig, FramePerceiver, Hardware
 from robot_agent.fleet import FleetReporter, RunOrder
 from robot_agent.link import LinkClient, Outbox
 from robot_agent.records import RunMeta
 from robot_agent.run_log import RunLog
+
+if TYPE_CHECKING:
+    from robot_agent.robot_config import RobotConfig
 
 PAUSE_POLL_S = 0.05  # a paused run looks for resume or stop this often (wall clock)
 PAUSED_STATUS_S = 1.0  # ... and tells the server it is alive this often
@@ -226,3 +231,134 @@ def drive_realtime(
     if errors:
         raise errors[0]
     return RealtimeRun(agent, RunOutcome(distance_m, reason or "fault"), log_path)
+
+
+@dataclass
+class RobotReport:
+    """What ``run_configured`` did: each run, and the drive adapter (a dry run counts what
+    it did not send)."""
+
+    runs: list[RealtimeRun]
+    drive: Any
+
+    def lines(self) -> list[str]:
+        out = []
+        for r in self.runs:
+            a = r.agent
+            out.append(
+                f"run log {r.log_path}: {r.outcome.end_reason} after {r.outcome.distance_m:.1f} m; "
+                f"{a.frames_perceived} frames perceived, {len(a.updates)} fused, "
+                f"{len(a.control_ms)} control steps; safety {a.safety.state}"
+            )
+        commands = getattr(self.drive, "commands", None)
+        if commands is not None:
+            out.append(f"dry run: {commands} drive commands computed, none sent")
+        return out
+
+
+def run_configured(
+    cfg: RobotConfig,
+    *,
+    duration_s: float | None = None,
+    stop: threading.Event | None = None,
+    say: Callable[[str], Any] = print,
+) -> RobotReport:
+    """The robot process from its config (``cropfollow agent run``): load and verify the
+    model, build the hardware adapters, then either drive one run alone (no ``[fleet]``:
+    until ``duration_s`` or ``stop``) or serve the fleet's run orders until ``stop``."""
+    from cropfollow import __version__
+    from robot_agent.adapters import AdapterContext, load_adapter
+    from robot_agent.adapters.dry_run import DRY_RUN_NOTICE, DryRunDrive
+    from robot_agent.agent import model_perceiver
+    from robot_agent.hardware import MonotonicClock
+    from robot_agent.perception import Perception
+
+    stop = stop or threading.Event()
+    perception = Perception.from_file(
+        cfg.resolve(cfg.model.package),
+        [cfg.resolve(k) for k in cfg.model.trusted_keys],
+        threads=cfg.model.threads,
+    )
+    clock = MonotonicClock()
+    ctx = AdapterContext(clock, perception.spec.width, perception.spec.height, cfg.config_dir)
+    opened: list[Any] = []
+    try:
+        camera = load_adapter("camera", cfg.camera.adapter, cfg.camera.options(), ctx)
+        opened.append(camera)
+        drive = load_adapter("drive", cfg.drive.adapter, cfg.drive.options(), ctx)
+        if isinstance(drive, DryRunDrive):
+            say(DRY_RUN_NOTICE)
+        imu = load_adapter("imu", cfg.imu.adapter, cfg.imu.options(), ctx)
+        odometry = load_adapter("odometry", cfg.odometry.adapter, cfg.odometry.options(), ctx)
+        opened += [drive, imu, odometry]
+        hw = Hardware(camera, imu, odometry, drive, clock)
+        lim = cfg.limits
+        config = AgentConfig(
+            system="cropfollow",
+            use_imu=cfg.imu.adapter != "none",  # without a gyro: the wheel-speed difference
+            cruise_speed_mps=lim.cruise_speed_mps,
+            control_hz=lim.control_hz,
+            pid_hz=lim.pid_hz,
+            lane_width_m=lim.lane_width_m,
+            log_frame_every=lim.log_frame_every,
+        )
+        agent_version = f"cropfollow-agent {__version__}"
+        meta = RunMeta(
+            seq=0,
+            lane_width_m=lim.lane_width_m,
+            system="cropfollow",
+            use_imu=config.use_imu,
+            robot=cfg.robot.name,
+            model_version=perception.version,
+            agent_version=agent_version,
+        )
+        log_dir = cfg.resolve(cfg.robot.log_dir)
+        perceiver = model_perceiver(perception)
+        runs: list[RealtimeRun] = []
+        if cfg.fleet is None:
+            name = time.strftime("%Y%m%d-%H%M%S")
+            runs.append(
+                drive_realtime(
+                    hw,
+                    perceiver,
+                    config,
+                    duration_s=duration_s,
+                    log_path=log_dir / f"{cfg.robot.name}-{name}.mcap",
+                    meta=meta,
+                    stop=stop,
+                )
+            )
+            return RobotReport(runs, drive)
+        fc = cfg.fleet
+        with FleetLink(
+            fc.server,
+            fc.robot_id,
+            cfg.fleet_key(),
+            cfg.resolve(fc.outbox),
+            perception.version,
+            agent_version,
+            stop=stop,
+        ) as link:
+
+            def drive_order(order: RunOrder) -> RunOutcome:
+                speed = min(order.args.speed_mps, lim.cruise_speed_mps)  # the robot's limit wins
+                run = drive_realtime(
+                    hw,
+                    perceiver,
+                    replace(config, cruise_speed_mps=speed),
+                    log_path=log_dir / f"{order.args.run_id}.mcap",
+                    meta=meta,
+                    fleet=link.reporter,
+                    stop=stop,
+                )
+                runs.append(run)
+                return run.outcome
+
+            serve_runs(link.reporter, drive_order, stop, None, say)
+        link.raise_failure()
+        return RobotReport(runs, drive)
+    finally:
+        for adapter in opened:
+            close = getattr(adapter, "close", None)
+            if callable(close):
+                close()
