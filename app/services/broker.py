@@ -7,13 +7,16 @@ falls more than ``QUEUE_DEPTH`` updates behind loses the oldest ones and is told
 
 Topics: ``fleet`` (robot status), ``telemetry:<robot id>``, ``interventions``, ``commands``,
 ``rollouts``, ``runs``. A subscription to ``telemetry`` takes every robot's telemetry. Each
-topic's payload is a pydantic model, the one ``app.schemas.stream`` names for it.
+topic's payload is a pydantic model, the one ``app.schemas.stream`` names for it; one that is
+costly to build at ingest rates (telemetry) may be given as a function, called only when a
+subscriber wants the topic.
 """
 
 from __future__ import annotations
 
 import asyncio
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from pydantic import BaseModel
@@ -64,9 +67,13 @@ class Broker:
             if sub in self._subs:
                 self._subs.remove(sub)
 
-    def publish(self, topic: str, event: BaseModel) -> None:
+    def publish(self, topic: str, event: BaseModel | Callable[[], BaseModel]) -> None:
         with self._lock:
             targets = [s for s in self._subs if s.wants(topic)]
+        if not targets:
+            return
+        if not isinstance(event, BaseModel):
+            event = event()
         for sub in targets:
             try:
                 sub.loop.call_soon_threadsafe(sub.offer, (topic, event))

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import sqlite3
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 from pydantic import BaseModel
@@ -48,7 +50,7 @@ class IngestResult:
     up_to_seq: int
     stored: int
     duplicates: int
-    published: list[tuple[str, BaseModel]] = field(default_factory=list)
+    published: list[tuple[str, BaseModel | Callable[[], BaseModel]]] = field(default_factory=list)
     wake: list[int] = field(default_factory=list)
 
 
@@ -68,11 +70,10 @@ def _apply(
                 "AND ended_utc IS NULL",
                 (body.distance_along_row_m, body.run_id, robot_id),
             )
-        # built without validation: the fields were validated as the wire body
-        sample = TelemetrySample.model_construct(
-            robot_id=robot_id, seq=env.seq, time_utc=t, **body.model_dump(exclude={"kind"})
+        sample = partial(
+            _from_body, TelemetrySample, body, robot_id=robot_id, seq=env.seq, time_utc=t
         )
-        out.published.append((f"telemetry:{robot_id}", sample))
+        out.published.append((f"telemetry:{robot_id}", sample))  # built if someone listens
     elif isinstance(body, StatusBody):
         cur = conn.execute(
             f"UPDATE robots SET {', '.join(f'{c} = ?' for c in STATUS_COLUMNS)}, status_seq = ? "
@@ -81,9 +82,7 @@ def _apply(
         )
         if cur.rowcount:  # a status older than the one stored is kept but not the latest
             steps.add(robot_id)
-            status = RobotStatusEvent.model_construct(
-                robot_id=robot_id, time_utc=t, **body.model_dump(exclude={"kind"})
-            )
+            status = partial(_from_body, RobotStatusEvent, body, robot_id=robot_id, time_utc=t)
             out.published.append(("fleet", status))
     elif isinstance(body, InterventionBody):
         run = find_run(conn, body.run_id, robot_id)
@@ -117,6 +116,11 @@ def _apply(
         if moved is not None:
             steps.add(robot_id)
             out.published.append(("commands", moved))
+
+
+def _from_body(event: type[BaseModel], body: BaseModel, **stamps: Any) -> BaseModel:
+    """A stream event of a wire body: its fields (less ``kind``) and where it came from."""
+    return event(**stamps, **body.model_dump(exclude={"kind"}))
 
 
 def _event(
