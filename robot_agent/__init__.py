@@ -1,4 +1,4 @@
 """Onboard autonomy: perception, estimator, controller, safety, agent loop, link, updater.
 
-Imports ``cropfollow`` only; never torch, fastapi or sim (DESIGN.md). Built in issue 5.
+Imports ``cropfollow`` only; never torch, fastapi or sim (DESIGN.md).
 """

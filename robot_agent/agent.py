@@ -56,7 +56,7 @@ from robot_agent.records import ControlRecord, Observation
 from robot_agent.run_log import RunLog
 from robot_agent.safety import Safety, SafetyConfig, output_problem
 
-CRUISE_SPEED_MPS = 0.6  # issue 5's target speed; the paper's speed study starts here
+CRUISE_SPEED_MPS = 0.6  # the slowest speed of the paper's speed study (0.6, 1.0, 1.4 m/s)
 CONTROL_HZ = 20.0  # DESIGN.md: control at 20 Hz
 PID_HZ = 100.0  # the gyro's rate
 PERCEPTION_LATENCY_S = 0.03  # lock-step: capture → result (`cropfollow bench perception`: INT8 p50 7.4 ms, p95 11.4 ms; plus frame transfer and margin)

@@ -19,8 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-TRACK_M = 0.26  # issue 3: TerraSentia track width
-WHEELBASE_M = 0.29  # issue 3: TerraSentia wheelbase
+TRACK_M = 0.26  # TerraSentia's track width (EarthSense's published dimensions)
 BODY_LENGTH_M = 0.54  # TerraSentia footprint, approximate
 BODY_WIDTH_M = 0.32  # TerraSentia footprint with wheels, approximate
 SKID_FACTOR = 1.5  # effective track / geometric track for a 4-wheel skid-steer on soil

@@ -22,9 +22,9 @@ from sim.field import Field
 from sim.render import FrameEffects, LensLeaf
 from sim.scenario import Scenario
 
-LIDAR_FOV_RAD = math.radians(270.0)  # issue 3: 270° field of view
-LIDAR_STEP_RAD = math.radians(0.25)  # issue 3: 0.25° resolution
-LIDAR_RATE_HZ = 40.0  # issue 3
+LIDAR_FOV_RAD = math.radians(270.0)  # Hokuyo UST-10LX data sheet: 270° field of view
+LIDAR_STEP_RAD = math.radians(0.25)  # UST-10LX data sheet: 0.25° angular resolution
+LIDAR_RATE_HZ = 40.0  # UST-10LX data sheet: 25 ms scan
 LIDAR_RANGE_M = 10.0  # UST-10LX
 LIDAR_LEAF_RADIUS_FRACTION = 0.5  # a leaf crossing the plane shows as a circle of half its width
 EXPOSURE_S = 1.0 / 30.0  # shutter time for motion blur (30 fps camera)
