@@ -7,10 +7,10 @@ from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request, status
-from pydantic import BaseModel
 
 from app.db import iso_param
 from app.deps import Admin, Agronomist, Config, Db, Principal, Viewer, audit, not_found
+from app.live import send
 from app.pagination import Page, Paging, filters, page
 from app.schemas.robots import (
     CommandCreate,
@@ -36,13 +36,6 @@ router = APIRouter(tags=["robots"])
 def public(row: sqlite3.Row | dict[str, Any], request: Request) -> RobotPublic:
     state = request.app.state
     return RobotPublic(**describe(row, state.settings, state.links.connected(row["id"])))
-
-
-def send(request: Request, robot_id: int, *published: tuple[str, BaseModel]) -> None:
-    """After a commit: wake the robot's link and tell the tablets."""
-    request.app.state.links.wake(robot_id)
-    for topic, event in published:
-        request.app.state.broker.publish(topic, event)
 
 
 @router.get("/robots")
@@ -149,7 +142,7 @@ def issue_command(
         cmd = commands.issue(conn, robot_id, name, args, who.label)
         detail = args.model_dump() if args else {}
         audit(conn, who, f"command.{name}", f"robot:{row['name']}", command_id=cmd.id, **detail)
-    send(request, robot_id, ("commands", cmd))
+    send(request, [robot_id], ("commands", cmd))
     return cmd
 
 

@@ -7,6 +7,7 @@ from typing import Literal
 from fastapi import APIRouter, HTTPException, Request
 
 from app.deps import Admin, Db, Viewer, audit, not_found
+from app.live import send
 from app.pagination import Page, Paging, page
 from app.schemas.rollouts import (
     Rollout,
@@ -19,13 +20,6 @@ from app.services import rollouts
 from app.services.robots import liveness
 
 router = APIRouter(tags=["rollouts"])
-
-
-def _wake(request: Request, robots: list[int], rollout: Rollout | None) -> None:
-    for rid in robots:
-        request.app.state.links.wake(rid)
-    if rollout is not None:
-        request.app.state.broker.publish("rollouts", rollout)
 
 
 @router.get("/rollouts")
@@ -52,8 +46,9 @@ def create_rollout(body: RolloutCreate, request: Request, db: Db, who: Admin) ->
             max_failures=body.max_failures,
         )
         out = rollouts.get(conn, rid)
-    _wake(request, woken, out)
-    return out  # type: ignore[return-value]
+    assert out is not None  # made or found above, in this transaction
+    send(request, woken, ("rollouts", out))
+    return out
 
 
 @router.get("/rollouts/{rollout_id}")
@@ -94,5 +89,6 @@ def rollout_action(
             raise HTTPException(409, str(exc)) from exc
         audit(conn, who, f"rollout.{action}", f"rollout:{rollout_id}")
         out = rollouts.get(conn, rollout_id)
-    _wake(request, woken, out)
-    return out  # type: ignore[return-value]
+    assert out is not None  # made or found above, in this transaction
+    send(request, woken, ("rollouts", out))
+    return out

@@ -10,8 +10,8 @@ from fastapi import APIRouter, HTTPException, Request, status
 
 from app.db import iso_param, now_utc
 from app.deps import Agronomist, Db, Viewer, audit, not_found
+from app.live import send
 from app.pagination import Page, Paging, filters, page
-from app.routes.robots import send
 from app.schemas.runs import (
     InterventionCreate,
     InterventionPublic,
@@ -72,7 +72,7 @@ def start_run(
         audit(conn, who, "run.start", f"robot:{robot['name']}", run_id=run_id, command_id=cmd.id)
         run = find_run(conn, run_id)
     assert run is not None  # inserted above, in this transaction
-    send(request, robot_id, ("commands", cmd), ("runs", run))
+    send(request, [robot_id], ("commands", cmd), ("runs", run))
     return RunStarted(**run.model_dump(), command=cmd)
 
 
@@ -125,7 +125,7 @@ def log_intervention(
             conn, run, body.distance_along_row_m, now_utc(), body.cause, who.label, body.note
         )
         audit(conn, who, "intervention.log", f"run:{run_id}", cause=body.cause)
-    request.app.state.broker.publish("interventions", row)
+    send(request, [], ("interventions", row))
     return row
 
 
