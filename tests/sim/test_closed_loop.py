@@ -194,3 +194,26 @@ def test_real_time_mode_writes_an_intact_run_log(tmp_path) -> None:
     assert frames == sorted(set(frames))  # each frame once, in capture order
     results = [m for _, m in msgs if isinstance(m, PerceptionRecord)]
     assert len([m for m in results if m.outcome is not None]) == len(r.agent.updates)
+
+
+def test_shipped_defaults_work_from_any_directory_and_a_missing_file_is_named(
+    tmp_path, monkeypatch
+) -> None:
+    from sim.closed_loop import DEFAULT_KEY, DEFAULT_METRICS, DEFAULT_MODEL
+
+    assert all(
+        p.is_absolute() and p.is_file() for p in (DEFAULT_MODEL, DEFAULT_KEY, DEFAULT_METRICS)
+    )
+    monkeypatch.chdir(tmp_path)  # not the repository root
+    r = run_loop(LoopSpec(load_scenario("early-straight"), distance_m=1.0))
+    assert r.completed
+    with pytest.raises(
+        ValueError, match=r"metrics .*missing\.json does not exist: give one with --metrics"
+    ):
+        run_loop(
+            LoopSpec(
+                load_scenario("early-straight"),
+                distance_m=1.0,
+                metrics_path=tmp_path / "missing.json",
+            )
+        )
