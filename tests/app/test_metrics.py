@@ -56,7 +56,9 @@ def test_grouped_metrics_carry_distance_count_and_interval(fleet: Fleet) -> None
     assert (by_model["m1"]["distance_m"], by_model["m1"]["interventions"]) == (700.0, 3)
     by_stage = {g["growth_stage"]: g for g in _get(fleet, group_by="growth_stage")}
     early = by_stage["early"]
-    assert early["m_per_intervention"] is None and early["ci95_low_m"] == pytest.approx(400 / 3.6889, rel=1e-4)
+    assert early["m_per_intervention"] is None and early["ci95_low_m"] == pytest.approx(
+        400 / 3.6889, rel=1e-4
+    )
     assert early["interval"] == "Garwood exact Poisson"
     by_day = {g["day"]: g["runs"] for g in _get(fleet, group_by="day")}
     assert by_day == {"2026-07-01": 2, "2026-07-02": 1}
