@@ -116,18 +116,28 @@ class FleetLink:
             raise self.failure
 
 
-def fleet_step(fleet: FleetReporter, agent: Agent, now_s: float, distance_m: float) -> str:
+def fleet_step(
+    fleet: FleetReporter,
+    agent: Agent,
+    now_s: float,
+    distance_m: float,
+    stop: threading.Event | None = None,
+) -> str:
     """Report this step and apply the fleet's commands; returns why the run must end now
     ("" to go on). A pause holds the caller here (the simulator's world stands still; a real
-    robot's agent holds its drive stopped) until resume or stop."""
-    last_status = 0.0
-    if fleet.paused():
-        agent.held = True
-        while fleet.paused():
+    robot's agent keeps its drive stopped) until resume, stop, e-stop or ``stop``."""
+    reason = fleet.step(now_s, agent, distance_m) or ""
+    if reason or not fleet.paused():
+        return reason
+    agent.held = True
+    try:
+        last_status = float("-inf")
+        while fleet.paused() and not (stop is not None and stop.is_set()):
             if time.monotonic() - last_status >= PAUSED_STATUS_S:
-                fleet.status(distance_m)
+                fleet.status(distance_m)  # mode "paused": the tablet shows the robot held
                 last_status = time.monotonic()
             time.sleep(PAUSE_POLL_S)
+    finally:
         agent.held = False
     return fleet.step(now_s, agent, distance_m) or ""
 
@@ -215,7 +225,7 @@ def drive_realtime(
                 distance_m += max(0.0, odo.speed_mps) * (now - last)
             last = now
             if fleet is not None:
-                reason = fleet_step(fleet, agent, now, distance_m)
+                reason = fleet_step(fleet, agent, now, distance_m, stop)
             if stop.is_set():
                 reason = reason or "stopped"
             if duration_s is not None and now - start >= duration_s:
