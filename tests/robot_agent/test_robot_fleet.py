@@ -14,12 +14,12 @@ from robot_agent.robot import RobotReport, run_configured
 from robot_agent.robot_config import load_robot_config
 from robot_agent.run_log import read_log
 from tests.fleet import Fleet, LiveServer
-from tests.robot_agent.test_robot_run import KEY, PACKAGE, _video
+from tests.robot_agent.robot_files import KEY, PACKAGE, write_video
 from tests.waiting import until
 
 
 def test_a_real_robot_process_serves_a_run_from_the_tablet(fleet: Fleet, tmp_path: Path) -> None:
-    _video(tmp_path / "row.avi", 40, (320, 240))
+    write_video(tmp_path / "row.avi", 40, (320, 240))
     (tmp_path / "robot.key").write_text(fleet.robot_key + "\n")
     with LiveServer(fleet.settings) as server:
         cfg_path = tmp_path / "robot.toml"

@@ -7,7 +7,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -17,29 +16,11 @@ from robot_agent.hardware import Camera, MonotonicClock
 from robot_agent.records import CameraRecord, ControlLogRecord, PerceptionRecord, RunMeta
 from robot_agent.robot_config import RobotConfigError, load_robot_config
 from robot_agent.run_log import read_log
-
-MODELS = Path(__file__).resolve().parents[2] / "models"
-PACKAGE = MODELS / "cropfollow-perception-sim-0.2.cfpkg"
-KEY = MODELS / "cropfollow-dev.pub"
-FPS = 20.0
-
-
-def _video(path: Path, frames: int, size: tuple[int, int] = (640, 480)) -> Path:
-    """An MJPEG file whose frame i is a gradient with a bright column at 10·i px."""
-    w, h = size
-    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (w, h))
-    assert out.isOpened()
-    base = np.tile(np.linspace(0, 160, w, dtype=np.uint8), (h, 1))
-    for i in range(frames):
-        img = cv2.merge([base, base // 2, 255 - base])
-        img[:, (10 * i) % w : (10 * i) % w + 8] = 255
-        out.write(img)
-    out.release()
-    return path
+from tests.robot_agent.robot_files import KEY, PACKAGE, write_video
 
 
 def test_the_opencv_camera_plays_a_video_file_at_the_model_input(tmp_path) -> None:
-    cam = OpenCvCamera(str(_video(tmp_path / "v.avi", 12)), 320, 240, fps=200.0)
+    cam = OpenCvCamera(str(write_video(tmp_path / "v.avi", 12)), 320, 240, fps=200.0)
     assert isinstance(cam, Camera)
     frames = []
     deadline = time.monotonic() + 10
@@ -121,7 +102,7 @@ def test_the_config_names_the_bad_key(tmp_path) -> None:
 def test_agent_run_drives_a_video_file_camera_and_logs_the_run(tmp_path, capsys) -> None:
     from cropfollow_tools.cli import main
 
-    _video(tmp_path / "run.avi", 60, (320, 240))  # 3 s at 20 FPS
+    write_video(tmp_path / "run.avi", 60, (320, 240))  # 3 s at 20 FPS
     assert main(["agent", "run", "--config", str(_config(tmp_path)), "--duration", "1.5"]) == 0
     out = capsys.readouterr().out
     assert "dry run: the drive adapter commands nothing" in out
