@@ -10,12 +10,18 @@ Two clocks drive it (DESIGN.md, "The agent loop"):
   robot), so runs are deterministic and latency is modelled explicitly.
 - real time: ``run_realtime`` starts a perception thread (camera rate) and a control thread
   (estimator predict, safety, MPC at ``control_hz``; yaw-rate PID at ``pid_hz``) on the
-  hardware's clock.
+  hardware's clock. Sensor reads and inference run outside the agent's lock; the rest under
+  it (the run log has its own lock).
+
+Both clocks share one scheduling core: ``_read_capture`` (the primary sensor),
+``_observe_capture`` (safety's liveness and frozen-sensor digest), ``_perceive`` and
+``_control_slot`` (predict, safety and MPC when due, then the PID). The record types are in
+``robot_agent.records``; the robot process around the agent is ``robot_agent.robot``.
 
 A control step also runs at once when a perception result has just been fused, so a frame
 reaches the motors after its inference, not after the next 20 Hz slot (DESIGN.md's ≤ 50 ms
-frame-to-command budget). Either way the estimator predicts at the control rate with v from the wheel encoders and ω
-from the gyro (or, without an IMU, from the wheel-speed difference over the effective skid
+frame-to-command budget). Either way the estimator predicts at the control rate with v from
+the wheel encoders and ω from the gyro (or, without an IMU, from the wheel-speed difference over the effective skid
 track), fuses each perception result at its capture time, and the PID tracks ω = ρ·v.
 """
 
@@ -193,13 +199,14 @@ class Agent:
         self._frames += 1
         return obs
 
-    def _perceive_scan(self, scan: LidarScan) -> Observation | None:
+    def _scan_prior(self) -> RowPrior | None:
+        """The estimate the LiDAR row fit searches around, once the EKF is confident."""
         st = self.estimator.state
-        prior = (
-            RowPrior(st.heading_deg, st.d_left_m)
-            if st.initialised and st.covariance[0, 0] < 0.01
-            else None
-        )
+        if st.initialised and st.covariance[0, 0] < 0.01:
+            return RowPrior(st.heading_deg, st.d_left_m)
+        return None
+
+    def _perceive_scan(self, scan: LidarScan, prior: RowPrior | None) -> Observation | None:
         fit = fit_rows(scan, self.config.lane_width_m, self.config.lidar_forward_m, prior)
         if fit is None:
             return None
@@ -292,14 +299,22 @@ class Agent:
             return None if hw.lidar is None else hw.lidar.read()
         return hw.camera.read()
 
-    def _observe_capture(self, capture: CameraFrame | LidarScan) -> None:
-        """Tell safety the primary sensor is alive, with a digest that shows a frozen driver."""
-        digest = _scan_digest(capture) if isinstance(capture, LidarScan) else self._digest(capture)
-        self.safety.observe_frame(capture.stamp_s, digest)
-
-    def _perceive(self, capture: CameraFrame | LidarScan) -> Observation | None:
+    def _observe_capture(self, capture: CameraFrame | LidarScan) -> RowPrior | None:
+        """Tell safety the primary sensor is alive, with a digest that shows a frozen driver;
+        for a scan, return the row fit's prior (read here, under the lock in real time)."""
         if isinstance(capture, LidarScan):
-            return self._perceive_scan(capture)
+            self.safety.observe_frame(capture.stamp_s, _scan_digest(capture))
+            return self._scan_prior()
+        self.safety.observe_frame(capture.stamp_s, self._digest(capture))
+        return None
+
+    def _perceive(
+        self, capture: CameraFrame | LidarScan, prior: RowPrior | None
+    ) -> Observation | None:
+        """Perception on one capture; touches no estimator state (real time runs it outside
+        the lock)."""
+        if isinstance(capture, LidarScan):
+            return self._perceive_scan(capture, prior)
         return self._perceive_frame(capture)
 
     def _control_slot(self, now: float) -> None:
@@ -319,11 +334,10 @@ class Agent:
         now = self.hardware.clock.now()
         capture = self._read_capture()
         if capture is not None:
-            self._observe_capture(capture)
+            prior = self._observe_capture(capture)
             if not self._pending:  # one inference at a time
-                self._pending.append(
-                    (capture.stamp_s + self.config.perception_latency_s, self._perceive(capture))
-                )
+                due_s = capture.stamp_s + self.config.perception_latency_s
+                self._pending.append((due_s, self._perceive(capture, prior)))
         while self._pending and self._pending[0][0] <= now + 1e-9:
             _, obs = self._pending.popleft()
             if obs is not None:
@@ -369,8 +383,8 @@ class Agent:
                         time.sleep(0.002)
                         continue
                     with self._lock:
-                        self._observe_capture(capture)
-                    obs = self._perceive(capture)  # outside the lock: inference is the slow part
+                        prior = self._observe_capture(capture)
+                    obs = self._perceive(capture, prior)  # outside the lock: the slow part
                     if obs is not None:
                         with self._lock:
                             self._fuse(obs)

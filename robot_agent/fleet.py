@@ -1,7 +1,7 @@
 """The agent's side of the fleet: its state as messages in the outbox, commands as actions.
 
-``FleetReporter`` is called by whatever drives the agent (the robot's main loop, or the
-simulator's closed loop) once per control step: it samples telemetry at ``telemetry_hz`` and
+``FleetReporter`` is stepped by the robot process (``robot_agent.robot.fleet_step``, on a
+real robot and in the simulator's closed loop) once per control step: it samples telemetry at ``telemetry_hz`` and
 status at ``status_hz`` into the outbox, reports interventions and the end of a run, and
 turns commands from the server into what the loop must do next:
 
