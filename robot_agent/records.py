@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from cropfollow.messages import SafetyState
+from cropfollow.messages import SafetyState, System
 
 if TYPE_CHECKING:
     from robot_agent.estimator import EstimatorState
@@ -175,7 +175,7 @@ class RunMeta(LogRecord):
 
     model_config = ConfigDict(title="cropfollow.RunMeta")
     lane_width_m: float = Field(gt=0, description="the estimator's lane width W, m")
-    system: str = "cropfollow"
+    system: System = "cropfollow"
     use_imu: bool = True
     scenario: str | None = None  # the simulator's scenario name
     seed: int | None = None
