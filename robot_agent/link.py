@@ -130,6 +130,7 @@ class LinkClient:
         self.on_ack = on_ack  # called with each ack's up_to_seq (benchmarks time storage)
         self.acked_seq = 0
         self.connects = 0
+        self.failures = 0  # sessions that failed or dropped: tests and status read it
         self.last_error = ""
         self.commands_seen: set[str] = set()  # a resent command is acknowledged, not redone
         self._wake: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
@@ -149,8 +150,10 @@ class LinkClient:
                 await self._session(stop)
                 attempt = 0
             except (TimeoutError, OSError, ConnectionError) as exc:
+                self.failures += 1
                 self.last_error = f"{type(exc).__name__}: {exc}"
             except Exception as exc:  # websockets' ConnectionClosed, InvalidStatus, …
+                self.failures += 1
                 self.last_error = f"{type(exc).__name__}: {exc}"
                 status = getattr(getattr(exc, "response", None), "status_code", None)
                 if status in (401, 403):  # a refused handshake: retrying cannot help

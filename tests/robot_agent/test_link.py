@@ -13,6 +13,7 @@ import httpx
 from cropfollow.messages import Command, CommandAckBody, TelemetryBody
 from robot_agent.link import LinkClient, Outbox
 from tests.fleet import Fleet, LiveServer
+from tests.waiting import until
 
 
 class Running:
@@ -37,14 +38,6 @@ class Running:
         self.thread.join(10)
 
 
-def _until(condition, timeout_s: float = 15.0) -> None:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out")
-        time.sleep(0.02)
-
-
 def _stored(fleet: Fleet) -> list[int]:
     with fleet.db.read() as conn:
         return [r[0] for r in conn.execute("SELECT seq FROM telemetry ORDER BY seq")]
@@ -57,14 +50,16 @@ def test_outbox_survives_a_server_restart_exactly_once(fleet: Fleet, tmp_path: P
         port = server.port
         client = LinkClient(server.ws, fleet.robot_id, fleet.robot_key, outbox, batch_size=50)
         with Running(client):
-            _until(lambda: outbox.depth() == 0)
+            until(lambda: outbox.depth() == 0)
             assert _stored(fleet) == list(range(1, 301))
             server.__exit__(None, None, None)  # the server goes away mid-stream
+            failed = client.failures
             outbox.put_many([TelemetryBody(distance_along_row_m=1.0) for _ in range(200)])
-            time.sleep(0.3)
+            # a connection attempt after the put has failed: nothing was dropped meanwhile
+            until(lambda: client.failures > failed, what="a failed reconnect")
             assert outbox.depth() == 200  # kept on the robot until acknowledged
             with LiveServer(fleet.settings, port=port):
-                _until(lambda: outbox.depth() == 0)
+                until(lambda: outbox.depth() == 0)
         assert client.connects >= 2
     assert _stored(fleet) == list(range(1, 501))
     outbox.close()
@@ -83,16 +78,16 @@ def test_commands_reach_the_handler_and_acks_reach_operators(fleet: Fleet, tmp_p
         outbox = Outbox(tmp_path / "outbox.db")
         client = LinkClient(server.ws, fleet.robot_id, fleet.robot_key, outbox, on_command=handle)
         with Running(client):
-            _until(lambda: client.connects == 1)
+            until(lambda: client.connects == 1)
             t0 = time.monotonic()
             cmd = httpx.post(
                 f"{server.http}/api/v1/robots/{fleet.robot_id}/estop",
                 headers=fleet.auth("agronomist"),
             ).json()
-            _until(lambda: bool(seen))
+            until(lambda: bool(seen))
             latency_s = time.monotonic() - t0
             url = f"{server.http}/api/v1/commands/{cmd['id']}"
-            _until(lambda: httpx.get(url, headers=fleet.auth("viewer")).json()["state"] == "done")
+            until(lambda: httpx.get(url, headers=fleet.auth("viewer")).json()["state"] == "done")
         assert seen[0].name == "estop" and latency_s < 5.0
         got = httpx.get(url, headers=fleet.auth("viewer")).json()
         assert got["detail"] == "paused"

@@ -4,7 +4,6 @@ telemetry, interventions and end arrive, and an e-stop from the tablet ends a ru
 from __future__ import annotations
 
 import threading
-import time
 from pathlib import Path
 
 import httpx
@@ -12,17 +11,9 @@ import pytest
 
 from sim.fleet_robot import SimRobotSpec, model_version, serve
 from tests.fleet import Fleet, LiveServer
+from tests.waiting import until
 
-
-def _until(check, timeout_s: float = 60.0):  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = check()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out")
-        time.sleep(0.05)
+RUN_S = 60.0  # a simulated robot connects, drives an 8 m row and reports it well within this
 
 
 @pytest.fixture
@@ -43,13 +34,14 @@ def test_a_run_started_from_the_tablet_is_driven_and_reported(
     fleet: Fleet, robot: LiveServer
 ) -> None:
     api, agro, viewer = f"{robot.http}/api/v1", fleet.auth("agronomist"), fleet.auth("viewer")
-    me = _until(
+    me = until(
         lambda: (
             (r := httpx.get(f"{api}/robots/{fleet.robot_id}", headers=viewer).json())[
                 "model_version"
             ]
             and r
-        )
+        ),
+        timeout_s=RUN_S,
     )
     shipped = model_version(SimRobotSpec("http://x", 1, "k", Path("unused")))
     assert shipped.endswith("+noise-model")
@@ -62,10 +54,11 @@ def test_a_run_started_from_the_tablet_is_driven_and_reported(
         headers=agro,
         json={"field_id": field["id"], "row": "7", "speed_mps": 0.8, "growth_stage": "early"},
     ).json()
-    done = _until(
+    done = until(
         lambda: (
             (r := httpx.get(f"{api}/runs/{run['id']}", headers=viewer).json())["end_reason"] and r
-        )
+        ),
+        timeout_s=RUN_S,
     )
     assert done["end_reason"] == "completed" and done["distance_m"] == pytest.approx(8.0, abs=0.3)
     assert done["model_version"] == shipped
@@ -81,8 +74,9 @@ def test_a_run_started_from_the_tablet_is_driven_and_reported(
 
 def test_an_estop_from_the_tablet_ends_the_run(fleet: Fleet, robot: LiveServer) -> None:
     api, agro, viewer = f"{robot.http}/api/v1", fleet.auth("agronomist"), fleet.auth("viewer")
-    _until(
-        lambda: httpx.get(f"{api}/robots/{fleet.robot_id}", headers=viewer).json()["model_version"]
+    until(
+        lambda: httpx.get(f"{api}/robots/{fleet.robot_id}", headers=viewer).json()["model_version"],
+        timeout_s=RUN_S,
     )
     field = httpx.post(
         f"{api}/fields", headers=agro, json={"name": "f", "crop": "corn", "row_spacing_m": 0.76}
@@ -92,25 +86,28 @@ def test_an_estop_from_the_tablet_ends_the_run(fleet: Fleet, robot: LiveServer) 
         headers=agro,
         json={"field_id": field["id"], "row": "1", "speed_mps": 0.2, "growth_stage": "late"},
     ).json()
-    _until(
+    until(
         lambda: (
             httpx.get(
                 f"{api}/robots/{fleet.robot_id}/telemetry?run_id={run['id']}", headers=viewer
             ).json()["total"]
             > 0
-        )
+        ),
+        timeout_s=RUN_S,
     )
     httpx.post(f"{api}/robots/{fleet.robot_id}/estop", headers=agro)
-    done = _until(
+    done = until(
         lambda: (
             (r := httpx.get(f"{api}/runs/{run['id']}", headers=viewer).json())["end_reason"] and r
-        )
+        ),
+        timeout_s=RUN_S,
     )
     assert done["end_reason"] == "estop" and done["distance_m"] < 8.0
-    robot_now = _until(
+    robot_now = until(
         lambda: (
             (r := httpx.get(f"{api}/robots/{fleet.robot_id}", headers=viewer).json())["estop"] and r
-        )
+        ),
+        timeout_s=RUN_S,
     )
     assert robot_now["mode"] == "estop"
     refused = httpx.post(
