@@ -105,6 +105,7 @@ class LoopResult:
     completed: bool
     metrics: dict[str, Any] = field(default_factory=dict)
     end_reason: str = ""  # completed, stopped, estop (a fleet command), fault (time limit)
+    field_seeds: list[int] = field(default_factory=list)  # each row's field, in driving order
 
 
 def _oracle(world: SimWorld):  # type: ignore[no-untyped-def]
@@ -180,10 +181,12 @@ def run_loop(spec: LoopSpec, fleet: FleetReporter | None = None) -> LoopResult:
     control_ms: list[float] = []
     updates: dict[str, int] = {}
     done_m, sim_t, row = 0.0, 0.0, 0
+    field_seeds: list[int] = []
     rng = np.random.default_rng([spec.seed, 17])
     try:
         while done_m < spec.distance_m - 1e-6 and sim_t < time_limit:
             sc = _scenario_for(spec, row)
+            field_seeds.append(sc.seed)
             world = SimWorld(
                 sc,
                 render_frames=spec.system == "cropfollow" and spec.perception == "model",
@@ -307,6 +310,7 @@ def run_loop(spec: LoopSpec, fleet: FleetReporter | None = None) -> LoopResult:
         time.perf_counter() - wall0,
         done_m >= spec.distance_m - 1e-6,
         end_reason=end_reason or ("completed" if done_m >= spec.distance_m - 1e-6 else "fault"),
+        field_seeds=field_seeds,
     )
     result.metrics = loop_metrics(result)
     return result
@@ -331,6 +335,7 @@ def loop_metrics(r: LoopResult) -> dict[str, Any]:
         "fps": r.spec.fps or r.spec.scenario.camera.fps,
         "speed_mps": r.spec.speed_mps or r.spec.scenario.robot.speed_mps,
         "seed": r.spec.seed,
+        "field_seeds": r.field_seeds,  # paired comparisons drive the same fields
         "distance_m": r.distance_m,
         "completed": r.completed,
         "interventions": n,

@@ -73,6 +73,8 @@ class Cell:
             "m_per_intervention": per.point_or_inf_m(),
             "m_per_intervention_95": list(per.interval_or_inf_m()),
             "causes": causes,
+            # the fields its runs drove: the same for every system of a paired study
+            "fields": sorted({f for r in self.runs for f in r["field_seeds"]}),
             "cross_track_rmse_m": rmse,
             "completed": all(r["completed"] for r in self.runs),
         }

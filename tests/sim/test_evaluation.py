@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from sim.closed_loop import LoopSpec, run_loop
 from sim.evaluation import EvalConfig, run_eval
 from sim.scenario import scenario_from_dict
 
@@ -21,6 +22,12 @@ def test_eval_tables_pair_systems_on_the_same_fields(tmp_path) -> None:
         ("cropfollow", "with"),
         ("cropfollow", "without"),
     }
+    # paired: every system drove the very same fields (one 8 m row each at 4 m a run) ...
+    fields = {tuple(c["fields"]) for c in cells}
+    assert len(fields) == 1 and len(next(iter(fields))) == 1
+    # ... and another seed is another field, so the pairing is not a constant
+    other = run_loop(LoopSpec(sc, distance_m=1.0, seed=1))
+    assert tuple(other.field_seeds) not in fields
     for c in cells:
         lo, hi = c["m_per_intervention_95"]
         assert lo <= c["m_per_intervention"] <= hi
