@@ -1,8 +1,10 @@
-"""The fleet server for tests: a real server on a real SQLite file per test, with one user of
-each role and two robots; helpers that make real model packages; a live server process."""
+"""The fleet server for tests: a real server on a real SQLite file per test (a copy of one
+made per session), with one user of each role and two robots; helpers that make real model packages; a live server process."""
 
 from __future__ import annotations
 
+import contextlib
+import sqlite3
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,9 +49,19 @@ def make_settings(tmp_path: Path, **extra: object) -> Settings:
     return Settings(db=tmp_path / "fleet.db", secret=SECRET, trusted_keys=[public], **extra)  # type: ignore[arg-type]
 
 
-@pytest.fixture
-def fleet(tmp_path: Path) -> Iterator[Fleet]:
-    settings = make_settings(tmp_path)
+@dataclass(frozen=True)
+class FleetTemplate:
+    """A database with one user of each role, two robots and live tokens, made once per
+    session: argon2 costs about 0.3 s a hash here, and every fleet test needs six."""
+
+    db: Path
+    tokens: dict[str, str]
+    robots: tuple[tuple[int, str], tuple[int, str]]  # (id, key) of r1 and r2
+
+
+@pytest.fixture(scope="session")
+def fleet_template(tmp_path_factory: pytest.TempPathFactory) -> FleetTemplate:
+    settings = make_settings(tmp_path_factory.mktemp("fleet-template"))
     app = create_app(settings)
     with TestClient(app) as client:
         db: Database = app.state.db
@@ -59,17 +71,32 @@ def fleet(tmp_path: Path) -> Iterator[Fleet]:
             robot, key = create_robot(conn, "r1", SECRET)
             other, other_key = create_robot(conn, "r2", SECRET)
         tokens = {}
-        for role in ("admin", "agronomist", "viewer"):
+        for role in ("admin", "agronomist", "viewer"):  # through the real login route
             r = client.post("/api/v1/auth/token", data={"username": role, "password": PASSWORD})
             assert r.status_code == 200, r.text
             tokens[role] = r.json()["access_token"]
+    return FleetTemplate(settings.db, tokens, ((robot["id"], key), (other["id"], other_key)))
+
+
+@pytest.fixture
+def fleet(tmp_path: Path, fleet_template: FleetTemplate) -> Iterator[Fleet]:
+    """A fresh copy of the template database behind a real app: each test's own rows."""
+    settings = make_settings(tmp_path)
+    with (
+        contextlib.closing(sqlite3.connect(fleet_template.db)) as src,
+        contextlib.closing(sqlite3.connect(settings.db)) as dst,
+    ):
+        src.backup(dst)  # reads the template's WAL too: a consistent snapshot
+    app = create_app(settings)
+    (robot_id, key), (other_id, other_key) = fleet_template.robots
+    with TestClient(app) as client:
         yield Fleet(
             client,
             settings,
-            tokens,
-            robot["id"],
+            dict(fleet_template.tokens),
+            robot_id,
             key,
-            other["id"],
+            other_id,
             other_key,
             tmp_path / "keys" / "signing.key",
         )
