@@ -6,16 +6,21 @@ The stream is left out (an accepted stream stays open; test_stream reads it)."""
 
 from __future__ import annotations
 
+import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import response_schema_conformance
 
 from tests.fleet import Fleet
 
-EXAMPLES = 10  # per operation; ~40 operations, a few seconds each
+# Cases per operation (~40 operations): a quick pass in `make test`, a deeper one in `make bench`.
+QUICK_EXAMPLES, DEEP_EXAMPLES = 5, 40
 
 
-def test_no_server_errors(fleet: Fleet) -> None:
+@pytest.mark.parametrize(
+    "examples", [QUICK_EXAMPLES, pytest.param(DEEP_EXAMPLES, marks=pytest.mark.slow)]
+)
+def test_no_server_errors(fleet: Fleet, examples: int) -> None:
     schema = schemathesis.openapi.from_asgi("/openapi.json", fleet.client.app)
     checked, answered, errors = 0, 0, []
     for result in schema.get_all_operations():
@@ -25,7 +30,7 @@ def test_no_server_errors(fleet: Fleet) -> None:
 
         @given(case=op.as_strategy())
         @settings(
-            max_examples=EXAMPLES,
+            max_examples=examples,
             deadline=None,
             derandomize=True,
             database=None,
@@ -45,5 +50,6 @@ def test_no_server_errors(fleet: Fleet) -> None:
 
         run()
         checked += 1
-    assert checked >= 35 and answered >= 50  # enough 2xx answers to check their schemas
+    # enough 2xx answers to check their schemas
+    assert checked >= 35 and answered >= 5 * examples
     assert not errors, "\n".join(errors[:20])

@@ -78,6 +78,7 @@ def test_same_seed_same_weights(tiny_data, seeded_run, tmp_path) -> None:
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow  # two torch processes start and train: ~20 s on two cores
 def test_torchrun_ddp_with_two_cpu_processes(tiny_data, tmp_path) -> None:
     out = tmp_path / "ddp"
     cmd = [

@@ -10,6 +10,7 @@ from training.model import ModelConfig
 TINY = ModelConfig("combined", 32, 24, sigma=True)
 
 
+@pytest.mark.slow  # builds and times two precisions: ~10 s on two cores
 def test_bench_train_returns_both_precisions_and_their_ratio() -> None:
     r = bench_train(TINY, batch_size=4, steps=1, repeats=2)
     assert set(r.per_image) == {"fp32", "bf16"}
