@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from cropfollow_tools.local_server import LocalServer, request_json
+from robot_agent.estimator import LANE_WIDTH_M
 from sim.fleet_robot import SimRobotSpec, serve
 
 ADMIN = "demo-admin"
@@ -68,7 +69,9 @@ def fleet_demo(
         def get(path: str) -> Any:
             return request_json(f"{api}{path}", None, auth)
 
-        field = post("/fields", {"name": "demo-north", "crop": "corn", "row_spacing_m": 0.76})
+        field = post(
+            "/fields", {"name": "demo-north", "crop": "corn", "row_spacing_m": LANE_WIDTH_M}
+        )
         ids = []
         for i in range(robots):
             r = post("/robots", {"name": f"sim-rover-{i + 1}"})
