@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from cropfollow.modelpack import load_public_key, open_package
+from cropfollow.modelpack import PACKAGE_SUFFIX, load_public_key, open_package
 from cropfollow.preprocess import InputSpec
 from training.data import FrameSet, LabelRow, load_frames, read_labels, to_input
 
@@ -57,7 +57,7 @@ class Predictor:
     def __init__(self, source: Path, keys: list[Path] | None = None) -> None:
         self.source = source
         self.validation_runs: list[str] = []
-        if source.suffix == ".cfpkg":
+        if source.suffix == PACKAGE_SUFFIX:
             from training.export import run_onnx, session
 
             package = open_package(source, [load_public_key(k) for k in keys or []])

@@ -20,6 +20,7 @@ from app.schemas.models import (
     ModelUploaded,
 )
 from app.services import registry
+from cropfollow.modelpack import PACKAGE_SUFFIX
 
 router = APIRouter(tags=["models"])
 
@@ -120,7 +121,7 @@ def download_model(version: str, db: Db, who: Anyone, settings: Config) -> FileR
     return FileResponse(
         path,
         media_type="application/octet-stream",
-        filename=f"cropfollow-{version}.cfpkg",
+        filename=f"cropfollow-{version}{PACKAGE_SUFFIX}",
         headers={"ETag": f'"{row["sha256"]}"'},
     )
 

@@ -13,6 +13,7 @@ import numpy as np
 from app.db import now_utc
 from app.schemas.models import Alias, AliasMoved
 from cropfollow.modelpack import (
+    PACKAGE_SUFFIX,
     Package,
     PackageError,
     check_network,
@@ -83,7 +84,7 @@ def store(
             status=409,
         )
     models_dir.mkdir(parents=True, exist_ok=True)
-    path = models_dir / f"{digest}.cfpkg"
+    path = models_dir / f"{digest}{PACKAGE_SUFFIX}"
     tmp = path.with_suffix(".part")
     tmp.write_bytes(data)
     os.replace(tmp, path)  # atomic: a reader never sees half a package
