@@ -123,6 +123,13 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--rate", type=float, default=6000.0, help="messages/s offered (default 6000)")
     p.add_argument("--seconds", type=float, default=20.0, help="producing time (default 20)")
     p.add_argument("--no-restart", action="store_true", help="do not restart the server")
+    p.add_argument(
+        "--login-flood",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N parallel wrong-password login loops for one user beside the load (default 0)",
+    )
     p.add_argument("--json", type=Path, metavar="OUT.json", help="also write the figures here")
     p.set_defaults(handler=_cmd_bench_ingest)
     p = bench_sub.add_parser(
@@ -209,7 +216,9 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
 def _cmd_bench_ingest(args: argparse.Namespace) -> int:
     from cropfollow_tools.bench.ingest import bench_ingest
 
-    result = bench_ingest(args.robots, args.rate, args.seconds, not args.no_restart)
+    result = bench_ingest(
+        args.robots, args.rate, args.seconds, not args.no_restart, args.login_flood
+    )
     _print(result.lines())
     if args.json:
         args.json.write_text(json.dumps(result.to_json(), indent=2) + "\n")

@@ -10,7 +10,9 @@ robot's sequence numbers 1..N exactly once.
 Reported: acked messages/s per second of the run (median, min, max; restart included),
 latency from a message entering the outbox to its ack (the ack follows the commit, so this
 is latency to storage) as p50/p95/p99, and the loss / duplicate counts read from the
-database file.
+database file. With ``login_flood`` N, N anonymous clients meanwhile loop wrong-password
+logins for the bench's admin (what a hostile client on the farm network can do), and the
+e-stop latency shows whether password hashing delays the e-stop path.
 """
 
 from __future__ import annotations
@@ -22,7 +24,9 @@ import sqlite3
 import tempfile
 import threading
 import time
+import urllib.error
 import urllib.request
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,6 +77,22 @@ def _tablet(url: str, token: str, stop: threading.Event, counts: dict[str, int])
                         return
         except OSError:
             time.sleep(0.2)
+
+
+def _login_flood(base: str, user: str, stop: threading.Event, answers: Counter[int]) -> None:
+    """One anonymous client logging in as ``user`` with a wrong password, as fast as answered."""
+    body = f"username={user}&password=not-the-password-{threading.get_ident()}".encode()
+    while not stop.is_set():
+        try:
+            urllib.request.urlopen(urllib.request.Request(f"{base}/auth/token", body), timeout=30)
+            answers[200] += 1
+        except urllib.error.HTTPError as exc:
+            answers[exc.code] += 1
+            if exc.code == 429:  # refused at once: wait as told, as a well-behaved client would
+                stop.wait(min(float(exc.headers.get("Retry-After") or 1), 0.05))
+        except OSError:
+            answers[0] += 1
+            stop.wait(0.05)
 
 
 def _check_storage(db: Path, loads: list[RobotLoad]) -> dict[str, int]:
@@ -222,6 +242,8 @@ class IngestRun:
     latency_ms_p95: float
     latency_ms_p99: float
     tablet_events: int
+    login_flood: int  # parallel wrong-password login loops beside the load
+    login_answers: dict[str, int]  # HTTP status → how many the flood got ("0": no answer)
     estops: int
     estop_ms_p50: float | None  # tablet POST → the robot's command handler
     estop_ms_p99: float | None
@@ -259,6 +281,12 @@ class IngestRun:
             f"{self.duplicates} duplicated; {int(self.reconnects)} reconnects; "
             f"tablet stream saw {self.tablet_events} events",
         ]
+        if self.login_flood:
+            got = ", ".join(f"{n} × {code}" for code, n in sorted(self.login_answers.items()))
+            lines.append(
+                f"login flood: {self.login_flood} parallel wrong-password logins for one user "
+                f"beside the load; answers {got or 'none'}"
+            )
         if self.estops:
             lines.append(
                 f"e-stop, tablet POST → robot's handler, under this load: {self.estops} presses, "
@@ -289,17 +317,24 @@ class IngestBench:
 
 
 def bench_ingest(
-    robots: int = 20, rate: float = 6000.0, seconds: float = 20.0, restart: bool = True
+    robots: int = 20,
+    rate: float = 6000.0,
+    seconds: float = 20.0,
+    restart: bool = True,
+    login_flood: int = 0,
 ) -> IngestBench:
     """A steady run (throughput and latency), then, with ``restart``, the same load with the
-    server killed halfway (the exactly-once counts; its latency includes the outage)."""
-    if robots < 1 or rate <= 0 or seconds <= 0:
-        raise ValueError("--robots must be at least 1, --rate and --seconds positive")
-    steady = _once(robots, rate, seconds, False)
-    return IngestBench(steady, _once(robots, rate, seconds, True) if restart else None)
+    server killed halfway (the exactly-once counts; its latency includes the outage).
+    ``login_flood`` parallel wrong-password login loops run beside the load in both."""
+    if robots < 1 or rate <= 0 or seconds <= 0 or login_flood < 0:
+        raise ValueError(
+            "--robots must be at least 1, --rate and --seconds positive, --login-flood ≥ 0"
+        )
+    steady = _once(robots, rate, seconds, False, login_flood)
+    return IngestBench(steady, _once(robots, rate, seconds, True, login_flood) if restart else None)
 
 
-def _once(robots: int, rate: float, seconds: float, restart: bool) -> IngestRun:
+def _once(robots: int, rate: float, seconds: float, restart: bool, flood: int) -> IngestRun:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         server = LocalServer(root / "fleet.db")
@@ -332,6 +367,15 @@ def _once(robots: int, rate: float, seconds: float, restart: bool) -> IngestRun:
             ),
         )
         reader.start()
+        answers: Counter[int] = Counter()
+        flooders = [
+            threading.Thread(
+                target=_login_flood, daemon=True, args=(base, "bench-admin", stop_tablet, answers)
+            )
+            for _ in range(flood)
+        ]
+        for t in flooders:
+            t.start()
         estop_ms: list[float] = []
         try:
             run = asyncio.run(
@@ -348,6 +392,8 @@ def _once(robots: int, rate: float, seconds: float, restart: bool) -> IngestRun:
             )
         finally:
             stop_tablet.set()
+            for t in flooders:
+                t.join(timeout=35)
             server.stop()
         storage = _check_storage(server.db, loads)
         for ld in loads:
@@ -373,6 +419,8 @@ def _once(robots: int, rate: float, seconds: float, restart: bool) -> IngestRun:
         latency_ms_p95=float(np.percentile(lat_ms, 95)),
         latency_ms_p99=float(np.percentile(lat_ms, 99)),
         tablet_events=tablet["events"],
+        login_flood=flood,
+        login_answers={str(code): n for code, n in sorted(answers.items())},
         estops=len(estop_ms),
         estop_ms_p50=float(np.percentile(estop_ms, 50)) if estop_ms else None,
         estop_ms_p99=float(np.percentile(estop_ms, 99)) if estop_ms else None,
