@@ -53,8 +53,14 @@ def new_robot_key(robot_id: int) -> str:
     return f"{ROBOT_KEY_PREFIX}{robot_id}_{secrets.token_urlsafe(32)}"
 
 
+ROBOT_ID_MAX_DIGITS = 18  # below 2^63 - 1, SQLite's largest INTEGER (sqlite.org/datatype3.html)
+
+
 def robot_id_of_key(key: str) -> int | None:
     if not key.startswith(ROBOT_KEY_PREFIX):
         return None
     head, _, rest = key[len(ROBOT_KEY_PREFIX) :].partition("_")
-    return int(head) if head.isdigit() and rest else None
+    # ASCII digits only ("²".isdigit() is true but int("²") fails), and few enough for
+    # SQLite's 64-bit INTEGER: any other key is simply not a robot key (401, never 500)
+    ok = head.isascii() and head.isdigit() and len(head) <= ROBOT_ID_MAX_DIGITS and rest
+    return int(head) if ok else None

@@ -132,15 +132,31 @@ class Envelope(_Wire):
     body: Body
 
 
+# An outbox's id: random, made with the robot's outbox file (robot_agent.link.Outbox), so a
+# new outbox (a reflash, a new SD card) is a new sequence on the server rather than a run of
+# duplicates of the old one's numbers. Absent: the robot's legacy outbox (older agents).
+OUTBOX_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"
+OutboxId = Annotated[
+    str,
+    Field(
+        pattern=OUTBOX_ID_PATTERN,
+        description="the sending outbox's id: sequence numbers are counted per outbox",
+    ),
+]
+
+
 class Hello(_Wire):
     type: Literal["hello"] = "hello"
     protocol: int
     agent_version: str = ""
+    outbox_id: OutboxId | None = None  # added in protocol 1: absent means the legacy outbox
 
 
 class Batch(_Wire):
     type: Literal["batch"] = "batch"
     messages: list[Envelope] = Field(min_length=1, max_length=MAX_BATCH)
+    # over HTTP, the outbox the messages come from; on a link, the hello's (or the same)
+    outbox_id: OutboxId | None = None
 
 
 class Welcome(_Wire):
@@ -148,7 +164,8 @@ class Welcome(_Wire):
     protocol: int = PROTOCOL
     robot_id: int
     stored_seq: int = Field(
-        description="every message of this robot up to this sequence number is stored"
+        description="every message of this robot's outbox (the hello's outbox_id) up to this "
+        "sequence number is stored"
     )
 
 

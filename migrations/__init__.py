@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from sqlite_utils.migrations import Migrations
 
-from migrations import m0001_core, m0002_link, m0003_models
+from migrations import m0001_core, m0002_link, m0003_models, m0004_people, m0005_outboxes
 
 SET_NAME = "cropfollow"
-MODULES = (m0001_core, m0002_link, m0003_models)
+MODULES = (m0001_core, m0002_link, m0003_models, m0004_people, m0005_outboxes)
 
 
 def migrations() -> Migrations:

@@ -1,23 +1,48 @@
 """The robot link: a WebSocket per robot (status and telemetry up, commands down) and an
-HTTP batch endpoint for a backlog after a long outage. Frames are ``cropfollow.messages``."""
+HTTP batch endpoint for a backlog after a long outage. Frames are ``cropfollow.messages``.
+
+A link lives only as long as its key: a new key or a disabled robot closes it at once
+(``Links.revoke``, called by the robots routes; 4401 / 4403), every batch re-checks the key
+in the transaction that stores it, and an idle link re-reads it every ``RECHECK_S``."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import Callable, Coroutine
 from datetime import UTC, datetime
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
+from fastapi.routing import APIRoute
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
+from app.config import Settings
 from app.db import Database
-from app.deps import Robot, authenticate
+from app.deps import Principal, Robot, authenticate, robot_only
 from app.schemas.stream import RobotLinkEvent
+from app.security import keyed_hash
 from app.services import commands
-from app.services.ingest import IngestResult, ingest, touch
+from app.services.ingest import (
+    LEGACY_OUTBOX,
+    IngestResult,
+    RevokedError,
+    Sender,
+    ingest,
+    touch,
+)
+from app.services.links import (
+    CLOSE_BAD_HELLO,
+    CLOSE_FORBIDDEN,
+    CLOSE_UNAUTHORISED,
+    RECHECK_S,
+    Closing,
+    LiveLink,
+)
+from app.services.robots import revoked
 from cropfollow.messages import (
+    MAX_FRAME_BYTES,
     PROTOCOL,
     Ack,
     Batch,
@@ -30,10 +55,17 @@ from cropfollow.messages import (
 
 router = APIRouter(tags=["link"])
 HELLO_TIMEOUT_S = 10.0
-CLOSE_UNAUTHORISED = 4401  # WebSocket application close codes: 4000 + the HTTP status
-CLOSE_FORBIDDEN = 4403
-CLOSE_BAD_HELLO = 4400
-CLOSE_REPLACED = 4409
+# The backlog endpoint takes what one WebSocket frame may hold (MAX_BATCH envelopes, see
+# messages.MAX_FRAME_BYTES): a larger body is refused with 413 before it is read.
+MAX_BATCH_BODY_BYTES = MAX_FRAME_BYTES
+MAX_ERROR_CHARS = 2000  # an error frame's message: the first validation errors, not all
+
+
+def bearer(authorization: str | None) -> str | None:
+    """The credential of an ``Authorization: Bearer …`` header, if there is one."""
+    if authorization and authorization[:7].lower() == "bearer ":
+        return authorization[7:]
+    return None
 
 
 def _publish(app: Any, result: IngestResult) -> None:
@@ -43,11 +75,15 @@ def _publish(app: Any, result: IngestResult) -> None:
         app.state.links.wake(rid)
 
 
-def _due_commands(db: Database, robot_id: int, resend: bool) -> list[Command]:
+def _due_commands(db: Database, sender: Sender, resend: bool) -> list[Command] | Closing:
     """Commands to send now, read without the write lock (an e-stop must not queue behind a
     telemetry batch); they are marked sent after sending, so one sent just before a crash is
-    sent again (the robot dedupes by id)."""
+    sent again (the robot dedupes by id). The key is re-read first: a revoked link gets a
+    Closing, not commands."""
     with db.read() as conn:
+        closing = revoked(conn, sender.robot_id, sender.key_hash)
+        if closing is not None:
+            return closing
         return [
             Command(
                 id=c.id,
@@ -55,7 +91,7 @@ def _due_commands(db: Database, robot_id: int, resend: bool) -> list[Command]:
                 args=c.args.model_dump(),
                 issued_utc=datetime.fromisoformat(c.created_utc).astimezone(UTC),
             )
-            for c in commands.to_send(conn, robot_id, resend)
+            for c in commands.to_send(conn, sender.robot_id, resend)
         ]
 
 
@@ -65,24 +101,96 @@ def _mark_sent(db: Database, ids: list[str]) -> None:
             commands.set_state(conn, cid, "sent")
 
 
-@router.post("/robots/{robot_id}/batch")
-def batch(robot_id: int, body: Batch, request: Request, who: Robot) -> Ack:
-    """Store a batch of envelopes (a backlog); same dedupe and ack as the WebSocket."""
+def _robot_of(db: Database, settings: Settings, credential: str | None, robot_id: int) -> Principal:
+    """The robot the credential is, if it is ``robot_id``; 401 / 403 as the route's own
+    dependency answers."""
+    who = robot_only(authenticate(db, settings, credential))
     if who.id != robot_id:
         raise HTTPException(403, f"this key belongs to robot {who.id}, not {robot_id}")
-    result = ingest(request.app.state.db, robot_id, body.messages)
+    return who
+
+
+class CredentialsFirstRoute(APIRoute):
+    """A route whose robot key is checked before FastAPI reads and parses the body, so an
+    anonymous client cannot make the server read megabytes before its 401 (the body's size
+    is capped by the route's ``max_body_size``, refused with 413 when it declares more)."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def credentials_first(request: Request) -> Response:
+            state = request.app.state
+            robot_id = request.path_params.get("robot_id")
+            credential = bearer(request.headers.get("authorization"))
+            try:
+                rid = int(robot_id)
+            except (TypeError, ValueError):
+                return await handler(request)  # FastAPI answers the bad path with its 422
+            await run_in_threadpool(_robot_of, state.db, state.settings, credential, rid)
+            return await handler(request)
+
+        return credentials_first
+
+
+def batch(robot_id: int, body: Batch, request: Request, who: Robot) -> Ack:
+    """Store a batch of envelopes (a backlog); same dedupe and ack as the WebSocket.
+
+    The key is checked before the body is read; a body over the frame limit is refused
+    with 413. ``outbox_id`` names the outbox the sequence numbers belong to (as the link's
+    hello does); without it they are the robot's legacy outbox's."""
+    if who.id != robot_id:
+        raise HTTPException(403, f"this key belongs to robot {who.id}, not {robot_id}")
+    credential = bearer(request.headers.get("authorization")) or ""
+    sender = Sender(
+        robot_id,
+        keyed_hash(request.app.state.settings.secret, credential),
+        body.outbox_id or LEGACY_OUTBOX,
+    )
+    try:
+        result = ingest(request.app.state.db, sender, body.messages)
+    except RevokedError as exc:
+        raise HTTPException(
+            401, f"nothing stored: {exc}", headers={"WWW-Authenticate": "Bearer"}
+        ) from exc
     _publish(request.app, result)
     return Ack(up_to_seq=result.up_to_seq, stored=result.stored, duplicates=result.duplicates)
+
+
+router.add_api_route(
+    "/robots/{robot_id}/batch",
+    batch,
+    methods=["POST"],
+    route_class_override=CredentialsFirstRoute,
+    max_body_size=MAX_BATCH_BODY_BYTES,
+)
+
+
+async def _receive_text(ws: WebSocket) -> str | None:
+    """The next text frame; None for a binary frame (which this protocol does not use);
+    WebSocketDisconnect when the robot has gone."""
+    message = await ws.receive()
+    if message["type"] == "websocket.disconnect":
+        raise WebSocketDisconnect(message.get("code", 1000), message.get("reason"))
+    text = message.get("text")
+    return text if text is not None else None
+
+
+BINARY_REFUSED = (
+    "frame refused, nothing stored: a binary frame; send each frame as JSON in a text frame "
+    "(cropfollow.messages)"
+)
 
 
 @router.websocket("/robots/{robot_id}/link")
 async def link(ws: WebSocket, robot_id: int) -> None:
     app = ws.app
     db: Database = app.state.db
-    header = ws.headers.get("authorization", "")
-    credential = header[7:] if header.lower().startswith("bearer ") else ws.query_params.get("key")
+    settings: Settings = app.state.settings
+    # the header is preferred; ?key= is kept for clients that cannot set one (log lines
+    # mask it: app.redaction)
+    credential = bearer(ws.headers.get("authorization")) or ws.query_params.get("key")
     try:
-        who = await run_in_threadpool(authenticate, db, app.state.settings, credential)
+        who = await run_in_threadpool(authenticate, db, settings, credential)
     except HTTPException as exc:
         await ws.close(CLOSE_UNAUTHORISED, str(exc.detail)[:120])
         return
@@ -92,13 +200,22 @@ async def link(ws: WebSocket, robot_id: int) -> None:
     await ws.accept()
     adapter = up_adapter()
     send_lock = asyncio.Lock()
+    live: LiveLink | None = None
 
     async def send(frame: Any) -> None:
         async with send_lock:
+            if live is not None and live.closing is not None:
+                return  # revoked or replaced: nothing more goes down this link
             await ws.send_text(frame.model_dump_json())
 
+    async def close(closing: Closing) -> None:
+        with contextlib.suppress(Exception):
+            async with send_lock:
+                await ws.close(closing.code, closing.reason)
+
     try:
-        hello = adapter.validate_json(await asyncio.wait_for(ws.receive_text(), HELLO_TIMEOUT_S))
+        text = await asyncio.wait_for(_receive_text(ws), HELLO_TIMEOUT_S)
+        hello = adapter.validate_json(text if text is not None else "binary frame")
     except (TimeoutError, ValidationError, WebSocketDisconnect) as exc:
         with contextlib.suppress(Exception):
             await send(LinkError(message=f"expected a hello frame first: {exc}"[:500]))
@@ -110,36 +227,69 @@ async def link(ws: WebSocket, robot_id: int) -> None:
         )
         await ws.close(CLOSE_BAD_HELLO)
         return
+    sender = Sender(
+        robot_id, keyed_hash(settings.secret, credential or ""), hello.outbox_id or LEGACY_OUTBOX
+    )
     live = app.state.links.attach(robot_id)
-    stored = await run_in_threadpool(touch, db, robot_id)
+    try:
+        stored = await run_in_threadpool(touch, db, sender)
+    except RevokedError as exc:  # revoked between the handshake and the hello
+        app.state.links.detach(live)
+        await close(exc.closing)
+        return
     await send(Welcome(robot_id=robot_id, stored_seq=stored))
     app.state.broker.publish("fleet", RobotLinkEvent(robot_id=robot_id, link="online"))
 
     async def downlink() -> None:
+        assert live is not None
         resend = True  # a new link: what the last one sent may never have arrived
-        while not live.replaced:
-            due = await run_in_threadpool(_due_commands, db, robot_id, resend)
+        while live.closing is None:
+            due = await run_in_threadpool(_due_commands, db, sender, resend)
+            if isinstance(due, Closing):
+                app.state.links.revoke(robot_id, due.code, due.reason)
+                break
             for cmd in due:
                 await send(cmd)
-            if due:
+            if due and live.closing is None:
                 await run_in_threadpool(_mark_sent, db, [c.id for c in due])
             resend = False
-            await live.wake.wait()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(live.wake.wait(), RECHECK_S)
             live.wake.clear()
-        await ws.close(CLOSE_REPLACED, "a newer link for this robot replaced this one")
+        if live.closing is not None:
+            await close(live.closing)
 
-    sender = asyncio.create_task(downlink())
+    sender_task = asyncio.create_task(downlink())
     try:
         while True:
-            text = await ws.receive_text()
+            text = await _receive_text(ws)
+            if live.closing is not None:
+                break
+            if text is None:
+                await send(LinkError(message=BINARY_REFUSED))
+                continue
             try:
                 frame = adapter.validate_json(text)
             except ValidationError as exc:
-                await send(LinkError(message=f"frame refused, nothing stored: {exc}"[:2000]))
+                message = f"frame refused, nothing stored: {exc}"
+                await send(LinkError(message=message[:MAX_ERROR_CHARS]))
                 continue
             if isinstance(frame, Hello):
                 continue
-            result = await run_in_threadpool(ingest, db, robot_id, frame.messages)
+            if frame.outbox_id is not None and frame.outbox_id != sender.outbox_id:
+                await send(
+                    LinkError(
+                        message="frame refused, nothing stored: the batch names outbox "
+                        f"{frame.outbox_id!r} but this link's hello named "
+                        f"{sender.outbox_id!r}; one link carries one outbox"
+                    )
+                )
+                continue
+            try:
+                result = await run_in_threadpool(ingest, db, sender, frame.messages)
+            except RevokedError as exc:
+                app.state.links.revoke(robot_id, exc.closing.code, exc.closing.reason)
+                break
             await send(
                 Ack(up_to_seq=result.up_to_seq, stored=result.stored, duplicates=result.duplicates)
             )
@@ -147,8 +297,11 @@ async def link(ws: WebSocket, robot_id: int) -> None:
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
-        sender.cancel()
+        if live.closing is not None:  # the downlink closes it; wait for that
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await asyncio.wait_for(sender_task, 5.0)
+        sender_task.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
-            await sender
+            await sender_task
         app.state.links.detach(live)
         app.state.broker.publish("fleet", RobotLinkEvent(robot_id=robot_id, link="disconnected"))

@@ -27,6 +27,7 @@ from app.schemas.robots import (
 )
 from app.security import keyed_hash, new_robot_key
 from app.services import commands, rollouts
+from app.services.links import CLOSE_FORBIDDEN, CLOSE_UNAUTHORISED
 from app.services.robots import ROBOT_COLUMNS, create_robot, describe, robot_row
 from cropfollow.messages import DeployModelArgs
 
@@ -89,12 +90,18 @@ def update_robot(
         row = robot_row(conn, robot_id)
         conn.execute("UPDATE robots SET disabled = ? WHERE id = ?", (body.disabled, robot_id))
         audit(conn, who, "robot.update", f"robot:{row['name']}", disabled=body.disabled)
-        return public(robot_row(conn, robot_id), request)
+        out = robot_row(conn, robot_id)
+    if body.disabled:  # after the commit: its link ends now, and its batches are refused
+        request.app.state.links.revoke(
+            robot_id, CLOSE_FORBIDDEN, f"robot {row['name']} was disabled by an administrator"
+        )
+    return public(out, request)
 
 
 @router.post("/robots/{robot_id}/key")
-def rotate_key(robot_id: int, db: Db, who: Admin, settings: Config) -> RobotKey:
-    """A new key for the robot; the old one stops working at once."""
+def rotate_key(robot_id: int, request: Request, db: Db, who: Admin, settings: Config) -> RobotKey:
+    """A new key for the robot; the old one stops working at once: a link open with it is
+    closed (4401) and nothing more it sends is stored."""
     with db.write() as conn:
         row = robot_row(conn, robot_id)
         key = new_robot_key(robot_id)
@@ -103,6 +110,9 @@ def rotate_key(robot_id: int, db: Db, who: Admin, settings: Config) -> RobotKey:
             (keyed_hash(settings.secret, key), robot_id),
         )
         audit(conn, who, "robot.rotate_key", f"robot:{row['name']}")
+    request.app.state.links.revoke(
+        robot_id, CLOSE_UNAUTHORISED, "this robot was issued a new key: reconnect with it"
+    )
     return RobotKey(id=robot_id, name=row["name"], key=key)
 
 

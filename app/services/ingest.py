@@ -1,9 +1,15 @@
-"""Robot messages into the database, each sequence number stored exactly once.
+"""Robot messages into the database, each sequence number of each outbox stored exactly once.
 
-A batch is one transaction: for every envelope the (robot, seq) pair goes into ``received``
+A batch is one transaction: for every envelope the (outbox, seq) pair goes into ``received``
 with INSERT OR IGNORE; only when it is new is the body applied. The caller acknowledges the
 batch after the commit, so a crash before it means the robot resends and the dedupe drops
 what had been stored — at-least-once delivery, exactly-once storage.
+
+Sequence numbers are counted per outbox (``outboxes``: a robot and the id its outbox named
+in the hello; '' for a robot that names none), so a reflashed robot's new outbox, which
+starts again at 1, is a new sequence rather than a run of duplicates. Each transaction
+re-checks the sender's key first: once a key is replaced or its robot disabled, nothing more
+it sends is stored.
 """
 
 from __future__ import annotations
@@ -21,6 +27,8 @@ from app.db import Database, iso_utc, now_utc
 from app.schemas.robots import TelemetrySample
 from app.schemas.stream import RobotStatusEvent
 from app.services import commands, rollouts
+from app.services.links import Closing
+from app.services.robots import revoked
 from app.services.runs import find_run, record_intervention
 from cropfollow.messages import (
     CommandAckBody,
@@ -33,6 +41,26 @@ from cropfollow.messages import (
 )
 
 CHUNK = 200  # envelopes per transaction (an operator's write waits for one chunk at most)
+LEGACY_OUTBOX = ""  # the outbox of a robot whose hello names none (agents before outbox ids)
+
+
+class RevokedError(PermissionError):
+    """The sender's key no longer speaks for its robot; ``closing`` says why, as a link's
+    close code and reason."""
+
+    def __init__(self, closing: Closing) -> None:
+        super().__init__(closing.reason)
+        self.closing = closing
+
+
+@dataclass(frozen=True)
+class Sender:
+    """Who a batch comes from: the robot, the keyed hash of the key it presented (checked
+    again in every transaction) and the outbox its sequence numbers belong to."""
+
+    robot_id: int
+    key_hash: str
+    outbox_id: str = LEGACY_OUTBOX
 
 
 def wire_fields(body: type[BaseModel]) -> tuple[str, ...]:
@@ -132,28 +160,34 @@ def _event(
     )
 
 
-def ingest(db: Database, robot_id: int, envelopes: list[Envelope]) -> IngestResult:
-    """Store a batch; ``up_to_seq`` of the result is the robot's contiguous stored sequence:
+def ingest(db: Database, sender: Sender, envelopes: list[Envelope]) -> IngestResult:
+    """Store a batch; ``up_to_seq`` of the result is the outbox's contiguous stored sequence:
     every message up to it is stored, so the robot may drop them from its outbox.
 
     The batch is committed in chunks of ``CHUNK`` so that an operator's write (an e-stop)
     never waits behind a whole backlog; the ack follows the last chunk, and a crash between
-    chunks only makes the robot resend what the dedupe then drops."""
+    chunks only makes the robot resend what the dedupe then drops. RevokedError when the
+    sender's key no longer holds (chunks committed before that stay stored, unacknowledged)."""
+    robot_id = sender.robot_id
     out = IngestResult(0, 0, 0)
     steps: set[int] = set()
     for start in range(0, len(envelopes), CHUNK):
         with db.write() as conn:
+            closing = revoked(conn, robot_id, sender.key_hash)
+            if closing is not None:
+                raise RevokedError(closing)
+            outbox = outbox_key(conn, robot_id, sender.outbox_id)
             for env in envelopes[start : start + CHUNK]:
                 new = conn.execute(
-                    "INSERT OR IGNORE INTO received (robot_id, seq) VALUES (?, ?)",
-                    (robot_id, env.seq),
+                    "INSERT OR IGNORE INTO received (outbox, seq) VALUES (?, ?)",
+                    (outbox, env.seq),
                 ).rowcount
                 if not new:
                     out.duplicates += 1
                     continue
                 out.stored += 1
                 _apply(conn, robot_id, env, out, steps)
-            out.up_to_seq = _advance_stored_seq(conn, robot_id)
+            out.up_to_seq = _advance_stored_seq(conn, robot_id, outbox)
             if start + CHUNK >= len(envelopes):
                 for rid in steps:
                     woken, stepped = rollouts.step_for_robot(conn, rid)
@@ -162,27 +196,55 @@ def ingest(db: Database, robot_id: int, envelopes: list[Envelope]) -> IngestResu
     return out
 
 
-def _advance_stored_seq(conn: sqlite3.Connection, robot_id: int) -> int:
-    """Move the robot's stored_seq over every sequence number now stored without a gap."""
-    cur = int(conn.execute("SELECT stored_seq FROM robots WHERE id = ?", (robot_id,)).fetchone()[0])
+def outbox_key(conn: sqlite3.Connection, robot_id: int, outbox_id: str) -> int:
+    """The row of the robot's outbox ``outbox_id`` in ``outboxes``, made when first heard."""
+    now = now_utc()
+    conn.execute(
+        "INSERT OR IGNORE INTO outboxes (robot_id, outbox_id, first_seen_utc, last_seen_utc) "
+        "VALUES (?, ?, ?, ?)",
+        (robot_id, outbox_id, now, now),
+    )
+    return int(
+        conn.execute(
+            "SELECT id FROM outboxes WHERE robot_id = ? AND outbox_id = ?", (robot_id, outbox_id)
+        ).fetchone()[0]
+    )
+
+
+def _advance_stored_seq(conn: sqlite3.Connection, robot_id: int, outbox: int) -> int:
+    """Move the outbox's stored_seq over every sequence number now stored without a gap; the
+    robot's row shows the stored_seq of the outbox it was last heard from."""
+    cur = int(conn.execute("SELECT stored_seq FROM outboxes WHERE id = ?", (outbox,)).fetchone()[0])
     ahead = conn.execute(
-        "SELECT seq FROM received WHERE robot_id = ? AND seq > ? ORDER BY seq", (robot_id, cur)
+        "SELECT seq FROM received WHERE outbox = ? AND seq > ? ORDER BY seq", (outbox, cur)
     )
     for (seq,) in ahead:
         if seq != cur + 1:
             break
         cur = seq
+    now = now_utc()
     conn.execute(
-        "UPDATE robots SET last_seen_utc = ?, stored_seq = ? WHERE id = ?",
-        (now_utc(), cur, robot_id),
+        "UPDATE outboxes SET stored_seq = ?, last_seen_utc = ? WHERE id = ?", (cur, now, outbox)
+    )
+    conn.execute(
+        "UPDATE robots SET last_seen_utc = ?, stored_seq = ? WHERE id = ?", (now, cur, robot_id)
     )
     return cur
 
 
-def touch(db: Database, robot_id: int) -> int:
-    """Mark a robot seen (it connected); returns the highest sequence stored for it."""
+def touch(db: Database, sender: Sender) -> int:
+    """Mark a robot seen (it connected); returns the outbox's contiguous stored sequence.
+    RevokedError when the key no longer holds (it was checked at the handshake)."""
     with db.write() as conn:
-        conn.execute("UPDATE robots SET last_seen_utc = ? WHERE id = ?", (now_utc(), robot_id))
-        return int(
-            conn.execute("SELECT stored_seq FROM robots WHERE id = ?", (robot_id,)).fetchone()[0]
+        closing = revoked(conn, sender.robot_id, sender.key_hash)
+        if closing is not None:
+            raise RevokedError(closing)
+        outbox = outbox_key(conn, sender.robot_id, sender.outbox_id)
+        stored = int(
+            conn.execute("SELECT stored_seq FROM outboxes WHERE id = ?", (outbox,)).fetchone()[0]
         )
+        conn.execute(
+            "UPDATE robots SET last_seen_utc = ?, stored_seq = ? WHERE id = ?",
+            (now_utc(), stored, sender.robot_id),
+        )
+        return stored

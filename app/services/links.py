@@ -1,10 +1,29 @@
-"""The robots connected now: a wake-up per live link, so a new command goes down at once."""
+"""The robots connected now: a wake-up per live link, so a new command goes down at once,
+and a way to end a link at once (a newer link, a disabled robot, a replaced key)."""
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
 from dataclasses import dataclass, field
+
+# WebSocket application close codes (RFC 6455 §7.4.2 leaves 4000–4999 to applications):
+# 4000 + the HTTP status that says the same thing.
+CLOSE_BAD_HELLO = 4400
+CLOSE_UNAUTHORISED = 4401  # the key is not (or no longer) this robot's: a new key was issued
+CLOSE_FORBIDDEN = 4403  # the key belongs to another robot, or the robot is disabled
+CLOSE_REPLACED = 4409  # a newer link for the same robot took over
+# How often a live link re-reads its robot's credentials when nothing else happens: catches
+# a revocation made outside this process (the CLI on the same database). A revocation
+# through the API closes the link at once.
+RECHECK_S = 5.0
+
+
+@dataclass(frozen=True)
+class Closing:
+    code: int
+    reason: str  # at most 123 bytes go into a close frame (RFC 6455 §5.5: 125 less the code)
 
 
 @dataclass(eq=False)
@@ -12,7 +31,13 @@ class LiveLink:
     robot_id: int
     loop: asyncio.AbstractEventLoop
     wake: asyncio.Event = field(default_factory=asyncio.Event)
-    replaced: bool = False
+    closing: Closing | None = (
+        None  # set once: the link ends, with this code, and sends nothing more
+    )
+
+    @property
+    def replaced(self) -> bool:
+        return self.closing is not None and self.closing.code == CLOSE_REPLACED
 
 
 class Links:
@@ -27,8 +52,7 @@ class Links:
             old = self._live.get(robot_id)
             self._live[robot_id] = link
         if old is not None:
-            old.replaced = True
-            old.loop.call_soon_threadsafe(old.wake.set)
+            self._end(old, Closing(CLOSE_REPLACED, "a newer link for this robot replaced this one"))
         return link
 
     def detach(self, link: LiveLink) -> None:
@@ -48,3 +72,19 @@ class Links:
                 link.loop.call_soon_threadsafe(link.wake.set)
             except RuntimeError:
                 self.detach(link)
+
+    def revoke(self, robot_id: int, code: int, reason: str) -> bool:
+        """End the robot's live link now (its credentials were withdrawn); from any thread.
+        The link sends nothing more and stores nothing more. True if one was open."""
+        with self._lock:
+            link = self._live.pop(robot_id, None)
+        if link is None:
+            return False
+        self._end(link, Closing(code, reason))
+        return True
+
+    def _end(self, link: LiveLink, closing: Closing) -> None:
+        if link.closing is None:
+            link.closing = closing  # read by the link's tasks before each send
+        with contextlib.suppress(RuntimeError):  # its loop has gone: nothing left to close
+            link.loop.call_soon_threadsafe(link.wake.set)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hmac
 import sqlite3
 from datetime import UTC, datetime
 from typing import Any
@@ -10,6 +11,7 @@ from app.config import Settings
 from app.db import now_utc
 from app.schemas.robots import Liveness
 from app.security import keyed_hash, new_robot_key
+from app.services.links import CLOSE_FORBIDDEN, CLOSE_UNAUTHORISED, Closing
 
 ROBOT_COLUMNS = (
     "id, name, disabled, created_utc, last_seen_utc, mode, run_id, distance_along_row_m, "
@@ -41,6 +43,21 @@ def robot_row(conn: sqlite3.Connection, robot_id: int) -> sqlite3.Row:
     if row is None:
         raise RobotNotFoundError(f"robot {robot_id}")
     return row
+
+
+def revoked(conn: sqlite3.Connection, robot_id: int, key_hash: str) -> Closing | None:
+    """Why the key with this keyed hash no longer speaks for the robot (a new key was issued,
+    the robot was disabled or removed), as the close its link gets; None while it does.
+    Read in the caller's transaction, so a batch checked here is stored only if the key
+    still held when it was."""
+    row = conn.execute(
+        "SELECT name, key_hash, disabled FROM robots WHERE id = ?", (robot_id,)
+    ).fetchone()
+    if row is None or not hmac.compare_digest(row["key_hash"], key_hash):
+        return Closing(CLOSE_UNAUTHORISED, "this robot's key was replaced: use its new key")
+    if row["disabled"]:
+        return Closing(CLOSE_FORBIDDEN, f"robot {row['name']} is disabled")
+    return None
 
 
 def liveness(last_seen_utc: str | None, settings: Settings, connected: bool) -> Liveness:
