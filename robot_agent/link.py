@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import secrets
 import sqlite3
 import threading
 from collections.abc import Callable
@@ -34,6 +35,7 @@ from cropfollow.messages import (
     Command,
     CommandAckBody,
     Envelope,
+    EventBody,
     Hello,
     LinkError,
     Welcome,
@@ -46,16 +48,44 @@ IDLE_POLL_S = 0.05  # an idle sender looks at the outbox this often without a no
 
 
 class Outbox:
+    """The robot's durable queue of messages for the server.
+
+    Its id (``outbox_id``, random, made with the file) tells the server which sequence the
+    numbers belong to: a new file (a reflash, a new SD card) is a new sequence there, so its
+    seq 1 is not taken for a duplicate of the old file's. A file made by an agent from
+    before outbox ids keeps the robot's legacy sequence (``outbox_id`` None)."""
+
     def __init__(self, path: Path) -> None:
         self._conn = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
         self._conn.execute("PRAGMA journal_mode = WAL")
         self._conn.execute("PRAGMA synchronous = NORMAL")
+        self._conn.execute("BEGIN IMMEDIATE")
+        upgraded = self._table_exists("outbox") and not self._table_exists("meta")
         self._conn.execute(
             "CREATE TABLE IF NOT EXISTS outbox (seq INTEGER PRIMARY KEY AUTOINCREMENT, "
             "time_utc TEXT NOT NULL, body TEXT NOT NULL)"
         )
+        self._conn.execute(
+            "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)"
+        )
+        # '' marks a file an older agent made: its numbers continue the legacy sequence
+        self._conn.execute(
+            "INSERT OR IGNORE INTO meta (key, value) VALUES ('outbox_id', ?)",
+            ("" if upgraded else secrets.token_hex(16),),
+        )
+        value = self._conn.execute("SELECT value FROM meta WHERE key = 'outbox_id'").fetchone()[0]
+        self._conn.execute("COMMIT")
+        self.outbox_id: str | None = value or None
         self._lock = threading.Lock()
         self._body = TypeAdapter(Body)
+
+    def _table_exists(self, name: str) -> bool:
+        return (
+            self._conn.execute(
+                "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?", (name,)
+            ).fetchone()
+            is not None
+        )
 
     def put(self, body: Body, time_utc: datetime | None = None) -> int:
         return self.put_many([body], time_utc)[-1]
@@ -95,6 +125,28 @@ class Outbox:
     def ack(self, up_to_seq: int) -> int:
         with self._lock:
             return self._conn.execute("DELETE FROM outbox WHERE seq <= ?", (up_to_seq,)).rowcount
+
+    def number_after(self, seq: int) -> int:
+        """Number new messages after ``seq`` (the server's stored sequence for this outbox,
+        from its welcome); returns the highest number this file had given. A file restored
+        from an older copy would otherwise number its new messages with numbers the server
+        already stored, and they would be dropped as duplicates."""
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            # AUTOINCREMENT keeps its high-water mark in sqlite_sequence (sqlite.org/autoinc.html)
+            cur = self._conn.execute("SELECT seq FROM sqlite_sequence WHERE name = 'outbox'")
+            row = cur.fetchone()
+            given = int(row[0]) if row is not None else 0
+            if row is None:
+                self._conn.execute(
+                    "INSERT INTO sqlite_sequence (name, seq) VALUES ('outbox', ?)", (seq,)
+                )
+            elif row[0] < seq:
+                self._conn.execute(
+                    "UPDATE sqlite_sequence SET seq = ? WHERE name = 'outbox'", (seq,)
+                )
+            self._conn.execute("COMMIT")
+        return given
 
     def depth(self) -> int:
         with self._lock:
@@ -177,15 +229,30 @@ class LinkClient:
             additional_headers={"Authorization": f"Bearer {self.key}"},
             max_size=MAX_FRAME_BYTES,
         ) as ws:
-            await ws.send(
-                Hello(protocol=PROTOCOL, agent_version=self.agent_version).model_dump_json()
+            hello = Hello(
+                protocol=PROTOCOL,
+                agent_version=self.agent_version,
+                outbox_id=self.outbox.outbox_id,
             )
+            await ws.send(hello.model_dump_json(exclude_none=True))
             welcome = down.validate_json(await asyncio.wait_for(ws.recv(), 10.0))
             if isinstance(welcome, LinkError):
                 raise ConnectionError(f"server refused the hello: {welcome.message}")
             assert isinstance(welcome, Welcome)
             self.connects += 1
             self.outbox.ack(welcome.stored_seq)
+            given = self.outbox.number_after(welcome.stored_seq)
+            if welcome.stored_seq > given:
+                # The server holds numbers this file never gave: it is an older copy of this
+                # outbox (restored from a backup). What it still held up to stored_seq is
+                # acked as already stored; say so, in a message numbered past it.
+                self.outbox.put(
+                    EventBody(
+                        level="warning",
+                        name="outbox_restored",
+                        detail={"stored_seq": welcome.stored_seq, "outbox_high_seq": given},
+                    )
+                )
             self.acked_seq = welcome.stored_seq
             if self.on_ack is not None and welcome.stored_seq:
                 self.on_ack(welcome.stored_seq)  # stored before the link dropped
@@ -210,7 +277,8 @@ class LinkClient:
                         with contextlib.suppress(asyncio.TimeoutError):
                             await asyncio.wait_for(more.wait(), IDLE_POLL_S)
                         continue
-                    await ws.send(Batch(messages=batch).model_dump_json())
+                    # the link's outbox is the hello's: the batch need not name it
+                    await ws.send(Batch(messages=batch).model_dump_json(exclude={"outbox_id"}))
                     sent_upto = batch[-1].seq
                     in_flight.append(sent_upto)
 
