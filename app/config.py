@@ -10,6 +10,14 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 DEV_SECRET = "dev-insecure-secret"  # accepted only with dev_mode on
 PLACEHOLDERS = {"", "changeme", "change-me", "secret", "placeholder", "todo", DEV_SECRET}
 MIN_SECRET_CHARS = 32  # 32 characters of a token_urlsafe secret carry ~190 bits
+# A random secret of 32+ characters from token_urlsafe's 64 symbols has ~25 distinct ones
+# (expected distinct of 32 draws from 64: 64 * (1 - (63/64)**32) = 25.0); 16 refuses
+# "aaaa…", "abcabc…" and typed phrases while never refusing a generated secret in practice.
+MIN_SECRET_DISTINCT_CHARS = 16
+MAKE_SECRET = (
+    'e.g. `export CROPFOLLOW_SECRET=$(python -c "import secrets; '
+    'print(secrets.token_urlsafe(32))")`'
+)
 
 
 class SettingsError(ValueError):
@@ -36,6 +44,35 @@ class Settings(BaseSettings):
     stale_after_s: float = Field(default=10.0, gt=0, description="robot seen within: online")
     offline_after_s: float = Field(default=60.0, gt=0, description="robot unseen longer: offline")
     max_upload_bytes: int = Field(default=200 * 1024 * 1024, ge=1024)
+    # Logins (app/services/logins.py). GitLab's defaults for the lockout: 10 failed logins
+    # lock an account for 10 minutes (docs.gitlab.com, "Locked users").
+    login_max_failures: int = Field(
+        default=10,
+        ge=1,
+        description="failed logins in a row, one account from one address, "
+        "before that pair is locked out",
+    )
+    login_lockout_s: float = Field(
+        default=600.0, gt=0, description="how long a lockout lasts; also the counting window"
+    )
+    login_account_max_failures: int = Field(
+        default=50,
+        ge=1,
+        description="failed logins for one account from all addresses within "
+        "the window before new addresses are refused for it",
+    )
+    login_address_max_failures: int = Field(
+        default=100,
+        ge=1,
+        description="failed logins from one address, any accounts, within "
+        "the window before the address is refused",
+    )
+    password_hash_slots: int = Field(
+        default=2, ge=1, le=64, description="password hashes (argon2id, 64 MiB each) at once"
+    )
+    password_hash_wait_s: float = Field(
+        default=0.5, ge=0, le=30, description="how long a login waits for a hash slot; then 429"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Settings:
@@ -44,8 +81,13 @@ class Settings(BaseSettings):
         ):
             raise SettingsError(
                 "CROPFOLLOW_SECRET is unset or a placeholder; set it to a long random value, "
-                'e.g. `export CROPFOLLOW_SECRET=$(python -c "import secrets; '
-                'print(secrets.token_urlsafe(32))")`, or set CROPFOLLOW_DEV_MODE=1 on a laptop'
+                f"{MAKE_SECRET}, or set CROPFOLLOW_DEV_MODE=1 on a laptop"
+            )
+        if not self.dev_mode and len(set(self.secret)) < MIN_SECRET_DISTINCT_CHARS:
+            raise SettingsError(
+                f"CROPFOLLOW_SECRET has only {len(set(self.secret))} different characters "
+                f"(at least {MIN_SECRET_DISTINCT_CHARS} wanted): it looks typed or repeated, "
+                f"not random; make a random one, {MAKE_SECRET}"
             )
         if self.offline_after_s <= self.stale_after_s:
             raise SettingsError(

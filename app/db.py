@@ -8,6 +8,7 @@ acknowledged — an ack is sent only after its commit).
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import threading
 from collections.abc import Iterator
@@ -20,6 +21,10 @@ import sqlite_utils
 from migrations import migrations
 
 BUSY_TIMEOUT_MS = 5000  # a reader waits this long for a checkpoint rather than failing
+# The database holds password and key hashes, the model files are the fleet's: only the
+# server's own user reads them. SQLite gives its -wal and -shm files the database's mode.
+PRIVATE_FILE_MODE = 0o600
+PRIVATE_DIR_MODE = 0o700
 
 
 def now_utc() -> str:
@@ -31,7 +36,25 @@ def iso_utc(t: datetime) -> str:
     return t.astimezone(UTC).isoformat(timespec="milliseconds")
 
 
+def private_file(path: Path) -> None:
+    """Create ``path`` empty with mode 0600 if it is missing; tighten it if others may read it."""
+    try:
+        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, PRIVATE_FILE_MODE))
+    except FileExistsError:
+        if path.stat().st_mode & 0o077:
+            path.chmod(PRIVATE_FILE_MODE)
+
+
+def write_private(path: Path, data: bytes) -> None:
+    """Write ``path`` (created or replaced) readable by this user only."""
+    fd = os.open(path, os.O_CREAT | os.O_TRUNC | os.O_WRONLY, PRIVATE_FILE_MODE)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.chmod(path, PRIVATE_FILE_MODE)  # a file that was there keeps its mode through O_TRUNC
+
+
 def connect(path: Path) -> sqlite3.Connection:
+    private_file(path)
     conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=5.0)
     conn.row_factory = sqlite3.Row
     conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
@@ -51,7 +74,11 @@ def pending_migrations(path: Path) -> list[str]:
 
 def migrate(path: Path, stop_before: str | None = None) -> list[str]:
     """Apply pending migrations (each in its own transaction); return the names applied."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(mode=PRIVATE_DIR_MODE, parents=True, exist_ok=True)
+    for suffix in ("-wal", "-shm"):  # left by a server of an older version, perhaps 0644
+        side = path.with_name(path.name + suffix)
+        if side.exists() and side.stat().st_mode & 0o077:
+            side.chmod(PRIVATE_FILE_MODE)
     conn = connect(path)
     db = sqlite_utils.Database(conn)
     try:

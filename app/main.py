@@ -11,6 +11,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 
 from app.config import Settings, load_settings
 from app.db import Database, migrate
+from app.headers import SecurityHeadersMiddleware, docs_csp
 from app.routes import (
     audit,
     fields,
@@ -26,6 +27,7 @@ from app.routes import (
 )
 from app.services.broker import Broker
 from app.services.links import Links
+from app.services.logins import Logins, LoginThrottle, PasswordGate
 from app.services.robots import RobotNotFoundError
 
 API = "/api/v1"
@@ -45,7 +47,7 @@ def _local_docs(app: FastAPI) -> None:
 
     @app.get("/docs", include_in_schema=False)
     async def docs() -> HTMLResponse:
-        return get_swagger_ui_html(
+        page = get_swagger_ui_html(
             openapi_url=app.openapi_url or "/openapi.json",
             title=f"{app.title}: API",
             swagger_js_url="/static/swagger/swagger-ui-bundle.js",
@@ -53,10 +55,14 @@ def _local_docs(app: FastAPI) -> None:
             swagger_favicon_url="/static/swagger/favicon.png",
             oauth2_redirect_url="/docs/oauth2-redirect",
         )
+        page.headers["content-security-policy"] = docs_csp(bytes(page.body).decode())
+        return page
 
     @app.get("/docs/oauth2-redirect", include_in_schema=False)
     async def oauth2_redirect() -> HTMLResponse:
-        return get_swagger_ui_oauth2_redirect_html()
+        page = get_swagger_ui_oauth2_redirect_html()
+        page.headers["content-security-policy"] = docs_csp(bytes(page.body).decode())
+        return page
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -66,6 +72,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         yield
+        app.state.logins.close()
         app.state.db.close()
 
     app = FastAPI(
@@ -77,10 +84,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     _local_docs(app)
+    app.add_middleware(SecurityHeadersMiddleware)  # outermost: on every answer, 413s too
     app.state.settings = settings
     app.state.db = Database(settings.db)
     app.state.broker = Broker()
     app.state.links = Links()
+    app.state.logins = Logins(
+        PasswordGate(settings.password_hash_slots, settings.password_hash_wait_s),
+        LoginThrottle(
+            settings.login_max_failures,
+            settings.login_lockout_s,
+            settings.login_account_max_failures,
+            settings.login_address_max_failures,
+        ),
+    )
 
     @app.exception_handler(OverflowError)
     async def _too_large(request: Request, exc: OverflowError) -> JSONResponse:

@@ -33,6 +33,12 @@ def hash_password(password: str) -> str:
     return PasswordHasher().hash(password)
 
 
+def dummy_password_hash() -> str:
+    """A hash of a random password, to verify against when a user does not exist: a wrong
+    password then costs the same for a real and an unknown user (names stay unguessable)."""
+    return PasswordHasher().hash(secrets.token_urlsafe(32))
+
+
 def verify_password(stored_hash: str, password: str) -> bool:
     try:
         return PasswordHasher().verify(stored_hash, password)

@@ -20,7 +20,7 @@ from app.services.robots import create_robot
 from cropfollow.modelpack import write_keypair
 from cropfollow_tools.local_server import LocalServer, settings_env
 
-SECRET = "test-secret-" + "x" * 40
+SECRET = "test-secret-0123456789-abcdefghijklmnopqrstuvwxyz"  # 36 distinct characters
 PASSWORD = "correct horse battery"
 
 

@@ -10,7 +10,7 @@ from typing import Any, get_args
 
 import numpy as np
 
-from app.db import now_utc
+from app.db import PRIVATE_DIR_MODE, now_utc, write_private
 from app.schemas.models import Alias, AliasMoved
 from cropfollow.modelpack import (
     PACKAGE_SUFFIX,
@@ -83,10 +83,10 @@ def store(
             "so pack this model with a new --version",
             status=409,
         )
-    models_dir.mkdir(parents=True, exist_ok=True)
+    models_dir.mkdir(mode=PRIVATE_DIR_MODE, parents=True, exist_ok=True)
     path = models_dir / f"{digest}{PACKAGE_SUFFIX}"
     tmp = path.with_suffix(".part")
-    tmp.write_bytes(data)
+    write_private(tmp, data)
     os.replace(tmp, path)  # atomic: a reader never sees half a package
     conn.execute(
         "INSERT INTO models (version, name, sha256, bytes, file, manifest, uploaded_by, "

@@ -15,6 +15,7 @@ from tests.fleet import PASSWORD, Fleet
 EXPECTED = {
     ("get", "/api/v1/health"): "public",
     ("post", "/api/v1/auth/token"): "public",
+    ("post", "/api/v1/auth/logout"): "viewer",
     ("get", "/api/v1/me"): "viewer",
     ("get", "/api/v1/users"): "admin",
     ("post", "/api/v1/users"): "admin",
@@ -89,6 +90,8 @@ def test_auth_matrix(fleet: Fleet, caller: str) -> None:
     for (method, path), rule in EXPECTED.items():
         if path.endswith("/stream") and allowed(rule, caller):
             continue  # a stream that lets the caller in stays open; test_stream reads it
+        if path.endswith("/logout") and allowed(rule, caller):
+            continue  # it would revoke the token the rest of the matrix uses; tested below
         r = fleet.client.request(method, _fill(path, fleet), headers=fleet.auth(caller), json={})
         got_in = r.status_code not in (401, 403)
         if got_in != allowed(rule, caller):
@@ -115,7 +118,8 @@ def test_login_wrong_password_and_disabled_user(fleet: Fleet) -> None:
     r = c.post("/api/v1/auth/token", data={"username": "viewer", "password": PASSWORD})
     assert r.status_code == 401
     audit = c.get("/api/v1/audit", headers=fleet.auth("admin")).json()["items"]
-    assert audit[0]["action"] == "user.update" and audit[0]["actor"] == "user:admin"
+    assert audit[0]["action"] == "auth.failure" and audit[0]["target"] == "user:viewer"
+    assert audit[1]["action"] == "user.update" and audit[1]["actor"] == "user:admin"
 
 
 def test_expired_token_is_refused(fleet: Fleet) -> None:

@@ -61,7 +61,8 @@ def test_a_failing_migration_leaves_nothing_behind(tmp_path: Path, monkeypatch) 
     conn = sqlite3.connect(db)
     assert conn.execute("SELECT name FROM sqlite_master WHERE name = 'models'").fetchone() is None
     monkeypatch.undo()
-    assert pending_migrations(db) == ["m0003_models"]
+    names = _names()
+    assert pending_migrations(db) == names[names.index("m0003_models") :]
 
 
 def _apply_one(path: Path, sql: str) -> None:
