@@ -8,7 +8,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from app.db import now_utc
 from cropfollow.messages import PROTOCOL
-from tests.fleet import Fleet
+from tests.fleet import Fleet, LiveServer
 
 
 def _telemetry(seq: int, run_id: str | None = None, d: float = 1.0) -> dict:
@@ -325,3 +325,76 @@ def test_acks_never_run_ahead_of_a_gap(fleet: Fleet) -> None:
         assert _hello(ws)["stored_seq"] == 10  # the robot must still send 11..20
     assert post(range(11, 21))["up_to_seq"] == 30
     assert _count(fleet, "telemetry") == 30
+
+
+def test_a_binary_frame_gets_an_error_frame_and_the_link_stays_up(fleet: Fleet) -> None:
+    with _connect(fleet) as ws:
+        _hello(ws)
+        ws.send_bytes(b'{"type": "batch"}')
+        err = ws.receive_json()
+        assert err["type"] == "error" and "binary frame" in err["message"]
+        ws.send_json({"type": "batch", "messages": [_telemetry(1)]})
+        assert ws.receive_json()["stored"] == 1
+
+
+def test_a_seq_beyond_64_bits_gets_an_error_frame_and_the_link_stays_up(fleet: Fleet) -> None:
+    with _connect(fleet) as ws:
+        _hello(ws)
+        ws.send_json({"type": "batch", "messages": [_telemetry(2**63)]})
+        err = ws.receive_json()
+        assert err["type"] == "error" and "nothing stored" in err["message"]
+        ws.send_json({"type": "batch", "messages": [_telemetry(2**63 - 1)]})
+        assert ws.receive_json()["stored"] == 1
+    r = fleet.client.post(
+        f"/api/v1/robots/{fleet.robot_id}/batch",
+        headers=fleet.auth("robot"),
+        json={"messages": [_telemetry(2**64)]},
+    )
+    assert r.status_code == 422
+
+
+@pytest.mark.parametrize("key", ["cfr_\u00b2_x", "cfr_" + "9" * 30 + "_x", "cfr_\u0663_x"])
+def test_an_odd_robot_key_is_a_401_never_a_500(fleet: Fleet, key: str) -> None:
+    """A superscript or Arabic-Indic digit is a digit to str.isdigit but not to int(); 30
+    digits overflow SQLite's INTEGER: neither is a robot key."""
+    from urllib.parse import quote
+
+    with (
+        pytest.raises(WebSocketDisconnect) as e,
+        fleet.client.websocket_connect(
+            f"/api/v1/robots/{fleet.robot_id}/link?key={quote(key)}"
+        ) as ws,
+    ):
+        ws.receive_json()
+    assert e.value.code == 4401
+    try:  # HTTP headers reach the server as latin-1 text; "\u0663" cannot be sent in one
+        header = f"Bearer {key}".encode("latin-1")
+    except UnicodeEncodeError:
+        return
+    r = fleet.client.get("/api/v1/robots", headers={"Authorization": header})  # type: ignore[dict-item]
+    assert r.status_code == 401, r.text
+
+
+def test_the_backlog_endpoint_checks_the_key_before_reading_the_body(
+    fleet: Fleet, live: LiveServer
+) -> None:
+    """A body declared at the route's limit with a bad key: the 401 comes while the client
+    has sent 2 bytes of it (the old route read and parsed it all first); a body declared
+    over the limit is refused with 413 before it is read, whoever sends it."""
+    import socket
+
+    from app.routes.link import MAX_BATCH_BODY_BYTES
+
+    def answer(key: str, declared: int) -> str:
+        with socket.create_connection(("127.0.0.1", live.port), timeout=10) as s:
+            s.sendall(
+                (
+                    f"POST /api/v1/robots/{fleet.robot_id}/batch HTTP/1.1\r\n"
+                    f"Host: x\r\nAuthorization: Bearer {key}\r\n"
+                    f'Content-Type: application/json\r\nContent-Length: {declared}\r\n\r\n{{"'
+                ).encode()
+            )
+            return s.recv(4096).decode(errors="replace")  # times out if the server waits
+
+    assert answer("cfr_1_forged", MAX_BATCH_BODY_BYTES).startswith("HTTP/1.1 401")
+    assert answer(fleet.robot_key, MAX_BATCH_BODY_BYTES + 1).startswith("HTTP/1.1 413")
