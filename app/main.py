@@ -7,11 +7,14 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
 
 from app.config import Settings, load_settings
 from app.db import Database, migrate
-from app.headers import SecurityHeadersMiddleware, docs_csp
+from app.headers import SecurityHeadersMiddleware, docs_csp, without_secret_inputs
+from app.limits import BodyLimitMiddleware, finite
 from app.routes import (
     audit,
     fields,
@@ -84,6 +87,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     _local_docs(app)
+    app.add_middleware(BodyLimitMiddleware)  # 413 before a body over its route's limit is read
     app.add_middleware(SecurityHeadersMiddleware)  # outermost: on every answer, 413s too
     app.state.settings = settings
     app.state.db = Database(settings.db)
@@ -103,6 +107,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _too_large(request: Request, exc: OverflowError) -> JSONResponse:
         # sqlite3 refuses integers beyond 64 bits; such an id or offset matches nothing stored
         return JSONResponse({"detail": "a number in the request is too large (max 2^63 - 1)"}, 422)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # as FastAPI's own 422, but a refused NaN or infinity is echoed as a string: JSON has
+        # no such numbers, and rendering them would turn the 422 into a 500
+        # and never an input that may hold a password, token or key
+        errors = without_secret_inputs(list(exc.errors()))
+        return JSONResponse({"detail": finite(jsonable_encoder(errors))}, 422)
 
     @app.exception_handler(RobotNotFoundError)
     async def _no_robot(request: Request, exc: RobotNotFoundError) -> JSONResponse:

@@ -16,16 +16,87 @@ once, so a resent batch is acknowledged again but never stored twice.
 
 from __future__ import annotations
 
+import json
+import re
 from typing import Annotated, Any, Literal, get_args
 
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, TypeAdapter
+from pydantic import AfterValidator, AwareDatetime, BaseModel, ConfigDict, Field, TypeAdapter
 
 PROTOCOL = 1
 MAX_BATCH = 1000  # envelopes per batch: bounds one transaction and one WebSocket frame
-# The largest WebSocket frame either end accepts (uvicorn's ws_max_size, websockets' max_size).
-# A batch of MAX_BATCH envelopes is ~0.3 MB of telemetry (~300 bytes of JSON each) and ~2.3 MB
-# if every one carried a 2,000-character note; 8 MiB bounds a frame's memory with room above.
-MAX_FRAME_BYTES = 8 * 1024 * 1024
+# The largest envelope as the robot writes it (compact JSON): the field bounds below make the
+# worst ~13 KB (an event with an 8 KiB detail and a 200-character name, or a 2,000-character
+# note of characters JSON escapes as \uXXXX, 6 bytes each); tested in test_messages.py.
+MAX_ENVELOPE_BYTES = 16 * 1024
+# The largest batch, so the largest WebSocket frame either end accepts (uvicorn's
+# ws_max_size, websockets' max_size) and the backlog route's body limit: MAX_BATCH of the
+# largest envelopes and the batch's own keys. Telemetry is ~300 bytes an envelope, ~0.3 MB
+# a full batch; this bounds a frame's memory at ~16 MiB whatever a robot sends.
+MAX_BATCH_BYTES = MAX_BATCH * MAX_ENVELOPE_BYTES + 1024
+MAX_FRAME_BYTES = MAX_BATCH_BYTES
+
+# Bounds on every string and object a robot sends, so that what is stored and shown (GET
+# /robots, the stream) stays small whatever a robot sends. Generous for real use:
+# A distance along a row or driven in a run: 1,000 km, ten days at the TerraSentia-class
+# drive's 1.2 m/s top speed (robot_agent.robot_config.MAX_SPEED_MPS); keeps sums over runs
+# finite (1e308 twice is infinity) and far above any real row (a mile-long field is 1.6 km).
+MAX_DISTANCE_M = 1.0e6
+MAX_INT64 = 2**63 - 1  # SQLite's INTEGER is a signed 64-bit number (sqlite.org/datatype3.html)
+MAX_ID_CHARS = 100  # ids the server makes are 32 hex digits (uuid4().hex); room for others
+MAX_LABEL_CHARS = 200  # a version string, an event name, a safety state, a mode: one line
+MAX_TEXT_CHARS = 2000  # a person's note or a command's answer: a paragraph
+# An event's detail or a command's args, as compact JSON: a stack trace's last frames or a
+# deploy's URL and checksum fit in a few KiB. This bounds one stored row (and so each item of
+# GET /events) to 8 KiB, where one event could carry a whole 8 MiB frame before.
+MAX_OBJECT_BYTES = 8 * 1024
+# A model version names a file and a URL path segment (/models/{version}/download) and goes
+# into log lines: letters, digits and . _ + - only (no "/", spaces or control characters),
+# starting with a letter or digit, no "..", at most 64 characters (semver's 1.2.3-rc.1+b5 fits).
+VERSION_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._+-]{0,63}$"
+_VERSION_RE = re.compile(VERSION_PATTERN)
+
+
+def check_version(version: str) -> str:
+    """``version`` if it is a safe model version; ValueError saying what it may be if not."""
+    if not _VERSION_RE.fullmatch(version) or ".." in version:
+        raise ValueError(
+            f"model version {version[:80]!r} is not allowed: use 1 to 64 letters, digits and "
+            "'.', '_', '+', '-', starting with a letter or digit, without '..' (e.g. sim-0.2)"
+        )
+    return version
+
+
+def json_object_within(value: dict[str, Any], max_bytes: int) -> dict[str, Any]:
+    """``value`` if its JSON is at most ``max_bytes`` and holds no NaN or infinity (an
+    ``Any`` value escapes ``allow_inf_nan``; browsers' JSON.parse refuses ``Infinity``);
+    ValueError saying which if not."""
+    try:
+        size = len(json.dumps(value, allow_nan=False, separators=(",", ":")).encode())
+    except ValueError as exc:
+        raise ValueError(f"must not hold NaN or infinity ({exc})") from None
+    except (TypeError, RecursionError) as exc:
+        raise ValueError(f"must be plain JSON ({type(exc).__name__})") from None
+    if size > max_bytes:
+        raise ValueError(f"is {size} bytes of JSON; at most {max_bytes} (send less, or a summary)")
+    return value
+
+
+def _small_json_object(value: dict[str, Any]) -> dict[str, Any]:
+    return json_object_within(value, MAX_OBJECT_BYTES)
+
+
+Id = Annotated[str, Field(max_length=MAX_ID_CHARS)]
+Label = Annotated[str, Field(max_length=MAX_LABEL_CHARS)]
+Version = Annotated[
+    str,
+    AfterValidator(check_version),
+    Field(
+        max_length=64,
+        json_schema_extra={"pattern": VERSION_PATTERN},
+        description="letters, digits and . _ + - (no '..'), up to 64 characters",
+    ),
+]
+JsonObject = Annotated[dict[str, Any], AfterValidator(_small_json_object)]
 
 RobotMode = Literal["idle", "running", "paused", "slow", "stopped", "help", "estop", "updating"]
 CommandName = Literal[
@@ -53,7 +124,9 @@ SYSTEMS: tuple[System, ...] = get_args(System)
 
 
 class _Wire(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # NaN and infinity are refused: SQLite stores them, metres per intervention turns null,
+    # and JSON (RFC 8259) has no such numbers, so a tablet's JSON.parse would fail.
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class StatusBody(_Wire):
@@ -61,63 +134,65 @@ class StatusBody(_Wire):
 
     kind: Literal["status"] = "status"
     mode: RobotMode
-    run_id: str | None = None
-    distance_along_row_m: float | None = Field(default=None, ge=0)
+    run_id: Id | None = None
+    distance_along_row_m: float | None = Field(default=None, ge=0, le=MAX_DISTANCE_M)
     battery_pct: float | None = Field(default=None, ge=0, le=100)
     estop: bool = False
-    model_version: str | None = None
-    target_model_version: str | None = None
+    # Labels, not Versions: a robot reports what it runs, even a package made before
+    # versions had a pattern; the server shows it and never makes a path of it.
+    model_version: Label | None = None
+    target_model_version: Label | None = None
     model_healthy: bool = True  # False when the loaded model faulted (the updater rolls back)
-    agent_version: str = ""
-    outbox_depth: int = Field(default=0, ge=0)
+    agent_version: Label = ""
+    outbox_depth: int = Field(default=0, ge=0, le=MAX_INT64)
 
 
 class TelemetryBody(_Wire):
     """One sample of the agent loop (typically 1–20 Hz)."""
 
     kind: Literal["telemetry"] = "telemetry"
-    run_id: str | None = None
-    distance_along_row_m: float | None = Field(default=None, ge=0)
+    run_id: Id | None = None
+    distance_along_row_m: float | None = Field(default=None, ge=0, le=MAX_DISTANCE_M)
     speed_mps: float | None = None
     heading_deg: float | None = None
     distance_ratio: float | None = None
     sigma_heading_deg: float | None = Field(default=None, ge=0)
     sigma_ratio: float | None = Field(default=None, ge=0)
     yaw_rate_dps: float | None = None
-    safety: str | None = None
+    safety: Label | None = None
 
 
 class InterventionBody(_Wire):
     """A person had to take over (or the robot asked for help and stood still)."""
 
     kind: Literal["intervention"] = "intervention"
-    run_id: str
-    distance_along_row_m: float = Field(ge=0)
+    run_id: Id
+    distance_along_row_m: float = Field(ge=0, le=MAX_DISTANCE_M)
     cause: InterventionCause
-    note: str = Field(default="", max_length=2000)
+    note: str = Field(default="", max_length=MAX_TEXT_CHARS)
 
 
 class RunEndedBody(_Wire):
     kind: Literal["run_ended"] = "run_ended"
-    run_id: str
-    distance_driven_m: float = Field(ge=0)
+    run_id: Id
+    distance_driven_m: float = Field(ge=0, le=MAX_DISTANCE_M)
     end_reason: Literal["completed", "stopped", "estop", "help", "fault"]
 
 
 class EventBody(_Wire):
     kind: Literal["event"] = "event"
     level: Literal["info", "warning", "error"] = "info"
-    name: str = Field(min_length=1, max_length=200)
-    detail: dict[str, Any] = Field(default_factory=dict)
+    name: str = Field(min_length=1, max_length=MAX_LABEL_CHARS)
+    detail: JsonObject = Field(default_factory=dict)
 
 
 class CommandAckBody(_Wire):
     """The robot's answer to a command: received (it has it), then done / failed / rejected."""
 
     kind: Literal["command_ack"] = "command_ack"
-    command_id: str
+    command_id: Id
     state: Literal["received", "done", "failed", "rejected"]
-    detail: str = Field(default="", max_length=2000)
+    detail: str = Field(default="", max_length=MAX_TEXT_CHARS)
 
 
 Body = Annotated[
@@ -127,7 +202,9 @@ Body = Annotated[
 
 
 class Envelope(_Wire):
-    seq: int = Field(ge=1, description="per-robot sequence number, from 1, never reused")
+    seq: int = Field(
+        ge=1, le=MAX_INT64, description="per-robot sequence number, from 1, never reused"
+    )
     time_utc: AwareDatetime
     body: Body
 
@@ -148,7 +225,7 @@ OutboxId = Annotated[
 class Hello(_Wire):
     type: Literal["hello"] = "hello"
     protocol: int
-    agent_version: str = ""
+    agent_version: Label = ""
     outbox_id: OutboxId | None = None  # added in protocol 1: absent means the legacy outbox
 
 
@@ -183,7 +260,7 @@ class RunSpec(_Wire):
     """What a run is to do: the body of an operator's request to start one, and (with the
     run's id) the ``start_run`` command's arguments."""
 
-    field_id: int
+    field_id: int = Field(le=MAX_INT64)
     row: str = Field(min_length=1, max_length=100)
     speed_mps: float = Field(gt=0, le=2.0)
     growth_stage: Literal["early", "late"]
@@ -191,22 +268,22 @@ class RunSpec(_Wire):
 
 
 class StartRunArgs(RunSpec):
-    run_id: str
+    run_id: Id
 
 
 class DeployModelArgs(_Wire):
-    version: str
+    version: Version
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
-    bytes: int = Field(ge=1)
-    url: str  # relative to the server, e.g. /api/v1/models/sim-0.2/download
+    bytes: int = Field(ge=1, le=MAX_INT64)
+    url: str = Field(max_length=MAX_TEXT_CHARS)  # relative: /api/v1/models/sim-0.2/download
     rollout_id: int | None = None
 
 
 class Command(_Wire):
     type: Literal["command"] = "command"
-    id: str
+    id: Id
     name: CommandName
-    args: dict[str, Any] = Field(default_factory=dict)
+    args: JsonObject = Field(default_factory=dict)
     issued_utc: AwareDatetime
 
 

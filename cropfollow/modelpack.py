@@ -22,18 +22,38 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
+from zlib import error as zlib_error
 
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from cropfollow.messages import check_version
 from cropfollow.preprocess import InputSpec
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 SIGNATURE = "manifest.sig"
 PACKAGE_SUFFIX = ".cfpkg"
+
+
+@dataclass(frozen=True)
+class PackageLimits:
+    """The most a package's entries may inflate to, checked against each entry's declared
+    size before it is read and again while reading (a declared size can lie): a zip of a
+    run of zeros inflates ~1,000-fold, so a 1 MB upload could otherwise be a 1 GiB manifest."""
+
+    manifest_bytes: int = 1024 * 1024  # a manifest is ~1-2 KB (docs/models.md); metrics dicts grow
+    signature_bytes: int = 1024  # 64 bytes of Ed25519 signature as 128 hex digits and a newline
+    # One network: an fp32 ResNet-50 is ~100 MB of ONNX; the server takes 200 MiB packages
+    # (CROPFOLLOW_MAX_UPLOAD_BYTES) and ONNX weights barely compress.
+    file_bytes: int = 512 * 1024 * 1024
+    total_bytes: int = 1024 * 1024 * 1024  # every entry together
+    entries: int = 64  # manifest, signature and the networks (fp32, int8, a few spares)
+
+
+LIMITS = PackageLimits()
 
 
 class PackageError(ValueError):
@@ -58,7 +78,7 @@ class Manifest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     format_version: int
-    name: str = Field(min_length=1)
+    name: str = Field(min_length=1, max_length=200)
     version: str = Field(min_length=1)
     created_utc: str
     architecture: str
@@ -72,6 +92,12 @@ class Manifest(BaseModel):
     metrics: dict[str, Any]
     files: dict[str, FileEntry]
     signer: str  # key id
+
+    @field_validator("version")
+    @classmethod
+    def _safe_version(cls, v: str) -> str:
+        # a version names the stored file and the download URL: cropfollow.messages' pattern
+        return check_version(v)
 
 
 def sha256_hex(data: bytes) -> str:
@@ -186,23 +212,62 @@ def _describe(exc: ValidationError) -> str:
     return "; ".join(parts)
 
 
-def open_package(data: bytes | Path, trusted: list[Ed25519PublicKey]) -> Package:
-    """Verify and read a package; raise PackageError saying what is wrong."""
+def _read_entry(z: zipfile.ZipFile, info: zipfile.ZipInfo, limit: int) -> bytes:
+    """An entry's bytes, refused past ``limit`` by its declared size and, since that can lie,
+    by reading at most ``limit`` + 1 bytes."""
+    if info.file_size > limit:
+        raise PackageError(
+            f"{info.filename} declares {info.file_size} bytes uncompressed; a package entry of "
+            f"its kind may be at most {limit} bytes (a zip bomb, or not a model package)"
+        )
+    try:
+        with z.open(info) as f:
+            body = f.read(limit + 1)
+    except (zipfile.BadZipFile, OSError, EOFError, zlib_error) as exc:
+        raise PackageError(
+            f"{info.filename} cannot be read from the package (damaged or truncated): {exc}"
+        ) from exc
+    if len(body) > limit:
+        raise PackageError(
+            f"{info.filename} inflates past {limit} bytes though it declares {info.file_size}: "
+            "the package is damaged or built to exhaust memory"
+        )
+    return body
+
+
+def open_package(
+    data: bytes | Path, trusted: list[Ed25519PublicKey], limits: PackageLimits = LIMITS
+) -> Package:
+    """Verify and read a package; raise PackageError saying what is wrong. No entry is
+    inflated past ``limits``, the signature is checked before any network is read."""
     raw = data.read_bytes() if isinstance(data, Path) else data
     try:
         z = zipfile.ZipFile(io.BytesIO(raw))
-        names = set(z.namelist())
+        infos = {i.filename: i for i in z.infolist()}
     except (zipfile.BadZipFile, OSError) as exc:
         raise PackageError("not a model package, or truncated: the archive cannot be read") from exc
+    names = set(infos)
     with z:
+        if len(z.infolist()) > limits.entries:
+            raise PackageError(
+                f"the package has {len(z.infolist())} entries; at most {limits.entries}"
+            )
+        declared = sum(i.file_size for i in infos.values())
+        if declared > limits.total_bytes:
+            raise PackageError(
+                f"the package's entries declare {declared} bytes uncompressed; at most "
+                f"{limits.total_bytes} in all (a zip bomb, or not a model package)"
+            )
         if MANIFEST not in names:
             raise PackageError("the package has no manifest.json")
         if SIGNATURE not in names:
             raise PackageError("the package is not signed (no manifest.sig)")
+        manifest_bytes = _read_entry(z, infos[MANIFEST], limits.manifest_bytes)
         try:
-            manifest_bytes = z.read(MANIFEST)
-            signature = bytes.fromhex(z.read(SIGNATURE).decode().strip())
-        except (zipfile.BadZipFile, ValueError, OSError) as exc:
+            signature = bytes.fromhex(
+                _read_entry(z, infos[SIGNATURE], limits.signature_bytes).decode().strip()
+            )
+        except ValueError as exc:
             raise PackageError(f"the package is damaged: {exc}") from exc
         if not trusted:
             raise PackageError(
@@ -238,12 +303,7 @@ def open_package(data: bytes | Path, trusted: list[Ed25519PublicKey]) -> Package
         for name, entry in manifest.files.items():
             if name not in names:
                 raise PackageError(f"{name} is listed in the manifest but missing from the package")
-            try:
-                body = z.read(name)
-            except (zipfile.BadZipFile, OSError) as exc:
-                raise PackageError(
-                    f"{name} cannot be read from the package (damaged or truncated): {exc}"
-                ) from exc
+            body = _read_entry(z, infos[name], limits.file_bytes)
             if len(body) != entry.bytes or sha256_hex(body) != entry.sha256:
                 raise PackageError(f"checksum of {name} is wrong: the file was changed or damaged")
             files[name] = body

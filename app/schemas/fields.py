@@ -4,18 +4,19 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, Field, field_validator
+
+from app.schemas.base import GeoJsonObject, RequestBody
 
 GEOJSON_TYPES = ("FeatureCollection", "Feature", "LineString", "MultiLineString")
 Crop = Literal["corn", "soybean", "sorghum", "other"]
 
 
-class FieldCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class FieldCreate(RequestBody):
     name: str = Field(min_length=1, max_length=200)
     crop: Crop
     row_spacing_m: float = Field(gt=0.2, le=2.0, description="distance between row centres")
-    rows_geojson: dict[str, Any] | None = Field(
+    rows_geojson: GeoJsonObject | None = Field(
         default=None, description="the rows as a GeoJSON FeatureCollection of LineStrings"
     )
 

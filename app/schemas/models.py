@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
+
+from app.schemas.base import RequestBody
+from cropfollow.messages import Version
 
 Alias = Literal["stable", "canary"]
 
@@ -26,9 +29,8 @@ class ModelUploaded(ModelPublic):
     created: bool = Field(description="false when these exact bytes were already stored")
 
 
-class AliasMove(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    version: str
+class AliasMove(RequestBody):
+    version: Version
 
 
 class AliasPublic(BaseModel):

@@ -6,12 +6,14 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
+from app.schemas.base import RequestBody
 from cropfollow.messages import (
     CommandName,
     DeployModelArgs,
     RobotMode,
     StartRunArgs,
     TelemetryBody,
+    Version,
 )
 
 Liveness = Literal["online", "stale", "offline"]
@@ -20,13 +22,11 @@ Liveness = Literal["online", "stale", "offline"]
 CommandState = Literal["queued", "sent", "received", "done", "failed", "rejected", "cancelled"]
 
 
-class RobotCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class RobotCreate(RequestBody):
     name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.-]+$")
 
 
-class RobotUpdate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class RobotUpdate(RequestBody):
     disabled: bool
 
 
@@ -89,10 +89,11 @@ TelemetryPublic = create_model(
 OperatorCommand = Literal["pause", "resume", "stop", "estop", "reset_estop"]
 
 
-class CommandCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class CommandCreate(RequestBody):
     name: OperatorCommand | Literal["deploy_model"]
-    version: str | None = Field(default=None, description="deploy_model only: the model version")
+    version: Version | None = Field(
+        default=None, description="deploy_model only: the model version"
+    )
 
 
 class NoArgs(BaseModel):

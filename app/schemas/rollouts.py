@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
+from app.schemas.base import MAX_STAGE_ROBOTS, MAX_STAGES, RequestBody
 from app.schemas.robots import Liveness
+from cropfollow.messages import MAX_INT64, Version
 
 RolloutState = Literal[
     "running", "paused", "halted", "completed", "aborted", "rolling_back", "rolled_back"
@@ -17,13 +19,18 @@ RobotRolloutState = Literal[
 ]  # fmt: skip
 
 
-class RolloutCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    version: str
-    stages: list[list[int]] = Field(
-        min_length=1, description="robot ids per stage: the canary robots first, then groups"
+class RolloutCreate(RequestBody):
+    version: Version
+    stages: list[
+        Annotated[list[Annotated[int, Field(le=MAX_INT64)]], Field(max_length=MAX_STAGE_ROBOTS)]
+    ] = Field(
+        min_length=1,
+        max_length=MAX_STAGES,
+        description="robot ids per stage: the canary robots first, then groups",
     )
-    max_failures: int = Field(default=0, ge=0, description="failures tolerated before halting")
+    max_failures: int = Field(
+        default=0, ge=0, le=MAX_INT64, description="failures tolerated before halting"
+    )
 
 
 class RolloutSummary(BaseModel):

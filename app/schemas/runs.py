@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
+from app.schemas.base import RequestBody
 from app.schemas.robots import CommandPublic
-from cropfollow.messages import InterventionCause, RunSpec, System
+from cropfollow.messages import (
+    MAX_DISTANCE_M,
+    MAX_TEXT_CHARS,
+    InterventionCause,
+    RunSpec,
+    System,
+)
 
 
 class RunCreate(RunSpec):
@@ -37,11 +44,10 @@ class RunDetail(RunPublic):
     interventions: int = Field(description="how many interventions the run has had")
 
 
-class InterventionCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    distance_along_row_m: float = Field(ge=0)
+class InterventionCreate(RequestBody):
+    distance_along_row_m: float = Field(ge=0, le=MAX_DISTANCE_M)
     cause: InterventionCause = "operator"
-    note: str = Field(default="", max_length=2000)
+    note: str = Field(default="", max_length=MAX_TEXT_CHARS)
 
 
 class InterventionPublic(BaseModel):

@@ -10,6 +10,7 @@ import pytest
 
 from cropfollow.modelpack import (
     PackageError,
+    PackageLimits,
     generate_keypair,
     key_id,
     load_private_key,
@@ -149,3 +150,75 @@ def test_keys_are_never_overwritten(tmp_path) -> None:
         write_keypair(tmp_path)
     assert (tmp_path / "signing.key").read_bytes() == before
     assert (tmp_path / "signing.key").stat().st_mode & 0o077 == 0
+
+
+# -- zip bombs: nothing is inflated past its limit, and the manifest not before its size is checked
+
+
+def _zip(entries: dict[str, bytes]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        for name, body in entries.items():
+            z.writestr(name, body)
+    return buf.getvalue()
+
+
+def test_a_manifest_bomb_is_refused_by_its_declared_size(keys) -> None:
+    _private, public = keys
+    bomb = _zip({"manifest.json": bytes(20 * 1024 * 1024), "manifest.sig": b"00"})
+    assert len(bomb) < 100_000  # 20 MB of zeros deflate ~1,000-fold
+    with pytest.raises(
+        PackageError, match=r"manifest.json declares 20971520 bytes .* at most 1048576"
+    ):
+        open_package(bomb, [public])
+
+
+def test_a_size_that_lies_does_not_inflate_past_it(keys) -> None:
+    """A zip whose headers declare 100 bytes for a 20 MB manifest: read stops at 100."""
+    _private, public = keys
+    data = bytearray(_zip({"manifest.json": bytes(20 * 1024 * 1024), "manifest.sig": b"00"}))
+    size = (20 * 1024 * 1024).to_bytes(4, "little")
+    assert data.count(size) == 2  # the local header's and the central directory's
+    data[:] = data.replace(size, (100).to_bytes(4, "little"))
+    with pytest.raises(PackageError, match=r"manifest.json cannot be read .*damaged"):
+        open_package(bytes(data), [public])
+
+
+def test_networks_and_totals_are_bounded(keys) -> None:
+    private, public = keys
+    data = pack(_fields(), {"model.int8.onnx": NETWORK, "spare.onnx": NETWORK}, private)
+    open_package(data, [public])  # within the defaults
+    with pytest.raises(PackageError, match=r"model.int8.onnx declares 1700 bytes .* at most 1000"):
+        open_package(data, [public], PackageLimits(file_bytes=1000))
+    with pytest.raises(PackageError, match=r"entries declare \d+ bytes uncompressed; at most 2000"):
+        open_package(data, [public], PackageLimits(total_bytes=2000))
+    with pytest.raises(PackageError, match=r"4 entries; at most 3"):
+        open_package(data, [public], PackageLimits(entries=3))
+    with pytest.raises(PackageError, match=r"manifest.sig declares \d+ bytes .* at most 10"):
+        open_package(data, [public], PackageLimits(signature_bytes=10))
+
+
+@pytest.mark.parametrize(
+    "version", ["../../etc/passwd", "a/b", "v1\r\nSet-Cookie: x", "..", "a..b", ""]
+)
+def test_unsafe_versions_are_refused(keys, version: str) -> None:
+    private, public = keys
+    with pytest.raises(PackageError, match="version"):
+        pack(_fields(version=version), {"model.int8.onnx": NETWORK}, private)
+    # and from a trusted signer's hand-made manifest too
+    good = pack(_fields(), {"model.int8.onnx": NETWORK}, private)
+    manifest = json.loads(zipfile.ZipFile(io.BytesIO(good)).read("manifest.json"))
+    manifest["version"] = version
+    raw = json.dumps(manifest).encode()
+    bad = _rezip(
+        good,
+        lambda n, b: (
+            raw
+            if n == "manifest.json"
+            else private.sign(raw).hex().encode()
+            if n == "manifest.sig"
+            else b
+        ),
+    )
+    with pytest.raises(PackageError, match="version"):
+        open_package(bad, [public])
