@@ -126,7 +126,9 @@ def register(sub: Subparsers, groups: Groups) -> None:
         help="add a person with a role",
         description=(
             "Add a user. The password is read from CROPFOLLOW_NEW_PASSWORD, or asked for on a "
-            "terminal, or read as one line from standard input."
+            "terminal, or read as one line from standard input. It must have 10 characters or "
+            "more, not all digits, and not be a common password or like the user name; names "
+            "are case-insensitive."
         ),
     )
     p.add_argument("name")

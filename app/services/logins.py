@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -22,6 +23,10 @@ from datetime import UTC, datetime, timedelta
 
 from app.security import dummy_password_hash, verify_password
 
+# Hash threads run at a lower CPU priority (Linux: a thread's nice value is its own), so on
+# a small board the event loop and the e-stop path win the cores when both want them; CFS
+# weighs nice 10 against nice 0 as 110 to 1024 (kernel/sched/core.c, sched_prio_to_weight).
+HASH_THREAD_NICE = 10
 GATE_RETRY_AFTER_S = 1  # a full gate drains in about one argon2 verify (~0.3 s here)
 MAX_TRACKED = 10_000  # keys kept per table before expired ones are swept (memory bound)
 
@@ -38,6 +43,11 @@ class LoginRefusedError(Exception):
         )
 
 
+def _lower_priority() -> None:
+    with contextlib.suppress(AttributeError, OSError):  # not Linux, or not permitted
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), HASH_THREAD_NICE)
+
+
 class PasswordGate:
     """At most ``slots`` password hashes at once, on threads of their own.
 
@@ -51,7 +61,9 @@ class PasswordGate:
         self.slots = slots
         self.wait_s = wait_s
         self._semaphore = asyncio.Semaphore(slots)  # binds to the server's loop on first wait
-        self._pool = ThreadPoolExecutor(slots, thread_name_prefix="password-hash")
+        self._pool = ThreadPoolExecutor(
+            slots, thread_name_prefix="password-hash", initializer=_lower_priority
+        )
         self._dummy: str | None = None
         self._dummy_lock = threading.Lock()
         self._busy = 0

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import multiprocessing
 import sqlite3
 import tempfile
 import threading
@@ -39,6 +40,7 @@ from robot_agent.link import LinkClient, Outbox
 
 TICK_S = 0.05  # the agent's 20 Hz loop puts its telemetry in the outbox once per tick
 ESTOP_EVERY_S = 0.5  # the tablet presses e-stop this often during the load
+FLOOD_RETRY_S = 0.05  # a flooding client answered 429 tries again after this, not Retry-After
 ADMIN_PASSWORD = "bench-password-1"
 
 
@@ -88,11 +90,29 @@ def _login_flood(base: str, user: str, stop: threading.Event, answers: Counter[i
             answers[200] += 1
         except urllib.error.HTTPError as exc:
             answers[exc.code] += 1
-            if exc.code == 429:  # refused at once: wait as told, as a well-behaved client would
-                stop.wait(min(float(exc.headers.get("Retry-After") or 1), 0.05))
+            if exc.code == 429:  # refused at once: retry soon (a hostile client would not wait)
+                stop.wait(FLOOD_RETRY_S)
         except OSError:
             answers[0] += 1
-            stop.wait(0.05)
+            stop.wait(FLOOD_RETRY_S)
+
+
+def _flood_process(base: str, user: str, clients: int, stop: Any, out: Any) -> None:
+    """``clients`` login loops in a process of their own: the flood's threads must not take
+    the GIL from the robots' link clients and the e-stop handler measured in this one."""
+    answers: Counter[int] = Counter()
+    halt = threading.Event()
+    threads = [
+        threading.Thread(target=_login_flood, args=(base, user, halt, answers), daemon=True)
+        for _ in range(clients)
+    ]
+    for t in threads:
+        t.start()
+    stop.wait()
+    halt.set()
+    for t in threads:
+        t.join(timeout=35)
+    out.put(dict(answers))
 
 
 def _check_storage(db: Path, loads: list[RobotLoad]) -> dict[str, int]:
@@ -367,15 +387,14 @@ def _once(robots: int, rate: float, seconds: float, restart: bool, flood: int) -
             ),
         )
         reader.start()
-        answers: Counter[int] = Counter()
-        flooders = [
-            threading.Thread(
-                target=_login_flood, daemon=True, args=(base, "bench-admin", stop_tablet, answers)
-            )
-            for _ in range(flood)
-        ]
-        for t in flooders:
-            t.start()
+        ctx = multiprocessing.get_context("spawn")
+        flood_stop, flood_out = ctx.Event(), ctx.Queue()
+        flooder = ctx.Process(
+            target=_flood_process, args=(base, "bench-admin", flood, flood_stop, flood_out)
+        )
+        if flood:
+            flooder.start()
+        answers: dict[int, int] = {}
         estop_ms: list[float] = []
         try:
             run = asyncio.run(
@@ -392,8 +411,10 @@ def _once(robots: int, rate: float, seconds: float, restart: bool, flood: int) -
             )
         finally:
             stop_tablet.set()
-            for t in flooders:
-                t.join(timeout=35)
+            if flood:
+                flood_stop.set()
+                answers = flood_out.get(timeout=60)
+                flooder.join(timeout=10)
             server.stop()
         storage = _check_storage(server.db, loads)
         for ld in loads:
