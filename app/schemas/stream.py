@@ -34,6 +34,32 @@ class Lagged(BaseModel):
     dropped: int
 
 
+class StreamClosed(BaseModel):
+    """The server ends this stream (the last event): its credential no longer holds — the
+    token expired or was revoked (sign-out, a password change) or the user was disabled.
+    Sign in again (or ask for a new ticket) to open another."""
+
+    reason: str
+
+
+class StreamTicketCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    topics: str = Field(
+        default="fleet",
+        max_length=2000,
+        description="the topics the stream will name, comma-separated, as /stream takes them",
+    )
+
+
+class StreamTicket(BaseModel):
+    """A single-use credential for ``/stream?ticket=…`` (an EventSource cannot send a
+    header): valid ``expires_in_s`` seconds, once, for these topics or fewer."""
+
+    ticket: str
+    expires_in_s: float
+    topics: list[str]
+
+
 class _Message(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -73,6 +99,11 @@ class LaggedMessage(_Message):
     data: Lagged
 
 
+class ClosedMessage(_Message):
+    event: Literal["closed"]
+    data: StreamClosed
+
+
 def _topic(message: Any) -> str:
     event = message["event"] if isinstance(message, dict) else message.event
     return str(event).partition(":")[0]
@@ -85,7 +116,8 @@ StreamMessage = Annotated[
     | Annotated[CommandsMessage, Tag("commands")]
     | Annotated[RolloutsMessage, Tag("rollouts")]
     | Annotated[RunsMessage, Tag("runs")]
-    | Annotated[LaggedMessage, Tag("lagged")],
+    | Annotated[LaggedMessage, Tag("lagged")]
+    | Annotated[ClosedMessage, Tag("closed")],
     Discriminator(_topic),
 ]
 # The model of each topic's data, for publishers (a topic's base: telemetry:<id> → telemetry).

@@ -54,6 +54,7 @@ EXPECTED = {
     ("post", "/api/v1/rollouts/{rollout_id}/{action}"): "admin",
     ("get", "/api/v1/audit"): "admin",
     ("get", "/api/v1/stream"): "viewer",
+    ("post", "/api/v1/stream/ticket"): "viewer",
 }
 CALLERS = ("nobody", "robot", "viewer", "agronomist", "admin")
 RANK = {"viewer": 0, "agronomist": 1, "admin": 2}

@@ -67,7 +67,7 @@ def test_the_stream_documents_a_message_per_topic(fleet: Fleet) -> None:
         topics.add(event.get("const") or event["pattern"].removeprefix("^").partition(":")[0])
         data = message["properties"]["data"]
         assert all(o.get("properties") for o in _objects(data, spec)), message["title"]
-    assert topics == {*TOPICS, "lagged"}
+    assert topics == {*TOPICS, "lagged", "closed"}  # lagged and closed: on every stream
     assert set(TOPIC_MESSAGES) == set(TOPICS)
 
 

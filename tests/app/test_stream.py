@@ -6,6 +6,7 @@ import json
 import threading
 
 import httpx
+import pytest
 
 from tests.fleet import Fleet, LiveServer
 
@@ -90,11 +91,11 @@ def test_stream_refuses_unknown_topics_and_strangers(fleet: Fleet, live: LiveSer
     r = httpx.get(f"{live.http}/api/v1/stream?topics=weather", headers=fleet.auth("viewer"))
     assert r.status_code == 422 and "unknown topic" in r.text
     assert httpx.get(f"{live.http}/api/v1/stream").status_code == 401
-    # EventSource cannot set headers: the token may come as a query parameter
-    url = f"{live.http}/api/v1/stream?topics=runs&access_token="
-    assert httpx.get(url + "cft_wrong").status_code == 401
-    with httpx.stream("GET", url + fleet.tokens["viewer"], timeout=10) as r:
+    with httpx.stream(
+        "GET", f"{live.http}/api/v1/stream?topics=runs", headers=fleet.auth("viewer"), timeout=10
+    ) as r:
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+    assert httpx.get(f"{live.http}/api/v1/stream?topics=runs&ticket=cfs_wrong").status_code == 401
 
 
 def test_each_topic_publishes_the_model_its_schema_names(fleet: Fleet, live: LiveServer) -> None:
@@ -187,3 +188,124 @@ def test_each_topic_publishes_the_model_its_schema_names(fleet: Fleet, live: Liv
     assert set(seen) == set(TOPICS), seen
     # fleet: link up, link down, status; runs: started, ended; interventions: person, robot
     assert [seen.count(t) for t in ("fleet", "runs", "interventions")] == [3, 2, 2], seen
+
+
+def _open(url: str, headers: dict | None = None) -> tuple[int, str]:
+    """Read a stream to its end (or 10 s); its status and text."""
+    with httpx.stream("GET", url, headers=headers or {}, timeout=10) as r:
+        return r.status_code, "".join(r.iter_text())
+
+
+def _closing_event(text: str) -> dict:
+    lines = text.splitlines()
+    assert "event: closed" in lines, text
+    return json.loads(lines[lines.index("event: closed") + 1][6:])
+
+
+def _expire_in(fleet: Fleet, role: str, seconds: float) -> None:
+    """Set the expiry of ``role``'s token (Settings.token_ttl_s is at least 60 s)."""
+    from datetime import UTC, datetime, timedelta
+
+    from app.db import iso_utc
+    from app.security import keyed_hash
+    from tests.fleet import SECRET
+
+    with fleet.db.write() as conn:
+        conn.execute(
+            "UPDATE tokens SET expires_utc = ? WHERE hash = ?",
+            (
+                iso_utc(datetime.now(UTC) + timedelta(seconds=seconds)),
+                keyed_hash(SECRET, fleet.tokens[role]),
+            ),
+        )
+
+
+def test_a_stream_ends_when_its_token_expires(fleet: Fleet, live: LiveServer) -> None:
+    import time
+
+    _expire_in(fleet, "viewer", 1.5)
+    t0 = time.monotonic()
+    status, text = _open(f"{live.http}/api/v1/stream?topics=fleet", fleet.auth("viewer"))
+    assert status == 200 and "expired" in _closing_event(text)["reason"]
+    assert time.monotonic() - t0 < 8  # within RECHECK_S of the expiry, not at a keep-alive
+
+
+def test_a_disabled_users_stream_is_closed(fleet: Fleet, live: LiveServer) -> None:
+    got: list = []
+    ready = threading.Event()
+
+    def read() -> None:
+        url = f"{live.http}/api/v1/stream?topics=fleet"
+        with httpx.stream("GET", url, headers=fleet.auth("viewer"), timeout=10) as r:
+            text = ""
+            for chunk in r.iter_text():
+                text += chunk
+                ready.set()  # the first chunk is ": connected": the stream is open
+            got.append((r.status_code, text))
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    assert ready.wait(10)
+    with fleet.db.read() as conn:
+        viewer = conn.execute("SELECT id FROM users WHERE name = 'viewer'").fetchone()[0]
+    r = httpx.patch(
+        f"{live.http}/api/v1/users/{viewer}", headers=fleet.auth("admin"), json={"disabled": True}
+    )
+    assert r.status_code == 200, r.text
+    reader.join(10)
+    assert got, "the stream stayed open after its user was disabled"
+    status, text = got[0]
+    # disabling a user revokes their tokens too: either reason ends the stream
+    assert status == 200 and _closing_event(text)["reason"], text
+
+
+def test_a_stream_ticket_works_once_for_its_topics(fleet: Fleet, live: LiveServer) -> None:
+    api = f"{live.http}/api/v1"
+
+    def ticket(topics: str = "runs,fleet") -> str:
+        r = httpx.post(
+            f"{api}/stream/ticket", headers=fleet.auth("viewer"), json={"topics": topics}
+        )
+        assert r.status_code == 201 and r.headers["cache-control"] == "no-store", r.text
+        return r.json()["ticket"]
+
+    t = ticket()
+    with httpx.stream("GET", f"{api}/stream?topics=runs&ticket={t}", timeout=10) as r:
+        assert r.status_code == 200  # fewer topics than the ticket names
+    again = httpx.get(f"{api}/stream?topics=runs&ticket={t}")
+    assert again.status_code == 401 and "already used" in again.text
+    other = httpx.get(f"{api}/stream?topics=commands&ticket={ticket()}")
+    assert other.status_code == 401 and "not commands" in other.text
+    # a ticket is not an access token: no other route takes it
+    assert (
+        httpx.get(f"{api}/me", headers={"Authorization": f"Bearer {ticket()}"}).status_code == 401
+    )
+    # and the bearer token itself no longer goes in a URL
+    url_token = httpx.get(f"{api}/stream?topics=runs&access_token={fleet.tokens['viewer']}")
+    assert url_token.status_code == 401 and "ticket" in url_token.text
+    robot = httpx.post(f"{api}/stream/ticket", headers=fleet.auth("robot"), json={})
+    assert robot.status_code == 403
+
+
+def test_a_stream_ticket_expires() -> None:
+    from app.services.tickets import StreamTickets, TicketError
+
+    now = [0.0]
+    tickets = StreamTickets(ttl_s=30.0, clock=lambda: now[0])
+    t = tickets.issue("s" * 32, 1, "hash", {"fleet"})
+    now[0] = 30.0
+    with pytest.raises(TicketError, match="expired"):
+        tickets.redeem("s" * 32, t, {"fleet"})
+    fresh = tickets.issue("s" * 32, 1, "hash", {"fleet"})
+    now[0] = 59.0
+    assert tickets.redeem("s" * 32, fresh, {"fleet"}).user_id == 1
+
+
+def test_a_tickets_stream_ends_with_the_sign_in_it_came_from(
+    fleet: Fleet, live: LiveServer
+) -> None:
+    api = f"{live.http}/api/v1"
+    t = httpx.post(f"{api}/stream/ticket", headers=fleet.auth("viewer"), json={}).json()["ticket"]
+    _expire_in(fleet, "viewer", 1.5)
+    status, text = _open(f"{api}/stream?topics=fleet&ticket={t}")
+    assert status == 200 and "expired" in _closing_event(text)["reason"]
