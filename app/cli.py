@@ -21,15 +21,47 @@ def _settings(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     return load_settings(**overrides)
 
 
+def tls_files(cert: Path | None, key: Path | None) -> dict[str, str]:
+    """uvicorn's ``ssl_certfile``/``ssl_keyfile`` for ``--tls-cert``/``--tls-key``: both or
+    neither, readable, and a certificate and the private key that belongs to it (checked
+    here, so a mistake is a sentence, not a traceback from inside uvicorn)."""
+    import ssl
+
+    if cert is None and key is None:
+        return {}
+    if cert is None or key is None:
+        raise ValueError(
+            "--tls-cert and --tls-key go together: give the server's certificate (PEM) and "
+            "its private key (PEM), or neither for plain HTTP (docs/security.md)"
+        )
+    for flag, path in (("--tls-cert", cert), ("--tls-key", key)):
+        if not path.is_file():
+            raise ValueError(f"{flag} {path}: no such file")
+    try:
+        ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(cert, key)
+    except ssl.SSLError as exc:
+        raise ValueError(
+            f"--tls-cert {cert} / --tls-key {key}: not a PEM certificate and its matching "
+            f"private key ({exc.reason or exc}); docs/security.md shows how to make them"
+        ) from None
+    return {"ssl_certfile": str(cert), "ssl_keyfile": str(key)}
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from app.main import create_app
     from cropfollow.messages import MAX_FRAME_BYTES
 
+    tls = tls_files(args.tls_cert, args.tls_key)
     app = create_app(_settings(args))
     uvicorn.run(
-        app, host=args.host, port=args.port, log_level=args.log_level, ws_max_size=MAX_FRAME_BYTES
+        app,
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        ws_max_size=MAX_FRAME_BYTES,
+        **tls,  # type: ignore[arg-type]
     )
     return 0
 
@@ -111,6 +143,15 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--db", type=Path, help="database file (default: CROPFOLLOW_DB)")
     p.add_argument(
         "--log-level", default="info", choices=("critical", "error", "warning", "info", "debug")
+    )
+    p.add_argument(
+        "--tls-cert",
+        type=Path,
+        metavar="CERT.pem",
+        help="serve HTTPS/WSS with this certificate (PEM; with --tls-key)",
+    )
+    p.add_argument(
+        "--tls-key", type=Path, metavar="KEY.pem", help="the certificate's private key (PEM)"
     )
     p.set_defaults(handler=cmd_run)
     p = s.add_parser(

@@ -12,6 +12,7 @@ import json
 import os
 import signal
 import socket
+import ssl
 import subprocess
 import sys
 import time
@@ -32,9 +33,15 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def request_json(url: str, data: bytes | None = None, headers: dict[str, str] | None = None) -> Any:
+def request_json(
+    url: str,
+    data: bytes | None = None,
+    headers: dict[str, str] | None = None,
+    tls_ca: Path | None = None,  # https://: the CA to verify the server against
+) -> Any:
     req = urllib.request.Request(url, data=data, headers=headers or {})
-    with urllib.request.urlopen(req, timeout=30) as r:
+    context = ssl.create_default_context(cafile=tls_ca) if url.startswith("https") else None
+    with urllib.request.urlopen(req, timeout=30, context=context) as r:
         return json.loads(r.read())
 
 
@@ -56,8 +63,16 @@ class LocalServer:
     It keeps its port across ``kill``/``stop`` and ``start``, so clients reconnect to it.
     """
 
-    def __init__(self, db: Path, port: int = 0, env: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        db: Path,
+        port: int = 0,
+        env: Mapping[str, str] | None = None,
+        tls: tuple[Path, Path] | None = None,  # (certificate, key): serve https:// and wss://
+        tls_ca: Path | None = None,  # the CA that signed it, to check health over https
+    ) -> None:
         self.db = db
+        self.tls, self.tls_ca = tls, tls_ca
         self.port = port or free_port()
         extra = dict(env or {})
         dev = {} if "CROPFOLLOW_SECRET" in extra else {"CROPFOLLOW_DEV_MODE": "1"}
@@ -66,11 +81,11 @@ class LocalServer:
 
     @property
     def http(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
+        return f"{'https' if self.tls else 'http'}://127.0.0.1:{self.port}"
 
     @property
     def ws(self) -> str:
-        return f"ws://127.0.0.1:{self.port}"
+        return f"{'wss' if self.tls else 'ws'}://127.0.0.1:{self.port}"
 
     def cli(self, *args: str, env: dict[str, str] | None = None) -> str:
         """`cropfollow server ARGS…` on this server's database; its standard output."""
@@ -97,13 +112,18 @@ class LocalServer:
                 str(self.port),
                 "--log-level",
                 "warning",
+                *(
+                    ["--tls-cert", str(self.tls[0]), "--tls-key", str(self.tls[1])]
+                    if self.tls
+                    else []
+                ),
             ],
             env=self.env,
         )
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:
             try:
-                request_json(f"{self.http}/api/v1/health")
+                request_json(f"{self.http}/api/v1/health", tls_ca=self.tls_ca)
                 return
             except OSError:
                 if time.monotonic() > deadline or self.proc.poll() is not None:

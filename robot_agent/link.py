@@ -18,6 +18,7 @@ import contextlib
 import json
 import secrets
 import sqlite3
+import ssl
 import threading
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -173,6 +174,7 @@ class LinkClient:
         batch_size: int = 200,
         agent_version: str = "",
         on_ack: Callable[[int], None] | None = None,
+        tls: ssl.SSLContext | None = None,  # wss://: verifies the server (a pinned farm CA)
     ) -> None:
         if not 1 <= batch_size <= MAX_BATCH:
             raise ValueError(f"batch_size must lie in 1..{MAX_BATCH}, got {batch_size}")
@@ -180,6 +182,7 @@ class LinkClient:
         self.key, self.outbox, self.on_command = key, outbox, on_command
         self.batch_size, self.agent_version = batch_size, agent_version
         self.on_ack = on_ack  # called with each ack's up_to_seq (benchmarks time storage)
+        self.tls = tls
         self.acked_seq = 0
         self.connects = 0
         self.failures = 0  # sessions that failed or dropped: tests and status read it
@@ -228,6 +231,8 @@ class LinkClient:
             self.url,
             additional_headers={"Authorization": f"Bearer {self.key}"},
             max_size=MAX_FRAME_BYTES,
+            # wss:// without a context: websockets verifies against the system's CAs
+            **({"ssl": self.tls} if self.tls is not None else {}),
         ) as ws:
             hello = Hello(
                 protocol=PROTOCOL,
@@ -239,8 +244,6 @@ class LinkClient:
             if isinstance(welcome, LinkError):
                 raise ConnectionError(f"server refused the hello: {welcome.message}")
             assert isinstance(welcome, Welcome)
-            self.connects += 1
-            self.outbox.ack(welcome.stored_seq)
             given = self.outbox.number_after(welcome.stored_seq)
             if welcome.stored_seq > given:
                 # The server holds numbers this file never gave: it is an older copy of this
@@ -253,6 +256,8 @@ class LinkClient:
                         detail={"stored_seq": welcome.stored_seq, "outbox_high_seq": given},
                     )
                 )
+            self.outbox.ack(welcome.stored_seq)
+            self.connects += 1
             self.acked_seq = welcome.stored_seq
             if self.on_ack is not None and welcome.stored_seq:
                 self.on_ack(welcome.stored_seq)  # stored before the link dropped

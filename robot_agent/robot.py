@@ -20,6 +20,7 @@ The over-the-air updater will live here too (DESIGN.md, "Model packages and OTA"
 from __future__ import annotations
 
 import asyncio
+import ssl
 import threading
 import time
 from collections.abc import Callable
@@ -67,6 +68,7 @@ class FleetLink:
         battery_pct: float | None = None,
         drain_timeout_s: float = DRAIN_TIMEOUT_S,
         stop: threading.Event | None = None,  # set when the link gives up
+        tls: ssl.SSLContext | None = None,  # an https:// server's verification (RobotConfig)
     ) -> None:
         self.outbox = Outbox(outbox_path)
         self.reporter = FleetReporter(
@@ -79,6 +81,7 @@ class FleetLink:
             self.outbox,
             on_command=self.reporter.handle,
             agent_version=agent_version,
+            tls=tls,
         )
         self.reporter.attach(self.client.notify)
         self.drain_timeout_s = drain_timeout_s
@@ -348,6 +351,7 @@ def run_configured(
             perception.version,
             agent_version,
             stop=stop,
+            tls=cfg.fleet_tls(),
         ) as link:
 
             def drive_order(order: RunOrder) -> RunOutcome:

@@ -28,11 +28,13 @@ Relative paths are relative to the config file. Example::
     robot_id = 7
     key_file = "robot.key"
     outbox = "outbox.db"
+    ca_file = "farm-ca.pem"           # the farm's CA: the server's certificate is checked
 """
 
 from __future__ import annotations
 
 import difflib
+import ssl
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -97,6 +99,11 @@ class FleetSection(_Section):
         description="a file holding the key `cropfollow server add-robot` printed"
     )
     outbox: Path = Field(Path("outbox.db"), description="the durable outbox (SQLite)")
+    ca_file: Path | None = Field(
+        None,
+        description="the CA certificate (PEM) the server's TLS certificate must chain to; "
+        "without it an https:// server is checked against the system's CAs",
+    )
 
     @field_validator("server")
     @classmethod
@@ -126,6 +133,22 @@ class RobotConfig(_Section):
 
     def intrinsics(self) -> CameraIntrinsics | None:
         return None if self.camera.calibration is None else _intrinsics(self)
+
+    def fleet_tls(self) -> ssl.SSLContext | None:
+        """The TLS context of the fleet link: for an https:// server, one that verifies the
+        server's certificate (against ``ca_file`` alone when given, else the system's CAs)
+        and its host name; None for plain http://."""
+        assert self.fleet is not None
+        if not self.fleet.server.startswith("https://"):
+            return None
+        ca = None if self.fleet.ca_file is None else self.resolve(self.fleet.ca_file)
+        try:
+            return ssl.create_default_context(cafile=ca)
+        except (OSError, ssl.SSLError) as exc:
+            raise RobotConfigError(
+                f"{self.path}: [fleet] ca_file = {str(self.fleet.ca_file)!r}: not a readable PEM "
+                f"CA certificate ({exc}); copy the farm CA's certificate (not its key) there"
+            ) from None
 
     def fleet_key(self) -> str:
         assert self.fleet is not None
@@ -214,4 +237,11 @@ def load_robot_config(path: Path) -> RobotConfig:
             raise RobotConfigError(f"{path}: {key} = {str(p)!r}: no such file ({cfg.resolve(p)})")
     if cfg.camera.calibration is not None:
         _intrinsics(cfg)
+    if cfg.fleet is not None and cfg.fleet.ca_file is not None:
+        if not cfg.fleet.server.startswith("https://"):
+            raise RobotConfigError(
+                f"{path}: [fleet] ca_file is set but server = {cfg.fleet.server!r} is plain "
+                "http://: use the server's https:// URL (docs/security.md), or drop ca_file"
+            )
+        cfg.fleet_tls()  # a missing or unreadable CA file is reported now, not at connect
     return cfg
