@@ -7,6 +7,10 @@ outbox names itself in the link's hello (``Hello.outbox_id``, a random id made w
 file) and the server keeps one sequence per (robot, outbox id): a new outbox is a new
 sequence. A robot that names no outbox (an agent older than this migration) uses the legacy
 outbox, id '' — the one every robot's existing sequence becomes here.
+
+``robots.status_outbox`` is the outbox the robot's last status came from: a status replaces
+it if it is newer by seq in the same outbox, or comes from another outbox (the robot now
+speaks through a new one).
 """
 
 from __future__ import annotations
@@ -37,6 +41,9 @@ INSERT INTO received_by_outbox (outbox, seq)
     JOIN outboxes o ON o.robot_id = r.robot_id AND o.outbox_id = '';
 DROP TABLE received;
 ALTER TABLE received_by_outbox RENAME TO received;
+ALTER TABLE robots ADD COLUMN status_outbox INTEGER REFERENCES outboxes(id);
+UPDATE robots SET status_outbox =
+    (SELECT o.id FROM outboxes o WHERE o.robot_id = robots.id AND o.outbox_id = '');
 """
 
 

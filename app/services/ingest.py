@@ -83,7 +83,12 @@ class IngestResult:
 
 
 def _apply(
-    conn: sqlite3.Connection, robot_id: int, env: Envelope, out: IngestResult, steps: set[int]
+    conn: sqlite3.Connection,
+    robot_id: int,
+    outbox: int,
+    env: Envelope,
+    out: IngestResult,
+    steps: set[int],
 ) -> None:
     body, t = env.body, iso_utc(env.time_utc)
     if isinstance(body, TelemetryBody):
@@ -103,10 +108,18 @@ def _apply(
         )
         out.published.append((f"telemetry:{robot_id}", sample))  # built if someone listens
     elif isinstance(body, StatusBody):
+        # newer by seq in the same outbox, or from another outbox (the one it now speaks by)
         cur = conn.execute(
-            f"UPDATE robots SET {', '.join(f'{c} = ?' for c in STATUS_COLUMNS)}, status_seq = ? "
-            "WHERE id = ? AND status_seq < ?",
-            (*(getattr(body, c) for c in STATUS_COLUMNS), env.seq, robot_id, env.seq),
+            f"UPDATE robots SET {', '.join(f'{c} = ?' for c in STATUS_COLUMNS)}, status_seq = ?, "
+            "status_outbox = ? WHERE id = ? AND (status_seq < ? OR status_outbox IS NOT ?)",
+            (
+                *(getattr(body, c) for c in STATUS_COLUMNS),
+                env.seq,
+                outbox,
+                robot_id,
+                env.seq,
+                outbox,
+            ),
         )
         if cur.rowcount:  # a status older than the one stored is kept but not the latest
             steps.add(robot_id)
@@ -186,7 +199,7 @@ def ingest(db: Database, sender: Sender, envelopes: list[Envelope]) -> IngestRes
                     out.duplicates += 1
                     continue
                 out.stored += 1
-                _apply(conn, robot_id, env, out, steps)
+                _apply(conn, robot_id, outbox, env, out, steps)
             out.up_to_seq = _advance_stored_seq(conn, robot_id, outbox)
             if start + CHUNK >= len(envelopes):
                 for rid in steps:

@@ -105,3 +105,24 @@ def test_a_wrong_key_stops_the_client_with_a_clear_error(fleet: Fleet, tmp_path:
             return "no error"
 
         assert "refused this robot's key" in asyncio.run(asyncio.wait_for(go(), 10))
+
+
+def test_an_outbox_has_an_id_and_an_older_agents_file_keeps_the_legacy_one(
+    tmp_path: Path,
+) -> None:
+    import sqlite3
+
+    first = Outbox(tmp_path / "a.db")
+    assert first.outbox_id is not None and len(first.outbox_id) == 32
+    again_id = first.outbox_id
+    first.close()
+    assert Outbox(tmp_path / "a.db").outbox_id == again_id  # kept with the file
+    assert Outbox(tmp_path / "b.db").outbox_id not in (None, again_id)  # a new file, a new id
+    with sqlite3.connect(tmp_path / "old.db") as conn:  # as an agent before outbox ids made it
+        conn.execute(
+            "CREATE TABLE outbox (seq INTEGER PRIMARY KEY AUTOINCREMENT, "
+            "time_utc TEXT NOT NULL, body TEXT NOT NULL)"
+        )
+    old = Outbox(tmp_path / "old.db")
+    assert old.outbox_id is None  # its numbers continue the server's legacy sequence
+    assert old.number_after(41) == 0 and old.put(TelemetryBody()) == 42
