@@ -87,8 +87,11 @@ def rollout_action(
             woken = rollouts.act(conn, rollout_id, action)
         except rollouts.RolloutError as exc:
             raise HTTPException(409, str(exc)) from exc
-        audit(conn, who, f"rollout.{action}", f"rollout:{rollout_id}")
         out = rollouts.get(conn, rollout_id)
-    assert out is not None  # made or found above, in this transaction
+        assert out is not None  # found above, in this transaction
+        # a rollback goes on without the robots it cannot return: the audit names them
+        stuck = [r.robot_id for r in out.robots if r.state == "rollback_impossible"]
+        detail = {"rollback_impossible": stuck} if action == "rollback" and stuck else {}
+        audit(conn, who, f"rollout.{action}", f"rollout:{rollout_id}", **detail)
     send(request, woken, ("rollouts", out))
     return out

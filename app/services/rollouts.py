@@ -14,11 +14,14 @@ and after every operator action, and moves the rollout as far as the facts allow
 - when failures exceed ``max_failures`` the rollout is ``halted``: no new deploys until an
   operator resumes (the failed robots are then tried again) or rolls back.
 - ``rollback`` sends each robot that took part its previous version and ends ``rolled_back``
-  when they all report it.
+  when they all report it. Each robot is rolled back on its own: one whose previous version
+  cannot be sent (no model before, or a version no longer in the registry) is
+  ``rollback_impossible`` (with an event saying why) and the others go on.
 """
 
 from __future__ import annotations
 
+import json
 import sqlite3
 from typing import Any
 
@@ -178,12 +181,22 @@ def step(conn: sqlite3.Connection, rollout_id: int) -> list[int]:
             (rollout_id,),
         ).fetchone()[0]
         if left == 0:
-            _set(
-                conn,
-                rollout_id,
-                state="rolled_back",
-                detail="every robot runs its previous version",
+            stuck = [
+                str(n)
+                for (n,) in conn.execute(
+                    "SELECT rb.name FROM rollout_robots rr JOIN robots rb ON rb.id = rr.robot_id "
+                    "WHERE rr.rollout_id = ? AND rr.state = 'rollback_impossible' "
+                    "ORDER BY rb.name",
+                    (rollout_id,),
+                )
+            ]
+            detail = (
+                f"rolled back, but {len(stuck)} robot(s) could not be: {', '.join(stuck)} "
+                "(see each robot's detail)"
+                if stuck
+                else "every robot runs its previous version"
             )
+            _set(conn, rollout_id, state="rolled_back", detail=detail)
         return []
     failures = conn.execute(
         "SELECT COUNT(*) FROM rollout_robots WHERE rollout_id = ? AND state = 'failed'",
@@ -287,21 +300,21 @@ def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
                 )
                 continue
             if x["previous_version"] is None:
-                _set_robot(
+                _cannot_roll_back(
+                    conn, rollout_id, x["robot_id"], "the robot had no model before this rollout"
+                )
+                continue
+            try:
+                args = deploy_args(conn, x["previous_version"], rollout_id)
+            except RolloutError as exc:  # this robot alone cannot go back; the rest still do
+                _cannot_roll_back(
                     conn,
                     rollout_id,
                     x["robot_id"],
-                    state="rollback_impossible",
-                    detail="the robot had no model before this rollout",
+                    f"cannot roll back: {exc}; it keeps running {x['model_version']!r}",
                 )
                 continue
-            cmd = commands.issue(
-                conn,
-                x["robot_id"],
-                "deploy_model",
-                deploy_args(conn, x["previous_version"], rollout_id),
-                f"rollout:{rollout_id}",
-            )
+            cmd = commands.issue(conn, x["robot_id"], "deploy_model", args, f"rollout:{rollout_id}")
             conn.execute(
                 "UPDATE robots SET target_model_version = ? WHERE id = ?",
                 (x["previous_version"], x["robot_id"]),
@@ -309,6 +322,17 @@ def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
             _set_robot(conn, rollout_id, x["robot_id"], state="rolling_back", command_id=cmd.id)
             woken.append(x["robot_id"])
     return woken + step(conn, rollout_id)
+
+
+def _cannot_roll_back(conn: sqlite3.Connection, rollout_id: int, robot_id: int, why: str) -> None:
+    """Mark one robot ``rollback_impossible`` and say so in its events (the answer and the
+    audit name it too); the rollback goes on with the others."""
+    _set_robot(conn, rollout_id, robot_id, state="rollback_impossible", detail=why)
+    conn.execute(
+        "INSERT INTO events (robot_id, time_utc, level, name, detail) "
+        "VALUES (?, ?, 'warning', 'rollback_impossible', ?)",
+        (robot_id, now_utc(), json.dumps({"rollout_id": rollout_id, "reason": why})),
+    )
 
 
 def step_for_robot(conn: sqlite3.Connection, robot_id: int) -> tuple[list[int], list[int]]:

@@ -150,3 +150,43 @@ def test_a_faulted_model_counts_as_failed_and_resume_retries(fleet: Fleet) -> No
         "/api/v1/rollouts", headers=admin, json={"version": "v3", "stages": [[r1.id], [r1.id]]}
     )
     assert r.status_code == 422 and "more than one stage" in r.text
+
+
+def test_a_robot_that_cannot_roll_back_does_not_stop_the_others(fleet: Fleet) -> None:
+    """r1 ran a version the registry never had (a hand-installed model): it cannot be sent
+    back, so it alone is rollback_impossible (answer, event, audit); r2 rolls back."""
+    c, admin = fleet.client, fleet.auth("admin")
+    for v in ("v1", "v2"):
+        r = c.post(
+            "/api/v1/models",
+            content=package_bytes(fleet.signing_key, v),
+            headers={**admin, **OCTET},
+        )
+        assert r.status_code == 201, r.text
+    r1 = Robot(fleet, fleet.robot_id, fleet.robot_key)
+    r2 = Robot(fleet, fleet.other_robot_id, fleet.other_robot_key)
+    r1.runs(c, "hand-installed-0.9")
+    r2.runs(c, "v1")
+    rid = c.post(
+        "/api/v1/rollouts", headers=admin, json={"version": "v2", "stages": [[r1.id, r2.id]]}
+    ).json()["id"]
+    for robot in (r1, r2):
+        cmd = robot.deploy_command(c, admin)
+        robot.send(c, {"kind": "command_ack", "command_id": cmd["id"], "state": "done"})
+        robot.runs(c, "v2")
+    assert _states(c, rid, admin) == ("completed", {"r1": "installed", "r2": "installed"})
+    r = c.post(f"/api/v1/rollouts/{rid}/rollback", headers=admin)
+    assert r.status_code == 200, r.text
+    shown = {x["name"]: x for x in r.json()["robots"]}
+    assert shown["r1"]["state"] == "rollback_impossible"
+    assert "hand-installed-0.9" in shown["r1"]["detail"] and "v2" in shown["r1"]["detail"]
+    assert shown["r2"]["state"] == "rolling_back"
+    assert r2.deploy_command(c, admin)["args"]["version"] == "v1"
+    r2.runs(c, "v1")
+    done = c.get(f"/api/v1/rollouts/{rid}", headers=admin).json()
+    assert done["state"] == "rolled_back" and "r1" in done["detail"]
+    events = c.get(f"/api/v1/events?robot_id={r1.id}", headers=admin).json()["items"]
+    assert [e["name"] for e in events] == ["rollback_impossible"]
+    audit = c.get("/api/v1/audit", headers=admin).json()["items"]
+    (rollback,) = [a for a in audit if a["action"] == "rollout.rollback"]
+    assert f"[{r1.id}]" in rollback["detail"]
