@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Request
+from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
@@ -20,9 +21,12 @@ from app.schemas.models import (
     ModelUploaded,
 )
 from app.services import registry
+from cropfollow.messages import VERSION_PATTERN
 from cropfollow.modelpack import PACKAGE_SUFFIX
 
 router = APIRouter(tags=["models"])
+# a version in a path: what an upload accepts (cropfollow.messages.VERSION_PATTERN), else 422
+VersionParam = Annotated[str, PathParam(pattern=VERSION_PATTERN, max_length=64)]
 
 
 @router.get("/models")
@@ -85,7 +89,7 @@ async def upload_model(request: Request, db: Db, who: Admin, settings: Config) -
 
 
 @router.get("/models/{version}")
-def get_model(version: str, db: Db, who: Viewer) -> ModelPublic:
+def get_model(version: VersionParam, db: Db, who: Viewer) -> ModelPublic:
     with db.read() as conn:
         row = conn.execute("SELECT * FROM models WHERE version = ?", (version,)).fetchone()
     if row is None:
@@ -106,13 +110,23 @@ def get_model(version: str, db: Db, who: Viewer) -> ModelPublic:
     },
 )
 def download_model(version: str, db: Db, who: Anyone, settings: Config) -> FileResponse:
-    """The package file; supports HTTP Range, so a robot resumes an interrupted download."""
+    """The package file; supports HTTP Range, so a robot resumes an interrupted download.
+
+    People (any role) download any version; a robot only a version it was sent a
+    ``deploy_model`` for (403 otherwise)."""
     with db.read() as conn:
         row = conn.execute(
             "SELECT file, sha256 FROM models WHERE version = ?", (version,)
         ).fetchone()
+        allowed = who.kind != "robot" or registry.robot_may_download(conn, who.id, version)
     if row is None:
         raise not_found(f"model version {version}")
+    if not allowed:
+        raise HTTPException(
+            403,
+            f"robot {who.name} was not told to deploy {version}; a robot downloads only the "
+            "versions a deploy_model command sends it",
+        )
     path = settings.models_dir / row["file"]
     if not path.is_file():
         raise HTTPException(

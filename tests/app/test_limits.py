@@ -7,6 +7,7 @@ import json
 import socket
 import time
 from typing import Any
+from urllib.parse import quote
 
 import pytest
 
@@ -316,6 +317,9 @@ def test_unsafe_versions_are_refused_wherever_the_server_takes_one(
     )
     assert r.status_code == 422 and "is not allowed" in r.text, r.text
     assert _count(fleet, "models") == 0
+    if "/" not in version and version != "..":  # these do not reach the route (404)
+        r = c.get(f"/api/v1/models/{quote(version, safe='')}", headers=fleet.auth("viewer"))
+        assert r.status_code == 422, r.text
 
 
 def _signed_with_version(fleet: Fleet, version: str) -> bytes:
