@@ -98,6 +98,20 @@ def store(
     ), True
 
 
+def robot_may_download(conn: sqlite3.Connection, robot_id: int, version: str) -> bool:
+    """A robot downloads only what it was told to deploy: a ``deploy_model`` command for it
+    naming this version that was not cancelled (by hand, or by a rollout or its rollback).
+    (Robots follow no alias themselves: an alias reaches a robot as such a command.)"""
+    return (
+        conn.execute(
+            "SELECT 1 FROM commands WHERE robot_id = ? AND name = 'deploy_model' "
+            "AND state != 'cancelled' AND json_extract(args, '$.version') = ? LIMIT 1",
+            (robot_id, version),
+        ).fetchone()
+        is not None
+    )
+
+
 def public(row: sqlite3.Row) -> dict[str, Any]:
     d = dict(row)
     d.pop("file", None)

@@ -26,6 +26,12 @@ def test_upload_list_download_with_range(fleet: Fleet) -> None:
     assert [m["version"] for m in listed["items"]] == ["1.0.0"]
     assert listed["items"][0]["metrics"] == {"val_heading_l1_deg": 2.0}
     url = "/api/v1/models/1.0.0/download"
+    deploy = fleet.client.post(  # a robot downloads what it is told to deploy
+        f"/api/v1/robots/{fleet.robot_id}/commands",
+        headers=fleet.auth("admin"),
+        json={"name": "deploy_model", "version": "1.0.0"},
+    )
+    assert deploy.status_code == 201, deploy.text
     whole = fleet.client.get(url, headers=fleet.auth("robot"))
     assert whole.status_code == 200 and whole.content == data
     assert whole.headers["etag"] == f'"{r.json()["sha256"]}"'
@@ -95,3 +101,28 @@ def test_aliases_move_with_history(fleet: Fleet) -> None:
     assert c.get("/api/v1/aliases", headers=fleet.auth("viewer")).json()[0]["version"] == "2"
     history = c.get("/api/v1/aliases/stable/history", headers=fleet.auth("viewer")).json()["items"]
     assert [(h["version"], h["previous"]) for h in history] == [("2", "1"), ("1", None)]
+
+
+def test_a_robot_downloads_only_what_it_was_told_to_deploy(fleet: Fleet) -> None:
+    for v in ("1.0.0", "2.0.0"):
+        assert _upload(fleet, package_bytes(fleet.signing_key, v)).status_code == 201
+    c, admin = fleet.client, fleet.auth("admin")
+    r = c.post(
+        f"/api/v1/robots/{fleet.robot_id}/commands",
+        headers=admin,
+        json={"name": "deploy_model", "version": "1.0.0"},
+    )
+    assert r.status_code == 201, r.text
+    assert c.get("/api/v1/models/1.0.0/download", headers=fleet.auth("robot")).status_code == 200
+    other = c.get("/api/v1/models/2.0.0/download", headers=fleet.auth("robot"))
+    assert other.status_code == 403 and "not told to deploy 2.0.0" in other.text
+    r2 = {"Authorization": f"Bearer {fleet.other_robot_key}"}  # the deploy was r1's, not r2's
+    assert c.get("/api/v1/models/1.0.0/download", headers=r2).status_code == 403
+    # people keep their access by role: any signed-in person downloads any version
+    assert c.get("/api/v1/models/2.0.0/download", headers=fleet.auth("viewer")).status_code == 200
+    # a cancelled deploy no longer opens the download (a rollout's abort cancels its deploys)
+    with fleet.db.write() as conn:
+        conn.execute(
+            "UPDATE commands SET state = 'cancelled' WHERE robot_id = ?", (fleet.robot_id,)
+        )
+    assert c.get("/api/v1/models/1.0.0/download", headers=fleet.auth("robot")).status_code == 403
