@@ -185,3 +185,32 @@ def test_tls_flags_and_the_robots_ca_file_are_checked(tmp_path: Path) -> None:
         _config(tmp_path, "https://127.0.0.1:8443", "junk.pem").fleet_tls()
     assert _config(tmp_path, "http://127.0.0.1:8000", None).fleet_tls() is None
     assert ws_url("https://fleet.example:8443") == "wss://fleet.example:8443"
+
+
+def test_a_robot_config_with_ca_file_is_checked_at_load(tmp_path: Path) -> None:
+    from robot_agent.robot_config import load_robot_config
+    from tests.robot_agent.robot_files import KEY, PACKAGE
+
+    def config(fleet: str) -> Path:
+        path = tmp_path / "robot.toml"
+        path.write_text(
+            f'[robot]\nname = "r"\n[model]\npackage = "{PACKAGE}"\ntrusted_keys = ["{KEY}"]\n'
+            f'[camera]\nadapter = "opencv"\n[drive]\nadapter = "dry-run"\n[fleet]\n{fleet}'
+        )
+        return path
+
+    ca_pem, _, _ = make_ca(tmp_path, "farm-ca")
+    base = 'robot_id = 1\nkey_file = "robot.key"\n'
+    cfg = load_robot_config(
+        config(f'server = "https://fleet.lan:8443"\n{base}ca_file = "farm-ca.pem"\n')
+    )
+    assert cfg.fleet is not None and cfg.resolve(cfg.fleet.ca_file) == ca_pem  # type: ignore[arg-type]
+    assert cfg.fleet_tls() is not None
+    with pytest.raises(RobotConfigError, match=r"ca_file is set but server .* plain http://"):
+        load_robot_config(
+            config(f'server = "http://fleet.lan:8000"\n{base}ca_file = "farm-ca.pem"\n')
+        )
+    with pytest.raises(RobotConfigError, match=r"ca_file = 'missing.pem': not a readable PEM"):
+        load_robot_config(
+            config(f'server = "https://fleet.lan:8443"\n{base}ca_file = "missing.pem"\n')
+        )
