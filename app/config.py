@@ -67,8 +67,11 @@ class Settings(BaseSettings):
         description="failed logins from one address, any accounts, within "
         "the window before the address is refused",
     )
+    # One at a time: on the 2-core server this project targets, a second concurrent argon2
+    # (64 MiB, memory-bound) left the e-stop path less than a core; one hash is ~0.3 s, so
+    # one slot still logs in ~3 people a second. Raise it on a bigger machine.
     password_hash_slots: int = Field(
-        default=2, ge=1, le=64, description="password hashes (argon2id, 64 MiB each) at once"
+        default=1, ge=1, le=64, description="password hashes (argon2id, 64 MiB each) at once"
     )
     password_hash_wait_s: float = Field(
         default=0.5, ge=0, le=30, description="how long a login waits for a hash slot; then 429"

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from cropfollow.messages import Command, CommandAckBody, StatusBody, TelemetryBody
-from cropfollow_tools.local_server import LocalServer, request_json
+from cropfollow_tools.local_server import START_TIMEOUT_S, LocalServer, request_json
 from robot_agent.link import LinkClient, Outbox
 
 TICK_S = 0.05  # the agent's 20 Hz loop puts its telemetry in the outbox once per tick
@@ -97,7 +97,7 @@ def _login_flood(base: str, user: str, stop: threading.Event, answers: Counter[i
             stop.wait(FLOOD_RETRY_S)
 
 
-def _flood_process(base: str, user: str, clients: int, stop: Any, out: Any) -> None:
+def _flood_process(base: str, user: str, clients: int, started: Any, stop: Any, out: Any) -> None:
     """``clients`` login loops in a process of their own: the flood's threads must not take
     the GIL from the robots' link clients and the e-stop handler measured in this one."""
     answers: Counter[int] = Counter()
@@ -108,6 +108,9 @@ def _flood_process(base: str, user: str, clients: int, stop: Any, out: Any) -> N
     ]
     for t in threads:
         t.start()
+    while not answers and not halt.wait(0.01):  # answered once: the flood is on
+        pass
+    started.set()
     stop.wait()
     halt.set()
     for t in threads:
@@ -388,12 +391,14 @@ def _once(robots: int, rate: float, seconds: float, restart: bool, flood: int) -
         )
         reader.start()
         ctx = multiprocessing.get_context("spawn")
-        flood_stop, flood_out = ctx.Event(), ctx.Queue()
+        flood_started, flood_stop, flood_out = ctx.Event(), ctx.Event(), ctx.Queue()
         flooder = ctx.Process(
-            target=_flood_process, args=(base, "bench-admin", flood, flood_stop, flood_out)
+            target=_flood_process,
+            args=(base, "bench-admin", flood, flood_started, flood_stop, flood_out),
         )
-        if flood:
+        if flood:  # under way before the load starts: its start-up is not in the figures
             flooder.start()
+            flood_started.wait(START_TIMEOUT_S)
         answers: dict[int, int] = {}
         estop_ms: list[float] = []
         try:

@@ -47,7 +47,10 @@ def test_an_estop_reaches_the_link_while_the_password_gate_is_full(fleet: Fleet)
     gate.wait_s = 0.05
     release = threading.Event()
 
+    threads: list[str] = []
+
     def slow_verify(stored_hash: str, password: str) -> bool:  # a hash that takes until told
+        threads.append(threading.current_thread().name)
         release.wait(30)
         return False
 
@@ -83,6 +86,7 @@ def test_an_estop_reaches_the_link_while_the_password_gate_is_full(fleet: Fleet)
         for t in holders:
             t.join(10)
     assert answers == [401] * gate.slots
+    assert all(name.startswith("password-hash") for name in threads), threads  # own threads
 
 
 def test_an_unknown_user_costs_a_password_check_as_a_real_one_does(fleet: Fleet) -> None:
