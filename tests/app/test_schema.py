@@ -27,6 +27,8 @@ def test_no_server_errors(fleet: Fleet, examples: int) -> None:
         op = result.ok()
         if op.path.endswith("/stream"):
             continue
+        if op.path.endswith("/auth/logout"):  # it would revoke the admin token used below
+            continue  # (tests/app/test_logins.py calls it)
 
         @given(case=op.as_strategy())
         @settings(
