@@ -48,6 +48,8 @@ def test_every_answer_documents_its_fields(fleet: Fleet) -> None:
         if media == "application/octet-stream":
             assert schema == {"type": "string", "format": "binary"}, where
             continue
+        if where.endswith(" 204") and media == "(none)":
+            continue  # No Content (logout): no body, so no fields to document
         assert media in ("application/json", "text/event-stream"), f"{where}: {media}"
         for obj in _objects(schema, spec):
             if not obj.get("properties"):
