@@ -9,7 +9,7 @@ from typing import TypeVar
 
 T = TypeVar("T")
 
-POLL_S = 0.02  # short against every wait below, long enough not to spin a core
+POLL_S = 0.1  # polling over HTTP at 50 Hz starved the robot threads in the same process (a run never saw its pause); 10 Hz does not
 
 
 def until(check: Callable[[], T], timeout_s: float = 15.0, what: str = "the condition") -> T:
