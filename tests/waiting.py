@@ -9,7 +9,9 @@ from typing import TypeVar
 
 T = TypeVar("T")
 
-POLL_S = 0.1  # polling over HTTP at 50 Hz starved the robot threads in the same process (a run never saw its pause); 10 Hz does not
+# 10 Hz: at 50 Hz a test's HTTP polling starved the robot threads sharing its interpreter
+# (the real-robot fleet test's run never saw its pause, 3 runs in 4 under load)
+POLL_S = 0.1
 
 
 def until(check: Callable[[], T], timeout_s: float = 15.0, what: str = "the condition") -> T:
