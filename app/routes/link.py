@@ -244,6 +244,7 @@ async def link(ws: WebSocket, robot_id: int) -> None:
         assert live is not None
         resend = True  # a new link: what the last one sent may never have arrived
         while live.closing is None:
+            live.wake.clear()  # before reading: a wake-up while reading is kept for the wait
             due = await run_in_threadpool(_due_commands, db, sender, resend)
             if isinstance(due, Closing):
                 app.state.links.revoke(robot_id, due.code, due.reason)
@@ -255,7 +256,6 @@ async def link(ws: WebSocket, robot_id: int) -> None:
             resend = False
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(live.wake.wait(), RECHECK_S)
-            live.wake.clear()
         if live.closing is not None:
             await close(live.closing)
 
