@@ -11,6 +11,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
 
+from app import redaction
 from app.config import Settings, load_settings
 from app.db import Database, migrate
 from app.headers import SecurityHeadersMiddleware, docs_csp, without_secret_inputs
@@ -32,6 +33,7 @@ from app.services.broker import Broker
 from app.services.links import Links
 from app.services.logins import Logins, LoginThrottle, PasswordGate
 from app.services.robots import RobotNotFoundError
+from app.services.tickets import StreamTickets
 
 API = "/api/v1"
 
@@ -74,6 +76,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        redaction.install()  # here: after uvicorn has set up its loggers
         yield
         app.state.logins.close()
         app.state.db.close()
@@ -93,6 +96,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db = Database(settings.db)
     app.state.broker = Broker()
     app.state.links = Links()
+    app.state.tickets = StreamTickets()
     app.state.logins = Logins(
         PasswordGate(settings.password_hash_slots, settings.password_hash_wait_s),
         LoginThrottle(
