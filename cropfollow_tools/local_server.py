@@ -19,12 +19,21 @@ import time
 import urllib.request
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from app.config import Settings
 
 START_TIMEOUT_S = 30.0  # a cold start imports FastAPI and migrates; ~2 s on a loaded 2-core box
 STOP_TIMEOUT_S = 10.0
+
+
+class ServerProcess(Protocol):
+    """What LocalServer needs of its child: subprocess.Popen's process control."""
+
+    def poll(self) -> int | None: ...
+    def send_signal(self, sig: int) -> None: ...
+    def terminate(self) -> None: ...
+    def wait(self, timeout: float | None = None) -> int: ...
 
 
 def free_port() -> int:
@@ -77,7 +86,7 @@ class LocalServer:
         extra = dict(env or {})
         dev = {} if "CROPFOLLOW_SECRET" in extra else {"CROPFOLLOW_DEV_MODE": "1"}
         self.env = {**os.environ, **dev, "CROPFOLLOW_DB": str(db), **extra}
-        self.proc: subprocess.Popen[bytes] | None = None
+        self.proc: ServerProcess | None = None
 
     @property
     def http(self) -> str:
@@ -97,15 +106,16 @@ class LocalServer:
             text=True,
         ).stdout
 
+    def _spawn(self, args: list[str]) -> ServerProcess:
+        """`cropfollow ARGS…` as a child process with this server's environment."""
+        return subprocess.Popen([sys.executable, "-m", "cropfollow_tools.cli", *args], env=self.env)
+
     def start(self) -> None:
         """Start the process and return once /api/v1/health answers."""
         if self.proc is not None and self.proc.poll() is None:
             raise RuntimeError(f"the server on port {self.port} is already running")
-        self.proc = subprocess.Popen(
+        self.proc = self._spawn(
             [
-                sys.executable,
-                "-m",
-                "cropfollow_tools.cli",
                 "server",
                 "run",
                 "--port",
@@ -117,8 +127,7 @@ class LocalServer:
                     if self.tls
                     else []
                 ),
-            ],
-            env=self.env,
+            ]
         )
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:

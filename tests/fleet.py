@@ -4,7 +4,11 @@ made per session), with one user of each role and two robots; helpers that make 
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
+import os
 import sqlite3
+import subprocess
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -167,6 +171,49 @@ class LiveServer(LocalServer):
 
     def __init__(self, settings: Settings, port: int = 0) -> None:
         super().__init__(settings.db, port, settings_env(settings))
+
+    def _spawn(self, args: list[str]) -> ForkedServer:
+        # Forked from a server that has imported the app already: a start costs ~0.1 s
+        # instead of the ~2.5 s a fresh interpreter takes to import FastAPI and the app,
+        # and the child is still a process of its own (killable, no GIL shared with a test).
+        return ForkedServer(args, self.env)
+
+
+FORKSERVER_PRELOAD = ["cropfollow_tools.cli", "app.main", "app.cli", "uvicorn"]
+
+
+def _serve(args: list[str], env: dict[str, str]) -> None:
+    os.environ.clear()
+    os.environ.update(env)
+    from cropfollow_tools.cli import main
+
+    sys.exit(main(args))
+
+
+class ForkedServer:
+    """`cropfollow ARGS…` in a child of a forkserver, with Popen's process control."""
+
+    def __init__(self, args: list[str], env: dict[str, str]) -> None:
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(FORKSERVER_PRELOAD)
+        self._proc = ctx.Process(target=_serve, args=(args, dict(env)), daemon=True)
+        self._proc.start()
+
+    def poll(self) -> int | None:
+        return self._proc.exitcode
+
+    def send_signal(self, sig: int) -> None:
+        if self._proc.pid is not None and self._proc.exitcode is None:
+            os.kill(self._proc.pid, sig)
+
+    def terminate(self) -> None:
+        self._proc.terminate()
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._proc.join(timeout)
+        if self._proc.exitcode is None:
+            raise subprocess.TimeoutExpired("cropfollow server", timeout or 0.0)
+        return self._proc.exitcode
 
 
 @pytest.fixture
