@@ -12,6 +12,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
 
 from app import redaction
+from app.admission import LoginAdmissionMiddleware
 from app.config import Settings, load_settings
 from app.db import Database, migrate
 from app.headers import SecurityHeadersMiddleware, docs_csp, without_secret_inputs
@@ -91,6 +92,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     _local_docs(app)
     app.add_middleware(BodyLimitMiddleware)  # 413 before a body over its route's limit is read
+    app.add_middleware(LoginAdmissionMiddleware)  # a login flood is refused before routing
     app.add_middleware(SecurityHeadersMiddleware)  # outermost: on every answer, 413s too
     app.state.settings = settings
     app.state.db = Database(settings.db)
