@@ -21,7 +21,14 @@ from typing import TYPE_CHECKING, Any, BinaryIO
 
 from pydantic import ValidationError
 
-from robot_agent.records import TOPICS, LogRecord, RunMeta, Timestamp, topic_schema
+from robot_agent.records import (
+    TOPICS,
+    LogRecord,
+    RunMeta,
+    Timestamp,
+    state_sigmas,
+    topic_schema,
+)
 
 if TYPE_CHECKING:
     from robot_agent.estimator import ControlInput, UpdateResult
@@ -147,7 +154,7 @@ class RunLog:
                 "heading_deg": st.heading_deg,
                 "distance_ratio": st.distance_ratio,
                 "yaw_rate_radps": st.yaw_rate_radps,
-                "sigma_heading_deg": math.degrees(math.sqrt(max(st.covariance[2, 2], 0.0))),
+                "sigma_heading_deg": state_sigmas(st)[0],
                 "initialised": st.initialised,
                 "safety": rec.decision.state,
                 "reasons": list(rec.decision.reasons),

@@ -173,9 +173,10 @@ class LiveServer(LocalServer):
         super().__init__(settings.db, port, settings_env(settings))
 
     def _spawn(self, args: list[str]) -> ForkedServer:
-        # Forked from a server that has imported the app already: a start costs ~0.1 s
-        # instead of the ~2.5 s a fresh interpreter takes to import FastAPI and the app,
-        # and the child is still a process of its own (killable, no GIL shared with a test).
+        # Forked from a server that has imported the app already: a start to the first
+        # health answer took 0.9–1.0 s here against 3.3–3.5 s for a fresh interpreter, which
+        # must import FastAPI and the app first (the forkserver's own start, once per test
+        # session, 2.9 s); the child is still a process of its own (killable, no GIL shared).
         return ForkedServer(args, self.env)
 
 

@@ -42,7 +42,6 @@ from app.services.links import (
 )
 from app.services.robots import revoked
 from cropfollow.messages import (
-    MAX_FRAME_BYTES,
     PROTOCOL,
     Ack,
     Batch,
@@ -55,9 +54,6 @@ from cropfollow.messages import (
 
 router = APIRouter(tags=["link"])
 HELLO_TIMEOUT_S = 10.0
-# The backlog endpoint takes what one WebSocket frame may hold (MAX_BATCH envelopes, see
-# messages.MAX_FRAME_BYTES): a larger body is refused with 413 before it is read.
-MAX_BATCH_BODY_BYTES = MAX_FRAME_BYTES
 MAX_ERROR_CHARS = 2000  # an error frame's message: the first validation errors, not all
 
 
@@ -112,8 +108,8 @@ def _robot_of(db: Database, settings: Settings, credential: str | None, robot_id
 
 class CredentialsFirstRoute(APIRoute):
     """A route whose robot key is checked before FastAPI reads and parses the body, so an
-    anonymous client cannot make the server read megabytes before its 401 (the body's size
-    is capped by the route's ``max_body_size``, refused with 413 when it declares more)."""
+    anonymous client cannot make the server read megabytes before its 401 (a body over
+    messages.MAX_BATCH_BYTES is refused with 413 before that, by app.limits)."""
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
@@ -132,14 +128,14 @@ class CredentialsFirstRoute(APIRoute):
         return credentials_first
 
 
-def batch(robot_id: int, body: Batch, request: Request, who: Robot) -> Ack:
+def batch(robot_id: int, body: Batch, request: Request, _who: Robot) -> Ack:
     """Store a batch of envelopes (a backlog); same dedupe and ack as the WebSocket.
 
-    The key is checked before the body is read; a body over the frame limit is refused
-    with 413. ``outbox_id`` names the outbox the sequence numbers belong to (as the link's
-    hello does); without it they are the robot's legacy outbox's."""
-    if who.id != robot_id:
-        raise HTTPException(403, f"this key belongs to robot {who.id}, not {robot_id}")
+    The key (and that it is this robot's) is checked before the body is read
+    (CredentialsFirstRoute); a body over messages.MAX_BATCH_BYTES is refused with 413
+    (app.limits). ``outbox_id`` names the outbox the sequence numbers belong to (as the
+    link's hello does); without it they are the robot's legacy outbox's. ``_who`` declares
+    the credential (OpenAPI's security) that CredentialsFirstRoute has already checked."""
     credential = bearer(request.headers.get("authorization")) or ""
     sender = Sender(
         robot_id,
@@ -161,7 +157,6 @@ router.add_api_route(
     batch,
     methods=["POST"],
     route_class_override=CredentialsFirstRoute,
-    max_body_size=MAX_BATCH_BODY_BYTES,
 )
 
 

@@ -383,7 +383,7 @@ def test_the_backlog_endpoint_checks_the_key_before_reading_the_body(
     over the limit is refused with 413 before it is read, whoever sends it."""
     import socket
 
-    from app.routes.link import MAX_BATCH_BODY_BYTES
+    from cropfollow.messages import MAX_BATCH_BYTES as MAX_BATCH_BODY_BYTES
 
     def answer(key: str, declared: int) -> str:
         with socket.create_connection(("127.0.0.1", live.port), timeout=10) as s:

@@ -8,9 +8,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-MODELS = Path(__file__).resolve().parents[2] / "models"
-PACKAGE = MODELS / "cropfollow-perception-sim-0.2.cfpkg"
-KEY = MODELS / "cropfollow-dev.pub"
+from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL
+
+PACKAGE, KEY = DEFAULT_MODEL, DEFAULT_KEY  # the shipped model and its key
 FPS = 20.0
 
 
