@@ -9,6 +9,10 @@ Up (robot → server), over the WebSocket or the HTTP backlog endpoint:
     Hello, then Batch frames of Envelopes, each with a per-robot sequence number (1, 2, …).
 Down (server → robot):
     Welcome (the highest sequence already stored), Ack (stored up to seq), Command, Error.
+Camera previews (added in protocol 1, appended): while a tablet watches a robot the server
+sends PreviewLease frames; the robot answers with Preview frames (a small JPEG), one at a time,
+each acknowledged by a PreviewAck. Previews never enter the durable outbox: one that cannot go
+now is dropped.
 
 Delivery is at least once from the robot's outbox; the server stores each sequence number
 once, so a resent batch is acknowledged again but never stored twice.
@@ -100,12 +104,23 @@ JsonObject = Annotated[dict[str, Any], AfterValidator(_small_json_object)]
 
 RobotMode = Literal["idle", "running", "paused", "slow", "stopped", "help", "estop", "updating"]
 CommandName = Literal[
-    "start_run", "pause", "resume", "stop", "estop", "reset_estop", "deploy_model"
+    "start_run",
+    "pause",
+    "resume",
+    "stop",
+    "estop",
+    "reset_estop",
+    "deploy_model",
+    "answer_help",  # appended: a person's answer to a HelpRequestBody (AnswerHelpArgs)
 ]
 InterventionCause = Literal[
     "stalk_contact", "lane_departure", "stalled", "operator", "safety_help", "other"
 ]
 INTERVENTION_CAUSES: tuple[InterventionCause, ...] = get_args(InterventionCause)
+# What a person may answer a robot that asks for help: put it back in the lane and go on, give
+# up the rest of this row (the run ends, completed as far as it got), or stop the run.
+HelpAnswer = Literal["resume", "skip_row", "stop_run"]
+HELP_ANSWERS: tuple[HelpAnswer, ...] = get_args(HelpAnswer)
 # The onboard safety supervisor's states, least to most severe (robot_agent.safety).
 SafetyState = Literal["nominal", "slow", "stop", "help", "estop"]
 SAFETY_STATES: tuple[SafetyState, ...] = get_args(SafetyState)
@@ -172,6 +187,21 @@ class InterventionBody(_Wire):
     note: str = Field(default="", max_length=MAX_TEXT_CHARS)
 
 
+class HelpRequestBody(_Wire):
+    """The robot has stopped and asks a person for help; it stands still until an
+    ``answer_help`` command names this ``help_id`` (or the run is stopped or e-stopped). The
+    server keeps it as a help request and, once answered, as an intervention with the
+    person's note."""
+
+    kind: Literal["help_request"] = "help_request"
+    run_id: Id
+    help_id: Id  # the robot's own id for this request (uuid4().hex): the answer names it
+    distance_along_row_m: float = Field(ge=0, le=MAX_DISTANCE_M)
+    cause: InterventionCause
+    reason: str = Field(min_length=1, max_length=MAX_TEXT_CHARS)  # for the person, one line
+    accepts: list[HelpAnswer] = Field(default_factory=lambda: list(HELP_ANSWERS), min_length=1)
+
+
 class RunEndedBody(_Wire):
     kind: Literal["run_ended"] = "run_ended"
     run_id: Id
@@ -196,7 +226,13 @@ class CommandAckBody(_Wire):
 
 
 Body = Annotated[
-    StatusBody | TelemetryBody | InterventionBody | RunEndedBody | EventBody | CommandAckBody,
+    StatusBody
+    | TelemetryBody
+    | InterventionBody
+    | RunEndedBody
+    | EventBody
+    | CommandAckBody
+    | HelpRequestBody,
     Field(discriminator="kind"),
 ]
 
@@ -279,6 +315,14 @@ class DeployModelArgs(_Wire):
     rollout_id: int | None = None
 
 
+class AnswerHelpArgs(_Wire):
+    """The ``answer_help`` command's arguments."""
+
+    help_id: Id
+    answer: HelpAnswer
+    note: str = Field(default="", max_length=MAX_TEXT_CHARS)
+
+
 class Command(_Wire):
     type: Literal["command"] = "command"
     id: Id
@@ -292,13 +336,49 @@ class LinkError(_Wire):
     message: str
 
 
-UpFrame = Annotated[Hello | Batch, Field(discriminator="type")]
-DownFrame = Annotated[Welcome | Ack | Command | LinkError, Field(discriminator="type")]
+# A preview: ~320x240 at JPEG quality ~60 is 8–20 KB; room for a busy frame, and small beside
+# a batch so it never holds the link long.
+PREVIEW_MAX_JPEG_BYTES = 96 * 1024
+PREVIEW_MAX_HZ = 2.0  # the most a lease asks for: a picture for a person, not a video
+PREVIEW_LEASE_MAX_S = 30.0
 
 
-def up_adapter() -> TypeAdapter[Hello | Batch]:
+class PreviewLease(_Wire):
+    """Server → robot: send camera previews for ``ttl_s`` from now (0: stop now), at most
+    ``max_hz``. Renewed while a tablet watches; it lapses on its own."""
+
+    type: Literal["preview_lease"] = "preview_lease"
+    ttl_s: float = Field(ge=0, le=PREVIEW_LEASE_MAX_S)
+    max_hz: float = Field(default=1.0, gt=0, le=PREVIEW_MAX_HZ)
+
+
+class Preview(_Wire):
+    """Robot → server: the current camera frame as a small JPEG (base64). Not in the outbox."""
+
+    type: Literal["preview"] = "preview"
+    seq: int = Field(ge=1, le=MAX_INT64, description="per link, from 1")
+    time_utc: AwareDatetime  # when the frame was taken
+    width: int = Field(ge=1, le=4096)
+    height: int = Field(ge=1, le=4096)
+    jpeg_b64: str = Field(min_length=4, max_length=(PREVIEW_MAX_JPEG_BYTES + 2) // 3 * 4)
+
+
+class PreviewAck(_Wire):
+    """Server → robot: the preview ``seq`` has arrived; the next may be sent."""
+
+    type: Literal["preview_ack"] = "preview_ack"
+    seq: int
+
+
+UpFrame = Annotated[Hello | Batch | Preview, Field(discriminator="type")]
+DownFrame = Annotated[
+    Welcome | Ack | Command | LinkError | PreviewLease | PreviewAck, Field(discriminator="type")
+]
+
+
+def up_adapter() -> TypeAdapter[Hello | Batch | Preview]:
     return TypeAdapter(UpFrame)
 
 
-def down_adapter() -> TypeAdapter[Welcome | Ack | Command | LinkError]:
+def down_adapter() -> TypeAdapter[Welcome | Ack | Command | LinkError | PreviewLease | PreviewAck]:
     return TypeAdapter(DownFrame)
