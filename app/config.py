@@ -76,6 +76,14 @@ class Settings(BaseSettings):
     password_hash_wait_s: float = Field(
         default=0.5, ge=0, le=30, description="how long a login waits for a hash slot; then 429"
     )
+    # A tarpit: answered at once, a flooding client that retries on the answer came back ~300
+    # times a second and held the e-stop p99 over 200 ms (docs/security.md, the login flood).
+    login_refused_hold_s: float = Field(
+        default=1.0,
+        ge=0,
+        le=30,
+        description="a login refused for too many attempts is answered after this long",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Settings:

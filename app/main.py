@@ -92,7 +92,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     _local_docs(app)
     app.add_middleware(BodyLimitMiddleware)  # 413 before a body over its route's limit is read
-    app.add_middleware(LoginAdmissionMiddleware)  # a login flood is refused before routing
+    # A login flood is refused before routing, each refusal held (a tarpit).
+    app.add_middleware(LoginAdmissionMiddleware, hold_s=settings.login_refused_hold_s)
     app.add_middleware(SecurityHeadersMiddleware)  # outermost: on every answer, 413s too
     app.state.settings = settings
     app.state.db = Database(settings.db)

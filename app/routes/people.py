@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from datetime import UTC, datetime, timedelta
 from typing import Annotated
 
@@ -77,6 +78,11 @@ async def login(
     name = form.username
     try:
         logins.throttle.check(name, address)
+    except LoginRefusedError as exc:
+        # Held before the answer: the admission slot it holds keeps a flood to a few a second.
+        await asyncio.sleep(min(settings.login_refused_hold_s, exc.retry_after_s))
+        raise _too_many(exc) from None
+    try:
         row = await run_in_threadpool(_find, db, name)  # a short read; no hash in this pool
         ok = await logins.gate.check(row["password_hash"] if row else None, form.password)
     except LoginRefusedError as exc:

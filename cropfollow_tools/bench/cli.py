@@ -130,6 +130,14 @@ def register(sub: Subparsers, groups: Groups) -> None:
         metavar="N",
         help="N parallel wrong-password login loops for one user beside the load (default 0)",
     )
+    p.add_argument(
+        "--pairs",
+        type=int,
+        default=0,
+        metavar="K",
+        help="with --login-flood: K pairs of runs without and with the flood, one after the "
+        "other, and their e-stop latencies compared (no restart run)",
+    )
     p.add_argument("--json", type=Path, metavar="OUT.json", help="also write the figures here")
     p.set_defaults(handler=_cmd_bench_ingest)
     p = bench_sub.add_parser(
@@ -214,8 +222,20 @@ def _cmd_bench_control(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_ingest(args: argparse.Namespace) -> int:
-    from cropfollow_tools.bench.ingest import bench_ingest
+    from cropfollow_tools.bench.ingest import bench_ingest, bench_login_flood
 
+    if args.pairs:
+        if not args.login_flood:
+            raise SystemExit(
+                "--pairs compares runs without and with a login flood: give --login-flood N"
+            )
+        result = bench_login_flood(
+            args.robots, args.rate, args.seconds, args.login_flood, args.pairs
+        )
+        _print(result.lines())
+        if args.json:
+            args.json.write_text(json.dumps(result.to_json(), indent=2) + "\n")
+        return 0 if result.exactly_once else 1
     result = bench_ingest(
         args.robots, args.rate, args.seconds, not args.no_restart, args.login_flood
     )

@@ -271,6 +271,7 @@ class IngestRun:
     estop_ms_p50: float | None  # tablet POST → the robot's command handler
     estop_ms_p99: float | None
     estop_ms_max: float | None
+    estop_ms: list[float]  # every press, in order
     sent: int
     stored: int
     duplicates: int
@@ -337,6 +338,80 @@ class IngestBench:
 
     def to_json(self) -> dict[str, Any]:
         return {name: asdict(run) for name, run in self.runs.items()}
+
+
+ESTOP_TARGET_MS = 200.0  # issue 12: e-stop POST → robot handler p99 under a login flood
+
+
+@dataclass(frozen=True)
+class FloodComparison:
+    """The same load without and with a login flood, in pairs run one after the other, so
+    that the machine's drift is shared: e-stop latency of all presses of each condition."""
+
+    login_flood: int
+    quiet: list[IngestRun]
+    flooded: list[IngestRun]
+
+    @property
+    def exactly_once(self) -> bool:
+        return all(run.exactly_once for run in self.quiet + self.flooded)
+
+    @staticmethod
+    def _pooled(runs: list[IngestRun]) -> np.ndarray:
+        return np.array([x for run in runs for x in run.estop_ms])
+
+    def p99_ms(self, flooded: bool) -> float:
+        return float(np.percentile(self._pooled(self.flooded if flooded else self.quiet), 99))
+
+    def lines(self) -> list[str]:
+        out = [
+            f"login flood against e-stops: {len(self.quiet)} pairs of {self.quiet[0].seconds:.0f} s "
+            f"runs ({self.quiet[0].robots} robots, {self.quiet[0].offered_per_s:.0f} messages/s), "
+            f"without and with {self.login_flood} wrong-password login loops"
+        ]
+        for name, runs in (("without flood", self.quiet), ("with flood", self.flooded)):
+            pooled = self._pooled(runs)
+            per_run = [run.estop_ms_p99 for run in runs if run.estop_ms_p99 is not None]
+            out.append(
+                f"  {name}: {len(pooled)} presses, e-stop p50 {np.percentile(pooled, 50):.1f} ms, "
+                f"p99 {np.percentile(pooled, 99):.1f} ms, max {pooled.max():.1f} ms; per-run p99 "
+                f"median {np.median(per_run):.1f} ms (min {min(per_run):.1f}, max {max(per_run):.1f})"
+            )
+        answers: Counter[str] = Counter()
+        for run in self.flooded:
+            answers.update(run.login_answers)
+        got = ", ".join(f"{n} × {code}" for code, n in sorted(answers.items()))
+        quiet, flooded = self.p99_ms(False), self.p99_ms(True)
+        out.append(
+            f"  flood answers: {got}; pooled p99 with / without flood: {flooded / quiet:.2f}; "
+            f"target ≤ {ESTOP_TARGET_MS:.0f} ms with the flood: "
+            + ("met" if flooded <= ESTOP_TARGET_MS else "NOT met")
+        )
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "login_flood": self.login_flood,
+            "quiet": [asdict(r) for r in self.quiet],
+            "flooded": [asdict(r) for r in self.flooded],
+            "estop_ms_p99_quiet": self.p99_ms(False),
+            "estop_ms_p99_flooded": self.p99_ms(True),
+        }
+
+
+def bench_login_flood(
+    robots: int, rate: float, seconds: float, login_flood: int, pairs: int
+) -> FloodComparison:
+    """``pairs`` times: the load alone, then the load with ``login_flood`` login loops."""
+    if robots < 1 or rate <= 0 or seconds <= 0 or login_flood < 1 or pairs < 1:
+        raise ValueError(
+            "--robots, --login-flood and --pairs must be at least 1, --rate and --seconds positive"
+        )
+    quiet, flooded = [], []
+    for _ in range(pairs):
+        quiet.append(_once(robots, rate, seconds, False, 0))
+        flooded.append(_once(robots, rate, seconds, False, login_flood))
+    return FloodComparison(login_flood, quiet, flooded)
 
 
 def bench_ingest(
@@ -451,6 +526,7 @@ def _once(robots: int, rate: float, seconds: float, restart: bool, flood: int) -
         estop_ms_p50=float(np.percentile(estop_ms, 50)) if estop_ms else None,
         estop_ms_p99=float(np.percentile(estop_ms, 99)) if estop_ms else None,
         estop_ms_max=float(max(estop_ms)) if estop_ms else None,
+        estop_ms=[round(x, 2) for x in estop_ms],
         sent=storage["sent"],
         stored=storage["stored"],
         duplicates=storage["duplicates"],

@@ -24,7 +24,7 @@ def test_logins_over_the_caps_are_refused_before_the_app() -> None:
             await send({"type": "http.response.start", "status": 401, "headers": []})
             await send({"type": "http.response.body", "body": b""})
 
-        gate = LoginAdmissionMiddleware(app, per_address=2, in_all=3)
+        gate = LoginAdmissionMiddleware(app, per_address=2, in_all=3, hold_s=0)
         statuses: list[int] = []
         headers: list[tuple[bytes, bytes]] = []
 
@@ -65,7 +65,7 @@ def test_other_routes_pass_whatever_the_logins() -> None:
             nonlocal seen
             seen += 1
 
-        gate = LoginAdmissionMiddleware(app, per_address=0, in_all=0)  # no login admitted
+        gate = LoginAdmissionMiddleware(app, per_address=0, in_all=0, hold_s=0)  # none admitted
 
         async def nothing() -> dict:
             return {}
@@ -79,3 +79,37 @@ def test_other_routes_pass_whatever_the_logins() -> None:
         return seen
 
     assert asyncio.run(scenario()) == 2
+
+
+def test_a_refused_login_is_answered_after_its_hold_and_the_holds_are_bounded() -> None:
+    """A tarpit: the 429 comes only once the hold has passed, so a client that retries on the
+    answer asks once a hold; past ``held_max`` held, refusals are answered at once."""
+
+    async def scenario() -> tuple[list[str], list[str]]:
+        async def app(scope, receive, send) -> None:  # type: ignore[no-untyped-def]
+            raise AssertionError("no login is admitted here")
+
+        gate = LoginAdmissionMiddleware(app, per_address=0, in_all=0, hold_s=0.2, held_max=2)
+        order: list[str] = []
+
+        def caller(name: str):  # type: ignore[no-untyped-def]
+            async def nothing() -> dict:
+                return {}
+
+            async def send(message: dict) -> None:
+                if message["type"] == "http.response.start":
+                    assert message["status"] == 429
+                    order.append(name)
+
+            return gate(_scope(), nothing, send)
+
+        held = [asyncio.create_task(caller(f"held {i}")) for i in range(2)]
+        await asyncio.sleep(0.01)
+        before = list(order)  # both still held
+        await caller("over the cap")  # a third while two are held: answered at once
+        await asyncio.gather(*held)
+        return before, order
+
+    before, order = asyncio.run(scenario())
+    assert before == []
+    assert order == ["over the cap", "held 0", "held 1"]

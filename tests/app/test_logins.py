@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from collections.abc import Callable
 
 import httpx
@@ -129,8 +130,11 @@ def test_repeated_failures_lock_the_account_out_from_that_address(fleet: Fleet) 
     throttle.clock = lambda: now[0]
     for _ in range(3):
         assert _login(fleet, "viewer", "guess number n").status_code == 401
+    hold_s = fleet.client.app.state.settings.login_refused_hold_s  # type: ignore[attr-defined]
+    asked = time.monotonic()
     refused = _login(fleet, "Viewer", PASSWORD)  # even the right password, in any case
     assert refused.status_code == 429 and len(calls) == 3  # refused before any hash
+    assert hold_s >= 1.0 and time.monotonic() - asked >= hold_s  # answered only after the hold
     retry = int(refused.headers["Retry-After"])
     assert 590 <= retry <= 600 and f"try again in {retry} s" in refused.json()["detail"]
     assert _login(fleet, "admin", PASSWORD).status_code == 200  # other accounts: unaffected
