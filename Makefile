@@ -8,7 +8,7 @@ DEMO   := out/demo
 MODEL  := models/cropfollow-perception-sim-0.2.cfpkg
 MODEL_KEY := models/cropfollow-dev.pub
 
-.PHONY: test demo bench lint format clean
+.PHONY: test demo bench lint format clean vendor
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -65,3 +65,6 @@ format: $(STAMP)
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .ruff_cache *.egg-info
+
+vendor:  ## refresh frontend/vendor/ from the npm registry (needs npm; nothing else does)
+	frontend/vendor/refresh.sh
