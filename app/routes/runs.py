@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import uuid
 from datetime import datetime
-from typing import Literal
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, HTTPException, Request, status
+from fastapi import APIRouter, HTTPException, Query, Request, status
 
 from app.db import iso_param, now_utc
 from app.deps import Agronomist, Db, Viewer, audit, not_found
 from app.live import send
 from app.pagination import Page, Paging, filters, page
+from app.routes.metrics import SelectedRuns
+from app.schemas.metrics import Group
 from app.schemas.runs import (
     InterventionCreate,
     InterventionPublic,
@@ -21,9 +23,10 @@ from app.schemas.runs import (
     RunStarted,
 )
 from app.services import commands
+from app.services.metrics import RUN_JOINS, RUNS_JOINED, RunSelection
 from app.services.robots import robot_row
 from app.services.runs import find_run, record_intervention
-from cropfollow.messages import StartRunArgs
+from cropfollow.messages import InterventionCause, StartRunArgs, System
 
 router = APIRouter(tags=["runs"])
 
@@ -77,27 +80,11 @@ def start_run(
 
 
 @router.get("/runs")
-def list_runs(
-    db: Db,
-    who: Viewer,
-    paging: Paging,
-    robot_id: int | None = None,
-    field_id: int | None = None,
-    model_version: str | None = None,
-    growth_stage: Literal["early", "late"] | None = None,
-    since: datetime | None = None,
-    until: datetime | None = None,
-) -> Page[RunPublic]:
+def list_runs(db: Db, who: Viewer, paging: Paging, selected: SelectedRuns) -> Page[RunPublic]:
+    """Runs, newest first; with ``group_by`` and ``group``, those one metrics group counted."""
     with db.read() as conn:
-        where, args = filters(
-            ("robot_id = ?", robot_id),
-            ("field_id = ?", field_id),
-            ("model_version = ?", model_version),
-            ("growth_stage = ?", growth_stage),
-            ("started_utc >= ?", iso_param(since)),
-            ("started_utc < ?", iso_param(until)),
-        )
-        return page(conn, "runs", where, args, "started_utc DESC", paging, RunPublic)
+        where, args = selected.where()
+        return page(conn, RUNS_JOINED, where, args, "r.started_utc DESC", paging, RunPublic, "r.*")
 
 
 @router.get("/runs/{run_id}")
@@ -137,15 +124,49 @@ def list_interventions(
     run_id: str | None = None,
     robot_id: int | None = None,
     model_version: str | None = None,
-    since: datetime | None = None,
-    until: datetime | None = None,
+    cause: InterventionCause | None = None,
+    since: Annotated[datetime | None, Query(description="interventions at or after")] = None,
+    until: Annotated[datetime | None, Query(description="interventions before")] = None,
+    field_id: Annotated[int | None, Query(description="of runs in this field")] = None,
+    growth_stage: Literal["early", "late"] | None = None,
+    system: System | None = None,
+    run_since: Annotated[datetime | None, Query(description="of runs started at or after")] = None,
+    run_until: Annotated[datetime | None, Query(description="of runs started before")] = None,
+    group_by: Annotated[Group | None, Query(description="with group: of one metrics group")] = None,
+    group: Annotated[str | None, Query(max_length=200)] = None,
 ) -> Page[InterventionPublic]:
-    with db.read() as conn:
-        where, args = filters(
-            ("run_id = ?", run_id),
-            ("robot_id = ?", robot_id),
-            ("model_version = ?", model_version),
-            ("time_utc >= ?", iso_param(since)),
-            ("time_utc < ?", iso_param(until)),
+    """Interventions, newest first. The run filters (``field_id`` … ``group``) select the runs
+    as ``GET /metrics/m-per-intervention`` does (``run_since`` / ``run_until`` are its
+    ``since`` / ``until``), so the list holds exactly the interventions a group counted."""
+    try:
+        selected = RunSelection(
+            robot_id=robot_id,
+            field_id=field_id,
+            model_version=model_version,
+            growth_stage=growth_stage,
+            system=system,
+            since=iso_param(run_since),
+            until=iso_param(run_until),
+            group_by=group_by,
+            group=group,
         )
-        return page(conn, "interventions", where, args, "time_utc DESC", paging, InterventionPublic)
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from exc
+    with db.read() as conn:
+        where, args = selected.where()
+        more, more_args = filters(
+            ("i.run_id = ?", run_id),
+            ("i.cause = ?", cause),
+            ("i.time_utc >= ?", iso_param(since)),
+            ("i.time_utc < ?", iso_param(until)),
+        )
+        return page(
+            conn,
+            f"interventions i JOIN runs r ON r.id = i.run_id {RUN_JOINS}",
+            where + more,
+            args + more_args,
+            "i.time_utc DESC, i.id DESC",
+            paging,
+            InterventionPublic,
+            "i.*",
+        )
