@@ -1,17 +1,19 @@
-"""Fields: name, crop, row spacing and (optionally) the rows as GeoJSON."""
+"""Fields: name, crop, row spacing and (optionally) the rows as GeoJSON; each row's season."""
 
 from __future__ import annotations
 
 import json
 import sqlite3
-from typing import Any
+from datetime import UTC, datetime
+from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, HTTPException, Query, status
 
-from app.db import now_utc
+from app.db import iso_param, iso_utc, now_utc
 from app.deps import Agronomist, Db, Viewer, audit, not_found
 from app.pagination import Page, Paging, page
-from app.schemas.fields import FieldCreate, FieldPublic
+from app.schemas.fields import FieldCreate, FieldPublic, FieldRows
+from app.services.fields import field_rows
 
 router = APIRouter(tags=["fields"])
 
@@ -57,3 +59,24 @@ def get_field(field_id: int, db: Db, who: Viewer) -> FieldPublic:
     if row is None:
         raise not_found(f"field {field_id}")
     return FieldPublic(**_parsed(row))
+
+
+@router.get("/fields/{field_id}/rows")
+def get_field_rows(
+    field_id: int,
+    db: Db,
+    who: Viewer,
+    since: Annotated[
+        datetime | None,
+        Query(description="the season's start; by default 1 January of this year (UTC)"),
+    ] = None,
+) -> FieldRows:
+    """The field's rows (from its GeoJSON, else the rows its runs named) with the season's
+    runs, whether each was done, its interventions along it, and the robots on it now."""
+    start = iso_param(since) or iso_utc(datetime(datetime.now(UTC).year, 1, 1, tzinfo=UTC))
+    with db.read() as conn:
+        row = conn.execute("SELECT * FROM fields WHERE id = ?", (field_id,)).fetchone()
+        if row is None:
+            raise not_found(f"field {field_id}")
+        geojson = json.loads(row["rows_geojson"]) if row["rows_geojson"] else None
+        return FieldRows(**field_rows(conn, row, geojson, start))
