@@ -14,10 +14,11 @@ from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-# The app serves its own scripts and styles only; no frames, no plugins, no <base> tricks.
+# The app serves its own scripts and styles only (no inline script); no frames, no plugins,
+# no <base> tricks. Images also as blob: and data: (camera frames, generated icons).
 APP_CSP = (
-    "default-src 'self'; base-uri 'none'; object-src 'none'; frame-ancestors 'none'; "
-    "form-action 'self'"
+    "default-src 'self'; img-src 'self' blob: data:; base-uri 'none'; object-src 'none'; "
+    "frame-ancestors 'none'; form-action 'self'"
 )
 HEADERS = {
     "x-content-type-options": "nosniff",

@@ -15,10 +15,12 @@ from app import redaction
 from app.admission import LoginAdmissionMiddleware
 from app.config import Settings, load_settings
 from app.db import Database, migrate
+from app.frontend import mount_frontend
 from app.headers import SecurityHeadersMiddleware, docs_csp, without_secret_inputs
 from app.limits import BodyLimitMiddleware, finite
 from app.routes import (
     audit,
+    camera,
     fields,
     health,
     link,
@@ -30,9 +32,11 @@ from app.routes import (
     runs,
     stream,
 )
+from app.routes import help as help_requests
 from app.services.broker import Broker
 from app.services.links import Links
 from app.services.logins import Logins, LoginThrottle, PasswordGate
+from app.services.previews import Previews
 from app.services.robots import RobotNotFoundError
 from app.services.tickets import StreamTickets
 
@@ -100,6 +104,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.broker = Broker()
     app.state.links = Links()
     app.state.tickets = StreamTickets()
+    app.state.previews = Previews(app.state.links)  # camera previews, in memory
     app.state.logins = Logins(
         PasswordGate(settings.password_hash_slots, settings.password_hash_wait_s),
         LoginThrottle(
@@ -128,8 +133,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return JSONResponse({"detail": f"{exc} not found"}, 404)
 
     for module in (health, people, robots, fields, runs, metrics, models, rollouts, audit,
-                   stream, link):  # fmt: skip
+                   stream, link, camera):  # fmt: skip
         app.include_router(module.router, prefix=API)
+    app.include_router(help_requests.router, prefix=API)
     generate = app.openapi
 
     def openapi() -> dict[str, Any]:
@@ -138,4 +144,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return app.openapi_schema  # type: ignore[return-value]
 
     app.openapi = openapi  # type: ignore[method-assign]
+    mount_frontend(app)  # last: its route catches every path the API has not claimed
     return app

@@ -1,0 +1,42 @@
+// @ts-check
+// "12 s ago": how old a live value is, re-rendered every second.
+import { html, useEffect, useState } from "../lib/preact.js";
+
+const FRESH_S = 3; // younger than this a live value shows no age (issue 13: "a few seconds")
+
+/** @param {number} s seconds */
+export function formatAge(s) {
+  if (s < 60) return `${Math.max(0, Math.round(s))} s ago`;
+  if (s < 3600) return `${Math.floor(s / 60)} min ago`;
+  if (s < 86400) return `${Math.floor(s / 3600)} h ago`;
+  return `${Math.floor(s / 86400)} d ago`;
+}
+
+/** Re-render the caller every `ms`. */
+export function useTick(ms = 1000) {
+  const [now, setNow] = useState(Date.now());
+  useEffect(() => {
+    const t = setInterval(() => setNow(Date.now()), ms);
+    return () => clearInterval(t);
+  }, [ms]);
+  return now;
+}
+
+/**
+ * The age of a value measured at `ms` (browser clock) or `utc` (an ISO time).
+ * @param {{ms?: number | null, utc?: string | null, prefix?: string, always?: boolean,
+ *   never?: string}} props
+ */
+export function Age({ ms, utc, prefix = "", always = false, never = "never" }) {
+  const now = useTick();
+  const t = ms ?? (utc ? Date.parse(utc) : null);
+  if (t === null || t === undefined || Number.isNaN(t)) {
+    return html`<span class="age">${prefix}${never}</span>`;
+  }
+  const s = (now - t) / 1000;
+  if (!always && s < FRESH_S) return null;
+  const stale = s >= 10;
+  return html`<span class=${"age" + (stale ? " stale" : "")} title=${new Date(t).toLocaleString()}
+    >${prefix}${formatAge(s)}</span
+  >`;
+}
