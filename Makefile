@@ -18,8 +18,20 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[dev,server,sim,train]'
 	touch $@
 
-test: $(STAMP)  ## the tests (CPU, seconds each); slow ones are left to `make bench`
+$(CHROMIUM):  # installed when missing, as root; otherwise say how
+	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y chromium; \
+	else \
+		echo "the browser tests (tests/frontend) need Debian's chromium at $(CHROMIUM):" >&2; \
+		echo "  sudo apt-get update && sudo apt-get install -y chromium   (or run make test as root)" >&2; \
+		exit 1; \
+	fi
+
+test: $(STAMP) $(CHROMIUM)  ## the tests (CPU, seconds each), the browser's too; slow ones are left to `make bench`
 	$(BIN)/python -m pytest -m "not slow"
+
+up: $(STAMP)  ## the fleet demo for people: server, sim robots, the app at the printed URL; Ctrl-C ends it
+	$(BIN)/cropfollow sim fleet-demo --serve
 
 demo: $(STAMP)  ## the main job, end to end on embedded defaults
 	mkdir -p $(DEMO)

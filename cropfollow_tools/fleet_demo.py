@@ -12,9 +12,11 @@ OUT/fleet-metrics.json, and the database is left in OUT/fleet.db to browse with
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 import urllib.parse
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,96 @@ from sim.fleet_robot import SimRobotSpec, serve
 ADMIN = "demo-admin"
 ADMIN_PASSWORD = "demo-password-1"  # a local demo database; say so when printing it
 RUN_TIMEOUT_S = 600.0
+# The demo's other accounts (one per role): local demo passwords, printed with the URL.
+DEMO_ACCOUNTS = {
+    "admin": (ADMIN, ADMIN_PASSWORD),
+    "agronomist": ("demo-agronomist", "demo-password-2"),
+    "viewer": ("demo-viewer", "demo-password-3"),
+}
+# Where the demo field lies (central Illinois, corn country); only the schematic's shape
+# depends on it. Metres to degrees: 111 320 m per degree of latitude (WGS84, mean).
+FIELD_ORIGIN_LON_LAT = (-88.2, 40.1)
+M_PER_DEG_LAT = 111_320.0
+
+
+class Api:
+    """The fleet server's REST API as a person's client: JSON in and out, bearer token."""
+
+    def __init__(self, base_url: str, token: str | None = None) -> None:
+        self.base = base_url.rstrip("/") + "/api/v1"
+        self.token = token
+
+    def login(self, name: str, password: str) -> str:
+        form = urllib.parse.urlencode({"username": name, "password": password}).encode()
+        self.token = request_json(f"{self.base}/auth/token", form)["access_token"]
+        return self.token
+
+    def _headers(self) -> dict[str, str]:
+        auth = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        return {**auth, "Content-Type": "application/json"}
+
+    def get(self, path: str) -> Any:
+        return request_json(f"{self.base}{path}", None, self._headers())
+
+    def post(self, path: str, body: dict[str, Any] | None = None) -> Any:
+        return request_json(f"{self.base}{path}", json.dumps(body or {}).encode(), self._headers())
+
+
+def rows_geojson(rows: int, length_m: float, spacing_m: float = LANE_WIDTH_M) -> dict[str, Any]:
+    """A field's rows as a GeoJSON FeatureCollection: ROWS parallel LineStrings LENGTH_M long,
+    SPACING_M apart, running north, each with properties ``{"row": "1"…, "length_m"}``."""
+    lon0, lat0 = FIELD_ORIGIN_LON_LAT
+    m_per_deg_lon = M_PER_DEG_LAT * math.cos(math.radians(lat0))
+    features = []
+    for i in range(rows):
+        lon = lon0 + i * spacing_m / m_per_deg_lon
+        line = [[lon, lat0], [lon, lat0 + length_m / M_PER_DEG_LAT]]
+        features.append(
+            {
+                "type": "Feature",
+                "properties": {"row": str(i + 1), "length_m": length_m},
+                "geometry": {"type": "LineString", "coordinates": line},
+            }
+        )
+    return {"type": "FeatureCollection", "features": features}
+
+
+@dataclass(frozen=True)
+class Seeded:
+    """What ``seed`` made: the field, and each robot's id and key."""
+
+    field_id: int
+    robots: dict[str, tuple[int, str]]  # name → (id, key)
+
+
+def seed(
+    api: Api,
+    accounts: dict[str, tuple[str, str]],
+    robot_names: list[str],
+    rows: int,
+    row_length_m: float,
+    field_name: str = "demo-north",
+) -> Seeded:
+    """Through an admin's ``api``: the accounts not yet there (role → (name, password)), a
+    corn field of ROWS rows, and the robots (registered; their keys returned once)."""
+    have = {u["name"] for u in api.get("/users?limit=100")["items"]}
+    for role, (name, password) in accounts.items():
+        if name not in have:
+            api.post("/users", {"name": name, "role": role, "password": password})
+    field = api.post(
+        "/fields",
+        {
+            "name": field_name,
+            "crop": "corn",
+            "row_spacing_m": LANE_WIDTH_M,
+            "rows_geojson": rows_geojson(rows, row_length_m),
+        },
+    )
+    robots = {}
+    for name in robot_names:
+        r = api.post("/robots", {"name": name})
+        robots[name] = (r["id"], r["key"])
+    return Seeded(field["id"], robots)
 
 
 def _fmt(g: dict[str, Any]) -> str:
