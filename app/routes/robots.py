@@ -22,6 +22,7 @@ from app.schemas.robots import (
     RobotCreated,
     RobotKey,
     RobotPublic,
+    RobotRun,
     RobotUpdate,
     TelemetryPublic,
 )
@@ -34,9 +35,29 @@ from cropfollow.messages import DeployModelArgs
 router = APIRouter(tags=["robots"])
 
 
-def public(row: sqlite3.Row | dict[str, Any], request: Request) -> RobotPublic:
+def public(
+    row: sqlite3.Row | dict[str, Any], request: Request, run: RobotRun | None = None
+) -> RobotPublic:
     state = request.app.state
-    return RobotPublic(**describe(row, state.settings, state.links.connected(row["id"])))
+    described = describe(row, state.settings, state.links.connected(row["id"]))
+    return RobotPublic(**described, run=run)
+
+
+def open_runs(conn: sqlite3.Connection, robot_id: int | None = None) -> dict[int, RobotRun]:
+    """The run each robot is on (started, not ended), by robot id: one query for the fleet."""
+    where, args = ("AND r.robot_id = ?", (robot_id,)) if robot_id is not None else ("", ())
+    rows = conn.execute(
+        "SELECT r.id, r.robot_id, r.field_id, f.name AS field_name, r.row, r.growth_stage, "
+        "r.speed_mps, r.started_utc FROM runs r JOIN fields f ON f.id = r.field_id "
+        f"WHERE r.ended_utc IS NULL {where} ORDER BY r.started_utc",
+        args,
+    ).fetchall()
+    # a robot has one open run (start_run refuses a second); the latest wins if not
+    runs = {}
+    for row in rows:
+        fields = dict(row)
+        runs[fields.pop("robot_id")] = RobotRun(**fields)
+    return runs
 
 
 @router.get("/robots")
@@ -51,7 +72,8 @@ def list_robots(
     (so the filter runs here, before the page is cut: a fleet is tens of robots, not millions)."""
     with db.read() as conn:
         rows = conn.execute(f"SELECT {ROBOT_COLUMNS} FROM robots ORDER BY id").fetchall()
-    items = [public(r, request) for r in rows]
+        runs = open_runs(conn)
+    items = [public(r, request, runs.get(r["id"])) for r in rows]
     if link is not None:
         items = [r for r in items if r.link == link]
     return Page[RobotPublic](
@@ -79,7 +101,7 @@ def add_robot(
 @router.get("/robots/{robot_id}")
 def get_robot(robot_id: int, request: Request, db: Db, who: Viewer) -> RobotPublic:
     with db.read() as conn:
-        return public(robot_row(conn, robot_id), request)
+        return public(robot_row(conn, robot_id), request, open_runs(conn, robot_id).get(robot_id))
 
 
 @router.patch("/robots/{robot_id}")
@@ -91,11 +113,12 @@ def update_robot(
         conn.execute("UPDATE robots SET disabled = ? WHERE id = ?", (body.disabled, robot_id))
         audit(conn, who, "robot.update", f"robot:{row['name']}", disabled=body.disabled)
         out = robot_row(conn, robot_id)
+        run = open_runs(conn, robot_id).get(robot_id)
     if body.disabled:  # after the commit: its link ends now, and its batches are refused
         request.app.state.links.revoke(
             robot_id, CLOSE_FORBIDDEN, f"robot {row['name']} was disabled by an administrator"
         )
-    return public(out, request)
+    return public(out, request, run)
 
 
 @router.post("/robots/{robot_id}/key")

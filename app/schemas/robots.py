@@ -30,6 +30,18 @@ class RobotUpdate(RequestBody):
     disabled: bool
 
 
+class RobotRun(BaseModel):
+    """The run a robot is on (not yet ended), as the fleet screen's card shows it."""
+
+    id: str
+    field_id: int
+    field_name: str
+    row: str
+    growth_stage: str
+    speed_mps: float = Field(description="the speed the run was started at")
+    started_utc: str
+
+
 class RobotPublic(BaseModel):
     """A robot and its last status (null until it first reports)."""
 
@@ -50,6 +62,9 @@ class RobotPublic(BaseModel):
     model_healthy: bool
     agent_version: str | None
     outbox_depth: int | None
+    run: RobotRun | None = Field(
+        default=None, description="the run it is on (started and not yet ended), if any"
+    )
 
 
 class RobotCreated(RobotPublic):
