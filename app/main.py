@@ -20,6 +20,7 @@ from app.headers import SecurityHeadersMiddleware, docs_csp, without_secret_inpu
 from app.limits import BodyLimitMiddleware, finite
 from app.routes import (
     audit,
+    camera,
     fields,
     health,
     link,
@@ -34,6 +35,7 @@ from app.routes import (
 from app.services.broker import Broker
 from app.services.links import Links
 from app.services.logins import Logins, LoginThrottle, PasswordGate
+from app.services.previews import Previews
 from app.services.robots import RobotNotFoundError
 from app.services.tickets import StreamTickets
 
@@ -101,6 +103,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.broker = Broker()
     app.state.links = Links()
     app.state.tickets = StreamTickets()
+    app.state.previews = Previews(app.state.links)  # camera previews, in memory
     app.state.logins = Logins(
         PasswordGate(settings.password_hash_slots, settings.password_hash_wait_s),
         LoginThrottle(
@@ -129,7 +132,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return JSONResponse({"detail": f"{exc} not found"}, 404)
 
     for module in (health, people, robots, fields, runs, metrics, models, rollouts, audit,
-                   stream, link):  # fmt: skip
+                   stream, link, camera):  # fmt: skip
         app.include_router(module.router, prefix=API)
     generate = app.openapi
 

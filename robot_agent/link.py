@@ -9,17 +9,25 @@ signal therefore loses nothing; the server drops what it already has.
 the highest sequence it stored, which the outbox drops), then send batches from the outbox
 with up to ``WINDOW`` unacknowledged, and hand each command down to ``on_command``, whose
 acknowledgements go back through the outbox like any other message.
+
+Camera previews (``robot_agent.preview``) share the link but never the outbox: a
+``PreviewLease`` from the server goes to the ``PreviewFeed``; a preview it hands over is sent
+only when the outbox has nothing unsent (so never ahead of a command's ack, status or
+telemetry), one at a time until its ``PreviewAck``, and is dropped if it cannot go within
+``PREVIEW_WAIT_S``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
 import json
 import secrets
 import sqlite3
 import ssl
 import threading
+import time
 from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
@@ -39,13 +47,23 @@ from cropfollow.messages import (
     EventBody,
     Hello,
     LinkError,
+    Preview,
+    PreviewAck,
+    PreviewLease,
     Welcome,
     down_adapter,
 )
+from robot_agent.preview import PreviewFeed, PreviewJpeg
 
 WINDOW = 4  # batches in flight before the sender waits for an ack
 BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 5.0)  # reconnect delays; the last repeats
 IDLE_POLL_S = 0.05  # an idle sender looks at the outbox this often without a notify()
+# A preview not sent this long after it was handed over is dropped (the outbox kept the link
+# busy): a person wants the frame of now, not of a while ago.
+PREVIEW_WAIT_S = 0.5
+# A preview unacknowledged this long no longer holds the next back (its ack was lost, or the
+# server dropped it without one): a 96 KiB frame over a slow farm link takes about a second.
+PREVIEW_ACK_TIMEOUT_S = 5.0
 
 
 class Outbox:
@@ -175,6 +193,7 @@ class LinkClient:
         agent_version: str = "",
         on_ack: Callable[[int], None] | None = None,
         tls: ssl.SSLContext | None = None,  # wss://: verifies the server (a pinned farm CA)
+        preview: PreviewFeed | None = None,  # camera previews, while the server leases them
     ) -> None:
         if not 1 <= batch_size <= MAX_BATCH:
             raise ValueError(f"batch_size must lie in 1..{MAX_BATCH}, got {batch_size}")
@@ -189,6 +208,17 @@ class LinkClient:
         self.last_error = ""
         self.commands_seen: set[str] = set()  # a resent command is acknowledged, not redone
         self._wake: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
+        self.preview = preview
+        self.previews_sent = 0
+        self.previews_dropped = 0  # handed over but not sent: the link was busy or down
+        self.previews_acked = 0
+        self._preview_lock = threading.Lock()
+        self._preview_ready: tuple[PreviewJpeg, float] | None = None  # (preview, handed at)
+        self._preview_in_flight: tuple[int, float] | None = None  # (seq, sent at)
+        self._preview_seq = 0  # per link, from 1
+        self._online = False
+        if preview is not None:
+            preview.attach(self.submit_preview, self.preview_busy)
 
     def notify(self) -> None:
         """Say the outbox has new messages (from any thread): the sender goes at once
@@ -197,6 +227,67 @@ class LinkClient:
             loop, more = self._wake
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(more.set)
+
+    def submit_preview(self, preview: PreviewJpeg) -> bool:
+        """Take a preview to send (from any thread); False (dropped) if the link is down or a
+        preview is already waiting or unacknowledged."""
+        with self._preview_lock:
+            if not self._online or self._preview_busy_locked():
+                self.previews_dropped += 1
+                return False
+            self._preview_ready = (preview, time.monotonic())
+        self.notify()
+        return True
+
+    def preview_busy(self) -> bool:
+        """Whether a preview is waiting to go or unacknowledged."""
+        with self._preview_lock:
+            return self._preview_busy_locked()
+
+    def _preview_busy_locked(self) -> bool:
+        if self._preview_in_flight is not None:
+            if time.monotonic() - self._preview_in_flight[1] < PREVIEW_ACK_TIMEOUT_S:
+                return True
+            self._preview_in_flight = None  # its ack was lost: the next may go
+        return self._preview_ready is not None
+
+    def _next_preview(self) -> Preview | None:
+        """The waiting preview as a frame to send now (numbered, marked in flight); None if
+        there is none or it waited too long (dropped)."""
+        with self._preview_lock:
+            ready, self._preview_ready = self._preview_ready, None
+            if ready is None:
+                return None
+            jpeg, handed_s = ready
+            if time.monotonic() - handed_s > PREVIEW_WAIT_S:
+                self.previews_dropped += 1
+                return None
+            self._preview_seq += 1
+            self._preview_in_flight = (self._preview_seq, time.monotonic())
+            seq = self._preview_seq
+        return Preview(
+            seq=seq,
+            time_utc=jpeg.time_utc,
+            width=jpeg.width,
+            height=jpeg.height,
+            jpeg_b64=base64.b64encode(jpeg.jpeg).decode("ascii"),
+        )
+
+    def _preview_acked(self, seq: int) -> None:
+        with self._preview_lock:
+            if self._preview_in_flight is not None and self._preview_in_flight[0] == seq:
+                self._preview_in_flight = None
+                self.previews_acked += 1
+
+    def _previews_online(self, online: bool) -> None:
+        """A link came up (numbering starts again) or went down (nothing waits for it)."""
+        with self._preview_lock:
+            self._online = online
+            if self._preview_ready is not None:
+                self.previews_dropped += 1
+            self._preview_ready, self._preview_in_flight, self._preview_seq = None, None, 0
+        if not online and self.preview is not None:
+            self.preview.end_lease()
 
     async def run(self, stop: asyncio.Event) -> None:
         attempt = 0
@@ -268,6 +359,7 @@ class LinkClient:
             more = asyncio.Event()
             more.set()
             self._wake = (asyncio.get_running_loop(), more)
+            self._previews_online(True)
 
             async def sender() -> None:
                 nonlocal sent_upto
@@ -278,6 +370,12 @@ class LinkClient:
                         continue
                     batch = self.outbox.pending(sent_upto, self.batch_size)
                     if not batch:
+                        # only now, with nothing of the outbox unsent: never ahead of an ack
+                        preview = self._next_preview()
+                        if preview is not None:
+                            await ws.send(preview.model_dump_json())
+                            self.previews_sent += 1
+                            continue
                         more.clear()
                         with contextlib.suppress(asyncio.TimeoutError):
                             await asyncio.wait_for(more.wait(), IDLE_POLL_S)
@@ -301,6 +399,11 @@ class LinkClient:
                     elif isinstance(frame, Command):
                         self._handle(frame)
                         more.set()
+                    elif isinstance(frame, PreviewLease):
+                        if self.preview is not None:
+                            self.preview.lease(frame.ttl_s, frame.max_hz)
+                    elif isinstance(frame, PreviewAck):
+                        self._preview_acked(frame.seq)
                     elif isinstance(frame, LinkError):
                         self.last_error = frame.message
 
@@ -309,7 +412,10 @@ class LinkClient:
                 asyncio.create_task(receiver()),
                 asyncio.create_task(stop.wait()),
             ]
-            done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+            try:
+                done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                self._previews_online(False)
             for t in pending:
                 t.cancel()
             for t in done:

@@ -3,7 +3,13 @@ HTTP batch endpoint for a backlog after a long outage. Frames are ``cropfollow.m
 
 A link lives only as long as its key: a new key or a disabled robot closes it at once
 (``Links.revoke``, called by the robots routes; 4401 / 4403), every batch re-checks the key
-in the transaction that stores it, and an idle link re-reads it every ``RECHECK_S``."""
+in the transaction that stores it, and an idle link re-reads it every ``RECHECK_S``.
+
+Camera previews ride the same link (``app.services.previews``): a lease goes down while a
+tablet watches the robot (and ttl 0 once nobody does), each ``Preview`` that comes up is
+answered with a ``PreviewAck`` whether kept or dropped (so the robot may send the next), and
+a kept one is announced on the stream's ``camera`` topic. A dropped one gets an error frame
+saying why; the link stays up."""
 
 from __future__ import annotations
 
@@ -21,6 +27,7 @@ from starlette.concurrency import run_in_threadpool
 from app.config import Settings
 from app.db import Database
 from app.deps import Principal, Robot, authenticate, robot_only
+from app.routes.camera import public as public_frame
 from app.schemas.stream import RobotLinkEvent
 from app.security import keyed_hash
 from app.services import commands
@@ -40,6 +47,7 @@ from app.services.links import (
     Closing,
     LiveLink,
 )
+from app.services.previews import PreviewRefusedError, Previews
 from app.services.robots import revoked
 from cropfollow.messages import (
     PROTOCOL,
@@ -48,6 +56,8 @@ from cropfollow.messages import (
     Command,
     Hello,
     LinkError,
+    Preview,
+    PreviewAck,
     Welcome,
     up_adapter,
 )
@@ -254,7 +264,34 @@ async def link(ws: WebSocket, robot_id: int) -> None:
         if live.closing is not None:
             await close(live.closing)
 
+    previews: Previews = app.state.previews
+    lease = previews.link_lease()
+
+    async def leases() -> None:
+        """The robot's preview lease: sent when it gains a watcher or a renewal moves its
+        end, ttl 0 once the last watch has lapsed."""
+        assert live is not None
+        while live.closing is None:
+            live.previews.clear()  # before reading: a watch while reading is kept for the wait
+            now_s = previews.clock()
+            due = lease.due(previews.watched_until(robot_id), now_s)
+            if due is not None:
+                await send(due)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(live.previews.wait(), lease.wait_s(previews.clock()))
+
+    async def take_preview(frame: Preview) -> None:
+        try:
+            kept = previews.accept(robot_id, frame, lease.holds(previews.clock()))
+        except PreviewRefusedError as exc:
+            await send(PreviewAck(seq=frame.seq))
+            await send(LinkError(message=str(exc)))
+            return
+        await send(PreviewAck(seq=frame.seq))
+        app.state.broker.publish("camera", public_frame(kept))
+
     sender_task = asyncio.create_task(downlink())
+    lease_task = asyncio.create_task(leases())
     try:
         while True:
             text = await _receive_text(ws)
@@ -270,6 +307,9 @@ async def link(ws: WebSocket, robot_id: int) -> None:
                 await send(LinkError(message=message[:MAX_ERROR_CHARS]))
                 continue
             if isinstance(frame, Hello):
+                continue
+            if isinstance(frame, Preview):
+                await take_preview(frame)
                 continue
             if frame.outbox_id is not None and frame.outbox_id != sender.outbox_id:
                 await send(
@@ -295,8 +335,9 @@ async def link(ws: WebSocket, robot_id: int) -> None:
         if live.closing is not None:  # the downlink closes it; wait for that
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await asyncio.wait_for(sender_task, 5.0)
-        sender_task.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await sender_task
+        for task in (sender_task, lease_task):
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
         app.state.links.detach(live)
         app.state.broker.publish("fleet", RobotLinkEvent(robot_id=robot_id, link="disconnected"))

@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, create_model
 
+from app.schemas.camera import CameraFrame
 from app.schemas.robots import CommandPublic, TelemetrySample
 from app.schemas.rollouts import Rollout
 from app.schemas.runs import InterventionPublic, RunPublic
@@ -94,6 +95,13 @@ class RunsMessage(_Message):
     data: RunPublic
 
 
+class CameraMessage(_Message):
+    """A robot's new camera preview (while a tablet watches it: POST .../camera/watch)."""
+
+    event: Literal["camera"]
+    data: CameraFrame
+
+
 class LaggedMessage(_Message):
     event: Literal["lagged"]
     data: Lagged
@@ -116,6 +124,7 @@ StreamMessage = Annotated[
     | Annotated[CommandsMessage, Tag("commands")]
     | Annotated[RolloutsMessage, Tag("rollouts")]
     | Annotated[RunsMessage, Tag("runs")]
+    | Annotated[CameraMessage, Tag("camera")]
     | Annotated[LaggedMessage, Tag("lagged")]
     | Annotated[ClosedMessage, Tag("closed")],
     Discriminator(_topic),
@@ -128,4 +137,5 @@ TOPIC_MESSAGES: dict[str, type[_Message]] = {
     "commands": CommandsMessage,
     "rollouts": RolloutsMessage,
     "runs": RunsMessage,
+    "camera": CameraMessage,
 }

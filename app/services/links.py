@@ -1,5 +1,6 @@
-"""The robots connected now: a wake-up per live link, so a new command goes down at once,
-and a way to end a link at once (a newer link, a disabled robot, a replaced key)."""
+"""The robots connected now: a wake-up per live link, so a new command (or a camera-preview
+lease: app.services.previews) goes down at once, and a way to end a link at once (a newer
+link, a disabled robot, a replaced key)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,8 @@ class LiveLink:
     robot_id: int
     loop: asyncio.AbstractEventLoop
     wake: asyncio.Event = field(default_factory=asyncio.Event)
+    # a tablet started or renewed watching the robot: its preview lease may be due
+    previews: asyncio.Event = field(default_factory=asyncio.Event)
     closing: Closing | None = (
         None  # set once: the link ends, with this code, and sends nothing more
     )
@@ -65,11 +68,18 @@ class Links:
             return robot_id in self._live
 
     def wake(self, robot_id: int) -> None:
+        self._set(robot_id, "wake")
+
+    def wake_previews(self, robot_id: int) -> None:
+        """Tell the robot's link its watchers changed (from any thread)."""
+        self._set(robot_id, "previews")
+
+    def _set(self, robot_id: int, event: str) -> None:
         with self._lock:
             link = self._live.get(robot_id)
         if link is not None:
             try:
-                link.loop.call_soon_threadsafe(link.wake.set)
+                link.loop.call_soon_threadsafe(getattr(link, event).set)
             except RuntimeError:
                 self.detach(link)
 
@@ -88,3 +98,4 @@ class Links:
             link.closing = closing  # read by the link's tasks before each send
         with contextlib.suppress(RuntimeError):  # its loop has gone: nothing left to close
             link.loop.call_soon_threadsafe(link.wake.set)
+            link.loop.call_soon_threadsafe(link.previews.set)
