@@ -248,13 +248,13 @@ class AppPage:
         self.pw.goto(self.fleet.url + path, wait_until="load")
 
     def login(self, role: str, next_path: str = "/") -> None:
-        """Log in as ROLE's account through the app's login form (inputs named ``username``
-        and ``password``, a submit button), then wait to leave /login."""
+        """Log in as ROLE's account through the app's login form (the fields labelled "User
+        name" and "Password", the "Log in" button), then wait to leave /login."""
         account = self.fleet.accounts[role]
         self.open(f"/login?next={next_path}")
-        self.pw.locator("input[name=username]").fill(account.name)
-        self.pw.locator("input[name=password]").fill(account.password)
-        self.pw.locator("form button[type=submit]").click()
+        self.pw.get_by_label("User name").fill(account.name)
+        self.pw.get_by_label("Password").fill(account.password)
+        self.pw.get_by_role("button", name="Log in").click()
         self.pw.wait_for_url(lambda url: urlsplit(url).path != "/login")
 
     def shot(self, name: str, full_page: bool = False) -> Path:

@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import sqlite3
+from urllib.parse import urlsplit
 
 import pytest
 
 pytestmark = pytest.mark.browser
 
 
-def test_the_app_loads_on_the_live_fleet(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
-    page.open("/docs")
-    assert page.title()
-    shot = page.shot("docs")
+def test_the_app_loads_and_a_person_logs_in(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    page.login("viewer")
+    assert urlsplit(page.url).path == "/"
+    token = page.evaluate("Object.values({...sessionStorage}).join(' ')")
+    assert token, "the app keeps the tab's token in sessionStorage"
+    shot = page.shot("fleet")
     assert shot.stat().st_size > 1000
     robots = live_fleet.api("viewer", "GET", "/robots")["items"]
     assert {r["link"] for r in robots if r["id"] in live_fleet.robot_ids} == {"online"}
