@@ -85,4 +85,6 @@ function App() {
   </div>`;
 }
 
-render(html`<${App} />`, /** @type {HTMLElement} */ (document.getElementById("app")));
+const root = /** @type {HTMLElement} */ (document.getElementById("app"));
+root.textContent = ""; // the "Loading…" line index.html shows until this module runs
+render(html`<${App} />`, root);

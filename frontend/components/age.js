@@ -31,7 +31,7 @@ export function Age({ ms, utc, prefix = "", always = false, never = "never" }) {
   const now = useTick();
   const t = ms ?? (utc ? Date.parse(utc) : null);
   if (t === null || t === undefined || Number.isNaN(t)) {
-    return html`<span class="age">${prefix}${never}</span>`;
+    return html`<span class="age">${never}</span>`;
   }
   const s = (now - t) / 1000;
   if (!always && s < FRESH_S) return null;
