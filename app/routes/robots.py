@@ -169,11 +169,14 @@ def issue_command(
     robot_id: int,
     name: str,
     args: DeployModelArgs | None = None,
+    reason: str = "",
 ) -> CommandPublic:
     with db.write() as conn:
         row = robot_row(conn, robot_id)
         cmd = commands.issue(conn, robot_id, name, args, who.label)
         detail = args.model_dump() if args else {}
+        if reason:
+            detail["reason"] = reason
         audit(conn, who, f"command.{name}", f"robot:{row['name']}", command_id=cmd.id, **detail)
     send(request, [robot_id], ("commands", cmd))
     return cmd
@@ -199,7 +202,7 @@ def command(
                 raise HTTPException(404, str(exc)) from exc
     elif body.version is not None:
         raise HTTPException(422, f"{body.name} takes no version")
-    return issue_command(request, db, who, robot_id, body.name, args)
+    return issue_command(request, db, who, robot_id, body.name, args, body.reason)
 
 
 @router.post("/robots/{robot_id}/estop", status_code=201)

@@ -8,6 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from app.schemas.base import RequestBody
 from cropfollow.messages import (
+    MAX_TEXT_CHARS,
     CommandName,
     DeployModelArgs,
     RobotMode,
@@ -108,6 +109,11 @@ class CommandCreate(RequestBody):
     name: OperatorCommand | Literal["deploy_model"]
     version: Version | None = Field(
         default=None, description="deploy_model only: the model version"
+    )
+    reason: str = Field(
+        default="",
+        max_length=MAX_TEXT_CHARS,
+        description="why (a stop, a pause): kept in the audit log with the command",
     )
 
 

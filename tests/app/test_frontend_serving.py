@@ -4,6 +4,7 @@ fleet screen's card shows (GET /robots)."""
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -122,3 +123,26 @@ def test_a_robot_shows_the_run_it_is_on(fleet: Fleet) -> None:
     with fleet.db.write() as conn:  # the robot ends it: it leaves the card
         conn.execute("UPDATE runs SET ended_utc = started_utc WHERE id = ?", (run["id"],))
     assert c.get(f"/api/v1/robots/{fleet.robot_id}", headers=agronomist).json()["run"] is None
+
+
+def test_a_stop_keeps_the_persons_reason_in_the_audit_log(fleet: Fleet) -> None:
+    c = fleet.client
+    r = c.post(
+        f"/api/v1/robots/{fleet.robot_id}/commands",
+        json={"name": "stop", "reason": "a fallen stalk across the row"},
+        headers=fleet.auth("agronomist"),
+    )
+    assert r.status_code == 201, r.text
+    with fleet.db.read() as conn:
+        row = conn.execute(
+            "SELECT detail FROM audit WHERE action = 'command.stop' ORDER BY id DESC LIMIT 1"
+        ).fetchone()
+    assert json.loads(row["detail"]) == {
+        "command_id": r.json()["id"],
+        "reason": "a fallen stalk across the row",
+    }
+    too_long = {"name": "pause", "reason": "x" * 100_000}
+    refused = c.post(
+        f"/api/v1/robots/{fleet.robot_id}/commands", json=too_long, headers=fleet.auth("agronomist")
+    )
+    assert refused.status_code in (413, 422)
