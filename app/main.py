@@ -32,6 +32,7 @@ from app.routes import (
     runs,
     stream,
 )
+from app.routes import help as help_requests
 from app.services.broker import Broker
 from app.services.links import Links
 from app.services.logins import Logins, LoginThrottle, PasswordGate
@@ -134,6 +135,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (health, people, robots, fields, runs, metrics, models, rollouts, audit,
                    stream, link, camera):  # fmt: skip
         app.include_router(module.router, prefix=API)
+    app.include_router(help_requests.router, prefix=API)
     generate = app.openapi
 
     def openapi() -> dict[str, Any]:

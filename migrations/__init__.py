@@ -9,10 +9,24 @@ from __future__ import annotations
 
 from sqlite_utils.migrations import Migrations
 
-from migrations import m0001_core, m0002_link, m0003_models, m0004_people, m0005_outboxes
+from migrations import (
+    m0001_core,
+    m0002_link,
+    m0003_models,
+    m0004_people,
+    m0005_outboxes,
+    m0006_help_requests,
+)
 
 SET_NAME = "cropfollow"
-MODULES = (m0001_core, m0002_link, m0003_models, m0004_people, m0005_outboxes)
+MODULES = (
+    m0001_core,
+    m0002_link,
+    m0003_models,
+    m0004_people,
+    m0005_outboxes,
+    m0006_help_requests,
+)
 
 
 def migrations() -> Migrations:

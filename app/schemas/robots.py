@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 from app.schemas.base import RequestBody
 from cropfollow.messages import (
     MAX_TEXT_CHARS,
+    AnswerHelpArgs,
     CommandName,
     DeployModelArgs,
     RobotMode,
@@ -127,7 +128,7 @@ class CommandPublic(BaseModel):
     id: str
     robot_id: int
     name: CommandName
-    args: StartRunArgs | DeployModelArgs | NoArgs
+    args: StartRunArgs | DeployModelArgs | AnswerHelpArgs | NoArgs
     state: CommandState
     detail: str = Field(description="the robot's answer (or why the command was cancelled)")
     issued_by: str

@@ -8,6 +8,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, create_model
 
 from app.schemas.camera import CameraFrame
+from app.schemas.help import HelpRequestPublic
 from app.schemas.robots import CommandPublic, TelemetrySample
 from app.schemas.rollouts import Rollout
 from app.schemas.runs import InterventionPublic, RunPublic
@@ -95,6 +96,13 @@ class RunsMessage(_Message):
     data: RunPublic
 
 
+class HelpMessage(_Message):
+    """A help request asked, answered, or ended unanswered with its run."""
+
+    event: Literal["help"]
+    data: HelpRequestPublic
+
+
 class CameraMessage(_Message):
     """A robot's new camera preview (while a tablet watches it: POST .../camera/watch)."""
 
@@ -124,6 +132,7 @@ StreamMessage = Annotated[
     | Annotated[CommandsMessage, Tag("commands")]
     | Annotated[RolloutsMessage, Tag("rollouts")]
     | Annotated[RunsMessage, Tag("runs")]
+    | Annotated[HelpMessage, Tag("help")]
     | Annotated[CameraMessage, Tag("camera")]
     | Annotated[LaggedMessage, Tag("lagged")]
     | Annotated[ClosedMessage, Tag("closed")],
@@ -138,4 +147,5 @@ TOPIC_MESSAGES: dict[str, type[_Message]] = {
     "rollouts": RolloutsMessage,
     "runs": RunsMessage,
     "camera": CameraMessage,
+    "help": HelpMessage,
 }

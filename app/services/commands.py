@@ -13,7 +13,7 @@ from typing import Any
 
 from app.db import now_utc
 from app.schemas.robots import CommandPublic, CommandState
-from cropfollow.messages import DeployModelArgs, StartRunArgs
+from cropfollow.messages import AnswerHelpArgs, DeployModelArgs, StartRunArgs
 
 ORDER: dict[CommandState, int] = {
     "queued": 0,
@@ -30,7 +30,7 @@ def issue(
     conn: sqlite3.Connection,
     robot_id: int,
     name: str,
-    args: StartRunArgs | DeployModelArgs | None,
+    args: StartRunArgs | DeployModelArgs | AnswerHelpArgs | None,
     who: str,
 ) -> CommandPublic:
     now = now_utc()

@@ -27,6 +27,7 @@ from app.db import Database, iso_utc, now_utc
 from app.schemas.robots import TelemetrySample
 from app.schemas.stream import RobotStatusEvent
 from app.services import commands, rollouts
+from app.services import help as help_requests
 from app.services.links import Closing
 from app.services.robots import revoked
 from app.services.runs import find_run, record_intervention
@@ -34,6 +35,7 @@ from cropfollow.messages import (
     CommandAckBody,
     Envelope,
     EventBody,
+    HelpRequestBody,
     InterventionBody,
     RunEndedBody,
     StatusBody,
@@ -150,6 +152,21 @@ def _apply(
         ended = find_run(conn, body.run_id, robot_id)
         if ended is not None:
             out.published.append(("runs", ended))
+            # requests no one answered before the run ended: interventions all the same
+            out.published += help_requests.end_open(conn, robot_id, body.run_id, body.end_reason)
+    elif isinstance(body, HelpRequestBody):
+        stored = help_requests.store_request(conn, robot_id, body, t)
+        if stored is None:  # kept as an event, as an intervention of an unknown run is
+            _event(
+                conn,
+                robot_id,
+                t,
+                "warning",
+                "help_request_for_unknown_run",
+                body.model_dump(exclude={"kind"}),
+            )
+            return
+        out.published += stored
     elif isinstance(body, EventBody):
         _event(conn, robot_id, t, body.level, body.name, body.detail)
     elif isinstance(body, CommandAckBody):

@@ -114,7 +114,7 @@ def test_each_topic_publishes_the_model_its_schema_names(fleet: Fleet, live: Liv
     ready = threading.Event()
     url = f"{api}/stream?topics={','.join(TOPICS)}&max_events=40"
     reader = threading.Thread(
-        target=_read_events, args=(url, fleet.auth("viewer"), 10, got, ready), daemon=True
+        target=_read_events, args=(url, fleet.auth("viewer"), 13, got, ready), daemon=True
     )
     reader.start()
     assert ready.wait(10), got
@@ -148,6 +148,14 @@ def test_each_topic_publishes_the_model_its_schema_names(fleet: Fleet, live: Liv
             "run_id": run["id"],
             "distance_along_row_m": 2,
             "cause": "stalled",
+        },
+        {  # help: asked, then ended unanswered with the run (an intervention too)
+            "kind": "help_request",
+            "run_id": run["id"],
+            "help_id": "h1",
+            "distance_along_row_m": 2.5,
+            "cause": "stalk_contact",
+            "reason": "touched a stalk at 2.5 m: put it back in the lane",
         },
         {
             "kind": "run_ended",
@@ -186,8 +194,10 @@ def test_each_topic_publishes_the_model_its_schema_names(fleet: Fleet, live: Liv
         assert adapter.dump_python(message, mode="json")["data"] == data, event
     seen = [event.partition(":")[0] for event, _ in got[1:]]
     assert set(seen) == set(TOPICS), seen
-    # fleet: link up, link down, status; runs: started, ended; interventions: person, robot
-    assert [seen.count(t) for t in ("fleet", "runs", "interventions")] == [3, 2, 2], seen
+    # fleet: link up, link down, status; runs: started, ended; interventions: person, robot,
+    # the help request ended unanswered; help: asked, ended
+    counts = [seen.count(t) for t in ("fleet", "runs", "interventions", "help")]
+    assert counts == [3, 2, 3, 2], seen
 
 
 def _open(url: str, headers: dict | None = None) -> tuple[int, str]:
