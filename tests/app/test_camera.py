@@ -187,6 +187,20 @@ def test_invalid_previews_are_dropped_and_the_link_stays_up(fleet: Fleet) -> Non
         ws.__exit__(None, None, None)
 
 
+def show_a_preview(ws: Any, api: str, fleet: Fleet) -> dict[str, Any]:
+    """Over an open robot link (a ``websockets`` sync client, past its welcome) to a live
+    server at ``api`` (…/api/v1): a viewer watches, the lease comes, one preview goes up and
+    is acknowledged, so the stream's ``camera`` topic has one event; returns the watch's
+    answer. For tests of every topic (tests/app/test_stream.py)."""
+    watch = httpx.post(f"{api}/robots/{fleet.robot_id}/camera/watch", headers=fleet.auth("viewer"))
+    assert watch.status_code == 200, watch.text
+    lease = json.loads(ws.recv(timeout=10))
+    assert lease["type"] == "preview_lease" and lease["ttl_s"] > 0, lease
+    ws.send(json.dumps(_preview(1, _jpeg())))
+    assert json.loads(ws.recv(timeout=10)) == {"type": "preview_ack", "seq": 1}
+    return dict(watch.json())
+
+
 def _camera_events(url: str, headers: dict, out: list, ready: threading.Event) -> None:
     with httpx.stream("GET", url, headers=headers, timeout=15) as r:
         event = None
