@@ -86,32 +86,66 @@ def _register_fleet_demo(sim_sub: Subparsers) -> None:
             "Start a fleet server process on OUT/fleet.db, connect ROBOTS simulated robots, "
             "start RUNS rows on each through the HTTP API (alternating early and late season), "
             "and print the server's metres per intervention by robot, growth stage and model "
-            "version (also OUT/fleet-metrics.json)."
+            "version (also OUT/fleet-metrics.json). With --serve: the fleet and the tablet app "
+            "for people to try, with demo logins, until Ctrl-C."
         ),
     )
-    p.add_argument("--out", type=Path, required=True, metavar="DIR")
-    p.add_argument("--robots", type=int, default=2, help="default 2")
+    p.add_argument("--out", type=Path, metavar="DIR", help="default out/fleet-serve with --serve")
+    p.add_argument("--robots", type=int, help="default 2 (3 with --serve)")
     p.add_argument("--runs", type=int, default=2, help="rows per robot (default 2)")
-    p.add_argument("--row-length", type=float, default=30.0, help="metres per row (default 30)")
+    p.add_argument("--row-length", type=float, help="metres per row (default 30; 40 with --serve)")
     p.add_argument(
         "--perception",
         choices=("noise", "model"),
         default="noise",
         help="noise (default) or model (renders frames and runs the shipped model)",
     )
+    p.add_argument(
+        "--serve",
+        action="store_true",
+        help="keep serving: the app at the printed URL, robots driving rows on their own",
+    )
+    p.add_argument(
+        "--host", default="127.0.0.1", help="--serve: listen here (0.0.0.0: the farm LAN)"
+    )
+    p.add_argument("--port", type=int, default=8000, help="--serve: default 8000 (0: any free)")
+    p.add_argument(
+        "--screenshots",
+        type=Path,
+        metavar="DIR",
+        help="--serve: take the main screens' screenshots into DIR (headless Chromium), then end",
+    )
     p.set_defaults(handler=_cmd_sim_fleet_demo)
 
 
 def _cmd_sim_fleet_demo(args: argparse.Namespace) -> int:
-    from cropfollow_tools.fleet_demo import fleet_demo
+    from cropfollow_tools import fleet_demo
 
-    fleet_demo(
-        args.out,
-        args.robots,
-        args.runs,
-        args.row_length,
-        args.perception,
-        log=lambda m: print(m, flush=True),
+    def log(m: str) -> None:
+        print(m, flush=True)
+
+    if args.serve:
+        options = fleet_demo.ServeOptions(
+            robots=args.robots or fleet_demo.SERVE_ROBOTS,
+            row_length_m=args.row_length or fleet_demo.SERVE_ROW_LENGTH_M,
+            perception=args.perception,
+            host=args.host,
+            port=args.port,
+        )
+        out = args.out or Path("out/fleet-serve")
+        if args.screenshots:
+            from cropfollow_tools.ui_screenshots import screenshots_of_demo
+
+            screenshots_of_demo(out, options, args.screenshots, log)
+        else:
+            fleet_demo.serve_demo(out, options, log)
+        return 0
+    if args.screenshots:
+        raise ValueError("--screenshots needs --serve (it photographs the served app)")
+    if args.out is None:
+        raise ValueError("give the folder for the demo's database and metrics with --out DIR")
+    fleet_demo.fleet_demo(
+        args.out, args.robots or 2, args.runs, args.row_length or 30.0, args.perception, log=log
     )
     return 0
 

@@ -13,15 +13,19 @@ from __future__ import annotations
 
 import json
 import math
+import secrets
+import signal
 import threading
 import time
 import urllib.parse
+import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from cropfollow_tools.local_server import LocalServer, request_json
 from robot_agent.estimator import LANE_WIDTH_M
+from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL
 from sim.fleet_robot import SimRobotSpec, serve
 
 ADMIN = "demo-admin"
@@ -60,6 +64,17 @@ class Api:
 
     def post(self, path: str, body: dict[str, Any] | None = None) -> Any:
         return request_json(f"{self.base}{path}", json.dumps(body or {}).encode(), self._headers())
+
+    def put(self, path: str, body: dict[str, Any]) -> Any:
+        req = urllib.request.Request(
+            f"{self.base}{path}", json.dumps(body).encode(), self._headers(), method="PUT"
+        )
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return json.loads(r.read())
+
+    def upload(self, path: str, data: bytes) -> Any:
+        headers = {**self._headers(), "Content-Type": "application/octet-stream"}
+        return request_json(f"{self.base}{path}", data, headers)
 
 
 def rows_geojson(rows: int, length_m: float, spacing_m: float = LANE_WIDTH_M) -> dict[str, Any]:
@@ -231,3 +246,241 @@ def fleet_demo(
         f"--db {out / 'fleet.db'}; log in as {ADMIN} / {ADMIN_PASSWORD}, a local demo account)"
     )
     return metrics
+
+
+# --serve: the fleet for people to try, until Ctrl-C.
+SERVE_ROBOTS = 3
+SERVE_ROWS = 16
+SERVE_ROW_LENGTH_M = 40.0
+ROW_REST_S = 5.0  # a robot that finished a row waits this long before the demo starts the next
+POLL_S = 1.0  # how often the demo looks at its robots
+SECRET_DISTINCT_CHARS = 32  # app.config wants ≥ 25 distinct characters in the secret
+
+
+def _fresh_secret() -> str:
+    """A random server secret for this demo's database (its tokens and robot keys)."""
+    while True:
+        s = secrets.token_urlsafe(48)
+        if len(set(s)) >= SECRET_DISTINCT_CHARS:
+            return s
+
+
+class _HostServer(LocalServer):
+    """LocalServer listening on HOST (0.0.0.0: the farm LAN) instead of loopback only."""
+
+    def __init__(self, db: Path, port: int, env: dict[str, str], host: str) -> None:
+        super().__init__(db, port, env)
+        self.host = host
+
+    def _spawn(self, args: list[str]) -> Any:
+        return super()._spawn([*args, "--host", self.host])
+
+
+@dataclass(frozen=True)
+class ServeOptions:
+    robots: int = SERVE_ROBOTS
+    rows: int = SERVE_ROWS
+    row_length_m: float = SERVE_ROW_LENGTH_M
+    speed_mps: float = 0.8
+    perception: str = "noise"
+    host: str = "127.0.0.1"
+    port: int = 8000
+
+    def __post_init__(self) -> None:
+        if self.robots < 1:
+            raise ValueError(f"--robots must be at least 1, got {self.robots}")
+        if self.rows < self.robots:
+            raise ValueError(
+                f"the field needs a row per robot: {self.rows} rows, {self.robots} robots"
+            )
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"--port must lie in 0–65535 (0: any free port), got {self.port}")
+
+
+class ServedFleet:
+    """A fleet server with demo accounts, a field and simulated robots, for people to use
+    the tablet app on. Every robot but the last drives rows on its own: each time one
+    finishes a row it starts the next after a rest; a run a person stopped or e-stopped is
+    left for the person. The last robot waits idle for someone to start a row on it."""
+
+    def __init__(self, out: Path, options: ServeOptions, log=print) -> None:  # type: ignore[no-untyped-def]
+        self.out, self.options, self.log = out, options, log
+        self.stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._server: LocalServer | None = None
+        self.seeded: Seeded | None = None
+        self.api: Api | None = None
+        self._next_row = 0
+        self._ended_at: dict[int, float] = {}  # robot id → when the demo saw its run complete
+        self._own_run: dict[int, str | None] = {}  # robot id → the run the demo started
+        self._persons: set[int] = set()  # robots whose run a person ended: theirs now
+        self.model_version = ""  # the shipped model, uploaded to the registry at start
+
+    @property
+    def url(self) -> str:
+        assert self._server is not None, "start() the fleet first"
+        return self._server.http
+
+    def start(self) -> None:
+        o = self.options
+        self.out.mkdir(parents=True, exist_ok=True)
+        for old in [*self.out.glob("fleet.db*"), *self.out.glob("outbox-*.db*")]:
+            old.unlink()
+        env = {
+            "CROPFOLLOW_SECRET": _fresh_secret(),
+            # the shipped model's signer: its package goes into the registry for rollouts
+            "CROPFOLLOW_TRUSTED_KEYS": json.dumps([str(DEFAULT_KEY.resolve())]),
+        }
+        server = _HostServer(self.out / "fleet.db", o.port, env, o.host)
+        server.cli(
+            "add-user", ADMIN, "--role", "admin", env={"CROPFOLLOW_NEW_PASSWORD": ADMIN_PASSWORD}
+        )
+        server.start()
+        self._server = server
+        self.api = Api(server.http)
+        self.api.login(ADMIN, ADMIN_PASSWORD)
+        names = [f"sim-rover-{i + 1}" for i in range(o.robots)]
+        self.seeded = seed(self.api, DEMO_ACCOUNTS, names, o.rows, o.row_length_m)
+        model = self.api.upload("/models", DEFAULT_MODEL.read_bytes())
+        self.model_version = model["version"]
+        self.api.put("/aliases/stable", {"version": self.model_version})
+        for i, name in enumerate(names):
+            robot_id, key = self.seeded.robots[name]
+            spec = SimRobotSpec(
+                server.http,
+                robot_id,
+                key,
+                self.out / f"outbox-{i + 1}.db",
+                perception=o.perception,
+                row_length_m=o.row_length_m,
+                battery_pct=100.0 - 9.0 * i,  # a little different on each card
+            )
+            t = threading.Thread(
+                target=serve, args=(spec, self.stop, lambda m: None), name=name, daemon=True
+            )
+            t.start()
+            self._threads.append(t)
+        deadline = time.monotonic() + 60
+        ids = self.robot_ids
+        while not all(self.api.get(f"/robots/{i}")["model_version"] for i in ids):
+            if time.monotonic() > deadline:
+                raise RuntimeError("the simulated robots did not report in 60 s")
+            time.sleep(0.2)
+        self._own_run = {i: None for i in self.driving_ids}
+
+    @property
+    def robot_ids(self) -> list[int]:
+        assert self.seeded is not None, "start() the fleet first"
+        return [robot_id for robot_id, _key in self.seeded.robots.values()]
+
+    @property
+    def driving_ids(self) -> list[int]:
+        """The robots the demo keeps driving (all but the last, which waits for a person)."""
+        ids = self.robot_ids
+        return ids[:-1] if len(ids) > 1 else ids
+
+    def tick(self) -> None:
+        """Start the next row on every robot of the demo's that finished its last one."""
+        assert self.api is not None and self.seeded is not None
+        now = time.monotonic()
+        for robot_id in self.driving_ids:
+            r = self.api.get(f"/robots/{robot_id}")
+            own = self._own_run[robot_id]
+            if own is not None:
+                run = self.api.get(f"/runs/{own}")
+                if not run["end_reason"]:
+                    continue
+                self.log(
+                    f"{r['name']}: row {run['row']} {run['end_reason']} after "
+                    f"{run['distance_m']:.1f} m, {run['interventions']} intervention(s)"
+                )
+                self._own_run[robot_id] = None
+                if run["end_reason"] != "completed":
+                    self._persons.add(robot_id)  # a person stopped it: theirs from now on
+                    continue
+                self._ended_at[robot_id] = now
+            if robot_id in self._persons or now - self._ended_at.get(robot_id, -1e9) < ROW_REST_S:
+                continue
+            if r["mode"] != "idle" or r["estop"] or r["run_id"] or r["link"] != "online":
+                continue
+            row = str(self._next_row % self.options.rows + 1)
+            self._next_row += 1
+            stage = ("early", "late")[self._next_row % 2]
+            run = self.api.post(
+                f"/robots/{robot_id}/runs",
+                {
+                    "field_id": self.seeded.field_id,
+                    "row": row,
+                    "speed_mps": self.options.speed_mps,
+                    "growth_stage": stage,
+                },
+            )
+            self._own_run[robot_id] = run["id"]
+            self._ended_at.pop(robot_id, None)
+
+    def start_rollout(self, robot_ids: list[int]) -> int:
+        """A rollout of the registry's model to ROBOT_IDS, one stage; its id. (The sim
+        robots refuse deploy_model: the agent has no over-the-air updater yet.)"""
+        assert self.api is not None
+        body = {"version": self.model_version, "stages": [robot_ids], "max_failures": 0}
+        return int(self.api.post("/rollouts", body)["id"])
+
+    def close(self) -> None:
+        self.stop.set()
+        for t in self._threads:
+            t.join(30)
+        if self._server is not None:
+            self._server.stop()
+
+    def __enter__(self) -> ServedFleet:
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def banner(self) -> str:
+        o = self.options
+        lan = (
+            " (on the farm LAN: this machine's address, port "
+            f"{urllib.parse.urlsplit(self.url).port})"
+            if o.host != "127.0.0.1"
+            else ""
+        )
+        width = max(len(name) for name, _ in DEMO_ACCOUNTS.values())
+        logins = "\n".join(
+            f"  {role:<10} {name:<{width}}  {password}"
+            for role, (name, password) in DEMO_ACCOUNTS.items()
+        )
+        assert self.seeded is not None
+        names = list(self.seeded.robots)
+        driving = ", ".join(names[:-1]) if len(names) > 1 else names[0]
+        return (
+            f"the tablet app: {self.url}/{lan}\n"
+            f"demo logins (a local demo database in {self.out}; not for a real farm):\n{logins}\n"
+            f"{driving} drive rows of field 'demo-north' on their own"
+            + (f"; {names[-1]} waits for you to start a row" if len(names) > 1 else "")
+            + ". Ctrl-C stops the demo."
+        )
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def serve_demo(out: Path, options: ServeOptions, log=print) -> None:  # type: ignore[no-untyped-def]
+    """`cropfollow sim fleet-demo --serve`: the fleet until Ctrl-C (or SIGTERM)."""
+    # SIGTERM (a service manager, `kill`) ends it as Ctrl-C does: the server process too
+    signal.signal(signal.SIGTERM, _interrupt)
+    with ServedFleet(out, options, log) as fleet:
+        log(fleet.banner())
+        try:
+            while True:
+                fleet.tick()
+                time.sleep(POLL_S)
+        except KeyboardInterrupt:
+            log("stopping the demo fleet…")
