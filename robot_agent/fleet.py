@@ -12,6 +12,15 @@ turns commands from the server into what the loop must do next:
 - ``pause`` / ``resume`` hold the robot where it is; ``stop`` ends the run ("stopped").
 - ``deploy_model`` is rejected: the over-the-air updater is not part of this agent yet, and
   saying so lets a rollout count the robot as failed instead of waiting for ever.
+- ``answer_help`` answers the loop's ``ask_help``: while a help request is open the robot is
+  held as in a pause (mode "help"); ``resume`` clears the hold and the safety latches (as a
+  person's reset does), ``skip_row`` ends the run "completed" where it stands, ``stop_run``
+  ends it "stopped". An answer to a request that is not open is rejected. The robot sends no
+  intervention of its own for a request: the server records one from the answer (or, when
+  the run ends unanswered, from the request), so each is counted once.
+
+The camera preview (``robot_agent.preview.PreviewFeed``, set as ``preview`` by the robot
+process) is reached through ``preview_wanted`` and ``offer_frame``.
 
 Every command is answered with ``done`` or ``rejected`` (and a reason) through the outbox.
 """
@@ -20,17 +29,22 @@ from __future__ import annotations
 
 import math
 import threading
+import uuid
 from collections import deque
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from cropfollow.messages import (
+    HELP_ANSWERS,
     INTERVENTION_CAUSES,
     MODE_OF_SAFETY,
+    AnswerHelpArgs,
     Body,
     Command,
     CommandAckBody,
+    HelpAnswer,
+    HelpRequestBody,
     InterventionBody,
     InterventionCause,
     RunEndedBody,
@@ -49,6 +63,23 @@ STATUS_HZ = 1.0  # what the fleet view needs to show a robot online
 class RunOrder:
     args: StartRunArgs
     command_id: str
+
+
+@dataclass(frozen=True)
+class HelpWait:
+    """A help request the robot has sent and waits on."""
+
+    help_id: str
+    cause: InterventionCause
+    distance_m: float
+    accepts: tuple[HelpAnswer, ...]
+
+
+ANSWER_DETAIL: dict[HelpAnswer, str] = {
+    "resume": "resuming: back in the lane",
+    "skip_row": "skipping the rest of the row: the run ends here",
+    "stop_run": "stopping the run",
+}
 
 
 class FleetReporter:
@@ -76,6 +107,10 @@ class FleetReporter:
         self.mode = "idle"
         self._next_telemetry_s = self._next_status_s = float("-inf")
         self._on_wake: Any = None  # LinkClient.notify, when a link is attached
+        self._help: HelpWait | None = None  # the request the robot waits on
+        self._answers: dict[str, AnswerHelpArgs] = {}  # this run's answered requests
+        self._help_reset: str | None = None  # a resume's note: reset safety at the next step
+        self.preview: Any = None  # robot_agent.preview.PreviewFeed, set by the robot process
 
     def attach(self, notify: Any) -> None:
         self._on_wake = notify
@@ -108,6 +143,7 @@ class FleetReporter:
         if cmd.name == "estop":
             self._estop_pending, self.estopped = True, True
             self._paused.clear()
+            self._help = None  # the run ends e-stopped; the server ends the request with it
             return True, "e-stop latched"
         if cmd.name == "reset_estop":
             if not self.estopped:
@@ -121,15 +157,100 @@ class FleetReporter:
                 self._paused.set()
             elif cmd.name == "resume":
                 self._paused.clear()
+                if self._help is not None:  # a pause's resume is no answer to the request
+                    return True, f"resumed; still waiting on help request {self._help.help_id}"
             else:
                 self._stop_reason = "stopped"
                 self._paused.clear()
+                self._help = None  # the run ends; the server ends the request with it
             return True, cmd.name
+        if cmd.name == "answer_help":
+            return self._answer(cmd)
         if cmd.name == "deploy_model":
             return False, "this agent has no over-the-air updater yet; install the model by hand"
         return False, f"unknown command {cmd.name}"
 
+    def _answer(self, cmd: Command) -> tuple[bool, str]:
+        try:
+            args = AnswerHelpArgs.model_validate(cmd.args)
+        except ValueError as exc:
+            return False, f"bad answer_help arguments: {exc}"
+        wait = self._help
+        if wait is None or wait.help_id != args.help_id:
+            waiting = f"the open one is {wait.help_id}" if wait else "none is open"
+            return False, f"no open help request {args.help_id} ({waiting})"
+        if args.answer not in wait.accepts:
+            return False, f"{args.answer} is not accepted here; one of {', '.join(wait.accepts)}"
+        self._help = None
+        self._answers[args.help_id] = args
+        if args.answer == "resume":
+            self._help_reset = args.note or "resume"
+            self.mode = "running"  # until the next step reads the safety state
+        else:
+            self._stop_reason = "completed" if args.answer == "skip_row" else "stopped"
+            self._paused.clear()
+        return True, ANSWER_DETAIL[args.answer]
+
     # --- the loop's side ---
+    def ask_help(
+        self,
+        distance_m: float,
+        cause: InterventionCause,
+        reason: str,
+        accepts: tuple[HelpAnswer, ...] = HELP_ANSWERS,
+    ) -> str:
+        """Ask a person for help and hold the robot (``paused()`` is true, mode "help") until
+        an ``answer_help`` names the returned help id, or the run is stopped or e-stopped.
+        ``help_answer(help_id)`` then says what the person answered (None: no answer)."""
+        if cause not in INTERVENTION_CAUSES:
+            raise ValueError(
+                f"unknown help cause {cause!r}: one of {', '.join(INTERVENTION_CAUSES)}"
+            )
+        bad = [a for a in accepts if a not in HELP_ANSWERS]
+        if bad or not accepts:
+            raise ValueError(
+                f"accepts must be some of {', '.join(HELP_ANSWERS)}, got {list(accepts)}"
+            )
+        with self._lock:
+            if self.run_id is None:
+                raise ValueError("no run in progress: a robot asks for help only on a run")
+            if self._help is not None:
+                raise ValueError(
+                    f"already waiting on help request {self._help.help_id}: one at a time"
+                )
+            body = HelpRequestBody(
+                run_id=self.run_id,
+                help_id=uuid.uuid4().hex,
+                distance_along_row_m=max(0.0, distance_m),
+                cause=cause,
+                reason=reason,
+                accepts=list(accepts),
+            )
+            self._help = HelpWait(body.help_id, cause, body.distance_along_row_m, tuple(accepts))
+            self.mode = "help"
+        self._put(body)
+        return body.help_id
+
+    def waiting_for_help(self) -> bool:
+        """True while a help request of this robot is open (no answer, run not ended)."""
+        with self._lock:
+            return self._help is not None
+
+    def help_answer(self, help_id: str) -> AnswerHelpArgs | None:
+        """The person's answer to ``help_id`` (this run's), or None if it has none (still
+        open, or the run was stopped or e-stopped first)."""
+        with self._lock:
+            return self._answers.get(help_id)
+
+    def preview_wanted(self, now_s: float) -> bool:
+        """Whether a watching tablet wants a camera frame now (never without a feed)."""
+        return False if self.preview is None else bool(self.preview.wanted(now_s))
+
+    def offer_frame(self, frame_bgr: Any, now_s: float) -> None:
+        """Offer the camera's current frame (BGR) to the preview feed, if there is one."""
+        if self.preview is not None:
+            self.preview.offer(frame_bgr, now_s)
+
     def take_run(self) -> RunOrder | None:
         with self._lock:
             if not self._orders:
@@ -149,9 +270,15 @@ class FleetReporter:
             if self._reset_pending:
                 agent.reset_safety("e-stop reset from the fleet server")
                 self._reset_pending = False
+            if self._help_reset is not None:  # what a person's reset does after helping
+                agent.reset_safety(f"help answered: resume ({self._help_reset})")
+                self._help_reset = None
             reason = self._stop_reason
+            helping = self._help is not None
         rec = getattr(agent, "last_record", None)
-        if self._paused.is_set():
+        if helping:
+            self.mode = "help"
+        elif self._paused.is_set():
             self.mode = "paused"
         elif rec is not None:
             self.mode = MODE_OF_SAFETY[rec.decision.state]
@@ -180,8 +307,9 @@ class FleetReporter:
         return reason
 
     def paused(self) -> bool:
-        """True while a pause holds the robot (the loop keeps it still and asks again)."""
-        return self._paused.is_set()
+        """True while a pause or an open help request holds the robot (the loop keeps it
+        still and asks again)."""
+        return self._paused.is_set() or self._help is not None
 
     def status(self, distance_m: float | None = None) -> None:
         self._put(
@@ -224,4 +352,6 @@ class FleetReporter:
         with self._lock:
             self.run_id, self.mode, self._stop_reason = None, "idle", None
             self._paused.clear()
+            self._help, self._help_reset = None, None
+            self._answers.clear()
         self.status()
