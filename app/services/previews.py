@@ -109,9 +109,11 @@ class LinkLease:
 
     def due(self, watched_until_s: float, now_s: float) -> PreviewLease | None:
         """The frame to send now, if any: a lease to ``watched_until_s`` when that is later
-        than the one sent (by ``resend_min_s``), ttl 0 once the watch has lapsed."""
+        than the one sent (by ``resend_min_s``, or at all once the sent one has run out), ttl
+        0 once the watch has lapsed."""
         if watched_until_s > now_s:
-            if self.stopped or watched_until_s - self.ends_s >= self.resend_min_s:
+            moved_s = watched_until_s - self.ends_s
+            if self.stopped or self.ends_s <= now_s or moved_s >= self.resend_min_s:
                 self.ends_s, self.stopped = watched_until_s, False
                 ttl_s = min(watched_until_s - now_s, PREVIEW_LEASE_MAX_S)
                 return PreviewLease(ttl_s=ttl_s, max_hz=self.max_hz)

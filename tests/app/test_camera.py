@@ -15,8 +15,9 @@ import anyio
 import cv2
 import httpx
 import numpy as np
+import pytest
 
-from app.services.previews import Previews
+from app.services.previews import LinkLease, Previews
 from cropfollow.messages import PREVIEW_MAX_JPEG_BYTES, PROTOCOL
 from tests.fleet import Fleet, LiveServer
 from tests.waiting import until
@@ -99,6 +100,22 @@ def test_a_watch_leases_previews_renews_them_and_lets_them_lapse(fleet: Fleet) -
         assert time.monotonic() - t0 >= 1.1  # not before the renewed watch's end
     finally:
         ws.__exit__(None, None, None)
+
+
+def test_a_link_lease_follows_the_watch_without_spinning() -> None:
+    lease = LinkLease(max_hz=1.0, resend_min_s=1.0)
+    assert lease.due(0.0, 10.0) is None and lease.wait_s(10.0) > 1.0  # never watched
+    first = lease.due(25.0, 10.0)
+    assert first is not None and first.ttl_s == 15.0
+    assert lease.due(25.5, 11.0) is None  # a renewal that moves the end by 0.5 s: not sent
+    assert lease.wait_s(11.0) == pytest.approx(5.0)  # an idle look; the end is 14 s away
+    # the sent lease has run out but the watch goes on (by 0.5 s): sent again, not a spin
+    again = lease.due(25.5, 25.0)
+    assert again is not None and again.ttl_s == pytest.approx(0.5)
+    assert lease.wait_s(25.0) == pytest.approx(0.5) and lease.holds(25.0)
+    stop = lease.due(0.0, 25.6)  # nobody watches any more
+    assert stop is not None and stop.ttl_s == 0.0 and lease.due(0.0, 26.0) is None
+    assert lease.holds(27.4) and not lease.holds(27.6)  # 2 s of grace for one in flight
 
 
 def test_a_preview_is_kept_acked_and_served_immutable_until_it_is_replaced(fleet: Fleet) -> None:
