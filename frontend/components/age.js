@@ -3,6 +3,7 @@
 import { html, useEffect, useState } from "../lib/preact.js";
 
 const FRESH_S = 3; // younger than this a live value shows no age (issue 13: "a few seconds")
+const STALE_S = 10; // older than this it is marked (app/config.py stale_after_s: 10 s)
 
 /** @param {number} s seconds */
 export function formatAge(s) {
@@ -25,9 +26,10 @@ export function useTick(ms = 1000) {
 /**
  * The age of a value measured at `ms` (browser clock) or `utc` (an ISO time).
  * @param {{ms?: number | null, utc?: string | null, prefix?: string, always?: boolean,
- *   never?: string}} props
+ *   never?: string, live?: boolean}} props  live=false: a time, not a live value's age (never
+ *   marked stale)
  */
-export function Age({ ms, utc, prefix = "", always = false, never = "never" }) {
+export function Age({ ms, utc, prefix = "", always = false, never = "never", live = true }) {
   const now = useTick();
   const t = ms ?? (utc ? Date.parse(utc) : null);
   if (t === null || t === undefined || Number.isNaN(t)) {
@@ -35,7 +37,7 @@ export function Age({ ms, utc, prefix = "", always = false, never = "never" }) {
   }
   const s = (now - t) / 1000;
   if (!always && s < FRESH_S) return null;
-  const stale = s >= 10;
+  const stale = live && s >= STALE_S;
   return html`<span class=${"age" + (stale ? " stale" : "")} title=${new Date(t).toLocaleString()}
     >${prefix}${formatAge(s)}</span
   >`;

@@ -150,9 +150,15 @@ export function fleetEvent(e) {
     });
   } else {
     const { robot_id, time_utc, ...status } = e;
+    // The run shown: the one it reports; with none reported, a run just started for it is
+    // kept until the robot picks it up, and one it was on is over.
+    let run = old.run ?? null;
+    if (status.run_id) run = run?.id === status.run_id ? run : state.runs.get(status.run_id) ?? null;
+    else if (run && old.run_id === run.id) run = null;
     state.robots.set(robot_id, {
       ...old,
       ...status,
+      run,
       link: "online",
       connected: true,
       heard_ms: now,
@@ -173,11 +179,14 @@ export function putCommand(c) {
 
 /** @param {any} run a RunPublic */
 export function putRun(run) {
-  state.runs.set(run.id, { ...state.runs.get(run.id), ...run });
+  const merged = { ...state.runs.get(run.id), ...run };
+  state.runs.set(run.id, merged);
   const robot = state.robots.get(run.robot_id);
-  if (robot && !run.ended_utc && robot.run_id !== run.id) {
+  if (robot && !run.ended_utc && robot.run?.id !== run.id) {
     // started just now: the card shows it before the robot's next status says so
-    state.robots.set(robot.id, { ...robot, run_id: run.id, run });
+    state.robots.set(robot.id, { ...robot, run: merged });
+  } else if (robot && run.ended_utc && robot.run?.id === run.id) {
+    state.robots.set(robot.id, { ...robot, run: null });
   }
   notify();
 }
@@ -245,6 +254,14 @@ export function robotState(r) {
   if (r.mode === "estop") return "e-stopped";
   if (r.mode === "stopped") return "idle";
   return r.mode || "idle";
+}
+
+/** The run a robot is on: the one it reports, else one just started for it (not yet
+ * reported), else none. */
+export function currentRun(s, robot) {
+  if (!robot) return null;
+  if (robot.run_id) return s.runs.get(robot.run_id) ?? (robot.run?.id === robot.run_id ? robot.run : null) ?? { id: robot.run_id };
+  return robot.run ? s.runs.get(robot.run.id) ?? robot.run : null;
 }
 
 /** Open help requests of a robot (none answered or ended). */

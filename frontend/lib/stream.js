@@ -20,6 +20,7 @@ export const TOPICS = [
   "telemetry",
 ];
 const BACKOFF_MS = [500, 1000, 2000, 4000, 8000]; // then 8 s between tries
+const REFETCH_DELAY_MS = 500; // a burst of events that each want GET /robots makes one
 const TELEMETRY_HISTORY_S = 120; // how far back a (re)connect reloads a watched robot's samples
 
 /** @type {EventSource | null} */
@@ -123,7 +124,10 @@ async function open() {
       fn(JSON.parse(/** @type {MessageEvent} */ (ev).data));
     });
   on("fleet", (e) => {
-    if (!store.fleetEvent(e)) loadFleet();
+    if (!store.fleetEvent(e)) return refetchFleet(); // a robot this tab has not seen
+    const r = store.state.robots.get(e.robot_id);
+    // on a run this tab knows nothing of (started from another tablet): its field and row
+    if (r?.run_id && !store.state.runs.has(r.run_id) && r.run?.id !== r.run_id) refetchFleet();
   });
   on("commands", store.putCommand);
   on("runs", store.putRun);
@@ -160,6 +164,18 @@ function retry() {
   const wait = BACKOFF_MS[Math.min(attempt, BACKOFF_MS.length - 1)];
   attempt++;
   retryTimer = setTimeout(open, wait);
+}
+
+let refetchTimer = /** @type {ReturnType<typeof setTimeout> | null} */ (null);
+/** GET /robots again soon, once for a burst of events that each asked for it. */
+function refetchFleet() {
+  if (refetchTimer) return;
+  refetchTimer = setTimeout(() => {
+    refetchTimer = null;
+    loadFleet().catch((err) => {
+      if (!(err instanceof ApiError)) throw err;
+    });
+  }, REFETCH_DELAY_MS);
 }
 
 /** Every robot with its run (GET /robots). */

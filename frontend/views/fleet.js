@@ -8,7 +8,7 @@
 import { ApiError, get, getAll } from "../lib/api.js";
 import { html, useEffect, useState } from "../lib/preact.js";
 import { beep } from "../lib/sound.js";
-import { putHelp, robotState, state, useStore } from "../lib/store.js";
+import { currentRun, putHelp, robotState, state, useStore } from "../lib/store.js";
 import { loadFleet, onCatchUp } from "../lib/stream.js";
 import { Age } from "../components/age.js";
 import { Link } from "../components/nav.js";
@@ -57,7 +57,7 @@ function fmt(v, digits = 1, unit = "") {
 
 /** @param {{robot: any, help: any[] | undefined, rowLength: number | undefined}} props */
 function RobotCard({ robot, help, rowLength }) {
-  const run = useStore((s) => (robot.run_id ? s.runs.get(robot.run_id) ?? robot.run : null));
+  const run = useStore((s) => currentRun(s, robot));
   const last = useStore((s) => {
     const samples = s.telemetry.get(robot.id);
     return samples && samples.length ? samples[samples.length - 1] : null;
@@ -87,7 +87,11 @@ function RobotCard({ robot, help, rowLength }) {
     <dl>
       <dt>Field</dt>
       <dd data-testid="robot-run">
-        ${run ? html`${run.field_name ?? `field ${run.field_id}`} · row ${run.row}` : "—"}
+        ${run?.row
+          ? html`${run.field_name ?? `field ${run.field_id}`} · row ${run.row}${robot.run_id ? "" : " (starting…)"}`
+          : run
+            ? "a run"
+            : "—"}
       </dd>
       <dt>Done</dt>
       <dd data-testid="robot-distance">
@@ -146,7 +150,7 @@ export default function Fleet() {
     if (fresh.length) beep();
   }, [openIds.join(",")]);
 
-  const fieldIds = robots.map((r) => (r.run_id ? state.runs.get(r.run_id) ?? r.run : null)?.field_id).filter(Boolean);
+  const fieldIds = robots.map((r) => currentRun(state, r)?.field_id).filter(Boolean);
   const lengths = useRowLengths(fieldIds);
   const sorted = [...robots].sort((a, b) => {
     const ha = help.has(a.id) ? 0 : 1;
@@ -168,7 +172,7 @@ export default function Fleet() {
     ${loaded && robots.length === 0 && html`<p>No robots are registered yet (an admin adds them).</p>`}
     <div class="cards">
       ${sorted.map((r) => {
-        const run = r.run_id ? state.runs.get(r.run_id) ?? r.run : null;
+        const run = currentRun(state, r);
         return html`<${RobotCard}
           key=${r.id}
           robot=${r}

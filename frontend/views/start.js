@@ -31,7 +31,7 @@ export function notOffered(robot) {
   if (!robot.connected) return robot.link === "offline" ? "offline" : "its link is down";
   if (robot.estop) return "e-stopped: reset its e-stop first";
   const word = robotState(robot);
-  if (robot.run_id) return `on a run (${word}): stop it first`;
+  if (robot.run_id || robot.run) return `on a run (${word}): stop it first`;
   if (word === "updating") return "installing a model update";
   if (word !== "idle") return `not idle (${word})`;
   return "";
