@@ -4,7 +4,8 @@ simulator (``cropfollow sim robot``, closed-loop runs) both run it; the simulato
 only hardware, and steps its world in lock-step.
 
 - ``FleetLink``: the durable outbox, the ``FleetReporter`` that fills it and obeys commands,
-  and the ``LinkClient`` that keeps the WebSocket up, on a thread of its own.
+  the ``LinkClient`` that keeps the WebSocket up, on a thread of its own, and the camera
+  ``PreviewFeed`` (``robot_agent.preview``) that sends a watching tablet small JPEGs.
 - ``fleet_step``: once per control step of a run, report and apply the fleet's commands; a
   pause holds the caller until resume or stop.
 - ``serve_runs``: wait for run orders (``start_run`` commands) and drive each with the
@@ -30,7 +31,9 @@ from typing import TYPE_CHECKING, Any
 
 from robot_agent.agent import Agent, AgentConfig, FramePerceiver, Hardware
 from robot_agent.fleet import FleetReporter, RunOrder
+from robot_agent.hardware import Camera, CameraFrame
 from robot_agent.link import LinkClient, Outbox
+from robot_agent.preview import PreviewFeed
 from robot_agent.records import RunMeta
 from robot_agent.run_log import RunLog
 
@@ -74,6 +77,7 @@ class FleetLink:
         self.reporter = FleetReporter(
             self.outbox, model_version, agent_version, battery_pct=battery_pct
         )
+        self.preview = PreviewFeed()
         self.client = LinkClient(
             ws_url(server),
             robot_id,
@@ -82,8 +86,12 @@ class FleetLink:
             on_command=self.reporter.handle,
             agent_version=agent_version,
             tls=tls,
+            preview=self.preview,
         )
         self.reporter.attach(self.client.notify)
+        # the reporter's preview_wanted / offer_frame ask the feed (the simulator's closed
+        # loop and drive_realtime offer their frames through them)
+        self.reporter.preview = self.preview
         self.drain_timeout_s = drain_timeout_s
         self.failed = threading.Event()  # set when the link gave up (a refused key)
         self.failure: BaseException | None = None
@@ -178,6 +186,33 @@ def serve_runs(
     return done
 
 
+class LastFrameCamera:
+    """The agent's camera, keeping the last frame the agent read: the camera preview offers
+    it rather than reading the camera a second time (a real camera's read takes the frame)."""
+
+    def __init__(self, camera: Camera) -> None:
+        self.camera = camera
+        self.last: CameraFrame | None = None
+
+    def read(self) -> CameraFrame | None:
+        frame = self.camera.read()
+        if frame is not None:
+            self.last = frame
+        return frame
+
+    def __getattr__(self, name: str) -> Any:  # the adapter's own extras (close, counters)
+        return getattr(self.camera, name)
+
+
+def offer_preview(fleet: FleetReporter, camera: LastFrameCamera, now_s: float) -> bool:
+    """Offer the camera's last frame as a preview if the fleet wants one now; True if offered."""
+    frame = camera.last
+    if frame is None or frame.image.size == 0 or not fleet.preview_wanted(now_s):
+        return False  # size 0: the simulator's frame events without pixels
+    fleet.offer_frame(frame.image, now_s)
+    return True
+
+
 @dataclass
 class RealtimeRun:
     """What one real-time run did: the agent (its records and timings) and how it ended."""
@@ -204,7 +239,8 @@ def drive_realtime(
     fleet says so (stop, e-stop). The drive is stopped on the way out."""
     stop = stop or threading.Event()
     log = RunLog(log_path, meta) if log_path is not None else None
-    agent = Agent(hardware, perceiver, config, log)
+    camera = LastFrameCamera(hardware.camera)  # previews: the frames perception reads
+    agent = Agent(replace(hardware, camera=camera), perceiver, config, log)
     agent_stop = threading.Event()
     errors: list[BaseException] = []
 
@@ -229,6 +265,7 @@ def drive_realtime(
             last = now
             if fleet is not None:
                 reason = fleet_step(fleet, agent, now, distance_m, stop)
+                offer_preview(fleet, camera, now)
             if stop.is_set():
                 reason = reason or "stopped"
             if duration_s is not None and now - start >= duration_s:

@@ -365,3 +365,71 @@ def test_an_estop_ack_and_telemetry_never_wait_behind_a_preview(tmp_path: Path) 
         given = db.execute("SELECT seq FROM sqlite_sequence WHERE name = 'outbox'").fetchone()[0]
         columns = [r[1] for r in db.execute("PRAGMA table_info(outbox)")]
     assert given == len({m["seq"] for m in envelopes}) and columns == ["seq", "time_utc", "body"]
+
+
+class _Shades:
+    """A camera whose frame k is a flat grey of shade 8k (so a preview names its frame),
+    30 frames a second; counts what it gave."""
+
+    def __init__(self, clock: Any) -> None:
+        self.clock, self.given, self._next_s = clock, 0, 0.0
+
+    def read(self) -> Any:
+        from robot_agent.hardware import CameraFrame
+
+        now = self.clock.now()
+        if now < self._next_s:
+            return None
+        self._next_s = now + 1 / 30
+        self.given += 1
+        shade = (8 * self.given) % 256
+        return CameraFrame(np.full((240, 320, 3), shade, np.uint8), now, self.given)
+
+
+def test_a_real_time_run_offers_the_frames_the_agent_reads(tmp_path: Path) -> None:
+    from robot_agent.agent import AgentConfig, Hardware
+    from robot_agent.fleet import FleetReporter
+    from robot_agent.hardware import ImuSample, MonotonicClock, OdometrySample
+    from robot_agent.robot import drive_realtime
+
+    clock = MonotonicClock()
+    camera = _Shades(clock)
+
+    class Still:
+        def read_imu(self) -> ImuSample:
+            return ImuSample(clock.now(), 0.0)
+
+        def read_odometry(self) -> OdometrySample:
+            return OdometrySample(clock.now(), 0.0, 0.0)
+
+        def command(self, speed_mps: float, yaw_rate_radps: float) -> None:
+            pass
+
+        def stop(self) -> None:
+            pass
+
+    class Port:
+        def __init__(self, fn: Any) -> None:
+            self.read = fn
+
+    still = Still()
+    hw = Hardware(camera, Port(still.read_imu), Port(still.read_odometry), still, clock)  # type: ignore[arg-type]
+    reporter = FleetReporter(Outbox(tmp_path / "o.db"), "m1", "test")
+    feed = PreviewFeed()
+    sent: list[PreviewJpeg] = []
+    feed.attach(lambda p: sent.append(p) or True, lambda: False)
+    feed.lease(ttl_s=30.0, max_hz=2.0)
+    reporter.preview = feed
+    run = drive_realtime(
+        hw, lambda frame: None, AgentConfig(use_imu=False), duration_s=2.2, fleet=reporter
+    )
+    assert run.outcome.end_reason == "completed"
+    assert 3 <= len(sent) <= 2.2 * 2 + 1  # 2 Hz
+    # each preview is one of the camera's frames, read once: by the agent, not again
+    assert run.agent.frames_perceived == camera.given > 30
+    shades = {(8 * k) % 256 for k in range(1, camera.given + 1)}
+    for p in sent:
+        picture = cv2.imdecode(np.frombuffer(p.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        assert picture.shape == (240, 320, 3)
+        assert min(abs(int(picture.mean()) - s) for s in shades) <= 2
+    assert len({p.jpeg for p in sent}) == len(sent)  # fresh frames, not one kept picture
