@@ -133,10 +133,13 @@ def fleet_step(
     now_s: float,
     distance_m: float,
     stop: threading.Event | None = None,
+    while_held: Callable[[], Any] | None = None,
 ) -> str:
     """Report this step and apply the fleet's commands; returns why the run must end now
-    ("" to go on). A pause holds the caller here (the simulator's world stands still; a real
-    robot's agent keeps its drive stopped) until resume, stop, e-stop or ``stop``."""
+    ("" to go on). A pause (or an open help request) holds the caller here (the simulator's
+    world stands still; a real robot's agent keeps its drive stopped) until resume, stop,
+    e-stop or ``stop``; ``while_held`` is called every ``PAUSE_POLL_S`` meanwhile (the camera
+    preview: a person deciding how to help sees the robot's camera)."""
     reason = fleet.step(now_s, agent, distance_m) or ""
     if reason or not fleet.paused():
         return reason
@@ -147,6 +150,8 @@ def fleet_step(
             if time.monotonic() - last_status >= PAUSED_STATUS_S:
                 fleet.status(distance_m)  # mode "paused": the tablet shows the robot held
                 last_status = time.monotonic()
+            if while_held is not None:
+                while_held()
             time.sleep(PAUSE_POLL_S)
     finally:
         agent.held = False
@@ -264,7 +269,14 @@ def drive_realtime(
                 distance_m += max(0.0, odo.speed_mps) * (now - last)
             last = now
             if fleet is not None:
-                reason = fleet_step(fleet, agent, now, distance_m, stop)
+                reason = fleet_step(
+                    fleet,
+                    agent,
+                    now,
+                    distance_m,
+                    stop,
+                    while_held=lambda f=fleet: offer_preview(f, camera, hardware.clock.now()),
+                )
                 offer_preview(fleet, camera, now)
             if stop.is_set():
                 reason = reason or "stopped"

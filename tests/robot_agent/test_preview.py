@@ -28,6 +28,7 @@ from cropfollow.messages import (
     CommandAckBody,
     PreviewAck,
     PreviewLease,
+    StartRunArgs,
     TelemetryBody,
     Welcome,
 )
@@ -41,6 +42,8 @@ from robot_agent.preview import (
 )
 from tests.robot_agent.test_link import Running
 from tests.waiting import until
+
+NOW = datetime(2026, 12, 16, 10, 0, tzinfo=UTC)
 
 
 def _field(h: int = 480, w: int = 640) -> np.ndarray:
@@ -386,7 +389,9 @@ class _Shades:
         return CameraFrame(np.full((240, 320, 3), shade, np.uint8), now, self.given)
 
 
-def test_a_real_time_run_offers_the_frames_the_agent_reads(tmp_path: Path) -> None:
+def test_a_real_time_run_offers_the_frames_the_agent_reads_driving_and_held(
+    tmp_path: Path,
+) -> None:
     from robot_agent.agent import AgentConfig, Hardware
     from robot_agent.fleet import FleetReporter
     from robot_agent.hardware import ImuSample, MonotonicClock, OdometrySample
@@ -416,20 +421,40 @@ def test_a_real_time_run_offers_the_frames_the_agent_reads(tmp_path: Path) -> No
     hw = Hardware(camera, Port(still.read_imu), Port(still.read_odometry), still, clock)  # type: ignore[arg-type]
     reporter = FleetReporter(Outbox(tmp_path / "o.db"), "m1", "test")
     feed = PreviewFeed()
-    sent: list[PreviewJpeg] = []
-    feed.attach(lambda p: sent.append(p) or True, lambda: False)
+    sent: list[tuple[float, PreviewJpeg]] = []
+    feed.attach(lambda p: sent.append((time.monotonic(), p)) or True, lambda: False)
     feed.lease(ttl_s=30.0, max_hz=2.0)
     reporter.preview = feed
-    run = drive_realtime(
-        hw, lambda frame: None, AgentConfig(use_imu=False), duration_s=2.2, fleet=reporter
+    args = StartRunArgs(run_id="r1", field_id=1, row="1", speed_mps=0.5, growth_stage="late")
+    reporter.handle(Command(id="c1", name="start_run", args=args.model_dump(), issued_utc=NOW))
+    assert reporter.take_run() is not None
+    stop = threading.Event()
+    runs: list[Any] = []
+    worker = threading.Thread(
+        target=lambda: runs.append(
+            drive_realtime(
+                hw, lambda frame: None, AgentConfig(use_imu=False), fleet=reporter, stop=stop
+            )
+        ),
+        daemon=True,
     )
-    assert run.outcome.end_reason == "completed"
-    assert 3 <= len(sent) <= 2.2 * 2 + 1  # 2 Hz
+    worker.start()
+    until(lambda: len(sent) >= 2, what="previews while driving")
+    reporter.handle(Command(id="c2", name="pause", issued_utc=NOW))
+    paused_at = time.monotonic()
+    until(lambda: reporter.mode == "paused", what="the pause")
+    until(lambda: len([t for t, _ in sent if t > paused_at + 0.2]) >= 2, what="held previews")
+    stop.set()
+    worker.join(10)
+    (run,) = runs
+    assert run.outcome.end_reason == "stopped"
+    times = [t for t, _ in sent]
+    assert np.diff(times).min() >= 0.5 - 0.05  # 2 Hz, driving or held
     # each preview is one of the camera's frames, read once: by the agent, not again
     assert run.agent.frames_perceived == camera.given > 30
     shades = {(8 * k) % 256 for k in range(1, camera.given + 1)}
-    for p in sent:
+    for _, p in sent:
         picture = cv2.imdecode(np.frombuffer(p.jpeg, np.uint8), cv2.IMREAD_COLOR)
         assert picture.shape == (240, 320, 3)
         assert min(abs(int(picture.mean()) - s) for s in shades) <= 2
-    assert len({p.jpeg for p in sent}) == len(sent)  # fresh frames, not one kept picture
+    assert len({p.jpeg for _, p in sent}) == len(sent)  # fresh frames, not one kept picture
