@@ -155,6 +155,12 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--key", type=Path, action="append", help="trusted public key (repeatable)")
     p.add_argument("--row-length", type=float, default=50.0, help="metres per row (default 50)")
     p.add_argument("--runs", type=int, help="exit after this many runs (default: serve until ^C)")
+    p.add_argument(
+        "--ask-for-help",
+        action="store_true",
+        help="at an intervention, stop and ask the fleet for help (answered from the tablet: "
+        "resume, skip the row, stop) instead of being reset at once",
+    )
     p.set_defaults(handler=_cmd_sim_robot)
 
 
@@ -334,6 +340,7 @@ def _cmd_sim_robot(args: argparse.Namespace) -> int:
         key_paths=tuple(args.key or [DEFAULT_KEY]),
         row_length_m=args.row_length,
         runs=args.runs,
+        ask_for_help=args.ask_for_help,
     )
     try:
         runs = serve(spec, log=lambda m: print(m, flush=True))

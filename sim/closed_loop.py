@@ -9,6 +9,14 @@ intervention the agent is reset as a person would reset it. A run chains fresh r
 scenario (new field seeds) until it has driven ``distance_m``, or gives up at
 ``MAX_TIME_FACTOR`` times the time that distance needs at cruise speed.
 
+With a fleet and ``ask_for_help``, an intervention is instead what a robot on a farm does:
+it stops, asks the fleet for help with the cause and a reason a person understands
+(``HelpRequestBody``), and waits — simulated time stands still — for the person's answer:
+``resume`` (the simulated person puts it back in the lane, as without help), ``skip_row`` or
+``stop_run`` (the run ends). The server records the intervention from the answer, so the
+robot sends none of its own. Once per step the loop offers the fleet's camera preview a
+frame when a watching tablet wants one (rendered then, if perception renders none).
+
 Systems: ``cropfollow`` (camera perception — the shipped model on rendered frames, or its
 error model on frame events), ``lidar`` (the LiDAR baseline's row fit on simulated scans),
 ``oracle`` (the true pose with small σ: what the estimator and controller do with perfect
@@ -26,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from cropfollow.messages import SYSTEMS, System
+from cropfollow.messages import SYSTEMS, InterventionCause, System
 from cropfollow.stats import per_intervention
 from robot_agent.agent import Agent, AgentConfig, Hardware, model_perceiver
 from robot_agent.fleet import FleetReporter
@@ -35,6 +43,7 @@ from robot_agent.records import Observation, RunMeta
 from robot_agent.robot import fleet_step
 from robot_agent.run_log import RunLog
 from sim.noise_perception import ErrorModel, NoisePerceiver
+from sim.render import FrameEffects, Renderer
 from sim.scenario import Scenario
 from sim.world import SimWorld
 
@@ -51,6 +60,14 @@ MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 DEFAULT_METRICS = MODELS_DIR / "report-sim-0.2" / "metrics.json"
 DEFAULT_MODEL = MODELS_DIR / "cropfollow-perception-sim-0.2.cfpkg"
 DEFAULT_KEY = MODELS_DIR / "cropfollow-dev.pub"
+# What the robot tells the person it asks, per cause ({s}: metres along the run).
+HELP_REASONS: dict[InterventionCause, str] = {
+    "stalk_contact": "touched a stalk at {s:.1f} m: put it back in the lane",
+    "lane_departure": "left the lane at {s:.1f} m: put it back in the lane",
+}
+STALL_HELP_REASON = (
+    "stood still {stall_s:.0f} s at {s:.1f} m ({why}): move it on past the spot and resume"
+)
 
 
 def _need(path: Path, what: str, option: str) -> Path:
@@ -125,6 +142,39 @@ def _oracle(world: SimWorld):  # type: ignore[no-untyped-def]
     return run
 
 
+def _ask_and_wait(
+    fleet: FleetReporter,
+    agent: Agent,
+    now_s: float,
+    distance_m: float,
+    cause: InterventionCause,
+    reason: str,
+) -> tuple[str, str | None]:
+    """Ask the fleet for help and hold the world still until a person answers (or the run
+    is stopped or e-stopped); returns (why the run must end, "" to go on; the answer)."""
+    help_id = fleet.ask_help(distance_m, cause, reason)
+    end_reason = fleet_step(fleet, agent, now_s, distance_m)  # holds while the request is open
+    answer = fleet.help_answer(help_id)
+    return end_reason, None if answer is None else answer.answer
+
+
+class _PreviewFrames:
+    """The frame a watching tablet is sent: what the camera sees now, rendered without the
+    capture effects (blur, noise) and apart from the world's own frames, so a preview changes
+    nothing a run measures; one renderer per row's field, made when first wanted."""
+
+    def __init__(self) -> None:
+        self._renderer: Renderer | None = None
+        self._world: SimWorld | None = None
+
+    def frame(self, world: SimWorld) -> np.ndarray:
+        if self._world is not world:
+            self._world = world
+            self._renderer = Renderer(world.field, world.camera_model)
+        assert self._renderer is not None
+        return self._renderer.render(world.camera_pose(), FrameEffects())
+
+
 def _scenario_for(spec: LoopSpec, row: int) -> Scenario:
     sc = spec.scenario
     cam = sc.camera if spec.fps is None else replace(sc.camera, fps=spec.fps)
@@ -133,12 +183,18 @@ def _scenario_for(spec: LoopSpec, row: int) -> Scenario:
     return replace(sc, camera=cam, robot=robot, seed=sc.seed * 1_000_003 + spec.seed * 1009 + row)
 
 
-def run_loop(spec: LoopSpec, fleet: FleetReporter | None = None) -> LoopResult:
+def run_loop(
+    spec: LoopSpec, fleet: FleetReporter | None = None, ask_for_help: bool = False
+) -> LoopResult:
     """Drive the agent in the simulated field until ``spec.distance_m`` is covered.
 
     With ``fleet``, the run reports to the fleet server as a robot would (telemetry, status,
     interventions) and obeys its commands: a pause holds the simulation still, a stop or an
-    e-stop ends the run early (``LoopResult.end_reason``)."""
+    e-stop ends the run early (``LoopResult.end_reason``). With ``ask_for_help`` too, each
+    intervention is a help request the run waits on (see the module's notes); each entry of
+    ``LoopResult.interventions`` then has the person's ``answer`` (None: none came)."""
+    if ask_for_help and fleet is None:
+        raise ValueError("ask_for_help needs a fleet to ask: give run_loop a FleetReporter")
     wall0 = time.perf_counter()
     end_reason = ""
     perception_model = None
@@ -183,6 +239,7 @@ def run_loop(spec: LoopSpec, fleet: FleetReporter | None = None) -> LoopResult:
     done_m, sim_t, row = 0.0, 0.0, 0
     field_seeds: list[int] = []
     rng = np.random.default_rng([spec.seed, 17])
+    previews = _PreviewFrames()
     try:
         while done_m < spec.distance_m - 1e-6 and sim_t < time_limit:
             sc = _scenario_for(spec, row)
@@ -234,26 +291,37 @@ def run_loop(spec: LoopSpec, fleet: FleetReporter | None = None) -> LoopResult:
                 world.step()
                 agent.tick()
                 step += 1
+                now_s, s_m = sim_t + world.t_s, row_start + world.distance_m
                 if fleet is not None:
                     # a pause holds the world still: fleet_step returns on resume or stop
-                    end_reason = fleet_step(
-                        fleet, agent, sim_t + world.t_s, row_start + world.distance_m
-                    )
+                    end_reason = fleet_step(fleet, agent, now_s, s_m)
                     if end_reason:
                         break
+                    if fleet.preview_wanted(now_s):
+                        fleet.offer_frame(previews.frame(world), now_s)
                 if len(world.interventions) > seen:
                     for iv in world.interventions[seen:]:
-                        interventions.append(
-                            {
-                                "s_m": row_start + world.distance_m,
-                                "cause": iv.cause,
-                                "row": row,
-                                "t_s": sim_t + iv.t_s,
-                            }
-                        )
-                        if fleet is not None:
-                            fleet.intervention(row_start + world.distance_m, iv.cause)
+                        record: dict[str, Any] = {
+                            "s_m": s_m,
+                            "cause": iv.cause,
+                            "row": row,
+                            "t_s": sim_t + iv.t_s,
+                        }
+                        interventions.append(record)
+                        if fleet is not None and ask_for_help:
+                            # the world has put it back in the lane; on resume, so has the
+                            # person: the agent is reset below, as without help
+                            reason = HELP_REASONS[iv.cause].format(s=s_m)
+                            end_reason, record["answer"] = _ask_and_wait(
+                                fleet, agent, now_s, s_m, iv.cause, reason
+                            )
+                            if end_reason:
+                                break
+                        elif fleet is not None:
+                            fleet.intervention(s_m, iv.cause)
                     seen = len(world.interventions)
+                    if end_reason:
+                        break
                     agent.reset_safety("intervention: put back in the lane")
                     stalled_since = None
                 rec = agent.last_record
@@ -263,17 +331,23 @@ def run_loop(spec: LoopSpec, fleet: FleetReporter | None = None) -> LoopResult:
                         why = (
                             rec.decision.reasons[0] if rec.decision.reasons else rec.decision.state
                         )
-                        interventions.append(
-                            {
-                                "s_m": row_start + world.distance_m,
-                                "cause": "stalled",
-                                "note": why,
-                                "row": row,
-                                "t_s": sim_t + world.t_s,
-                            }
-                        )
-                        if fleet is not None:
-                            fleet.intervention(row_start + world.distance_m, "stalled", why)
+                        record = {
+                            "s_m": s_m,
+                            "cause": "stalled",
+                            "note": why,
+                            "row": row,
+                            "t_s": now_s,
+                        }
+                        interventions.append(record)
+                        if fleet is not None and ask_for_help:
+                            reason = STALL_HELP_REASON.format(stall_s=STALL_S, s=s_m, why=why)
+                            end_reason, record["answer"] = _ask_and_wait(
+                                fleet, agent, now_s, s_m, "stalled", reason
+                            )
+                            if end_reason:
+                                break
+                        elif fleet is not None:
+                            fleet.intervention(s_m, "stalled", why)
                         # the person drives it past the spot it stopped at, then restarts it
                         s_now, _, _ = world.lane_position()
                         world.place_in_lane(s_now + STALL_PUSH_M)

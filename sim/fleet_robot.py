@@ -5,7 +5,8 @@ reports status, and waits. When an agronomist starts a run (``POST /robots/{id}/
 drives the row in the simulator with the real agent (``sim.closed_loop.run_loop``), sending
 telemetry, interventions and the end of the run, and obeying pause, resume, stop and e-stop
 as they come. The row is the shipped scenario of the run's growth stage (``STAGE_SCENARIO``),
-a different field per run (seeded by the run id).
+a different field per run (seeded by the run id). With ``ask_for_help`` each intervention is
+a help request the robot stands still on until a person answers it from the tablet.
 """
 
 from __future__ import annotations
@@ -36,6 +37,9 @@ class SimRobotSpec:
     row_length_m: float = 50.0
     runs: int | None = None  # stop after this many runs (None: serve until interrupted)
     battery_pct: float = 100.0
+    # an intervention asks the fleet for help and waits for a person's answer (resume, skip
+    # the row, stop) instead of the simulated person resetting the robot at once
+    ask_for_help: bool = False
 
 
 def model_version(spec: SimRobotSpec) -> str:
@@ -76,6 +80,7 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
                 key_paths=spec.key_paths,
             ),
             fleet=link.reporter,
+            ask_for_help=spec.ask_for_help,
         )
         log(f"run {a.run_id}: {len(result.interventions)} intervention(s)")
         return RunOutcome(result.distance_m, result.end_reason)
