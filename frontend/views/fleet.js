@@ -152,11 +152,11 @@ export default function Fleet() {
 
   const fieldIds = robots.map((r) => currentRun(state, r)?.field_id).filter(Boolean);
   const lengths = useRowLengths(fieldIds);
-  const sorted = [...robots].sort((a, b) => {
-    const ha = help.has(a.id) ? 0 : 1;
-    const hb = help.has(b.id) ? 0 : 1;
-    return ha - hb || a.name.localeCompare(b.name, undefined, { numeric: true });
-  });
+  // asking for help first, offline last (greyed, never hidden), by name within each
+  const rank = (r) => (help.has(r.id) ? 0 : r.connected ? 1 : 2);
+  const sorted = [...robots].sort(
+    (a, b) => rank(a) - rank(b) || a.name.localeCompare(b.name, undefined, { numeric: true }),
+  );
   const online = robots.filter((r) => r.connected).length;
 
   return html`<main class="page">

@@ -1,0 +1,195 @@
+"""The tablet app's core screens in a real browser against the live fleet: log in and out,
+a session that ends, starting a row and watching it move, the e-stop reaching a robot (and
+saying so when the robot's link is down), a viewer's controls disabled with the reason, and
+screenshots at tablet and phone sizes. Every test also fails on a console error or a
+request to another origin (the fixture's checks)."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+from urllib.parse import parse_qs, urlsplit
+
+import pytest
+from playwright.sync_api import expect
+
+from tests.frontend.conftest import ApiError
+from tests.waiting import until
+
+pytestmark = pytest.mark.browser
+ESTOP_DONE_S = 20.0  # tap → "done" on a loaded 2-core machine (the target, 250 ms, is bench ui's)
+
+
+def _distance(card: Any) -> float:
+    text = card.get_by_test_id("robot-distance").inner_text()
+    m = re.match(r"\s*([\d.]+) m", text)
+    return float(m[1]) if m else -1.0
+
+
+def test_wrong_password_then_log_in_and_out(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    page.allow_console_error(r"Failed to load resource: .* 401")  # the refused login
+    page.open("/login")
+    page.get_by_label("User name").fill("agronomist")
+    page.get_by_label("Password").fill("not the password")
+    page.get_by_role("button", name="Log in").click()
+    expect(page.get_by_test_id("login-error")).to_have_text("Wrong user name or password.")
+    assert urlsplit(page.url).path == "/login"
+    page.shot("login-refused")
+
+    page.login("agronomist")
+    expect(page.get_by_test_id("robot-card")).to_have_count(3)
+    expect(page.locator(".topbar .user")).to_contain_text("agronomist")
+    token = page.evaluate("JSON.parse(sessionStorage.getItem('cropfollow.session')).token")
+    page.get_by_test_id("logout").click()
+    page.wait_for_url(re.compile(r"/login"))
+    assert page.evaluate("sessionStorage.getItem('cropfollow.session')") is None
+    # the server revoked the token, not just this tab forgetting it
+    import httpx
+
+    r = httpx.get(f"{live_fleet.url}/api/v1/me", headers={"Authorization": f"Bearer {token}"})
+    assert r.status_code == 401
+    page.open("/start")  # logged out: any screen sends the person to log in
+    page.wait_for_url(re.compile(r"/login\?next=%2Fstart"))
+
+
+def test_an_ended_session_comes_back_to_the_same_page(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    page.allow_console_error(r"Failed to load resource: .* 401")
+    robot = live_fleet.robot_ids[0]
+    page.login("viewer", f"/robots/{robot}")
+    expect(page.get_by_test_id("telemetry")).to_be_visible()
+    # the token ends (expired or revoked) while the page is open: sign it out server-side
+    token = page.evaluate("JSON.parse(sessionStorage.getItem('cropfollow.session')).token")
+    import httpx
+
+    httpx.post(f"{live_fleet.url}/api/v1/auth/logout", headers={"Authorization": f"Bearer {token}"})
+    page.wait_for_url(re.compile(r"/login\?"), timeout=15_000)  # the stream's "closed" or a 401
+    query = parse_qs(urlsplit(page.url).query)
+    assert query["next"] == [f"/robots/{robot}"]
+    expect(page.get_by_test_id("login-reason")).to_be_visible()
+    account = live_fleet.accounts["viewer"]
+    page.get_by_label("User name").fill(account.name)
+    page.get_by_label("Password").fill(account.password)
+    page.get_by_role("button", name="Log in").click()
+    page.wait_for_url(re.compile(rf"/robots/{robot}$"))
+    expect(page.get_by_test_id("telemetry")).to_be_visible()
+
+
+def test_start_a_row_and_see_its_progress_move(page, phone_page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    robot = live_fleet.robot_ids[0]
+    name = live_fleet.robot(robot)["name"]
+    live_fleet.make_idle(robot)
+    page.login("agronomist", f"/start?robot={robot}")
+    page.locator("#row-select").select_option("5")
+    page.get_by_test_id("robot-choice").filter(has_text=name).click()
+    page.get_by_text("0.8 m/s").click()
+    page.get_by_text("Early season").click()
+    # the robots that cannot take the run are shown, with the reason
+    expect(page.get_by_test_id("robot-choice").filter(has_text="offline-3")).to_contain_text(
+        "offline"
+    )
+    expect(page.get_by_test_id("preflight")).to_contain_text("healthy")
+    page.shot("start-preflight")
+    page.get_by_test_id("start-run").click()
+    page.wait_for_url(f"{live_fleet.url}/")
+    card = page.locator(f"[data-testid=robot-card][data-robot='{robot}']")
+    expect(card.get_by_test_id("robot-run")).to_contain_text("row 5")  # at once
+    (run,) = live_fleet.rows_of(
+        "SELECT id, row, speed_mps, started_by FROM runs WHERE robot_id = ? AND ended_utc IS NULL",
+        robot,
+    )
+    assert (run["row"], run["speed_mps"], run["started_by"]) == ("5", 0.8, "user:agronomist")
+    first = until(lambda: (d := _distance(card)) > 0 and d, timeout_s=30, what="metres done")
+    until(lambda: _distance(card) > first + 0.5, timeout_s=30, what="the metres to move on")
+    expect(card.get_by_test_id("robot-state")).to_have_text("running")
+    page.shot("fleet-running")
+
+    phone_page.login("agronomist")
+    expect(phone_page.get_by_test_id("robot-card").first).to_be_visible()
+    phone_page.shot("fleet-phone")
+    phone_page.open(f"/robots/{robot}")
+    expect(phone_page.get_by_test_id("run-panel")).to_contain_text("row 5")
+    phone_page.shot("robot-phone")
+    # the robot screen on the tablet: the charts fill from the stream, the camera shows frames
+    page.open(f"/robots/{robot}")
+    expect(page.get_by_test_id("camera-frame")).to_be_visible(timeout=20_000)
+    until(
+        lambda: page.get_by_test_id("camera-frame").evaluate("img => img.naturalWidth") > 0,
+        timeout_s=20,
+        what="a camera frame to load under the CSP",
+    )
+    expect(page.get_by_test_id("chart-heading").locator("canvas")).to_be_visible()
+    page.shot("robot-tablet")
+    live_fleet.make_idle(robot)
+
+
+def test_estop_reaches_the_robot_and_shows_done(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    robot = live_fleet.robot_ids[1]
+    live_fleet.make_idle(robot)
+    live_fleet.start_run(robot, "2")
+    page.login("agronomist", f"/robots/{robot}")
+    expect(page.get_by_test_id("run-panel")).to_contain_text("row 2")
+    page.get_by_test_id("estop").click()
+    line = page.get_by_test_id("estop-line")
+    expect(line).to_have_attribute("data-state", "done", timeout=ESTOP_DONE_S * 1000)
+    (cmd,) = live_fleet.rows_of(
+        "SELECT state, issued_by FROM commands WHERE robot_id = ? AND name = 'estop' "
+        "ORDER BY created_utc DESC LIMIT 1",
+        robot,
+    )
+    assert cmd == {"state": "done", "issued_by": "user:agronomist"}
+    until(lambda: live_fleet.robot(robot)["estop"], timeout_s=15, what="the robot to latch")
+    expect(page.get_by_test_id("estopped")).to_be_visible()
+    page.shot("robot-estopped")
+    # reset from the screen: the robot clears its latch
+    page.get_by_test_id("reset-estop").click()
+    until(lambda: not live_fleet.robot(robot)["estop"], timeout_s=15, what="the reset")
+    live_fleet.make_idle(robot)
+
+
+def test_estop_with_the_link_down_says_so_at_once(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    robot = live_fleet.offline_robot_id
+    page.login("agronomist", f"/robots/{robot}")
+    expect(page.get_by_test_id("link-down-notice")).to_be_visible()
+    page.get_by_test_id("estop").click()
+    expect(page.get_by_test_id("link-down")).to_contain_text("physical stop", timeout=3000)
+    line = page.get_by_test_id("estop-line")
+    expect(line).to_have_attribute("data-state", "sent")
+    page.wait_for_timeout(1500)  # and it never claims more than the server has seen
+    assert line.get_attribute("data-state") == "sent"
+    assert "done" not in line.locator(".steps li.on").all_inner_texts()
+    page.shot("estop-link-down")
+    (cmd,) = live_fleet.rows_of(
+        "SELECT state FROM commands WHERE robot_id = ? AND name = 'estop' "
+        "ORDER BY created_utc DESC LIMIT 1",
+        robot,
+    )
+    assert cmd["state"] in ("queued", "sent")  # never received: the robot is not there
+
+
+def test_a_viewer_sees_the_controls_disabled_with_the_reason(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    robot = live_fleet.robot_ids[0]
+    name = live_fleet.make_idle(robot)["name"]
+    page.login("viewer", f"/robots/{robot}")
+    estop = page.get_by_test_id("estop")
+    expect(estop).to_be_disabled()
+    expect(page.get_by_test_id("estop-dock")).to_contain_text(
+        "agronomists and admins can send an e-stop"
+    )
+    for control in ("pause", "stop", "reset-estop"):
+        expect(page.get_by_test_id(control)).to_be_disabled()
+    expect(page.get_by_test_id("controls")).to_contain_text("agronomists and admins can stop runs")
+    page.shot("robot-viewer")
+    page.open(f"/start?robot={robot}")
+    page.locator("#row-select").select_option("1")
+    page.get_by_test_id("robot-choice").filter(has_text=name).click()
+    page.get_by_text("Early season").click()
+    expect(page.get_by_test_id("start-run")).to_be_disabled()
+    expect(page.get_by_test_id("step-5")).to_contain_text("agronomists and admins can start rows")
+    # and the server refuses them anyway
+    for path, body in (
+        (f"/robots/{robot}/estop", None),
+        (f"/robots/{robot}/commands", {"name": "pause"}),
+    ):
+        with pytest.raises(ApiError) as refused:
+            live_fleet.api("viewer", "POST", path, body)
+        assert refused.value.status == 403
