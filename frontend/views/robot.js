@@ -159,7 +159,7 @@ function Camera({ robotId, connected }) {
       ${!src && html`<div class="none">${error || "waiting for the robot's first frame…"}</div>`}
     </div>
     ${src && error && html`<p class="notice">${error}</p>`}
-    <p class="muted">Yellow: the network's row line (lane centre → vanishing point); dashed: the camera's centre.</p>
+    <p class="muted small">Yellow: the network's row line (lane centre → vanishing point); dashed: the camera's centre.</p>
   </section>`;
 }
 
@@ -333,10 +333,12 @@ export default function Robot({ params }) {
       <div>
         <${RunPanel} robot=${robot} />
         <${Controls} robot=${robot} />
-        <${Camera} robotId=${id} connected=${robot.connected} />
         <${RecentCommands} robotId=${id} />
       </div>
-      <${Charts} robotId=${id} />
+      <div>
+        <${Camera} robotId=${id} connected=${robot.connected} />
+        <${Charts} robotId=${id} />
+      </div>
     </div>
   </main>`;
 }

@@ -193,3 +193,26 @@ def test_a_viewer_sees_the_controls_disabled_with_the_reason(page, live_fleet) -
         with pytest.raises(ApiError) as refused:
             live_fleet.api("viewer", "POST", path, body)
         assert refused.value.status == 403
+
+
+def test_the_banner_shows_while_the_stream_is_down_and_clears(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    page.allow_console_error(r"EventSource|503")  # the browser's own lines for the refusals
+    down = {"on": True}
+
+    def stream(route: Any) -> None:
+        if down["on"]:  # the Wi-Fi drops every stream the tab opens
+            route.fulfill(status=503, body="the access point is rebooting")
+        else:
+            route.continue_()
+
+    page.route(re.compile(r"/api/v1/stream\?"), stream)
+    page.login("viewer")
+    banner = page.get_by_test_id("stream-banner")
+    expect(banner).to_contain_text("Reconnecting")
+    expect(banner).to_contain_text(re.compile(r"last update (never|\d+ s ago)"))
+    expect(page.get_by_test_id("robot-card")).to_have_count(3)  # REST still answers
+    page.shot("stream-down")
+    down["on"] = False
+    expect(banner).to_have_count(0, timeout=20_000)  # reconnected by itself, with backoff
+    card = page.locator(f"[data-testid=robot-card][data-robot='{live_fleet.robot_ids[0]}']")
+    expect(card).to_contain_text(re.compile(r"last heard \d s ago"))
