@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query, Request, status
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
 
-from app.deps import Db, Viewer, audit, not_found
+from app.deps import Db, Principal, Viewer, audit, not_found
 from app.live import send
 from app.pagination import Page, Paging, filters, page
 from app.schemas.help import HelpAnswerCreate, HelpRequestPublic, HelpState
@@ -15,6 +15,19 @@ from app.services import help as help_requests
 router = APIRouter(tags=["help"])
 
 ANSWERING_ROLES = ("agronomist", "admin")
+
+
+def answerer(who: Viewer) -> Principal:
+    """A person who may answer a robot (checked before the body is read, as roles are)."""
+    if who.role not in ANSWERING_ROLES:
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            f"agronomists and admins can answer help requests; {who.label} has {who.role}",
+        )
+    return who
+
+
+Answerer = Annotated[Principal, Depends(answerer)]
 
 
 @router.get("/help-requests")
@@ -52,17 +65,12 @@ def get_help_request(request_id: int, db: Db, who: Viewer) -> HelpRequestPublic:
 
 @router.post("/help-requests/{request_id}/answer")
 def answer_help_request(
-    request_id: int, body: HelpAnswerCreate, request: Request, db: Db, who: Viewer
+    request_id: int, body: HelpAnswerCreate, request: Request, db: Db, who: Answerer
 ) -> HelpRequestPublic:
     """Answer a robot that waits: recorded as an intervention with the note and in the
     audit log, and sent to the robot as an ``answer_help`` command (``command_id``; follow
     it on the commands stream). Agronomists and admins; 409 once answered or ended, or for
     an answer the robot does not accept."""
-    if who.role not in ANSWERING_ROLES:
-        raise HTTPException(
-            status.HTTP_403_FORBIDDEN,
-            f"agronomists and admins can answer help requests; {who.label} has {who.role}",
-        )
     with db.write() as conn:
         try:
             done = help_requests.answer(conn, request_id, body.answer, body.note, who.label)
