@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 from robot_agent.agent import Agent, AgentConfig, FramePerceiver, Hardware
 from robot_agent.fleet import FleetReporter, RunOrder
-from robot_agent.hardware import Camera, CameraFrame
+from robot_agent.hardware import Camera, CameraFrame, Clock
 from robot_agent.link import LinkClient, Outbox
 from robot_agent.preview import PreviewFeed
 from robot_agent.records import RunMeta
@@ -170,9 +170,11 @@ def serve_runs(
     stop: threading.Event,
     runs: int | None = None,
     log: Callable[[str], Any] = print,
+    while_idle: Callable[[], Any] | None = None,
 ) -> int:
     """Take run orders from the fleet and drive each until ``runs`` are done or ``stop`` is
-    set; returns the runs driven. Idle, the robot reports its status every ``IDLE_STATUS_S``."""
+    set; returns the runs driven. Idle, the robot reports its status every ``IDLE_STATUS_S``
+    and calls ``while_idle`` every 50 ms (a real robot's camera preview between runs)."""
     done, last_status = 0, 0.0
     while not stop.is_set() and (runs is None or done < runs):
         order = fleet.take_run()
@@ -180,6 +182,8 @@ def serve_runs(
             if time.monotonic() - last_status >= IDLE_STATUS_S:
                 fleet.status()
                 last_status = time.monotonic()
+            if while_idle is not None:
+                while_idle()
             stop.wait(0.05)
             continue
         a = order.args
@@ -216,6 +220,23 @@ def offer_preview(fleet: FleetReporter, camera: LastFrameCamera, now_s: float) -
         return False  # size 0: the simulator's frame events without pixels
     fleet.offer_frame(frame.image, now_s)
     return True
+
+
+def idle_previews(fleet: FleetReporter, camera: Camera, clock: Clock) -> Callable[[], bool]:
+    """Between runs no agent reads the camera: read it only when a watching tablet wants a
+    frame (the adapter grabs continuously, so the frame read is the newest) and offer it.
+    The function returns True when it offered one."""
+
+    def offer() -> bool:
+        if not fleet.preview_wanted(clock.now()):
+            return False
+        frame = camera.read()
+        if frame is None or frame.image.size == 0:
+            return False
+        fleet.offer_frame(frame.image, clock.now())
+        return True
+
+    return offer
 
 
 @dataclass
@@ -417,7 +438,14 @@ def run_configured(
                 runs.append(run)
                 return run.outcome
 
-            serve_runs(link.reporter, drive_order, stop, None, say)
+            serve_runs(
+                link.reporter,
+                drive_order,
+                stop,
+                None,
+                say,
+                while_idle=idle_previews(link.reporter, camera, clock),
+            )
         link.raise_failure()
         return RobotReport(runs, drive)
     finally:

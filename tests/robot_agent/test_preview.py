@@ -184,6 +184,9 @@ class ScriptedServer:
                     task.add_done_callback(later.discard)
 
         receiver = asyncio.create_task(receive())
+        if len(self.sessions) > 1:  # a reconnect after the script: only welcome and acks
+            await receiver
+            return
         try:
             await self.script(session)
         except BaseException as exc:  # reported to the test's thread
@@ -362,7 +365,13 @@ def test_an_estop_ack_and_telemetry_never_wait_behind_a_preview(tmp_path: Path) 
     assert ordered.index("batch 9.0") < ordered.index("preview"), ordered
     assert len(session.previews()) >= 3 and client.previews_sent >= 3
     # previews never entered the outbox: every number it gave is an envelope the server got
-    envelopes = [m for _, f in session.frames if f["type"] == "batch" for m in f["messages"]]
+    envelopes = [  # the link may have come up again after the script: count every session's
+        m
+        for s in server.sessions
+        for _, f in s.frames
+        if f["type"] == "batch"
+        for m in f["messages"]
+    ]
     assert {m["body"]["kind"] for m in envelopes} <= {"telemetry", "command_ack"}
     with sqlite3.connect(tmp_path / "outbox.db") as db:
         given = db.execute("SELECT seq FROM sqlite_sequence WHERE name = 'outbox'").fetchone()[0]
@@ -458,3 +467,36 @@ def test_a_real_time_run_offers_the_frames_the_agent_reads_driving_and_held(
         assert picture.shape == (240, 320, 3)
         assert min(abs(int(picture.mean()) - s) for s in shades) <= 2
     assert len({p.jpeg for _, p in sent}) == len(sent)  # fresh frames, not one kept picture
+
+
+def test_an_idle_robot_reads_its_camera_only_for_a_wanted_preview(tmp_path: Path) -> None:
+    from robot_agent.fleet import FleetReporter
+    from robot_agent.hardware import MonotonicClock
+    from robot_agent.robot import RunOutcome, idle_previews, serve_runs
+
+    clock = MonotonicClock()
+    camera = _Shades(clock)
+    reporter = FleetReporter(Outbox(tmp_path / "o.db"), "m1", "test")
+    feed = PreviewFeed()
+    sent: list[PreviewJpeg] = []
+    feed.attach(lambda p: sent.append(p) or True, lambda: False)
+    reporter.preview = feed
+    stop = threading.Event()
+
+    def no_runs(order: Any) -> RunOutcome:
+        raise AssertionError("no run was ordered")
+
+    worker = threading.Thread(
+        target=serve_runs,
+        args=(reporter, no_runs, stop, None, lambda m: None),
+        kwargs={"while_idle": idle_previews(reporter, camera, clock)},
+        daemon=True,
+    )
+    worker.start()
+    time.sleep(0.5)
+    assert camera.given == 0 and not sent  # nobody watches: the camera is not even read
+    feed.lease(ttl_s=30.0, max_hz=2.0)
+    until(lambda: len(sent) >= 3, what="idle previews")
+    stop.set()
+    worker.join(5)
+    assert camera.given == len(sent)  # one read per preview, at 2 Hz, not the camera's 30
