@@ -141,6 +141,30 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--json", type=Path, metavar="OUT.json", help="also write the figures here")
     p.set_defaults(handler=_cmd_bench_ingest)
     p = bench_sub.add_parser(
+        "ui",
+        help="the tablet app in headless Chromium under the ingest load: e-stop, status, frames",
+        description=(
+            "Start a fleet server process, connect ROBOTS robot links (LOADED of them offering "
+            "RATE telemetry messages/s in all) and drive the app in headless Chromium: TAPS "
+            "e-stop taps → the robot's command handler and → the button showing done, a robot's "
+            "status → its card on the fleet screen, and the fleet screen's frame time with "
+            "ROBOTS cards for SECONDS; p50/p95/p99 per repeat, median and spread over REPEATS. "
+            "Target: tap → handler ≤ 250 ms p99."
+        ),
+    )
+    p.add_argument("--robots", type=int, default=100, help="robot links and cards (default 100)")
+    p.add_argument(
+        "--loaded", type=int, default=20, help="of them producing telemetry (default 20)"
+    )
+    p.add_argument("--rate", type=float, default=6000.0, help="messages/s offered (default 6000)")
+    p.add_argument("--taps", type=int, default=30, help="e-stop taps per repeat (default 30)")
+    p.add_argument(
+        "--seconds", type=float, default=20.0, help="on the fleet screen per repeat (default 20)"
+    )
+    p.add_argument("--repeats", type=int, default=3, help="repeats (default 3)")
+    p.add_argument("--json", type=Path, metavar="OUT.json", help="also write the figures here")
+    p.set_defaults(handler=_cmd_bench_ui)
+    p = bench_sub.add_parser(
         "train",
         help="training speed, fp32 against bf16 autocast",
         description=(
@@ -243,6 +267,20 @@ def _cmd_bench_ingest(args: argparse.Namespace) -> int:
     if args.json:
         args.json.write_text(json.dumps(result.to_json(), indent=2) + "\n")
     return 0 if result.exactly_once else 1
+
+
+def _cmd_bench_ui(args: argparse.Namespace) -> int:
+    from cropfollow_tools.bench.ui import ESTOP_TARGET_MS, as_json, bench_ui
+
+    result = bench_ui(
+        args.robots, args.loaded, args.rate, args.taps, args.seconds, args.repeats, print
+    )
+    _print(result.lines())
+    if args.json:
+        args.json.write_text(as_json(result))
+    p99 = result.spread("tap_to_handler_ms", "p99")
+    lost = sum(r.taps_lost for r in result.repeats)
+    return 0 if p99 and p99[2] <= ESTOP_TARGET_MS and not lost else 1
 
 
 def _cmd_bench_train(args: argparse.Namespace) -> int:
