@@ -33,7 +33,7 @@ test: $(STAMP) $(CHROMIUM)  ## the tests (CPU, seconds each), the browser's too;
 up: $(STAMP)  ## the fleet demo for people: server, sim robots, the app at the printed URL; Ctrl-C ends it
 	$(BIN)/cropfollow sim fleet-demo --serve
 
-demo: $(STAMP)  ## the main job, end to end on embedded defaults
+demo: $(STAMP) $(CHROMIUM)  ## the main job, end to end on embedded defaults
 	mkdir -p $(DEMO)
 	$(BIN)/cropfollow camera default --out $(DEMO)/camera.json
 	$(BIN)/cropfollow camera show $(DEMO)/camera.json
@@ -57,7 +57,9 @@ demo: $(STAMP)  ## the main job, end to end on embedded defaults
 		--log $(DEMO)/closed-loop.mcap
 	$(BIN)/cropfollow agent replay $(DEMO)/closed-loop.mcap
 	$(BIN)/cropfollow sim fleet-demo --out $(DEMO)/fleet --robots 2 --runs 2 --row-length 30
-	@echo "demo outputs are in $(DEMO)/"
+	# the tablet app against the served fleet demo, in headless Chromium: look at them
+	$(BIN)/cropfollow sim fleet-demo --serve --port 0 --out $(DEMO)/fleet-serve --screenshots $(DEMO)/ui
+	@echo "demo outputs are in $(DEMO)/ (the app's screens in $(DEMO)/ui/)"
 
 bench: $(STAMP)  ## benchmarks and slow tests
 	$(BIN)/cropfollow bench render

@@ -110,6 +110,11 @@ def _register_fleet_demo(sim_sub: Subparsers) -> None:
     )
     p.add_argument("--port", type=int, default=8000, help="--serve: default 8000 (0: any free)")
     p.add_argument(
+        "--no-help-requests",
+        action="store_true",
+        help="--serve: at an intervention a robot resets itself instead of asking for help",
+    )
+    p.add_argument(
         "--screenshots",
         type=Path,
         metavar="DIR",
@@ -131,6 +136,7 @@ def _cmd_sim_fleet_demo(args: argparse.Namespace) -> int:
             perception=args.perception,
             host=args.host,
             port=args.port,
+            ask_for_help=not args.no_help_requests,
         )
         out = args.out or Path("out/fleet-serve")
         if args.screenshots:

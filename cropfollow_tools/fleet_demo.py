@@ -285,6 +285,7 @@ class ServeOptions:
     perception: str = "noise"
     host: str = "127.0.0.1"
     port: int = 8000
+    ask_for_help: bool = True  # a robot stops and asks a person at an intervention
 
     def __post_init__(self) -> None:
         if self.robots < 1:
@@ -354,6 +355,7 @@ class ServedFleet:
                 perception=o.perception,
                 row_length_m=o.row_length_m,
                 battery_pct=100.0 - 9.0 * i,  # a little different on each card
+                ask_for_help=o.ask_for_help,
             )
             t = threading.Thread(
                 target=serve, args=(spec, self.stop, lambda m: None), name=name, daemon=True

@@ -16,6 +16,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
+from playwright.sync_api import sync_playwright
+
 from cropfollow_tools.fleet_demo import (
     ADMIN,
     ADMIN_PASSWORD,
@@ -71,9 +74,18 @@ def _shoot(page: Any, shots: Shots, out: Path, name: str, ready: str | None, log
     if ready is not None:
         try:
             page.locator(ready).first.wait_for(state="visible", timeout=WAIT_S * 1000)
-        except Exception:  # Playwright's TimeoutError: shoot what is there
+        except PlaywrightTimeout:  # shoot what is there
             shots.missing.append(f"{name}: {ready} did not appear in {WAIT_S:.0f} s")
-    page.wait_for_timeout(500)  # let the last stream events paint
+        else:
+            page.locator(ready).first.scroll_into_view_if_needed()
+    try:  # the screen's REST loads, shown as "Loading…" until they answer
+        page.wait_for_function(
+            "() => !document.querySelector('main')?.innerText.includes('Loading')",
+            timeout=WAIT_S * 1000,
+        )
+    except PlaywrightTimeout:
+        shots.missing.append(f"{name}: still loading after {WAIT_S:.0f} s")
+    page.wait_for_timeout(1000)  # let the last stream events and images paint
     path = out / f"{name}.png"
     page.screenshot(path=str(path))
     shots.taken.append(path)
@@ -82,8 +94,6 @@ def _shoot(page: Any, shots: Shots, out: Path, name: str, ready: str | None, log
 
 def take(fleet: ServedFleet, out: Path, log: Any = print) -> Shots:
     """The main screens of the app at ``fleet.url`` into OUT/*.png."""
-    from playwright.sync_api import sync_playwright
-
     if not CHROMIUM.exists():
         raise OSError(
             f"the screenshots need Debian's chromium at {CHROMIUM}: "
@@ -106,45 +116,43 @@ def take(fleet: ServedFleet, out: Path, log: Any = print) -> Shots:
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
         try:
-            agro_name, agro_password = DEMO_ACCOUNTS["agronomist"]
-            for viewport, suffix in ((TABLET, ""), (PHONE, "-phone")):
-                ctx = browser.new_context(viewport=viewport)
-                page = ctx.new_page()
+
+            def tab(viewport: dict[str, int], name: str, password: str) -> Any:
+                page = browser.new_context(viewport=viewport).new_page()
                 page.on(
-                    "console",
-                    lambda m: m.type == "error" and shots.console_errors.append(m.text),
+                    "console", lambda m: m.type == "error" and shots.console_errors.append(m.text)
                 )
-                _login(page, base, agro_name, agro_password)
-                page.goto(f"{base}/", wait_until="load")
-                _shoot(page, shots, out, f"fleet{suffix}", "[data-testid=robot-card]", log)
-                page.goto(f"{base}/robots/{driving}", wait_until="load")
-                _shoot(page, shots, out, f"robot{suffix}", "[data-testid=camera-frame]", log)
-                if suffix:
-                    ctx.close()
-                    continue
-                page.goto(f"{base}/start", wait_until="load")
-                _shoot(page, shots, out, "start-row", "[data-testid=step-1]", log)
-                log(f"  waiting up to {HELP_WAIT_S:.0f} s for a robot to ask for help…")
-                asked = _wait(
-                    lambda: fleet.api.get("/help-requests?state=open")["items"],  # type: ignore[union-attr]
-                    HELP_WAIT_S,
-                )
-                if not asked:
-                    shots.missing.append(f"no robot asked for help in {HELP_WAIT_S:.0f} s")
-                page.goto(f"{base}/help", wait_until="load")
-                _shoot(page, shots, out, "help-request", "[data-testid=help-card]", log)
-                page.goto(f"{base}/dashboard", wait_until="load")
-                _shoot(page, shots, out, "dashboard", "[data-testid=dashboard-total]", log)
-                ctx.close()
+                _login(page, base, name, password)
+                return page
+
+            def shot(page: Any, path: str, name: str, ready: str) -> None:
+                page.goto(f"{base}{path}", wait_until="load")
+                _shoot(page, shots, out, name, ready, log)
+
+            agronomist = DEMO_ACCOUNTS["agronomist"]
+            phone = tab(PHONE, *agronomist)
+            shot(phone, "/", "fleet-phone", "[data-testid=robot-card]")
+            shot(phone, f"/robots/{driving}", "robot-phone", "[data-testid=camera-frame]")
+            phone.context.close()
+            page = tab(TABLET, *agronomist)
+            shot(page, "/", "fleet", "[data-testid=robot-card]")
+            shot(page, f"/robots/{driving}", "robot", "[data-testid=camera-frame]")
+            shot(page, "/start", "start-row", "[data-testid=step-2]")
+            shot(page, "/dashboard", "dashboard", "[data-testid=dashboard-total]")
+            admin = tab(TABLET, ADMIN, ADMIN_PASSWORD)
             rollout = fleet.start_rollout([waiting])
-            ctx = browser.new_context(viewport=TABLET)
-            page = ctx.new_page()
-            page.on("console", lambda m: m.type == "error" and shots.console_errors.append(m.text))
-            _login(page, base, ADMIN, ADMIN_PASSWORD)
-            page.goto(f"{base}/models", wait_until="load")
             log(f"  rollout {rollout} of {fleet.model_version} to robot {waiting}")
-            _shoot(page, shots, out, "rollout", "[data-testid=rollout]", log)
-            ctx.close()
+            shot(admin, "/models", "rollout", "[data-testid=rollout]")
+            admin.context.close()
+            log(f"  waiting up to {HELP_WAIT_S:.0f} s for a robot to ask for help…")
+            asked = _wait(
+                lambda: fleet.api.get("/help-requests?state=open")["items"],  # type: ignore[union-attr]
+                HELP_WAIT_S,
+            )
+            if not asked:
+                shots.missing.append(f"no robot asked for help in {HELP_WAIT_S:.0f} s")
+            shot(page, "/help", "help-request", "[data-testid=help-card]")
+            page.context.close()
         finally:
             browser.close()
     return shots
