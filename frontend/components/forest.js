@@ -14,7 +14,7 @@ import { html, useEffect, useRef, useState } from "../lib/preact.js";
 const ROW_PX = 52; // one group's row: a touch target with room for the label
 const LABEL_FRACTION = 0.3; // of the width for group labels (at least LABEL_MIN_PX)
 const LABEL_MIN_PX = 110;
-const VALUE_PX = 150; // right-hand column: the point and interval as text
+const VALUE_PX = 210; // right-hand column: the point and interval as text
 const AXIS_PX = 44;
 const PAD_PX = 10;
 
@@ -35,6 +35,7 @@ export function niceTicks(max, count = 5) {
 /** "1 234" or "12.5": metres for people, few digits. @param {number | null} m */
 export function formatMetres(m) {
   if (m === null || m === undefined || !Number.isFinite(m)) return "—";
+  if (m === 0) return "0";
   if (m >= 100) return Math.round(m).toLocaleString("en-GB");
   if (m >= 10) return m.toFixed(1);
   return m.toFixed(2);
@@ -71,8 +72,8 @@ export function useWidth(fallback = 800) {
  */
 export function ForestPlot({ groups, unit = "metres per intervention", onSelect, selected, title }) {
   const [ref, width] = useWidth();
-  const narrow = width < 560; // a phone: the values go under the label, not in a column
-  const labelW = Math.max(LABEL_MIN_PX, Math.round(width * LABEL_FRACTION));
+  const narrow = width < 560; // a phone: label and values on a line above the whisker
+  const labelW = narrow ? 0 : Math.max(LABEL_MIN_PX, Math.round(width * LABEL_FRACTION));
   const valueW = narrow ? 0 : VALUE_PX;
   const x0 = labelW + PAD_PX;
   const x1 = width - valueW - PAD_PX - 14; // room for an arrow head
@@ -82,7 +83,8 @@ export function ForestPlot({ groups, unit = "metres per intervention", onSelect,
   const height = groups.length * ROW_PX + AXIS_PX + PAD_PX;
 
   const row = (g, i) => {
-    const y = PAD_PX + i * ROW_PX + ROW_PX / 2;
+    const mid = PAD_PX + i * ROW_PX + ROW_PX / 2;
+    const y = narrow ? mid + 12 : mid; // the whisker's line
     const open = !finite(g.high); // no upper bound: no interventions in this group
     const low = finite(g.low) ? /** @type {number} */ (g.low) : 0;
     const lx = scale(low);
@@ -101,9 +103,11 @@ export function ForestPlot({ groups, unit = "metres per intervention", onSelect,
       onClick=${onSelect ? () => onSelect(g) : undefined}
       onKeyDown=${onSelect ? (e) => (e.key === "Enter" || e.key === " ") && onSelect(g) : undefined}
     >
-      <rect class="hit" x="0" y=${y - ROW_PX / 2} width=${width} height=${ROW_PX} />
-      <text class="label" x=${labelW} y=${narrow ? y - 4 : y + 5} text-anchor="end">${g.label}</text>
-      ${narrow && html`<text class="value" x=${labelW} y=${y + 16} text-anchor="end">${text}</text>`}
+      <rect class="hit" x="0" y=${mid - ROW_PX / 2} width=${width} height=${ROW_PX} />
+      ${narrow
+        ? html`<text x=${PAD_PX} y=${mid - 6}><tspan class="label">${g.label}</tspan
+            ><tspan class="value" dx="8">${text}</tspan></text>`
+        : html`<text class="label" x=${labelW} y=${y + 5} text-anchor="end">${g.label}</text>`}
       <line class="whisker" x1=${lx} x2=${open ? x1 : hx} y1=${y} y2=${y} />
       <line class="cap" x1=${lx} x2=${lx} y1=${y - 9} y2=${y + 9} />
       ${open
@@ -112,7 +116,8 @@ export function ForestPlot({ groups, unit = "metres per intervention", onSelect,
       ${finite(g.point)
         ? html`<rect class="point" x=${scale(/** @type {number} */ (g.point)) - 7} y=${y - 7}
             width="14" height="14" />`
-        : html`<text class="open-label" x=${Math.min(lx + 8, x1 - 150)} y=${y - 10}
+        : !narrow &&
+          html`<text class="open-label" x=${Math.min(lx + 8, x1 - 150)} y=${y - 10}
             >no interventions: upper bound ∞</text>`}
       ${!narrow && html`<text class="value" x=${width - valueW} y=${y + 5}>${text}</text>`}
     </g>`;

@@ -102,7 +102,7 @@ function Users() {
     ${reason && html`<p class="muted">${reason}: the list is theirs to see.</p>`}
     ${error && html`<p class="notice error">${error}</p>`}
     ${users &&
-    html`<div class="table-scroll"><table>
+    html`<div class="table-scroll"><table class="stack">
       <thead><tr><th>Name</th><th>Role</th><th>Account</th><th>Password</th></tr></thead>
       <tbody>${users.map((u) => html`<${UserRow} key=${u.id} u=${u} onChanged=${load} />`)}</tbody>
     </table></div>`}
@@ -155,7 +155,7 @@ function Robots() {
     ${error && html`<p class="notice error">${error}</p>`}
     ${key && html`<${KeyOnce} title=${key.title} robotKey=${key.key} onDismiss=${() => setKey(null)} />`}
     ${robots &&
-    html`<div class="table-scroll"><table>
+    html`<div class="table-scroll"><table class="stack">
       <thead><tr><th>Name</th><th>Link</th><th>Model</th><th>Account</th><th>Key</th></tr></thead>
       <tbody>
         ${robots.map(

@@ -21,13 +21,16 @@ export const ANSWER_TEXT = {
 };
 const COMMAND_STEPS = ["sent", "received", "done"];
 const FAILED = new Set(["failed", "rejected", "cancelled"]);
-const RECENT_ANSWERED = 10; // answered or ended requests listed under the open ones
+const RECENT_ANSWERED = 10;
+const WATCH_RETRY_MS = 10_000; // a refused camera watch is asked again this often // answered or ended requests listed under the open ones
 
-/** Watch a robot's camera while mounted: renews the lease, keeps the frame ticket. */
-function useCameraWatch(robotId) {
+/** Watch a robot's camera while mounted and its link is up: renews the lease, keeps the
+ * frame ticket. (A robot whose link is down cannot send previews: it is not asked.) */
+function useCameraWatch(robotId, linked) {
   const [watch, setWatch] = useState(/** @type {any} */ (null));
   const [error, setError] = useState("");
   useEffect(() => {
+    if (!linked) return;
     let live = true;
     /** @type {ReturnType<typeof setTimeout> | undefined} */
     let timer;
@@ -42,7 +45,8 @@ function useCameraWatch(robotId) {
       } catch (err) {
         if (!live) return;
         setError(err instanceof Error ? err.message : String(err));
-        timer = setTimeout(renew, 3000); // offline robots come back: try again
+        // 409: not linked now (heard through a backlog, say); it may link again soon
+        timer = setTimeout(renew, WATCH_RETRY_MS);
       }
     };
     renew();
@@ -50,12 +54,13 @@ function useCameraWatch(robotId) {
       live = false;
       clearTimeout(timer);
     };
-  }, [robotId]);
-  return { watch, error };
+  }, [robotId, linked]);
+  return { watch, error: linked ? error : "the robot's link is down: no camera frame" };
 }
 
 function CameraFrame({ robotId }) {
-  const { watch, error } = useCameraWatch(robotId);
+  const linked = useStore((s) => !!s.robots.get(robotId)?.connected);
+  const { watch, error } = useCameraWatch(robotId, linked);
   const frame = useStore((s) => s.camera.get(robotId));
   const now = useTick();
   const age = frame ? (now - Date.parse(frame.time_utc)) / 1000 : null;

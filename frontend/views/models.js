@@ -25,7 +25,7 @@ export const ROLLOUT_ACTIONS = {
 const MAX_STAGES = 3; // stages offered in the form: canary, then up to two groups
 
 const when = (utc) => (utc ? utc.slice(0, 16).replace("T", " ") : "");
-const mb = (n) => `${(n / 1e6).toFixed(2)} MB`;
+const size = (n) => (n >= 1e6 ? `${(n / 1e6).toFixed(2)} MB` : `${Math.max(1, Math.round(n / 1e3))} kB`);
 
 /** The manifest's headline metrics: top-level numbers and strings, "name: value". */
 export function metricText(metrics) {
@@ -169,7 +169,7 @@ function NewRollout({ models, onCreated }) {
       ${models.map((m) => html`<option value=${m.version}>${m.version}</option>`)}
     </select>
     <label>Robots by stage (stage 1 is the canary; later stages go once it has installed)</label>
-    <table class="stage-table">
+    <div class="table-scroll"><table class="stage-table">
       <thead><tr><th>Robot</th><th>Model now</th>${[0, 1, 2, 3].map((s) => html`<th>${s === 0 ? "not in it" : `stage ${s}`}</th>`)}</tr></thead>
       <tbody>
         ${robots.map(
@@ -185,7 +185,7 @@ function NewRollout({ models, onCreated }) {
           </tr>`,
         )}
       </tbody>
-    </table>
+    </table></div>
     <label for="ro-fail">Failures tolerated before it halts</label>
     <input id="ro-fail" type="number" min="0" step="1" value=${maxFailures} disabled=${!!reason}
       onInput=${(e) => setMaxFailures(Math.max(0, Number(e.currentTarget.value) || 0))} />
@@ -246,7 +246,7 @@ function RolloutView({ id }) {
       <span class=${`state rollout-${r.state}`} data-testid="rollout-state">${r.state.replace("_", " ")}</span>
     </div>
     <p class="muted">stage ${r.stage + 1} of ${r.stages} · tolerates ${r.max_failures} failures ·
-      ${r.detail} · by ${r.created_by} ${when(r.created_utc)}</p>
+      ${r.detail ? `${r.detail} · ` : ""}by ${r.created_by} ${when(r.created_utc)}</p>
     ${error && html`<p class="notice error" data-testid="rollout-action-error">${error}</p>`}
     <div class="buttons">
       <${GatedButton} role="admin" what="control rollouts" testid="rollout-pause"
@@ -328,7 +328,7 @@ export default function Models({ query }) {
           { key: "input", label: "Input", value: (m) => (m.manifest.input ? `${m.manifest.input.width}×${m.manifest.input.height}` : "") },
           { key: "signer", label: "Signer key", value: (m) => m.manifest.signer ?? "" },
           { key: "metrics", label: "Metrics (manifest)", value: (m) => metricText(m.metrics) },
-          { key: "bytes", label: "Size", numeric: true, format: (m) => mb(m.bytes) },
+          { key: "bytes", label: "Size", numeric: true, format: (m) => size(m.bytes) },
           { key: "uploaded_utc", label: "Uploaded (UTC)", format: (m) => `${when(m.uploaded_utc)} by ${m.uploaded_by}` },
         ]}
       />

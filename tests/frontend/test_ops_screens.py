@@ -23,6 +23,9 @@ from tests.waiting import until
 pytestmark = pytest.mark.browser
 
 SCREENS = ["/help", "/dashboard", "/models", "/admin"]
+# the browser's own console line for a camera watch refused with 409: the robots made here
+# never hold a link (they speak through backlog batches), so they cannot send previews
+WATCH_REFUSED = r"status of 409 .*camera/watch"
 
 
 class FakeRobot:
@@ -86,8 +89,9 @@ def test_a_help_request_appears_is_answered_and_recorded(page, live_fleet) -> No
     reason = "touched a stalk at 12.4 m: put it back in the lane"
     robot.send({"kind": "help_request", "run_id": run_id, "help_id": "h-1",
                 "distance_along_row_m": 12.4, "cause": "stalk_contact", "reason": reason})  # fmt: skip
-    # this robot never connects: its camera watch is refused (409), said on the card
-    page.allow_console_error("Failed to load resource: .* 409")
+    # this robot never links (it is heard through backlogs): its camera watch is refused
+    # (409, which the browser logs) and the card says why instead of a frame
+    page.allow_console_error(WATCH_REFUSED)
     _go(page, "agronomist", "/help")
     card = page.locator(f"[data-testid=help-card][data-state=open]:has-text('{robot.name}')")
     card.wait_for()
@@ -95,7 +99,10 @@ def test_a_help_request_appears_is_answered_and_recorded(page, live_fleet) -> No
     assert "waiting" in card.locator("[data-testid=waited]").inner_text()
     for answer in ("resume", "skip_row", "stop_run"):
         assert card.locator(f"[data-testid=answer-{answer}]").is_enabled()
-    until(lambda: "not connected" in card.inner_text(), what="the camera's refusal on the card")
+    until(
+        lambda: "not connected" in (t := card.inner_text()) or "link is down" in t,
+        what="no camera, and why, on the card",
+    )
     page.shot("help-tablet")
     card.locator("[data-testid=help-note]").fill("moved it back by hand")
     card.locator("[data-testid=answer-resume]").click()
@@ -125,7 +132,7 @@ def test_a_viewer_sees_the_answers_disabled_with_the_reason(page, live_fleet) ->
     run_id = robot.run(field["id"], "1")
     robot.send({"kind": "help_request", "run_id": run_id, "help_id": "h-v",
                 "distance_along_row_m": 3.0, "cause": "stalk_contact", "reason": "stuck"})  # fmt: skip
-    page.allow_console_error("Failed to load resource: .* 409")
+    page.allow_console_error(WATCH_REFUSED)
     _go(page, "viewer", "/help")
     card = page.locator(f"[data-testid=help-card]:has-text('{robot.name}')")
     card.wait_for()
@@ -305,6 +312,7 @@ def test_admin_registers_a_robot_and_sees_its_key_once(page, live_fleet) -> None
 @pytest.mark.parametrize("path", SCREENS)
 def test_each_screen_at_phone_size_has_no_console_errors(phone_page, live_fleet, path) -> None:  # type: ignore[no-untyped-def]
     assert phone_page.viewport_size == PHONE
+    phone_page.allow_console_error(WATCH_REFUSED)  # earlier tests' robots' help requests
     phone_page.login("admin", path)
     phone_page.locator("main.page h1").wait_for()
     phone_page.wait_for_timeout(1500)  # its requests answered, the stream open
