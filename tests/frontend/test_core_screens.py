@@ -7,9 +7,12 @@ request to another origin (the fixture's checks)."""
 from __future__ import annotations
 
 import re
+import uuid
+from datetime import UTC, datetime
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
+import httpx
 import pytest
 from playwright.sync_api import expect
 
@@ -37,15 +40,14 @@ def test_wrong_password_then_log_in_and_out(page, live_fleet) -> None:  # type: 
     page.shot("login-refused")
 
     page.login("agronomist")
-    expect(page.get_by_test_id("robot-card")).to_have_count(3)
+    for name in ("sim-1", "sim-2", "offline-3"):  # other tests may add robots of their own
+        expect(page.get_by_test_id("robot-card").filter(has_text=name)).to_be_visible()
     expect(page.locator(".topbar .user")).to_contain_text("agronomist")
     token = page.evaluate("JSON.parse(sessionStorage.getItem('cropfollow.session')).token")
     page.get_by_test_id("logout").click()
     page.wait_for_url(re.compile(r"/login"))
     assert page.evaluate("sessionStorage.getItem('cropfollow.session')") is None
     # the server revoked the token, not just this tab forgetting it
-    import httpx
-
     r = httpx.get(f"{live_fleet.url}/api/v1/me", headers={"Authorization": f"Bearer {token}"})
     assert r.status_code == 401
     page.open("/start")  # logged out: any screen sends the person to log in
@@ -59,8 +61,6 @@ def test_an_ended_session_comes_back_to_the_same_page(page, live_fleet) -> None:
     expect(page.get_by_test_id("telemetry")).to_be_visible()
     # the token ends (expired or revoked) while the page is open: sign it out server-side
     token = page.evaluate("JSON.parse(sessionStorage.getItem('cropfollow.session')).token")
-    import httpx
-
     httpx.post(f"{live_fleet.url}/api/v1/auth/logout", headers={"Authorization": f"Bearer {token}"})
     page.wait_for_url(re.compile(r"/login\?"), timeout=15_000)  # the stream's "closed" or a 401
     query = parse_qs(urlsplit(page.url).query)
@@ -210,9 +210,57 @@ def test_the_banner_shows_while_the_stream_is_down_and_clears(page, live_fleet) 
     banner = page.get_by_test_id("stream-banner")
     expect(banner).to_contain_text("Reconnecting")
     expect(banner).to_contain_text(re.compile(r"last update (never|\d+ s ago)"))
-    expect(page.get_by_test_id("robot-card")).to_have_count(3)  # REST still answers
+    expect(page.get_by_test_id("robot-card").filter(has_text="sim-1")).to_be_visible()  # REST
     page.shot("stream-down")
     down["on"] = False
     expect(banner).to_have_count(0, timeout=20_000)  # reconnected by itself, with backoff
     card = page.locator(f"[data-testid=robot-card][data-robot='{live_fleet.robot_ids[0]}']")
     expect(card).to_contain_text(re.compile(r"last heard \d s ago"))
+
+
+def test_a_robot_asking_for_help_jumps_to_the_top_until_answered(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    # a robot of this test's own that speaks through the backlog endpoint with its key: its
+    # help request is exactly what the test sends; "z-" sorts it after the sim robots
+    made = live_fleet.api("admin", "POST", "/robots", {"name": f"z-help-{uuid.uuid4().hex[:6]}"})
+    seq = iter(range(1, 100))
+
+    def send(body: dict[str, Any]) -> None:
+        now = datetime.now(UTC).isoformat()
+        r = httpx.post(
+            f"{live_fleet.url}/api/v1/robots/{made['id']}/batch",
+            headers={"Authorization": f"Bearer {made['key']}"},
+            json={"messages": [{"seq": next(seq), "time_utc": now, "body": body}]},
+            timeout=30,
+        )
+        assert r.status_code == 200, r.text
+
+    def before_sim_1() -> bool:
+        order = page.get_by_test_id("robot-card").evaluate_all(
+            "cards => cards.map(c => Number(c.dataset.robot))"
+        )
+        return order.index(made["id"]) < order.index(live_fleet.robot_ids[0])
+
+    run = live_fleet.start_run(made["id"], "9")
+    send({"kind": "status", "mode": "running", "run_id": run["id"], "battery_pct": 80})
+    page.login("agronomist")
+    card = page.locator(f"[data-testid=robot-card][data-robot='{made['id']}']")
+    expect(card).to_contain_text("running")
+    assert not before_sim_1()
+    reason = "a stalk is caught under the chassis"
+    send({"kind": "help_request", "run_id": run["id"], "help_id": "h-1",
+          "distance_along_row_m": 4.0, "cause": "stalk_contact", "reason": reason})  # fmt: skip
+    send({"kind": "status", "mode": "help", "run_id": run["id"], "battery_pct": 80})
+    badge = card.get_by_test_id("help-badge")
+    expect(badge).to_contain_text(reason, timeout=15_000)
+    until(before_sim_1, timeout_s=10, what="the card to jump to the top")
+    expect(page.get_by_test_id("help-count")).to_be_visible()
+    page.shot("fleet-help")
+    send({"kind": "status", "mode": "running", "run_id": run["id"], "battery_pct": 80})
+    expect(card.get_by_test_id("robot-state")).to_have_text("help")  # still: nobody answered
+    expect(badge).to_be_visible()
+    (req,) = live_fleet.api("viewer", "GET", f"/help-requests?robot_id={made['id']}")["items"]
+    live_fleet.api("agronomist", "POST", f"/help-requests/{req['id']}/answer",
+                   {"answer": "stop_run", "note": "pulled the stalk out"})  # fmt: skip
+    expect(badge).to_have_count(0)
+    until(lambda: not before_sim_1(), timeout_s=10, what="the card to go back in line")
+    live_fleet.api("admin", "PATCH", f"/robots/{made['id']}", {"disabled": True})
