@@ -61,12 +61,13 @@ demo: $(STAMP) $(CHROMIUM)  ## the main job, end to end on embedded defaults
 	$(BIN)/cropfollow sim fleet-demo --serve --port 0 --out $(DEMO)/fleet-serve --screenshots $(DEMO)/ui
 	@echo "demo outputs are in $(DEMO)/ (the app's screens in $(DEMO)/ui/)"
 
-bench: $(STAMP)  ## benchmarks and slow tests
+bench: $(STAMP) $(CHROMIUM)  ## benchmarks and slow tests
 	$(BIN)/cropfollow bench render
 	$(BIN)/cropfollow bench label
 	$(BIN)/cropfollow bench train
 	$(BIN)/cropfollow bench control
 	$(BIN)/cropfollow bench ingest
+	$(BIN)/cropfollow bench ui
 	$(BIN)/python -m pytest -m slow; rc=$$?; [ $$rc -eq 0 ] || [ $$rc -eq 5 ]
 
 lint: $(STAMP)

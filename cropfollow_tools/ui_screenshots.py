@@ -138,7 +138,6 @@ def take(fleet: ServedFleet, out: Path, log: Any = print) -> Shots:
             shot(page, "/", "fleet", "[data-testid=robot-card]")
             shot(page, f"/robots/{driving}", "robot", "[data-testid=camera-frame]")
             shot(page, "/start", "start-row", "[data-testid=step-2]")
-            shot(page, "/dashboard", "dashboard", "[data-testid=dashboard-total]")
             admin = tab(TABLET, ADMIN, ADMIN_PASSWORD)
             rollout = fleet.start_rollout([waiting])
             log(f"  rollout {rollout} of {fleet.model_version} to robot {waiting}")
@@ -152,6 +151,8 @@ def take(fleet: ServedFleet, out: Path, log: Any = print) -> Shots:
             if not asked:
                 shots.missing.append(f"no robot asked for help in {HELP_WAIT_S:.0f} s")
             shot(page, "/help", "help-request", "[data-testid=help-card]")
+            # last: by now the robots have driven a few rows (and asked for help) to count
+            shot(page, "/dashboard", "dashboard", "[data-testid=dashboard-total]")
             page.context.close()
         finally:
             browser.close()
