@@ -8,7 +8,10 @@ const SESSION_KEY = "cropfollow.session";
 // GET retries on a network error or a 5xx/429: flaky field Wi-Fi drops single requests
 const GET_ATTEMPTS = 3;
 const GET_RETRY_MS = [400, 1200]; // waits between attempts
-const TIMEOUT_MS = 10000; // a request with no answer by then has failed (a dead Wi-Fi link)
+// A request with no answer by then has failed (a dead Wi-Fi link). Generous: a busy server
+// on a 2-core box answers in seconds; a login waits for its turn at password hashing.
+const TIMEOUT_MS = 20000;
+const LOGIN_TIMEOUT_MS = 45000;
 
 /** @typedef {"viewer" | "agronomist" | "admin"} Role (app/security.py: each may do what the ones before it may) */
 /** @typedef {{token: string, role: Role, name: string, expires_utc: string}} Session */
@@ -105,7 +108,7 @@ export function describeError(status, body) {
  * @param {string} method
  * @param {string} path under /api/v1, e.g. "/robots"
  * @param {{json?: unknown, form?: Record<string, string>, query?: Record<string, unknown>,
- *   auth?: boolean, signal?: AbortSignal}} [opts]
+ *   auth?: boolean, signal?: AbortSignal, timeoutMs?: number}} [opts]
  */
 export async function request(method, path, opts = {}) {
   const url = new URL(API_BASE + path, location.origin);
@@ -132,7 +135,7 @@ export async function request(method, path, opts = {}) {
   const attempts = method === "GET" ? GET_ATTEMPTS : 1;
   for (let attempt = 0; ; attempt++) {
     let response;
-    const timeout = AbortSignal.timeout(TIMEOUT_MS);
+    const timeout = AbortSignal.timeout(opts.timeoutMs ?? TIMEOUT_MS);
     const signal = opts.signal ? AbortSignal.any([opts.signal, timeout]) : timeout;
     try {
       response = await fetch(url, { method, headers, body, signal, cache: "no-store" });
@@ -142,7 +145,9 @@ export async function request(method, path, opts = {}) {
         await new Promise((r) => setTimeout(r, GET_RETRY_MS[attempt]));
         continue;
       }
-      throw new ApiError(describeError(0, null), 0);
+      // a POST that timed out may still have arrived: the person checks before retrying
+      const maybe = method === "GET" ? "" : " (it may still have arrived: check before retrying)";
+      throw new ApiError(describeError(0, null) + maybe, 0);
     }
     if ((response.status >= 500 || response.status === 429) && attempt + 1 < attempts) {
       await new Promise((r) => setTimeout(r, GET_RETRY_MS[attempt]));
@@ -184,6 +189,7 @@ export async function login(name, password) {
   const tok = await request("POST", "/auth/token", {
     form: { username: name, password, grant_type: "password" },
     auth: false,
+    timeoutMs: LOGIN_TIMEOUT_MS,
   });
   const s = { token: tok.access_token, role: tok.role, name, expires_utc: tok.expires_utc };
   sessionStorage.setItem(SESSION_KEY, JSON.stringify(s));
