@@ -316,4 +316,10 @@ def test_each_screen_at_phone_size_has_no_console_errors(phone_page, live_fleet,
     phone_page.login("admin", path)
     phone_page.locator("main.page h1").wait_for()
     phone_page.wait_for_timeout(1500)  # its requests answered, the stream open
-    phone_page.shot(f"phone{path.replace('/', '-')}", full_page=True)
+    name = f"phone{path.replace('/', '-')}"
+    phone_page.shot(name, full_page=True)  # the fixed e-stop dock lands mid-page in this one
+    for i, panel in enumerate(phone_page.locator("main .panel").all()[:3]):
+        panel.scroll_into_view_if_needed()
+        phone_page.shot(f"{name}-{i}")  # as the phone shows it, dock at the bottom
+    width = phone_page.evaluate("document.documentElement.scrollWidth")
+    assert width <= PHONE["width"], f"{path} is {width} px wide on a {PHONE['width']} px phone"
