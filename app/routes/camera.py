@@ -15,9 +15,9 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from app.db import Database
 from app.deps import Viewer, authenticate, oauth2, require
 from app.routes.stream import token_ended
-from app.schemas.camera import CameraFrame, CameraWatch
+from app.schemas.camera import CameraWatch
 from app.security import keyed_hash
-from app.services.previews import RENEW_S, Frame, Previews, TicketRefusedError
+from app.services.previews import RENEW_S, Previews, TicketRefusedError
 from app.services.robots import robot_row
 
 router = APIRouter(tags=["camera"])
@@ -25,17 +25,6 @@ router = APIRouter(tags=["camera"])
 # a shared cache must not keep a farm's pictures.
 IMMUTABLE = "private, max-age=31536000, immutable"
 Token = Annotated[str | None, Depends(oauth2)]
-
-
-def public(frame: Frame) -> CameraFrame:
-    return CameraFrame(
-        robot_id=frame.robot_id,
-        seq=frame.seq,
-        time_utc=frame.time_utc.astimezone(UTC).isoformat(),
-        width=frame.width,
-        height=frame.height,
-        url=frame.url,
-    )
 
 
 def _robot_exists(db: Database, robot_id: int) -> None:
@@ -77,7 +66,7 @@ def watch(robot_id: int, request: Request, who: Viewer, token: Token) -> CameraW
         max_hz=previews.max_hz,
         ticket=ticket,
         ticket_expires_in_s=previews.tickets.ttl_s,
-        latest=public(latest) if latest is not None else None,
+        latest=latest.public() if latest is not None else None,
     )
 
 

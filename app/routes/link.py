@@ -27,7 +27,6 @@ from starlette.concurrency import run_in_threadpool
 from app.config import Settings
 from app.db import Database
 from app.deps import Principal, Robot, authenticate, robot_only
-from app.routes.camera import public as public_frame
 from app.schemas.stream import RobotLinkEvent
 from app.security import keyed_hash
 from app.services import commands
@@ -288,7 +287,7 @@ async def link(ws: WebSocket, robot_id: int) -> None:
             await send(LinkError(message=str(exc)))
             return
         await send(PreviewAck(seq=frame.seq))
-        app.state.broker.publish("camera", public_frame(kept))
+        app.state.broker.publish("camera", kept.public())
 
     sender_task = asyncio.create_task(downlink())
     lease_task = asyncio.create_task(leases())

@@ -28,8 +28,9 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import UTC, datetime
 
+from app.schemas.camera import CameraFrame
 from app.security import keyed_hash
 from app.services.links import Links
 from cropfollow.messages import (
@@ -91,6 +92,17 @@ class Frame:
     @property
     def url(self) -> str:
         return frame_url(self.robot_id, self.seq)
+
+    def public(self) -> CameraFrame:
+        """As the stream's ``camera`` event and the watch's ``latest`` show it."""
+        return CameraFrame(
+            robot_id=self.robot_id,
+            seq=self.seq,
+            time_utc=self.time_utc.astimezone(UTC).isoformat(),
+            width=self.width,
+            height=self.height,
+            url=self.url,
+        )
 
 
 def frame_url(robot_id: int, seq: int) -> str:
