@@ -17,7 +17,7 @@ import httpx
 import numpy as np
 import pytest
 
-from app.services.previews import LinkLease, Previews
+from app.services.previews import FrameTickets, LinkLease, Previews, TicketRefusedError
 from cropfollow.messages import PREVIEW_MAX_JPEG_BYTES, PROTOCOL
 from tests.fleet import Fleet, LiveServer
 from tests.waiting import until
@@ -116,6 +116,25 @@ def test_a_link_lease_follows_the_watch_without_spinning() -> None:
     stop = lease.due(0.0, 25.6)  # nobody watches any more
     assert stop is not None and stop.ttl_s == 0.0 and lease.due(0.0, 26.0) is None
     assert lease.holds(27.4) and not lease.holds(27.6)  # 2 s of grace for one in flight
+
+
+def test_a_frame_ticket_is_for_one_robot_many_loads_and_a_minute() -> None:
+    now = [0.0]
+    tickets = FrameTickets(clock=lambda: now[0])
+    secret = "s" * 40
+    ticket = tickets.issue(secret, user_id=7, token_hash="h", robot_id=3)
+    assert ticket.startswith("cfc_") and ticket not in str(tickets._held)  # kept hashed
+    for _ in range(3):  # an <img> per frame: the same ticket each time
+        assert tickets.check(secret, ticket, 3).user_id == 7
+    with pytest.raises(TicketRefusedError, match="robot 3's camera, not robot 4's"):
+        tickets.check(secret, ticket, 4)
+    with pytest.raises(TicketRefusedError, match="not recognised"):
+        tickets.check(secret, ticket + "x", 3)
+    now[0] = tickets.ttl_s + 0.1
+    with pytest.raises(TicketRefusedError, match="expired"):
+        tickets.check(secret, ticket, 3)
+    tickets.issue(secret, 7, "h", 3)  # issuing drops the expired ones: memory stays bounded
+    assert len(tickets._held) == 1
 
 
 def test_a_preview_is_kept_acked_and_served_immutable_until_it_is_replaced(fleet: Fleet) -> None:
