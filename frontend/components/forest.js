@@ -138,7 +138,7 @@ export function ForestPlot({ groups, unit = "metres per intervention", onSelect,
           )}
           <line class="axis" x1=${x0} x2=${x1} y1=${axisY} y2=${axisY} />
           <text class="axis-label" x=${(x0 + x1) / 2} y=${axisY + 38} text-anchor="middle"
-            >${unit} (point and 95% interval)</text
+            >${narrow ? "point and 95% interval" : `${unit} (point and 95% interval)`}</text
           >
           ${groups.map(row)}
         </svg>`}

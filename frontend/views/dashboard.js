@@ -13,6 +13,7 @@ import { state, useStore } from "../lib/store.js";
 import { onCatchUp } from "../lib/stream.js";
 import uPlot from "../lib/uplot.js";
 import { ForestPlot, formatMetres } from "../components/forest.js";
+import { Link } from "../components/nav.js";
 import { DataTable } from "../components/table.js";
 
 export const GROUPINGS = [
@@ -97,7 +98,7 @@ function RunDetail({ runId, robots, fields, onClose }) {
     </div>
     <dl class="summary">
       <dt>Robot</dt><dd>${robots.get(run.robot_id)?.name ?? run.robot_id}</dd>
-      <dt>Field, row</dt><dd>${fields.get(run.field_id)?.name ?? run.field_id}, row ${run.row}</dd>
+      <dt>Field, row</dt><dd><${Link} href=${`/fields/${run.field_id}`}>${fields.get(run.field_id)?.name ?? run.field_id}</${Link}>, row ${run.row}</dd>
       <dt>Started</dt><dd>${when(run.started_utc)} UTC by ${run.started_by}</dd>
       <dt>Ended</dt><dd>${run.ended_utc ? `${when(run.ended_utc)} (${run.end_reason})` : "still running"}</dd>
       <dt>Distance</dt><dd>${m1(run.distance_m)} m, ${run.interventions} interventions</dd>
@@ -250,6 +251,8 @@ export default function Dashboard({ query }) {
         </select>
       </div>
     </form>
+    ${query.field_id &&
+    html`<p><${Link} href=${`/fields/${query.field_id}`}>This field's rows: where the interventions were</${Link}></p>`}
     ${error && html`<p class="notice error">${error}</p>`}
     <section class="panel">
       <div class="fleet-head">
