@@ -28,7 +28,9 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +42,7 @@ from robot_agent.agent import Agent, AgentConfig, Hardware, model_perceiver
 from robot_agent.fleet import FleetReporter
 from robot_agent.hardware import CameraFrame
 from robot_agent.records import Observation, RunMeta
-from robot_agent.robot import fleet_step
+from robot_agent.robot import PAUSE_POLL_S, PAUSED_STATUS_S, fleet_step
 from robot_agent.run_log import RunLog
 from sim.noise_perception import ErrorModel, NoisePerceiver
 from sim.render import FrameEffects, Renderer
@@ -149,11 +151,31 @@ def _ask_and_wait(
     distance_m: float,
     cause: InterventionCause,
     reason: str,
+    still: Callable[[], np.ndarray],
 ) -> tuple[str, str | None]:
     """Ask the fleet for help and hold the world still until a person answers (or the run
-    is stopped or e-stopped); returns (why the run must end, "" to go on; the answer)."""
+    is stopped or e-stopped); returns (why the run must end, "" to go on; the answer).
+
+    As ``fleet_step`` holds a pause (status every ``PAUSED_STATUS_S``, a wall-clock poll),
+    and a tablet that watches the waiting robot is sent ``still()``: the view where it
+    stopped, what the person is asked about (rendered once, when first wanted)."""
     help_id = fleet.ask_help(distance_m, cause, reason)
-    end_reason = fleet_step(fleet, agent, now_s, distance_m)  # holds while the request is open
+    end_reason = fleet.step(now_s, agent, distance_m) or ""
+    frame: np.ndarray | None = None
+    agent.held = True
+    try:
+        last_status = float("-inf")
+        while not end_reason and fleet.paused():
+            if time.monotonic() - last_status >= PAUSED_STATUS_S:
+                fleet.status(distance_m)  # mode "help": the tablet shows the robot waiting
+                last_status = time.monotonic()
+            if fleet.preview_wanted(now_s):
+                frame = still() if frame is None else frame
+                fleet.offer_frame(frame, now_s)
+            time.sleep(PAUSE_POLL_S)
+    finally:
+        agent.held = False
+    end_reason = end_reason or fleet.step(now_s, agent, distance_m) or ""
     answer = fleet.help_answer(help_id)
     return end_reason, None if answer is None else answer.answer
 
@@ -280,6 +302,7 @@ def run_loop(
                 log,
             )
             seen, stalled_since = 0, None
+            still = partial(previews.frame, world)  # the camera's view now, for a preview
             trace_every = max(1, round(1.0 / (TRACE_HZ * world.dt_s)))
             step = 0
             row_start = done_m
@@ -298,7 +321,7 @@ def run_loop(
                     if end_reason:
                         break
                     if fleet.preview_wanted(now_s):
-                        fleet.offer_frame(previews.frame(world), now_s)
+                        fleet.offer_frame(still(), now_s)
                 if len(world.interventions) > seen:
                     for iv in world.interventions[seen:]:
                         record: dict[str, Any] = {
@@ -313,7 +336,7 @@ def run_loop(
                             # person: the agent is reset below, as without help
                             reason = HELP_REASONS[iv.cause].format(s=s_m)
                             end_reason, record["answer"] = _ask_and_wait(
-                                fleet, agent, now_s, s_m, iv.cause, reason
+                                fleet, agent, now_s, s_m, iv.cause, reason, still
                             )
                             if end_reason:
                                 break
@@ -342,7 +365,7 @@ def run_loop(
                         if fleet is not None and ask_for_help:
                             reason = STALL_HELP_REASON.format(stall_s=STALL_S, s=s_m, why=why)
                             end_reason, record["answer"] = _ask_and_wait(
-                                fleet, agent, now_s, s_m, "stalled", reason
+                                fleet, agent, now_s, s_m, "stalled", reason, still
                             )
                             if end_reason:
                                 break

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import threading
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,7 @@ from sim.world import Intervention, SimWorld
 from tests.fleet import Fleet, LiveServer
 from tests.waiting import until
 
-RUN_S = 90.0  # the blind robot's 2.5 m (two stalls of 5 s simulated) take ~5 s here
+RUN_S = 90.0  # the blind robot's 2.5 m (two stalls, 4.4 s simulated) take ~3 s here, loaded
 
 
 def _blind_metrics(tmp_path: Path) -> Path:
@@ -52,8 +53,10 @@ def _started(fleet: FleetReporter, run_id: str = "r1") -> None:
 
 
 def test_a_person_answers_each_request_through_the_api_and_the_run_goes_on(
-    fleet: Fleet, tmp_path: Path
+    fleet: Fleet, tmp_path: Path, monkeypatch
 ) -> None:
+    # a stall after 1 s standing rather than 5: the same two stalls, 4 s of simulation, not 12
+    monkeypatch.setattr(closed_loop, "STALL_S", 1.0)
     spec = LoopSpec(
         load_scenario("late-straight"), distance_m=2.5, metrics_path=_blind_metrics(tmp_path)
     )
@@ -141,8 +144,27 @@ def test_a_person_answers_each_request_through_the_api_and_the_run_goes_on(
     assert {iv["initiated_by"] for iv in ivs["items"]} == {"user:agronomist"}
     assert {iv["cause"] for iv in ivs["items"]} == {"stalled"}
     assert reqs["total"] == 2 and {r["state"] for r in reqs["items"]} == {"answered"}
-    assert all(r["reason"].startswith("stood still 5 s at ") for r in reqs["items"])
+    assert all(r["reason"].startswith("stood still 1 s at ") for r in reqs["items"])
     assert "help" in modes  # the fleet saw the robot waiting for help
+
+
+class _Feed:
+    """A preview feed that wants a frame every ``every`` steps it is asked, or whenever
+    ``when()`` says so."""
+
+    def __init__(self, every: int = 0, when: Callable[[], bool] | None = None) -> None:
+        self.every, self.when, self.asked = every, when, 0
+        self.frames: list[np.ndarray] = []
+
+    def wanted(self, now_s: float) -> bool:
+        self.asked += 1
+        if self.when is not None:
+            return self.when()
+        return self.asked % self.every == 0
+
+    def offer(self, frame_bgr: np.ndarray, now_s: float) -> bool:
+        self.frames.append(frame_bgr)
+        return True
 
 
 class _OneContactWorld(SimWorld):
@@ -161,11 +183,15 @@ def test_a_stalk_contact_asks_and_a_stop_ends_the_run(tmp_path: Path, monkeypatc
     fleet = FleetReporter(outbox, "m1", "test")
     _started(fleet)
     asked: list[HelpRequestBody] = []
+    # a tablet watching the waiting robot: it is sent the view where the robot stopped
+    feed = _Feed(when=fleet.waiting_for_help)
+    fleet.preview = feed
 
     def person() -> bool:
-        """Answers the request from the link's side, as the server's command would."""
+        """Answers the request from the link's side, as the server's command would, once
+        the watching tablet has had the robot's picture."""
         reqs = [e.body for e in outbox.pending() if isinstance(e.body, HelpRequestBody)]
-        if not reqs or not fleet.waiting_for_help():
+        if not reqs or not fleet.waiting_for_help() or len(feed.frames) < 2:
             return False
         asked.extend(reqs)
         args = {"help_id": reqs[0].help_id, "answer": "stop_run", "note": "end it"}
@@ -187,6 +213,9 @@ def test_a_stalk_contact_asks_and_a_stop_ends_the_run(tmp_path: Path, monkeypatc
     assert result.end_reason == "stopped" and result.distance_m < 2.0
     assert [iv["answer"] for iv in result.interventions] == ["stop_run"]
     assert not [e for e in outbox.pending() if isinstance(e.body, InterventionBody)]
+    # the picture while it waited: one render of where it stood, offered again and again
+    assert feed.frames[0].shape == (240, 320, 3) and feed.frames[0].std() > 5
+    assert all(f is feed.frames[0] for f in feed.frames)
 
 
 def test_without_help_the_robot_reports_interventions_as_before(
@@ -205,22 +234,6 @@ def test_without_help_the_robot_reports_interventions_as_before(
     assert kinds.count("intervention") == 1 and "help_request" not in kinds
     with pytest.raises(ValueError, match="ask_for_help needs a fleet"):
         run_loop(LoopSpec(load_scenario("late-straight"), distance_m=1.0), ask_for_help=True)
-
-
-class _Feed:
-    """A preview feed that wants a frame every ``every`` steps it is asked."""
-
-    def __init__(self, every: int) -> None:
-        self.every, self.asked = every, 0
-        self.frames: list[np.ndarray] = []
-
-    def wanted(self, now_s: float) -> bool:
-        self.asked += 1
-        return self.asked % self.every == 0
-
-    def offer(self, frame_bgr: np.ndarray, now_s: float) -> bool:
-        self.frames.append(frame_bgr)
-        return True
 
 
 def test_the_preview_is_offered_rendered_frames_only_when_wanted(tmp_path: Path) -> None:
