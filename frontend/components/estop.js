@@ -7,7 +7,7 @@
 
 import { ApiError, post } from "../lib/api.js";
 import { html, useState } from "../lib/preact.js";
-import { state, useStore } from "../lib/store.js";
+import { putCommand, state, useStore } from "../lib/store.js";
 import { roleReason } from "./gated.js";
 
 /**
@@ -36,7 +36,7 @@ async function sendEstop(robotId) {
   const linkDown = !robot || !robot.connected;
   try {
     const cmd = await post(`/robots/${robotId}/estop`);
-    state.commands.set(cmd.id, state.commands.get(cmd.id) ?? cmd);
+    putCommand(cmd); // the stream may have told of it already: the newer state stays
     return { robot_id: robotId, phase: "issued", command_id: cmd.id, link_down: linkDown };
   } catch (err) {
     // no answer, or the server refused it (its reason is shown): either way not sent
@@ -91,7 +91,6 @@ function AttemptLine({ a, onRetry }) {
  * @param {{robotIds: number[], label?: string}} props  the robots this button stops
  */
 export function EStopButton({ robotIds, label }) {
-  /** @type {[Attempt[], (a: Attempt[]) => void]} */
   const [attempts, setAttempts] = useState(/** @type {Attempt[]} */ ([]));
   const reason = roleReason("agronomist", "send an e-stop");
   const many = robotIds.length !== 1;
@@ -99,13 +98,12 @@ export function EStopButton({ robotIds, label }) {
 
   async function fire(ids) {
     // every robot at once: a stop must not wait for another robot's answer
+    /** @type {Attempt[]} */
     const pending = ids.map((id) => ({ robot_id: id, phase: "sending", link_down: false }));
-    const keep = (/** @type {Attempt[]} */ list) => list.filter((a) => !ids.includes(a.robot_id));
-    let current = [...keep(attempts), ...pending];
-    setAttempts(current);
+    const others = (/** @type {Attempt[]} */ list) => list.filter((a) => !ids.includes(a.robot_id));
+    setAttempts((old) => [...others(old), ...pending]);
     const results = await Promise.all(ids.map(sendEstop));
-    current = [...keep(current), ...results];
-    setAttempts(current);
+    setAttempts((old) => [...others(old), ...results]);
   }
 
   return html`<div class="estop-dock" data-testid="estop-dock">

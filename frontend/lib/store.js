@@ -98,16 +98,16 @@ function shallowEqual(a, b) {
  */
 export function useStore(select = (s) => /** @type {any} */ (s.version)) {
   const [, force] = useReducer((n) => n + 1, 0);
-  const selected = useRef(select(state));
   const current = select(state);
-  selected.current = current;
+  const latest = useRef({ select, selected: current });
+  latest.current = { select, selected: current }; // the selector of this render (often inline)
   useEffect(
     () =>
       subscribe(() => {
-        const next = select(state);
-        if (!shallowEqual(next, selected.current)) force(1);
+        const next = latest.current.select(state);
+        if (!shallowEqual(next, latest.current.selected)) force(1);
       }),
-    [select],
+    [],
   );
   return current;
 }

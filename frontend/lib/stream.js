@@ -5,7 +5,7 @@
 // is closed and reopened with a new ticket, backing off; after every (re)open the state is
 // caught up from REST, since events sent while it was down are gone.
 
-import { ApiError, getAll, post, session } from "./api.js";
+import { ApiError, getAll, post, session, toLogin } from "./api.js";
 import * as store from "./store.js";
 
 // app/services/broker.py TOPICS; "telemetry" is every robot's (events named telemetry:<id>)
@@ -141,7 +141,7 @@ async function open() {
     es.close();
     source = null;
     running = false;
-    import("./api.js").then((api) => api.toLogin(e.reason));
+    toLogin(e.reason);
   });
   for (const id of store.state.robots.keys()) listenTelemetry(id);
 }

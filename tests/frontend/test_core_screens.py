@@ -20,6 +20,7 @@ from tests.frontend.conftest import ApiError
 from tests.waiting import until
 
 pytestmark = pytest.mark.browser
+LOGIN_S = 30.0  # a password check queues for the one hashing slot on a busy 2-core machine
 ESTOP_DONE_S = 20.0  # tap → "done" on a loaded 2-core machine (the target, 250 ms, is bench ui's)
 
 
@@ -35,7 +36,9 @@ def test_wrong_password_then_log_in_and_out(page, live_fleet) -> None:  # type: 
     page.get_by_label("User name").fill("agronomist")
     page.get_by_label("Password").fill("not the password")
     page.get_by_role("button", name="Log in").click()
-    expect(page.get_by_test_id("login-error")).to_have_text("Wrong user name or password.")
+    expect(page.get_by_test_id("login-error")).to_have_text(
+        "Wrong user name or password.", timeout=LOGIN_S * 1000
+    )
     assert urlsplit(page.url).path == "/login"
     page.shot("login-refused")
 
