@@ -156,9 +156,9 @@ def _ask_and_wait(
     """Ask the fleet for help and hold the world still until a person answers (or the run
     is stopped or e-stopped); returns (why the run must end, "" to go on; the answer).
 
-    As ``fleet_step`` holds a pause (status every ``PAUSED_STATUS_S``, a wall-clock poll),
-    and a tablet that watches the waiting robot is sent ``still()``: the view where it
-    stopped, what the person is asked about (rendered once, when first wanted)."""
+    It holds as ``fleet_step`` holds a pause (status every ``PAUSED_STATUS_S``, a wall-clock
+    poll); meanwhile a tablet that watches the waiting robot is sent ``still()``, the view
+    where it stopped, which the person is asked about (rendered once, when first wanted)."""
     help_id = fleet.ask_help(distance_m, cause, reason)
     end_reason = fleet.step(now_s, agent, distance_m) or ""
     frame: np.ndarray | None = None
