@@ -104,9 +104,13 @@ def test_a_request_is_stored_once_and_listed_open(fleet: Fleet) -> None:
     assert _rows(fleet, "SELECT id FROM interventions") == []
 
 
-def test_an_answer_is_an_intervention_an_audit_row_and_a_command(fleet: Fleet) -> None:
+def test_an_answer_is_an_intervention_an_audit_row_and_a_command(fleet: Fleet, monkeypatch) -> None:
     run_id = _run(fleet)
+    broker = fleet.client.app.state.broker  # type: ignore[attr-defined]
+    published: list[tuple[str, Any]] = []
+    monkeypatch.setattr(broker, "publish", lambda topic, event: published.append((topic, event)))
     _send(fleet, (1, _help(run_id)))
+    assert [(t, e.state) for t, e in published if t == "help"] == [("help", "open")]
     (req,) = fleet.client.get(f"{API}/help-requests", headers=fleet.auth("viewer")).json()["items"]
     r = fleet.client.post(
         f"{API}/help-requests/{req['id']}/answer",
@@ -120,6 +124,10 @@ def test_an_answer_is_an_intervention_an_audit_row_and_a_command(fleet: Fleet) -
         done["answered_by"] == "user:agronomist" and done["note"] == "moved it back into the lane"
     )
     assert ASKED_AGO_S <= done["waited_s"] < ASKED_AGO_S + 10 and done["answered_utc"]
+    # the tablets hear of it: the command, the intervention and the answered request
+    topics = [t for t, _ in published]
+    assert topics[-3:] == ["commands", "interventions", "help"]
+    assert published[-1][1].state == "answered" and published[-3][1].name == "answer_help"
     # answered, the wait is over: it no longer grows
     assert (
         fleet.client.get(f"{API}/help-requests/{req['id']}", headers=fleet.auth("viewer")).json()[
