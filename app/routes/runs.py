@@ -19,7 +19,6 @@ from app.schemas.runs import (
     InterventionPublic,
     RunCreate,
     RunDetail,
-    RunPublic,
     RunStarted,
 )
 from app.services import commands
@@ -80,11 +79,21 @@ def start_run(
 
 
 @router.get("/runs")
-def list_runs(db: Db, who: Viewer, paging: Paging, selected: SelectedRuns) -> Page[RunPublic]:
-    """Runs, newest first; with ``group_by`` and ``group``, those one metrics group counted."""
+def list_runs(db: Db, who: Viewer, paging: Paging, selected: SelectedRuns) -> Page[RunDetail]:
+    """Runs, newest first, each with its count of interventions; with ``group_by`` and
+    ``group``, the runs one metrics group counted."""
     with db.read() as conn:
         where, args = selected.where()
-        return page(conn, RUNS_JOINED, where, args, "r.started_utc DESC", paging, RunPublic, "r.*")
+        return page(
+            conn,
+            RUNS_JOINED,
+            where,
+            args,
+            "r.started_utc DESC",
+            paging,
+            RunDetail,
+            "r.*, (SELECT COUNT(*) FROM interventions i WHERE i.run_id = r.id) AS interventions",
+        )
 
 
 @router.get("/runs/{run_id}")

@@ -26,6 +26,7 @@ export const GROUPINGS = [
   ["week", "Week"],
 ];
 const DAY_MS = 86_400_000;
+const TABLE_MAX = 500; // interventions listed at most (the newest); the API's page limit
 
 /** The API's run filters from the page's query (dates are whole UTC days). */
 export function runFilters(q) {
@@ -142,6 +143,7 @@ export default function Dashboard({ query }) {
   const [report, setReport] = useState(/** @type {any} */ (null));
   const [runs, setRuns] = useState(/** @type {any[] | null} */ (null));
   const [items, setItems] = useState(/** @type {any[] | null} */ (null));
+  const [itemsTotal, setItemsTotal] = useState(0);
   const [error, setError] = useState("");
   const [reloads, setReloads] = useState(0);
 
@@ -177,8 +179,12 @@ export default function Dashboard({ query }) {
     const group = selected !== null ? { group_by: groupBy, group: selected } : {};
     const { since, until, ...rest } = filters;
     setItems(null);
-    getAll("/interventions", { ...rest, run_since: since, run_until: until, ...group })
-      .then((r) => live && setItems(r))
+    get("/interventions", { ...rest, run_since: since, run_until: until, ...group, limit: TABLE_MAX })
+      .then((p) => {
+        if (!live) return;
+        setItems(p.items);
+        setItemsTotal(p.total);
+      })
       .catch((e) => live && setError(e.message));
     if (selected !== null) {
       setRuns(null);
@@ -203,11 +209,6 @@ export default function Dashboard({ query }) {
       })),
     [report],
   );
-  const countsByRun = useMemo(() => {
-    const n = new Map();
-    for (const i of items ?? []) n.set(i.run_id, (n.get(i.run_id) ?? 0) + 1);
-    return n;
-  }, [items]);
   const label = GROUPINGS.find(([k]) => k === groupBy)?.[1] ?? groupBy;
   const total = groups.reduce(
     (a, g) => ({ d: a.d + g.distance_m, n: a.n + g.interventions, runs: a.runs + g.runs }),
@@ -310,7 +311,7 @@ export default function Dashboard({ query }) {
               { key: "growth_stage", label: "Stage" },
               { key: "model_version", label: "Model", format: (r) => r.model_version ?? "(none)" },
               { key: "distance_m", label: "Distance (m)", numeric: true, format: (r) => m1(r.distance_m) },
-              { key: "n", label: "Interventions", numeric: true, value: (r) => countsByRun.get(r.id) ?? 0 },
+              { key: "interventions", label: "Interventions", numeric: true },
               { key: "end_reason", label: "Ended", format: (r) => r.end_reason ?? "running" },
             ]}
           />`}
@@ -323,7 +324,8 @@ export default function Dashboard({ query }) {
         ? html`<p class="muted">Loading interventions…</p>`
         : html`<${DataTable}
             testid="interventions-table"
-            caption=${selected !== null ? `Interventions of ${label.toLowerCase()} ${selected}` : "Interventions"}
+            caption=${(selected !== null ? `Interventions of ${label.toLowerCase()} ${selected}` : "Interventions") +
+              (itemsTotal > items.length ? ` (the newest ${items.length} of ${itemsTotal})` : "")}
             filename="interventions.csv"
             rows=${items}
             rowKey=${(r) => r.id}

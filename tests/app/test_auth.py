@@ -36,6 +36,7 @@ EXPECTED = {
     ("get", "/api/v1/fields"): "viewer",
     ("post", "/api/v1/fields"): "agronomist",
     ("get", "/api/v1/fields/{field_id}"): "viewer",
+    ("get", "/api/v1/fields/{field_id}/rows"): "viewer",
     ("get", "/api/v1/runs"): "viewer",
     ("get", "/api/v1/runs/{run_id}"): "viewer",
     ("post", "/api/v1/runs/{run_id}/interventions"): "agronomist",

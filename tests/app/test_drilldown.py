@@ -63,6 +63,7 @@ def test_each_groups_runs_and_interventions_add_up_to_the_group(
         runs = _get(fleet, "runs", group_by=group_by, group=key)
         assert runs["total"] == g["runs"], key
         assert sum(r["distance_m"] for r in runs["items"]) == pytest.approx(g["distance_m"])
+        assert sum(r["interventions"] for r in runs["items"]) == g["interventions"]
         found = _get(fleet, "interventions", group_by=group_by, group=key)
         assert found["total"] == g["interventions"], key
         assert {i["run_id"] for i in found["items"]} <= {r["id"] for r in runs["items"]}
