@@ -7,7 +7,12 @@
 import { useEffect, useReducer, useRef } from "./preact.js";
 
 const TELEMETRY_KEEP_MS = 5 * 60 * 1000; // the robot screen's charts show the last minutes
-const TELEMETRY_MAX = 6000; // samples per robot kept at most (20 Hz × 5 min)
+const TELEMETRY_MAX = 6000; // samples kept at most of a robot a screen charts (20 Hz × 5 min)
+// Of every other robot only the latest is kept (the fleet card's speed): a tab gets every
+// robot's telemetry, and copying minutes of it per sample for 100 robots would not keep up.
+const TELEMETRY_UNWATCHED = 1;
+/** @type {Map<number, number>} robot id → how many screens chart it */
+const charted = new Map();
 const INTERVENTIONS_KEEP = 500;
 
 /**
@@ -216,19 +221,43 @@ export function putField(f) {
   notify();
 }
 
+/** Keep minutes of a robot's telemetry while a screen charts it (`on`), else only its latest. */
+export function chartTelemetry(robotId, on) {
+  const n = (charted.get(robotId) ?? 0) + (on ? 1 : -1);
+  if (n > 0) charted.set(robotId, n);
+  else charted.delete(robotId);
+}
+
 /** Telemetry samples of one robot (TelemetrySample, any order), merged by seq. */
 export function putTelemetry(robotId, samples) {
   const have = state.telemetry.get(robotId) || [];
+  const last = have[have.length - 1];
+  if (samples.length === 1 && last && samples[0].time_utc > last.time_utc) {
+    // the stream's case (every sample of every robot): append, drop what is too old; a new
+    // array so that views holding the old one see the change
+    const next = charted.has(robotId) ? have.concat(samples) : samples;
+    const cutoff = Date.now() - TELEMETRY_KEEP_MS;
+    let drop = Math.max(0, next.length - TELEMETRY_MAX);
+    while (drop < next.length - 1 && Date.parse(next[drop].time_utc) < cutoff) drop++;
+    state.telemetry.set(robotId, drop ? next.slice(drop) : next);
+    heard(robotId);
+    return;
+  }
   const seen = new Set(have.map((s) => s.seq));
   const merged = have.concat(samples.filter((s) => !seen.has(s.seq)));
   merged.sort((a, b) => (a.time_utc < b.time_utc ? -1 : a.time_utc > b.time_utc ? 1 : a.seq - b.seq));
   const cutoff = Date.now() - TELEMETRY_KEEP_MS;
   let start = merged.findIndex((s) => Date.parse(s.time_utc) >= cutoff);
   if (start < 0) start = merged.length;
-  start = Math.max(start, merged.length - TELEMETRY_MAX);
+  start = Math.max(start, merged.length - (charted.has(robotId) ? TELEMETRY_MAX : TELEMETRY_UNWATCHED));
   state.telemetry.set(robotId, merged.slice(start));
+  if (samples.length) heard(robotId);
+  else notify();
+}
+
+function heard(robotId) {
   const robot = state.robots.get(robotId);
-  if (robot && samples.length) state.robots.set(robotId, { ...robot, heard_ms: Date.now() });
+  if (robot) state.robots.set(robotId, { ...robot, heard_ms: Date.now() });
   notify();
 }
 

@@ -66,8 +66,12 @@ export function onCatchUp(fn) {
 /** Keep a robot's telemetry history (REST) loaded across reconnects while a page shows it. */
 export function watchTelemetry(robotId) {
   watchedTelemetry.add(robotId);
+  store.chartTelemetry(robotId, true);
   loadTelemetry(robotId);
-  return () => watchedTelemetry.delete(robotId);
+  return () => {
+    watchedTelemetry.delete(robotId);
+    store.chartTelemetry(robotId, false);
+  };
 }
 
 async function loadTelemetry(robotId) {

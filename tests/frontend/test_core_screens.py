@@ -267,3 +267,26 @@ def test_a_robot_asking_for_help_jumps_to_the_top_until_answered(page, live_flee
     expect(badge).to_have_count(0)
     until(lambda: not before_sim_1(), timeout_s=10, what="the card to go back in line")
     live_fleet.api("admin", "PATCH", f"/robots/{made['id']}", {"disabled": True})
+
+
+def test_an_estop_that_could_not_be_sent_says_so_with_a_retry(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    page.allow_console_error(r"Failed to load resource: net::ERR_")  # the dropped request
+    robot = live_fleet.offline_robot_id  # its e-stop is queued, harmless to the session
+    page.login("agronomist", f"/robots/{robot}")
+    expect(page.get_by_test_id("link-down-notice")).to_be_visible()
+    before = len(live_fleet.rows_of("SELECT id FROM commands WHERE robot_id = ?", robot))
+    dropped = re.compile(rf"/api/v1/robots/{robot}/estop$")
+    page.route(dropped, lambda route: route.abort("connectionreset"))  # the Wi-Fi drops it
+    page.get_by_test_id("estop").click()
+    line = page.locator(".estop-line.not-sent")
+    expect(line).to_contain_text("NOT SENT")
+    expect(line).to_contain_text("physical stop")
+    assert len(live_fleet.rows_of("SELECT id FROM commands WHERE robot_id = ?", robot)) == before
+    page.shot("estop-not-sent")
+    page.unroute(dropped)
+    line.get_by_role("button", name="Retry").click()  # the person's tap, never a silent queue
+    expect(page.get_by_test_id("estop-line")).to_have_attribute("data-state", "sent")
+    after = live_fleet.rows_of(
+        "SELECT name FROM commands WHERE robot_id = ? ORDER BY created_utc", robot
+    )
+    assert len(after) == before + 1 and after[-1]["name"] == "estop"
