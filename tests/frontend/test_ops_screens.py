@@ -323,3 +323,32 @@ def test_each_screen_at_phone_size_has_no_console_errors(phone_page, live_fleet,
         phone_page.shot(f"{name}-{i}")  # as the phone shows it, dock at the bottom
     width = phone_page.evaluate("document.documentElement.scrollWidth")
     assert width <= PHONE["width"], f"{path} is {width} px wide on a {PHONE['width']} px phone"
+
+
+def test_admin_adds_a_user_resets_their_password_and_disables_them(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    name = f"ann-{uuid.uuid4().hex[:6]}"
+    _go(page, "admin", "/admin")
+    page.locator("#nu-name").fill(name)
+    page.locator("#nu-role").select_option("agronomist")
+    page.locator("#nu-pass").fill("meadow-lantern-4471-sorghum")
+    page.locator("[data-testid=add-user]").click()
+    row = page.locator(f"[data-testid=user-row][data-name='{name}']")
+    row.wait_for()
+    row.locator("input[type=password]").fill("furrow-compass-8802-tassel")
+    row.get_by_role("button", name="Reset password").click()
+    until(lambda: "password reset" in row.inner_text(), what="the reset to be confirmed")
+    r = httpx.post(f"{live_fleet.url}/api/v1/auth/token",
+                   data={"username": name, "password": "furrow-compass-8802-tassel"})  # fmt: skip
+    assert r.status_code == 200, r.text  # the new password works
+    disable = row.locator("[data-testid=disable-user] button")
+    disable.click()
+    assert "Tap again" in disable.inner_text()  # a destructive action confirms first
+    (user,) = live_fleet.rows_of("SELECT disabled FROM users WHERE name = ?", name)
+    assert user["disabled"] == 0  # not yet: one tap only arms it
+    disable.click()
+    until(lambda: "disabled" in row.inner_text(), what="the user to show disabled")
+    (user,) = live_fleet.rows_of("SELECT disabled FROM users WHERE name = ?", name)
+    assert user["disabled"] == 1
+    actions = [a["action"] for a in live_fleet.rows_of(
+        "SELECT action FROM audit WHERE target = ? ORDER BY id", f"user:{name}")]  # fmt: skip
+    assert actions == ["user.create", "user.update", "user.update"]
