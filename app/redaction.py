@@ -19,7 +19,7 @@ _PATTERNS = (
     # an Authorization header written out
     re.compile(r"(?i)(authorization[\"']?\s*[:=]\s*[\"']?(?:bearer|basic)?\s*)[^\s\"',}]+"),
     # this server's credentials wherever they appear: tokens, robot keys, stream tickets
-    re.compile(r"()\bcf[trs]_[A-Za-z0-9_%\-]+"),
+    re.compile(r"()\bcf[crst]_[A-Za-z0-9_%\-]+"),
 )
 
 

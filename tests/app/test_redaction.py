@@ -44,6 +44,8 @@ def test_websocket_and_error_log_lines_are_masked() -> None:
     assert TOKEN not in line
     line = _through_filter("uvicorn.error", "ticket cfs_abcdefgh_ij used twice")
     assert "cfs_abcdefgh" not in line
+    line = _through_filter("uvicorn.error", "frame ticket cfc_abcdefgh_ij expired")
+    assert "cfc_abcdefgh" not in line  # a camera frame ticket
 
 
 def test_the_server_installs_the_filter(fleet: Fleet) -> None:

@@ -107,6 +107,7 @@ def test_each_topic_publishes_the_model_its_schema_names(fleet: Fleet, live: Liv
     from app.schemas.stream import StreamMessage
     from app.services.broker import TOPICS
     from cropfollow.messages import PROTOCOL
+    from tests.app.test_camera import show_a_preview
     from tests.fleet import package_bytes
 
     api, robot = f"{live.http}/api/v1", fleet.auth("robot")
@@ -114,7 +115,7 @@ def test_each_topic_publishes_the_model_its_schema_names(fleet: Fleet, live: Liv
     ready = threading.Event()
     url = f"{api}/stream?topics={','.join(TOPICS)}&max_events=40"
     reader = threading.Thread(
-        target=_read_events, args=(url, fleet.auth("viewer"), 13, got, ready), daemon=True
+        target=_read_events, args=(url, fleet.auth("viewer"), 14, got, ready), daemon=True
     )
     reader.start()
     assert ready.wait(10), got
@@ -124,6 +125,7 @@ def test_each_topic_publishes_the_model_its_schema_names(fleet: Fleet, live: Liv
     ) as ws:  # fleet: online, then disconnected
         ws.send(json.dumps({"type": "hello", "protocol": PROTOCOL}))
         assert json.loads(ws.recv())["type"] == "welcome"
+        show_a_preview(ws, api, fleet)  # camera: a watched robot's preview
     admin, agronomist = fleet.auth("admin"), fleet.auth("agronomist")
     field = httpx.post(
         f"{api}/fields",
