@@ -290,3 +290,30 @@ def test_an_estop_that_could_not_be_sent_says_so_with_a_retry(page, live_fleet) 
         "SELECT name FROM commands WHERE robot_id = ? ORDER BY created_utc", robot
     )
     assert len(after) == before + 1 and after[-1]["name"] == "estop"
+
+
+TOUCH_PX = 48  # issue 13: touch targets at least 48 px
+TARGETS = "button, a.btn, .topbar nav a, input:not([type=radio]), select, label.choice"
+
+
+@pytest.mark.parametrize("size", ["page", "phone_page"])
+def test_every_control_is_a_48_px_touch_target(size: str, request, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    page = request.getfixturevalue(size)
+    robot = live_fleet.robot_ids[0]
+    page.login("agronomist", f"/start?robot={robot}")
+    page.locator("#row-select").select_option("4")
+    expect(page.get_by_test_id("robot-choice").first).to_be_visible()
+    for path in (None, f"/robots/{robot}", "/"):
+        if path:
+            page.open(path)
+        expect(page.get_by_test_id("estop")).to_be_visible()
+        page.wait_for_timeout(500)  # let the stream's first events render
+        small = page.locator(TARGETS).evaluate_all(
+            """(els, px) => els
+                .filter(e => e.offsetParent !== null || getComputedStyle(e).position === 'fixed')
+                .map(e => [e.outerHTML.slice(0, 80), e.getBoundingClientRect()])
+                .filter(([, r]) => r.width > 0 && (r.height < px - 0.5 || r.width < px - 0.5))
+                .map(([html, r]) => `${html} ${Math.round(r.width)}x${Math.round(r.height)}`)""",
+            TOUCH_PX,
+        )
+        assert small == [], f"{path or '/start'}: smaller than {TOUCH_PX} px: {small}"
