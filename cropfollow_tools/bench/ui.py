@@ -322,7 +322,7 @@ def bench_ui(
                 try:
                     page = browser.new_context(viewport=VIEWPORT).new_page()
                     page.add_init_script(PROBE_JS)
-                    page.goto(f"{server.http}/login", wait_until="load")
+                    page.goto(f"{server.http}/login", wait_until="domcontentloaded")
                     page.get_by_label("User name").fill(ADMIN)
                     page.get_by_label("Password").fill(ADMIN_PASSWORD)
                     page.get_by_role("button", name="Log in").click()
@@ -368,7 +368,7 @@ def _repeat(
     events: Any,
 ) -> UiRepeat:
     # e-stop taps on the target robot's screen
-    page.goto(f"{http}/robots/{target}", wait_until="load")
+    page.goto(f"{http}/robots/{target}", wait_until="domcontentloaded")
     button = page.locator("[data-testid=estop]")
     button.wait_for(state="visible")
     page.wait_for_function("() => !document.querySelector('[data-testid=estop]').disabled")
@@ -414,7 +414,7 @@ def _repeat(
             not_done += 1
         page.wait_for_timeout(200)  # a person's next tap is not instant either
     # the fleet screen: the watched card's status, and frame times, while the load runs
-    page.goto(f"{http}/", wait_until="load")
+    page.goto(f"{http}/", wait_until="domcontentloaded")
     page.wait_for_function(
         f"() => document.querySelectorAll('[data-testid=robot-card]').length >= {robots}",
         timeout=60_000,
