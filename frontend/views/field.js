@@ -41,7 +41,11 @@ export default function Field({ params }) {
   const [fields, setFields] = useState(/** @type {any[]} */ ([]));
   const [error, setError] = useState("");
   const [loadedMs, setLoadedMs] = useState(/** @type {number | null} */ (null));
-  useStore((s) => s.version); // robots move: redraw on every live change (batched per frame)
+  // redraw when a robot moves or changes run (not on every telemetry sample)
+  useStore((s) =>
+    [...s.robots.values()].map((r) => `${r.id}:${r.run_id}:${r.distance_along_row_m}:${r.mode}`).join("|") +
+    `#${s.runs.size}`,
+  );
   const newest = useStore((s) => s.interventions[0]?.id ?? null);
 
   useEffect(() => {

@@ -214,7 +214,8 @@ function RolloutView({ id }) {
   const [rest, setRest] = useState(/** @type {any} */ (null));
   const [error, setError] = useState("");
   const live = useStore((s) => s.rollouts.get(id));
-  useStore((s) => s.version); // robots' links change the waiting marks
+  // robots' links change the waiting marks
+  useStore((s) => [...s.robots.values()].map((r) => `${r.id}:${r.connected}:${r.link}`).join("|"));
   const load = () =>
     get(`/rollouts/${id}`)
       .then((r) => {

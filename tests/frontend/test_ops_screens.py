@@ -352,3 +352,25 @@ def test_admin_adds_a_user_resets_their_password_and_disables_them(page, live_fl
     actions = [a["action"] for a in live_fleet.rows_of(
         "SELECT action FROM audit WHERE target = ? ORDER BY id", f"user:{name}")]  # fmt: skip
     assert actions == ["user.create", "user.update", "user.update"]
+
+
+def test_an_admin_moves_the_canary_alias_and_sees_its_history(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    key = live_fleet.db_path.parent / "keys" / "signing.key"
+    version = f"6.{uuid.uuid4().int % 1000}.1"
+    up = httpx.post(
+        f"{live_fleet.url}/api/v1/models", content=package_bytes(key, version),
+        headers={"Authorization": f"Bearer {live_fleet.tokens['admin']}",
+                 "Content-Type": "application/octet-stream"},
+    )  # fmt: skip
+    assert up.status_code == 201, up.text
+    _go(page, "admin", "/models")
+    canary = page.locator("[data-testid=alias-canary]")
+    canary.locator("select").select_option(version)
+    canary.get_by_role("button", name="Point canary here").click()
+    until(
+        lambda: canary.locator("[data-testid=alias-version]").inner_text() == version,
+        what="the canary alias to move",
+    )
+    until(lambda: f"→ {version}" in canary.locator(".history").inner_text(), what="its history")
+    (alias,) = live_fleet.rows_of("SELECT version FROM aliases WHERE alias = 'canary'")
+    assert alias["version"] == version
