@@ -8,7 +8,7 @@ DEMO   := out/demo
 MODEL  := models/cropfollow-perception-sim-0.2.cfpkg
 MODEL_KEY := models/cropfollow-dev.pub
 
-.PHONY: test demo bench lint format clean vendor
+.PHONY: test demo up bench lint format clean vendor
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
