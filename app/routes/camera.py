@@ -91,10 +91,6 @@ def _viewer(request: Request, robot_id: int, header: str | None, ticket: str | N
 @router.get(
     "/robots/{robot_id}/camera/{seq}.jpg",
     response_class=Response,
-    # Out of /openapi.json for now: tests/app/test_contracts.py admits JSON, event streams
-    # and octet-stream answers only; listed in docs/server.md. The responses below are what
-    # it documents once that test takes image/jpeg as it takes octet-stream.
-    include_in_schema=False,
     responses={
         200: {
             "description": "The frame (immutable: a URL names one picture forever)",

@@ -45,7 +45,7 @@ def test_every_answer_documents_its_fields(fleet: Fleet) -> None:
     spec = fleet.client.get("/openapi.json").json()
     bare = []
     for where, media, schema in _answers(spec):
-        if media == "application/octet-stream":
+        if media in ("application/octet-stream", "image/jpeg"):  # packages; camera frames
             assert schema == {"type": "string", "format": "binary"}, where
             continue
         if where.endswith(" 204") and media == "(none)":
