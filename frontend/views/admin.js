@@ -3,7 +3,7 @@
 // with a copy button —, disable, new key) and the audit log with filters. Others see the
 // controls disabled with the reason; the server refuses them anyway.
 
-import { can, get, getAll, patch, post } from "../lib/api.js";
+import { can, get, getAll, patch, post, session } from "../lib/api.js";
 import { html, useEffect, useRef, useState } from "../lib/preact.js";
 import { onCatchUp } from "../lib/stream.js";
 import { ConfirmButton } from "../components/confirm-button.js";
@@ -49,6 +49,9 @@ function UserRow({ u, onChanged }) {
   const [password, setPassword] = useState("");
   const [msg, setMsg] = useState(/** @type {{ok: boolean, text: string} | null} */ (null));
   const reason = roleReason("admin", "manage users");
+  // the server refuses it too: an admin cannot disable or demote themself
+  const self = session()?.name?.toLowerCase() === u.name.toLowerCase();
+  const selfReason = self ? "you cannot disable or demote yourself; ask another admin" : "";
   const change = (body, done) =>
     patch(`/users/${u.id}`, body)
       .then(() => {
@@ -59,7 +62,8 @@ function UserRow({ u, onChanged }) {
   return html`<tr data-testid="user-row" data-name=${u.name}>
     <td><strong>${u.name}</strong>${u.disabled && html` <span class="state offline">disabled</span>`}</td>
     <td>
-      <select aria-label=${`role of ${u.name}`} value=${u.role} disabled=${!!reason} title=${reason}
+      <select aria-label=${`role of ${u.name}`} value=${u.role} disabled=${!!(reason || selfReason)}
+        title=${reason || selfReason}
         onChange=${(e) => change({ role: e.currentTarget.value }, `role is now ${e.currentTarget.value}`)}>
         ${ROLES.map((r) => html`<option value=${r}>${r}</option>`)}
       </select>
@@ -68,9 +72,11 @@ function UserRow({ u, onChanged }) {
       ${u.disabled
         ? html`<${GatedButton} role="admin" what="manage users"
             onClick=${() => change({ disabled: false }, "enabled")}>Enable</${GatedButton}>`
-        : html`<span data-testid="disable-user"><${ConfirmButton} disabled=${!!reason} reason=${reason}
+        : html`<span data-testid="disable-user" class="gated"><${ConfirmButton}
+            disabled=${!!(reason || selfReason)} reason=${reason || selfReason}
             confirmText=${`Tap again to disable ${u.name}`}
-            onConfirm=${() => change({ disabled: true }, "disabled: their sessions are ended")}>Disable</${ConfirmButton}></span>`}
+            onConfirm=${() => change({ disabled: true }, "disabled: their sessions are ended")}>Disable</${ConfirmButton}>
+            ${selfReason && html`<small class="reason">${selfReason}</small>`}</span>`}
     </td>
     <td>
       <div class="buttons">

@@ -246,8 +246,12 @@ function RolloutView({ id }) {
       <h3>Rollout ${r.id}: ${r.version}</h3>
       <span class=${`state rollout-${r.state}`} data-testid="rollout-state">${r.state.replace("_", " ")}</span>
     </div>
-    <p class="muted">stage ${r.stage + 1} of ${r.stages} · tolerates ${r.max_failures} failures ·
-      ${r.detail ? `${r.detail} · ` : ""}by ${r.created_by} ${when(r.created_utc)}</p>
+    <p class="muted">${[
+      `stage ${r.stage + 1} of ${r.stages}`,
+      `tolerates ${r.max_failures} failures`,
+      r.detail,
+      `by ${r.created_by} ${when(r.created_utc)}`,
+    ].filter(Boolean).join(" · ")}</p>
     ${error && html`<p class="notice error" data-testid="rollout-action-error">${error}</p>`}
     <div class="buttons">
       <${GatedButton} role="admin" what="control rollouts" testid="rollout-pause"
@@ -287,7 +291,8 @@ export default function Models({ query }) {
   const [rollouts, setRollouts] = useState(/** @type {any[]} */ ([]));
   const [error, setError] = useState("");
   const [reloads, setReloads] = useState(0);
-  const streamed = useStore((s) => s.rollouts.size);
+  const streamed = useStore((s) => s.rollouts.size); // a new rollout: reload the list
+  useStore((s) => [...s.rollouts.values()].map((r) => `${r.id}:${r.state}`).join("|")); // chips
   const selected = query.rollout ? Number(query.rollout) : rollouts[0]?.id ?? null;
   const reload = () => setReloads((n) => n + 1);
   useEffect(() => {
