@@ -30,6 +30,8 @@ EXPECTED = {
     ("post", "/api/v1/robots/{robot_id}/estop"): "agronomist",
     ("post", "/api/v1/robots/{robot_id}/runs"): "agronomist",
     ("post", "/api/v1/robots/{robot_id}/batch"): "robot",
+    ("post", "/api/v1/robots/{robot_id}/camera/watch"): "viewer",
+    ("get", "/api/v1/robots/{robot_id}/camera/{seq}.jpg"): "viewer",
     ("get", "/api/v1/commands"): "viewer",
     ("get", "/api/v1/commands/{command_id}"): "viewer",
     ("get", "/api/v1/events"): "viewer",
