@@ -47,6 +47,7 @@ from robot_agent.link import LinkClient, Outbox
 ESTOP_TARGET_MS = 250.0  # issue 13: tap → the sim robot's handler, p99, under the ingest load
 STATUS_EVERY_S = 1.0  # each robot's status, as the agent sends it while idle
 WATCHED_STATUS_EVERY_S = 0.5  # the watched robot's battery changes this often
+NAV_TIMEOUT_MS = 90_000  # a page load on a saturated server; beyond it the run fails
 TAP_TIMEOUT_S = 15.0  # a tap whose command has not reached the robot by then counts as lost
 ADMIN, ADMIN_PASSWORD = "bench-admin", "bench-password-1"
 CHROMIUM = Path("/usr/bin/chromium")
@@ -368,7 +369,7 @@ def _repeat(
     events: Any,
 ) -> UiRepeat:
     # e-stop taps on the target robot's screen
-    page.goto(f"{http}/robots/{target}", wait_until="domcontentloaded")
+    page.goto(f"{http}/robots/{target}", wait_until="domcontentloaded", timeout=NAV_TIMEOUT_MS)
     button = page.locator("[data-testid=estop]")
     button.wait_for(state="visible")
     page.wait_for_function("() => !document.querySelector('[data-testid=estop]').disabled")
@@ -414,7 +415,7 @@ def _repeat(
             not_done += 1
         page.wait_for_timeout(200)  # a person's next tap is not instant either
     # the fleet screen: the watched card's status, and frame times, while the load runs
-    page.goto(f"{http}/", wait_until="domcontentloaded")
+    page.goto(f"{http}/", wait_until="domcontentloaded", timeout=NAV_TIMEOUT_MS)
     page.wait_for_function(
         f"() => document.querySelectorAll('[data-testid=robot-card]').length >= {robots}",
         timeout=60_000,
