@@ -16,9 +16,10 @@ export function roleReason(role, what = "do this") {
  * A button that needs `role`: disabled with the reason otherwise (also shown as text, since
  * a tablet has no hover for a title).
  * @param {{role: Role, what: string, onClick: () => unknown, children: any, class?: string,
- *   disabled?: boolean, busy?: boolean, testid?: string}} props
+ *   disabled?: boolean, busy?: boolean, testid?: string, quiet?: boolean}} props
+ *   quiet: the reason only as the title, for a group of buttons that says it once
  */
-export function GatedButton({ role, what, onClick, children, disabled, busy, testid, ...rest }) {
+export function GatedButton({ role, what, onClick, children, disabled, busy, testid, quiet, ...rest }) {
   const reason = roleReason(role, what);
   return html`<span class="gated">
     <button
@@ -32,6 +33,6 @@ export function GatedButton({ role, what, onClick, children, disabled, busy, tes
     >
       ${children}
     </button>
-    ${reason && html`<small class="reason" data-testid="reason">${reason}</small>`}
+    ${reason && !quiet && html`<small class="reason" data-testid="reason">${reason}</small>`}
   </span>`;
 }

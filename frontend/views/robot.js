@@ -5,13 +5,13 @@
 // a reason, reset after an e-stop. The shell's dock is this robot's e-stop.
 // Topics: fleet, telemetry:<id>, camera, runs, interventions, commands.
 
-import { ApiError, get, getAll, post } from "../lib/api.js";
+import { ApiError, can, get, getAll, post } from "../lib/api.js";
 import { html, useEffect, useMemo, useState } from "../lib/preact.js";
 import { currentRun, putCommand, putIntervention, putRun, robotState, useStore } from "../lib/store.js";
 import { loadFleet, onCatchUp, watchTelemetry } from "../lib/stream.js";
 import { Age } from "../components/age.js";
 import { CommandLines, useCommands } from "../components/command.js";
-import { GatedButton } from "../components/gated.js";
+import { GatedButton, roleReason } from "../components/gated.js";
 import { Link } from "../components/nav.js";
 import { TimeChart } from "../components/time-chart.js";
 
@@ -242,17 +242,22 @@ function Controls({ robot }) {
     <h2>Control</h2>
     <label for="command-reason">Reason (kept in the audit log)</label>
     <input id="command-reason" value=${reason} maxlength="2000" placeholder="e.g. a fallen stalk across the row"
+      disabled=${!can("agronomist")}
       onInput=${(e) => setReason(e.currentTarget.value)} />
     <div class="buttons" style=${{ marginTop: "0.6rem" }}>
-      <${GatedButton} role="agronomist" what="pause robots" testid="pause"
+      <${GatedButton} quiet role="agronomist" what="pause robots" testid="pause"
         disabled=${!onRun || word === "paused"} onClick=${() => cmd("Pause", "pause")}>Pause</${GatedButton}>
-      <${GatedButton} role="agronomist" what="resume robots" testid="resume"
+      <${GatedButton} quiet role="agronomist" what="resume robots" testid="resume"
         disabled=${word !== "paused"} onClick=${() => cmd("Resume", "resume")}>Resume</${GatedButton}>
-      <${GatedButton} role="agronomist" what="stop runs" testid="stop" class="danger"
+      <${GatedButton} quiet role="agronomist" what="stop runs" testid="stop" class="danger"
         disabled=${!onRun} onClick=${() => cmd("Stop the run", "stop")}>Stop the run</${GatedButton}>
-      <${GatedButton} role="agronomist" what="reset an e-stop" testid="reset-estop"
+      <${GatedButton} quiet role="agronomist" what="reset an e-stop" testid="reset-estop"
         disabled=${!robot.estop} onClick=${() => cmd("Reset e-stop", "reset_estop")}>Reset e-stop</${GatedButton}>
     </div>
+    ${!can("agronomist") &&
+    html`<p class="reason" data-testid="controls-reason">
+      ${roleReason("agronomist", "pause, resume and stop runs and reset an e-stop")}
+    </p>`}
     ${robot.estop && html`<p class="notice error" data-testid="estopped">E-stopped. Check the robot and the row before resetting.</p>`}
     <${CommandLines} sent=${sent} send=${send} />
   </section>`;

@@ -180,7 +180,10 @@ def test_a_viewer_sees_the_controls_disabled_with_the_reason(page, live_fleet) -
     )
     for control in ("pause", "stop", "reset-estop"):
         expect(page.get_by_test_id(control)).to_be_disabled()
-    expect(page.get_by_test_id("controls")).to_contain_text("agronomists and admins can stop runs")
+    expect(page.get_by_test_id("controls-reason")).to_have_text(
+        "agronomists and admins can pause, resume and stop runs and reset an e-stop"
+    )
+    assert "agronomists and admins" in (page.get_by_test_id("stop").get_attribute("title") or "")
     page.shot("robot-viewer")
     page.open(f"/start?robot={robot}")
     page.locator("#row-select").select_option("1")
