@@ -117,7 +117,7 @@ function RobotCard({ robot, help, rowLength }) {
       </dd>
       <dt>Link</dt>
       <dd>
-        ${robot.connected ? "online" : robot.link === "offline" ? "offline" : "link down"} ·
+        ${robot.connected ? "online" : robot.link === "offline" ? "offline" : "link down"}${" · "}
         <${Age} ms=${robot.heard_ms} prefix="last heard " always never="never heard" />
       </dd>
     </dl>

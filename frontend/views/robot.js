@@ -321,7 +321,7 @@ export default function Robot({ params }) {
     <div class="fleet-head">
       <h1>${robot.name} <span class=${"state " + word} data-testid="robot-state">${word}</span></h1>
       <span>
-        ${robot.connected ? "online" : html`<strong class="bad">link down</strong>`} ·
+        ${robot.connected ? "online" : html`<strong class="bad">link down</strong>`}${" · "}
         <${Age} ms=${robot.heard_ms} prefix="last heard " always never="never heard" /> ·
         battery ${fmt(robot.battery_pct, 0, " %")} · model ${robot.model_version ?? "—"}${robot.target_model_version &&
         robot.target_model_version !== robot.model_version
