@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 from playwright import sync_api as playwright_sync
@@ -75,8 +76,6 @@ class LiveFleet:
     def api(self, role: str, method: str, path: str, body: dict[str, Any] | None = None) -> Any:
         """``METHOD /api/v1PATH`` as ROLE; the JSON answer (None for 204). An error status
         raises ``ApiError`` with its status and body, so a test can assert refusals."""
-        import httpx
-
         r = httpx.request(
             method,
             f"{self.url}/api/v1{path}",

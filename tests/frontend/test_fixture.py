@@ -7,6 +7,8 @@ from urllib.parse import urlsplit
 
 import pytest
 
+from tests.waiting import until
+
 pytestmark = pytest.mark.browser
 
 
@@ -52,3 +54,14 @@ def test_the_database_helper_reads_the_servers_rows(live_fleet) -> None:  # type
     assert names >= {"admin", "agronomist", "viewer"}
     with live_fleet.db() as conn, pytest.raises(sqlite3.OperationalError, match="readonly"):
         conn.execute("DELETE FROM users")
+
+
+def test_make_idle_stops_a_run_and_leaves_the_robot_idle(live_fleet) -> None:  # type: ignore[no-untyped-def]
+    robot = live_fleet.robot_ids[1]
+    live_fleet.make_idle(robot)
+    run = live_fleet.start_run(robot, "3", speed_mps=0.3)
+    until(lambda: live_fleet.robot(robot)["mode"] == "running", what="the run to start")
+    now = live_fleet.make_idle(robot)
+    assert now["mode"] == "idle" and now["run_id"] is None
+    (stored,) = live_fleet.rows_of("SELECT end_reason FROM runs WHERE id = ?", run["id"])
+    assert stored["end_reason"] == "stopped"
