@@ -276,6 +276,9 @@ class _HostServer(LocalServer):
         return super()._spawn([*args, "--host", self.host])
 
 
+SERVE_OBSTACLE_AT_M = 6.0  # along the first robot's first row
+
+
 @dataclass(frozen=True)
 class ServeOptions:
     robots: int = SERVE_ROBOTS
@@ -356,6 +359,9 @@ class ServedFleet:
                 row_length_m=o.row_length_m,
                 battery_pct=100.0 - 9.0 * i,  # a little different on each card
                 ask_for_help=o.ask_for_help,
+                # the first robot's first row: a scripted fallen stalk, so a help request
+                # comes within seconds (real ones come about once in 2 km with the error model)
+                obstacle_first_run_at_m=SERVE_OBSTACLE_AT_M if i == 0 and o.ask_for_help else None,
             )
             t = threading.Thread(
                 target=serve, args=(spec, self.stop, lambda m: None), name=name, daemon=True

@@ -39,7 +39,7 @@ TABLET = {"width": 1280, "height": 800}
 PHONE = {"width": 390, "height": 844}
 MOVING_M = 3.0  # a run this far along: the robots are visibly driving
 WAIT_S = 60.0  # for the robots to get going, a camera frame, a screen's content
-HELP_WAIT_S = 240.0  # a sim robot asks for help at an intervention: a few rows' worth
+HELP_WAIT_S = 90.0  # the first robot asks at its first row's scripted obstacle (fleet_demo)
 
 
 @dataclass

@@ -205,8 +205,18 @@ def _scenario_for(spec: LoopSpec, row: int) -> Scenario:
     return replace(sc, camera=cam, robot=robot, seed=sc.seed * 1_000_003 + spec.seed * 1009 + row)
 
 
+# A scripted obstacle (the demo's): what the robot tells the person at it.
+OBSTACLE_HELP_REASON = (
+    "a fallen stalk lies across the row at {s:.1f} m and the robot cannot pass it: lift it "
+    "clear, then resume"
+)
+
+
 def run_loop(
-    spec: LoopSpec, fleet: FleetReporter | None = None, ask_for_help: bool = False
+    spec: LoopSpec,
+    fleet: FleetReporter | None = None,
+    ask_for_help: bool = False,
+    obstacle_at_m: float | None = None,
 ) -> LoopResult:
     """Drive the agent in the simulated field until ``spec.distance_m`` is covered.
 
@@ -214,9 +224,14 @@ def run_loop(
     interventions) and obeys its commands: a pause holds the simulation still, a stop or an
     e-stop ends the run early (``LoopResult.end_reason``). With ``ask_for_help`` too, each
     intervention is a help request the run waits on (see the module's notes); each entry of
-    ``LoopResult.interventions`` then has the person's ``answer`` (None: none came)."""
+    ``LoopResult.interventions`` then has the person's ``answer`` (None: none came).
+    ``obstacle_at_m`` puts a scripted obstacle (a fallen stalk) across the run's path at that
+    distance: the robot stops there and asks for help, so a demo shows the help flow without
+    waiting for a real intervention (with the simulator's error model, one in kilometres)."""
     if ask_for_help and fleet is None:
         raise ValueError("ask_for_help needs a fleet to ask: give run_loop a FleetReporter")
+    if obstacle_at_m is not None and not (ask_for_help and obstacle_at_m >= 0):
+        raise ValueError("obstacle_at_m needs ask_for_help (and a distance ≥ 0 m)")
     wall0 = time.perf_counter()
     end_reason = ""
     perception_model = None
@@ -322,6 +337,18 @@ def run_loop(
                         break
                     if fleet.preview_wanted(now_s):
                         fleet.offer_frame(still(), now_s)
+                    if obstacle_at_m is not None and s_m >= obstacle_at_m:
+                        obstacle_at_m = None  # once: the person lifts it clear
+                        interventions.append(
+                            {"s_m": s_m, "cause": "other", "row": row, "t_s": now_s}
+                        )
+                        end_reason, interventions[-1]["answer"] = _ask_and_wait(
+                            fleet, agent, now_s, s_m, "other",
+                            OBSTACLE_HELP_REASON.format(s=s_m), still,
+                        )  # fmt: skip
+                        if end_reason:
+                            break
+                        agent.reset_safety("intervention: obstacle lifted clear")
                 if len(world.interventions) > seen:
                     for iv in world.interventions[seen:]:
                         record: dict[str, Any] = {

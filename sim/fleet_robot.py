@@ -40,6 +40,9 @@ class SimRobotSpec:
     # an intervention asks the fleet for help and waits for a person's answer (resume, skip
     # the row, stop) instead of the simulated person resetting the robot at once
     ask_for_help: bool = False
+    # with ask_for_help: the first run meets a scripted obstacle here and asks for help (a
+    # demo of the help flow; sim.closed_loop.run_loop's obstacle_at_m)
+    obstacle_first_run_at_m: float | None = None
 
 
 def model_version(spec: SimRobotSpec) -> str:
@@ -66,7 +69,11 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
         stop=stop,  # a refused key ends the serving
     )
 
+    runs_driven = 0
+
     def drive(order: RunOrder) -> RunOutcome:
+        nonlocal runs_driven
+        runs_driven += 1
         a = order.args
         seed = int.from_bytes(hashlib.sha256(a.run_id.encode()).digest()[:4], "big")
         result = run_loop(
@@ -81,6 +88,7 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
             ),
             fleet=link.reporter,
             ask_for_help=spec.ask_for_help,
+            obstacle_at_m=spec.obstacle_first_run_at_m if runs_driven == 1 else None,
         )
         log(f"run {a.run_id}: {len(result.interventions)} intervention(s)")
         return RunOutcome(result.distance_m, result.end_reason)

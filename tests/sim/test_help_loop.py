@@ -267,3 +267,34 @@ def test_sim_robot_takes_ask_for_help(
     assert main([*argv, "--outbox", str(tmp_path / "o.db"), *flag]) == 0
     (spec,) = specs
     assert spec.ask_for_help is asks
+
+
+def test_a_scripted_obstacle_asks_once_and_a_resume_goes_on(tmp_path: Path) -> None:
+    """The demo's fallen stalk: the robot stops at it and asks; resumed, it drives the rest
+    of the run and never asks about it again."""
+    outbox = Outbox(tmp_path / "outbox.db")
+    fleet = FleetReporter(outbox, "m1", "test")
+    _started(fleet)
+    asked: list[HelpRequestBody] = []
+
+    def person() -> bool:
+        reqs = [e.body for e in outbox.pending() if isinstance(e.body, HelpRequestBody)]
+        if not reqs or not fleet.waiting_for_help():
+            return False
+        asked.extend(reqs)
+        args = {"help_id": reqs[0].help_id, "answer": "resume", "note": "lifted it"}
+        cmd = Command(id="a1", name="answer_help", args=args, issued_utc=datetime.now(UTC))
+        return fleet.handle(cmd).state == "done"
+
+    answering = threading.Thread(target=lambda: until(person, timeout_s=RUN_S), daemon=True)
+    answering.start()
+    spec = LoopSpec(load_scenario("late-straight"), system="oracle", distance_m=2.0)
+    result = run_loop(spec, fleet=fleet, ask_for_help=True, obstacle_at_m=0.5)
+    answering.join(RUN_S)
+    (req,) = asked
+    assert req.cause == "other" and req.distance_along_row_m == pytest.approx(0.5, abs=0.05)
+    assert req.reason.startswith("a fallen stalk lies across the row at 0.5 m")
+    assert result.end_reason == "completed" and result.distance_m >= 2.0
+    assert [iv["answer"] for iv in result.interventions] == ["resume"]
+    with pytest.raises(ValueError, match="obstacle_at_m needs ask_for_help"):
+        run_loop(spec, fleet=fleet, obstacle_at_m=0.5)
