@@ -10,12 +10,19 @@ Topics: ``fleet`` (robot status), ``telemetry:<robot id>``, ``interventions``, `
 topic's payload is a pydantic model, the one ``app.schemas.stream`` names for it; one that is
 costly to build at ingest rates (telemetry) may be given as a function, called only when a
 subscriber wants the topic.
+
+A subscription to all robots' ``telemetry`` gets each robot's samples at most every
+``ALL_TELEMETRY_PERIOD_S``, the latest winning (a tablet's fleet view shows a speed, not a
+20 Hz trace: at 6,000 samples/s a tab parsing every one fell seconds behind and its e-stop
+taps with it, `cropfollow bench ui`). ``telemetry:<robot id>`` still gets every sample.
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -24,6 +31,7 @@ from pydantic import BaseModel
 from app.schemas.stream import TOPIC_MESSAGES
 
 QUEUE_DEPTH = 1000  # updates a subscriber may fall behind before it loses the oldest
+ALL_TELEMETRY_PERIOD_S = 0.5  # all robots' telemetry: each robot's latest, at most 2 Hz
 TOPICS = tuple(TOPIC_MESSAGES)
 
 
@@ -40,9 +48,18 @@ class Subscription:
         default_factory=lambda: asyncio.Queue(QUEUE_DEPTH)
     )
     lagged: int = 0
+    conflate_s: float = ALL_TELEMETRY_PERIOD_S
+    # Conflation of all-robots telemetry, under the broker's lock: when each robot's next
+    # sample may go, and the latest one held until then (None: none held, no flush due).
+    _next_s: dict[str, float] = field(default_factory=dict)
+    _held: dict[str, BaseModel | Callable[[], BaseModel]] = field(default_factory=dict)
 
     def wants(self, topic: str) -> bool:
         return topic in self.topics or topic.partition(":")[0] in self.topics
+
+    def conflated(self, topic: str) -> bool:
+        """True for a robot's telemetry this subscription takes only as part of all robots'."""
+        return topic.startswith("telemetry:") and topic not in self.topics and self.conflate_s > 0
 
     def offer(self, item: tuple[str, BaseModel]) -> None:
         if self.queue.full():
@@ -68,14 +85,46 @@ class Broker:
                 self._subs.remove(sub)
 
     def publish(self, topic: str, event: BaseModel | Callable[[], BaseModel]) -> None:
+        now = time.monotonic()
+        if not isinstance(event, BaseModel):
+            event = functools.cache(event)  # built at most once, whoever takes it
         with self._lock:
-            targets = [s for s in self._subs if s.wants(topic)]
+            targets = []
+            for sub in self._subs:
+                if not sub.wants(topic):
+                    continue
+                if sub.conflated(topic):
+                    if sub._next_s.get(topic, 0.0) > now:  # too soon: hold the latest
+                        first = topic not in sub._held
+                        sub._held[topic] = event
+                        if first:
+                            self._flush_later(sub, topic, sub._next_s[topic] - now)
+                        continue
+                    sub._next_s[topic] = now + sub.conflate_s
+                targets.append(sub)
         if not targets:
             return
         if not isinstance(event, BaseModel):
             event = event()
         for sub in targets:
-            try:
-                sub.loop.call_soon_threadsafe(sub.offer, (topic, event))
-            except RuntimeError:  # the subscriber's loop has closed
-                self.unsubscribe(sub)
+            self._deliver(sub, topic, event)
+
+    def _deliver(self, sub: Subscription, topic: str, event: BaseModel) -> None:
+        try:
+            sub.loop.call_soon_threadsafe(sub.offer, (topic, event))
+        except RuntimeError:  # the subscriber's loop has closed
+            self.unsubscribe(sub)
+
+    def _flush_later(self, sub: Subscription, topic: str, delay_s: float) -> None:
+        def flush() -> None:  # on the subscriber's loop
+            with self._lock:
+                event = sub._held.pop(topic, None)
+                if event is not None:
+                    sub._next_s[topic] = time.monotonic() + sub.conflate_s
+            if event is not None:
+                sub.offer((topic, event if isinstance(event, BaseModel) else event()))
+
+        try:
+            sub.loop.call_soon_threadsafe(sub.loop.call_later, delay_s, flush)
+        except RuntimeError:
+            self.unsubscribe(sub)
