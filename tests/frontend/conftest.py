@@ -21,7 +21,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit
+from urllib.parse import quote, urlsplit
 
 import httpx
 import pytest
@@ -250,7 +250,7 @@ class AppPage:
         """Log in as ROLE's account through the app's login form (the fields labelled "User
         name" and "Password", the "Log in" button), then wait to leave /login."""
         account = self.fleet.accounts[role]
-        self.open(f"/login?next={next_path}")
+        self.open(f"/login?next={quote(next_path, safe='/')}")  # its own query kept whole
         self.pw.get_by_label("User name").fill(account.name)
         self.pw.get_by_label("Password").fill(account.password)
         self.pw.get_by_role("button", name="Log in").click()
