@@ -336,8 +336,8 @@ class LinkError(_Wire):
     message: str
 
 
-# A preview: ~320x240 at JPEG quality ~60 is 8–20 KB; room for a busy frame, and small beside
-# a batch so it never holds the link long.
+# A preview's bound: room for a busy 320x240 frame (sensor noise compresses badly), and small
+# beside a batch (MAX_BATCH_BYTES) so it never holds the link long.
 PREVIEW_MAX_JPEG_BYTES = 96 * 1024
 PREVIEW_MAX_HZ = 2.0  # the most a lease asks for: a picture for a person, not a video
 PREVIEW_LEASE_MAX_S = 30.0

@@ -1,4 +1,4 @@
-"""Camera previews for a person watching the robot on a tablet (issue 13).
+"""Camera previews for a person watching the robot on a tablet (docs/robot.md, "Camera previews").
 
 The server grants a lease (``PreviewLease``: seconds from now, at most ``max_hz``) while a
 tablet watches; ``PreviewFeed`` keeps it and, when a frame is due, turns the camera frame into
@@ -24,7 +24,8 @@ import numpy as np
 
 from cropfollow.messages import PREVIEW_MAX_HZ, PREVIEW_MAX_JPEG_BYTES
 
-# Issue 13: "a ~320x240 JPEG (quality ~60)": ~10–30 KB of a field; enough to see the rows.
+# The simulator's frame size (DESIGN.md's renderer target is at 320x240); quality 60 keeps the
+# rows and stalks readable to a person at a fraction of the bytes of a lossless frame.
 PREVIEW_WIDTH, PREVIEW_HEIGHT = 320, 240
 JPEG_QUALITY = 60
 # A frame too busy for the limit at JPEG_QUALITY (sensor noise) is tried once at this.

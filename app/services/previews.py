@@ -1,4 +1,4 @@
-"""Camera previews (issue 13): which tablets watch which robots, the robots' latest frames, and
+"""Camera previews (docs/server.md, "Camera previews"): which tablets watch which robots, the robots' latest frames, and
 the frame tickets an ``<img src>`` loads them with. In memory only (``app.state.previews``):
 a preview is a picture for a person, not a record, so a restart forgets them all.
 
@@ -45,13 +45,14 @@ from cropfollow.messages import (
 # three renewals per watch, so one lost request over farm Wi-Fi does not stop the picture.
 WATCH_S = 15.0
 RENEW_S = 5.0
-# What a lease asks of the robot: issue 13 asks for 1–2 Hz; 1 Hz is ~15 KB/s a watched robot.
+# What a lease asks of the robot: a picture for a person, at the low end of what a lease may
+# ask (cropfollow.messages.PREVIEW_MAX_HZ).
 LEASE_HZ = 1.0
 # Frames kept per robot: the one the stream announced may be replaced before the tablet
 # loads it (a slow tablet, 2 Hz); the last few keep such a load from being a 404.
 KEPT_FRAMES = 4
 # A preview that arrives this soon after its lease ended is taken: it was in flight when the
-# lease lapsed (a frame of ~100 KB over slow Wi-Fi takes about a second).
+# lease lapsed (a frame near PREVIEW_MAX_JPEG_BYTES over slow Wi-Fi is not sent at once).
 LEASE_GRACE_S = 2.0
 # A renewal goes down the link only when it moves the lease's end by at least this: tablets
 # renewing at once send one lease, not one each.

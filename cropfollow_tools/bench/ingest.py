@@ -340,7 +340,8 @@ class IngestBench:
         return {name: asdict(run) for name, run in self.runs.items()}
 
 
-ESTOP_TARGET_MS = 200.0  # issue 12: e-stop POST → robot handler p99 under a login flood
+# DESIGN.md, performance targets: e-stop tablet → robot p99 under ingest load and a login flood
+ESTOP_TARGET_MS = 200.0
 
 
 @dataclass(frozen=True)

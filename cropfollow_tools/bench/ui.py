@@ -18,7 +18,8 @@ Measured, each repeat:
   intervals between ``requestAnimationFrame`` callbacks (16.7 ms at 60 Hz).
 
 Reported: p50 / p95 / p99 of each per repeat, and the median, min and max over repeats.
-Target (issue 13): tap → handler ≤ 250 ms p99 under the ingest load of 20 robots.
+Target (docs/app.md, "Tests and benchmark"): tap → handler ≤ 250 ms p99 under the ingest
+load of 20 robots; DESIGN.md's 200 ms is for the POST alone, without a browser in the path.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from cropfollow_tools.bench.ingest import TICK_S
 from cropfollow_tools.local_server import START_TIMEOUT_S, LocalServer, request_json
 from robot_agent.link import LinkClient, Outbox
 
-ESTOP_TARGET_MS = 250.0  # issue 13: tap → the sim robot's handler, p99, under the ingest load
+ESTOP_TARGET_MS = 250.0  # docs/app.md: tap → the sim robot's handler, p99, under ingest load
 STATUS_EVERY_S = 1.0  # each robot's status, as the agent sends it while idle
 WATCHED_STATUS_EVERY_S = 0.5  # the watched robot's battery changes this often
 NAV_TIMEOUT_MS = 90_000  # a page load on a saturated server; beyond it the run fails

@@ -2,7 +2,7 @@
 // "12 s ago": how old a live value is, re-rendered every second.
 import { html, useEffect, useState } from "../lib/preact.js";
 
-const FRESH_S = 3; // younger than this a live value shows no age (issue 13: "a few seconds")
+const FRESH_S = 3; // younger than this a live value shows no age (status comes at 1 Hz: older than a few of them is worth saying)
 const STALE_S = 10; // older than this it is marked (app/config.py stale_after_s: 10 s)
 
 /** @param {number} s seconds */

@@ -1,6 +1,6 @@
 // @ts-check
 // Role-aware controls: a control the person may not use is shown disabled, with the
-// reason, never hidden (issue 13). The server refuses it anyway; this only says so first.
+// reason, never hidden (docs/app.md, Roles). The server refuses it anyway; this only says so first.
 import { can } from "../lib/api.js";
 import { html } from "../lib/preact.js";
 

@@ -275,7 +275,7 @@ export function setStream(s) {
   notify();
 }
 
-/** The robot's state as the fleet screen names it (issue 13's list). */
+/** The robot's state as the fleet screen names it (docs/app.md, Screens). */
 export function robotState(r) {
   if (!r) return "offline";
   if (r.link === "offline" && !r.connected) return "offline";

@@ -13,7 +13,7 @@ import { formatAge, useTick } from "../components/age.js";
 import { GatedButton } from "../components/gated.js";
 import { Link } from "../components/nav.js";
 
-// cropfollow/messages.py HelpAnswer → what the person taps (issue 13's wording)
+// cropfollow/messages.py HelpAnswer → what the person taps (docs/app.md, Screens)
 export const ANSWER_TEXT = {
   resume: "Moved it back into the lane: resume",
   skip_row: "Skip the rest of the row",

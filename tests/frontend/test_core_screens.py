@@ -295,7 +295,7 @@ def test_an_estop_that_could_not_be_sent_says_so_with_a_retry(page, live_fleet) 
     assert len(after) == before + 1 and after[-1]["name"] == "estop"
 
 
-TOUCH_PX = 48  # issue 13: touch targets at least 48 px
+TOUCH_PX = 48  # Material Design accessibility guidelines: touch targets at least 48x48 dp
 TARGETS = "button, a.btn, .topbar nav a, input:not([type=radio]), select, label.choice"
 
 
