@@ -86,8 +86,7 @@ class Broker:
 
     def publish(self, topic: str, event: BaseModel | Callable[[], BaseModel]) -> None:
         now = time.monotonic()
-        if not isinstance(event, BaseModel):
-            event = functools.cache(event)  # built at most once, whoever takes it
+        lazy = not isinstance(event, BaseModel)
         with self._lock:
             targets = []
             for sub in self._subs:
@@ -95,6 +94,8 @@ class Broker:
                     continue
                 if sub.conflated(topic):
                     if sub._next_s.get(topic, 0.0) > now:  # too soon: hold the latest
+                        if lazy:  # held: built once, now or at the flush, whoever takes it
+                            event, lazy = functools.cache(event), False
                         first = topic not in sub._held
                         sub._held[topic] = event
                         if first:
