@@ -61,9 +61,8 @@ class FakeRobot:
 
 
 def _go(page, role: str, path: str) -> None:  # type: ignore[no-untyped-def]
-    """Log in as ROLE and open PATH (a fresh load: the fixture's ?next= keeps one query key)."""
-    page.login(role, "/")
-    page.open(path)
+    """Log in as ROLE and land on PATH (its query kept: login URL-encodes ?next=)."""
+    page.login(role, path)
 
 
 def _field(fleet: LiveFleet, rows: int = 4, length_m: float = 80.0) -> dict[str, Any]:
@@ -208,6 +207,18 @@ def test_a_field_schematic_shows_rows_done_and_interventions(page, live_fleet) -
     page.shot("field-tablet")
 
 
+def _upload(fleet: LiveFleet, version: str) -> str:
+    """A package of ``version`` signed with the fleet's key, uploaded as the admin."""
+    key = fleet.db_path.parent / "keys" / "signing.key"
+    up = httpx.post(
+        f"{fleet.url}/api/v1/models", content=package_bytes(key, version),
+        headers={"Authorization": f"Bearer {fleet.tokens['admin']}",
+                 "Content-Type": "application/octet-stream"},
+    )  # fmt: skip
+    assert up.status_code == 201, up.text
+    return version
+
+
 def _tampered(package: bytes) -> bytes:
     out = io.BytesIO()
     with zipfile.ZipFile(io.BytesIO(package)) as src, zipfile.ZipFile(out, "w") as dst:
@@ -237,14 +248,7 @@ def test_a_tampered_package_shows_the_servers_reason_verbatim(page, live_fleet, 
 
 
 def test_start_pause_and_roll_back_a_rollout(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
-    key = live_fleet.db_path.parent / "keys" / "signing.key"
-    version = f"8.{uuid.uuid4().int % 1000}.0"
-    up = httpx.post(
-        f"{live_fleet.url}/api/v1/models", content=package_bytes(key, version),
-        headers={"Authorization": f"Bearer {live_fleet.tokens['admin']}",
-                 "Content-Type": "application/octet-stream"},
-    )  # fmt: skip
-    assert up.status_code == 201, up.text
+    version = _upload(live_fleet, f"8.{uuid.uuid4().int % 1000}.0")
     robot = FakeRobot(live_fleet, "canary")  # never connects: it waits in the rollout
     _go(page, "admin", "/models")
     page.locator("[data-testid=rollout-version]").select_option(version)
@@ -355,14 +359,7 @@ def test_admin_adds_a_user_resets_their_password_and_disables_them(page, live_fl
 
 
 def test_an_admin_moves_the_canary_alias_and_sees_its_history(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
-    key = live_fleet.db_path.parent / "keys" / "signing.key"
-    version = f"6.{uuid.uuid4().int % 1000}.1"
-    up = httpx.post(
-        f"{live_fleet.url}/api/v1/models", content=package_bytes(key, version),
-        headers={"Authorization": f"Bearer {live_fleet.tokens['admin']}",
-                 "Content-Type": "application/octet-stream"},
-    )  # fmt: skip
-    assert up.status_code == 201, up.text
+    version = _upload(live_fleet, f"6.{uuid.uuid4().int % 1000}.1")
     _go(page, "admin", "/models")
     canary = page.locator("[data-testid=alias-canary]")
     canary.locator("select").select_option(version)

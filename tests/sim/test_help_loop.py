@@ -52,6 +52,30 @@ def _started(fleet: FleetReporter, run_id: str = "r1") -> None:
     assert fleet.handle(cmd).state == "done" and fleet.take_run() is not None
 
 
+def _answering(
+    outbox: Outbox,
+    fleet: FleetReporter,
+    answer: str,
+    note: str,
+    asked: list[HelpRequestBody],
+    ready: Callable[[], bool] = lambda: True,
+) -> Callable[[], bool]:
+    """A person answering the robot's request from the link's side, as the server's command
+    would, once ``ready()``: the predicate to wait on (True once answered; the requests
+    seen go into ``asked``)."""
+
+    def person() -> bool:
+        reqs = [e.body for e in outbox.pending() if isinstance(e.body, HelpRequestBody)]
+        if not reqs or not fleet.waiting_for_help() or not ready():
+            return False
+        asked.extend(reqs)
+        args = {"help_id": reqs[0].help_id, "answer": answer, "note": note}
+        cmd = Command(id="a1", name="answer_help", args=args, issued_utc=datetime.now(UTC))
+        return fleet.handle(cmd).state == "done"
+
+    return person
+
+
 def test_a_person_answers_each_request_through_the_api_and_the_run_goes_on(
     fleet: Fleet, tmp_path: Path, monkeypatch
 ) -> None:
@@ -187,17 +211,8 @@ def test_a_stalk_contact_asks_and_a_stop_ends_the_run(tmp_path: Path, monkeypatc
     feed = _Feed(when=fleet.waiting_for_help)
     fleet.preview = feed
 
-    def person() -> bool:
-        """Answers the request from the link's side, as the server's command would, once
-        the watching tablet has had the robot's picture."""
-        reqs = [e.body for e in outbox.pending() if isinstance(e.body, HelpRequestBody)]
-        if not reqs or not fleet.waiting_for_help() or len(feed.frames) < 2:
-            return False
-        asked.extend(reqs)
-        args = {"help_id": reqs[0].help_id, "answer": "stop_run", "note": "end it"}
-        cmd = Command(id="a1", name="answer_help", args=args, issued_utc=datetime.now(UTC))
-        return fleet.handle(cmd).state == "done"
-
+    # once the watching tablet has had the robot's picture
+    person = _answering(outbox, fleet, "stop_run", "end it", asked, lambda: len(feed.frames) >= 2)
     answering = threading.Thread(target=lambda: until(person, timeout_s=RUN_S), daemon=True)
     answering.start()
     spec = LoopSpec(load_scenario("late-straight"), system="oracle", distance_m=4.0)
@@ -277,15 +292,7 @@ def test_a_scripted_obstacle_asks_once_and_a_resume_goes_on(tmp_path: Path) -> N
     _started(fleet)
     asked: list[HelpRequestBody] = []
 
-    def person() -> bool:
-        reqs = [e.body for e in outbox.pending() if isinstance(e.body, HelpRequestBody)]
-        if not reqs or not fleet.waiting_for_help():
-            return False
-        asked.extend(reqs)
-        args = {"help_id": reqs[0].help_id, "answer": "resume", "note": "lifted it"}
-        cmd = Command(id="a1", name="answer_help", args=args, issued_utc=datetime.now(UTC))
-        return fleet.handle(cmd).state == "done"
-
+    person = _answering(outbox, fleet, "resume", "lifted it", asked)
     answering = threading.Thread(target=lambda: until(person, timeout_s=RUN_S), daemon=True)
     answering.start()
     spec = LoopSpec(load_scenario("late-straight"), system="oracle", distance_m=2.0)
