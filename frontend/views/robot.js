@@ -283,7 +283,7 @@ function RecentCommands({ robotId }) {
   if (!cmds.length) return null;
   return html`<section class="panel">
     <h2>Recent commands</h2>
-    <table>
+    <div class="table-scroll"><table>
       <thead><tr><th>command</th><th>state</th><th>by</th><th>when</th></tr></thead>
       <tbody>
         ${cmds.map(
@@ -295,7 +295,7 @@ function RecentCommands({ robotId }) {
           </tr>`,
         )}
       </tbody>
-    </table>
+    </table></div>
   </section>`;
 }
 
