@@ -8,6 +8,7 @@ fleet demo — which use several packages at once. Nothing imports this package.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -19,6 +20,7 @@ import sim.cli
 import training.cli
 from cropfollow.cli import Handler, Subparsers
 from cropfollow_tools.bench import cli as bench_cli
+from cropfollow_tools.child_processes import die_with_parent_from_env, sigterm_as_interrupt
 
 # Groups that several packages add actions to: name → (help, description). Each is made on
 # first use, so it appears in `cropfollow --help` where its first package registers.
@@ -161,7 +163,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     handler: Handler = args.handler
     try:
-        return handler(args)
+        die_with_parent_from_env(os.environ)  # a LocalServer child ends with its parent
+        # SIGTERM (a timeout, a job runner) unwinds like Ctrl-C, so the commands that start
+        # servers and robot processes stop them in their `finally` blocks
+        with sigterm_as_interrupt():
+            return handler(args)
+    except KeyboardInterrupt:
+        print(f"cropfollow {args.command}: interrupted", file=sys.stderr)
+        return 130
     except (ValueError, OSError) as exc:
         # CameraError and AnnotationError are ValueErrors with messages written for people.
         print(f"cropfollow {args.command}: error: {exc}", file=sys.stderr)

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from app.config import Settings
+from cropfollow_tools.child_processes import PARENT_PID_ENV
 
 START_TIMEOUT_S = 30.0  # a cold start imports FastAPI and migrates; ~2 s on a loaded 2-core box
 STOP_TIMEOUT_S = 10.0
@@ -108,7 +109,9 @@ class LocalServer:
 
     def _spawn(self, args: list[str]) -> ServerProcess:
         """`cropfollow ARGS…` as a child process with this server's environment."""
-        return subprocess.Popen([sys.executable, "-m", "cropfollow_tools.cli", *args], env=self.env)
+        # it ends when this process does, however this one dies (child_processes.py)
+        env = {**self.env, PARENT_PID_ENV: str(os.getpid())}
+        return subprocess.Popen([sys.executable, "-m", "cropfollow_tools.cli", *args], env=env)
 
     def start(self) -> None:
         """Start the process and return once /api/v1/health answers."""

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from cropfollow.messages import Command, CommandAckBody, StatusBody, TelemetryBody
+from cropfollow_tools.child_processes import die_with_multiprocessing_parent
 from cropfollow_tools.local_server import START_TIMEOUT_S, LocalServer, request_json
 from robot_agent.link import LinkClient, Outbox
 
@@ -100,6 +101,7 @@ def _login_flood(base: str, user: str, stop: threading.Event, answers: Counter[i
 def _flood_process(base: str, user: str, clients: int, started: Any, stop: Any, out: Any) -> None:
     """``clients`` login loops in a process of their own: the flood's threads must not take
     the GIL from the robots' link clients and the e-stop handler measured in this one."""
+    die_with_multiprocessing_parent()  # never outlives the benchmark, however it ends
     answers: Counter[int] = Counter()
     halt = threading.Event()
     threads = [

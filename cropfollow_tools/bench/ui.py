@@ -42,6 +42,7 @@ from playwright.sync_api import sync_playwright
 
 from cropfollow.messages import Command, CommandAckBody, StatusBody, TelemetryBody
 from cropfollow_tools.bench.ingest import TICK_S
+from cropfollow_tools.child_processes import die_with_multiprocessing_parent
 from cropfollow_tools.local_server import START_TIMEOUT_S, LocalServer, request_json
 from robot_agent.link import LinkClient, Outbox
 
@@ -114,6 +115,7 @@ def _load_process(
     """The robots: LOADED of them produce RATE telemetry messages/s in all; each reports its
     status every STATUS_EVERY_S; WATCHED's battery changes every WATCHED_STATUS_EVERY_S.
     The first robot's command handler reports each command's arrival on EVENTS."""
+    die_with_multiprocessing_parent()  # never outlives the benchmark, however it ends
     asyncio.run(_robots(ws, robots, Path(outboxes), loaded, rate, watched, events, ready, stop))
 
 
