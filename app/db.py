@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import sqlite3
 import threading
+from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
@@ -90,18 +91,62 @@ def migrate(path: Path, stop_before: str | None = None) -> list[str]:
         conn.close()
 
 
+class WriterLock:
+    """The writer connection's lock, with a fast lane: an urgent writer (an operator's
+    command, an e-stop above all) takes it before every ordinary writer already waiting.
+
+    A plain lock hands itself to whichever waiting thread the OS wakes first; with twenty
+    robots' telemetry batches queued on it, an e-stop waited behind several of them
+    (20–66 ms on a loaded 2-core server). Here the holder hands the lock to the next
+    waiter directly — urgent ones first, then the ordinary ones in arrival order — waking
+    that one thread only. Urgent writers are rare and short: ordinary ones cannot starve."""
+
+    def __init__(self) -> None:
+        self._mutex = threading.Lock()
+        self._held = False
+        self._urgent: deque[threading.Lock] = deque()
+        self._ordinary: deque[threading.Lock] = deque()
+
+    def acquire(self, urgent: bool = False) -> None:
+        with self._mutex:
+            if not self._held:
+                self._held = True
+                return
+            turn = threading.Lock()
+            turn.acquire()
+            (self._urgent if urgent else self._ordinary).append(turn)
+        turn.acquire()  # released by the holder handing over: _held stayed True for us
+
+    def release(self) -> None:
+        with self._mutex:
+            waiting = self._urgent or self._ordinary
+            if waiting:
+                waiting.popleft().release()
+            else:
+                self._held = False
+
+    @contextmanager
+    def hold(self, urgent: bool = False) -> Iterator[None]:
+        self.acquire(urgent)
+        try:
+            yield
+        finally:
+            self.release()
+
+
 class Database:
     """The server's database: ``write()`` for the one writer, ``read()`` for readers."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self._writer = connect(path)
-        self._lock = threading.Lock()
+        self._lock = WriterLock()
 
     @contextmanager
-    def write(self) -> Iterator[sqlite3.Connection]:
-        """One transaction on the writer connection; rolled back if the block raises."""
-        with self._lock:
+    def write(self, urgent: bool = False) -> Iterator[sqlite3.Connection]:
+        """One transaction on the writer connection; rolled back if the block raises.
+        ``urgent``: ahead of the ordinary writers waiting (WriterLock)."""
+        with self._lock.hold(urgent):
             self._writer.execute("BEGIN IMMEDIATE")
             try:
                 yield self._writer
@@ -119,7 +164,7 @@ class Database:
             conn.close()
 
     def close(self) -> None:
-        with self._lock:
+        with self._lock.hold():
             self._writer.close()
 
 

@@ -32,11 +32,16 @@ class Principal:
         return f"{self.kind}:{self.name}"
 
 
-def get_db(request: Request) -> Database:
+# Dependencies that do no I/O are ``async def``: FastAPI runs a plain ``def`` dependency in
+# its thread pool, one hop per dependency, and on a loaded 2-core server each hop waited
+# 20–140 ms for a thread and the GIL (an e-stop POST went through five of them).
+
+
+async def get_db(request: Request) -> Database:
     return request.app.state.db
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
@@ -87,36 +92,46 @@ def current_principal(
     return authenticate(db, settings, token)
 
 
+def check_role(who: Principal, role: Role) -> Principal:
+    """``who`` if a person with ``role`` or a higher one (robots: never), else 403."""
+    if who.kind != "user" or role_rank(who.role or "viewer") < role_rank(role):
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            f"this needs the {role} role or higher; {who.label} "
+            f"{'is a robot' if who.kind == 'robot' else f'has {who.role}'}",
+        )
+    return who
+
+
 def require(role: Role):  # type: ignore[no-untyped-def]
     """A dependency that admits people with ``role`` or a higher one (robots: never)."""
 
-    def check(who: Annotated[Principal, Depends(current_principal)]) -> Principal:
-        if who.kind != "user" or role_rank(who.role or "viewer") < role_rank(role):
-            raise HTTPException(
-                status.HTTP_403_FORBIDDEN,
-                f"this needs the {role} role or higher; {who.label} "
-                f"{'is a robot' if who.kind == 'robot' else f'has {who.role}'}",
-            )
-        return who
+    async def check(who: Annotated[Principal, Depends(current_principal)]) -> Principal:
+        return check_role(who, role)
 
     return check
 
 
-def robot_only(who: Annotated[Principal, Depends(current_principal)]) -> Principal:
+def robot_only(who: Principal) -> Principal:
+    """``who`` if a robot, else 403."""
     if who.kind != "robot":
         raise HTTPException(status.HTTP_403_FORBIDDEN, "this endpoint takes a robot key")
     return who
 
 
-def person_or_robot(who: Annotated[Principal, Depends(current_principal)]) -> Principal:
+async def _robot(who: Annotated[Principal, Depends(current_principal)]) -> Principal:
+    return robot_only(who)
+
+
+async def _anyone(who: Annotated[Principal, Depends(current_principal)]) -> Principal:
     return who
 
 
 Viewer = Annotated[Principal, Depends(require("viewer"))]
 Agronomist = Annotated[Principal, Depends(require("agronomist"))]
 Admin = Annotated[Principal, Depends(require("admin"))]
-Robot = Annotated[Principal, Depends(robot_only)]
-Anyone = Annotated[Principal, Depends(person_or_robot)]
+Robot = Annotated[Principal, Depends(_robot)]
+Anyone = Annotated[Principal, Depends(_anyone)]
 
 
 def audit(

@@ -6,6 +6,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
+from anyio import CapacityLimiter
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
@@ -41,6 +42,9 @@ from app.services.robots import RobotNotFoundError
 from app.services.tickets import StreamTickets
 
 API = "/api/v1"
+# Threads for the robot links' database writes: one writes while one waits its turn on the
+# writer lock (app.db.WriterLock); the rest wait as coroutines, holding no thread.
+LINK_WRITER_THREADS = 2
 
 
 def _local_docs(app: FastAPI) -> None:
@@ -103,6 +107,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db = Database(settings.db)
     app.state.broker = Broker()
     app.state.links = Links()
+    # the robot links' writes (batches, acks of sends) take turns on a few threads of their
+    # own: with one writer lock, more threads only wait, and a hundred links' batches waiting
+    # in the shared pool left none for a request's dependencies (an e-stop waited ~0.4 s)
+    app.state.link_writers = CapacityLimiter(LINK_WRITER_THREADS)
     app.state.tickets = StreamTickets()
     app.state.previews = Previews(app.state.links)  # camera previews, in memory
     app.state.logins = Logins(

@@ -13,7 +13,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 
 from app.db import Database
-from app.deps import Viewer, authenticate, oauth2, require
+from app.deps import Viewer, authenticate, check_role, oauth2
 from app.routes.stream import token_ended
 from app.schemas.camera import CameraWatch
 from app.security import keyed_hash
@@ -75,7 +75,7 @@ def _viewer(request: Request, robot_id: int, header: str | None, ticket: str | N
     robot's frames and its sign-in still holds."""
     state = request.app.state
     if header or not ticket:
-        require("viewer")(authenticate(state.db, state.settings, header))
+        check_role(authenticate(state.db, state.settings, header), "viewer")
         return
     try:
         grant = state.previews.tickets.check(state.settings.secret, ticket, robot_id)

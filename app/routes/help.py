@@ -17,7 +17,7 @@ router = APIRouter(tags=["help"])
 ANSWERING_ROLES = ("agronomist", "admin")
 
 
-def answerer(who: Viewer) -> Principal:
+async def answerer(who: Viewer) -> Principal:
     """A person who may answer a robot (checked before the body is read, as roles are)."""
     if who.role not in ANSWERING_ROLES:
         raise HTTPException(

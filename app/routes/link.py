@@ -16,9 +16,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import Callable, Coroutine
-from datetime import UTC, datetime
 from typing import Any
 
+from anyio import to_thread
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.routing import APIRoute
 from pydantic import ValidationError
@@ -89,15 +89,7 @@ def _due_commands(db: Database, sender: Sender, resend: bool) -> list[Command] |
         closing = revoked(conn, sender.robot_id, sender.key_hash)
         if closing is not None:
             return closing
-        return [
-            Command(
-                id=c.id,
-                name=c.name,
-                args=c.args.model_dump(),
-                issued_utc=datetime.fromisoformat(c.created_utc).astimezone(UTC),
-            )
-            for c in commands.to_send(conn, sender.robot_id, resend)
-        ]
+        return [commands.wire(c) for c in commands.to_send(conn, sender.robot_id, resend)]
 
 
 def _mark_sent(db: Database, ids: list[str]) -> None:
@@ -236,7 +228,7 @@ async def link(ws: WebSocket, robot_id: int) -> None:
     )
     live = app.state.links.attach(robot_id)
     try:
-        stored = await run_in_threadpool(touch, db, sender)
+        stored = await to_thread.run_sync(touch, db, sender, limiter=app.state.link_writers)
     except RevokedError as exc:  # revoked between the handshake and the hello
         app.state.links.detach(live)
         await close(exc.closing)
@@ -247,17 +239,26 @@ async def link(ws: WebSocket, robot_id: int) -> None:
     async def downlink() -> None:
         assert live is not None
         resend = True  # a new link: what the last one sent may never have arrived
+        pushed: set[str] = set()  # sent from live.urgent: a read that still finds them skips them
         while live.closing is None:
             live.wake.clear()  # before reading: a wake-up while reading is kept for the wait
+            urgent, live.urgent = live.urgent, []
+            for cmd in urgent:  # an e-stop goes down before the database is read again
+                await send(cmd)
+                pushed.add(cmd.id)
             due = await run_in_threadpool(_due_commands, db, sender, resend)
             if isinstance(due, Closing):
                 app.state.links.revoke(robot_id, due.code, due.reason)
                 break
+            due = [c for c in due if c.id not in pushed]
             for cmd in due:
                 await send(cmd)
-            if due and live.closing is None:
-                await run_in_threadpool(_mark_sent, db, [c.id for c in due])
+            sent = [c.id for c in (*urgent, *due)]
+            if sent and live.closing is None:
+                await to_thread.run_sync(_mark_sent, db, sent, limiter=app.state.link_writers)
             resend = False
+            if live.urgent:
+                continue  # another arrived while this one was being sent
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(live.wake.wait(), RECHECK_S)
         if live.closing is not None:
@@ -320,7 +321,9 @@ async def link(ws: WebSocket, robot_id: int) -> None:
                 )
                 continue
             try:
-                result = await run_in_threadpool(ingest, db, sender, frame.messages)
+                result = await to_thread.run_sync(
+                    ingest, db, sender, frame.messages, limiter=app.state.link_writers
+                )
             except RevokedError as exc:
                 app.state.links.revoke(robot_id, exc.closing.code, exc.closing.reason)
                 break

@@ -19,7 +19,7 @@ from cropfollow.stats import CONFIDENCE
 router = APIRouter(tags=["metrics"])
 
 
-def run_filters(
+async def run_filters(
     robot_id: int | None = None,
     field_id: int | None = None,
     model_version: str | None = None,
@@ -43,7 +43,7 @@ def run_filters(
 FilteredRuns = Annotated[RunSelection, Depends(run_filters)]
 
 
-def run_selection(
+async def run_selection(
     filtered: FilteredRuns,
     group_by: Annotated[
         Group | None, Query(description="with group: only the runs of one metrics group")

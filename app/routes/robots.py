@@ -171,13 +171,17 @@ def issue_command(
     args: DeployModelArgs | None = None,
     reason: str = "",
 ) -> CommandPublic:
-    with db.write() as conn:
+    # an e-stop takes the writer's fast lane and is handed straight to the robot's link
+    urgent = name == "estop"
+    with db.write(urgent=urgent) as conn:
         row = robot_row(conn, robot_id)
         cmd = commands.issue(conn, robot_id, name, args, who.label)
         detail = args.model_dump() if args else {}
         if reason:
             detail["reason"] = reason
         audit(conn, who, f"command.{name}", f"robot:{row['name']}", command_id=cmd.id, **detail)
+    if urgent:
+        request.app.state.links.push_urgent(robot_id, commands.wire(cmd))
     send(request, [robot_id], ("commands", cmd))
     return cmd
 

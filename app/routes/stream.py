@@ -18,7 +18,7 @@ from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from app.db import Database, now_utc
-from app.deps import Viewer, authenticate, oauth2, require
+from app.deps import Viewer, authenticate, check_role, oauth2
 from app.schemas.stream import (
     Lagged,
     StreamClosed,
@@ -140,7 +140,7 @@ async def stream(
     header = await oauth2(request)
     if header or not ticket:
         who = await run_in_threadpool(authenticate, db, state.settings, header)
-        require("viewer")(who)
+        check_role(who, "viewer")
         wanted = _topics(topics)
         token_hash = keyed_hash(secret, header or "")
     else:

@@ -9,11 +9,12 @@ from __future__ import annotations
 import json
 import sqlite3
 import uuid
+from datetime import UTC, datetime
 from typing import Any
 
 from app.db import now_utc
 from app.schemas.robots import CommandPublic, CommandState
-from cropfollow.messages import AnswerHelpArgs, DeployModelArgs, StartRunArgs
+from cropfollow.messages import AnswerHelpArgs, Command, DeployModelArgs, StartRunArgs
 
 ORDER: dict[CommandState, int] = {
     "queued": 0,
@@ -53,6 +54,16 @@ def public(row: sqlite3.Row) -> dict[str, Any]:
 def get(conn: sqlite3.Connection, command_id: str) -> CommandPublic | None:
     row = conn.execute("SELECT * FROM commands WHERE id = ?", (command_id,)).fetchone()
     return CommandPublic.model_validate(public(row)) if row else None
+
+
+def wire(c: CommandPublic) -> Command:
+    """A stored command as the link sends it."""
+    return Command(
+        id=c.id,
+        name=c.name,
+        args=c.args.model_dump(),
+        issued_utc=datetime.fromisoformat(c.created_utc).astimezone(UTC),
+    )
 
 
 def to_send(conn: sqlite3.Connection, robot_id: int, resend: bool) -> list[CommandPublic]:

@@ -9,6 +9,8 @@ import contextlib
 import threading
 from dataclasses import dataclass, field
 
+from cropfollow.messages import Command
+
 # WebSocket application close codes (RFC 6455 §7.4.2 leaves 4000–4999 to applications):
 # 4000 + the HTTP status that says the same thing.
 CLOSE_BAD_HELLO = 4400
@@ -37,6 +39,13 @@ class LiveLink:
     closing: Closing | None = (
         None  # set once: the link ends, with this code, and sends nothing more
     )
+    # commands handed over by the route that stored them (an e-stop), sent before the
+    # link's next read of the database; only the link's own loop touches it
+    urgent: list[Command] = field(default_factory=list)
+
+    def take_urgent(self, cmd: Command) -> None:
+        self.urgent.append(cmd)
+        self.wake.set()
 
     @property
     def replaced(self) -> bool:
@@ -69,6 +78,18 @@ class Links:
 
     def wake(self, robot_id: int) -> None:
         self._set(robot_id, "wake")
+
+    def push_urgent(self, robot_id: int, cmd: Command) -> None:
+        """Hand a stored command to the robot's live link to send at once, without the
+        link reading it back from the database (from any thread). Sent once: the link
+        marks it sent, and its next read skips it."""
+        with self._lock:
+            link = self._live.get(robot_id)
+        if link is not None:
+            try:
+                link.loop.call_soon_threadsafe(link.take_urgent, cmd)
+            except RuntimeError:
+                self.detach(link)
 
     def wake_previews(self, robot_id: int) -> None:
         """Tell the robot's link its watchers changed (from any thread)."""

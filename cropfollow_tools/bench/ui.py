@@ -1,16 +1,18 @@
 """`cropfollow bench ui`: the tablet app in headless Chromium against a fleet under load.
 
-A server process on loopback (SQLite in a temporary folder); a load process plays ROBOTS
+A server process on loopback (SQLite in a temporary folder); load processes play ROBOTS
 robot links (``robot_agent.link.LinkClient``, each with its durable outbox): LOADED of them
 produce telemetry at RATE messages/s in all, as `cropfollow bench ingest` does, and every
-robot reports its status once a second. The browser (Chromium through Playwright, 1280x800)
+robot reports its status once a second. The robot whose e-stop is measured (one of the
+loaded ones) runs in a process of its own, as a real robot is its own machine. The browser (Chromium through Playwright, 1280x800)
 is logged in as an admin.
 
 Measured, each repeat:
-- e-stop: TAPS taps on a robot screen's E-STOP → that robot's command handler in the load
+- e-stop: TAPS taps on a robot screen's E-STOP → that robot's command handler in its
   process (the tap's time is the browser's click event, ``performance.timeOrigin +
   event.timeStamp``; the handler's ``time.time()``; one clock, one machine), and tap → the
   button showing "done" (the robot's ack back through the server and the commands stream);
+  and the tap's way hop by hop (HOPS: the browser, the server, the link);
 - status → card: a robot's status with a new battery level entering its outbox → the
   fleet screen's card showing it (seen in a ``requestAnimationFrame`` callback: on screen
   at the next paint);
@@ -60,13 +62,32 @@ CHROMIUM_ARGS = [
     "--disable-background-networking",
 ]
 VIEWPORT = {"width": 1280, "height": 800}
+# the e-stop's way, timed hop by hop: the click to the browser sending the POST (the page's
+# JavaScript and the network stack, from Resource Timing), the POST to the server's answer,
+# and the POST to the robot's handler (the server's work and the robot link)
+HOPS = {
+    "tap_to_request_ms": "tap → POST sent",
+    "request_to_response_ms": "POST sent → server answered",
+    "request_to_handler_ms": "POST sent → robot's handler",
+}
 
 # In every page: taps (click, capture phase), the moments the e-stop line turns "done", the
 # watched card's battery as shown, and the frame intervals, all in epoch milliseconds.
 PROBE_JS = """
 (() => {
-  const b = (window.__bench = { taps: [], done: [], battery: [], frames: [], watch: null });
+  const b = (window.__bench = { taps: [], posts: [], done: [], battery: [], frames: [], watch: null });
   const now = () => performance.timeOrigin + performance.now();
+  const at = (t) => performance.timeOrigin + t;
+  // each e-stop POST's life in the browser's network stack (Resource Timing)
+  performance.setResourceTimingBufferSize(100000);
+  new PerformanceObserver((list) => {
+    for (const e of list.getEntries()) {
+      if (e.name.endsWith("/estop")) {
+        b.posts.push({ start: at(e.startTime), request: at(e.requestStart),
+                       response: at(e.responseStart), end: at(e.responseEnd) });
+      }
+    }
+  }).observe({ type: "resource", buffered: true });
   document.addEventListener("click", (e) => b.taps.push(performance.timeOrigin + e.timeStamp), true);
   let last = null, wasDone = false, shown = null;
   const frame = (t) => {
@@ -101,57 +122,60 @@ def _percentiles(xs: list[float]) -> dict[str, float | None]:
     }
 
 
+@dataclass(frozen=True)
+class RobotGroup:
+    """Robots played by one load process: the first ``producing`` of them send telemetry at
+    ``rate_each`` messages/s; ``watched`` (if among them) changes its battery every
+    WATCHED_STATUS_EVERY_S; with ``handler``, the first robot's command handler reports each
+    command's arrival."""
+
+    robots: list[tuple[int, str]]
+    producing: int
+    rate_each: float
+    watched: int | None = None
+    handler: bool = False
+
+
 def _load_process(
-    ws: str,
-    robots: list[tuple[int, str]],
-    outboxes: str,
-    loaded: int,
-    rate: float,
-    watched: int,
-    events: Any,
-    ready: Any,
-    stop: Any,
+    ws: str, group: RobotGroup, outboxes: str, events: Any, ready: Any, stop: Any
 ) -> None:
-    """The robots: LOADED of them produce RATE telemetry messages/s in all; each reports its
-    status every STATUS_EVERY_S; WATCHED's battery changes every WATCHED_STATUS_EVERY_S.
-    The first robot's command handler reports each command's arrival on EVENTS."""
     die_with_multiprocessing_parent()  # never outlives the benchmark, however it ends
-    asyncio.run(_robots(ws, robots, Path(outboxes), loaded, rate, watched, events, ready, stop))
+    asyncio.run(_robots(ws, group, Path(outboxes), events, ready, stop))
 
 
 async def _robots(
-    ws: str,
-    robots: list[tuple[int, str]],
-    outboxes: Path,
-    loaded: int,
-    rate: float,
-    watched: int,
-    events: Any,
-    ready: Any,
-    stop: Any,
+    ws: str, group: RobotGroup, outboxes: Path, events: Any, ready: Any, stop: Any
 ) -> None:
     def on_command(cmd: Command) -> CommandAckBody:
         events.put(("command", cmd.name, cmd.id, time.time() * 1e3))
         return CommandAckBody(command_id=cmd.id, state="done")
 
-    boxes = [Outbox(outboxes / f"outbox-{i}.db") for i in range(len(robots))]
+    robots = group.robots
+    boxes = [Outbox(outboxes / f"outbox-{rid}.db") for rid, _key in robots]
     clients = [
-        LinkClient(ws, rid, key, box, on_command=on_command if i == 0 else None, batch_size=500)
+        LinkClient(
+            ws,
+            rid,
+            key,
+            box,
+            on_command=on_command if group.handler and i == 0 else None,
+            batch_size=500,
+        )
         for i, ((rid, key), box) in enumerate(zip(robots, boxes, strict=True))
     ]
     stops = [asyncio.Event() for _ in clients]
     tasks = [asyncio.create_task(c.run(s)) for c, s in zip(clients, stops, strict=True)]
-    per_tick = rate * TICK_S / max(loaded, 1)
-    owed = [0.0] * loaded
+    per_tick = group.rate_each * TICK_S
+    owed = [0.0] * group.producing
     t0 = time.perf_counter()
     tick, battery = 0, 10
     next_status = [0.0] * len(clients)
     next_watched = 0.0
-    watched_i = next(i for i, (rid, _k) in enumerate(robots) if rid == watched)
+    watched_i = next((i for i, (rid, _k) in enumerate(robots) if rid == group.watched), None)
     announced = False
     while not stop.is_set():
         now = time.perf_counter()
-        for i in range(loaded):
+        for i in range(group.producing):
             owed[i] += per_tick
             n = int(owed[i])
             owed[i] -= n
@@ -173,7 +197,7 @@ async def _robots(
                 boxes[i].put(StatusBody(mode="idle", battery_pct=80.0, agent_version="bench"))
                 c.notify()
                 next_status[i] = now + STATUS_EVERY_S
-        if now >= next_watched:
+        if watched_i is not None and now >= next_watched:
             battery = 10 + (battery - 9) % 90  # 10…99, each value a minute apart at 2 Hz
             boxes[watched_i].put(
                 StatusBody(mode="idle", battery_pct=float(battery), agent_version="bench")
@@ -193,10 +217,24 @@ async def _robots(
         box.close()
 
 
+def robot_groups(
+    ids: list[tuple[int, str]], loaded: int, rate: float
+) -> tuple[RobotGroup, RobotGroup]:
+    """The measured robot (the first; one of the loaded ones) in a process of its own, as a
+    real robot is its own machine, and the others together in a second process: sharing
+    one event loop with nineteen robots' outbox writes, its handler had waited its turn
+    behind theirs (up to ~150 ms of the tap's p99)."""
+    rate_each = rate / loaded
+    measured = RobotGroup(ids[:1], 1, rate_each, handler=True)
+    others = RobotGroup(ids[1:], loaded - 1, rate_each, watched=ids[-1][0])
+    return measured, others
+
+
 @dataclass(frozen=True)
 class UiRepeat:
     tap_to_handler_ms: dict[str, float | None]
     tap_to_done_ms: dict[str, float | None]
+    hops_ms: dict[str, dict[str, float | None]]  # the tap's way to the robot, hop by hop (HOPS)
     status_to_card_ms: dict[str, float | None]
     frame_ms: dict[str, float | None]
     long_frames: float  # share of frames over 50 ms (a "long task" by RAIL's measure)
@@ -238,6 +276,18 @@ class UiBench:
                 s = self.spread(metric, stat)
                 parts.append(f"{stat} {s[0]:.0f} ms ({s[1]:.0f}–{s[2]:.0f})" if s else f"{stat} –")
             out.append(f"  {label}: " + ", ".join(parts))
+        for hop, label in HOPS.items():
+            parts = []
+            for stat in ("p50", "p99", "max"):
+                xs = [
+                    r.hops_ms[hop][stat] for r in self.repeats if r.hops_ms[hop][stat] is not None
+                ]
+                parts.append(
+                    f"{stat} {np.median(xs):.0f} ms ({min(xs):.0f}–{max(xs):.0f})"
+                    if xs
+                    else f"{stat} –"
+                )
+            out.append(f"    {label}: " + ", ".join(parts))
         long = [r.long_frames for r in self.repeats]
         out.append(
             f"  frames over 50 ms: median {np.median(long) * 100:.1f} % "
@@ -281,10 +331,13 @@ def bench_ui(
     repeats: int = 3,
     log: Any = print,
 ) -> UiBench:
-    if not (1 <= loaded <= robots) or rate < 0 or taps < 1 or seconds <= 0 or repeats < 1:
+    if robots < 2 or not (1 <= loaded <= robots) or rate < 0:
         raise ValueError(
-            "--loaded must lie in 1..--robots, --rate ≥ 0, --taps, --seconds and --repeats positive"
+            "give --robots 2 or more (the measured robot and the watched one) and --loaded "
+            "in 1..--robots, with --rate ≥ 0"
         )
+    if taps < 1 or seconds <= 0 or repeats < 1:
+        raise ValueError("--taps, --seconds and --repeats must be positive")
     if not CHROMIUM.exists():
         raise OSError(
             f"bench ui needs Debian's chromium at {CHROMIUM}: apt-get install -y chromium"
@@ -297,8 +350,8 @@ def bench_ui(
         )
         server.start()
         ctx = multiprocessing.get_context("spawn")
-        events, ready, stop = ctx.Queue(), ctx.Event(), ctx.Event()
-        load = None
+        events, stop = ctx.Queue(), ctx.Event()
+        loads: list[Any] = []
         try:
             base = f"{server.http}/api/v1"
             form = urllib.parse.urlencode({"username": ADMIN, "password": ADMIN_PASSWORD})
@@ -312,14 +365,17 @@ def bench_ui(
             ]
             ids = [(r["id"], r["key"]) for r in made]
             target, watched = ids[0][0], ids[-1][0]
-            load = ctx.Process(
-                target=_load_process,
-                args=(server.ws, ids, str(root), loaded, rate, watched, events, ready, stop),
-                daemon=True,
-            )
-            load.start()
-            if not ready.wait(START_TIMEOUT_S * 2):
-                raise RuntimeError(f"the {robots} robot links did not all connect")
+            for group in robot_groups(ids, loaded, rate):
+                ready = ctx.Event()
+                proc = ctx.Process(
+                    target=_load_process,
+                    args=(server.ws, group, str(root), events, ready, stop),
+                    daemon=True,
+                )
+                proc.start()
+                loads.append(proc)
+                if not ready.wait(START_TIMEOUT_S * 2):
+                    raise RuntimeError(f"the {len(group.robots)} robot links did not all connect")
             log(f"{robots} robot links connected ({loaded} under load); the browser starts")
             with sync_playwright() as pw:
                 browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
@@ -346,8 +402,8 @@ def bench_ui(
                     browser.close()
         finally:
             stop.set()
-            if load is not None:
-                load.join(30)
+            for proc in loads:
+                proc.join(30)
             server.stop()
     return UiBench(robots, loaded, rate, taps, seconds, results)
 
@@ -380,9 +436,12 @@ def _repeat(
     handler_ms: list[float] = []
     done_ms: list[float] = []
     lost = not_done = 0
+    hops: dict[str, list[float]] = {k: [] for k in HOPS}
     arrivals: dict[str, float] = {}  # command id → when the robot's handler got it
     for _ in range(taps):
-        n_done = page.evaluate("() => window.__bench.done.length")
+        n_done, n_posts = page.evaluate(
+            "() => [window.__bench.done.length, window.__bench.posts.length]"
+        )
         deadline = time.monotonic() + TAP_TIMEOUT_S
         cid = None
         try:
@@ -406,10 +465,18 @@ def _repeat(
                 f"() => window.__bench.done.length > {n_done}",
                 timeout=max(1.0, deadline - time.monotonic()) * 1e3,
             )
-        probe = page.evaluate("() => ({taps: window.__bench.taps, done: window.__bench.done})")
+        probe = page.evaluate(
+            "() => ({taps: window.__bench.taps, done: window.__bench.done, posts: window.__bench.posts})"
+        )
         tap = probe["taps"][-1]
+        post = probe["posts"][n_posts] if len(probe["posts"]) > n_posts else None
+        if post is not None:
+            hops["tap_to_request_ms"].append(post["request"] - tap)
+            hops["request_to_response_ms"].append(post["response"] - post["request"])
         if cid in arrivals:
             handler_ms.append(arrivals[cid] - tap)
+            if post is not None:
+                hops["request_to_handler_ms"].append(arrivals[cid] - post["request"])
         else:
             lost += 1
         if len(probe["done"]) > n_done:
@@ -434,6 +501,7 @@ def _repeat(
     frames = probe["frames"]
     return UiRepeat(
         tap_to_handler_ms=_percentiles(handler_ms),
+        hops_ms={k: _percentiles(v) for k, v in hops.items()},
         tap_to_done_ms=_percentiles(done_ms),
         status_to_card_ms=_percentiles(_pair_status(sent, shown)),
         frame_ms=_percentiles(frames),

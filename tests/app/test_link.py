@@ -398,3 +398,22 @@ def test_the_backlog_endpoint_checks_the_key_before_reading_the_body(
 
     assert answer("cfr_1_forged", MAX_BATCH_BODY_BYTES).startswith("HTTP/1.1 401")
     assert answer(fleet.robot_key, MAX_BATCH_BODY_BYTES + 1).startswith("HTTP/1.1 413")
+
+
+def test_an_estop_while_connected_goes_down_once_ahead_of_the_database(fleet: Fleet) -> None:
+    """The route hands the e-stop to the live link; the link's own read of the database
+    must not send it a second time."""
+    c, agronomist, viewer = fleet.client, fleet.auth("agronomist"), fleet.auth("viewer")
+    with _connect(fleet) as ws:
+        _hello(ws)
+        estop = c.post(f"/api/v1/robots/{fleet.robot_id}/estop", headers=agronomist).json()
+        assert ws.receive_json()["id"] == estop["id"]
+        pause = c.post(
+            f"/api/v1/robots/{fleet.robot_id}/commands", json={"name": "pause"}, headers=agronomist
+        ).json()
+        assert ws.receive_json()["id"] == pause["id"]  # not the e-stop again
+        assert c.get(f"/api/v1/commands/{estop['id']}", headers=viewer).json()["state"] == "sent"
+    with _connect(fleet) as ws:  # a new link resends what was sent but never acknowledged
+        _hello(ws)
+        again = {ws.receive_json()["id"], ws.receive_json()["id"]}
+        assert again == {estop["id"], pause["id"]}
