@@ -14,6 +14,11 @@ sends PreviewLease frames; the robot answers with Preview frames (a small JPEG),
 each acknowledged by a PreviewAck. Previews never enter the durable outbox: one that cannot go
 now is dropped.
 
+Model updates (added in protocol 1, appended): a ``deploy_model`` command's arguments carry the
+deploy's ``generation`` (increasing per robot: only the newest may activate) and ``rollback``
+(an explicit return to an older version); the robot's updater reports each state it reaches as
+an ``UpdateStateBody`` through the outbox, and again on reconnect.
+
 Delivery is at least once from the robot's outbox; the server stores each sequence number
 once, so a resent batch is acknowledged again but never stored twice.
 """
@@ -24,7 +29,15 @@ import json
 import re
 from typing import Annotated, Any, Literal, get_args
 
-from pydantic import AfterValidator, AwareDatetime, BaseModel, ConfigDict, Field, TypeAdapter
+from pydantic import (
+    AfterValidator,
+    AwareDatetime,
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    model_validator,
+)
 
 PROTOCOL = 1
 MAX_BATCH = 1000  # envelopes per batch: bounds one transaction and one WebSocket frame
@@ -138,6 +151,32 @@ System = Literal["cropfollow", "lidar", "oracle"]
 SYSTEMS: tuple[System, ...] = get_args(System)
 
 
+# The robot's model updater's states (DESIGN.md, "Model packages and OTA"): the same names, in
+# the same order, as robot_agent.ota_types.UpdateState (this package may not import the
+# robot's; tests/cropfollow/test_messages_updates.py checks that they agree).
+UpdateState = Literal[
+    "offered",
+    "deferred",  # a run is active: the deploy waits for it to end
+    "downloading",
+    "downloaded",
+    "verifying",
+    "staged",
+    "self_test",
+    "shadow",
+    "activating",
+    "probation",
+    "committed",
+    "failed",
+    "rolled_back",
+    "cancelled",
+]
+UPDATE_STATES: tuple[UpdateState, ...] = get_args(UpdateState)
+# The states a deploy ends in; every other state is in progress.
+FINAL_UPDATE_STATES: frozenset[UpdateState] = frozenset(
+    {"committed", "failed", "rolled_back", "cancelled"}
+)
+
+
 class _Wire(BaseModel):
     # NaN and infinity are refused: SQLite stores them, metres per intervention turns null,
     # and JSON (RFC 8259) has no such numbers, so a tablet's JSON.parse would fail.
@@ -225,6 +264,44 @@ class CommandAckBody(_Wire):
     detail: str = Field(default="", max_length=MAX_TEXT_CHARS)
 
 
+class UpdateStateBody(_Wire):
+    """A state the robot's model updater reached for one deploy (appended in protocol 1):
+    sent at each change and again on reconnect; the server keeps the latest per robot, and a
+    rollout reads it for the robot's part in that rollout (``rollout_id``, ``generation``).
+
+    ``version`` is the version being deployed; ``detail`` says why for failed, rolled_back
+    and cancelled (shown verbatim to the operator) and what is happening otherwise."""
+
+    kind: Literal["update_state"] = "update_state"
+    # a Label, as StatusBody's model_version: the robot reports what it was sent
+    version: Label = Field(min_length=1)
+    state: UpdateState
+    rollout_id: int | None = Field(default=None, ge=1, le=MAX_INT64)
+    generation: int | None = Field(
+        default=None, ge=1, le=MAX_INT64, description="the deploy_model's generation, echoed"
+    )
+    command_id: Id | None = None  # the deploy_model command this deploy came by
+    detail: str = Field(default="", max_length=MAX_TEXT_CHARS)
+    bytes_done: int | None = Field(default=None, ge=0, le=MAX_INT64)  # downloading: so far
+    bytes_total: int | None = Field(default=None, ge=0, le=MAX_INT64)  # the package's size
+    # the model active when this deploy began: what a rollback or a failed probation returns to
+    previous_version: Label | None = None
+    rollback: bool = False  # the deploy was an explicit rollback (DeployModelArgs.rollback)
+
+    @model_validator(mode="after")
+    def _bytes_within_total(self) -> UpdateStateBody:
+        if (
+            self.bytes_done is not None
+            and self.bytes_total is not None
+            and self.bytes_done > self.bytes_total
+        ):
+            raise ValueError(
+                f"bytes_done ({self.bytes_done}) is more than bytes_total ({self.bytes_total}): "
+                "report the bytes downloaded so far of the package's size"
+            )
+        return self
+
+
 Body = Annotated[
     StatusBody
     | TelemetryBody
@@ -232,7 +309,8 @@ Body = Annotated[
     | RunEndedBody
     | EventBody
     | CommandAckBody
-    | HelpRequestBody,
+    | HelpRequestBody
+    | UpdateStateBody,
     Field(discriminator="kind"),
 ]
 
@@ -313,6 +391,13 @@ class DeployModelArgs(_Wire):
     bytes: int = Field(ge=1, le=MAX_INT64)
     url: str = Field(max_length=MAX_TEXT_CHARS)  # relative: /api/v1/models/sim-0.2/download
     rollout_id: int | None = None
+    # appended: the deploy's generation, increasing per robot (the server counts them); only
+    # the newest may activate and an older one still in progress is cancelled. None: a server
+    # of before generations (the robot orders those by arrival).
+    generation: int | None = Field(default=None, ge=1, le=MAX_INT64)
+    # appended: an explicit rollback, the one case where a version older than the active one
+    # may be installed
+    rollback: bool = False
 
 
 class AnswerHelpArgs(_Wire):
