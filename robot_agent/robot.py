@@ -158,6 +158,28 @@ def fleet_step(
     return fleet.step(now_s, agent, distance_m) or ""
 
 
+# What a real robot tells the person it asks when its safety latches "help" (perception
+# unhealthy too long: DESIGN.md's safety states) — it cannot know more than its own reason.
+SAFETY_HELP_REASON = (
+    "stopped at {s:.1f} m: {why}. Check the row ahead and the camera, put it back in the "
+    "lane if it has left it, then resume"
+)
+
+
+def ask_help_on_latch(fleet: FleetReporter, agent: Agent, distance_m: float, asked: bool) -> bool:
+    """Ask the fleet for help once each time safety latches "help" (the robot has already
+    stopped itself); returns whether this latch has been asked about. A person's "resume"
+    resets the latch (FleetReporter.step), so the next latch asks again."""
+    rec = agent.last_record
+    if rec is None or rec.decision.state != "help":
+        return False
+    if asked or fleet.waiting_for_help():
+        return True
+    why = "; ".join(rec.decision.reasons) or "perception unhealthy"
+    fleet.ask_help(distance_m, "safety_help", SAFETY_HELP_REASON.format(s=distance_m, why=why))
+    return True
+
+
 @dataclass(frozen=True)
 class RunOutcome:
     distance_m: float
@@ -280,6 +302,7 @@ def drive_realtime(
     start = hardware.clock.now()
     distance_m, last = 0.0, start
     reason = ""
+    asked = False  # safety's current "help" latch has been put to a person
     worker.start()
     try:
         while worker.is_alive():
@@ -290,6 +313,7 @@ def drive_realtime(
                 distance_m += max(0.0, odo.speed_mps) * (now - last)
             last = now
             if fleet is not None:
+                asked = ask_help_on_latch(fleet, agent, distance_m, asked)
                 reason = fleet_step(
                     fleet,
                     agent,
