@@ -16,6 +16,7 @@ from migrations import (
     m0004_people,
     m0005_outboxes,
     m0006_help_requests,
+    m0007_update_states,
 )
 
 SET_NAME = "cropfollow"
@@ -26,6 +27,7 @@ MODULES = (
     m0004_people,
     m0005_outboxes,
     m0006_help_requests,
+    m0007_update_states,
 )
 
 

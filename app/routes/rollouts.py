@@ -1,4 +1,5 @@
-"""Staged rollouts: create, watch, pause, resume, abort, roll back (admins act, viewers read)."""
+"""Staged rollouts: create, watch, pause, resume, abort, roll back (admins act, viewers read);
+and each robot's model updater (its latest state, the states it reached, its generation)."""
 
 from __future__ import annotations
 
@@ -10,13 +11,14 @@ from app.deps import Admin, Db, Viewer, audit, not_found
 from app.live import send
 from app.pagination import Page, Paging, page
 from app.schemas.rollouts import (
+    RobotUpdater,
     Rollout,
     RolloutCreate,
     RolloutLive,
     RolloutRobotLive,
     RolloutSummary,
 )
-from app.services import rollouts
+from app.services import rollouts, updates
 from app.services.robots import liveness
 
 router = APIRouter(tags=["rollouts"])
@@ -95,3 +97,15 @@ def rollout_action(
         audit(conn, who, f"rollout.{action}", f"rollout:{rollout_id}", **detail)
     send(request, woken, ("rollouts", out))
     return out
+
+
+@router.get("/robots/{robot_id}/updater")
+def robot_updater(robot_id: int, db: Db, who: Viewer) -> RobotUpdater:
+    """The robot's model updater: its latest reported state (what it deploys, how far, why it
+    failed or rolled back), the states it reached (newest first) and the last generation the
+    server gave a deploy for it."""
+    with db.read() as conn:
+        try:
+            return updates.updater(conn, robot_id)
+        except LookupError:
+            raise not_found(f"robot {robot_id}") from None

@@ -14,6 +14,7 @@ from typing import Any
 
 from app.db import now_utc
 from app.schemas.robots import CommandPublic, CommandState
+from app.services import updates
 from cropfollow.messages import AnswerHelpArgs, Command, DeployModelArgs, StartRunArgs
 
 ORDER: dict[CommandState, int] = {
@@ -34,6 +35,9 @@ def issue(
     args: StartRunArgs | DeployModelArgs | AnswerHelpArgs | None,
     who: str,
 ) -> CommandPublic:
+    if isinstance(args, DeployModelArgs) and args.generation is None:
+        # every deploy carries the robot's next generation: only the newest may activate
+        args = args.model_copy(update={"generation": updates.next_generation(conn, robot_id)})
     now = now_utc()
     cid = uuid.uuid4().hex
     conn.execute(

@@ -26,7 +26,7 @@ from pydantic import BaseModel
 from app.db import Database, iso_utc, now_utc
 from app.schemas.robots import TelemetrySample
 from app.schemas.stream import RobotStatusEvent
-from app.services import commands, rollouts
+from app.services import commands, rollouts, updates
 from app.services import help as help_requests
 from app.services.links import Closing
 from app.services.robots import revoked
@@ -40,6 +40,7 @@ from cropfollow.messages import (
     RunEndedBody,
     StatusBody,
     TelemetryBody,
+    UpdateStateBody,
 )
 
 CHUNK = 200  # envelopes per transaction (an operator's write waits for one chunk at most)
@@ -91,7 +92,10 @@ def _apply(
     env: Envelope,
     out: IngestResult,
     steps: set[int],
+    moved: set[int],
 ) -> None:
+    """Apply one new envelope; ``steps`` collects the robots whose rollouts to step,
+    ``moved`` the rollouts a robot's report changed (published even if not stepped)."""
     body, t = env.body, iso_utc(env.time_utc)
     if isinstance(body, TelemetryBody):
         conn.execute(
@@ -170,10 +174,14 @@ def _apply(
     elif isinstance(body, EventBody):
         _event(conn, robot_id, t, body.level, body.name, body.detail)
     elif isinstance(body, CommandAckBody):
-        moved = commands.set_state(conn, body.command_id, body.state, body.detail, robot_id)
-        if moved is not None:
+        acked = commands.set_state(conn, body.command_id, body.state, body.detail, robot_id)
+        if acked is not None:
             steps.add(robot_id)
-            out.published.append(("commands", moved))
+            out.published.append(("commands", acked))
+    elif isinstance(body, UpdateStateBody):
+        # the tablet sees it on the rollouts topic: the rollout with this robot's new state
+        moved.update(updates.store(conn, robot_id, outbox, env.seq, t, body))
+        steps.add(robot_id)
 
 
 def _from_body(event: type[BaseModel], body: BaseModel, **stamps: Any) -> BaseModel:
@@ -201,6 +209,7 @@ def ingest(db: Database, sender: Sender, envelopes: list[Envelope]) -> IngestRes
     robot_id = sender.robot_id
     out = IngestResult(0, 0, 0)
     steps: set[int] = set()
+    moved: set[int] = set()
     for start in range(0, len(envelopes), CHUNK):
         with db.write() as conn:
             closing = revoked(conn, robot_id, sender.key_hash)
@@ -216,13 +225,14 @@ def ingest(db: Database, sender: Sender, envelopes: list[Envelope]) -> IngestRes
                     out.duplicates += 1
                     continue
                 out.stored += 1
-                _apply(conn, robot_id, outbox, env, out, steps)
+                _apply(conn, robot_id, outbox, env, out, steps, moved)
             out.up_to_seq = _advance_stored_seq(conn, robot_id, outbox)
             if start + CHUNK >= len(envelopes):
                 for rid in steps:
                     woken, stepped = rollouts.step_for_robot(conn, rid)
                     out.wake += woken
-                    out.published += [("rollouts", rollouts.get(conn, r)) for r in stepped]  # type: ignore[misc]
+                    moved.update(stepped)
+                out.published += [("rollouts", rollouts.get(conn, r)) for r in sorted(moved)]  # type: ignore[misc]
     return out
 
 

@@ -4,19 +4,29 @@ State lives in the database (``rollouts``, ``rollout_robots``), so a restart pic
 it stopped; ``step`` is called whenever a robot in a rollout reports (status, command ack)
 and after every operator action, and moves the rollout as far as the facts allow:
 
-- a robot of the current stage that is ``pending`` gets a ``deploy_model`` command and is
-  ``deploying``; it is ``installed`` once its status reports the version loaded and healthy,
-  ``failed`` when it refuses or fails the command, reports the model faulted, or reports
-  another version after saying done (its updater rolled back). An offline robot simply stays
-  ``deploying``: it is waiting, not failed.
-- when every robot of the stage is installed the next stage starts; after the last one the
-  rollout is ``completed``.
+- a robot of the current stage that is ``pending`` gets a ``deploy_model`` command (with the
+  robot's next generation, ``app.services.updates``) and is ``deploying``. An offline robot
+  simply stays ``deploying``: it is waiting, not failed.
+- a robot whose agent reports its updater's states (``UpdateStateBody``; it has sent one,
+  ever) is judged by the state it reports for that deploy alone: ``committed`` → ``installed``;
+  ``failed`` or ``rolled_back`` (its probation switched back) → ``failed``, with the robot's
+  reason; ``cancelled`` → ``cancelled``, neither done nor a failure: the stage waits for it
+  (pause and resume to send it again, or abort); any other state is still ``deploying``.
+  Its status's model_version is not read: it runs the new model during probation, before it
+  has committed.
+- a robot that has never reported an updater state (an agent of before the updater) is judged
+  by its status and command acks, as before: ``installed`` once its status reports the version
+  loaded and healthy, ``failed`` when it refuses or fails the command, reports the model
+  faulted, or reports another version after saying done.
+- when every robot of the stage is installed or failed the next stage starts; after the last
+  one the rollout is ``completed``.
 - when failures exceed ``max_failures`` the rollout is ``halted``: no new deploys until an
-  operator resumes (the failed robots are then tried again) or rolls back.
-- ``rollback`` sends each robot that took part its previous version and ends ``rolled_back``
-  when they all report it. Each robot is rolled back on its own: one whose previous version
-  cannot be sent (no model before, or a version no longer in the registry) is
-  ``rollback_impossible`` (with an event saying why) and the others go on.
+  operator resumes (the failed and cancelled robots are then tried again) or rolls back.
+- ``rollback`` sends each robot that took part its previous version (``rollback=True``, a new
+  generation: a deploy of the new version still in progress on the robot is cancelled by it)
+  and ends ``rolled_back`` when they all report it. Each robot is rolled back on its own: one
+  whose previous version cannot be sent (no model before, or a version no longer in the
+  registry) is ``rollback_impossible`` (with an event saying why) and the others go on.
 """
 
 from __future__ import annotations
@@ -26,9 +36,9 @@ import sqlite3
 from typing import Any
 
 from app.db import now_utc
-from app.schemas.rollouts import Rollout
+from app.schemas.rollouts import Rollout, RolloutRobot, UpdateReport
 from app.services import commands
-from cropfollow.messages import DeployModelArgs
+from cropfollow.messages import FINAL_UPDATE_STATES, DeployModelArgs
 
 ACTIVE = ("running", "rolling_back")
 ACTIONS = {
@@ -43,7 +53,11 @@ class RolloutError(ValueError):
     """A rollout that cannot be made or an action it cannot take; the message says why."""
 
 
-def deploy_args(conn: sqlite3.Connection, version: str, rollout_id: int | None) -> DeployModelArgs:
+def deploy_args(
+    conn: sqlite3.Connection, version: str, rollout_id: int | None, rollback: bool = False
+) -> DeployModelArgs:
+    """The arguments of a deploy of ``version``; its generation is given as it is issued
+    (``commands.issue``)."""
     m = conn.execute("SELECT sha256, bytes FROM models WHERE version = ?", (version,)).fetchone()
     if m is None:
         raise RolloutError(f"model version {version!r} is not in the registry")
@@ -53,6 +67,7 @@ def deploy_args(conn: sqlite3.Connection, version: str, rollout_id: int | None) 
         bytes=m["bytes"],
         url=f"/api/v1/models/{version}/download",
         rollout_id=rollout_id,
+        rollback=rollback,
     )
 
 
@@ -104,15 +119,58 @@ def get(conn: sqlite3.Connection, rollout_id: int) -> Rollout | None:
     if r is None:
         return None
     robots = [
-        dict(x)
+        _robot(x)
         for x in conn.execute(
-            "SELECT rr.robot_id, rb.name, rr.stage, rr.state, rr.previous_version, rr.command_id, "
-            "rr.detail, rr.updated_utc FROM rollout_robots rr JOIN robots rb ON rb.id = rr.robot_id "
+            "SELECT rr.*, rb.name FROM rollout_robots rr JOIN robots rb ON rb.id = rr.robot_id "
             "WHERE rr.rollout_id = ? ORDER BY rr.stage, rr.robot_id",
             (rollout_id,),
         )
     ]
     return Rollout(**dict(r), robots=robots)
+
+
+def _robot(x: sqlite3.Row) -> RolloutRobot:
+    """A robot's row of a rollout, with its updater's latest state for the row's deploy."""
+    update = (
+        UpdateReport(
+            version=x["update_version"],
+            state=x["update_state"],
+            generation=x["generation"],
+            detail=x["update_detail"],
+            bytes_done=x["update_bytes_done"],
+            bytes_total=x["update_bytes_total"],
+            time_utc=x["update_utc"],
+        )
+        if x["update_state"] is not None
+        else None
+    )
+    fields = {k: x[k] for k in RolloutRobot.model_fields if k != "update"}
+    return RolloutRobot(**fields, update=update)
+
+
+def _send(
+    conn: sqlite3.Connection, rollout_id: int, robot_id: int, args: DeployModelArgs, state: str
+) -> None:
+    """Issue a deploy to the robot for this rollout; the row now waits for that deploy (its
+    generation), so what the robot reported of an earlier one no longer counts."""
+    cmd = commands.issue(conn, robot_id, "deploy_model", args, f"rollout:{rollout_id}")
+    conn.execute(
+        "UPDATE robots SET target_model_version = ? WHERE id = ?", (args.version, robot_id)
+    )
+    _set_robot(
+        conn,
+        rollout_id,
+        robot_id,
+        state=state,
+        command_id=cmd.id,
+        generation=cmd.args.generation,  # type: ignore[union-attr]  # a deploy's args
+        update_state=None,
+        update_version=None,
+        update_detail="",
+        update_bytes_done=None,
+        update_bytes_total=None,
+        update_utc=None,
+    )
 
 
 def _set_robot(conn: sqlite3.Connection, rid: int, robot_id: int, **values: Any) -> None:
@@ -134,7 +192,9 @@ def _observe(conn: sqlite3.Connection, rid: int, want_of: dict[str, str], versio
     """Update each robot's state in the rollout from its last status and command acks."""
     rows = conn.execute(
         "SELECT rr.*, rb.model_version AS running, rb.model_healthy, rb.target_model_version, "
-        "c.state AS command_state, c.detail AS command_detail FROM rollout_robots rr "
+        "c.state AS command_state, c.detail AS command_detail, "
+        "EXISTS (SELECT 1 FROM update_states u WHERE u.robot_id = rr.robot_id) AS reports "
+        "FROM rollout_robots rr "
         "JOIN robots rb ON rb.id = rr.robot_id LEFT JOIN commands c ON c.id = rr.command_id "
         "WHERE rr.rollout_id = ? AND rr.state IN ('deploying', 'rolling_back')",
         (rid,),
@@ -142,7 +202,9 @@ def _observe(conn: sqlite3.Connection, rid: int, want_of: dict[str, str], versio
     for r in rows:
         want = version if r["state"] == "deploying" else r["previous_version"]
         done_state = want_of[r["state"]]
-        if r["running"] == want and r["model_healthy"]:
+        if r["reports"]:
+            _observe_updater(conn, rid, r, want, done_state)
+        elif r["running"] == want and r["model_healthy"]:
             _set_robot(conn, rid, r["robot_id"], state=done_state, detail="")
         elif r["command_state"] in ("failed", "rejected"):
             _set_robot(
@@ -166,6 +228,33 @@ def _observe(conn: sqlite3.Connection, rid: int, want_of: dict[str, str], versio
                 state="failed",
                 detail=f"robot reported done but runs {r['running']} (its updater rolled back)",
             )
+
+
+def _observe_updater(
+    conn: sqlite3.Connection, rid: int, r: sqlite3.Row, want: str, done_state: str
+) -> None:
+    """A robot with an updater: the state it reported for the row's deploy decides."""
+    u, why = r["update_state"], r["update_detail"]
+    if u == "committed" and r["update_version"] == want:
+        _set_robot(conn, rid, r["robot_id"], state=done_state, detail=f"committed {want}")
+    elif u == "committed":  # not the version sent: the deploy did not happen as asked
+        _set_robot(
+            conn,
+            rid,
+            r["robot_id"],
+            state="failed",
+            detail=f"committed {r['update_version']}, not {want}",
+        )
+    elif u in ("failed", "rolled_back"):
+        _set_robot(conn, rid, r["robot_id"], state="failed", detail=f"{u.replace('_', ' ')}: {why}")
+    elif u == "cancelled":
+        _set_robot(
+            conn,
+            rid,
+            r["robot_id"],
+            state="cancelled",
+            detail=f"cancelled by the robot: {why}; pause and resume to send it again, or abort",
+        )
 
 
 def step(conn: sqlite3.Connection, rollout_id: int) -> list[int]:
@@ -229,17 +318,9 @@ def step(conn: sqlite3.Connection, rollout_id: int) -> list[int]:
                     detail="already ran this version",
                 )
                 continue
-            cmd = commands.issue(
-                conn,
-                x["robot_id"],
-                "deploy_model",
-                deploy_args(conn, version, rollout_id),
-                f"rollout:{rollout_id}",
+            _send(
+                conn, rollout_id, x["robot_id"], deploy_args(conn, version, rollout_id), "deploying"
             )
-            conn.execute(
-                "UPDATE robots SET target_model_version = ? WHERE id = ?", (version, x["robot_id"])
-            )
-            _set_robot(conn, rollout_id, x["robot_id"], state="deploying", command_id=cmd.id)
             woken.append(x["robot_id"])
         states = {
             s
@@ -248,14 +329,29 @@ def step(conn: sqlite3.Connection, rollout_id: int) -> list[int]:
                 (rollout_id, stage),
             )
         }
-        # A stage with failures within the threshold still advances once the rest installed.
+        # A stage with failures within the threshold still advances once the rest installed;
+        # a cancelled robot holds it (it neither has the version nor failed).
         if states <= {"installed", "failed"}:
             stage += 1
             _set(conn, rollout_id, stage=stage)
             continue
         break
     if stage >= r["stages"]:
-        _set(conn, rollout_id, state="completed", detail="every stage installed")
+        failed = conn.execute(
+            "SELECT COUNT(*) FROM rollout_robots WHERE rollout_id = ? AND state = 'failed'",
+            (rollout_id,),
+        ).fetchone()[0]
+        _set(
+            conn,
+            rollout_id,
+            state="completed",
+            detail="every stage installed"
+            + (
+                f" ({failed} robot(s) failed, within the {r['max_failures']} allowed)"
+                if failed
+                else ""
+            ),
+        )
     return woken
 
 
@@ -275,7 +371,7 @@ def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
     if action == "resume":
         conn.execute(
             "UPDATE rollout_robots SET state = 'pending', detail = 'retried after resume' "
-            "WHERE rollout_id = ? AND state = 'failed'",
+            "WHERE rollout_id = ? AND state IN ('failed', 'cancelled')",
             (rollout_id,),
         )
     if action in ("abort", "rollback"):
@@ -285,12 +381,23 @@ def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
             commands.cancel_open(conn, rid, "deploy_model", f"rollout {rollout_id} {action}")
     if action == "rollback":
         rows = conn.execute(
-            "SELECT rr.robot_id, rr.state, rr.previous_version, rb.model_version FROM "
-            "rollout_robots rr JOIN robots rb ON rb.id = rr.robot_id WHERE rr.rollout_id = ?",
+            "SELECT rr.robot_id, rr.state, rr.previous_version, rr.update_state, "
+            "rb.model_version, c.state AS command_state FROM rollout_robots rr "
+            "JOIN robots rb ON rb.id = rr.robot_id LEFT JOIN commands c ON c.id = rr.command_id "
+            "WHERE rr.rollout_id = ?",
             (rollout_id,),
         ).fetchall()
         for x in rows:
-            if x["state"] == "pending" or x["model_version"] == x["previous_version"]:
+            # a deploy the robot has (delivered) and has not finished may still activate the
+            # new version: it gets the rollback too, whose newer generation cancels it
+            in_flight = (
+                x["state"] == "deploying"
+                and x["command_state"] not in (None, "queued", "cancelled")
+                and x["update_state"] not in FINAL_UPDATE_STATES
+            )
+            if x["state"] == "pending" or (
+                x["model_version"] == x["previous_version"] and not in_flight
+            ):
                 _set_robot(
                     conn,
                     rollout_id,
@@ -305,7 +412,7 @@ def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
                 )
                 continue
             try:
-                args = deploy_args(conn, x["previous_version"], rollout_id)
+                args = deploy_args(conn, x["previous_version"], rollout_id, rollback=True)
             except RolloutError as exc:  # this robot alone cannot go back; the rest still do
                 _cannot_roll_back(
                     conn,
@@ -314,12 +421,7 @@ def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
                     f"cannot roll back: {exc}; it keeps running {x['model_version']!r}",
                 )
                 continue
-            cmd = commands.issue(conn, x["robot_id"], "deploy_model", args, f"rollout:{rollout_id}")
-            conn.execute(
-                "UPDATE robots SET target_model_version = ? WHERE id = ?",
-                (x["previous_version"], x["robot_id"]),
-            )
-            _set_robot(conn, rollout_id, x["robot_id"], state="rolling_back", command_id=cmd.id)
+            _send(conn, rollout_id, x["robot_id"], args, "rolling_back")
             woken.append(x["robot_id"])
     return woken + step(conn, rollout_id)
 
