@@ -153,6 +153,10 @@ def _send(
 ) -> None:
     """Issue a deploy to the robot for this rollout; the row now waits for that deploy (its
     generation), so what the robot reported of an earlier one no longer counts."""
+    # a deploy still queued for the robot would only be cancelled by it on arrival
+    commands.cancel_open(
+        conn, robot_id, "deploy_model", f"superseded by rollout {rollout_id}'s deploy"
+    )
     cmd = commands.issue(conn, robot_id, "deploy_model", args, f"rollout:{rollout_id}")
     conn.execute(
         "UPDATE robots SET target_model_version = ? WHERE id = ?", (args.version, robot_id)
@@ -390,9 +394,10 @@ def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
         for x in rows:
             # a deploy the robot has (delivered) and has not finished may still activate the
             # new version: it gets the rollback too, whose newer generation cancels it
+            # (its queued deploys were cancelled above: one sent, or reported on, has gone)
             in_flight = (
                 x["state"] == "deploying"
-                and x["command_state"] not in (None, "queued", "cancelled")
+                and (x["update_state"] is not None or x["command_state"] in ("sent", "received"))
                 and x["update_state"] not in FINAL_UPDATE_STATES
             )
             if x["state"] == "pending" or (
