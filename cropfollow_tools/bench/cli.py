@@ -179,6 +179,28 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--steps", type=int, default=3, help="steps per repeat (default 3)")
     p.add_argument("--repeats", type=int, default=5, help="repeats (default 5)")
     p.set_defaults(handler=_cmd_bench_train)
+    p = bench_sub.add_parser(
+        "shadow",
+        help="two model packages on the same live frames: the shadow check's thresholds",
+        description=(
+            "For each scenario, the agent drives a simulated row with ACTIVE steering while "
+            "CANDIDATE runs in shadow on the same frames, then the other way round; prints "
+            "|Δφ| and |Δd| between them, against the truth and against the EKF's prediction "
+            "(p50/p95/p99), σ, latency, the thresholds this implies, and the shadow check's "
+            "verdict on the candidate and on made-bad versions of it (mirrored, constant, NaN, "
+            "10x slow)."
+        ),
+    )
+    p.add_argument("--active", type=Path, metavar="PACKAGE", help="default: the shipped model")
+    p.add_argument("--candidate", type=Path, metavar="PACKAGE", required=True)
+    p.add_argument("--key", type=Path, action="append", metavar="NAME.pub")
+    p.add_argument(
+        "--suite", default="standard", metavar="NAME", help="scenarios (default: standard)"
+    )
+    p.add_argument(
+        "--frames", type=int, default=40, help="frames per scenario and direction (default 40)"
+    )
+    p.set_defaults(handler=_cmd_bench_shadow)
 
 
 def _print(lines: list[str]) -> None:
@@ -281,6 +303,22 @@ def _cmd_bench_ui(args: argparse.Namespace) -> int:
     p99 = result.spread("tap_to_handler_ms", "p99")
     lost = sum(r.taps_lost for r in result.repeats)
     return 0 if p99 and p99[2] <= ESTOP_TARGET_MS and not lost else 1
+
+
+def _cmd_bench_shadow(args: argparse.Namespace) -> int:
+    from cropfollow_tools.bench.shadow import bench_shadow
+    from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL
+    from sim.scenario import suite
+
+    result = bench_shadow(
+        args.active or DEFAULT_MODEL,
+        args.candidate,
+        args.key or [DEFAULT_KEY],
+        suite(args.suite),
+        args.frames,
+    )
+    _print(result.lines())
+    return 0
 
 
 def _cmd_bench_train(args: argparse.Namespace) -> int:
