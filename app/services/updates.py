@@ -123,7 +123,11 @@ def store(
             body.version,
         ),
     )
-    return [body.rollout_id] if cur.rowcount else []
+    if not cur.rowcount:
+        return []
+    # the rollout changed (a robot's part in it): a tab keeps the newest by this time
+    conn.execute("UPDATE rollouts SET updated_utc = ? WHERE id = ?", (now, body.rollout_id))
+    return [body.rollout_id]
 
 
 def reports_updates(conn: sqlite3.Connection, robot_id: int) -> bool:

@@ -3,7 +3,8 @@
 // disabled with the reason): the registry, upload of a package (the server's refusal shown
 // verbatim), the stable / canary aliases and their history, metres per intervention of each
 // model version side by side, and staged rollouts watched live with pause / resume / abort
-// / rollback.
+// / rollback: each robot's row shows its model updater's state from the stream (a download's
+// progress in %, a failure's or a rollback's reason verbatim, that row in red).
 
 import { API_BASE, ApiError, can, describeError, get, getAll, post, request, session, toLogin } from "../lib/api.js";
 import { html, useEffect, useState } from "../lib/preact.js";
@@ -23,6 +24,71 @@ export const ROLLOUT_ACTIONS = {
   rollback: ["running", "paused", "halted", "completed", "aborted"],
 };
 const MAX_STAGES = 3; // stages offered in the form: canary, then up to two groups
+
+// The updater's states that end a deploy badly (cropfollow.messages.UpdateState): the row
+// stands out and its reason is shown as the robot wrote it.
+const BAD_UPDATES = ["failed", "rolled_back"];
+
+/**
+ * What a robot's updater is doing, in words: "downloading 40 %", "rolled back: <reason>".
+ * @param {{state: string, detail: string, bytes_done: number | null, bytes_total: number | null} | null} u
+ */
+export function updateText(u) {
+  if (!u) return "—";
+  const words = u.state.replace(/_/g, " ");
+  const pct = downloadPct(u);
+  if (pct !== null) return `${words} ${pct} %`;
+  if (["failed", "rolled_back", "cancelled"].includes(u.state) && u.detail) return `${words}: ${u.detail}`;
+  return words;
+}
+
+/** A download's progress in whole per cent, or null when not downloading or size unknown. */
+export function downloadPct(u) {
+  if (!u || u.state !== "downloading" || u.bytes_done == null || !u.bytes_total) return null;
+  return Math.min(100, Math.floor((100 * u.bytes_done) / u.bytes_total));
+}
+
+function UpdaterCell({ update }) {
+  if (!update) return html`<span class="muted">not reported</span>`;
+  const pct = downloadPct(update);
+  if (BAD_UPDATES.includes(update.state)) {
+    return html`<p class="help-alert" data-testid="update-bad">${updateText(update)}</p>`;
+  }
+  return html`<div data-testid="update-state"><strong>${updateText(update)}</strong>
+    ${pct !== null && html`<div class="progress" role="progressbar" aria-valuenow=${pct}
+      aria-valuemin="0" aria-valuemax="100"><span style=${{ width: pct + "%" }}></span></div>`}</div>`;
+}
+
+/** The rollout's robots, one row each, in stage order; a failed or rolled-back one in red. */
+function RolloutRobots({ robots }) {
+  const linkOf = (x) => {
+    const robot = state.robots.get(x.robot_id);
+    const link = robot ? (robot.connected ? "online" : robot.link) : x.link;
+    return link + (["deploying", "rolling_back"].includes(x.state) && link !== "online" ? " (waits)" : "");
+  };
+  return html`<div class="table-scroll data-table"><table data-testid="rollout-robots">
+    <thead><tr>
+      <th>Robot</th><th class="num">Stage</th><th>State</th><th>Updater</th><th>Link</th>
+      <th>Before</th><th>Detail</th>
+    </tr></thead>
+    <tbody>
+      ${robots.map((x) => {
+        const bad = !!x.update && BAD_UPDATES.includes(x.update.state);
+        return html`<tr key=${x.robot_id} data-testid=${`rollout-robot-${x.name}`}
+          data-update=${x.update?.state ?? ""}
+          style=${bad ? { background: "var(--red-bg)", outline: "4px solid var(--red)", outlineOffset: "-4px" } : {}}>
+          <td><strong>${x.name}</strong></td>
+          <td class="num">${x.stage + 1}</td>
+          <td>${x.state.replace(/_/g, " ")}</td>
+          <td><${UpdaterCell} update=${x.update} /></td>
+          <td>${linkOf(x)}</td>
+          <td>${x.previous_version ?? "—"}</td>
+          <td>${x.update && x.detail === updateText(x.update) ? "" : x.detail}</td>
+        </tr>`;
+      })}
+    </tbody>
+  </table></div>`;
+}
 
 const when = (utc) => (utc ? utc.slice(0, 16).replace("T", " ") : "");
 const size = (n) => (n >= 1e6 ? `${(n / 1e6).toFixed(2)} MB` : `${Math.max(1, Math.round(n / 1e3))} kB`);
@@ -230,7 +296,8 @@ function RolloutView({ id }) {
   useEffect(() => {
     if (live && rest && live.updated_utc > rest.updated_utc) load(); // the stream said it moved
   }, [live?.updated_utc]);
-  const r = live && rest && live.updated_utc > rest.updated_utc ? { ...rest, ...live, robots: live.robots } : rest;
+  // the stream's rollout when at least as new as REST's (an updater's reports come this way)
+  const r = live && rest && live.updated_utc >= rest.updated_utc ? { ...rest, ...live, robots: live.robots } : rest;
   if (!r) return error ? html`<p class="notice error">${error}</p>` : html`<p class="muted">Loading…</p>`;
   const act = (action) =>
     post(`/rollouts/${id}/${action}`)
@@ -264,23 +331,7 @@ function RolloutView({ id }) {
         reason=${adminReason} confirmText="Tap again to roll back"
         onConfirm=${() => act("rollback")}>Roll back</${ConfirmButton}></span>
     </div>
-    <${DataTable}
-      testid="rollout-robots"
-      rows=${r.robots}
-      rowKey=${(x) => x.robot_id}
-      columns=${[
-        { key: "name", label: "Robot" },
-        { key: "stage", label: "Stage", numeric: true, format: (x) => String(x.stage + 1) },
-        { key: "state", label: "State", format: (x) => x.state.replace(/_/g, " ") },
-        { key: "link", label: "Link", format: (x) => {
-          const robot = state.robots.get(x.robot_id);
-          const link = robot ? (robot.connected ? "online" : robot.link) : x.link;
-          return link + (["deploying", "rolling_back"].includes(x.state) && link !== "online" ? " (waits)" : "");
-        } },
-        { key: "previous_version", label: "Before", format: (x) => x.previous_version ?? "—" },
-        { key: "detail", label: "Detail" },
-      ]}
-    />
+    <${RolloutRobots} robots=${r.robots} />
   </section>`;
 }
 
