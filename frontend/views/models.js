@@ -30,7 +30,8 @@ const MAX_STAGES = 3; // stages offered in the form: canary, then up to two grou
 const BAD_UPDATES = ["failed", "rolled_back"];
 
 /**
- * What a robot's updater is doing, in words: "downloading 40 %", "rolled back: <reason>".
+ * What a robot's updater is doing, in words: "downloading 40 %", "rolled back: <reason>",
+ * "shadow: 212 of 500 frames" (the robot's detail after the state, verbatim).
  * @param {{state: string, detail: string, bytes_done: number | null, bytes_total: number | null} | null} u
  */
 export function updateText(u) {
@@ -38,8 +39,8 @@ export function updateText(u) {
   const words = u.state.replace(/_/g, " ");
   const pct = downloadPct(u);
   if (pct !== null) return `${words} ${pct} %`;
-  if (["failed", "rolled_back", "cancelled"].includes(u.state) && u.detail) return `${words}: ${u.detail}`;
-  return words;
+  // the robot's own words: why it failed, rolled back or was cancelled, or how far a check is
+  return u.detail ? `${words}: ${u.detail}` : words;
 }
 
 /** A download's progress in whole per cent, or null when not downloading or size unknown. */

@@ -59,6 +59,10 @@ def test_a_robots_download_then_its_rollback_show_live(page, live_fleet) -> None
     # the screen is open: what follows reaches it by the stream alone
     report("offered")
     expect(row.locator("[data-testid=update-state]")).to_have_text("offered")
+    report("deferred", detail="a run is active: the deploy waits for it to end")
+    expect(row.locator("[data-testid=update-state]")).to_have_text(
+        "deferred: a run is active: the deploy waits for it to end"
+    )
     report("downloading", bytes_done=400, bytes_total=1000)
     expect(row.locator("[data-testid=update-state]")).to_have_text("downloading 40 %")
     expect(row.get_by_role("progressbar")).to_have_attribute("aria-valuenow", "40")
