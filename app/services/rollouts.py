@@ -8,7 +8,8 @@ and after every operator action, and moves the rollout as far as the facts allow
   robot's next generation, ``app.services.updates``) and is ``deploying``. An offline robot
   simply stays ``deploying``: it is waiting, not failed.
 - a robot whose agent reports its updater's states (``UpdateStateBody``; it has sent one,
-  ever) is judged by the state it reports for that deploy alone: ``committed`` → ``installed``;
+  ever) is judged by the state it reports for that deploy (before any, a refused or failed
+  command ack fails it): ``committed`` → ``installed``;
   ``failed`` or ``rolled_back`` (its probation switched back) → ``failed``, with the robot's
   reason; ``cancelled`` → ``cancelled``, neither done nor a failure: the stage waits for it
   (pause and resume to send it again, or abort); any other state is still ``deploying``.
@@ -237,9 +238,18 @@ def _observe(conn: sqlite3.Connection, rid: int, want_of: dict[str, str], versio
 def _observe_updater(
     conn: sqlite3.Connection, rid: int, r: sqlite3.Row, want: str, done_state: str
 ) -> None:
-    """A robot with an updater: the state it reported for the row's deploy decides."""
+    """A robot with an updater: the state it reported for the row's deploy decides; before
+    any, a refused or failed command (the deploy never reached the updater) is a failure."""
     u, why = r["update_state"], r["update_detail"]
-    if u == "committed" and r["update_version"] == want:
+    if u is None and r["command_state"] in ("failed", "rejected"):
+        _set_robot(
+            conn,
+            rid,
+            r["robot_id"],
+            state="failed",
+            detail=f"robot {r['command_state']} the deploy: {r['command_detail']}",
+        )
+    elif u == "committed" and r["update_version"] == want:
         _set_robot(conn, rid, r["robot_id"], state=done_state, detail=f"committed {want}")
     elif u == "committed":  # not the version sent: the deploy did not happen as asked
         _set_robot(

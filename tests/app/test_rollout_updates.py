@@ -233,6 +233,24 @@ def test_rollback_sends_rollback_deploys_even_to_a_deploy_in_flight(fleet: Fleet
     assert _states(fleet, rid) == ("rolled_back", {"r1": "rolled_back", "r2": "rolled_back"})
 
 
+def test_a_deploy_the_updater_never_took_fails_on_the_robots_refusal(fleet: Fleet) -> None:
+    c, admin = fleet.client, fleet.auth("admin")
+    _upload(fleet, "v1", "v2", "v3")
+    r1, _ = _two_robots(fleet)
+    first = _rollout(fleet, "v2", [[r1.id]])
+    _update(r1, c, r1.deploy_command(c, admin), "committed")  # r1 has an updater
+    assert _states(fleet, first)[0] == "completed"
+    second = _rollout(fleet, "v3", [[r1.id]])
+    cmd = r1.deploy_command(c, admin)
+    r1.send(
+        c,
+        {"kind": "command_ack", "command_id": cmd["id"], "state": "rejected", "detail": "no disk"},
+    )
+    shown = _show(fleet, second)
+    assert shown["state"] == "halted"
+    assert shown["robots"][0]["detail"] == "robot rejected the deploy: no disk"
+
+
 def test_a_robot_without_an_updater_is_still_judged_by_its_status(fleet: Fleet) -> None:
     """An agent of before the updater sends no update states: its status decides."""
     c = fleet.client
