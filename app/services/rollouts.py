@@ -410,8 +410,12 @@ def act(conn: sqlite3.Connection, rollout_id: int, action: str) -> list[int]:
                 and (x["update_state"] is not None or x["command_state"] in ("sent", "received"))
                 and x["update_state"] not in FINAL_UPDATE_STATES
             )
+            # an installed robot is sent it whatever its status says: an updater's commit
+            # may come before the status that shows the new version
             if x["state"] == "pending" or (
-                x["model_version"] == x["previous_version"] and not in_flight
+                x["state"] != "installed"
+                and x["model_version"] == x["previous_version"]
+                and not in_flight
             ):
                 _set_robot(
                     conn,

@@ -215,8 +215,7 @@ def test_rollback_sends_rollback_deploys_even_to_a_deploy_in_flight(fleet: Fleet
     r1, r2 = _two_robots(fleet)
     rid = _rollout(fleet, "v2", [[r1.id, r2.id]])
     cmd1, cmd2 = r1.deploy_command(c, admin), r2.deploy_command(c, admin)
-    _update(r1, c, cmd1, "committed")
-    r1.runs(c, "v2")
+    _update(r1, c, cmd1, "committed")  # its status still says v1: it has not sent one since
     # r2 still runs v1 but is verifying v2: left alone it could activate v2 after the rollback
     _update(r2, c, cmd2, "verifying")
     r = c.post(f"/api/v1/rollouts/{rid}/rollback", headers=admin)
