@@ -14,19 +14,24 @@ curve arithmetic.
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import io
 import json
+import math
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 from zlib import error as zlib_error
 
+import numpy as np
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from cropfollow.messages import check_version
@@ -73,6 +78,26 @@ class FileEntry(BaseModel):
     bytes: int = Field(ge=0)
 
 
+class SelfTestVector(BaseModel):
+    """One input frame and the outputs the packer's onnxruntime computed for it."""
+
+    model_config = ConfigDict(extra="forbid")
+    # RGB uint8 (height, width, 3) at the manifest's input size, before normalisation, so the
+    # robot's own ``cropfollow.preprocess.normalise`` is part of what the vector checks
+    frame_rgb_zlib_b64: str
+    frame_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")  # of the raw RGB bytes
+    outputs: dict[str, float]
+
+
+class SelfTestVectors(BaseModel):
+    """The package's own test vectors (DESIGN.md, "Model packages and OTA"): the robot's
+    self-test runs the network on each frame and compares every output within ``tolerance``."""
+
+    model_config = ConfigDict(extra="forbid")
+    tolerance: dict[str, float]  # absolute, per output name, in the output's unit
+    vectors: list[SelfTestVector] = Field(min_length=1, max_length=16)
+
+
 class Manifest(BaseModel):
     """What a package holds and how to feed its network (DESIGN.md, "Model packages")."""
 
@@ -92,6 +117,9 @@ class Manifest(BaseModel):
     metrics: dict[str, Any]
     files: dict[str, FileEntry]
     signer: str  # key id
+    # optional: packages made before test vectors existed still open (the robot's self-test
+    # then refuses them, docs/ota.md "Self-test")
+    test_vectors: SelfTestVectors | None = None
 
     @field_validator("version")
     @classmethod
@@ -185,7 +213,9 @@ def pack(
         raise PackageError(
             f"the manifest's network {manifest.network!r} is not among the packed files"
         )
-    manifest_bytes = json.dumps(manifest.model_dump(), indent=2, sort_keys=True).encode() + b"\n"
+    # a package without vectors keeps the manifest it had before the field existed
+    dump = manifest.model_dump(exclude={"test_vectors"} if manifest.test_vectors is None else None)
+    manifest_bytes = json.dumps(dump, indent=2, sort_keys=True).encode() + b"\n"
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
         z.writestr(MANIFEST, manifest_bytes)
@@ -313,6 +343,47 @@ def open_package(
 
 
 REQUIRED_OUTPUTS = ("heading_deg", "distance_ratio")  # what the estimator needs
+
+
+# -- test vectors --------------------------------------------------------------------------------
+
+
+def encode_test_vector(frame_rgb: NDArray[np.uint8], outputs: dict[str, float]) -> SelfTestVector:
+    """A vector from an RGB uint8 frame at the network's input size and its outputs."""
+    if frame_rgb.dtype != np.uint8 or frame_rgb.ndim != 3 or frame_rgb.shape[2] != 3:
+        raise PackageError(
+            f"a test vector's frame must be RGB uint8 (height, width, 3), got {frame_rgb.dtype} "
+            f"{frame_rgb.shape}"
+        )
+    bad = [n for n, v in outputs.items() if not math.isfinite(v)]
+    if bad:
+        raise PackageError(
+            f"the network gave non-finite {', '.join(bad)} on a test frame; it cannot be packed"
+        )
+    raw = np.ascontiguousarray(frame_rgb).tobytes()
+    return SelfTestVector(
+        frame_rgb_zlib_b64=base64.b64encode(zlib.compress(raw, 9)).decode(),
+        frame_sha256=sha256_hex(raw),
+        outputs={n: float(v) for n, v in outputs.items()},
+    )
+
+
+def decode_test_frame(vector: SelfTestVector, spec: InputSpec) -> NDArray[np.uint8]:
+    """The vector's frame as RGB uint8 (spec.height, spec.width, 3); PackageError if it is
+    damaged or not of the manifest's input size."""
+    try:
+        raw = zlib.decompress(base64.b64decode(vector.frame_rgb_zlib_b64, validate=True))
+    except (ValueError, zlib.error) as exc:
+        raise PackageError(f"a test vector's frame cannot be decoded: {exc}") from exc
+    if sha256_hex(raw) != vector.frame_sha256:
+        raise PackageError("a test vector's frame fails its checksum")
+    want = spec.height * spec.width * 3
+    if len(raw) != want:
+        raise PackageError(
+            f"a test vector's frame holds {len(raw)} bytes; the manifest's input "
+            f"{spec.width}x{spec.height} RGB needs {want}"
+        )
+    return np.frombuffer(raw, np.uint8).reshape(spec.height, spec.width, 3)
 
 
 def check_network(package: Package, session: Any) -> InputSpec:

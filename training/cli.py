@@ -175,7 +175,11 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p = model_sub.add_parser(
         "pack",
         help="sign an export into one package file",
-        description="Pack OUT of an export folder: the network, manifest.json and an Ed25519 signature.",
+        description=(
+            "Pack OUT of an export folder: the network, manifest.json with test vectors (a few "
+            "validation frames of --data and the outputs the network gives on them) and an "
+            "Ed25519 signature."
+        ),
     )
     p.add_argument("--export", type=Path, required=True, metavar="DIR")
     p.add_argument("--key", type=Path, required=True, metavar="NAME.key")
@@ -183,6 +187,12 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--name", default="cropfollow-perception")
     p.add_argument("--precision", choices=("int8", "fp32"), default="int8")
     p.add_argument("--metrics", type=Path, help="evaluation metrics JSON to record in the manifest")
+    p.add_argument(
+        "--data",
+        type=Path,
+        metavar="DIR",
+        help="dataset whose validation frames become the test vectors (default: the export's training data)",
+    )
     p.add_argument("--out", type=Path, required=True, metavar="MODEL.cfpkg")
     p.set_defaults(handler=_cmd_model_pack)
 
@@ -290,6 +300,7 @@ def _cmd_model_pack(args: argparse.Namespace) -> int:
         version=args.version,
         precision=args.precision,
         metrics_path=args.metrics,
+        data=args.data,
     )
     tmp = args.out.with_name(args.out.name + ".partial")
     tmp.write_bytes(data)

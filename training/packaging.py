@@ -1,4 +1,6 @@
-"""Turn an export folder (``export.json`` + ONNX files) into a signed model package."""
+"""Turn an export folder (``export.json`` + ONNX files) into a signed model package, with
+the package's own test vectors (a few validation frames and the outputs the packed network
+gives on them) that the robot's self-test reproduces before the model may steer."""
 
 from __future__ import annotations
 
@@ -7,9 +9,24 @@ import json
 from pathlib import Path
 from typing import Any
 
-from cropfollow.modelpack import PackageError, load_private_key, pack
+import numpy as np
+
+from cropfollow.modelpack import (
+    PackageError,
+    SelfTestVectors,
+    encode_test_vector,
+    load_private_key,
+    pack,
+)
+from cropfollow.preprocess import InputSpec, normalise
 
 ARCHITECTURE = "resnet18-trunk+conv-fc-dropout (paper, Perception Model)"
+# Test vectors: the frames with the extreme heading and ratio among a few validation frames,
+# so a network that gives constants or mirrors φ → −φ misses them by far more than tolerance.
+VECTOR_CANDIDATE_FRAMES = 48
+# Tolerance by output unit: DESIGN.md's INT8 vs FP32 targets (0.1°, 0.005 ratio), which a
+# CPU with other vector instructions running the same graph stays far within.
+TOLERANCE_BY_UNIT = {"deg": 0.1, "1": 0.005}
 
 
 def manifest_fields(
@@ -41,6 +58,58 @@ def manifest_fields(
     }
 
 
+def make_test_vectors(
+    session: Any, fields: dict[str, Any], frames_rgb: np.ndarray
+) -> SelfTestVectors:
+    """The vectors for the network of ``session`` (an onnxruntime InferenceSession) from
+    candidate RGB uint8 frames (N, H, W, 3) at its input size: the frames with the lowest
+    and highest heading and ratio (at most four, distinct), with every output the network
+    gives on them, its input computed as the robot computes it."""
+    spec = InputSpec.from_dict(fields["input"])
+    units = {o["name"]: o["unit"] for o in fields["outputs"]}
+    unknown = sorted(n for n, u in units.items() if u not in TOLERANCE_BY_UNIT)
+    if unknown:
+        raise PackageError(
+            f"no self-test tolerance for the output(s) {', '.join(unknown)} (units "
+            f"{', '.join(units[n] for n in unknown)}); known units: {', '.join(TOLERANCE_BY_UNIT)}"
+        )
+    names = [o.name for o in session.get_outputs()]
+    outs: list[dict[str, float]] = []
+    for frame in frames_rgb:
+        values = session.run(names, {fields["input_name"]: normalise(frame, spec)[None]})
+        outs.append({n: float(v.reshape(-1)[0]) for n, v in zip(names, values, strict=True)})
+    picks: list[int] = []
+    for key in ("heading_deg", "distance_ratio"):
+        column = [o[key] for o in outs]
+        for i in (int(np.argmin(column)), int(np.argmax(column))):
+            if i not in picks:
+                picks.append(i)
+    return SelfTestVectors(
+        tolerance={n: TOLERANCE_BY_UNIT[u] for n, u in units.items()},
+        vectors=[encode_test_vector(frames_rgb[i], {n: outs[i][n] for n in units}) for i in picks],
+    )
+
+
+def candidate_frames(export: dict[str, Any], data: Path | None) -> np.ndarray:
+    """A few validation frames of ``data`` (default: the data the export was trained on) as
+    RGB uint8 at the network's input size."""
+    from training.data import load_frames, read_labels, split_by_run
+
+    training = export.get("training", {})
+    root = Path(training["data"]) if data is None and "data" in training else data
+    if root is None or not (root / "labels.csv").is_file():
+        raise PackageError(
+            f"the test vectors need frames: {root} is not a dataset folder (no labels.csv); "
+            "pass --data DIR, a dataset made by `cropfollow sim dataset`"
+        )
+    rows = read_labels(root)
+    _, val_rows = split_by_run(rows, int(training.get("config", {}).get("seed", 0)))
+    rows = val_rows or rows
+    rng = np.random.default_rng(0)
+    take = sorted(rng.choice(len(rows), min(VECTOR_CANDIDATE_FRAMES, len(rows)), replace=False))
+    return load_frames(root, [rows[i] for i in take], InputSpec.from_dict(export["input"])).images
+
+
 def pack_export(
     export_dir: Path,
     key_path: Path,
@@ -49,6 +118,7 @@ def pack_export(
     version: str,
     precision: str = "int8",
     metrics_path: Path | None = None,
+    data: Path | None = None,
 ) -> bytes:
     report_path = export_dir / "export.json"
     if not report_path.is_file():
@@ -67,4 +137,10 @@ def pack_export(
     fields = manifest_fields(
         export, name=name, version=version, precision=precision, network=network, metrics=metrics
     )
-    return pack(fields, {network: (export_dir / network).read_bytes()}, load_private_key(key_path))
+    from training.export import session
+
+    network_bytes = (export_dir / network).read_bytes()
+    fields["test_vectors"] = make_test_vectors(
+        session(network_bytes, threads=1), fields, candidate_frames(export, data)
+    ).model_dump()
+    return pack(fields, {network: network_bytes}, load_private_key(key_path))
