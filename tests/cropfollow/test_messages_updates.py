@@ -101,3 +101,21 @@ def test_an_old_clients_deploy_args_still_validate_with_the_defaults() -> None:
     assert m.DeployModelArgs.model_validate_json(new.model_dump_json()) == new
     with pytest.raises(ValidationError):
         m.DeployModelArgs(**OLD_DEPLOY, generation=0)
+
+
+def test_the_largest_update_state_fits_an_envelope() -> None:
+    escaped = "\x01"  # JSON writes it as \u0001: 6 bytes, the worst a character costs
+    body = m.UpdateStateBody(
+        version=escaped * m.MAX_LABEL_CHARS,
+        state="rolled_back",
+        rollout_id=m.MAX_INT64,
+        generation=m.MAX_INT64,
+        command_id=escaped * m.MAX_ID_CHARS,
+        detail=escaped * m.MAX_TEXT_CHARS,
+        bytes_done=m.MAX_INT64,
+        bytes_total=m.MAX_INT64,
+        previous_version=escaped * m.MAX_LABEL_CHARS,
+        rollback=True,
+    )
+    envelope = m.Envelope(seq=m.MAX_INT64, time_utc=datetime.now(UTC), body=body)
+    assert len(envelope.model_dump_json()) <= m.MAX_ENVELOPE_BYTES
