@@ -42,8 +42,9 @@ from pydantic import (
 PROTOCOL = 1
 MAX_BATCH = 1000  # envelopes per batch: bounds one transaction and one WebSocket frame
 # The largest envelope as the robot writes it (compact JSON): the field bounds below make the
-# worst ~13 KB (an event with an 8 KiB detail and a 200-character name, or a 2,000-character
-# note of characters JSON escapes as \uXXXX, 6 bytes each); tested in test_messages.py.
+# worst ~15 KB (an update_state with a 2,000-character detail, two 200-character versions and
+# a 100-character id, all of characters JSON escapes as \uXXXX, 6 bytes each; an event with an
+# 8 KiB detail is ~13 KB); tested in test_messages.py and test_messages_updates.py.
 MAX_ENVELOPE_BYTES = 16 * 1024
 # The largest batch, so the largest WebSocket frame either end accepts (uvicorn's
 # ws_max_size, websockets' max_size) and the backlog route's body limit: MAX_BATCH of the
