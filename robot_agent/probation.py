@@ -56,7 +56,7 @@ WINDOW_FRAMES = 150  # [frames] 10 s at the camera's 15 FPS
 # 624 (docs/ota.md): 95% upper bound 3 / 2,179 = 0.14%. A tenth of the window is 100× the
 # gate's own rate and 70× that bound, and far below safety's help latch (80% unhealthy).
 MAX_REJECTION_SHARE = 0.10  # [1] of the window
-MAX_INVALID_SHARE = 0.05  # [1] of the window (measured 0: sim-0.2 gave no refused output)
+MAX_INVALID_SHARE = 0.05  # [1] of the window (measured: 0 of 640 refused, bench shadow)
 # σ beyond safety's limits (8°, 0.12): measured sim-0.2 σ_φ p99 5.9°, σ_d p99 0.079, so
 # under 1% of frames; a fifth of the window is what a model that has lost the row shows
 # (safety asks for help at 80% over 2 s)

@@ -68,7 +68,7 @@ MIN_HEADING_STD_DEG = 0.2  # [°] the truth's own φ std under either model: 1.1
 MIN_RATIO_STD = 0.005  # [1] the truth's own d std 0.023–0.029: a fifth
 
 # ---- outputs and σ ----------------------------------------------------------------------
-MAX_OUT_OF_RANGE_SHARE = 0.01  # [1] frames beyond safety's φ / d range (measured 0)
+MAX_OUT_OF_RANGE_SHARE = 0.01  # [1] frames beyond safety's φ / d range (measured 0 of 640)
 MIN_MEDIAN_SIGMA_HEADING_DEG = 0.2  # [°] measured 5th percentiles 1.75° and up: a ninth
 MIN_MEDIAN_SIGMA_RATIO = 0.003  # [1] measured 5th percentiles 0.031 and up: a tenth
 # the median σ (the typical frame) within safety's "the model says it does not know" limits

@@ -28,6 +28,7 @@ from robot_agent.estimator import GATED, RESET
 from robot_agent.hardware import CameraFrame
 from robot_agent.perception import Perception
 from robot_agent.records import Observation, PerceptionResult
+from robot_agent.safety import output_problem
 from robot_agent.shadow import ShadowJudge, ShadowThresholds
 from sim.scenario import Scenario
 from sim.world import SimWorld
@@ -204,6 +205,10 @@ def direction_pairs(d: Direction) -> list[Pair]:
     ]
 
 
+def _values(r: PerceptionResult) -> tuple[float, float, float | None, float | None]:
+    return r.heading_deg, r.distance_ratio, r.sigma_heading_deg, r.sigma_ratio
+
+
 # ---- made-bad candidates ---------------------------------------------------------------
 
 Fault = Callable[[ShadowFrame], tuple[PerceptionResult, float]]
@@ -323,6 +328,14 @@ class ShadowBench:
             out.append(
                 f"  spread (std): truth φ {st[0]:.2f}°, d {st[1]:.3f}; steering φ {sa[0]:.2f}°, "
                 f"d {sa[1]:.3f}; shadow φ {sc[0]:.2f}°, d {sc[1]:.3f}"
+            )
+            refused = [
+                sum(output_problem(*_values(g)) is not None for g in group)
+                for group in ([f.active for f in d.frames], [f.candidate for f in d.frames])
+            ]
+            out.append(
+                f"  outputs safety would refuse (non-finite, beyond ±60° or d −0.2–1.2): "
+                f"steering {refused[0]}, shadow {refused[1]}"
             )
             for who, get in (("steering", lambda f: f.active), ("shadow", lambda f: f.candidate)):
                 sig = np.array(
