@@ -206,6 +206,7 @@ class ShadowJudge:
     _out_of_range: int = field(init=False, default=0)
     _candidate_version: str = field(init=False, default="candidate")
     _active_version: str = field(init=False, default="active")
+    _decided: Verdict | None = field(init=False, default=None)
 
     def observe(
         self,
@@ -225,7 +226,7 @@ class ShadowJudge:
         self.frames += 1
         self._candidate_version = candidate.model_version
         self._active_version = active.model_version
-        if self._failure is not None:
+        if self._failure is not None or self._decided is not None:
             return
         t = self.thresholds
         c = candidate
@@ -298,6 +299,16 @@ class ShadowJudge:
         return float(np.percentile(self._latency_ms, 95)) if self._latency_ms else math.nan
 
     def verdict(self) -> Verdict:
+        """Pending until the window is full; then the first pass or fail is final (frames
+        observed after it change nothing)."""
+        if self._decided is None:
+            v = self._judge()
+            if v.done:
+                self._decided = v
+            return v
+        return self._decided
+
+    def _judge(self) -> Verdict:
         t = self.thresholds
         name = f"candidate {self._candidate_version}"
         if self._failure is not None:

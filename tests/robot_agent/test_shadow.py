@@ -233,3 +233,14 @@ def test_bad_arguments_say_what_was_wrong() -> None:
         ShadowJudge().observe(r, r, None, None, math.nan, 0.0)
     with pytest.raises(ValueError, match="distance_m must be a finite odometer reading"):
         ShadowJudge().observe(r, r, None, None, 5.0, math.inf)
+
+
+def test_a_decided_verdict_is_final() -> None:
+    w = world(12)
+    active = active_of(w)
+    good = results(w["h"] + w["sh"], w["d"] + w["sd"], "good")
+    j = feed(ShadowJudge(), active, good)
+    v = j.verdict()
+    assert v.state == "pass"
+    feed(j, active, results(np.zeros(N), np.full(N, 0.5), "good"))  # constants after the pass
+    assert j.verdict() == v and j.frames == 2 * N
