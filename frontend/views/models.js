@@ -53,14 +53,16 @@ function UpdaterCell({ update }) {
   if (!update) return html`<span class="muted">not reported</span>`;
   const pct = downloadPct(update);
   if (BAD_UPDATES.includes(update.state)) {
-    return html`<p class="help-alert" data-testid="update-bad">${updateText(update)}</p>`;
+    // wide enough to read the reason in a few lines, even on a phone (the table scrolls)
+    return html`<p class="help-alert" data-testid="update-bad" style=${{ minWidth: "12rem" }}>${updateText(update)}</p>`;
   }
   return html`<div data-testid="update-state"><strong>${updateText(update)}</strong>
     ${pct !== null && html`<div class="progress" role="progressbar" aria-valuenow=${pct}
       aria-valuemin="0" aria-valuemax="100"><span style=${{ width: pct + "%" }}></span></div>`}</div>`;
 }
 
-/** The rollout's robots, one row each, in stage order; a failed or rolled-back one in red. */
+/** The rollout's robots, one row each, in stage order; a failed or rolled-back one in red.
+ * The updater's state comes next to the name, so a phone shows both before it scrolls. */
 function RolloutRobots({ robots }) {
   const linkOf = (x) => {
     const robot = state.robots.get(x.robot_id);
@@ -69,7 +71,7 @@ function RolloutRobots({ robots }) {
   };
   return html`<div class="table-scroll data-table"><table data-testid="rollout-robots">
     <thead><tr>
-      <th>Robot</th><th class="num">Stage</th><th>State</th><th>Updater</th><th>Link</th>
+      <th>Robot</th><th>Updater</th><th>State</th><th class="num">Stage</th><th>Link</th>
       <th>Before</th><th>Detail</th>
     </tr></thead>
     <tbody>
@@ -79,9 +81,9 @@ function RolloutRobots({ robots }) {
           data-update=${x.update?.state ?? ""}
           style=${bad ? { background: "var(--red-bg)", outline: "4px solid var(--red)", outlineOffset: "-4px" } : {}}>
           <td><strong>${x.name}</strong></td>
-          <td class="num">${x.stage + 1}</td>
-          <td>${x.state.replace(/_/g, " ")}</td>
           <td><${UpdaterCell} update=${x.update} /></td>
+          <td>${x.state.replace(/_/g, " ")}</td>
+          <td class="num">${x.stage + 1}</td>
           <td>${linkOf(x)}</td>
           <td>${x.previous_version ?? "—"}</td>
           <td>${x.update && x.detail === updateText(x.update) ? "" : x.detail}</td>

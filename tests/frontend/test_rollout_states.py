@@ -26,31 +26,43 @@ def _deploy(fleet: LiveFleet, robot: FakeRobot) -> dict:
     return cmd
 
 
-def test_a_robots_download_then_its_rollback_show_live(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
-    old = _upload(live_fleet, f"9.{uuid.uuid4().int % 1000}.0")
-    new = _upload(live_fleet, f"9.{uuid.uuid4().int % 1000}.1")
-    robot = FakeRobot(live_fleet, "ota")
-    robot.send({"kind": "status", "mode": "idle", "model_version": old})
-    rollout = live_fleet.api(
-        "admin", "POST", "/rollouts", {"version": new, "stages": [[robot.id]], "max_failures": 0}
-    )
-    cmd = _deploy(live_fleet, robot)
-    args = cmd["args"]
-    assert args["generation"] >= 1 and args["rollback"] is False
+class Canary:
+    """A robot (backlog batches) in a rollout of its own, from one version to the next,
+    that reports its updater's states for the rollout's deploy."""
 
-    def report(state: str, **extra: object) -> None:
-        robot.send(
+    def __init__(self, fleet: LiveFleet) -> None:
+        self.old = _upload(fleet, f"9.{uuid.uuid4().int % 1000}.0")
+        self.new = _upload(fleet, f"9.{uuid.uuid4().int % 1000}.1")
+        self.robot = FakeRobot(fleet, "ota")
+        self.robot.send({"kind": "status", "mode": "idle", "model_version": self.old})
+        self.rollout = fleet.api(
+            "admin",
+            "POST",
+            "/rollouts",
+            {"version": self.new, "stages": [[self.robot.id]], "max_failures": 0},
+        )
+        self.cmd = _deploy(fleet, self.robot)
+
+    def report(self, state: str, **extra: object) -> None:
+        self.robot.send(
             {
                 "kind": "update_state",
-                "version": new,
-                "rollout_id": rollout["id"],
-                "generation": args["generation"],
-                "command_id": cmd["id"],
-                "previous_version": old,
+                "version": self.new,
+                "rollout_id": self.rollout["id"],
+                "generation": self.cmd["args"]["generation"],
+                "command_id": self.cmd["id"],
+                "previous_version": self.old,
                 "state": state,
                 **extra,
             }
         )
+
+
+def test_a_robots_download_then_its_rollback_show_live(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    canary = Canary(live_fleet)
+    robot, rollout, report = canary.robot, canary.rollout, canary.report
+    args = canary.cmd["args"]
+    assert args["generation"] >= 1 and args["rollback"] is False
 
     page.login("viewer", f"/models?rollout={rollout['id']}")
     row = page.locator(f"[data-testid=rollout-robot-{robot.name}]")
@@ -87,3 +99,16 @@ def test_a_robots_download_then_its_rollback_show_live(page, live_fleet) -> None
         "SELECT state, detail, generation FROM update_states WHERE robot_id = ?", robot.id
     )
     assert stored == {"state": "rolled_back", "detail": REASON, "generation": args["generation"]}
+
+
+def test_a_rolled_back_robot_reads_on_a_phone(phone_page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    canary = Canary(live_fleet)
+    canary.report("rolled_back", detail=REASON)
+    phone_page.login("viewer", f"/models?rollout={canary.rollout['id']}")
+    row = phone_page.locator(f"[data-testid=rollout-robot-{canary.robot.name}]")
+    bad = row.locator("[data-testid=update-bad]")
+    expect(bad).to_have_text(f"rolled back: {REASON}")
+    bad.scroll_into_view_if_needed()
+    box = bad.bounding_box()
+    assert box is not None and box["x"] >= 0 and box["x"] + box["width"] <= 390, box
+    phone_page.shot("rollout-rolled-back-phone")
