@@ -20,7 +20,6 @@ import sim.cli
 import training.cli
 from cropfollow.cli import Handler, Subparsers
 from cropfollow_tools.bench import cli as bench_cli
-from cropfollow_tools.child_processes import die_with_parent_from_env, sigterm_as_interrupt
 
 # Groups that several packages add actions to: name → (help, description). Each is made on
 # first use, so it appears in `cropfollow --help` where its first package registers.
@@ -162,6 +161,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handler: Handler = args.handler
+    from cropfollow_tools.child_processes import die_with_parent_from_env, sigterm_as_interrupt
+
     try:
         die_with_parent_from_env(os.environ)  # a LocalServer child ends with its parent
         # SIGTERM (a timeout, a job runner) unwinds like Ctrl-C, so the commands that start
