@@ -22,7 +22,6 @@ import httpx
 
 from robot_agent.updater.store import COPY_CHUNK_BYTES, file_sha256, write_chunk
 
-CHUNK_BYTES = 64 * 1024
 TIMEOUT_S = 10.0  # per read: a link that stays silent this long is treated as dropped
 _CONTENT_RANGE = re.compile(r"bytes (\d+)-(\d+)/(\d+|\*)")
 
@@ -88,7 +87,8 @@ def download_once(
         _truncate(dest)
         outcome.restarts += 1
         have = 0
-    headers = {"Authorization": f"Bearer {fetch.robot_key}"}
+    # identity: a range counts bytes of the file itself, not of a compressed rendering
+    headers = {"Authorization": f"Bearer {fetch.robot_key}", "Accept-Encoding": "identity"}
     if have > 0 and etag is not None:
         headers["Range"] = f"bytes={have}-"
         headers["If-Range"] = etag
@@ -131,7 +131,9 @@ def download_once(
             with dest.open("r+b") as f:
                 f.seek(have)
                 try:
-                    for chunk in r.iter_bytes(CHUNK_BYTES):
+                    # as the bytes arrive (a chunk size would buffer them, and a dropped
+                    # link would lose what the buffer held)
+                    for chunk in r.iter_raw():
                         if cancelled():
                             raise DownloadCancelledError("cancelled")
                         if have + len(chunk) > total:

@@ -155,6 +155,9 @@ class ServerMode:
     change_etag_after: int | None = None  # requests served before the ETag changes
     drop_after_bytes: int | None = None  # close the connection after this many body bytes, once
     chunk_bytes: int = 1024
+    replace_after: int | None = None  # requests served before the file is replaced (new ETag)
+    replacement: bytes = b""
+    bad_206: bool = False  # answers a range with 206 from byte 0 under another ETag (broken)
     chunk_delay_s: float = 0.0  # between chunks: makes a download take time
 
 
@@ -188,7 +191,9 @@ class PackageServer:
 
         self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self.httpd.daemon_threads = True
-        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+        self.thread = threading.Thread(
+            target=self.httpd.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True
+        )
         self.thread.start()
 
     @property
@@ -197,12 +202,14 @@ class PackageServer:
 
     def etag(self, body: bytes) -> str:
         n = len(self.requests)
-        gen = 0 if self.mode.change_etag_after is None or n <= self.mode.change_etag_after else n
+        gen = 0 if self.mode.change_etag_after is None or n < self.mode.change_etag_after else n
         return f'"{hashlib.sha256(body).hexdigest()[:16]}-{gen}"'
 
     def _serve(self, h: BaseHTTPRequestHandler) -> None:
         headers = {k.lower(): v for k, v in h.headers.items()}
         body = self.files.get(h.path)
+        if self.mode.replace_after is not None and len(self.requests) >= self.mode.replace_after:
+            body = self.mode.replacement if body is not None else None
         if headers.get("authorization") != f"Bearer {ROBOT_KEY}":
             status, payload, extra = 401, b"robot key required", {}
         elif body is None:
@@ -211,7 +218,10 @@ class PackageServer:
             etag = self.etag(body)
             status, payload, extra = 200, body, {"ETag": etag, "Accept-Ranges": "bytes"}
             rng = headers.get("range")
-            if rng and not self.mode.ignore_range and headers.get("if-range") == etag:
+            if rng and self.mode.bad_206:
+                status, extra["ETag"] = 206, '"another"'
+                extra["Content-Range"] = f"bytes 0-{len(body) - 1}/{len(body)}"
+            elif rng and not self.mode.ignore_range and headers.get("if-range") == etag:
                 start = int(rng.removeprefix("bytes=").split("-")[0])
                 if start >= len(body):
                     status, payload, extra = 416, b"", {"Content-Range": f"bytes */{len(body)}"}
