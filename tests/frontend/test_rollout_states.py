@@ -95,6 +95,8 @@ def test_a_robots_download_then_its_rollback_show_live(page, live_fleet) -> None
     assert colour == "rgb(255, 255, 255)" and background == "rgb(176, 0, 0)", (colour, background)
     assert int(weight) >= 700
     page.shot("rollout-rolled-back", full_page=True)
+    # the rollout's panel alone (docs/app/rollout-rolled-back.png is one of these)
+    page.locator("[data-testid=rollout]").screenshot(path=str(page.shots / "rollout-panel.png"))
     (stored,) = live_fleet.rows_of(
         "SELECT state, detail, generation FROM update_states WHERE robot_id = ?", robot.id
     )
