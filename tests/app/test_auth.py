@@ -58,6 +58,7 @@ EXPECTED = {
     ("post", "/api/v1/rollouts"): "admin",
     ("get", "/api/v1/rollouts/{rollout_id}"): "viewer",
     ("post", "/api/v1/rollouts/{rollout_id}/{action}"): "admin",
+    ("get", "/api/v1/robots/{robot_id}/updater"): "viewer",
     ("get", "/api/v1/audit"): "admin",
     ("get", "/api/v1/stream"): "viewer",
     ("post", "/api/v1/stream/ticket"): "viewer",
