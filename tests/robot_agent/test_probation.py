@@ -80,9 +80,9 @@ def test_rejections_rising_after_activation_fail_with_the_rate() -> None:
     d.run(60.0)
     assert w.verdict().state == "pending"
 
-    def drifting(k: int) -> tuple[PerceptionResult, str | None]:  # every third result gated
+    def drifting(k: int) -> tuple[PerceptionResult, str | None]:  # every fourth gated
         r, _ = d.healthy(k)
-        return r, (GATED if k % 3 == 0 else RESET if k % 3 == 1 and k % 9 == 1 else ACCEPTED)
+        return r, GATED if k % 4 == 0 else ACCEPTED
 
     d.run(60.0, drifting)
     v = w.verdict()
@@ -92,6 +92,21 @@ def test_rejections_rising_after_activation_fail_with_the_rate() -> None:
     assert "probation of sim-0.3 broken after" in v.reason
     # caught within about one window (10 s) of the degradation, not averaged over the run
     assert d.t_s < 60.0 + WINDOW_FRAMES / FPS + 1.0
+
+
+def test_resets_after_rejections_count_as_rejections() -> None:
+    w = ProbationWatch(start_s=0.0)
+    d = Drive(w)
+
+    def resetting(k: int) -> tuple[PerceptionResult, str | None]:
+        r, _ = d.healthy(k)
+        return r, RESET if k % 4 == 0 else ACCEPTED
+
+    d.run(30.0, resetting)
+    v = w.verdict()
+    assert (
+        v.state == "fail" and "38 of the last 150 frames (25%) of its results rejected" in v.reason
+    )
 
 
 def test_sigma_blowing_up_fails() -> None:
