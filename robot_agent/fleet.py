@@ -10,8 +10,10 @@ turns commands from the server into what the loop must do next:
 - ``estop`` → the agent's safety latch (``Agent.estop``) at the next step, and the run ends;
   ``reset_estop`` → ``Agent.reset_safety``.
 - ``pause`` / ``resume`` hold the robot where it is; ``stop`` ends the run ("stopped").
-- ``deploy_model`` is rejected: the over-the-air updater is not part of this agent yet, and
-  saying so lets a rollout count the robot as failed instead of waiting for ever.
+- ``deploy_model`` goes to the robot's model updater (``updater``, a
+  ``robot_agent.ota.FleetUpdater``), which reports its states as ``update_state`` messages;
+  a robot without one rejects it, so a rollout counts it failed instead of waiting for ever.
+  An e-stop aborts a model activation under way.
 - ``answer_help`` answers the loop's ``ask_help``: while a help request is open the robot is
   held as in a pause (mode "help"); ``resume`` clears the hold and the safety latches (as a
   person's reset does), ``skip_row`` ends the run "completed" where it stands, ``stop_run``
@@ -111,6 +113,7 @@ class FleetReporter:
         self._answers: dict[str, AnswerHelpArgs] = {}  # this run's answered requests
         self._help_reset: str | None = None  # a resume's note: reset safety at the next step
         self.preview: Any = None  # robot_agent.preview.PreviewFeed, set by the robot process
+        self.updater: Any = None  # robot_agent.ota.FleetUpdater, when the robot has one
 
     def attach(self, notify: Any) -> None:
         self._on_wake = notify
@@ -121,6 +124,10 @@ class FleetReporter:
         self.outbox.put(body, datetime.now(UTC) - timedelta(seconds=max(0.0, age_s)))
         if self._on_wake is not None:
             self._on_wake()
+
+    def send(self, body: Body) -> None:
+        """A message for the server, now (the updater's states)."""
+        self._put(body)
 
     # --- commands (called on the link's thread) ---
     def handle(self, cmd: Command) -> CommandAckBody:
@@ -144,6 +151,8 @@ class FleetReporter:
             self._estop_pending, self.estopped = True, True
             self._paused.clear()
             self._help = None  # the run ends e-stopped; the server ends the request with it
+            if self.updater is not None:
+                self.updater.estop()  # a model activation under way is aborted
             return True, "e-stop latched"
         if cmd.name == "reset_estop":
             if not self.estopped:
@@ -167,7 +176,9 @@ class FleetReporter:
         if cmd.name == "answer_help":
             return self._answer(cmd)
         if cmd.name == "deploy_model":
-            return False, "this agent has no over-the-air updater yet; install the model by hand"
+            if self.updater is None:
+                return False, "this robot runs no model updater; install the model by hand"
+            return self.updater.offer(cmd)  # type: ignore[no-any-return]
         return False, f"unknown command {cmd.name}"
 
     def _answer(self, cmd: Command) -> tuple[bool, str]:

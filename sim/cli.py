@@ -161,6 +161,13 @@ def register(sub: Subparsers, groups: Groups) -> None:
         help="at an intervention, stop and ask the fleet for help (answered from the tablet: "
         "resume, skip the row, stop) instead of being reset at once",
     )
+    p.add_argument(
+        "--updater",
+        type=Path,
+        metavar="DIR",
+        help="run the model updater (over-the-air deploys from the server's rollouts) with "
+        "its models in DIR; needs --perception model",
+    )
     p.set_defaults(handler=_cmd_sim_robot)
 
 
@@ -341,6 +348,7 @@ def _cmd_sim_robot(args: argparse.Namespace) -> int:
         row_length_m=args.row_length,
         runs=args.runs,
         ask_for_help=args.ask_for_help,
+        updater_dir=args.updater,
     )
     try:
         runs = serve(spec, log=lambda m: print(m, flush=True))

@@ -32,7 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -48,6 +48,9 @@ from sim.noise_perception import ErrorModel, NoisePerceiver
 from sim.render import FrameEffects, Renderer
 from sim.scenario import Scenario
 from sim.world import SimWorld
+
+if TYPE_CHECKING:
+    from robot_agent.ota import LiveModels
 
 PERCEPTION_MODES = ("noise", "model")
 STALL_S = 5.0  # stopped by safety this long: a person has had to come
@@ -217,6 +220,8 @@ def run_loop(
     fleet: FleetReporter | None = None,
     ask_for_help: bool = False,
     obstacle_at_m: float | None = None,
+    live_models: LiveModels | None = None,
+    on_tick: Callable[[], Any] | None = None,
 ) -> LoopResult:
     """Drive the agent in the simulated field until ``spec.distance_m`` is covered.
 
@@ -227,7 +232,13 @@ def run_loop(
     ``LoopResult.interventions`` then has the person's ``answer`` (None: none came).
     ``obstacle_at_m`` puts a scripted obstacle (a fallen stalk) across the run's path at that
     distance: the robot stops there and asks for help, so a demo shows the help flow without
-    waiting for a real intervention (with the simulator's error model, one in kilometres)."""
+    waiting for a real intervention (with the simulator's error model, one in kilometres).
+    ``live_models`` (with ``perception="model"``): the models on the camera's frames come
+    from the robot's updater (``robot_agent.ota``: the active one steers, a candidate in
+    shadow runs beside it, a model on probation is watched) instead of ``spec.model_path``;
+    ``on_tick`` is called after every control tick (the updater's step)."""
+    if live_models is not None and not (spec.system == "cropfollow" and spec.perception == "model"):
+        raise ValueError("live_models needs the cropfollow system with perception 'model'")
     if ask_for_help and fleet is None:
         raise ValueError("ask_for_help needs a fleet to ask: give run_loop a FleetReporter")
     if obstacle_at_m is not None and not (ask_for_help and obstacle_at_m >= 0):
@@ -236,7 +247,7 @@ def run_loop(
     end_reason = ""
     perception_model = None
     error_model = None
-    if spec.system == "cropfollow":
+    if spec.system == "cropfollow" and live_models is None:
         if spec.perception == "model":
             from robot_agent.perception import Perception
 
@@ -287,7 +298,10 @@ def run_loop(
                 frame_events=spec.system != "lidar",
                 lidar=spec.system == "lidar",
             )
-            if spec.system == "cropfollow":
+            agent_now: list[Agent] = []  # the row's agent, made after its perceiver
+            if live_models is not None:
+                perceiver = live_models.perceiver(lambda box=agent_now: box[0] if box else None)
+            elif spec.system == "cropfollow":
                 perceiver = (
                     model_perceiver(perception_model)
                     if perception_model is not None
@@ -316,6 +330,9 @@ def run_loop(
                 ),
                 log,
             )
+            agent_now.append(agent)
+            if live_models is not None:
+                live_models.start_run(agent)
             seen, stalled_since = 0, None
             still = partial(previews.frame, world)  # the camera's view now, for a preview
             trace_every = max(1, round(1.0 / (TRACE_HZ * world.dt_s)))
@@ -330,6 +347,10 @@ def run_loop(
                 agent.tick()
                 step += 1
                 now_s, s_m = sim_t + world.t_s, row_start + world.distance_m
+                if live_models is not None:
+                    live_models.after_tick(agent, s_m, now_s)
+                if on_tick is not None:
+                    on_tick()
                 if fleet is not None:
                     # a pause holds the world still: fleet_step returns on resume or stop
                     end_reason = fleet_step(fleet, agent, now_s, s_m)
@@ -358,6 +379,8 @@ def run_loop(
                             "t_s": sim_t + iv.t_s,
                         }
                         interventions.append(record)
+                        if live_models is not None:
+                            live_models.intervention(now_s, record["cause"])
                         if fleet is not None and ask_for_help:
                             # the world has put it back in the lane; on resume, so has the
                             # person: the agent is reset below, as without help
@@ -389,6 +412,8 @@ def run_loop(
                             "t_s": now_s,
                         }
                         interventions.append(record)
+                        if live_models is not None:
+                            live_models.intervention(now_s, record["cause"])
                         if fleet is not None and ask_for_help:
                             reason = STALL_HELP_REASON.format(stall_s=STALL_S, s=s_m, why=why)
                             end_reason, record["answer"] = _ask_and_wait(

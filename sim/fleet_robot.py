@@ -18,7 +18,9 @@ from pathlib import Path
 
 from cropfollow import __version__
 from robot_agent.fleet import RunOrder
+from robot_agent.probation import ProbationConfig
 from robot_agent.robot import FleetLink, RunOutcome, serve_runs
+from robot_agent.shadow import ShadowThresholds
 from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL, LoopSpec, run_loop
 from sim.scenario import load_scenario
 
@@ -43,6 +45,12 @@ class SimRobotSpec:
     # with ask_for_help: the first run meets a scripted obstacle here and asks for help (a
     # demo of the help flow; sim.closed_loop.run_loop's obstacle_at_m)
     obstacle_first_run_at_m: float | None = None
+    # the model updater's folder (robot_agent.ota): deploy_model commands are taken, the
+    # models live here and the active one steers; needs perception "model"
+    updater_dir: Path | None = None
+    # the updater's checks (None: their documented defaults; tests shorten them)
+    shadow: ShadowThresholds | None = None
+    probation: ProbationConfig | None = None
 
 
 def model_version(spec: SimRobotSpec) -> str:
@@ -58,6 +66,8 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
     """Serve runs until ``spec.runs`` are done or ``stop`` is set; returns the runs driven.
     The robot process (``robot_agent.robot``) does the fleet side; this supplies the world."""
     stop = stop or threading.Event()
+    if spec.updater_dir is not None and spec.perception != "model":
+        raise ValueError("a robot with a model updater steers with its model: --perception model")
     link = FleetLink(
         spec.server,
         spec.robot_id,
@@ -70,6 +80,20 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
     )
 
     runs_driven = 0
+    ota = None
+    if spec.updater_dir is not None:
+        from robot_agent.ota import FleetUpdater
+
+        ota = FleetUpdater(
+            link.reporter,
+            spec.updater_dir,
+            spec.server,
+            spec.key,
+            list(spec.key_paths),
+            spec.model_path,
+            shadow=spec.shadow,
+            probation=spec.probation,
+        )
 
     def drive(order: RunOrder) -> RunOutcome:
         nonlocal runs_driven
@@ -89,11 +113,24 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
             fleet=link.reporter,
             ask_for_help=spec.ask_for_help,
             obstacle_at_m=spec.obstacle_first_run_at_m if runs_driven == 1 else None,
+            live_models=None if ota is None else ota.live,
+            on_tick=None if ota is None else ota.step,
         )
         log(f"run {a.run_id}: {len(result.interventions)} intervention(s)")
         return RunOutcome(result.distance_m, result.end_reason)
 
-    with link:
-        done = serve_runs(link.reporter, drive, stop, spec.runs, log)
+    try:
+        with link:
+            done = serve_runs(
+                link.reporter,
+                drive,
+                stop,
+                spec.runs,
+                log,
+                while_idle=None if ota is None else ota.step,
+            )
+    finally:
+        if ota is not None:
+            ota.close()
     link.raise_failure()
     return done

@@ -1,0 +1,265 @@
+"""The model updater wired into the robot: deploy commands in, update states out, and the
+checks fed on live frames (DESIGN.md, "Model packages and OTA"; docs/ota.md).
+
+- ``LiveModels`` holds the models that see the camera's frames: the active one steers; a
+  candidate in shadow runs on the same frame beside it and never steers (its outputs go to
+  the ``ShadowJudge`` with the EKF's prediction); while a new model is on probation its
+  results, the estimator's verdict on each, safety stops, interventions and distance go to
+  the ``ProbationWatch``. Its ``perceiver`` is the agent's ``FramePerceiver``.
+- ``FleetUpdater`` builds the ``Updater`` with the robot's callbacks: a run is active while
+  the fleet reporter has one; activation only when no run is active and the robot is not
+  e-stopped; each state change goes into the outbox as an ``UpdateStateBody`` (the durable
+  outbox delivers it after a dropped link too); the model steering the next run is the one
+  ``current`` points at. The robot's loop calls ``step()`` (between runs and during them).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cropfollow.messages import Command, DeployModelArgs, UpdateStateBody
+from cropfollow.modelpack import load_public_key
+from robot_agent.agent import Agent, FramePerceiver
+from robot_agent.hardware import CameraFrame
+from robot_agent.perception import DEFAULT_THREADS, Perception
+from robot_agent.probation import ProbationConfig, ProbationWatch
+from robot_agent.records import Observation, PerceptionResult
+from robot_agent.safety import output_problem
+from robot_agent.shadow import ShadowJudge, ShadowThresholds
+from robot_agent.updater.journal import Deploy
+from robot_agent.updater.machine import Candidate, Check, Updater, UpdaterConfig, UpdateReport
+
+STEP_EVERY_S = 0.1  # the updater's step during a run: a transition is never urgent
+STOP_STATES = ("stop", "help", "estop")  # safety states the probation watch is told of
+
+
+@dataclass
+class LiveModels:
+    """The models on live frames (module docstring). Thread-safe for one agent: the agent's
+    perception calls ``perceiver``; the updater's callbacks swap the slots."""
+
+    active: Perception
+    shadow: tuple[Perception, ShadowJudge] | None = None
+    probation: ProbationWatch | None = None
+    odometer_m: float = 0.0  # the run's distance so far (``after_tick``)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _pending: list[PerceptionResult] = field(default_factory=list, repr=False)
+    _updates_seen: int = field(default=0, repr=False)
+    _safety_state: str = field(default="nominal", repr=False)
+
+    def perceiver(self, agent_of: Callable[[], Agent | None]) -> FramePerceiver:
+        """The agent's perceiver: the active model's observation; the candidate beside it
+        while in shadow. ``agent_of`` gives the agent (made after its perceiver) whose EKF
+        state, predicted to its last control step, is the prediction the candidate is
+        compared with."""
+
+        def run(frame: CameraFrame) -> Observation:
+            with self._lock:
+                active, shadow, watching = self.active, self.shadow, self.probation is not None
+            t0 = time.perf_counter()
+            result = active.predict(frame)
+            active_ms = (time.perf_counter() - t0) * 1e3
+            if shadow is not None:
+                candidate, judge = shadow
+                agent = agent_of()
+                st = agent.estimator.state if agent is not None else None
+                known = st is not None and st.initialised
+                t1 = time.perf_counter()
+                seen = candidate.predict(frame)
+                judge.observe(
+                    result,
+                    seen,
+                    st.heading_deg if known else None,  # type: ignore[union-attr]
+                    st.distance_ratio if known else None,  # type: ignore[union-attr]
+                    (time.perf_counter() - t1) * 1e3,
+                    self.odometer_m,
+                    active_latency_ms=active_ms,
+                )
+            if watching:
+                with self._lock:
+                    self._pending.append(result)
+            return result.observation()
+
+        return run
+
+    def start_run(self, agent: Agent) -> None:
+        """A new run's agent: its estimator's verdicts are counted from its first."""
+        with self._lock:
+            self._pending.clear()
+            self._updates_seen = len(agent.updates)
+            self._safety_state = "nominal"
+        self.odometer_m = 0.0
+
+    def after_tick(self, agent: Agent, distance_m: float, stamp_s: float) -> None:
+        """After each control tick: the distance, and for a model on probation each new
+        result with the estimator's verdict on it, and a change to a stopping safety state."""
+        self.odometer_m = distance_m
+        with self._lock:
+            watch = self.probation
+            results, self._pending = self._pending, []
+        if watch is None:
+            return
+        updates = agent.updates
+        for r in results:
+            outcome = None
+            values = (r.heading_deg, r.distance_ratio, r.sigma_heading_deg, r.sigma_ratio)
+            # the agent fuses only valid results, in order: the next update is this one's
+            if output_problem(*values) is None and self._updates_seen < len(updates):
+                outcome = updates[self._updates_seen].outcome
+                self._updates_seen += 1
+            watch.observe_frame(r, outcome)
+        watch.observe_distance(distance_m, stamp_s)
+        rec = agent.last_record
+        state = rec.decision.state if rec is not None else "nominal"
+        if state != self._safety_state and state in STOP_STATES:
+            watch.observe_safety_stop(stamp_s, state, list(rec.decision.reasons))  # type: ignore[union-attr]
+        self._safety_state = state
+
+    def intervention(self, stamp_s: float, cause: str) -> None:
+        watch = self.probation
+        if watch is not None:
+            watch.observe_intervention(stamp_s, cause)
+
+
+class FleetUpdater:
+    """The ``Updater`` on a robot that reports to a fleet server (module docstring)."""
+
+    def __init__(
+        self,
+        reporter: Any,  # robot_agent.fleet.FleetReporter (not imported: fleet imports this)
+        root: Path,
+        base_url: str,
+        robot_key: str,
+        trusted_keys: list[Path],
+        first_package: Path,
+        *,
+        shadow: ShadowThresholds | None = None,
+        probation: ProbationConfig | None = None,
+        config: UpdaterConfig | None = None,
+        threads: int = DEFAULT_THREADS,
+        transport: Any = None,  # httpx transport (tests)
+    ) -> None:
+        self.reporter = reporter
+        self._shadow_thresholds = shadow or ShadowThresholds()
+        self._probation_config = probation or ProbationConfig()
+        self._threads = threads
+        self._commands: dict[tuple[str, int], str] = {}  # (version, generation) → command id
+        self._previous: dict[tuple[str, int], str | None] = {}
+        self._last_step_s = float("-inf")
+        self.updater = Updater(
+            root,
+            base_url=base_url,
+            robot_key=robot_key,
+            trusted_keys=[load_public_key(k) for k in trusted_keys],
+            report=self._report,
+            run_active=lambda: reporter.run_id is not None,
+            can_activate=lambda: reporter.run_id is None and not reporter.estopped,
+            start_shadow=self._start_shadow,
+            start_probation=self._start_probation,
+            on_activate=self._on_activate,
+            config=config,
+            transport=transport,
+        )
+        active = self.updater.active()
+        if active is None:
+            self.updater.adopt(first_package)
+            active = self.updater.active()
+        assert active is not None
+        self.live = LiveModels(Perception(active.package, threads))
+        reporter.model_version = active.ref.version
+        reporter.updater = self
+        self.updater.rereport()  # the server learns where a deploy stood before a restart
+
+    # -- the fleet's side --------------------------------------------------------------------
+
+    def offer(self, cmd: Command) -> tuple[bool, str]:
+        """A ``deploy_model`` command (the link's thread): handed to the updater."""
+        try:
+            args = DeployModelArgs.model_validate(cmd.args)
+            deploy = Deploy(
+                args.version,
+                args.sha256,
+                args.bytes,
+                args.url,
+                args.rollout_id,
+                args.generation or 0,
+                args.rollback,
+            )
+        except ValueError as exc:
+            return False, f"bad deploy_model arguments: {exc}"
+        key = (deploy.version, deploy.generation)
+        self._commands[key] = cmd.id
+        self._previous[key] = self.reporter.model_version
+        self.updater.offer(deploy)
+        return True, f"offered {deploy.version} to the updater (generation {deploy.generation})"
+
+    def estop(self) -> None:
+        """An e-stop: an activation under way is aborted (the active model stays)."""
+        self.updater.abort_activation("e-stop")
+
+    def step(self, force: bool = False) -> str | None:
+        """One step of the updater, at most every STEP_EVERY_S unless ``force``."""
+        now = time.monotonic()
+        if not force and now - self._last_step_s < STEP_EVERY_S:
+            return self.updater.state
+        self._last_step_s = now
+        state = self.updater.step()
+        with self.live._lock:  # a check that has ended is fed no more
+            if state not in ("shadow", "activating"):
+                self.live.shadow = None
+            if state != "probation":
+                self.live.probation = None
+        return state
+
+    def close(self) -> None:
+        self.updater.close()
+
+    # -- the updater's callbacks -------------------------------------------------------------
+
+    def _report(self, r: UpdateReport) -> None:
+        key = (r.version, r.generation)
+        body = UpdateStateBody(
+            version=r.version,
+            state=r.state,  # type: ignore[arg-type]
+            rollout_id=r.rollout_id,
+            generation=r.generation if r.generation >= 1 else None,
+            command_id=self._commands.get(key),
+            detail=r.detail[:2000],
+            bytes_done=min(r.bytes_done, r.bytes_total) if r.bytes_total else None,
+            bytes_total=r.bytes_total or None,
+            previous_version=self._previous.get(key),
+        )
+        self.reporter.send(body)
+
+    def _start_shadow(self, cand: Candidate) -> Check:
+        judge = ShadowJudge(self._shadow_thresholds)
+        perception = Perception(cand.package, self._threads)
+        with self.live._lock:
+            self.live.shadow = (perception, judge)
+        return judge
+
+    def _start_probation(self, cand: Candidate) -> Check:
+        watch = ProbationWatch(self._probation_config, model_version=cand.ref.version)
+        with self.live._lock:
+            self.live.probation = watch
+        return watch
+
+    def _on_activate(self, cand: Candidate) -> None:
+        """The model that steers from the next frame on: the candidate (activation) or the
+        previous one (a rollback); the shadow and probation slots are emptied."""
+        with self.live._lock:
+            shadow = self.live.shadow
+        if shadow is not None and shadow[0].version == cand.ref.version:
+            perception = shadow[0]
+        else:
+            perception = Perception(cand.package, self._threads)
+        with self.live._lock:
+            self.live.active = perception
+            self.live.shadow = None
+            self.live.probation = None
+        self.reporter.model_version = cand.ref.version
