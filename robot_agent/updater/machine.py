@@ -457,11 +457,13 @@ class Updater:
         def progress(done: int, total: int) -> None:
             job.bytes_done = done
 
-        if self._client is None:  # one client: making one loads the CA bundle (~0.3 s)
+        if self._client is None:  # one client: a TLS one loads the CA bundle (~0.2 s)
             self._client = httpx.Client(
                 base_url=self._base_url,
                 timeout=httpx.Timeout(self.config.timeout_s),
                 transport=self._transport,
+                # plain http needs no CA bundle (redirects are not followed, so it stays http)
+                verify=self._base_url.startswith("https:"),
             )
         return download(
             self._client,
