@@ -53,16 +53,17 @@ from robot_agent.safety import MAX_HEADING_DEG, MAX_SIGMA_HEADING_DEG, MAX_SIGMA
 MIN_FRAMES = 900  # [frames] 60 s at the camera's 15 FPS; r's standard error ≈ 1/√900 = 0.033
 MIN_DISTANCE_M = 30.0  # [m] at 0.6 m/s ~50 s; more than one row's gaps, weeds and shadows
 
-# ---- agreement, from `cropfollow bench shadow --candidate sim-0.1 --frames 40` (docs/ota.md,
-# 640 frames): the worst sim-0.1 ↔ sim-0.2 figure of both directions × 2, rounded up
+# ---- agreement, from `cropfollow bench shadow --candidate sim-0.1 --frames 40` and
+# `--frames 80` (docs/ota.md, 640 and 1,280 frames): the worst sim-0.1 ↔ sim-0.2 figure of
+# both directions and both runs × 2, rounded up
 MAX_MEDIAN_HEADING_DIFF_DEG = 5.5  # [°] median |φ_candidate − φ_reference| (measured 2.58)
 MAX_P95_HEADING_DIFF_DEG = 14.5  # [°] p95 |φ_candidate − φ_reference| (measured 7.03)
-MAX_MEDIAN_RATIO_DIFF = 0.06  # [1] median |d_candidate − d_reference| (measured 0.030)
+MAX_MEDIAN_RATIO_DIFF = 0.07  # [1] median |d_candidate − d_reference| (measured 0.031)
 MAX_P95_RATIO_DIFF = 0.19  # [1] p95 |d_candidate − d_reference| (measured 0.094)
 # (the reference: the active model, and the EKF's prediction, which lies closer to both)
-# Pearson r vs the active model, φ and d: measured sim-0.1 ↔ sim-0.2 r(φ) ≥ +0.26, the
-# mirrored candidate −0.26 / −0.29, the truth itself (a perfect candidate) 0.00 vs sim-0.1:
-# half way between the perfect candidate and the mirror
+# Pearson r vs the active model, φ and d: measured sim-0.1 ↔ sim-0.2 r(φ) +0.26 to +0.56,
+# the mirrored candidate −0.26 to −0.56, the truth itself (a perfect candidate) 0.00 to 0.42
+# vs sim-0.1: half way between the worst perfect candidate and the worst mirror
 MIN_CORRELATION = -0.13  # [1]
 MIN_HEADING_STD_DEG = 0.2  # [°] the truth's own φ std under either model: 1.15–1.53 (~a fifth)
 MIN_RATIO_STD = 0.005  # [1] the truth's own d std 0.023–0.029: a fifth
