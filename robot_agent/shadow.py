@@ -65,11 +65,11 @@ MAX_P95_RATIO_DIFF = 0.19  # [1] p95 |d_candidate − d_reference| (measured 0.0
 # the mirrored candidate −0.26 to −0.56, the truth itself (a perfect candidate) 0.00 to 0.42
 # vs sim-0.1: half way between the worst perfect candidate and the worst mirror
 MIN_CORRELATION = -0.13  # [1]
-MIN_HEADING_STD_DEG = 0.2  # [°] the truth's own φ std under either model: 1.15–1.53 (~a fifth)
-MIN_RATIO_STD = 0.005  # [1] the truth's own d std 0.023–0.029: a fifth
+MIN_HEADING_STD_DEG = 0.2  # [°] the truth's own φ std under either model: 1.0–2.0 (~a fifth)
+MIN_RATIO_STD = 0.005  # [1] the truth's own d std 0.023–0.034: about a fifth
 
 # ---- outputs and σ ----------------------------------------------------------------------
-MAX_OUT_OF_RANGE_SHARE = 0.01  # [1] frames beyond safety's φ / d range (measured 0 of 640)
+MAX_OUT_OF_RANGE_SHARE = 0.01  # [1] frames beyond safety's φ / d range (measured 0 of 1,920)
 MIN_MEDIAN_SIGMA_HEADING_DEG = 0.2  # [°] measured 5th percentiles 1.75° and up: a ninth
 MIN_MEDIAN_SIGMA_RATIO = 0.003  # [1] measured 5th percentiles 0.031 and up: a tenth
 # the median σ (the typical frame) within safety's "the model says it does not know" limits
