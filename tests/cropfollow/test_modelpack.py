@@ -222,3 +222,50 @@ def test_unsafe_versions_are_refused(keys, version: str) -> None:
     )
     with pytest.raises(PackageError, match="version"):
         open_package(bad, [public])
+
+
+# -- test vectors: optional in the manifest, checked when decoded --------------------------------
+
+
+def test_test_vectors_round_trip_and_a_package_without_them_keeps_its_manifest(keys) -> None:
+    import numpy as np
+
+    from cropfollow.modelpack import (
+        SelfTestVectors,
+        decode_test_frame,
+        encode_test_vector,
+    )
+    from cropfollow.preprocess import InputSpec
+
+    private, public = keys
+    frame = np.random.default_rng(3).integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    vectors = SelfTestVectors(
+        tolerance={"heading_deg": 0.1, "distance_ratio": 0.005},
+        vectors=[encode_test_vector(frame, {"heading_deg": -3.5, "distance_ratio": 0.4})],
+    )
+    data = pack(_fields(test_vectors=vectors.model_dump()), {"model.int8.onnx": NETWORK}, private)
+    got = open_package(data, [public]).manifest.test_vectors
+    assert got == vectors
+    np.testing.assert_array_equal(decode_test_frame(got.vectors[0], InputSpec(32, 24)), frame)
+    with pytest.raises(PackageError, match="holds 2304 bytes; the manifest's input 16x12"):
+        decode_test_frame(got.vectors[0], InputSpec(16, 12))
+    damaged = got.vectors[0].model_copy(update={"frame_sha256": "0" * 64})
+    with pytest.raises(PackageError, match="fails its checksum"):
+        decode_test_frame(damaged, InputSpec(32, 24))
+    with pytest.raises(PackageError, match="non-finite heading_deg"):
+        encode_test_vector(frame, {"heading_deg": float("nan")})
+    # without vectors the manifest is what it was before the field existed: no key at all
+    plain = pack(_fields(), {"model.int8.onnx": NETWORK}, private)
+    manifest = json.loads(zipfile.ZipFile(io.BytesIO(plain)).read("manifest.json"))
+    assert "test_vectors" not in manifest
+    assert open_package(plain, [public]).manifest.test_vectors is None
+
+
+def test_the_shipped_model_without_vectors_still_opens() -> None:
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / "models"
+    package = open_package(
+        root / "cropfollow-perception-sim-0.2.cfpkg", [load_public_key(root / "cropfollow-dev.pub")]
+    )
+    assert package.manifest.version == "sim-0.2" and package.manifest.test_vectors is None

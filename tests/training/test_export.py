@@ -57,6 +57,21 @@ def test_package_runs_on_the_robot_runtime(exported, signing, tmp_path) -> None:
     path = tmp_path / "m.cfpkg"
     path.write_bytes(pack_export(out, private, name="t", version="0.1"))
     perception = Perception.from_file(path, [public], threads=1)
+    # the package carries test vectors from the training data's validation frames, and the
+    # robot's self-test reproduces them with the network it runs
+    from robot_agent.updater.selftest import run_self_test
+
+    vectors = perception.package.manifest.test_vectors
+    assert vectors is not None and 1 <= len(vectors.vectors) <= 4
+    assert vectors.tolerance == {
+        "heading_deg": 0.1,
+        "distance_ratio": 0.005,
+        "heading_sigma_deg": 0.1,
+        "distance_ratio_sigma": 0.005,
+    }
+    # the frames with the extreme outputs, each once
+    assert len({v.frame_sha256 for v in vectors.vectors}) == len(vectors.vectors)
+    assert "test vectors reproduce" in run_self_test(perception.package, perception.session)
     frame = CameraFrame(
         np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8), 12.5, 3
     )
@@ -120,3 +135,10 @@ def test_sigma_calibration_is_baked_into_the_exported_network(exported, tiny_dat
     y = run_onnx(session(out / "model.fp32.onnx"), x)
     cover = np.mean(np.abs(y["heading_deg"] - frames.heading_deg) <= y["heading_sigma_deg"])
     assert 0.35 < cover < 0.95  # calibrated on a subset: near 68%, far from the raw σ's
+
+
+def test_pack_needs_frames_for_the_test_vectors(exported, signing, tmp_path) -> None:
+    out, _ = exported
+    private, _ = signing
+    with pytest.raises(PackageError, match="pass --data DIR"):
+        pack_export(out, private, name="t", version="0.1", data=tmp_path / "nowhere")
