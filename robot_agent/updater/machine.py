@@ -449,10 +449,17 @@ class Updater:
         d = job.deploy
 
         def on_etag(etag: str | None) -> None:
-            with self._lock:
+            # step() may hold the lock while it cancels this job and waits for it: give up
+            # then rather than wait for ever
+            while not self._lock.acquire(timeout=0.05):
+                if job.cancel.is_set():
+                    raise DownloadCancelledError("cancelled")
+            try:
                 if self.record.deploy == d:
                     self.record = self.record.with_(etag=etag, bytes_done=0)
                     self.journal.save(self.record)
+            finally:
+                self._lock.release()
 
         def progress(done: int, total: int) -> None:
             job.bytes_done = done

@@ -397,3 +397,40 @@ def test_old_versions_are_garbage_collected_beyond_keep_extra(tmp_path, keys) ->
         assert u.store.versions() == ["v4", "v5", "v6"]
     finally:
         server.close()
+
+
+def test_a_newer_deploy_cancels_a_download_in_progress(tmp_path, keys, packages) -> None:
+    from tests.robot_agent.updater.ota_fixtures import ServerMode
+
+    slow = PackageServer(
+        {URL.format(v): b for v, b in packages.items()},
+        ServerMode(chunk_bytes=256, chunk_delay_s=0.02),  # v2 takes ~0.4 s
+    )
+    try:
+        robot = Robot()
+        u = on_v1(tmp_path, slow, keys, packages, robot)
+        u.offer(deploy_for(packages["v2"], "v2", generation=1))
+        drive(u, until=lambda: u.state == "downloading" and u.record.bytes_done > 0)
+        u.offer(deploy_for(packages["v3"], "v3", generation=2))
+        assert drive(u) == "committed" and u.store.current().version == "v3"
+        assert [(r.version, r.state) for r in robot.reports if r.state == "cancelled"] == [
+            ("v2", "cancelled")
+        ]
+        assert "v2" not in u.store.versions() and not list(u.store.staging.iterdir())
+    finally:
+        slow.close()
+
+
+def test_a_dropped_link_mid_download_resumes_with_range(tmp_path, keys, packages) -> None:
+    from tests.robot_agent.updater.ota_fixtures import ServerMode
+
+    flaky = PackageServer({URL.format("v2"): packages["v2"]}, ServerMode(drop_after_bytes=2048))
+    try:
+        robot = Robot()
+        u = on_v1(tmp_path, flaky, keys, packages, robot)
+        u.offer(deploy_for(packages["v2"], "v2"))
+        assert drive(u) == "committed"
+        assert [r.status for r in flaky.requests] == [200, 206]
+        assert flaky.requests[1].headers["range"] == "bytes=2048-"
+    finally:
+        flaky.close()
