@@ -257,8 +257,10 @@ class Updater:
         if rec.deploy is None or rec.state is None or rec.state in FINAL_STATES:
             return
         if rec.state in ("activating", "probation"):
+            # not marked as rolled back: a reboot is not the model's fault, and the rollout
+            # may deploy it again
             self._restore_previous()
-            self._set("rolled_back", REBOOTED, rolled_back=(*rec.rolled_back, rec.deploy.version))
+            self._set("rolled_back", REBOOTED)
             return
         if rec.state in ("downloaded", "verifying", "staged", "self_test", "shadow"):
             self._set("downloaded", f"re-verifying after a restart in {rec.state}")
@@ -355,6 +357,9 @@ class Updater:
             if self._run_active():
                 if state != "deferred":
                     self._set("deferred", "a run is active: the download waits for it to end")
+                return
+            if self.store.holds(d.ref):  # kept from before (a rollback target, a retry)
+                self._set("downloaded", f"models/{d.version}/ already holds it", bytes_done=d.bytes)
                 return
             self._set("downloading", "", bytes_done=self._staging_bytes(d))
             self._start("download", d, self._download_job)

@@ -434,3 +434,18 @@ def test_a_dropped_link_mid_download_resumes_with_range(tmp_path, keys, packages
         assert flaky.requests[1].headers["range"] == "bytes=2048-"
     finally:
         flaky.close()
+
+
+def test_after_a_reboot_before_commit_the_version_may_be_deployed_again(
+    tmp_path, server, keys, packages
+) -> None:
+    robot = Robot(probation=lambda c: ScriptedCheck(Verdict("pass"), pending_for=10**6))
+    u = on_v1(tmp_path, server, keys, packages, robot)
+    u.offer(deploy_for(packages["v2"], "v2", generation=1))
+    drive(u, until=lambda: u.state == "probation")
+    again = Robot()
+    u2 = make_updater(tmp_path / "robot", server, keys, again)
+    assert u2.state == "rolled_back"
+    u2.offer(deploy_for(packages["v2"], "v2", generation=2))  # the rollout tries again
+    assert drive(u2) == "committed" and u2.store.current().version == "v2"
+    assert len(server.requests) == 1  # v2 was still stored: nothing downloaded again
