@@ -177,19 +177,23 @@ class Store:
         folder = self.folder(ref.version)
         folder.mkdir(exist_ok=True)
         fsync_dir(self.models)
-        atomic_write(folder / MANIFEST_FILE, manifest_json)
-        fd, tmp = tempfile.mkstemp(prefix=TEMP_PREFIX, dir=folder)
         try:
-            with os.fdopen(fd, "wb") as out, source.open("rb") as src:
-                while chunk := src.read(COPY_CHUNK_BYTES):
-                    write_chunk(out, chunk)
-                out.flush()
-                os.fsync(out.fileno())
-            if file_sha256(Path(tmp)) != ref.sha256:
-                raise StoreError(f"the copy of {ref.version} does not hash to its sha256")
-            os.replace(tmp, self.package_path(ref.version))
+            atomic_write(folder / MANIFEST_FILE, manifest_json)
+            fd, tmp = tempfile.mkstemp(prefix=TEMP_PREFIX, dir=folder)
+            try:
+                with os.fdopen(fd, "wb") as out, source.open("rb") as src:
+                    while chunk := src.read(COPY_CHUNK_BYTES):
+                        write_chunk(out, chunk)
+                    out.flush()
+                    os.fsync(out.fileno())
+                if file_sha256(Path(tmp)) != ref.sha256:
+                    raise StoreError(f"the copy of {ref.version} does not hash to its sha256")
+                os.replace(tmp, self.package_path(ref.version))
+            finally:
+                Path(tmp).unlink(missing_ok=True)
         except BaseException:
-            Path(tmp).unlink(missing_ok=True)
+            if not self.package_path(ref.version).exists():
+                shutil.rmtree(folder, ignore_errors=True)  # no half-stored version is left
             raise
         fsync_dir(folder)
         return self.package_path(ref.version)
