@@ -36,8 +36,10 @@ class Deploy:
     bytes: int
     url: str  # relative to the server's base URL: /api/v1/models/<version>/download
     rollout_id: int | None = None
-    generation: int = 0
+    # None: a server from before generations; such deploys are ordered by arrival
+    generation: int | None = None
     rollback: bool = False
+    command_id: int | None = None  # the deploy_model command it came by, echoed in reports
 
     def __post_init__(self) -> None:
         check_version(self.version)
@@ -51,6 +53,10 @@ class Deploy:
     @property
     def ref(self) -> ModelRef:
         return ModelRef(self.version, self.sha256)
+
+    def same_deploy(self, other: Deploy) -> bool:
+        """The same command delivered again (the link may repeat one)."""
+        return self.same_package(other) and self.generation == other.generation
 
     def same_package(self, other: Deploy) -> bool:
         return self.version == other.version and self.sha256 == other.sha256

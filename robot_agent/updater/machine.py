@@ -29,6 +29,7 @@ from robot_agent.updater.store import ModelRef, Store, StoreError, file_sha256, 
 from robot_agent.updater.verify import Verified, order_refusal, verify_package
 
 REBOOTED = "rebooted before commit"
+REMEMBERED_VERSIONS = 100  # replaced and rolled-back versions the journal keeps, newest last
 
 
 class Check(Protocol):
@@ -53,11 +54,14 @@ class UpdateReport:
     version: str
     sha256: str
     rollout_id: int | None
-    generation: int
+    generation: int | None
     state: str
     detail: str
     bytes_done: int
     bytes_total: int
+    previous_version: str | None = None  # the model active when the deploy began
+    rollback: bool = False
+    command_id: int | None = None
 
 
 @dataclass(frozen=True)
@@ -236,12 +240,33 @@ class Updater:
         in_download = rec.state in ("offered", "deferred", "downloading", "failed", "cancelled")
         done = rec.bytes_done if in_download else d.bytes
         return UpdateReport(
-            d.version, d.sha256, d.rollout_id, d.generation, rec.state, rec.detail, done, d.bytes
+            d.version,
+            d.sha256,
+            d.rollout_id,
+            d.generation,
+            rec.state,
+            rec.detail,
+            done,
+            d.bytes,
+            previous_version=None if rec.previous is None else rec.previous.version,
+            rollback=d.rollback,
+            command_id=d.command_id,
         )
 
     def _report_other(self, d: Deploy, state: str, detail: str) -> None:
         self._outbox.append(
-            UpdateReport(d.version, d.sha256, d.rollout_id, d.generation, state, detail, 0, d.bytes)
+            UpdateReport(
+                d.version,
+                d.sha256,
+                d.rollout_id,
+                d.generation,
+                state,
+                detail,
+                0,
+                d.bytes,
+                rollback=d.rollback,
+                command_id=d.command_id,
+            )
         )
 
     # -- restart -------------------------------------------------------------------------------
@@ -251,7 +276,7 @@ class Updater:
         if self.journal.recovered_from:
             self._outbox.append(
                 UpdateReport(
-                    "unknown", "0" * 64, None, -1, "failed", self.journal.recovered_from, 0, 0
+                    "unknown", "0" * 64, None, None, "failed", self.journal.recovered_from, 0, 0
                 )
             )
         if rec.deploy is None or rec.state is None or rec.state in FINAL_STATES:
@@ -276,12 +301,14 @@ class Updater:
     def _accept(self, d: Deploy) -> None:
         rec = self.record
         cur = rec.deploy
-        if cur is not None and cur.same_package(d) and d.generation == cur.generation:
+        if cur is not None and cur.same_deploy(d):
             r = self._as_report(rec)  # delivered twice: one deploy; say where it stands
             if r is not None:
                 self._outbox.append(r)
             return
-        if d.generation <= rec.max_generation:
+        # a deploy without a generation (an older server) is ordered by arrival: newest
+        generation = rec.max_generation + 1 if d.generation is None else d.generation
+        if generation <= rec.max_generation:
             newest = f"{cur.version} (generation {cur.generation})" if cur else "a newer deploy"
             self._report_other(
                 d, "cancelled", f"generation {d.generation} is not newer than {newest}; ignored"
@@ -289,19 +316,20 @@ class Updater:
             return
         if cur is not None and rec.state not in FINAL_STATES:
             if cur.same_package(d):  # the same package re-issued by a newer rollout: carry on
-                self.record = rec.with_(deploy=d, max_generation=d.generation)
+                self.record = rec.with_(deploy=d, max_generation=generation)
                 self.journal.save(self.record)
                 self._outbox.append(self._as_report(self.record))  # type: ignore[arg-type]
                 return
             self._cancel_in_progress(f"superseded by {d.version} (generation {d.generation})")
+        active = self.store.current()
         self.record = Record(
             deploy=d,
-            max_generation=d.generation,
-            replaced=self.record.replaced,
-            rolled_back=self.record.rolled_back,
+            previous=active,
+            max_generation=generation,
+            replaced=self.record.replaced[-REMEMBERED_VERSIONS:],
+            rolled_back=self.record.rolled_back[-REMEMBERED_VERSIONS:],
             started_utc=utc_now(),
         )
-        active = self.store.current()
         if active is not None and active == d.ref:
             self._set("committed", f"{d.version} is already the active model")
             return
