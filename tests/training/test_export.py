@@ -142,3 +142,18 @@ def test_pack_needs_frames_for_the_test_vectors(exported, signing, tmp_path) -> 
     private, _ = signing
     with pytest.raises(PackageError, match="pass --data DIR"):
         pack_export(out, private, name="t", version="0.1", data=tmp_path / "nowhere")
+
+
+def test_model_pack_command_takes_the_vectors_frames_from_data(
+    exported, signing, tiny_data, tmp_path, capsys
+) -> None:
+    from cropfollow_tools.cli import main
+
+    out, _ = exported
+    private, public = signing
+    target = tmp_path / "m.cfpkg"
+    args = ["model", "pack", "--export", str(out), "--key", str(private), "--version", "0.2"]
+    assert main([*args, "--data", str(tiny_data), "--out", str(target)]) == 0
+    assert f"wrote {target}" in capsys.readouterr().out
+    package = open_package(target.read_bytes(), [load_public_key(public)])
+    assert package.manifest.test_vectors is not None
