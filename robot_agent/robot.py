@@ -38,6 +38,7 @@ from robot_agent.records import RunMeta
 from robot_agent.run_log import RunLog
 
 if TYPE_CHECKING:
+    from robot_agent.ota import LiveModels
     from robot_agent.robot_config import RobotConfig
 
 PAUSE_POLL_S = 0.05  # a paused run looks for resume or stop this often (wall clock)
@@ -280,15 +281,26 @@ def drive_realtime(
     meta: RunMeta | None = None,
     fleet: FleetReporter | None = None,
     stop: threading.Event | None = None,
+    live_models: LiveModels | None = None,
+    on_tick: Callable[[], Any] | None = None,
 ) -> RealtimeRun:
     """One run in real time: the agent's threads drive the hardware while this thread
     integrates the distance from the encoders and steps the fleet at ``SUPERVISE_HZ``.
     Ends after ``duration_s`` ("completed"), when ``stop`` is set ("stopped"), or when the
-    fleet says so (stop, e-stop). The drive is stopped on the way out."""
+    fleet says so (stop, e-stop). The drive is stopped on the way out. ``live_models`` (the
+    model updater's, ``robot_agent.ota``) replaces ``perceiver``: the active model steers, a
+    candidate in shadow runs beside it, a model on probation is watched; ``on_tick`` is
+    called at ``SUPERVISE_HZ`` (the updater's step)."""
     stop = stop or threading.Event()
     log = RunLog(log_path, meta) if log_path is not None else None
     camera = LastFrameCamera(hardware.camera)  # previews: the frames perception reads
+    made: list[Agent] = []  # the agent, for the shadow's EKF prediction
+    if live_models is not None:
+        perceiver = live_models.perceiver(lambda: made[0] if made else None)
     agent = Agent(replace(hardware, camera=camera), perceiver, config, log)
+    made.append(agent)
+    if live_models is not None:
+        live_models.start_run(agent)
     agent_stop = threading.Event()
     errors: list[BaseException] = []
 
@@ -312,6 +324,10 @@ def drive_realtime(
             if odo is not None:
                 distance_m += max(0.0, odo.speed_mps) * (now - last)
             last = now
+            if live_models is not None:
+                live_models.after_tick(agent, distance_m, now)
+            if on_tick is not None:
+                on_tick()
             if fleet is not None:
                 asked = ask_help_on_latch(fleet, agent, distance_m, asked)
                 reason = fleet_step(
@@ -437,7 +453,7 @@ def run_configured(
             )
             return RobotReport(runs, drive)
         fc = cfg.fleet
-        with FleetLink(
+        link = FleetLink(
             fc.server,
             fc.robot_id,
             cfg.fleet_key(),
@@ -446,7 +462,37 @@ def run_configured(
             agent_version,
             stop=stop,
             tls=cfg.fleet_tls(),
-        ) as link:
+        )
+        # the updater is made before the link connects: a deploy waiting on the server
+        # must find it, not a robot without one
+        ota = None
+        if cfg.model.updater_dir is not None:
+            import httpx
+
+            from robot_agent.ota import FleetUpdater
+
+            tls = cfg.fleet_tls()
+            ota = FleetUpdater(
+                link.reporter,
+                cfg.resolve(cfg.model.updater_dir),
+                fc.server,
+                cfg.fleet_key(),
+                [cfg.resolve(k) for k in cfg.model.trusted_keys],
+                cfg.resolve(cfg.model.package),
+                threads=cfg.model.threads,
+                transport=None if tls is None else httpx.HTTPTransport(verify=tls),
+            )
+            say(
+                f"model updater: {cfg.resolve(cfg.model.updater_dir)} "
+                f"(active {ota.live.active.version})"
+            )
+        with link:
+            idle = idle_previews(link.reporter, camera, clock)
+
+            def while_idle() -> None:
+                idle()
+                if ota is not None:
+                    ota.step()
 
             def drive_order(order: RunOrder) -> RunOutcome:
                 speed = min(order.args.speed_mps, lim.cruise_speed_mps)  # the robot's limit wins
@@ -458,18 +504,17 @@ def run_configured(
                     meta=meta,
                     fleet=link.reporter,
                     stop=stop,
+                    live_models=None if ota is None else ota.live,
+                    on_tick=None if ota is None else ota.step,
                 )
                 runs.append(run)
                 return run.outcome
 
-            serve_runs(
-                link.reporter,
-                drive_order,
-                stop,
-                None,
-                say,
-                while_idle=idle_previews(link.reporter, camera, clock),
-            )
+            try:
+                serve_runs(link.reporter, drive_order, stop, None, say, while_idle=while_idle)
+            finally:
+                if ota is not None:
+                    ota.close()
         link.raise_failure()
         return RobotReport(runs, drive)
     finally:

@@ -11,6 +11,7 @@ Relative paths are relative to the config file. Example::
     [model]
     package = "models/cropfollow-perception-sim-0.2.cfpkg"
     trusted_keys = ["models/cropfollow-dev.pub"]
+    updater_dir = "models-ota"        # optional: take over-the-air deploys (needs [fleet])
 
     [camera]
     adapter = "opencv"
@@ -68,6 +69,12 @@ class ModelSection(_Section):
         min_length=1, description="public keys (.pub) it must be signed by"
     )
     threads: int = Field(2, ge=1, le=16, description="onnxruntime intra-op threads")
+    updater_dir: Path | None = Field(
+        None,
+        description="where the model updater keeps its versions and journal; with [fleet], "
+        "the robot takes over-the-air deploys from the server's rollouts (docs/ota.md); "
+        "without it a deploy is refused",
+    )
 
 
 class AdapterSection(BaseModel):

@@ -120,3 +120,90 @@ outbox = "outbox.db"
     msgs = read_log(r.log_path)
     assert isinstance(msgs[0][1], RunMeta) and msgs[0][1].robot == "field-robot"
     assert any(isinstance(m, PerceptionRecord) for _, m in msgs)
+
+
+def test_a_real_robot_with_an_updater_takes_a_deploy_while_idle(
+    fleet: Fleet, tmp_path: Path
+) -> None:
+    """`updater_dir` in [model]: a deploy from the server is downloaded, verified and
+    self-tested between runs, and waits in shadow for a row's live frames."""
+    from tests.sim.test_ota_rollout import OCTET, _repack
+
+    write_video(tmp_path / "row.avi", 40, (320, 240))
+    (tmp_path / "robot.key").write_text(fleet.robot_key + "\n")
+    test_key = fleet.signing_key.with_suffix(".pub")
+    with LiveServer(fleet.settings) as server:
+        api, admin, viewer = f"{server.http}/api/v1", fleet.auth("admin"), fleet.auth("viewer")
+        up = httpx.post(
+            f"{api}/models",
+            content=_repack(fleet.signing_key, "t-2"),
+            headers={**admin, **OCTET},
+        )
+        assert up.status_code == 201, up.text
+        cfg_path = tmp_path / "robot.toml"
+        cfg_path.write_text(
+            f"""
+[robot]
+name = "field-robot"
+[model]
+package = "{PACKAGE}"
+trusted_keys = ["{KEY}", "{test_key}"]
+threads = 1
+updater_dir = "models-ota"
+[camera]
+adapter = "opencv"
+source = "row.avi"
+loop = true
+[drive]
+adapter = "dry-run"
+[fleet]
+server = "{server.http}"
+robot_id = {fleet.robot_id}
+key_file = "robot.key"
+outbox = "outbox.db"
+"""
+        )
+        cfg = load_robot_config(cfg_path)
+        stop = threading.Event()
+        errors: list[BaseException] = []
+
+        def serve_robot() -> None:
+            try:
+                run_configured(cfg, stop=stop, say=lambda m: None)
+            except BaseException as exc:  # shown by the test
+                errors.append(exc)
+
+        robot = threading.Thread(target=serve_robot, daemon=True)
+        robot.start()
+        try:
+            until(
+                lambda: httpx.get(f"{api}/robots/{fleet.robot_id}", headers=viewer).json()[
+                    "model_version"
+                ],
+                30,
+                "the robot's status",
+            )
+            sent = httpx.post(
+                f"{api}/robots/{fleet.robot_id}/commands",
+                headers=admin,
+                json={"name": "deploy_model", "version": "t-2"},
+            )
+            assert sent.status_code == 201, sent.text
+            seen: list[dict] = []
+
+            def in_shadow() -> dict | None:
+                u = httpx.get(f"{api}/robots/{fleet.robot_id}/updater", headers=viewer).json()
+                seen.append(u)
+                latest = u["latest"]
+                return latest if latest and latest["state"] == "shadow" else None
+
+            try:
+                latest = until(in_shadow, 60, "the deploy in shadow")
+            except AssertionError:
+                cmd = httpx.get(f"{api}/commands/{sent.json()['id']}", headers=viewer).json()
+                raise AssertionError(f"the updater reported {seen[-1]}; {errors}; {cmd}") from None
+        finally:
+            stop.set()
+            robot.join(60)
+    assert latest["version"] == "t-2" and latest["previous_version"] == "sim-0.2"
+    assert any(p.name == "t-2" for p in (tmp_path / "models-ota").rglob("*"))  # stored
