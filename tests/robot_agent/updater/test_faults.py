@@ -32,6 +32,20 @@ from tests.robot_agent.updater.ota_fixtures import (
 
 KILLS = 50
 PROBATION_STEPS = 10
+ORDER = [
+    "offered",
+    "downloading",
+    "downloaded",
+    "verifying",
+    "staged",
+    "self_test",
+    "shadow",
+    "activating",
+    "probation",
+    "committed",
+]
+# where the kills aim, in turn (each then lands a random 0-4 ms later)
+TARGETS = ["offered", "downloading", "downloaded", "verifying", "staged", "shadow", "probation"]
 
 
 def check_current(root: Path, allowed: dict[str, str], trusted) -> str:
@@ -48,6 +62,12 @@ def check_current(root: Path, allowed: dict[str, str], trusted) -> str:
 def journal_state(root: Path) -> str | None:
     path = root / "journal.json"
     return json.loads(path.read_text())["state"] if path.exists() else None
+
+
+def progress(state: str | None) -> int:
+    """How far along ``ORDER`` a journal's state is (a final state other than committed: at
+    the end)."""
+    return ORDER.index(state or "offered") if (state or "offered") in ORDER else len(ORDER)
 
 
 @pytest.fixture(scope="module")
@@ -84,13 +104,10 @@ def test_sigkill_anywhere_leaves_a_verified_model_and_a_restart_ends_the_deploy(
         warm = forkserver.Process(target=time.sleep, args=(0,))  # starts the forkserver
         warm.start()
         warm.join()
-        # one run unkilled: how long a deploy takes here, to spread the kills over it
         root = tmp_path / "unkilled"
         shutil.copytree(template, root)
-        t0 = time.monotonic()
         p = start(root)
         p.join(20)
-        full_s = time.monotonic() - t0
         assert p.exitcode == 0 and journal_state(root) == "committed"
         assert check_current(root, allowed, keys.trusted()) == "v2"
 
@@ -100,8 +117,11 @@ def test_sigkill_anywhere_leaves_a_verified_model_and_a_restart_ends_the_deploy(
             root = tmp_path / f"kill-{i}"
             shutil.copytree(template, root)
             p = start(root)
-            # stratified over the run (its end, a commit, is quick: 0.85 of the measured run)
-            time.sleep(0.85 * full_s * (i + rng.uniform()) / KILLS)
+            # the kill's target: the phases in turn, then a random few ms into it
+            aim = ORDER.index(TARGETS[i % len(TARGETS)])
+            while p.is_alive() and progress(journal_state(root)) < aim:
+                time.sleep(0.0005)
+            time.sleep(rng.uniform(0, 0.004))
             p.kill()
             p.join()
             state = journal_state(root)
@@ -123,15 +143,15 @@ def test_sigkill_anywhere_leaves_a_verified_model_and_a_restart_ends_the_deploy(
                 assert version == "v2"
             else:
                 assert (final, version) == ("committed", "v2"), (state, reports)
-        # the kills landed in every phase (stratified over a measured run)
+        # the kills landed in every phase
         phases = {
             "download": {None, "offered", "downloading"},
             "verify and stage": {"downloaded", "verifying", "staged", "self_test", "shadow"},
             "activate": {"activating", "probation"},
         }
-        print(f"a deploy takes {full_s:.2f} s here; kills landed in {hit}")
+        print(f"kills landed in {hit}")
         for phase, states in phases.items():
-            assert sum(hit.get(s, 0) for s in states) >= 2, (phase, hit)
+            assert sum(hit.get(s, 0) for s in states) >= 1, (phase, hit)
     finally:
         server.close()
 

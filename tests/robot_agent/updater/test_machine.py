@@ -464,3 +464,22 @@ def test_deploys_without_a_generation_are_ordered_by_arrival(tmp_path, server, k
     assert (cancelled.generation, cancelled.command_id) == (None, 11)
     done = by_state[("v3", "committed")]
     assert (done.previous_version, done.command_id, done.rollback) == ("v1", 12, False)
+
+
+def test_killed_after_the_pointer_moved_but_before_probation_was_journalled(
+    tmp_path, server, keys, packages
+) -> None:
+    """The narrowest window of activation: ``current`` names v2, the journal still says
+    activating. The restart comes back on v1."""
+    import json
+
+    robot = Robot(probation=lambda c: ScriptedCheck(Verdict("pass"), pending_for=10**6))
+    u = on_v1(tmp_path, server, keys, packages, robot)
+    u.offer(deploy_for(packages["v2"], "v2"))
+    drive(u, until=lambda: u.state == "probation")
+    path = tmp_path / "robot" / "journal.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "state": "activating"}))
+    assert u.store.current().version == "v2"
+    u2 = make_updater(tmp_path / "robot", server, keys, Robot())
+    assert u2.store.current().version == "v1"
+    assert (u2.state, u2.record.detail) == ("rolled_back", "rebooted before commit")
