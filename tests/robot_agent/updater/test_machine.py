@@ -272,7 +272,7 @@ def _swap_network(data: bytes) -> bytes:
         (
             "flipped byte",
             lambda k, good: _flip(good),
-            "not a model package|checksum|damaged|signature",
+            "not a model package|checksum|damaged|signature|does not list|missing from",
         ),
         (
             "wrong signer",
@@ -340,14 +340,20 @@ def _good(_: bytes) -> SelfTestVectors:
 def test_a_package_that_differs_from_the_deploy_fails_before_it_is_opened(
     tmp_path, server, keys, packages
 ) -> None:
+    import dataclasses
+
     robot = Robot()
     u = on_v1(tmp_path, server, keys, packages, robot)
-    wrong = deploy_for(packages["v3"], "v2")  # the command's sha256 and size are v3's
-    u.offer(wrong)
+    good = deploy_for(packages["v2"], "v2", generation=1)
+    u.offer(dataclasses.replace(good, sha256="0" * 64))  # the server's file hashes otherwise
     assert drive(u) == "failed"
-    assert (
-        "download:" in u.record.detail and "hash to" in u.record.detail
-    ) or "ended at byte" in u.record.detail
+    assert u.record.detail.startswith("download: the downloaded ") and "not the deploy's" in (
+        u.record.detail
+    )
+    u.offer(dataclasses.replace(good, bytes=good.bytes - 1, generation=2))
+    assert drive(u) == "failed"
+    assert f"more than the deploy's {good.bytes - 1} bytes" in u.record.detail
+    assert u.store.versions() == ["v1"] and robot.activated == []
 
 
 @pytest.mark.parametrize("where", ["downloading", "staging"])
