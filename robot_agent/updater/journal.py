@@ -39,7 +39,7 @@ class Deploy:
     # None: a server from before generations; such deploys are ordered by arrival
     generation: int | None = None
     rollback: bool = False
-    command_id: int | None = None  # the deploy_model command it came by, echoed in reports
+    command_id: str | None = None  # the deploy_model command it came by, echoed in reports
 
     def __post_init__(self) -> None:
         check_version(self.version)

@@ -61,7 +61,7 @@ class UpdateReport:
     bytes_total: int
     previous_version: str | None = None  # the model active when the deploy began
     rollback: bool = False
-    command_id: int | None = None
+    command_id: str | None = None
 
 
 @dataclass(frozen=True)

@@ -460,16 +460,16 @@ def test_after_a_reboot_before_commit_the_version_may_be_deployed_again(
 def test_deploys_without_a_generation_are_ordered_by_arrival(tmp_path, server, keys, packages):
     robot = Robot(shadow=lambda c: ScriptedCheck(Verdict("pass"), pending_for=10**6))
     u = on_v1(tmp_path, server, keys, packages, robot)
-    u.offer(deploy_for(packages["v2"], "v2", generation=None, command_id=11))
+    u.offer(deploy_for(packages["v2"], "v2", generation=None, command_id="c-11"))
     drive(u, until=lambda: u.state == "shadow")
-    u.offer(deploy_for(packages["v3"], "v3", generation=None, command_id=12))
+    u.offer(deploy_for(packages["v3"], "v3", generation=None, command_id="c-12"))
     robot.shadow = lambda c: ScriptedCheck(Verdict("pass"))
     assert drive(u) == "committed" and u.store.current().version == "v3"
     by_state = {(r.version, r.state): r for r in robot.reports}
     cancelled = by_state[("v2", "cancelled")]
-    assert (cancelled.generation, cancelled.command_id) == (None, 11)
+    assert (cancelled.generation, cancelled.command_id) == (None, "c-11")
     done = by_state[("v3", "committed")]
-    assert (done.previous_version, done.command_id, done.rollback) == ("v1", 12, False)
+    assert (done.previous_version, done.command_id, done.rollback) == ("v1", "c-12", False)
 
 
 def test_killed_after_the_pointer_moved_but_before_probation_was_journalled(
