@@ -127,12 +127,15 @@ def test_sigkill_anywhere_leaves_a_verified_model_and_a_restart_ends_the_deploy(
             state = journal_state(root)
             hit[state] = hit.get(state, 0) + 1
             check_current(root, allowed, keys.trusted())
-            assert not list((root / "models").glob("current?*")), "a stray pointer file"
             p = start(root)
             p.join(20)
             assert p.exitcode == 0, f"restart after a kill in {state} did not end"
             final = journal_state(root)
             version = check_current(root, allowed, keys.trusted())
+            # what a kill left half-written was removed, never read: the store holds only
+            # whole versions and the pointer
+            assert not list((root / "models").rglob(".tmp-*")), state
+            assert {p.name for p in (root / "models").iterdir()} <= {"current", "v1", "v2"}
             # the last report (a report log line cut by a kill may precede it)
             reports = [json.loads((root / "reports.jsonl").read_text().splitlines()[-1])]
             assert reports[-1]["state"] == final  # reported, not only journalled
