@@ -211,6 +211,12 @@ class Updater:
             job.thread.join(timeout_s)
 
     @property
+    def journal_problem(self) -> str:
+        """Why the journal was unreadable at start ('' if it was fine): the updater started
+        afresh on the active model; the agent logs this (there is no deploy to report it for)."""
+        return self.journal.recovered_from
+
+    @property
     def state(self) -> str | None:
         return self.record.state
 
@@ -273,12 +279,6 @@ class Updater:
 
     def _recover(self) -> None:
         rec = self.record
-        if self.journal.recovered_from:
-            self._outbox.append(
-                UpdateReport(
-                    "unknown", "0" * 64, None, None, "failed", self.journal.recovered_from, 0, 0
-                )
-            )
         if rec.deploy is None or rec.state is None or rec.state in FINAL_STATES:
             return
         if rec.state in ("activating", "probation"):

@@ -489,3 +489,15 @@ def test_killed_after_the_pointer_moved_but_before_probation_was_journalled(
     u2 = make_updater(tmp_path / "robot", server, keys, Robot())
     assert u2.store.current().version == "v1"
     assert (u2.state, u2.record.detail) == ("rolled_back", "rebooted before commit")
+
+
+def test_an_unreadable_journal_starts_afresh_on_the_active_model(tmp_path, server, keys, packages):
+    robot = Robot()
+    u = on_v1(tmp_path, server, keys, packages, robot)
+    (tmp_path / "robot" / "journal.json").write_text("{damaged")
+    again = Robot()
+    u2 = make_updater(tmp_path / "robot", server, keys, again)
+    assert "unreadable" in u2.journal_problem and u2.state is None
+    assert u2.active().ref == u.store.current()
+    u2.offer(deploy_for(packages["v2"], "v2"))
+    assert drive(u2) == "committed"
