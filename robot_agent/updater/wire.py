@@ -4,7 +4,7 @@
 
 from __future__ import annotations
 
-from cropfollow.messages import DeployModelArgs, UpdateStateBody
+from cropfollow.messages import MAX_TEXT_CHARS, DeployModelArgs, UpdateStateBody
 from robot_agent.updater.journal import Deploy
 from robot_agent.updater.machine import UpdateReport
 
@@ -29,7 +29,8 @@ def update_state_body(r: UpdateReport) -> UpdateStateBody:
         rollout_id=r.rollout_id,
         generation=r.generation,
         command_id=r.command_id,
-        detail=r.detail,
+        # an exception's text can run long; the wire keeps a paragraph, the journal all of it
+        detail=r.detail[:MAX_TEXT_CHARS],
         bytes_done=r.bytes_done,
         bytes_total=r.bytes_total,
         previous_version=r.previous_version,

@@ -29,3 +29,5 @@ def test_a_deploy_command_becomes_a_deploy_and_a_report_a_valid_body() -> None:
         assert (body.state, body.previous_version, body.command_id) == (state, "sim-0.2", "cmd-1")
     # the report an unreadable journal gives has no deploy behind it: still a valid body
     assert update_state_body(UpdateReport("unknown", "0" * 64, None, None, "failed", "x", 0, 0))
+    long = UpdateReport("v", "0" * 64, None, None, "failed", "x" * 5000, 0, 10)
+    assert len(update_state_body(long).detail) == 2000
