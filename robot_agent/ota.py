@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cropfollow.messages import Command, DeployModelArgs, UpdateStateBody
+from cropfollow.messages import Command, DeployModelArgs
 from cropfollow.modelpack import load_public_key
 from robot_agent.agent import Agent, FramePerceiver
 from robot_agent.hardware import CameraFrame
@@ -31,8 +31,8 @@ from robot_agent.probation import ProbationConfig, ProbationWatch
 from robot_agent.records import Observation, PerceptionResult
 from robot_agent.safety import output_problem
 from robot_agent.shadow import ShadowJudge, ShadowThresholds
-from robot_agent.updater.journal import Deploy
 from robot_agent.updater.machine import Candidate, Check, Updater, UpdaterConfig, UpdateReport
+from robot_agent.updater.wire import deploy_from_command, update_state_body
 
 STEP_EVERY_S = 0.1  # the updater's step during a run: a transition is never urgent
 STOP_STATES = ("stop", "help", "estop")  # safety states the probation watch is told of
@@ -148,8 +148,6 @@ class FleetUpdater:
         self._shadow_thresholds = shadow or ShadowThresholds()
         self._probation_config = probation or ProbationConfig()
         self._threads = threads
-        self._commands: dict[tuple[str, int], str] = {}  # (version, generation) → command id
-        self._previous: dict[tuple[str, int], str | None] = {}
         self._last_step_s = float("-inf")
         self.updater = Updater(
             root,
@@ -180,23 +178,12 @@ class FleetUpdater:
     def offer(self, cmd: Command) -> tuple[bool, str]:
         """A ``deploy_model`` command (the link's thread): handed to the updater."""
         try:
-            args = DeployModelArgs.model_validate(cmd.args)
-            deploy = Deploy(
-                args.version,
-                args.sha256,
-                args.bytes,
-                args.url,
-                args.rollout_id,
-                args.generation or 0,
-                args.rollback,
-            )
+            deploy = deploy_from_command(DeployModelArgs.model_validate(cmd.args), cmd.id)
         except ValueError as exc:
             return False, f"bad deploy_model arguments: {exc}"
-        key = (deploy.version, deploy.generation)
-        self._commands[key] = cmd.id
-        self._previous[key] = self.reporter.model_version
         self.updater.offer(deploy)
-        return True, f"offered {deploy.version} to the updater (generation {deploy.generation})"
+        generation = "" if deploy.generation is None else f" (generation {deploy.generation})"
+        return True, f"offered {deploy.version} to the updater{generation}"
 
     def estop(self) -> None:
         """An e-stop: an activation under way is aborted (the active model stays)."""
@@ -222,19 +209,7 @@ class FleetUpdater:
     # -- the updater's callbacks -------------------------------------------------------------
 
     def _report(self, r: UpdateReport) -> None:
-        key = (r.version, r.generation)
-        body = UpdateStateBody(
-            version=r.version,
-            state=r.state,  # type: ignore[arg-type]
-            rollout_id=r.rollout_id,
-            generation=r.generation if r.generation >= 1 else None,
-            command_id=self._commands.get(key),
-            detail=r.detail[:2000],
-            bytes_done=min(r.bytes_done, r.bytes_total) if r.bytes_total else None,
-            bytes_total=r.bytes_total or None,
-            previous_version=self._previous.get(key),
-        )
-        self.reporter.send(body)
+        self.reporter.send(update_state_body(r))
 
     def _start_shadow(self, cand: Candidate) -> Check:
         judge = ShadowJudge(self._shadow_thresholds)
