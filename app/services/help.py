@@ -130,6 +130,19 @@ def end_open(
     return out
 
 
+def end_orphaned(conn: sqlite3.Connection, robot_id: int, mode: str) -> list[tuple[str, Any]]:
+    """The robot reports no run (``mode``) while requests of its runs are still open: their
+    runs' ends never arrived (a restart mid-run). Each is ended as ``end_open`` ends them."""
+    runs = conn.execute(
+        "SELECT DISTINCT run_id FROM help_requests WHERE robot_id = ? AND state = 'open'",
+        (robot_id,),
+    ).fetchall()
+    out: list[tuple[str, Any]] = []
+    for (run_id,) in runs:
+        out += end_open(conn, robot_id, run_id, f"the robot reported {mode} with no run")
+    return out
+
+
 def answer(
     conn: sqlite3.Connection, request_id: int, reply: HelpAnswer, note: str, who: str
 ) -> Answered | None:

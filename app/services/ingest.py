@@ -131,6 +131,10 @@ def _apply(
             steps.add(robot_id)
             status = partial(_from_body, RobotStatusEvent, body, robot_id=robot_id, time_utc=t)
             out.published.append(("fleet", status))
+            if body.run_id is None:
+                # on no run, after its requests in outbox order: a request still open lost
+                # its run's end (the robot restarted mid-run); nobody can answer it now
+                out.published += help_requests.end_orphaned(conn, robot_id, body.mode)
     elif isinstance(body, InterventionBody):
         run = find_run(conn, body.run_id, robot_id)
         if run is None:  # stored as an event so that nothing a robot sends is lost

@@ -284,3 +284,19 @@ def test_the_table_has_a_column_for_each_wire_field() -> None:
 
     for name in wire_fields(HelpRequestBody):
         assert f"\n    {name} " in SQL, name
+
+
+def test_a_request_whose_run_end_never_came_ends_when_the_robot_reports_no_run(
+    fleet: Fleet,
+) -> None:
+    """A robot restarted mid-run never sends its run's end; its next status (no run) ends
+    the open request, which is recorded as an intervention as a run's end would."""
+    run_id = _run(fleet)
+    waiting = {"kind": "status", "mode": "help", "run_id": run_id}
+    _send(fleet, (1, _help(run_id, "h1")), (2, waiting))
+    assert _rows(fleet, "SELECT state FROM help_requests") == [{"state": "open"}]  # on its run
+    _send(fleet, (3, {"kind": "status", "mode": "idle", "run_id": None}))
+    (req,) = _rows(fleet, "SELECT state, note, intervention_id FROM help_requests")
+    assert req["state"] == "ended" and "reported idle with no run" in req["note"]
+    (iv,) = _rows(fleet, "SELECT id, cause FROM interventions")
+    assert iv == {"id": req["intervention_id"], "cause": "stalk_contact"}
