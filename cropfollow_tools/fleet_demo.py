@@ -350,12 +350,16 @@ class ServedFleet:
         self.api.put("/aliases/stable", {"version": self.model_version})
         for i, name in enumerate(names):
             robot_id, key = self.seeded.robots[name]
+            # the robot that waits for a person steers with the shipped model itself and runs
+            # the model updater, so a rollout started on the tablet reaches a real updater
+            ota = i == len(names) - 1 and len(names) > 1
             spec = SimRobotSpec(
                 server.http,
                 robot_id,
                 key,
                 self.out / f"outbox-{i + 1}.db",
-                perception=o.perception,
+                perception="model" if ota else o.perception,
+                updater_dir=self.out / f"updater-{i + 1}" if ota else None,
                 row_length_m=o.row_length_m,
                 battery_pct=100.0 - 9.0 * i,  # a little different on each card
                 ask_for_help=o.ask_for_help,

@@ -317,7 +317,8 @@ function RolloutView({ id }) {
       <span class=${`state rollout-${r.state}`} data-testid="rollout-state">${r.state.replace("_", " ")}</span>
     </div>
     <p class="muted">${[
-      `stage ${r.stage + 1} of ${r.stages}`,
+      // past the last stage once completed: "stage 2 of 1" would read as an error
+      r.stage >= r.stages ? `all ${r.stages} stage(s) done` : `stage ${r.stage + 1} of ${r.stages}`,
       `tolerates ${r.max_failures} failures`,
       r.detail,
       `by ${r.created_by} ${when(r.created_utc)}`,
