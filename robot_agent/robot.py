@@ -501,7 +501,10 @@ def run_configured(
                     perceiver,
                     replace(config, cruise_speed_mps=speed),
                     log_path=log_dir / f"{order.args.run_id}.mcap",
-                    meta=meta,
+                    # the run log names the model that steers it: the updater's may be newer
+                    meta=meta
+                    if ota is None
+                    else replace(meta, model_version=ota.live.active.version),
                     fleet=link.reporter,
                     stop=stop,
                     live_models=None if ota is None else ota.live,
