@@ -97,7 +97,7 @@ class WriterLock:
 
     A plain lock hands itself to whichever waiting thread the OS wakes first; with twenty
     robots' telemetry batches queued on it, an e-stop waited behind several of them
-    (20–66 ms on a loaded 2-core server). Here the holder hands the lock to the next
+    (docs/app.md, "Measured"). Here the holder hands the lock to the next
     waiter directly — urgent ones first, then the ordinary ones in arrival order — waking
     that one thread only. Urgent writers are rare and short: ordinary ones cannot starve."""
 

@@ -33,8 +33,8 @@ class Principal:
 
 
 # Dependencies that do no I/O are ``async def``: FastAPI runs a plain ``def`` dependency in
-# its thread pool, one hop per dependency, and on a loaded 2-core server each hop waited
-# 20–140 ms for a thread and the GIL (an e-stop POST went through five of them).
+# its thread pool, one hop per dependency, and on a loaded 2-core server each hop waits for a
+# thread and the GIL (an e-stop POST went through five of them; docs/app.md, "Measured").
 
 
 async def get_db(request: Request) -> Database:

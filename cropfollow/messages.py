@@ -152,9 +152,9 @@ System = Literal["cropfollow", "lidar", "oracle"]
 SYSTEMS: tuple[System, ...] = get_args(System)
 
 
-# The robot's model updater's states (DESIGN.md, "Model packages and OTA"): the same names, in
-# the same order, as robot_agent.ota_types.UpdateState (this package may not import the
-# robot's; tests/cropfollow/test_messages_updates.py checks that they agree).
+# The robot's model updater's states (DESIGN.md, "Model packages and OTA"), defined here once:
+# the robot's updater journals them (robot_agent.ota_types re-exports them) and the server's
+# rollouts read them off the wire.
 UpdateState = Literal[
     "offered",
     "deferred",  # a run is active: the deploy waits for it to end

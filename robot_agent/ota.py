@@ -29,13 +29,13 @@ from robot_agent.hardware import CameraFrame
 from robot_agent.perception import DEFAULT_THREADS, Perception
 from robot_agent.probation import ProbationConfig, ProbationWatch
 from robot_agent.records import Observation, PerceptionResult
-from robot_agent.safety import output_problem
+from robot_agent.safety import ESTOP, HELP, STOP, output_problem
 from robot_agent.shadow import ShadowJudge, ShadowThresholds
 from robot_agent.updater.machine import Candidate, Check, Updater, UpdaterConfig, UpdateReport
 from robot_agent.updater.wire import deploy_from_command, update_state_body
 
 STEP_EVERY_S = 0.1  # the updater's step during a run: a transition is never urgent
-STOP_STATES = ("stop", "help", "estop")  # safety states the probation watch is told of
+STOP_STATES = (STOP, HELP, ESTOP)  # safety states the probation watch is told of
 
 
 @dataclass
@@ -99,6 +99,8 @@ class LiveModels:
         """After each control tick: the distance, and for a model on probation each new
         result with the estimator's verdict on it, and a change to a stopping safety state."""
         self.odometer_m = distance_m
+        if self.probation is None:  # every control tick: nothing more to do unwatched
+            return
         with self._lock:
             watch = self.probation
             results, self._pending = self._pending, []
@@ -119,6 +121,33 @@ class LiveModels:
         if state != self._safety_state and state in STOP_STATES:
             watch.observe_safety_stop(stamp_s, state, list(rec.decision.reasons))  # type: ignore[union-attr]
         self._safety_state = state
+
+    def set_shadow(self, shadow: tuple[Perception, ShadowJudge] | None) -> None:
+        with self._lock:
+            self.shadow = shadow
+
+    def set_probation(self, watch: ProbationWatch | None) -> None:
+        with self._lock:
+            self.probation = watch
+
+    def activate(self, make: Callable[[], Perception], version: str) -> None:
+        """``version`` steers from the next frame on: the candidate already loaded in shadow
+        when it is that version, else ``make()``; the shadow and probation slots empty."""
+        with self._lock:
+            shadow = self.shadow
+        loaded = shadow is not None and shadow[0].version == version
+        # made outside the lock: loading a model takes a while
+        perception = shadow[0] if loaded else make()  # type: ignore[index]
+        with self._lock:
+            self.active, self.shadow, self.probation = perception, None, None
+
+    def keep_checks_of(self, state: str | None) -> None:
+        """Drop a check the updater's ``state`` has ended: it is fed no more."""
+        with self._lock:
+            if state not in ("shadow", "activating"):
+                self.shadow = None
+            if state != "probation":
+                self.probation = None
 
     def intervention(self, stamp_s: float, cause: str) -> None:
         watch = self.probation
@@ -196,11 +225,7 @@ class FleetUpdater:
             return self.updater.state
         self._last_step_s = now
         state = self.updater.step()
-        with self.live._lock:  # a check that has ended is fed no more
-            if state not in ("shadow", "activating"):
-                self.live.shadow = None
-            if state != "probation":
-                self.live.probation = None
+        self.live.keep_checks_of(state)
         return state
 
     def close(self) -> None:
@@ -213,28 +238,16 @@ class FleetUpdater:
 
     def _start_shadow(self, cand: Candidate) -> Check:
         judge = ShadowJudge(self._shadow_thresholds)
-        perception = Perception(cand.package, self._threads)
-        with self.live._lock:
-            self.live.shadow = (perception, judge)
+        self.live.set_shadow((Perception(cand.package, self._threads), judge))
         return judge
 
     def _start_probation(self, cand: Candidate) -> Check:
         watch = ProbationWatch(self._probation_config, model_version=cand.ref.version)
-        with self.live._lock:
-            self.live.probation = watch
+        self.live.set_probation(watch)
         return watch
 
     def _on_activate(self, cand: Candidate) -> None:
         """The model that steers from the next frame on: the candidate (activation) or the
         previous one (a rollback); the shadow and probation slots are emptied."""
-        with self.live._lock:
-            shadow = self.live.shadow
-        if shadow is not None and shadow[0].version == cand.ref.version:
-            perception = shadow[0]
-        else:
-            perception = Perception(cand.package, self._threads)
-        with self.live._lock:
-            self.live.active = perception
-            self.live.shadow = None
-            self.live.probation = None
+        self.live.activate(lambda: Perception(cand.package, self._threads), cand.ref.version)
         self.reporter.model_version = cand.ref.version

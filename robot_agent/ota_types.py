@@ -12,25 +12,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-UpdateState = Literal[
-    "offered",
-    "deferred",  # a run is active: the deploy waits for it to end
-    "downloading",
-    "downloaded",
-    "verifying",
-    "staged",
-    "self_test",
-    "shadow",
-    "activating",
-    "probation",
-    "committed",
-    "failed",
-    "rolled_back",
-    "cancelled",
-]
-# The states a deploy ends in; every other state is in progress.
-FINAL_STATES: frozenset[str] = frozenset({"committed", "failed", "rolled_back", "cancelled"})
-UPDATE_STATES: tuple[str, ...] = UpdateState.__args__  # type: ignore[attr-defined]
+# The states are the wire's (the server's rollouts read them as the robot journals them);
+# cropfollow may not import the robot's packages, so they are defined there, once.
+from cropfollow.messages import FINAL_UPDATE_STATES as FINAL_STATES
+from cropfollow.messages import UPDATE_STATES, UpdateState
+
+__all__ = ["FINAL_STATES", "UPDATE_STATES", "UpdateState", "Verdict", "VerdictState"]
 
 VerdictState = Literal["pending", "pass", "fail"]
 

@@ -12,6 +12,7 @@ import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -128,6 +129,25 @@ def tiny_network(width: int = 32, height: int = 24, input_name: str = "image") -
     return model.SerializeToString()
 
 
+# tiny_network()'s input and outputs as a manifest declares them
+TINY_IO: dict[str, Any] = {
+    "input": {
+        "width": 32,
+        "height": 24,
+        "channel_order": "RGB",
+        "layout": "NCHW",
+        "scale": "x / 255",
+        "mean_rgb": [0.485, 0.456, 0.406],
+        "std_rgb": [0.229, 0.224, 0.225],
+    },
+    "input_name": "image",
+    "outputs": [
+        {"name": "heading_deg", "unit": "deg"},
+        {"name": "distance_ratio", "unit": "1"},
+    ],
+}
+
+
 def package_bytes(
     private_key_path: Path, version: str, network: bytes | None = None, **manifest: object
 ) -> bytes:
@@ -141,20 +161,7 @@ def package_bytes(
         "variant": "combined",
         "precision": "fp32",
         "network": "model.onnx",
-        "input": {
-            "width": 32,
-            "height": 24,
-            "channel_order": "RGB",
-            "layout": "NCHW",
-            "scale": "x / 255",
-            "mean_rgb": [0.485, 0.456, 0.406],
-            "std_rgb": [0.229, 0.224, 0.225],
-        },
-        "input_name": "image",
-        "outputs": [
-            {"name": "heading_deg", "unit": "deg"},
-            {"name": "distance_ratio", "unit": "1"},
-        ],
+        **TINY_IO,
         "training": {"data": "test"},
         "metrics": {"val_heading_l1_deg": 2.0},
     }

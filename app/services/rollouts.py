@@ -212,13 +212,7 @@ def _observe(conn: sqlite3.Connection, rid: int, want_of: dict[str, str], versio
         elif r["running"] == want and r["model_healthy"]:
             _set_robot(conn, rid, r["robot_id"], state=done_state, detail="")
         elif r["command_state"] in ("failed", "rejected"):
-            _set_robot(
-                conn,
-                rid,
-                r["robot_id"],
-                state="failed",
-                detail=f"robot {r['command_state']} the deploy: {r['command_detail']}",
-            )
+            _refused(conn, rid, r)
         elif r["running"] == want and not r["model_healthy"]:
             _set_robot(conn, rid, r["robot_id"], state="failed", detail="model loaded but faulted")
         elif (
@@ -235,6 +229,17 @@ def _observe(conn: sqlite3.Connection, rid: int, want_of: dict[str, str], versio
             )
 
 
+def _refused(conn: sqlite3.Connection, rid: int, r: sqlite3.Row) -> None:
+    """The robot refused or failed the deploy command itself: the row fails with its reason."""
+    _set_robot(
+        conn,
+        rid,
+        r["robot_id"],
+        state="failed",
+        detail=f"robot {r['command_state']} the deploy: {r['command_detail']}",
+    )
+
+
 def _observe_updater(
     conn: sqlite3.Connection, rid: int, r: sqlite3.Row, want: str, done_state: str
 ) -> None:
@@ -242,13 +247,7 @@ def _observe_updater(
     any, a refused or failed command (the deploy never reached the updater) is a failure."""
     u, why = r["update_state"], r["update_detail"]
     if u is None and r["command_state"] in ("failed", "rejected"):
-        _set_robot(
-            conn,
-            rid,
-            r["robot_id"],
-            state="failed",
-            detail=f"robot {r['command_state']} the deploy: {r['command_detail']}",
-        )
+        _refused(conn, rid, r)
     elif u == "committed" and r["update_version"] == want:
         _set_robot(conn, rid, r["robot_id"], state=done_state, detail=f"committed {want}")
     elif u == "committed":  # not the version sent: the deploy did not happen as asked

@@ -223,7 +223,7 @@ def robot_groups(
     """The measured robot (the first; one of the loaded ones) in a process of its own, as a
     real robot is its own machine, and the others together in a second process: sharing
     one event loop with nineteen robots' outbox writes, its handler had waited its turn
-    behind theirs (up to ~150 ms of the tap's p99)."""
+    behind theirs, which a real robot never does."""
     rate_each = rate / loaded
     measured = RobotGroup(ids[:1], 1, rate_each, handler=True)
     others = RobotGroup(ids[1:], loaded - 1, rate_each, watched=ids[-1][0])

@@ -1,5 +1,5 @@
-"""The model updater's wire types: UpdateStateBody round trips in a batch, its states are the
-robot's own, and DeployModelArgs' appended fields keep an older client's deploy valid."""
+"""The model updater's wire types: UpdateStateBody round trips in a batch, and
+DeployModelArgs' appended fields keep an older client's deploy valid."""
 
 from __future__ import annotations
 
@@ -10,12 +10,6 @@ import pytest
 from pydantic import ValidationError
 
 from cropfollow import messages as m
-from robot_agent import ota_types
-
-
-def test_the_wire_states_are_the_updaters_states_in_order() -> None:
-    assert m.UPDATE_STATES == ota_types.UPDATE_STATES
-    assert m.FINAL_UPDATE_STATES == ota_types.FINAL_STATES
 
 
 def test_an_update_state_round_trips_in_a_batch() -> None:

@@ -5,11 +5,9 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
 import httpx
 import numpy as np
-import onnxruntime as ort
 import pytest
 
 from cropfollow.messages import Command, DeployModelArgs, UpdateStateBody
@@ -19,29 +17,9 @@ from robot_agent.hardware import CameraFrame
 from robot_agent.link import Outbox
 from robot_agent.ota import FleetUpdater
 from robot_agent.shadow import ShadowThresholds
-from tests.fleet import package_bytes, tiny_network
-from training.packaging import make_test_vectors
+from tests.robot_agent.updater.ota_fixtures import make_package
 
 NOW = datetime(2026, 12, 16, 10, 0, tzinfo=UTC)
-FIELDS = {"input": {"width": 32, "height": 24}, "input_name": "image"}
-
-
-def _package(key: Path, version: str) -> bytes:
-    """A tiny package with its own test vectors (as `cropfollow model pack` adds them)."""
-    bare = package_bytes(key, version)
-    from cropfollow.modelpack import open_package
-
-    manifest = open_package(bare, [_public(key)]).manifest.model_dump()
-    session = ort.InferenceSession(tiny_network(), providers=["CPUExecutionProvider"])
-    frames = np.random.default_rng(1).integers(0, 256, (4, 24, 32, 3), dtype=np.uint8)
-    vectors = make_test_vectors(session, manifest, frames)
-    return package_bytes(key, version, test_vectors=vectors.model_dump())
-
-
-def _public(key: Path) -> Any:
-    from cropfollow.modelpack import load_public_key
-
-    return load_public_key(key.with_suffix(".pub"))
 
 
 def _server(packages: dict[str, bytes]) -> httpx.MockTransport:
@@ -72,8 +50,8 @@ def _deploy(data: bytes, version: str, generation: int) -> Command:
 def robot(tmp_path: Path):  # type: ignore[no-untyped-def]
     key, _pub = write_keypair(tmp_path / "keys", "signing")
     first = tmp_path / "v1.cfpkg"
-    first.write_bytes(_package(key, "v1"))
-    second = _package(key, "v2")
+    first.write_bytes(make_package(key, "v1"))
+    second = make_package(key, "v2")
     reporter = FleetReporter(Outbox(tmp_path / "outbox.db"), None, "test")
     ota = FleetUpdater(
         reporter,

@@ -7,31 +7,13 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from cropfollow.messages import AnswerHelpArgs, Command, HelpRequestBody, StartRunArgs
 from robot_agent.link import Outbox
 from robot_agent.records import Observation
+from tests.robot_agent.test_preview import _Shades
 from tests.waiting import until
 
 NOW = datetime(2026, 12, 16, 10, 0, tzinfo=UTC)
-
-
-class _Grey:
-    """A camera: a fresh grey frame 30 times a second (each a little different: not frozen)."""
-
-    def __init__(self, clock: Any) -> None:
-        self.clock, self.given, self._next_s = clock, 0, 0.0
-
-    def read(self) -> Any:
-        from robot_agent.hardware import CameraFrame
-
-        now = self.clock.now()
-        if now < self._next_s:
-            return None
-        self._next_s = now + 1 / 30
-        self.given += 1
-        return CameraFrame(np.full((240, 320, 3), self.given % 256, np.uint8), now, self.given)
 
 
 class _Wheels:
@@ -72,7 +54,9 @@ def test_a_help_latch_asks_once_holds_and_resumes_on_the_answer(tmp_path: Path) 
 
     clock = MonotonicClock()
     wheels = _Wheels(clock)
-    hw = Hardware(_Grey(clock), _Port(wheels.read_imu), _Port(wheels.read_odometry), wheels, clock)  # type: ignore[arg-type]
+    hw = Hardware(
+        _Shades(clock), _Port(wheels.read_imu), _Port(wheels.read_odometry), wheels, clock
+    )  # type: ignore[arg-type]
     box = Outbox(tmp_path / "outbox.db")
     reporter = FleetReporter(box, "m1", "test")
     lost = threading.Event()

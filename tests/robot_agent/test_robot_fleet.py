@@ -11,27 +11,33 @@ import httpx
 
 from robot_agent.records import PerceptionRecord, RunMeta
 from robot_agent.robot import RobotReport, run_configured
-from robot_agent.robot_config import load_robot_config
+from robot_agent.robot_config import RobotConfig, load_robot_config
 from robot_agent.run_log import read_log
 from tests.fleet import Fleet, LiveServer
 from tests.robot_agent.robot_files import KEY, PACKAGE, write_video
 from tests.waiting import until
 
 
-def test_a_real_robot_process_serves_a_run_from_the_tablet(fleet: Fleet, tmp_path: Path) -> None:
-    write_video(tmp_path / "row.avi", 40, (320, 240))
-    (tmp_path / "robot.key").write_text(fleet.robot_key + "\n")
-    with LiveServer(fleet.settings) as server:
-        cfg_path = tmp_path / "robot.toml"
-        cfg_path.write_text(
-            f"""
+def _robot_config(
+    tmp_path: Path,
+    fleet: Fleet,
+    server: LiveServer,
+    trusted_keys: str = f'"{KEY}"',
+    model_extra: str = "",
+) -> RobotConfig:
+    """robot.toml of a robot with a looping video camera and a dry-run drive, serving the
+    fleet at ``server`` (the video and the key file are in ``tmp_path``)."""
+    path = tmp_path / "robot.toml"
+    path.write_text(
+        f"""
 [robot]
 name = "field-robot"
 log_dir = "logs"
 [model]
 package = "{PACKAGE}"
-trusted_keys = ["{KEY}"]
+trusted_keys = [{trusted_keys}]
 threads = 1
+{model_extra}
 [camera]
 adapter = "opencv"
 source = "row.avi"
@@ -44,8 +50,15 @@ robot_id = {fleet.robot_id}
 key_file = "robot.key"
 outbox = "outbox.db"
 """
-        )
-        cfg = load_robot_config(cfg_path)
+    )
+    return load_robot_config(path)
+
+
+def test_a_real_robot_process_serves_a_run_from_the_tablet(fleet: Fleet, tmp_path: Path) -> None:
+    write_video(tmp_path / "row.avi", 40, (320, 240))
+    (tmp_path / "robot.key").write_text(fleet.robot_key + "\n")
+    with LiveServer(fleet.settings) as server:
+        cfg = _robot_config(tmp_path, fleet, server)
         stop = threading.Event()
         reports: list[RobotReport] = []
         robot = threading.Thread(
@@ -140,30 +153,13 @@ def test_a_real_robot_with_an_updater_takes_a_deploy_while_idle(
             headers={**admin, **OCTET},
         )
         assert up.status_code == 201, up.text
-        cfg_path = tmp_path / "robot.toml"
-        cfg_path.write_text(
-            f"""
-[robot]
-name = "field-robot"
-[model]
-package = "{PACKAGE}"
-trusted_keys = ["{KEY}", "{test_key}"]
-threads = 1
-updater_dir = "models-ota"
-[camera]
-adapter = "opencv"
-source = "row.avi"
-loop = true
-[drive]
-adapter = "dry-run"
-[fleet]
-server = "{server.http}"
-robot_id = {fleet.robot_id}
-key_file = "robot.key"
-outbox = "outbox.db"
-"""
+        cfg = _robot_config(
+            tmp_path,
+            fleet,
+            server,
+            trusted_keys=f'"{KEY}", "{test_key}"',
+            model_extra='updater_dir = "models-ota"',
         )
-        cfg = load_robot_config(cfg_path)
         stop = threading.Event()
         errors: list[BaseException] = []
 

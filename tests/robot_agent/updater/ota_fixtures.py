@@ -19,7 +19,7 @@ from cropfollow.modelpack import SelfTestVectors, load_public_key, write_keypair
 from robot_agent.ota_types import Verdict
 from robot_agent.perception import make_session
 from robot_agent.updater import Candidate, Deploy, Updater, UpdaterConfig, UpdateReport
-from tests.fleet import package_bytes, tiny_network
+from tests.fleet import TINY_IO, package_bytes, tiny_network
 from training.packaging import make_test_vectors
 
 ROBOT_KEY = "robot-key-for-tests"
@@ -80,26 +80,8 @@ def candidate_frames(n: int = 8, seed: int = 0) -> np.ndarray:
     return np.clip(base + noise, 0, 255).astype(np.uint8)
 
 
-TINY_FIELDS: dict[str, Any] = {
-    "input": {
-        "width": WIDTH,
-        "height": HEIGHT,
-        "channel_order": "RGB",
-        "layout": "NCHW",
-        "scale": "x / 255",
-        "mean_rgb": [0.485, 0.456, 0.406],
-        "std_rgb": [0.229, 0.224, 0.225],
-    },
-    "input_name": "image",
-    "outputs": [
-        {"name": "heading_deg", "unit": "deg"},
-        {"name": "distance_ratio", "unit": "1"},
-    ],
-}
-
-
 def vectors_for(network: bytes) -> SelfTestVectors:
-    return make_test_vectors(make_session(network, 1), TINY_FIELDS, candidate_frames())
+    return make_test_vectors(make_session(network, 1), TINY_IO, candidate_frames())
 
 
 def make_package(
