@@ -121,6 +121,22 @@ def _register_fleet_demo(sim_sub: Subparsers) -> None:
         metavar="DIR",
         help="--serve: take the main screens' screenshots into DIR (headless Chromium), then end",
     )
+    p.add_argument(
+        "--rollout",
+        type=Path,
+        metavar="MODEL.cfpkg",
+        help=(
+            "after the rows, roll this model out through the API (the first robot as the canary, "
+            "then the rest) while the robots drive on, then RUNS more rows each; the robots "
+            "steer with the model and run the model updater (needs --rollout-key)"
+        ),
+    )
+    p.add_argument(
+        "--rollout-key",
+        type=Path,
+        metavar="NAME.pub",
+        help="the public key that signed --rollout's package (the server and robots trust it)",
+    )
     p.set_defaults(handler=_cmd_sim_fleet_demo)
 
 
@@ -151,8 +167,21 @@ def _cmd_sim_fleet_demo(args: argparse.Namespace) -> int:
         raise ValueError("--screenshots needs --serve (it photographs the served app)")
     if args.out is None:
         raise ValueError("give the folder for the demo's database and metrics with --out DIR")
+    rollout = None
+    if args.rollout or args.rollout_key:
+        if not (args.rollout and args.rollout_key):
+            raise ValueError("--rollout and --rollout-key go together: the package and its signer")
+        from cropfollow_tools.demo_rollout import DemoRollout
+
+        rollout = DemoRollout(args.rollout, args.rollout_key)
     fleet_demo.fleet_demo(
-        args.out, args.robots or 2, args.runs, args.row_length or 30.0, args.perception, log=log
+        args.out,
+        args.robots or 2,
+        args.runs,
+        args.row_length or 30.0,
+        args.perception,
+        rollout=rollout,
+        log=log,
     )
     return 0
 

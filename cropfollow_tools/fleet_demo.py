@@ -14,15 +14,19 @@ from __future__ import annotations
 import json
 import math
 import secrets
+import shutil
 import signal
 import threading
 import time
 import urllib.parse
 import urllib.request
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cropfollow_tools import demo_rollout
+from cropfollow_tools.demo_rollout import DemoRollout
 from cropfollow_tools.local_server import LocalServer, request_json
 from robot_agent.estimator import LANE_WIDTH_M
 from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL
@@ -152,83 +156,66 @@ def fleet_demo(
     row_length_m: float = 30.0,
     perception: str = "noise",
     speed_mps: float = 0.8,
+    rollout: DemoRollout | None = None,
     log=print,  # type: ignore[no-untyped-def]
 ) -> dict[str, Any]:
+    """The demo; with ROLLOUT, after each robot's RUNS rows ROLLOUT's model is rolled out
+    (canary first, then the rest) while the robots drive on, and each robot drives RUNS more
+    rows once the rollout has ended. The robots then steer with the model (``perception``
+    "model") and run the model updater."""
     out.mkdir(parents=True, exist_ok=True)
-    for old in out.glob("fleet.db*"):
+    for old in [*out.glob("fleet.db*"), *out.glob("outbox-*.db*")]:
         old.unlink()
-    server = LocalServer(out / "fleet.db")
+    for old in out.glob("updater-*"):
+        shutil.rmtree(old)
+    keys = [DEFAULT_KEY] if rollout is None else [DEFAULT_KEY, rollout.key]
+    server = LocalServer(
+        out / "fleet.db",
+        env={"CROPFOLLOW_TRUSTED_KEYS": json.dumps([str(k.resolve()) for k in keys])},
+    )
     server.cli(
         "add-user", ADMIN, "--role", "admin", env={"CROPFOLLOW_NEW_PASSWORD": ADMIN_PASSWORD}
     )
     server.start()
-    api = f"http://127.0.0.1:{server.port}/api/v1"
     stop = threading.Event()
     threads: list[threading.Thread] = []
     try:
-        form = urllib.parse.urlencode({"username": ADMIN, "password": ADMIN_PASSWORD}).encode()
-        token = request_json(f"{api}/auth/token", form)["access_token"]
-        auth = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
-
-        def post(path: str, body: dict[str, Any]) -> Any:
-            return request_json(f"{api}{path}", json.dumps(body).encode(), auth)
-
-        def get(path: str) -> Any:
-            return request_json(f"{api}{path}", None, auth)
-
-        field = post(
+        api = Api(server.http)
+        api.login(ADMIN, ADMIN_PASSWORD)
+        field = api.post(
             "/fields", {"name": "demo-north", "crop": "corn", "row_spacing_m": LANE_WIDTH_M}
         )
-        ids = []
+        names: dict[int, str] = {}
         for i in range(robots):
-            r = post("/robots", {"name": f"sim-rover-{i + 1}"})
-            ids.append(r["id"])
+            r = api.post("/robots", {"name": f"sim-rover-{i + 1}"})
+            names[r["id"]] = r["name"]
             spec = SimRobotSpec(
-                f"http://127.0.0.1:{server.port}",
+                server.http,
                 r["id"],
                 r["key"],
                 out / f"outbox-{i + 1}.db",
-                perception=perception,
+                perception="model" if rollout is not None else perception,
+                key_paths=tuple(keys),
                 row_length_m=row_length_m,
-                runs=runs_per_robot,
+                updater_dir=None if rollout is None else out / f"updater-{i + 1}",
+                shadow=None if rollout is None else rollout.shadow,
+                probation=None if rollout is None else rollout.probation,
             )
             t = threading.Thread(target=serve, args=(spec, stop, lambda m: None), daemon=True)
             t.start()
             threads.append(t)
+        ids = list(names)
         deadline = time.monotonic() + 60
-        while not all(get(f"/robots/{i}")["model_version"] for i in ids):
+        while not all(api.get(f"/robots/{i}")["model_version"] for i in ids):
             if time.monotonic() > deadline:
                 raise RuntimeError("the simulated robots did not report in 60 s")
             time.sleep(0.1)
-        started = {i: 0 for i in ids}
-        current: dict[int, str | None] = {i: None for i in ids}
-        deadline = time.monotonic() + RUN_TIMEOUT_S * runs_per_robot
-        while any(started[i] < runs_per_robot or current[i] for i in ids):
-            if time.monotonic() > deadline:
-                raise RuntimeError("the demo runs did not finish in time")
-            for i in ids:
-                if current[i] and get(f"/runs/{current[i]}")["end_reason"]:
-                    run = get(f"/runs/{current[i]}")
-                    log(
-                        f"robot {i}: row {run['row']} ({run['growth_stage']}) {run['end_reason']}"
-                        f" after {run['distance_m']:.1f} m, {run['interventions']} intervention(s)"
-                    )
-                    current[i] = None
-                if current[i] is None and started[i] < runs_per_robot:
-                    stage = ("early", "late")[started[i] % 2]
-                    run = post(
-                        f"/robots/{i}/runs",
-                        {
-                            "field_id": field["id"],
-                            "row": str(10 * i + started[i] + 1),
-                            "speed_mps": speed_mps,
-                            "growth_stage": stage,
-                        },
-                    )
-                    current[i], started[i] = run["id"], started[i] + 1
-            time.sleep(0.2)
+        rows = _Rows(api, field["id"], ids, speed_mps, log)
+        rows.drive_until(lambda i: rows.started[i] >= runs_per_robot)
+        if rollout is not None:
+            _roll_out(api, rollout, names, rows, runs_per_robot, log)
         metrics = {
-            g: get(f"/metrics/m-per-intervention?group_by={g}")["groups"]
+            g: api.get(f"/metrics/m-per-intervention?group_by={g}")["groups"]
             for g in ("all", "robot", "growth_stage", "model_version")
         }
     finally:
@@ -238,14 +225,92 @@ def fleet_demo(
         server.stop()
     (out / "fleet-metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     log("metres per intervention, from the fleet server (simulated field):")
-    for group, rows in metrics.items():
-        for g in rows:
+    for group, groups in metrics.items():
+        for g in groups:
             log(f"  {group:>13} {g[group]!s:<22} {_fmt(g)}")
     log(
         f"database: {out / 'fleet.db'} (browse: CROPFOLLOW_DEV_MODE=1 cropfollow server run "
         f"--db {out / 'fleet.db'}; log in as {ADMIN} / {ADMIN_PASSWORD}, a local demo account)"
     )
     return metrics
+
+
+class _Rows:
+    """Starts rows on the demo's robots through the API (alternating early and late season,
+    a new row number each) and logs each one's end."""
+
+    def __init__(self, api: Api, field_id: int, ids: list[int], speed_mps: float, log) -> None:  # type: ignore[no-untyped-def]
+        self.api, self.field_id, self.ids, self.speed_mps, self.log = (
+            api, field_id, ids, speed_mps, log
+        )  # fmt: skip
+        self.started = {i: 0 for i in ids}
+        self.current: dict[int, str | None] = {i: None for i in ids}
+
+    def step(self, may_start: Callable[[int], bool]) -> None:
+        """Log the rows that ended; start one on each idle robot that MAY_START."""
+        for i in self.ids:
+            if self.current[i]:
+                run = self.api.get(f"/runs/{self.current[i]}")
+                if not run["end_reason"]:
+                    continue
+                self.log(
+                    f"robot {i}: row {run['row']} ({run['growth_stage']}, {run['model_version']}) "
+                    f"{run['end_reason']} after {run['distance_m']:.1f} m, "
+                    f"{run['interventions']} intervention(s)"
+                )
+                self.current[i] = None
+            if may_start(i):
+                stage = ("early", "late")[self.started[i] % 2]
+                run = self.api.post(
+                    f"/robots/{i}/runs",
+                    {
+                        "field_id": self.field_id,
+                        "row": str(100 * i + self.started[i] + 1),
+                        "speed_mps": self.speed_mps,
+                        "growth_stage": stage,
+                    },
+                )
+                self.current[i], self.started[i] = run["id"], self.started[i] + 1
+
+    def drive_until(self, done: Callable[[int], bool], timeout_s: float | None = None) -> None:
+        """Keep starting rows until every robot is DONE and none is on a row."""
+        deadline = time.monotonic() + (timeout_s or RUN_TIMEOUT_S * 4)
+        while not all(done(i) and not self.current[i] for i in self.ids):
+            if time.monotonic() > deadline:
+                raise RuntimeError("the demo runs did not finish in time")
+            self.step(lambda i: not self.current[i] and not done(i))
+            time.sleep(0.2)
+
+
+def _roll_out(
+    api: Api,
+    rollout: DemoRollout,
+    names: dict[int, str],
+    rows: _Rows,
+    runs_after: int,
+    log,  # type: ignore[no-untyped-def]
+) -> None:
+    ids = list(names)
+    version = api.upload("/models", rollout.package.read_bytes())["version"]
+    rid = demo_rollout.start(api.post, version, ids)
+    log(
+        f"rollout {rid} of {version}: {names[ids[0]]} first (the canary), then the rest; "
+        f"shadow {rollout.shadow.min_frames} frames / {rollout.shadow.min_distance_m:g} m and "
+        f"probation {rollout.probation.min_distance_m:g} m / {rollout.probation.min_duration_s:g} s "
+        "(shortened for the demo's rows)"
+    )
+    watch = demo_rollout.RolloutWatch(api.get, log, rid)
+    ended = demo_rollout.wait_until_final(
+        watch, lambda may: rows.step(lambda i: not rows.current[i] and may(i))
+    )
+    log(f"rollout {rid}: {ended['state']}" + (f" ({ended['detail']})" if ended["detail"] else ""))
+    for robot_id, name in names.items():
+        robot = api.get(f"/robots/{robot_id}")
+        log(
+            f"  {name}: {' → '.join(watch.history(robot_id))}; steers with {robot['model_version']}"
+        )
+    after = dict(rows.started)
+    rows.drive_until(lambda i: rows.started[i] >= after[i] + runs_after)
 
 
 # --serve: the fleet for people to try, until Ctrl-C.

@@ -251,3 +251,6 @@ class FleetUpdater:
         previous one (a rollback); the shadow and probation slots are emptied."""
         self.live.activate(lambda: Perception(cand.package, self._threads), cand.ref.version)
         self.reporter.model_version = cand.ref.version
+        # the server learns which model steers before the updater's next state (the outbox
+        # keeps order): a run started from then on is recorded with the model that drives it
+        self.reporter.status()

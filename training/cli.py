@@ -91,6 +91,11 @@ def register(sub: Subparsers, groups: Groups) -> None:
         default="auto",
         help="auto (default): bf16 autocast where the CPU runs bf16 natively, else fp32",
     )
+    p.add_argument(
+        "--freeze-batch-norm",
+        action="store_true",
+        help="keep the batch norms' statistics as they start (fine-tuning on few frames)",
+    )
     p.add_argument("--resume", action="store_true", help="continue RUN from its checkpoint")
     p.set_defaults(handler=_cmd_train)
 
@@ -173,6 +178,35 @@ def register(sub: Subparsers, groups: Groups) -> None:
     )
     p.set_defaults(handler=_cmd_model_export)
     p = model_sub.add_parser(
+        "recover",
+        help="turn a package's network back into a checkpoint to fine-tune",
+        description=(
+            "Recover a training checkpoint from PACKAGE (verified against --key): the network's "
+            "weights dequantised into the training model, a batch norm behind each convolution "
+            "set from DATA's frames so that it changes nothing, the σ calibration read back; "
+            "checked against the package on those frames. Fine-tune it with `cropfollow train "
+            "--init-checkpoint OUT`."
+        ),
+    )
+    p.add_argument("package", type=Path, metavar="PACKAGE")
+    p.add_argument(
+        "--key",
+        type=Path,
+        action="append",
+        required=True,
+        metavar="NAME.pub",
+        help="a trusted signer's public key (repeatable)",
+    )
+    p.add_argument(
+        "--data",
+        type=Path,
+        required=True,
+        metavar="DIR",
+        help="a dataset folder like the one to fine-tune on (its frames set the batch norms)",
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="CHECKPOINT.pt")
+    p.set_defaults(handler=_cmd_model_recover)
+    p = model_sub.add_parser(
         "pack",
         help="sign an export into one package file",
         description=(
@@ -222,6 +256,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         max_images=args.max_images,
         augment=not args.no_augment,
         init_checkpoint=str(args.init_checkpoint) if args.init_checkpoint else None,
+        freeze_batch_norm=args.freeze_batch_norm,
         precision=args.precision,
     )
 
@@ -286,6 +321,32 @@ def _cmd_model_export(args: argparse.Namespace) -> int:
         f"exported {r.fp32} ({r.report['fp32_bytes'] / 1e6:.1f} MB) and {r.int8} ({r.report['int8_bytes'] / 1e6:.1f} MB); "
         f"torch vs onnxruntime max |Δ| {max(r.report['torch_vs_onnxruntime_max_abs'].values()):.1e}; "
         f"INT8 vs FP32 mean L1 {d['heading_deg']:.3f}° and {d['distance_ratio']:.4f}"
+    )
+    return 0
+
+
+def _cmd_model_recover(args: argparse.Namespace) -> int:
+    import torch
+
+    from cropfollow.modelpack import PackageError, load_public_key, open_package
+    from training.data import DataError
+    from training.recover import RecoveryError, recover
+
+    try:
+        package = open_package(args.package, [load_public_key(k) for k in args.key])
+        r = recover(package, args.data)
+    except (PackageError, RecoveryError, DataError) as e:
+        print(f"cropfollow model recover: {e}", file=sys.stderr)
+        return 2
+    tmp = args.out.with_name(args.out.name + ".partial")
+    torch.save(r.checkpoint(package), tmp)
+    tmp.replace(args.out)
+    m = package.manifest
+    print(
+        f"wrote {args.out}: {m.name} {m.version} as a {m.variant} training checkpoint; on "
+        f"{r.frames} frames of {args.data} it gives the package's outputs within "
+        f"{r.heading_l1_deg:.3f}° and {r.ratio_l1:.4f} mean L1 (with batch statistics, as "
+        f"training starts: {r.train_mode_heading_l1_deg:.2f}°)"
     )
     return 0
 

@@ -28,6 +28,12 @@ INT8_HEADING_TOL_DEG = 0.1  # DESIGN.md: INT8 vs FP32 ≤ 0.1° heading mean L1 
 INT8_RATIO_TOL = 0.005  # DESIGN.md: ≤ 0.005 ratio
 CALIBRATION_FRAMES = 512
 QUANTIZED_OPS = ["Conv"]
+# Convolutions left in float: the first one (it sees the image, whose 8-bit steps it would
+# quantise a second time) and the head's (its 20 cells of output feed φ and d directly). A
+# fine-tuned sim-0.2 missed the INT8 target with them quantised (0.164° mean L1 vs FP32) and
+# met it without (0.087°), at about a millisecond more per frame (`cropfollow model export`;
+# docs/perception.md "Export").
+FLOAT_CONV_SUFFIXES = ("/trunk/conv1/Conv", "/head_conv/head_conv.0/Conv")
 # Activation ranges from the 99.99th percentile rather than min/max: a few extreme pixels in
 # the calibration frames would otherwise stretch the range and coarsen every step.
 CALIBRATION_PERCENTILE = 99.999
@@ -98,9 +104,16 @@ def quantize_int8(fp32: Path, out: Path, calibration: np.ndarray) -> None:
             x = next(self.items, None)
             return None if x is None else {INPUT_NAME: x}
 
+    import onnx
+
     with tempfile.TemporaryDirectory() as tmp:
         prepared = Path(tmp) / "prepared.onnx"
         quant_pre_process(str(fp32), str(prepared), skip_symbolic_shape=True)
+        float_convs = [
+            n.name
+            for n in onnx.load(str(prepared)).graph.node
+            if n.op_type == "Conv" and n.name.endswith(FLOAT_CONV_SUFFIXES)
+        ]
         # Convolutions carry nearly all the compute; the fully connected head and the output
         # scaling stay in float, where a quantisation step would land directly on φ and d.
         quantize_static(
@@ -112,6 +125,7 @@ def quantize_int8(fp32: Path, out: Path, calibration: np.ndarray) -> None:
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             op_types_to_quantize=QUANTIZED_OPS,
+            nodes_to_exclude=float_convs,
             calibrate_method=CalibrationMethod.Percentile,
             extra_options={"CalibPercentile": CALIBRATION_PERCENTILE},
         )

@@ -70,6 +70,10 @@ class TrainConfig:
     stages: tuple[str, ...] | None = None  # ... and these growth stages only
     init_checkpoint: str | None = None  # fine-tune: start from a CropFollow checkpoint's weights
     augment: bool = True
+    # fine-tuning: batch norms keep the statistics they start with (eval mode) while the rest
+    # trains; on a few hundred frames their running statistics would otherwise follow a few
+    # augmented batches away from what the network was trained with
+    freeze_batch_norm: bool = False
     threads: int | None = None
     precision: str = "auto"  # "fp32", "bf16" (CPU autocast) or "auto": bf16 where the CPU has it
 
@@ -243,6 +247,10 @@ def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[st
     n = len(train_set)
     for epoch in range(start_epoch, config.epochs):
         model.train()
+        if config.freeze_batch_norm:
+            for m in model.modules():
+                if isinstance(m, nn.BatchNorm2d):
+                    m.eval()
         order = torch.randperm(
             n, generator=torch.Generator().manual_seed(config.seed * 1000 + epoch)
         ).numpy()

@@ -10,7 +10,7 @@ import httpx
 import numpy as np
 import pytest
 
-from cropfollow.messages import Command, DeployModelArgs, UpdateStateBody
+from cropfollow.messages import Command, DeployModelArgs, StatusBody, UpdateStateBody
 from cropfollow.modelpack import sha256_hex, write_keypair
 from robot_agent.fleet import FleetReporter
 from robot_agent.hardware import CameraFrame
@@ -131,6 +131,15 @@ def test_in_shadow_the_active_model_steers_and_the_candidate_is_judged(robot) ->
     _step_until(ota, "probation")
     assert reporter.model_version == "v2" and ota.live.shadow is None
     assert perceive(CameraFrame(np.zeros((240, 320, 3), np.uint8), 1.0, 9)).source == "model v2"
+    # the server hears which model steers before it hears "probation": a run it starts once
+    # it shows probation is recorded with the new model
+    bodies = [e.body for e in reporter.outbox.pending(0, 10_000)]
+    probation = next(
+        i for i, b in enumerate(bodies) if isinstance(b, UpdateStateBody) and b.state == "probation"
+    )
+    assert any(isinstance(b, StatusBody) and b.model_version == "v2" for b in bodies[:probation]), [
+        type(b).__name__ for b in bodies
+    ]
 
 
 def test_an_estop_while_activating_keeps_the_active_model(robot) -> None:  # type: ignore[no-untyped-def]

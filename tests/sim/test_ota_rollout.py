@@ -29,7 +29,7 @@ RUN_S = 120.0  # a row of 6 m with the model (and a candidate beside it) on two 
 OCTET = {"Content-Type": "application/octet-stream"}
 
 
-def _repack(signing_key: Path, version: str) -> bytes:
+def repack_shipped(signing_key: Path, version: str) -> bytes:
     """The shipped network under a test version, signed by the test's key, with vectors."""
     shipped = open_package(DEFAULT_MODEL, [load_public_key(DEFAULT_KEY)])
     m = shipped.manifest
@@ -71,13 +71,13 @@ def test_a_rollout_ends_with_the_new_model_steering_after_shadow_and_probation(
     fleet: Fleet, tmp_path: Path
 ) -> None:
     first = tmp_path / "t-1.cfpkg"
-    first.write_bytes(_repack(fleet.signing_key, "t-1"))
+    first.write_bytes(repack_shipped(fleet.signing_key, "t-1"))
     admin, agro, viewer = fleet.auth("admin"), fleet.auth("agronomist"), fleet.auth("viewer")
     with LiveServer(fleet.settings) as server:
         api = f"{server.http}/api/v1"
         for version, data in (
             ("t-1", first.read_bytes()),
-            ("t-2", _repack(fleet.signing_key, "t-2")),
+            ("t-2", repack_shipped(fleet.signing_key, "t-2")),
         ):
             up = httpx.post(f"{api}/models", content=data, headers={**admin, **OCTET})
             assert up.status_code == 201, (version, up.text)

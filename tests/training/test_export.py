@@ -49,6 +49,14 @@ def test_export_round_trip_and_int8(exported) -> None:
     model = onnx.load(str(out / "model.int8.onnx"))
     ops = {n.op_type for n in model.graph.node}
     assert {"QuantizeLinear", "DequantizeLinear"} <= ops  # QDQ format
+    # the image's convolution and the head's take float weights; every other one int8
+    dequantised = {o for n in model.graph.node if n.op_type == "DequantizeLinear" for o in n.output}
+    int8_convs = {
+        n.name for n in model.graph.node if n.op_type == "Conv" and n.input[1] in dequantised
+    }
+    convs = {n.name for n in model.graph.node if n.op_type == "Conv"}
+    assert convs - int8_convs == {"/net/trunk/conv1/Conv", "/net/head_conv/head_conv.0/Conv"}
+    assert len(int8_convs) == len(convs) - 2 > 10
 
 
 def test_package_runs_on_the_robot_runtime(exported, signing, tmp_path) -> None:
