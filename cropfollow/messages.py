@@ -126,6 +126,7 @@ CommandName = Literal[
     "reset_estop",
     "deploy_model",
     "answer_help",  # appended: a person's answer to a HelpRequestBody (AnswerHelpArgs)
+    "capture_clip",  # appended: keep a clip now, trigger "capture" (no arguments; docs/flywheel.md)
 ]
 InterventionCause = Literal[
     "stalk_contact", "lane_departure", "stalled", "operator", "safety_help", "other"
