@@ -527,7 +527,18 @@ class Updater:
     def _self_test_job(self, job: _Job) -> object:
         v = self._verified
         assert v is not None
+        d = job.deploy
+        if v.package.manifest.test_vectors is None and d.rollback and self._steered_here(d):
+            # a package from before test vectors (the shipped sim-0.2) can still be returned
+            # to: it steered this robot, which is the evidence its vectors would give
+            return f"no test vectors; {d.version} steered this robot before, a rollback needs none"
         return run_self_test(v.package, v.session)
+
+    def _steered_here(self, d: Deploy) -> bool:
+        """Whether the deploy's package is the active or the previous model (by sha256)."""
+        p = self.store.pointer()
+        refs = [] if p is None else [p.current, p.previous]
+        return any(r is not None and r.version == d.version and r.sha256 == d.sha256 for r in refs)
 
     def _download_progress(self, job: _Job) -> None:
         now = time.monotonic()

@@ -169,6 +169,36 @@ def test_an_older_version_only_as_an_explicit_rollback(tmp_path, server, keys, p
     assert drive(u) == "committed" and u.store.current().version == "v1"
 
 
+def test_a_rollback_to_a_model_without_test_vectors_that_steered_here_needs_none(
+    tmp_path, keys, packages
+) -> None:
+    """The shipped sim-0.2 predates test vectors: a robot that started on it must still be
+    able to go back to it; a package without vectors that never steered here stays refused."""
+    old = make_package(keys.private, "v1", vectors=None)
+    files = {URL.format("v1"): old, URL.format("v2"): packages["v2"]}
+    other = make_package(keys.private, "v3", vectors=None)
+    files[URL.format("v3")] = other
+    server = PackageServer(files)
+    try:
+        robot = Robot()
+        src = tmp_path / "v1.cfpkg"
+        src.write_bytes(old)
+        u = make_updater(tmp_path / "robot", server, keys, robot)
+        u.adopt(src)
+        u.offer(deploy_for(packages["v2"], "v2", generation=1))
+        assert drive(u) == "committed"
+        u.offer(deploy_for(old, "v1", generation=2, rollback=True))
+        assert drive(u) == "committed", u.record.detail
+        assert u.store.current().version == "v1"
+        u.offer(deploy_for(other, "v3", generation=3))
+        assert drive(u) == "failed" and "no test vectors" in u.record.detail
+        # nor as a rollback: it never steered this robot
+        u.offer(deploy_for(other, "v3", generation=4, rollback=True))
+        assert drive(u) == "failed" and "no test vectors" in u.record.detail
+    finally:
+        server.close()
+
+
 def test_reboot_during_probation_comes_back_on_the_previous_model(tmp_path, server, keys, packages):
     robot = Robot(probation=lambda c: ScriptedCheck(Verdict("pass"), pending_for=10**6))
     u = on_v1(tmp_path, server, keys, packages, robot)
