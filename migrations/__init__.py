@@ -17,6 +17,7 @@ from migrations import (
     m0005_outboxes,
     m0006_help_requests,
     m0007_update_states,
+    m0008_clips,
 )
 
 SET_NAME = "cropfollow"
@@ -28,6 +29,7 @@ MODULES = (
     m0005_outboxes,
     m0006_help_requests,
     m0007_update_states,
+    m0008_clips,
 )
 
 
