@@ -1,0 +1,225 @@
+"""The clip recorder: on a trigger, the frames of ``before_s`` before it and ``after_s`` after
+it become one clip (docs/flywheel.md; docs/robot.md, "Clips").
+
+Pure bookkeeping on the frames' capture stamps: frames go in (``add_frame``), triggers go in
+(``trigger``), and finished clips come out (``add_frame``, ``poll``, ``flush``), each with
+its clip.json record (``ClipMeta``) and its JPEGs. Writing them is the store's job.
+
+Overlapping triggers (the rule, so that neither frames nor clips repeat):
+
+- A trigger while a clip is open (its stamp ≤ the clip's end) is merged into it: the clip's
+  end moves to the trigger's stamp + ``after_s``, but never beyond ``max_clip_s`` after the
+  clip's first frame. Every trigger is listed in clip.json's ``triggers``; ``trigger`` names
+  the most important of them (``TRIGGER_PRIORITY``; ties: the earliest), and
+  ``trigger_stamp_s``, ``intervention_cause`` and the tags are that trigger's.
+- A clip closes when a frame later than its end arrives, when ``poll(now)`` finds its end
+  ``CLOSE_GRACE_S`` behind, or on ``flush`` (a run's end: it keeps what it has).
+- A clip opened after another one closed starts after that one's last frame: a frame is in
+  at most one clip.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from cropfollow.camera import Camera
+from cropfollow.messages import InterventionCause
+from robot_agent.clips.clipfile import (
+    CLIP_TRIGGERS,
+    ClipMeta,
+    ClipTags,
+    ClipTrigger,
+    TriggerRecord,
+    build_clip,
+)
+from robot_agent.clips.ring import ClipFrame, FrameRing
+
+BEFORE_S = 10.0  # [s] kept before a trigger (issue 15: "the 10 s before")
+AFTER_S = 5.0  # [s] kept after it (issue 15: "~5 s after"): the robot's reaction and stop
+MAX_CLIP_S = 30.0  # [s] a clip extended by merged triggers ends this long after its first
+# frame: bounds its memory and file (30 s at 15 FPS, 450 frames) and keeps uploads small
+MAX_RING_FRAMES = 1200  # [frames] BEFORE_S at 120 FPS: bounds memory whatever the camera
+CLOSE_GRACE_S = 0.2  # [s] a frame captured before the end may arrive this late (transfer)
+# Which trigger names a clip that holds several: what a person did or was asked first, then
+# the robot's own stops, then what only suggests a hard frame.
+TRIGGER_PRIORITY: tuple[ClipTrigger, ...] = (
+    "intervention",
+    "help_request",
+    "estop",
+    "capture",
+    "shadow_disagreement",
+    "high_sigma",
+)
+
+
+@dataclass(frozen=True)
+class Trigger:
+    kind: ClipTrigger
+    stamp_s: float  # the robot's clock
+    distance_m: float  # along the row
+    cause: InterventionCause | None = None
+    detail: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in CLIP_TRIGGERS:
+            raise ValueError(
+                f"unknown clip trigger {self.kind!r}: one of {', '.join(CLIP_TRIGGERS)}"
+            )
+        if not math.isfinite(self.stamp_s):
+            raise ValueError(f"a trigger's stamp must be a finite time, got {self.stamp_s}")
+
+
+@dataclass(frozen=True)
+class ClipContext:
+    """Who and where, for clip.json: taken when the trigger fires."""
+
+    robot_id: int | None
+    run_id: str | None
+    field_id: int | None
+    row: str | None
+    growth_stage: Any  # "early" | "late" | None (ClipTags checks it)
+    model_version: str | None
+    camera: Camera  # the intrinsics; resized to the frames' size in clip.json
+
+
+@dataclass
+class FinishedClip:
+    meta: ClipMeta
+    jpegs: list[bytes]
+
+    def data(self) -> bytes:
+        return build_clip(self.meta, self.jpegs)
+
+
+@dataclass
+class _Open:
+    triggers: list[tuple[Trigger, ClipContext]]
+    first_s: float
+    end_s: float
+    frames: list[ClipFrame] = field(default_factory=list)
+
+
+class ClipRecorder:
+    """Frames and triggers in, finished clips out (module docstring). One thread."""
+
+    def __init__(
+        self,
+        before_s: float = BEFORE_S,
+        after_s: float = AFTER_S,
+        max_clip_s: float = MAX_CLIP_S,
+        max_ring_frames: int = MAX_RING_FRAMES,
+    ) -> None:
+        if not (before_s >= 0 and after_s >= 0 and max_clip_s > 0):
+            raise ValueError(
+                f"before_s, after_s must be ≥ 0 s and max_clip_s > 0 s, got {before_s}, "
+                f"{after_s}, {max_clip_s}"
+            )
+        if max_clip_s < before_s + after_s:
+            raise ValueError(
+                f"max_clip_s ({max_clip_s} s) must hold before_s + after_s ({before_s + after_s} s)"
+            )
+        self.before_s, self.after_s, self.max_clip_s = before_s, after_s, max_clip_s
+        self._ring = FrameRing(max(before_s, 1e-3), max_ring_frames)
+        self._open: _Open | None = None
+        self._last_kept_s = -math.inf  # the last frame of the last clip closed
+        self.empty_dropped = 0  # clips closed with no frame at all (the camera was silent)
+
+    @property
+    def open(self) -> bool:
+        return self._open is not None
+
+    def add_frame(self, frame: ClipFrame) -> list[FinishedClip]:
+        done = []
+        clip = self._open
+        if clip is not None and frame.stamp_s > clip.end_s:
+            done += self._close()
+            clip = None
+        self._ring.append(frame)
+        if clip is not None:
+            clip.frames.append(frame)
+        return done
+
+    def trigger(self, trigger: Trigger, context: ClipContext) -> list[FinishedClip]:
+        done = []
+        clip = self._open
+        if clip is not None and trigger.stamp_s > clip.end_s:
+            done += self._close()
+            clip = None
+        if clip is not None:
+            clip.triggers.append((trigger, context))
+            clip.end_s = min(max(clip.end_s, trigger.stamp_s + self.after_s), self._limit(clip))
+            return done
+        start_s = trigger.stamp_s - self.before_s
+        frames = self._ring.since(self._last_kept_s, start_s)
+        first_s = frames[0].stamp_s if frames else max(start_s, self._last_kept_s)
+        clip = _Open([(trigger, context)], first_s, trigger.stamp_s + self.after_s)
+        clip.end_s = min(clip.end_s, self._limit(clip))
+        clip.frames = [f for f in frames if f.stamp_s <= clip.end_s]
+        self._open = clip
+        return done
+
+    def _limit(self, clip: _Open) -> float:
+        return clip.first_s + self.max_clip_s
+
+    def poll(self, now_s: float) -> list[FinishedClip]:
+        if self._open is not None and now_s >= self._open.end_s + CLOSE_GRACE_S:
+            return self._close()
+        return []
+
+    def flush(self) -> list[FinishedClip]:
+        """Close the open clip now with the frames it has (a run's end)."""
+        return self._close() if self._open is not None else []
+
+    def reset(self) -> list[FinishedClip]:
+        """Flush, then forget the ring: the clock may restart (a new simulated row)."""
+        done = self.flush()
+        self._ring.clear()
+        self._last_kept_s = -math.inf
+        return done
+
+    def _close(self) -> list[FinishedClip]:
+        clip, self._open = self._open, None
+        assert clip is not None
+        if not clip.frames:
+            self.empty_dropped += 1
+            return []
+        self._last_kept_s = clip.frames[-1].stamp_s
+        return [_finish(clip)]
+
+
+def _finish(clip: _Open) -> FinishedClip:
+    order = sorted(clip.triggers, key=lambda tc: tc[0].stamp_s)
+    primary, ctx = min(order, key=lambda tc: TRIGGER_PRIORITY.index(tc[0].kind))
+    first = clip.frames[0]
+    camera = ctx.camera
+    if (camera.width, camera.height) != (first.width, first.height):
+        camera = camera.resized(first.width, first.height)
+    meta = ClipMeta(
+        robot_id=ctx.robot_id,
+        run_id=ctx.run_id,
+        trigger=primary.kind,
+        trigger_stamp_s=primary.stamp_s,
+        intervention_cause=primary.cause,
+        tags=ClipTags(
+            field_id=ctx.field_id,
+            row=ctx.row,
+            growth_stage=ctx.growth_stage,
+            distance_m=max(0.0, primary.distance_m),
+            model_version=ctx.model_version,
+        ),
+        camera=camera.to_dict(),
+        triggers=[
+            TriggerRecord(
+                trigger=t.kind,
+                stamp_s=t.stamp_s,
+                intervention_cause=t.cause,
+                distance_m=max(0.0, t.distance_m),
+                detail=t.detail,
+            )
+            for t, _ in order
+        ],
+        frames=[f.record(i) for i, f in enumerate(clip.frames)],
+    )
+    return FinishedClip(meta, [f.jpeg for f in clip.frames])
