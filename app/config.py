@@ -31,6 +31,10 @@ class Settings(BaseSettings):
     data_dir: Path | None = Field(
         default=None, description="where model packages are kept (default: beside the database)"
     )
+    clips_dir: Path | None = Field(
+        default=None,
+        description="where uploaded clips are kept (default: beside the database, clips/)",
+    )
     trusted_keys: list[Path] = Field(
         default_factory=list,
         description="model-signing public keys (PEM files) whose packages may be uploaded",
@@ -44,6 +48,11 @@ class Settings(BaseSettings):
     stale_after_s: float = Field(default=10.0, gt=0, description="robot seen within: online")
     offline_after_s: float = Field(default=60.0, gt=0, description="robot unseen longer: offline")
     max_upload_bytes: int = Field(default=200 * 1024 * 1024, ge=1024)
+    # A clip is ~15 s of JPEG frames (docs/flywheel.md): 64 MiB leaves room for 450 frames
+    # (30 Hz) of up to ~145 KB each, well above a 320x240 frame at quality 85.
+    max_clip_bytes: int = Field(
+        default=64 * 1024 * 1024, ge=1024, description="largest clip file accepted, bytes"
+    )
     # Logins (app/services/logins.py). GitLab's defaults for the lockout: 10 failed logins
     # lock an account for 10 minutes (docs.gitlab.com, "Locked users").
     login_max_failures: int = Field(
@@ -116,6 +125,10 @@ class Settings(BaseSettings):
     @property
     def models_dir(self) -> Path:
         return (self.data_dir or self.db.resolve().parent / "models").resolve()
+
+    @property
+    def clips_root(self) -> Path:
+        return (self.clips_dir or self.db.resolve().parent / "clips").resolve()
 
 
 def load_settings(**overrides: object) -> Settings:

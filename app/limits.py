@@ -19,6 +19,7 @@ from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.services.clips import MAX_CHUNK_BYTES
 from cropfollow.messages import MAX_BATCH, MAX_BATCH_BYTES
 
 # Every JSON route and the login form: the largest real body is a field's rows as GeoJSON
@@ -44,6 +45,15 @@ def _upload_limit(scope: Scope) -> BodyLimit:
 # (method, path) → its limit; the first match wins, anything else is a JSON route.
 ROUTE_LIMITS: tuple[tuple[str, re.Pattern[str], Callable[[Scope], BodyLimit]], ...] = (
     ("POST", re.compile(r"^/api/v1/models/?$"), _upload_limit),
+    (
+        "PATCH",
+        re.compile(r"^/api/v1/clips/[^/]+/?$"),
+        lambda _scope: BodyLimit(
+            MAX_CHUNK_BYTES,
+            "send a clip in chunks of at most 1 MiB, each at the Upload-Offset the server "
+            "answered (docs/flywheel.md)",
+        ),
+    ),
     (
         "POST",
         re.compile(r"^/api/v1/robots/[^/]+/batch/?$"),

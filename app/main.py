@@ -22,8 +22,10 @@ from app.limits import BodyLimitMiddleware, finite
 from app.routes import (
     audit,
     camera,
+    clips,
     fields,
     health,
+    labels,
     link,
     metrics,
     models,
@@ -35,6 +37,8 @@ from app.routes import (
 )
 from app.routes import help as help_requests
 from app.services.broker import Broker
+from app.services.clip_tickets import ClipTickets
+from app.services.clips import UploadLocks
 from app.services.links import Links
 from app.services.logins import Logins, LoginThrottle, PasswordGate
 from app.services.previews import Previews
@@ -113,6 +117,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.link_writers = CapacityLimiter(LINK_WRITER_THREADS)
     app.state.tickets = StreamTickets()
     app.state.previews = Previews(app.state.links)  # camera previews, in memory
+    app.state.clip_uploads = UploadLocks()  # one clip's chunks are written one at a time
+    app.state.clip_tickets = ClipTickets()  # <img> tickets for clips' frames, in memory
     app.state.logins = Logins(
         PasswordGate(settings.password_hash_slots, settings.password_hash_wait_s),
         LoginThrottle(
@@ -141,7 +147,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return JSONResponse({"detail": f"{exc} not found"}, 404)
 
     for module in (health, people, robots, fields, runs, metrics, models, rollouts, audit,
-                   stream, link, camera):  # fmt: skip
+                   stream, link, camera, clips, labels):  # fmt: skip
         app.include_router(module.router, prefix=API)
     app.include_router(help_requests.router, prefix=API)
     generate = app.openapi

@@ -18,8 +18,9 @@ _PATTERNS = (
     re.compile(r"(?i)([?&](?:access_token|token|key|ticket|api_key|password)=)[^&\s\"']+"),
     # an Authorization header written out
     re.compile(r"(?i)(authorization[\"']?\s*[:=]\s*[\"']?(?:bearer|basic)?\s*)[^\s\"',}]+"),
-    # this server's credentials wherever they appear: tokens, robot keys, stream tickets
-    re.compile(r"()\bcf[crst]_[A-Za-z0-9_%\-]+"),
+    # this server's credentials wherever they appear: tokens, robot keys, stream, camera and
+    # clip frame tickets
+    re.compile(r"()\bcf[clrst]_[A-Za-z0-9_%\-]+"),
 )
 
 

@@ -6,7 +6,7 @@ the last byte of a verified upload makes it ``stored`` (its metadata then read a
 the file's ``clip.json``, which is authoritative). The file itself lies on disk by hash
 (``app.services.clips``). ``tags`` keeps the clip's tags object as sent; ``field_id``,
 ``row``, ``growth_stage``, ``distance_m`` and ``model_version`` are its known keys, as
-columns to filter on. ``frames``, ``frame_width``, ``frame_height`` and ``camera`` (the
+columns to filter on. ``frame_count``, ``frame_width``, ``frame_height`` and ``camera`` (the
 clip's own camera, ``cropfollow.camera.Camera.to_dict()``) are set when it is stored.
 ``refused`` says why the last completed upload was refused (the partial was discarded).
 ``requested``: a person asked for the clip (the robot's upload answers say so).
@@ -55,7 +55,7 @@ CREATE TABLE clips (
     distance_m REAL,
     model_version TEXT,
     camera TEXT,
-    frames INTEGER,
+    frame_count INTEGER,
     frame_width INTEGER,
     frame_height INTEGER,
     bytes INTEGER NOT NULL CHECK (bytes > 0),
