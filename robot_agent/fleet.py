@@ -21,6 +21,14 @@ turns commands from the server into what the loop must do next:
   intervention of its own for a request: the server records one from the answer (or, when
   the run ends unanswered, from the request), so each is counted once.
 
+- ``capture_clip`` asks the robot's clip recorder (``clips``, a
+  ``robot_agent.clips.tap.ClipTap``) to keep a clip now (trigger ``capture``: 10 s before,
+  5 s after); a robot without one rejects it saying so, and so does one between runs (no
+  frames are read then).
+
+``event(name, detail, level)`` puts an ``EventBody`` into the outbox (the clip store reports
+evicting a clip the server does not have this way).
+
 The camera preview (``robot_agent.preview.PreviewFeed``, set as ``preview`` by the robot
 process) is reached through ``preview_wanted`` and ``offer_frame``.
 
@@ -45,6 +53,7 @@ from cropfollow.messages import (
     Body,
     Command,
     CommandAckBody,
+    EventBody,
     HelpAnswer,
     HelpRequestBody,
     InterventionBody,
@@ -114,6 +123,7 @@ class FleetReporter:
         self._help_reset: str | None = None  # a resume's note: reset safety at the next step
         self.preview: Any = None  # robot_agent.preview.PreviewFeed, set by the robot process
         self.updater: Any = None  # robot_agent.ota.FleetUpdater, when the robot has one
+        self.clips: Any = None  # robot_agent.clips.tap.ClipTap, when the robot keeps clips
 
     def attach(self, notify: Any) -> None:
         self._on_wake = notify
@@ -128,6 +138,11 @@ class FleetReporter:
     def send(self, body: Body) -> None:
         """A message for the server, now (the updater's states)."""
         self._put(body)
+
+    def event(self, name: str, detail: dict[str, Any], level: str = "info") -> None:
+        """Something the server's operators should know (an ``EventBody``): a clip evicted
+        before it was uploaded, one that could not be written."""
+        self._put(EventBody(name=name, detail=detail, level=level))  # type: ignore[arg-type]
 
     # --- commands (called on the link's thread) ---
     def handle(self, cmd: Command) -> CommandAckBody:
@@ -179,6 +194,13 @@ class FleetReporter:
             if self.updater is None:
                 return False, "this robot runs no model updater; install the model by hand"
             return self.updater.offer(cmd)  # type: ignore[no-any-return]
+        if cmd.name == "capture_clip":
+            if self.clips is None:
+                return False, (
+                    "this robot keeps no clips: set [clips] folder (and enabled = true) in "
+                    "its robot.toml (docs/robot.md, Clips)"
+                )
+            return self.clips.request_capture()  # type: ignore[no-any-return]
         return False, f"unknown command {cmd.name}"
 
     def _answer(self, cmd: Command) -> tuple[bool, str]:

@@ -17,6 +17,12 @@ it stops, asks the fleet for help with the cause and a reason a person understan
 robot sends none of its own. Once per step the loop offers the fleet's camera preview a
 frame when a watching tablet wants one (rendered then, if perception renders none).
 
+With ``clips`` (a ``robot_agent.clips.tap.ClipTap``) the run keeps clips as a robot does:
+the tap wraps each row's camera and perceiver, is stepped after each tick, and is told of
+each intervention (or help request) with its cause; without rendered frames (the error
+model) it renders its own view of each frame, apart from the world's, so the run itself is
+the same with or without clips.
+
 Systems: ``cropfollow`` (camera perception — the shipped model on rendered frames, or its
 error model on frame events), ``lidar`` (the LiDAR baseline's row fit on simulated scans),
 ``oracle`` (the true pose with small σ: what the estimator and controller do with perfect
@@ -50,6 +56,7 @@ from sim.scenario import Scenario
 from sim.world import SimWorld
 
 if TYPE_CHECKING:
+    from robot_agent.clips.tap import ClipTap
     from robot_agent.ota import LiveModels
 
 PERCEPTION_MODES = ("noise", "model")
@@ -222,6 +229,7 @@ def run_loop(
     obstacle_at_m: float | None = None,
     live_models: LiveModels | None = None,
     on_tick: Callable[[], Any] | None = None,
+    clips: ClipTap | None = None,
 ) -> LoopResult:
     """Drive the agent in the simulated field until ``spec.distance_m`` is covered.
 
@@ -243,6 +251,8 @@ def run_loop(
         raise ValueError("ask_for_help needs a fleet to ask: give run_loop a FleetReporter")
     if obstacle_at_m is not None and not (ask_for_help and obstacle_at_m >= 0):
         raise ValueError("obstacle_at_m needs ask_for_help (and a distance ≥ 0 m)")
+    if clips is not None and spec.system == "lidar":
+        raise ValueError("clips are camera frames: the lidar system has none to keep")
     wall0 = time.perf_counter()
     end_reason = ""
     perception_model = None
@@ -311,8 +321,13 @@ def run_loop(
                 perceiver = _oracle(world)
             else:
                 perceiver = None
+            if clips is not None and perceiver is not None:
+                perceiver = clips.perceiver(perceiver)
+                # frame events carry no pixels without rendering: the clip renders its own
+                # (no capture effects, apart from the world's frames: the run is unchanged)
+                clips.render = partial(previews.frame, world)
             hw = Hardware(
-                world.camera,
+                world.camera if clips is None else clips.camera(world.camera),
                 world.imu,
                 world.odometry,
                 world.drive,
@@ -333,6 +348,8 @@ def run_loop(
             agent_now.append(agent)
             if live_models is not None:
                 live_models.start_run(agent)
+            if clips is not None:
+                clips.begin(agent)  # the row's world has its own clock
             seen, stalled_since = 0, None
             still = partial(previews.frame, world)  # the camera's view now, for a preview
             trace_every = max(1, round(1.0 / (TRACE_HZ * world.dt_s)))
@@ -351,6 +368,8 @@ def run_loop(
                     live_models.after_tick(agent, s_m, now_s)
                 if on_tick is not None:
                     on_tick()
+                if clips is not None:
+                    clips.after_tick(s_m)
                 if fleet is not None:
                     # a pause holds the world still: fleet_step returns on resume or stop
                     end_reason = fleet_step(fleet, agent, now_s, s_m)
@@ -363,6 +382,8 @@ def run_loop(
                         interventions.append(
                             {"s_m": s_m, "cause": "other", "row": row, "t_s": now_s}
                         )
+                        if clips is not None:
+                            clips.trigger("help_request", s_m, "other")
                         end_reason, interventions[-1]["answer"] = _ask_and_wait(
                             fleet, agent, now_s, s_m, "other",
                             OBSTACLE_HELP_REASON.format(s=s_m), still,
@@ -381,6 +402,10 @@ def run_loop(
                         interventions.append(record)
                         if live_models is not None:
                             live_models.intervention(now_s, record["cause"])
+                        if clips is not None:
+                            asks = fleet is not None and ask_for_help
+                            kind = "help_request" if asks else "intervention"
+                            clips.trigger(kind, s_m, iv.cause)
                         if fleet is not None and ask_for_help:
                             # the world has put it back in the lane; on resume, so has the
                             # person: the agent is reset below, as without help
@@ -414,6 +439,10 @@ def run_loop(
                         interventions.append(record)
                         if live_models is not None:
                             live_models.intervention(now_s, record["cause"])
+                        if clips is not None:
+                            asks = fleet is not None and ask_for_help
+                            kind = "help_request" if asks else "intervention"
+                            clips.trigger(kind, s_m, "stalled", why)
                         if fleet is not None and ask_for_help:
                             reason = STALL_HELP_REASON.format(stall_s=STALL_S, s=s_m, why=why)
                             end_reason, record["answer"] = _ask_and_wait(
@@ -446,6 +475,8 @@ def run_loop(
             if end_reason:
                 break
     finally:
+        if clips is not None:
+            clips.finish()  # the open clip, with the frames it has
         if log is not None:
             log.close()
     result = LoopResult(

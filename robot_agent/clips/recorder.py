@@ -5,17 +5,22 @@ Pure bookkeeping on the frames' capture stamps: frames go in (``add_frame``), tr
 (``trigger``), and finished clips come out (``add_frame``, ``poll``, ``flush``), each with
 its clip.json record (``ClipMeta``) and its JPEGs. Writing them is the store's job.
 
-Overlapping triggers (the rule, so that neither frames nor clips repeat):
+Overlapping triggers (the rule, so that neither frames nor clips repeat, and a trigger keeps
+its 10 s before whenever it can):
 
-- A trigger while a clip is open (its stamp ≤ the clip's end) is merged into it: the clip's
-  end moves to the trigger's stamp + ``after_s``, but never beyond ``max_clip_s`` after the
-  clip's first frame. Every trigger is listed in clip.json's ``triggers``; ``trigger`` names
-  the most important of them (``TRIGGER_PRIORITY``; ties: the earliest), and
-  ``trigger_stamp_s``, ``intervention_cause`` and the tags are that trigger's.
-- A clip closes when a frame later than its end arrives, when ``poll(now)`` finds its end
-  ``CLOSE_GRACE_S`` behind, or on ``flush`` (a run's end: it keeps what it has).
-- A clip opened after another one closed starts after that one's last frame: a frame is in
-  at most one clip.
+- A trigger whose before-window reaches into the open clip (its stamp − ``before_s`` ≤ the
+  clip's end) is merged into it: the clip's end moves to the trigger's stamp + ``after_s``
+  (never beyond ``max_clip_s`` after the clip's first frame), and the frames between the old
+  end and the trigger, kept by the ring, join it. Every trigger is listed in clip.json's
+  ``triggers``; ``trigger`` names the most important of them (``TRIGGER_PRIORITY``; ties:
+  the earliest), and ``trigger_stamp_s``, ``intervention_cause`` and the tags are that
+  trigger's. So an intervention 2 s after a high-σ clip makes one clip named for the
+  intervention, with its whole 10 s before.
+- A clip is therefore written ``before_s`` after its end (once no trigger can join it), or
+  as soon as its end reaches ``max_clip_s`` (full), or on ``flush`` (a run's end: it keeps
+  what it has).
+- A trigger that cannot join (the clip is full) closes it and opens a new clip, which starts
+  after the closed clip's last frame: a frame is in at most one clip.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ from robot_agent.clips.clipfile import (
     TriggerRecord,
     build_clip,
 )
-from robot_agent.clips.ring import ClipFrame, FrameRing
+from robot_agent.clips.ring import STAMP_EPS_S, ClipFrame, FrameRing
 
 BEFORE_S = 10.0  # [s] kept before a trigger (issue 15: "the 10 s before")
 AFTER_S = 5.0  # [s] kept after it (issue 15: "~5 s after"): the robot's reaction and stop
@@ -42,6 +47,8 @@ MAX_CLIP_S = 30.0  # [s] a clip extended by merged triggers ends this long after
 # frame: bounds its memory and file (30 s at 15 FPS, 450 frames) and keeps uploads small
 MAX_RING_FRAMES = 1200  # [frames] BEFORE_S at 120 FPS: bounds memory whatever the camera
 CLOSE_GRACE_S = 0.2  # [s] a frame captured before the end may arrive this late (transfer)
+RING_MARGIN_S = 1.0  # [s] the ring keeps this beyond before_s: a trigger stamped a little in
+# the past (a frame's capture time) still finds the whole window
 # Which trigger names a clip that holds several: what a person did or was asked first, then
 # the robot's own stops, then what only suggests a hard frame.
 TRIGGER_PRIORITY: tuple[ClipTrigger, ...] = (
@@ -121,7 +128,7 @@ class ClipRecorder:
                 f"max_clip_s ({max_clip_s} s) must hold before_s + after_s ({before_s + after_s} s)"
             )
         self.before_s, self.after_s, self.max_clip_s = before_s, after_s, max_clip_s
-        self._ring = FrameRing(max(before_s, 1e-3), max_ring_frames)
+        self._ring = FrameRing(before_s + RING_MARGIN_S, max_ring_frames)
         self._open: _Open | None = None
         self._last_kept_s = -math.inf  # the last frame of the last clip closed
         self.empty_dropped = 0  # clips closed with no frame at all (the camera was silent)
@@ -132,25 +139,26 @@ class ClipRecorder:
 
     def add_frame(self, frame: ClipFrame) -> list[FinishedClip]:
         done = []
-        clip = self._open
-        if clip is not None and frame.stamp_s > clip.end_s:
-            done += self._close()
-            clip = None
         self._ring.append(frame)
+        clip = self._open
         if clip is not None:
-            clip.frames.append(frame)
+            if frame.stamp_s <= clip.end_s:
+                clip.frames.append(frame)
+            elif self._full(clip) or frame.stamp_s > clip.end_s + self.before_s:
+                done += self._close()  # no later trigger can join it
         return done
 
     def trigger(self, trigger: Trigger, context: ClipContext) -> list[FinishedClip]:
         done = []
         clip = self._open
-        if clip is not None and trigger.stamp_s > clip.end_s:
-            done += self._close()
-            clip = None
         if clip is not None:
-            clip.triggers.append((trigger, context))
-            clip.end_s = min(max(clip.end_s, trigger.stamp_s + self.after_s), self._limit(clip))
-            return done
+            if trigger.stamp_s - self.before_s <= clip.end_s and not self._full(clip):
+                clip.triggers.append((trigger, context))
+                clip.end_s = min(max(clip.end_s, trigger.stamp_s + self.after_s), self._limit(clip))
+                last = clip.frames[-1].stamp_s if clip.frames else clip.first_s
+                clip.frames += [f for f in self._ring.since(last, last) if f.stamp_s <= clip.end_s]
+                return done
+            done += self._close()
         start_s = trigger.stamp_s - self.before_s
         frames = self._ring.since(self._last_kept_s, start_s)
         first_s = frames[0].stamp_s if frames else max(start_s, self._last_kept_s)
@@ -163,8 +171,14 @@ class ClipRecorder:
     def _limit(self, clip: _Open) -> float:
         return clip.first_s + self.max_clip_s
 
+    def _full(self, clip: _Open) -> bool:
+        return clip.end_s >= self._limit(clip) - STAMP_EPS_S
+
     def poll(self, now_s: float) -> list[FinishedClip]:
-        if self._open is not None and now_s >= self._open.end_s + CLOSE_GRACE_S:
+        clip = self._open
+        if clip is None or now_s < clip.end_s + CLOSE_GRACE_S:
+            return []
+        if self._full(clip) or now_s >= clip.end_s + self.before_s + CLOSE_GRACE_S:
             return self._close()
         return []
 

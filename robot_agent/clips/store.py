@@ -171,12 +171,12 @@ class ClipStore:
         self._update(sha256, failed=reason)
 
     def remove(self, sha256: str, reason: str) -> None:
-        """Drop a clip (a corrupt file); reported when the server does not have it."""
+        """Drop a clip (its file corrupt or gone): ``clip_lost`` when the server lacks it."""
         with self._lock:
             entry = self._index.clips.get(sha256)
             if entry is None:
                 return
-            self._drop(entry, reason)
+            self._drop(entry, reason, "clip_lost")
             self._save()
 
     def _update(self, sha256: str, **changes: Any) -> None:
@@ -199,12 +199,12 @@ class ClipStore:
             self._drop(entry, reason)
             used -= entry.bytes
 
-    def _drop(self, entry: StoredClip, reason: str) -> None:
+    def _drop(self, entry: StoredClip, reason: str, event: str = "clip_evicted") -> None:
         self.path(entry.sha256).unlink(missing_ok=True)
         del self._index.clips[entry.sha256]
         if not entry.uploaded:
             self.on_event(
-                "clip_evicted",
+                event,
                 "warning",
                 {
                     "sha256": entry.sha256,

@@ -6,16 +6,21 @@ other wrappers do (``robot_agent.robot.LastFrameCamera``):
 - ``camera(inner)``: every frame the agent reads is queued (a reference, no copy, no work on
   the perception thread);
 - ``perceiver(inner)``: every result is kept by its frame's capture stamp;
-- ``after_tick(now_s, distance_m, speed_mps)``, from the loop after each control step (the
-  simulator's tick, the real robot's 20 Hz supervisor): the queued frames are JPEG-encoded
-  with the agent's state of that step and go into the recorder's ring; the robot's own
-  triggers are checked (σ high for a while, the e-stop latching, a person's ``capture_clip``,
-  a candidate failing its shadow check); finished clips go to ``sink``;
-- ``trigger(kind, now_s, ...)``: the loop's triggers (an intervention, a help request).
+- ``after_tick(distance_m)``, from the loop after each control step (the simulator's tick,
+  the real robot's 20 Hz supervisor): the queued frames are JPEG-encoded with the agent's
+  state of that step (its last control record, safety state, the encoders' speed and the
+  run's distance) and go into the recorder's ring; the robot's own triggers are checked (σ
+  high for a while, the e-stop latching, a person's ``capture_clip``, a candidate failing
+  its shadow check); finished clips go to ``sink``;
+- ``trigger(kind, distance_m, cause, detail)``: the loop's triggers (an intervention, a
+  help request).
 
-``begin(agent, run)`` at each run (and, in the simulator, each new row: its clock restarts)
-and ``finish(now_s)`` at its end, which writes the open clip with the frames it has. Between
-runs nothing reads the camera, so a ``capture_clip`` then is refused with the reason.
+Every stamp is the agent's clock (``agent.hardware.clock``), the clock its frames carry.
+``run`` (the ``start_run`` arguments: run, field, row, growth stage) is set by the robot
+process before a run. ``begin(agent)`` at each run (and, in the simulator, each new row: its
+clock restarts) and ``finish()`` at its end, which writes the open clip with the frames it
+has. Between runs nothing reads the camera, so a ``capture_clip`` then is refused with the
+reason.
 
 Threads: ``camera`` and ``perceiver`` run on the agent's perception thread, ``request_capture``
 on the link's; everything else on the loop's thread.
@@ -96,7 +101,7 @@ class ClipTap:
         self._recent: OrderedDict[float, ClipFrame] = OrderedDict()
         self._capture_wanted = False
         self._agent: Agent | None = None
-        self._run: StartRunArgs | None = None
+        self.run: StartRunArgs | None = None  # the run's tags; the robot process sets it
         self._safety = "nominal"
         self._distance_m = 0.0
         self._speed_mps = 0.0
@@ -140,7 +145,7 @@ class ClipTap:
         )
 
     # ---- the loop's side -------------------------------------------------------------------
-    def begin(self, agent: Agent, run: StartRunArgs | None = None) -> None:
+    def begin(self, agent: Agent) -> None:
         """A new run (or a simulated row, whose clock restarts): the open clip is written."""
         self._emit(self.recorder.reset())
         with self._lock:
@@ -149,57 +154,61 @@ class ClipTap:
             self._capture_wanted = False
             self._agent = agent
         self._recent.clear()
-        self._run = run
         self._safety = agent.safety.state
         self._distance_m, self._speed_mps = 0.0, 0.0
         self._last_stamp_s = -math.inf
         self.high_sigma.reset()
 
-    def finish(self, now_s: float) -> None:
+    def finish(self) -> None:
         """The run's end: its last triggers, then the open clip with the frames it has."""
         if self._agent is None:
             return
-        self._check_estop(now_s)
+        self._check_estop()
         self._emit(self.recorder.flush())
         with self._lock:
             self._agent = None
             self._queued.clear()
             self._capture_wanted = False
+        self.run = None
 
     def trigger(
         self,
         kind: ClipTrigger,
-        now_s: float,
         distance_m: float | None = None,
         cause: InterventionCause | None = None,
         detail: str = "",
     ) -> None:
-        if self._agent is None:
-            return
-        self._take_frames()  # the frames up to the trigger are in the ring first
-        d = self._distance_m if distance_m is None else distance_m
-        self._emit(self.recorder.trigger(Trigger(kind, now_s, d, cause, detail), self._context()))
-
-    def after_tick(self, now_s: float, distance_m: float, speed_mps: float) -> None:
+        """A trigger now (the agent's clock); ``distance_m`` None: the last tick's."""
         agent = self._agent
         if agent is None:
             return
-        self._distance_m, self._speed_mps = distance_m, speed_mps
+        self._take_frames()  # the frames up to the trigger are in the ring first
+        d = self._distance_m if distance_m is None else distance_m
+        now_s = agent.hardware.clock.now()
+        self._emit(self.recorder.trigger(Trigger(kind, now_s, d, cause, detail), self._context()))
+
+    def after_tick(self, distance_m: float) -> None:
+        agent = self._agent
+        if agent is None:
+            return
+        odo = agent.hardware.odometry.read()
+        self._distance_m = distance_m
+        self._speed_mps = 0.0 if odo is None else odo.speed_mps
         self._take_frames()
-        self._check_estop(now_s)
+        self._check_estop()
         with self._lock:
             capture, self._capture_wanted = self._capture_wanted, False
         if capture:
-            self.trigger("capture", now_s, detail="a person asked for a clip (capture_clip)")
+            self.trigger("capture", detail="a person asked for a clip (capture_clip)")
         if self.live_models is not None:
             reason = self._shadow.observe(self.live_models)
             if reason is not None:
-                self.trigger("shadow_disagreement", now_s, detail=reason)
-        self._emit(self.recorder.poll(now_s))
+                self.trigger("shadow_disagreement", detail=reason)
+        self._emit(self.recorder.poll(agent.hardware.clock.now()))
 
     # ---- inside ------------------------------------------------------------------------------
     def _context(self) -> ClipContext:
-        r = self._run
+        r = self.run
         return ClipContext(
             robot_id=self.robot_id,
             run_id=None if r is None else r.run_id,
@@ -210,7 +219,7 @@ class ClipTap:
             camera=self.intrinsics,
         )
 
-    def _check_estop(self, now_s: float) -> None:
+    def _check_estop(self) -> None:
         agent = self._agent
         assert agent is not None
         state = agent.safety.state
@@ -219,7 +228,7 @@ class ClipTap:
         if latched:
             events = agent.safety.events
             reasons = events[-1].reasons if events and events[-1].state == "estop" else ()
-            self.trigger("estop", now_s, detail="; ".join(reasons))
+            self.trigger("estop", detail="; ".join(reasons))
 
     def _take_frames(self) -> None:
         """Queued frames into the ring with this step's state; results to their frames."""

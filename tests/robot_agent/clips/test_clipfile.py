@@ -26,7 +26,7 @@ from tests.robot_agent.clips.clip_helpers import clip_bytes, drive, image
 
 
 def test_a_clip_round_trips_through_its_file(tmp_path: Path) -> None:
-    (clip,) = drive(ClipRecorder(), 20.0, {12.0: "help_request"})
+    (clip,) = drive(ClipRecorder(), 28.0, {12.0: "help_request"})
     data = clip.data()
     path = write_atomic(tmp_path, data)
     assert path.name == hashlib.sha256(path.read_bytes()).hexdigest() + ".cfclip"

@@ -21,7 +21,7 @@ TOL = 0.5 / FPS
 
 def test_a_trigger_keeps_ten_seconds_before_and_five_after_by_stamp() -> None:
     rec = ClipRecorder()
-    clips = drive(rec, 40.0, {25.0: "intervention"})
+    clips = drive(rec, 41.0, {25.0: "intervention"})
     (clip,) = clips
     stamps = [f.stamp_s for f in clip.meta.frames]
     assert stamps[0] == pytest.approx(25.0 - BEFORE_S, abs=TOL)
@@ -34,16 +34,18 @@ def test_a_trigger_keeps_ten_seconds_before_and_five_after_by_stamp() -> None:
 
 
 def test_a_trigger_soon_after_the_start_keeps_what_there_is() -> None:
-    (clip,) = drive(ClipRecorder(), 12.0, {3.0: "capture"})
+    (clip,) = drive(ClipRecorder(), 19.0, {3.0: "capture"})
     assert clip.meta.frames[0].stamp_s == 0.0
     assert clip.meta.frames[-1].stamp_s == pytest.approx(8.0, abs=TOL)
 
 
-def test_the_clip_closes_only_once_the_after_window_has_passed() -> None:
+def test_a_clip_is_written_once_no_trigger_can_join_it() -> None:
     rec = ClipRecorder()
-    assert drive(rec, 29.9, {25.0: "estop"}) == []  # 4.9 s after: still open
+    # 25 s + 5 s after, + 10 s in which a trigger's before-window would still reach it
+    assert drive(rec, 39.9, {25.0: "estop"}) == []
     assert rec.open
-    assert drive(rec, 30.5, {}, start_s=30.0) != []
+    (clip,) = drive(rec, 40.5, {}, start_s=40.0)
+    assert clip.meta.frames[-1].stamp_s == pytest.approx(30.0, abs=TOL)
 
 
 def test_a_trigger_in_the_after_window_extends_the_clip_and_both_are_listed() -> None:
@@ -56,10 +58,21 @@ def test_a_trigger_in_the_after_window_extends_the_clip_and_both_are_listed() ->
     assert clip.meta.trigger == "intervention" and clip.meta.trigger_stamp_s == 23.0
 
 
+def test_a_trigger_soon_after_a_clip_joins_it_with_the_frames_between() -> None:
+    """A high-σ clip ends at 15 s; an intervention at 22 s keeps its 10 s before by
+    joining it: one clip, 0 s … 27 s, every frame once."""
+    (clip,) = drive(ClipRecorder(), 60.0, {10.0: "high_sigma", 22.0: "intervention"})
+    stamps = [f.stamp_s for f in clip.meta.frames]
+    assert stamps[0] == 0.0 and stamps[-1] == pytest.approx(27.0, abs=TOL)
+    assert len(stamps) == round(27 * FPS) + 1 and len(set(stamps)) == len(stamps)
+    assert clip.meta.trigger == "intervention"
+    assert [t.trigger for t in clip.meta.triggers] == ["high_sigma", "intervention"]
+
+
 def test_endless_triggers_make_clips_of_at_most_max_clip_s_with_no_frame_twice() -> None:
     rec = ClipRecorder(max_clip_s=30.0)
     triggers = {float(t): "high_sigma" for t in range(12, 100, 2)}  # every 2 s
-    clips = drive(rec, 110.0, triggers)
+    clips = drive(rec, 120.0, triggers)
     assert len(clips) >= 3
     seen: list[float] = []
     for c in clips:
@@ -71,13 +84,15 @@ def test_endless_triggers_make_clips_of_at_most_max_clip_s_with_no_frame_twice()
     assert listed == sorted(triggers)  # every trigger is in exactly one clip
 
 
-def test_a_trigger_right_after_a_clip_closed_starts_after_its_last_frame() -> None:
-    rec = ClipRecorder()
-    first = drive(rec, 31.0, {25.0: "capture"})
-    second = drive(rec, 45.0, {32.0: "capture"}, start_s=31.1)
-    (a,), (b,) = first, second
-    assert b.meta.frames[0].stamp_s > a.meta.frames[-1].stamp_s
-    assert b.meta.frames[0].stamp_s == pytest.approx(30.1, abs=TOL)
+def test_a_trigger_after_a_full_clip_starts_after_its_last_frame() -> None:
+    rec = ClipRecorder(max_clip_s=20.0)
+    clips = drive(rec, 60.0, {10.0: "capture", 14.0: "capture", 18.0: "capture", 22.0: "estop"})
+    a, b = clips
+    assert a.meta.frames[0].stamp_s == 0.0
+    assert a.meta.frames[-1].stamp_s == pytest.approx(20.0, abs=TOL)  # full at 20 s
+    assert [t.stamp_s for t in a.meta.triggers] == [10.0, 14.0, 18.0]
+    assert b.meta.frames[0].stamp_s == pytest.approx(20.1, abs=TOL)  # not 12 s: no frame twice
+    assert b.meta.trigger == "estop" and b.meta.frames[-1].stamp_s == pytest.approx(27.0, abs=TOL)
 
 
 def test_flush_writes_the_open_clip_with_what_it_has_and_reset_forgets_the_ring() -> None:
