@@ -384,27 +384,41 @@ def frame_ticket(sha256: Sha256, request: Request, who: Viewer, token: Token) ->
     return ClipFrameTicket(sha256=sha256, ticket=ticket, expires_in_s=state.clip_tickets.ttl_s)
 
 
-def _viewer(request: Request, sha256: str, header: str | None, ticket: str | None) -> None:
+async def _frame_reader(
+    request: Request,
+    header: Token,
+    ticket: Annotated[
+        str | None,
+        Query(description="a clip frame ticket, for an <img> (which cannot send a header)"),
+    ] = None,
+) -> None:
     """401 / 403 unless the header is a viewer's (or better) or the ticket opens this clip's
-    frames and its sign-in still holds."""
+    frames and its sign-in still holds. A dependency, so that it answers before the path is
+    validated (as every other route's credential check does)."""
     state = request.app.state
     if header or not ticket:
-        check_role(authenticate(state.db, state.settings, header), "viewer")
+        await run_in_threadpool(_header_viewer, state, header)
         return
+    sha256 = str(request.path_params.get("sha256", ""))
     try:
         grant = state.clip_tickets.check(state.settings.secret, ticket, sha256)
     except ClipTicketError as exc:
         raise HTTPException(401, str(exc), headers={"WWW-Authenticate": "Bearer"}) from exc
-    ended = token_ended(state.db, grant.token_hash)
+    ended = await run_in_threadpool(token_ended, state.db, grant.token_hash)
     if ended is not None:
         raise HTTPException(
             401, f"this ticket's sign-in has ended: {ended}", headers={"WWW-Authenticate": "Bearer"}
         )
 
 
+def _header_viewer(state: Any, header: str | None) -> None:
+    check_role(authenticate(state.db, state.settings, header), "viewer")
+
+
 @router.get(
     "/clips/{sha256}/frames/{index}.jpg",
     response_class=Response,
+    dependencies=[Depends(_frame_reader)],
     responses={
         200: {"description": "the frame (immutable: a clip never changes)",
               "content": {"image/jpeg": BINARY}},
@@ -412,19 +426,9 @@ def _viewer(request: Request, sha256: str, header: str | None, ticket: str | Non
         409: {"description": "the clip is still uploading"},
     },
 )  # fmt: skip
-def clip_frame(
-    sha256: Sha256,
-    index: FrameIndex,
-    request: Request,
-    header: Token,
-    ticket: Annotated[
-        str | None,
-        Query(description="a clip frame ticket, for an <img> (which cannot send a header)"),
-    ] = None,
-) -> Response:
+def clip_frame(sha256: Sha256, index: FrameIndex, request: Request) -> Response:
     """One frame of a stored clip as a JPEG. Authenticate with ``Authorization: Bearer`` or
     ``?ticket=`` from ``POST /clips/{sha256}/frame-ticket``."""
-    _viewer(request, sha256, header, ticket)
     jpeg = clips.frame_jpeg(_stored_file(request, sha256), index)
     if jpeg is None:
         raise HTTPException(404, f"clip {sha256} has no frame {index}")
