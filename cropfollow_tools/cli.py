@@ -33,6 +33,10 @@ SHARED_GROUPS = {
         "export, pack, verify and inspect model packages",
         "Model packages: one signed file with the ONNX network and its manifest.",
     ),
+    "dataset": (
+        "labelled frames from the fleet server as a training dataset",
+        "Datasets for `cropfollow train`: the frames people labelled in the tablet's clips.",
+    ),
 }
 # The order of `cropfollow --help`: the domain, then each package up the layers, then the top.
 PACKAGES = (cropfollow.cli, sim.cli, training.cli, robot_agent.cli, app.cli, bench_cli)

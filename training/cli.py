@@ -158,6 +158,25 @@ def register(sub: Subparsers, groups: Groups) -> None:
             )
         p.set_defaults(handler=_cmd_study, study=name)
 
+    p = groups["dataset"].add_parser(
+        "export",
+        help="the fleet server's labelled clip frames as a dataset folder",
+        description=(
+            "Write OUT/labels.csv and OUT/images/ from every stored clip on SERVER with a "
+            "labelled frame (each frame's current label: φ, d, roll, pitch as the server "
+            "computed them with the robot's camera calibration), split by run for `cropfollow "
+            "train`. Sign in with --user and the password in CROPFOLLOW_PASSWORD, or a token in "
+            "CROPFOLLOW_TOKEN; a viewer's account is enough."
+        ),
+    )
+    p.add_argument("--server", required=True, metavar="URL", help="e.g. http://127.0.0.1:8000")
+    p.add_argument("--user", metavar="NAME", help="the account (password: CROPFOLLOW_PASSWORD)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("--robot", type=int, action="append", default=[], metavar="ID")
+    p.add_argument("--model-version", metavar="V", help="only clips recorded on this model")
+    p.add_argument("--reason", metavar="R", help="only clips a person gave this reason")
+    p.set_defaults(handler=_cmd_dataset_export)
+
     model_sub = groups["model"]
     p = model_sub.add_parser(
         "export",
@@ -229,6 +248,31 @@ def register(sub: Subparsers, groups: Groups) -> None:
     )
     p.add_argument("--out", type=Path, required=True, metavar="MODEL.cfpkg")
     p.set_defaults(handler=_cmd_model_pack)
+
+
+def _cmd_dataset_export(args: argparse.Namespace) -> int:
+    import os
+
+    from training.dataset_export import ExportError, ExportFilter, export_dataset
+
+    try:
+        r = export_dataset(
+            args.server,
+            args.out,
+            token=os.environ.get("CROPFOLLOW_TOKEN"),
+            user=args.user,
+            password=os.environ.get("CROPFOLLOW_PASSWORD"),
+            only=ExportFilter(tuple(args.robot), args.model_version, args.reason),
+            log=lambda m: print(m, file=sys.stderr),
+        )
+    except ExportError as exc:
+        print(f"cropfollow dataset export: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {args.out / 'labels.csv'}: {r.frames} labelled frames of {r.clips} clips, "
+        f"{r.runs} runs" + (f"; {r.skipped} frames skipped (see above)" if r.skipped else "")
+    )
+    return 0
 
 
 def _cmd_merge_datasets(args: argparse.Namespace) -> int:
