@@ -22,6 +22,7 @@ SECTION_OF = {
     "camera": "Cameras",
     "sim": "Simulator",
     "agent": "Onboard agent",
+    "dataset": "Training",
     "merge-datasets": "Training",
     "train": "Training",
     "evaluate": "Training",
