@@ -7,6 +7,7 @@ token in a URL (docs/security.md), as the camera's frames."""
 
 from __future__ import annotations
 
+import sqlite3
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any
@@ -72,7 +73,7 @@ def _refused(exc: clips.ClipError) -> HTTPException:
     return HTTPException(exc.status, str(exc), headers=headers)
 
 
-def _own_clip(db: Database, who: Principal, sha256: str) -> Any:
+def _own_clip(db: Database, who: Principal, sha256: str) -> sqlite3.Row:
     """The clip's row, if the robot ``who`` announced it; 404 / 403 otherwise."""
     with db.read() as conn:
         row = conn.execute(
@@ -87,7 +88,7 @@ def _own_clip(db: Database, who: Principal, sha256: str) -> Any:
     return row
 
 
-def _stored_row(db: Database, sha256: str) -> Any:
+def _stored_row(db: Database, sha256: str) -> sqlite3.Row:
     with db.read() as conn:
         row = clips.get(conn, sha256)
     if row is None:
@@ -256,7 +257,7 @@ async def upload_chunk(
         404: {"description": "the clip was never announced: POST it"},
     },
 )
-def upload_offset(sha256: Sha256, request: Request, who: Robot) -> Response:
+def upload_state(sha256: Sha256, request: Request, who: Robot) -> Response:
     """What the server holds of the robot's clip: ``Upload-Offset`` (its size once stored)."""
     row = _own_clip(request.app.state.db, who, sha256)
     held = row["bytes"] if row["state"] == "stored" else _store(request).held(sha256)
