@@ -13,9 +13,9 @@ only hardware, and steps its world in lock-step.
 - ``drive_realtime``: one run of the agent in real time on real hardware (threads, wall
   clock), with a run log, obeying the fleet when there is one.
 - ``run_configured``: all of it from a robot's config (``robot_agent.robot_config``), with
-  the hardware adapters it names (``robot_agent.adapters``).
-
-The over-the-air updater will live here too (DESIGN.md, "Model packages and OTA").
+  the hardware adapters it names (``robot_agent.adapters``), the model updater
+  (``robot_agent.ota``) and the clip keeper (``robot_agent.clips``: clips around each
+  intervention, help request, e-stop or trigger, uploaded between runs).
 """
 
 from __future__ import annotations
@@ -38,6 +38,8 @@ from robot_agent.records import RunMeta
 from robot_agent.run_log import RunLog
 
 if TYPE_CHECKING:
+    from robot_agent.clips.keeper import ClipKeeper
+    from robot_agent.clips.tap import ClipTap
     from robot_agent.ota import LiveModels
     from robot_agent.robot_config import RobotConfig
 
@@ -283,6 +285,7 @@ def drive_realtime(
     stop: threading.Event | None = None,
     live_models: LiveModels | None = None,
     on_tick: Callable[[], Any] | None = None,
+    clips: ClipTap | None = None,
 ) -> RealtimeRun:
     """One run in real time: the agent's threads drive the hardware while this thread
     integrates the distance from the encoders and steps the fleet at ``SUPERVISE_HZ``.
@@ -290,17 +293,25 @@ def drive_realtime(
     fleet says so (stop, e-stop). The drive is stopped on the way out. ``live_models`` (the
     model updater's, ``robot_agent.ota``) replaces ``perceiver``: the active model steers, a
     candidate in shadow runs beside it, a model on probation is watched; ``on_tick`` is
-    called at ``SUPERVISE_HZ`` (the updater's step)."""
+    called at ``SUPERVISE_HZ`` (the updater's step). ``clips`` (``robot_agent.clips``) sees
+    the frames and results the agent reads, is stepped at ``SUPERVISE_HZ`` (and while a
+    pause holds the robot), and is told of each help latch; the run's end writes its open
+    clip."""
     stop = stop or threading.Event()
     log = RunLog(log_path, meta) if log_path is not None else None
-    camera = LastFrameCamera(hardware.camera)  # previews: the frames perception reads
+    source = hardware.camera if clips is None else clips.camera(hardware.camera)
+    camera = LastFrameCamera(source)  # previews: the frames perception reads
     made: list[Agent] = []  # the agent, for the shadow's EKF prediction
     if live_models is not None:
         perceiver = live_models.perceiver(lambda: made[0] if made else None)
+    if clips is not None and perceiver is not None:
+        perceiver = clips.perceiver(perceiver)
     agent = Agent(replace(hardware, camera=camera), perceiver, config, log)
     made.append(agent)
     if live_models is not None:
         live_models.start_run(agent)
+    if clips is not None:
+        clips.begin(agent)
     agent_stop = threading.Event()
     errors: list[BaseException] = []
 
@@ -315,6 +326,13 @@ def drive_realtime(
     distance_m, last = 0.0, start
     reason = ""
     asked = False  # safety's current "help" latch has been put to a person
+    latched = False  # safety's "help" latch, as last seen (a clip at each new one)
+
+    def while_held(f: FleetReporter) -> None:
+        offer_preview(f, camera, hardware.clock.now())
+        if clips is not None:
+            clips.after_tick(distance_m)  # the agent reads frames while held: keep them
+
     worker.start()
     try:
         while worker.is_alive():
@@ -328,6 +346,14 @@ def drive_realtime(
                 live_models.after_tick(agent, distance_m, now)
             if on_tick is not None:
                 on_tick()
+            if clips is not None:
+                clips.after_tick(distance_m)
+                rec = agent.last_record
+                help_now = rec is not None and rec.decision.state == "help"
+                if help_now and not latched:
+                    why = "; ".join(rec.decision.reasons)  # type: ignore[union-attr]
+                    clips.trigger("help_request", distance_m, "safety_help", why)
+                latched = help_now
             if fleet is not None:
                 asked = ask_help_on_latch(fleet, agent, distance_m, asked)
                 reason = fleet_step(
@@ -336,7 +362,7 @@ def drive_realtime(
                     now,
                     distance_m,
                     stop,
-                    while_held=lambda f=fleet: offer_preview(f, camera, hardware.clock.now()),
+                    while_held=lambda f=fleet: while_held(f),
                 )
                 offer_preview(fleet, camera, now)
             if stop.is_set():
@@ -349,11 +375,55 @@ def drive_realtime(
         agent_stop.set()
         worker.join(5.0)
         hardware.drive.stop()
+        if clips is not None:
+            clips.finish()
         if log is not None:
             log.close()
     if errors:
         raise errors[0]
     return RealtimeRun(agent, RunOutcome(distance_m, reason or "fault"), log_path)
+
+
+def clip_keeper(
+    cfg: RobotConfig,
+    *,
+    reporter: FleetReporter | None,
+    model_version: Callable[[], str | None],
+    live_models: LiveModels | None,
+    say: Callable[[str], Any],
+) -> ClipKeeper | None:
+    """The robot's clip keeper from ``[clips]`` (None without it, or with enabled = false):
+    clips are written on a thread of their own; events go to the fleet (or are printed,
+    alone); with a fleet the reporter answers ``capture_clip`` with it."""
+    from robot_agent.clips.keeper import ClipKeeper
+
+    cc = cfg.clips
+    if cc is None or not cc.enabled:
+        return None
+
+    def on_event(name: str, level: str, detail: dict[str, Any]) -> None:
+        if reporter is not None:
+            reporter.event(name, detail, level)
+        else:
+            say(f"clips: {level} {name}: {detail.get('reason', detail)}")
+
+    keeper = ClipKeeper(
+        cfg.resolve(cc.folder),
+        quota_bytes=cc.quota_bytes,
+        robot_id=None if cfg.fleet is None else cfg.fleet.robot_id,
+        intrinsics=cfg.intrinsics(),
+        model_version=model_version,
+        on_event=on_event,
+        background=True,  # a clip's write and fsync must not hold the 20 Hz supervisor
+        live_models=live_models,
+    )
+    if reporter is not None:
+        reporter.clips = keeper.tap
+    say(
+        f"clips: {cfg.resolve(cc.folder)} ({len(keeper.store.entries())} kept, "
+        f"{keeper.store.used_bytes() / 2**20:.1f} of {cc.quota_mib:g} MiB)"
+    )
+    return keeper
 
 
 @dataclass
@@ -440,17 +510,29 @@ def run_configured(
         runs: list[RealtimeRun] = []
         if cfg.fleet is None:
             name = time.strftime("%Y%m%d-%H%M%S")
-            runs.append(
-                drive_realtime(
-                    hw,
-                    perceiver,
-                    config,
-                    duration_s=duration_s,
-                    log_path=log_dir / f"{cfg.robot.name}-{name}.mcap",
-                    meta=meta,
-                    stop=stop,
-                )
+            keeper = clip_keeper(
+                cfg,
+                reporter=None,
+                model_version=lambda: perception.version,
+                live_models=None,
+                say=say,
             )
+            try:
+                runs.append(
+                    drive_realtime(
+                        hw,
+                        perceiver,
+                        config,
+                        duration_s=duration_s,
+                        log_path=log_dir / f"{cfg.robot.name}-{name}.mcap",
+                        meta=meta,
+                        stop=stop,
+                        clips=None if keeper is None else keeper.tap,
+                    )
+                )
+            finally:
+                if keeper is not None:
+                    keeper.close()
             return RobotReport(runs, drive)
         fc = cfg.fleet
         link = FleetLink(
@@ -486,6 +568,25 @@ def run_configured(
                 f"model updater: {cfg.resolve(cfg.model.updater_dir)} "
                 f"(active {ota.live.active.version})"
             )
+        # before the link connects too: a capture_clip waiting on the server finds it
+        keeper = clip_keeper(
+            cfg,
+            reporter=link.reporter,
+            model_version=lambda: link.reporter.model_version,
+            live_models=None if ota is None else ota.live,
+            say=say,
+        )
+        if keeper is not None:
+            import httpx
+
+            tls = cfg.fleet_tls()
+            keeper.start_upload(
+                fc.server,
+                fc.robot_id,
+                cfg.fleet_key(),
+                run_active=lambda: link.reporter.run_id is not None,
+                transport=None if tls is None else httpx.HTTPTransport(verify=tls),
+            )
         with link:
             idle = idle_previews(link.reporter, camera, clock)
 
@@ -496,6 +597,8 @@ def run_configured(
 
             def drive_order(order: RunOrder) -> RunOutcome:
                 speed = min(order.args.speed_mps, lim.cruise_speed_mps)  # the robot's limit wins
+                if keeper is not None:
+                    keeper.tap.run = order.args  # the run's tags on its clips
                 run = drive_realtime(
                     hw,
                     perceiver,
@@ -509,6 +612,7 @@ def run_configured(
                     stop=stop,
                     live_models=None if ota is None else ota.live,
                     on_tick=None if ota is None else ota.step,
+                    clips=None if keeper is None else keeper.tap,
                 )
                 runs.append(run)
                 return run.outcome
@@ -518,6 +622,8 @@ def run_configured(
             finally:
                 if ota is not None:
                     ota.close()
+                if keeper is not None:
+                    keeper.close()  # before the link drains: its events go with the rest
         link.raise_failure()
         return RobotReport(runs, drive)
     finally:

@@ -30,6 +30,10 @@ Relative paths are relative to the config file. Example::
     key_file = "robot.key"
     outbox = "outbox.db"
     ca_file = "farm-ca.pem"           # the farm's CA: the server's certificate is checked
+
+    [clips]                           # optional: keep clips around interventions (docs/robot.md)
+    folder = "clips"
+    quota_mib = 1024                  # the clips' disk quota; the oldest uploaded go first
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from cropfollow.camera import Camera as CameraIntrinsics
 from cropfollow.camera import CameraError
 from robot_agent.agent import CONTROL_HZ, CRUISE_SPEED_MPS, PID_HZ
+from robot_agent.clips.store import DEFAULT_QUOTA_BYTES
 from robot_agent.estimator import LANE_WIDTH_M
 
 MAX_SPEED_MPS = 1.2  # the TerraSentia-class drive's top speed (sim/robot.py MAX_SPEED_MPS)
@@ -99,6 +104,22 @@ class LimitsSection(_Section):
     log_frame_every: int = Field(20, ge=1, description="keep one frame in this many in the log")
 
 
+class ClipsSection(_Section):
+    enabled: bool = Field(True, description="keep clips; false turns them off, the folder kept")
+    folder: Path = Field(Path("clips"), description="where clips and their index are kept")
+    quota_mib: float = Field(
+        DEFAULT_QUOTA_BYTES / 2**20,
+        gt=0,
+        le=2**30,
+        description="the clips' disk quota in MiB (2^20 bytes); the oldest uploaded are "
+        "evicted first, then the oldest unrequested (reported)",
+    )
+
+    @property
+    def quota_bytes(self) -> int:
+        return max(1, int(self.quota_mib * 2**20))
+
+
 class FleetSection(_Section):
     server: str = Field(description="the fleet server's URL, http(s)://host:port")
     robot_id: int = Field(ge=1)
@@ -129,6 +150,7 @@ class RobotConfig(_Section):
     odometry: AdapterSection = AdapterSection(adapter="none")
     limits: LimitsSection = LimitsSection()
     fleet: FleetSection | None = None
+    clips: ClipsSection | None = None
     path: Path = Field(Path("robot.toml"), exclude=True)
 
     @property
@@ -203,6 +225,7 @@ def _hint(loc: tuple[Any, ...]) -> str:
             "limits": LimitsSection,
             "fleet": FleetSection,
             "camera": CameraSection,
+            "clips": ClipsSection,
         }.get(str(loc[0]))
         known = list(fields.model_fields) if fields else []
     else:

@@ -6,7 +6,10 @@ drives the row in the simulator with the real agent (``sim.closed_loop.run_loop`
 telemetry, interventions and the end of the run, and obeying pause, resume, stop and e-stop
 as they come. The row is the shipped scenario of the run's growth stage (``STAGE_SCENARIO``),
 a different field per run (seeded by the run id). With ``ask_for_help`` each intervention is
-a help request the robot stands still on until a person answers it from the tablet.
+a help request the robot stands still on until a person answers it from the tablet. With
+``clips_dir`` it keeps clips around each intervention, help request, e-stop or trigger as a
+real robot does (``robot_agent.clips``), answers ``capture_clip``, and uploads them to the
+server between runs (a clip a person requested, at once).
 """
 
 from __future__ import annotations
@@ -51,6 +54,8 @@ class SimRobotSpec:
     # the updater's checks (None: their documented defaults; tests shorten them)
     shadow: ShadowThresholds | None = None
     probation: ProbationConfig | None = None
+    # where the robot keeps its clips (robot_agent.clips; the default quota); None: none
+    clips_dir: Path | None = None
 
 
 def model_version(spec: SimRobotSpec) -> str:
@@ -95,10 +100,31 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
             probation=spec.probation,
         )
 
+    keeper = None
+    if spec.clips_dir is not None:
+        from robot_agent.clips.keeper import ClipKeeper
+
+        reporter = link.reporter
+        keeper = ClipKeeper(
+            spec.clips_dir,
+            robot_id=spec.robot_id,
+            intrinsics=None,  # the simulator's camera is the default one
+            model_version=lambda: reporter.model_version,
+            on_event=lambda name, level, detail: reporter.event(name, detail, level),
+            background=False,  # lock-step: written on the loop's thread, deterministic
+            live_models=None if ota is None else ota.live,
+        )
+        reporter.clips = keeper.tap
+        keeper.start_upload(
+            spec.server, spec.robot_id, spec.key, run_active=lambda: reporter.run_id is not None
+        )
+
     def drive(order: RunOrder) -> RunOutcome:
         nonlocal runs_driven
         runs_driven += 1
         a = order.args
+        if keeper is not None:
+            keeper.tap.run = a
         seed = int.from_bytes(hashlib.sha256(a.run_id.encode()).digest()[:4], "big")
         result = run_loop(
             LoopSpec(
@@ -115,6 +141,7 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
             obstacle_at_m=spec.obstacle_first_run_at_m if runs_driven == 1 else None,
             live_models=None if ota is None else ota.live,
             on_tick=None if ota is None else ota.step,
+            clips=None if keeper is None else keeper.tap,
         )
         log(f"run {a.run_id}: {len(result.interventions)} intervention(s)")
         return RunOutcome(result.distance_m, result.end_reason)
@@ -132,5 +159,7 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
     finally:
         if ota is not None:
             ota.close()
+        if keeper is not None:
+            keeper.close()
     link.raise_failure()
     return done

@@ -141,7 +141,7 @@ class ClipStore:
                         "run_id": meta.run_id,
                         "bytes": len(data),
                         "reason": f"the clip is larger than the whole quota of "
-                        f"{self.quota_bytes} bytes ([clips] quota_mb)",
+                        f"{self.quota_bytes} bytes ([clips] quota_mib)",
                     },
                 )
                 return None
