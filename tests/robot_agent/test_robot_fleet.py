@@ -140,7 +140,7 @@ def test_a_real_robot_with_an_updater_takes_a_deploy_while_idle(
 ) -> None:
     """`updater_dir` in [model]: a deploy from the server is downloaded, verified and
     self-tested between runs, and waits in shadow for a row's live frames."""
-    from tests.sim.test_ota_rollout import OCTET, _repack
+    from tests.sim.test_ota_rollout import OCTET, repack_shipped
 
     write_video(tmp_path / "row.avi", 40, (320, 240))
     (tmp_path / "robot.key").write_text(fleet.robot_key + "\n")
@@ -149,7 +149,7 @@ def test_a_real_robot_with_an_updater_takes_a_deploy_while_idle(
         api, admin, viewer = f"{server.http}/api/v1", fleet.auth("admin"), fleet.auth("viewer")
         up = httpx.post(
             f"{api}/models",
-            content=_repack(fleet.signing_key, "t-2"),
+            content=repack_shipped(fleet.signing_key, "t-2"),
             headers={**admin, **OCTET},
         )
         assert up.status_code == 201, up.text
