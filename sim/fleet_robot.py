@@ -148,18 +148,20 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
 
     try:
         with link:
-            done = serve_runs(
-                link.reporter,
-                drive,
-                stop,
-                spec.runs,
-                log,
-                while_idle=None if ota is None else ota.step,
-            )
+            try:
+                done = serve_runs(
+                    link.reporter,
+                    drive,
+                    stop,
+                    spec.runs,
+                    log,
+                    while_idle=None if ota is None else ota.step,
+                )
+            finally:
+                if keeper is not None:
+                    keeper.close()  # while the link is up: its last events go out with it
     finally:
         if ota is not None:
             ota.close()
-        if keeper is not None:
-            keeper.close()
     link.raise_failure()
     return done

@@ -3,6 +3,7 @@ once a minute), and a candidate model leaving the shadow slot with a failed verd
 
 from __future__ import annotations
 
+import itertools
 import math
 from types import SimpleNamespace
 
@@ -35,7 +36,7 @@ def test_a_model_unsure_on_half_its_results_fires_once_a_minute_at_most() -> Non
     watch = HighSigmaWatch()
     fired = _feed(watch, 0.0, 130.0, unsure_every=2)
     assert fired[0] < 0.5  # within its first second
-    gaps = [b - a for a, b in zip(fired, fired[1:], strict=False)]
+    gaps = [b - a for a, b in itertools.pairwise(fired)]
     assert len(fired) == 3 and all(g >= HIGH_SIGMA_COOLDOWN_S for g in gaps)
 
 
