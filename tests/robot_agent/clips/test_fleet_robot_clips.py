@@ -1,6 +1,7 @@
-"""The simulated fleet robot with ``clips_dir`` against a live fleet server: an e-stop from
-the tablet ends the run and leaves a clip of it on the robot's disk, tagged with the run the
-server started (its id, field, row and stage) and the robot's id."""
+"""The simulated fleet robot with ``clips_dir`` against a live fleet server, end to end: a
+capture from the tablet is acknowledged, an e-stop ends the run, and the one clip holding
+both is on the robot's disk, tagged with the run the server started (its id, field, row and
+stage) and the robot's id; the run over, it goes up and the server lists it."""
 
 from __future__ import annotations
 
@@ -18,7 +19,9 @@ from tests.waiting import until
 RUN_S = 60.0
 
 
-def test_an_estop_from_the_tablet_leaves_a_tagged_clip(fleet: Fleet, tmp_path: Path) -> None:
+def test_a_capture_and_an_estop_from_the_tablet_leave_a_tagged_clip_that_goes_up(
+    fleet: Fleet, tmp_path: Path
+) -> None:
     clips = tmp_path / "clips"
     with LiveServer(fleet.settings) as server:
         stop = threading.Event()
@@ -66,14 +69,41 @@ def test_an_estop_from_the_tablet_leaves_a_tagged_clip(fleet: Fleet, tmp_path: P
                 ),
                 timeout_s=RUN_S,
             )
+            cap = httpx.post(f"{api}/robots/{fleet.robot_id}/capture", headers=agro)
+            assert cap.status_code == 201, cap.text
+            acked = until(
+                lambda: (
+                    (c := httpx.get(f"{api}/commands/{cap.json()['id']}", headers=viewer).json())[
+                        "state"
+                    ]
+                    == "done"
+                    and c
+                ),
+                timeout_s=RUN_S,
+            )
+            assert acked["detail"].startswith("keeping a clip")
             httpx.post(f"{api}/robots/{fleet.robot_id}/estop", headers=agro)
-            until(lambda: list(clips.glob("*.cfclip")), timeout_s=RUN_S, what="a clip on disk")
+            (path,) = until(
+                lambda: list(clips.glob("*.cfclip")), timeout_s=RUN_S, what="a clip on disk"
+            )
+            sha = path.name.removesuffix(".cfclip")
+            listed = until(
+                lambda: (
+                    (r := httpx.get(f"{api}/clips/{sha}", headers=viewer)).status_code == 200
+                    and r.json()
+                ),
+                timeout_s=RUN_S,
+                what="the clip uploaded and listed",
+            )
+            assert listed["trigger"] == "estop"
         finally:
             stop.set()
             t.join(30)
     (entry,) = ClipStore(clips).entries()
     meta, _ = read_clip(clips / f"{entry.sha256}.cfclip")
     assert meta.trigger == "estop" and meta.robot_id == fleet.robot_id
+    assert [t.trigger for t in meta.triggers] == ["capture", "estop"]
+    assert ClipStore(clips).get(entry.sha256).uploaded  # type: ignore[union-attr]
     assert meta.run_id == run["id"] and meta.tags.field_id == field["id"]
     assert meta.tags.row == "4" and meta.tags.growth_stage == "late"
     assert meta.tags.model_version is not None and meta.tags.model_version.endswith("+noise-model")
