@@ -106,7 +106,10 @@ class ClipUploader:
         if now < self._retry_at:
             return False
         active = self.run_active()
-        for clip in self.store.to_upload():
+        waiting = self.store.to_upload()
+        for sha in self._sessions.keys() - {c.sha256 for c in waiting}:
+            del self._sessions[sha]  # evicted or done meanwhile
+        for clip in waiting:
             s = self._sessions.setdefault(clip.sha256, _Session())
             if active and not clip.requested:
                 if now - s.announced_s >= self.announce_every_s:

@@ -8,8 +8,11 @@ import json
 from pathlib import Path
 from typing import Any
 
+from cropfollow.messages import EventBody
 from robot_agent.clips.clipfile import write_atomic
 from robot_agent.clips.store import INDEX_FILE, ClipStore
+from robot_agent.fleet import FleetReporter
+from robot_agent.link import Outbox
 from tests.robot_agent.clips.clip_helpers import clip_bytes
 
 
@@ -120,3 +123,20 @@ def test_opening_reconciles_the_folder_with_its_index(tmp_path: Path) -> None:
     rebuilt = ClipStore(tmp_path, on_event=events)
     assert {e.sha256 for e in rebuilt.entries()} == {kept.sha256, orphan.name[:64]}
     assert events.names() == ["clip_index_rebuilt"]
+
+
+def test_an_eviction_reaches_the_fleet_as_an_event_in_the_outbox(tmp_path: Path) -> None:
+    outbox = Outbox(tmp_path / "outbox.db")
+    fleet = FleetReporter(outbox, "m1", "test")
+    (a_data, a), (b_data, b) = _clips(2)
+    store = ClipStore(
+        tmp_path / "clips",
+        quota_bytes=max(len(a_data), len(b_data)) + 10,
+        on_event=lambda name, level, detail: fleet.event(name, detail, level),
+    )
+    first = store.add(a_data, a.meta)
+    store.add(b_data, b.meta)
+    (event,) = [e.body for e in outbox.pending() if isinstance(e.body, EventBody)]
+    assert event.name == "clip_evicted" and event.level == "warning"
+    assert first is not None and event.detail["sha256"] == first.sha256
+    outbox.close()
