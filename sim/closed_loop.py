@@ -58,6 +58,7 @@ from sim.world import SimWorld
 if TYPE_CHECKING:
     from robot_agent.clips.tap import ClipTap
     from robot_agent.ota import LiveModels
+    from sim.truth_log import TruthLog
 
 PERCEPTION_MODES = ("noise", "model")
 STALL_S = 5.0  # stopped by safety this long: a person has had to come
@@ -230,6 +231,7 @@ def run_loop(
     live_models: LiveModels | None = None,
     on_tick: Callable[[], Any] | None = None,
     clips: ClipTap | None = None,
+    truth: TruthLog | None = None,
 ) -> LoopResult:
     """Drive the agent in the simulated field until ``spec.distance_m`` is covered.
 
@@ -244,7 +246,8 @@ def run_loop(
     ``live_models`` (with ``perception="model"``): the models on the camera's frames come
     from the robot's updater (``robot_agent.ota``: the active one steers, a candidate in
     shadow runs beside it, a model on probation is watched) instead of ``spec.model_path``;
-    ``on_tick`` is called after every control tick (the updater's step)."""
+    ``on_tick`` is called after every control tick (the updater's step). ``truth`` (a
+    ``sim.truth_log.TruthLog``) records the ground truth of every frame the agent reads."""
     if live_models is not None and not (spec.system == "cropfollow" and spec.perception == "model"):
         raise ValueError("live_models needs the cropfollow system with perception 'model'")
     if ask_for_help and fleet is None:
@@ -326,8 +329,9 @@ def run_loop(
                 # frame events carry no pixels without rendering: the clip renders its own
                 # (no capture effects, apart from the world's frames: the run is unchanged)
                 clips.render = partial(previews.frame, world)
+            camera = world.camera if truth is None else truth.camera(world.camera, world)
             hw = Hardware(
-                world.camera if clips is None else clips.camera(world.camera),
+                camera if clips is None else clips.camera(camera),
                 world.imu,
                 world.odometry,
                 world.drive,

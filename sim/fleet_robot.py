@@ -26,6 +26,7 @@ from robot_agent.robot import FleetLink, RunOutcome, serve_runs
 from robot_agent.shadow import ShadowThresholds
 from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL, LoopSpec, run_loop
 from sim.scenario import load_scenario
+from sim.truth_log import TruthLog
 
 STAGE_SCENARIO = {"early": "early-straight", "late": "late-curved"}  # the shipped rows
 
@@ -56,6 +57,11 @@ class SimRobotSpec:
     probation: ProbationConfig | None = None
     # where the robot keeps its clips (robot_agent.clips; the default quota); None: none
     clips_dir: Path | None = None
+    # the simulator's ground truth of every frame, one file per run (sim.truth_log): what
+    # the flywheel demo labels clips with in a person's place; None: none kept
+    truth_dir: Path | None = None
+    # the shipped scenario each growth stage drives (default STAGE_SCENARIO)
+    stage_scenarios: tuple[tuple[str, str], ...] = ()
 
 
 def model_version(spec: SimRobotSpec) -> str:
@@ -126,23 +132,30 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
         if keeper is not None:
             keeper.tap.run = a
         seed = int.from_bytes(hashlib.sha256(a.run_id.encode()).digest()[:4], "big")
-        result = run_loop(
-            LoopSpec(
-                scenario=load_scenario(STAGE_SCENARIO[a.growth_stage]),
-                speed_mps=a.speed_mps,
-                distance_m=spec.row_length_m,
-                seed=seed,
-                perception=spec.perception,
-                model_path=spec.model_path,
-                key_paths=spec.key_paths,
-            ),
-            fleet=link.reporter,
-            ask_for_help=spec.ask_for_help,
-            obstacle_at_m=spec.obstacle_first_run_at_m if runs_driven == 1 else None,
-            live_models=None if ota is None else ota.live,
-            on_tick=None if ota is None else ota.step,
-            clips=None if keeper is None else keeper.tap,
-        )
+        scenarios = {**STAGE_SCENARIO, **dict(spec.stage_scenarios)}
+        truth = None if spec.truth_dir is None else TruthLog(spec.truth_dir / f"{a.run_id}.jsonl")
+        try:
+            result = run_loop(
+                LoopSpec(
+                    scenario=load_scenario(scenarios[a.growth_stage]),
+                    speed_mps=a.speed_mps,
+                    distance_m=spec.row_length_m,
+                    seed=seed,
+                    perception=spec.perception,
+                    model_path=spec.model_path,
+                    key_paths=spec.key_paths,
+                ),
+                fleet=link.reporter,
+                ask_for_help=spec.ask_for_help,
+                obstacle_at_m=spec.obstacle_first_run_at_m if runs_driven == 1 else None,
+                live_models=None if ota is None else ota.live,
+                on_tick=None if ota is None else ota.step,
+                clips=None if keeper is None else keeper.tap,
+                truth=truth,
+            )
+        finally:
+            if truth is not None:
+                truth.close()
         log(f"run {a.run_id}: {len(result.interventions)} intervention(s)")
         return RunOutcome(result.distance_m, result.end_reason)
 
