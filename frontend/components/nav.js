@@ -11,6 +11,7 @@ const LINKS = [
   ["/help", "Help"],
   ["/dashboard", "Dashboard"],
   ["/models", "Models"],
+  ["/clips", "Clips"],
   ["/admin", "Admin"],
 ];
 

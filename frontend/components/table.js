@@ -9,12 +9,14 @@
 //     onRowClick=${(r) => …} initialSort=${{key: "time_utc", desc: true}} />
 //
 // A column's `value(row)` gives what it sorts by (default row[key]); `format(row)` the text
-// shown and exported (default String(value)).
+// shown and exported (default String(value)); `render(row)`, when given, what the cell shows
+// instead (a link or a button), the CSV keeping `format`'s text; `csv: false` leaves a
+// column (a link to elsewhere) out of the CSV.
 
 import { html, useMemo, useState } from "../lib/preact.js";
 
 /** @typedef {{key: string, label: string, numeric?: boolean, value?: (r: any) => any,
- *   format?: (r: any) => string}} Column */
+ *   format?: (r: any) => string, render?: (r: any) => any, csv?: boolean}} Column */
 
 /** @param {Column} c @param {any} r */
 const valueOf = (c, r) => (c.value ? c.value(r) : r[c.key]);
@@ -54,6 +56,7 @@ export function csvField(s) {
 
 /** The CSV of a table as shown. @param {Column[]} columns @param {any[]} rows */
 export function toCsv(columns, rows) {
+  columns = columns.filter((c) => c.csv !== false);
   const lines = [columns.map((c) => csvField(c.label))];
   for (const r of rows) lines.push(columns.map((c) => csvField(cellText(c, r))));
   return lines.map((l) => l.join(",")).join("\r\n") + "\r\n";
@@ -121,7 +124,7 @@ export function DataTable({
               onClick=${onRowClick ? () => onRowClick(r) : undefined}
               onKeyDown=${onRowClick ? (e) => e.key === "Enter" && onRowClick(r) : undefined}
             >
-              ${columns.map((c) => html`<td class=${c.numeric ? "num" : ""}>${cellText(c, r)}</td>`)}
+              ${columns.map((c) => html`<td class=${c.numeric ? "num" : ""}>${c.render ? c.render(r) : cellText(c, r)}</td>`)}
             </tr>`;
           })}
         </tbody>

@@ -18,6 +18,8 @@ export const ROUTES = [
   ["/dashboard", "dashboard"],
   ["/fields/:id", "field"],
   ["/models", "models"],
+  ["/clips", "clips"],
+  ["/clips/:sha256", "clip"],
   ["/admin", "admin"],
 ];
 

@@ -105,6 +105,7 @@ function RunDetail({ runId, robots, fields, onClose }) {
       <dt>Distance</dt><dd>${m1(run.distance_m)} m, ${run.interventions} interventions</dd>
       <dt>Model, system</dt><dd>${run.model_version ?? "(none)"}, ${run.system}</dd>
     </dl>
+    <p><${Link} href=${`/clips?run_id=${encodeURIComponent(run.id)}`} data-testid="run-clips">This run's clips: watch and label them</${Link}></p>
     <h3>Telemetry (last ${samples.length} samples)</h3>
     <${TelemetryChart} samples=${samples} />
     <${DataTable}
@@ -128,6 +129,12 @@ const INTERVENTION_COLUMNS = (robots) => [
   { key: "model_version", label: "Model", format: (r) => r.model_version ?? "(none)" },
   { key: "initiated_by", label: "By" },
   { key: "note", label: "Note" },
+  {
+    key: "clips",
+    label: "Clips",
+    csv: false,
+    render: (r) => html`<${Link} href=${`/clips?intervention_id=${r.id}`} data-testid="intervention-clips">clips ›</${Link}>`,
+  },
 ];
 
 export default function Dashboard({ query }) {

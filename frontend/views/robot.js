@@ -214,7 +214,8 @@ function RunPanel({ robot }) {
   if (!run) {
     return html`<section class="panel">
       <h2>Run</h2>
-      <p>Not on a run. <${Link} href=${`/start?robot=${robot.id}`}>Start a row with ${robot.name}</${Link}></p>
+      <p>Not on a run. <${Link} href=${`/start?robot=${robot.id}`}>Start a row with ${robot.name}</${Link}>
+        · <${Link} href=${`/clips?robot_id=${robot.id}`} data-testid="robot-clips">${robot.name}'s clips</${Link}></p>
     </section>`;
   }
   const byId = new Map([...loaded, ...live].map((i) => [i.id, i]));
@@ -226,6 +227,7 @@ function RunPanel({ robot }) {
       ${length ? ` of ${fmt(length, 0)} m` : ""}${` at ${fmt(run.speed_mps, 1)} m/s, ${run.growth_stage} season · `}
       ${`${marks.length} intervention${marks.length === 1 ? "" : "s"} · started `}
       <${Age} utc=${run.started_utc} always live=${false} />
+      · <${Link} href=${`/clips?run_id=${encodeURIComponent(run.id)}`} data-testid="run-clips">this run's clips</${Link}>
     </p>
     <${RunTrack} run=${run} distance=${robot.distance_along_row_m ?? null} length=${length} interventions=${marks} />
   </section>`;
@@ -253,6 +255,9 @@ function Controls({ robot }) {
         disabled=${!onRun} onClick=${() => cmd("Stop the run", "stop")}>Stop the run</${GatedButton}>
       <${GatedButton} quiet role="agronomist" what="reset an e-stop" testid="reset-estop"
         disabled=${!robot.estop} onClick=${() => cmd("Reset e-stop", "reset_estop")}>Reset e-stop</${GatedButton}>
+      <${GatedButton} quiet role="agronomist" what="keep clips" testid="capture" class="secondary"
+        disabled=${!robot.connected}
+        onClick=${() => send("Keep a clip of the last seconds", `/robots/${robot.id}/capture`, {})}>Keep a clip now</${GatedButton}>
     </div>
     ${!can("agronomist") &&
     html`<p class="reason" data-testid="controls-reason">
