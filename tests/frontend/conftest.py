@@ -14,9 +14,11 @@ logged a console error or threw. See tests/frontend/README.md.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import re
 import sqlite3
 import threading
+import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -271,9 +273,15 @@ class AppPage:
         return [e for e in self.errors if not any(p.search(e) for p in self.allowed)]
 
 
-def _context(browser: Any, fleet: LiveFleet, viewport: dict[str, int], tmp: Path) -> AppPage:
+def _context(
+    browser: Any, fleet: LiveFleet, viewport: dict[str, int], tmp: Path, **options: Any
+) -> AppPage:
+    """``options``: more of Playwright's context options (``has_touch=True`` for a
+    touchscreen)."""
     origin = fleet.url
-    ctx = browser.new_context(viewport=viewport, base_url=origin, service_workers="block")
+    ctx = browser.new_context(
+        viewport=viewport, base_url=origin, service_workers="block", **options
+    )
     ctx.set_default_timeout(ACTION_TIMEOUT_MS)
     page = AppPage(ctx.new_page(), fleet, tmp)
 
@@ -316,3 +324,62 @@ def phone_page(browser: Any, live_fleet: LiveFleet, tmp_path: Path) -> Iterator[
     p = _context(browser, live_fleet, PHONE, tmp_path)
     yield p
     _finish(p)
+
+
+@pytest.fixture
+def touch_phone_page(browser: Any, live_fleet: LiveFleet, tmp_path: Path) -> Iterator[AppPage]:
+    """As ``phone_page``, with a touchscreen (touch events and touch pointers)."""
+    p = _context(browser, live_fleet, PHONE, tmp_path, has_touch=True)
+    yield p
+    _finish(p)
+
+
+CLIP_CHUNK_BYTES = 1024 * 1024  # the upload's largest PATCH body (docs/flywheel.md)
+
+
+@dataclass(frozen=True)
+class ClipRobot:
+    """A robot registered through the API that uploads clips with its own key, as a robot
+    does (docs/flywheel.md, "Upload"); it never holds a link."""
+
+    fleet: LiveFleet
+    id: int
+    name: str
+    key: str
+
+    def upload_clip(self, data: bytes, meta: dict[str, Any]) -> str:
+        """POST the clip, PATCH its bytes in chunks; its sha256 once the server stored it."""
+        digest = hashlib.sha256(data).hexdigest()
+        auth = {"Authorization": f"Bearer {self.key}"}
+        begun = httpx.post(
+            f"{self.fleet.url}/api/v1/robots/{self.id}/clips",
+            json={"sha256": digest, "bytes": len(data), "meta": meta},
+            headers=auth,
+            timeout=30,
+        )
+        assert begun.status_code in (200, 201), begun.text
+        offset = begun.json()["offset"]
+        while offset < len(data):
+            chunk = data[offset : offset + CLIP_CHUNK_BYTES]
+            r = httpx.patch(
+                f"{self.fleet.url}/api/v1/clips/{digest}",
+                content=chunk,
+                headers={
+                    **auth,
+                    "Upload-Offset": str(offset),
+                    "Content-Type": "application/octet-stream",
+                },
+                timeout=30,
+            )
+            assert r.status_code == 204, r.text
+            offset = int(r.headers["Upload-Offset"])
+        stored = self.fleet.api("viewer", "GET", f"/clips/{digest}")
+        assert stored["state"] == "stored", stored
+        return digest
+
+
+@pytest.fixture(scope="session")
+def clip_robot(live_fleet: LiveFleet) -> ClipRobot:
+    """A robot of the session's own that uploads clips (a fresh name: no other test's)."""
+    made = live_fleet.api("admin", "POST", "/robots", {"name": f"clips-{uuid.uuid4().hex[:6]}"})
+    return ClipRobot(live_fleet, made["id"], made["name"], made["key"])
