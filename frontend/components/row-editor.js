@@ -200,12 +200,19 @@ export function RowEditor({ width, height, image, imageUrl, lines, model, editab
       ${at && imageUrl &&
       html`<svg x=${loupeRight ? width - 0.5 - side : -0.5} y="-0.5" width=${side} height=${side}
           viewBox=${`${at[0] - r} ${at[1] - r} ${2 * r} ${2 * r}`} data-testid="loupe" pointer-events="none">
+          <rect x=${at[0] - r} y=${at[1] - r} width=${2 * r} height=${2 * r} fill="#1a1a1a" />
           <image href=${imageUrl} x="-0.5" y="-0.5" width=${width} height=${height} preserveAspectRatio="none"
             style=${{ imageRendering: "pixelated" }} />
           <${Drawing} lines=${lines} model=${null} unit=${unit / LOUPE_ZOOM} handles=${false}
             frameW=${width} frameH=${height} />
-          <circle cx=${at[0]} cy=${at[1]} r=${3 * unit / LOUPE_ZOOM} fill="none" stroke="#fff" stroke-width=${unit / LOUPE_ZOOM} />
-          <rect x=${at[0] - r} y=${at[1] - r} width=${2 * r} height=${2 * r} fill="none" stroke="#000" stroke-width=${(6 * unit) / LOUPE_ZOOM} />
+          ${[-1, 1].map(
+            (sgn) => html`<g key=${sgn} stroke-width=${(1.5 * unit) / LOUPE_ZOOM}>
+              <line x1=${at[0] + (sgn * 4 * unit) / LOUPE_ZOOM} x2=${at[0] + (sgn * 16 * unit) / LOUPE_ZOOM} y1=${at[1]} y2=${at[1]} stroke="#fff" />
+              <line y1=${at[1] + (sgn * 4 * unit) / LOUPE_ZOOM} y2=${at[1] + (sgn * 16 * unit) / LOUPE_ZOOM} x1=${at[0]} x2=${at[0]} stroke="#fff" />
+            </g>`,
+          )}
+          <rect x=${at[0] - r} y=${at[1] - r} width=${2 * r} height=${2 * r} fill="none" stroke="#fff" stroke-width=${(8 * unit) / LOUPE_ZOOM} />
+          <rect x=${at[0] - r} y=${at[1] - r} width=${2 * r} height=${2 * r} fill="none" stroke="#000" stroke-width=${(4 * unit) / LOUPE_ZOOM} />
         </svg>`}
     </svg>
     ${note && html`<div class="frame-note">${note}</div>`}

@@ -8,7 +8,11 @@ CPU low) and a third robot that is registered but never connects (its link is do
 
 ``page`` (function): a fresh browser context at 1280x800 on the session's one Chromium that
 aborts every request to another origin, and fails the test if any was made, or if the page
-logged a console error or threw. See tests/frontend/README.md.
+logged a console error or threw (``phone_page`` at 390x844, ``touch_phone_page`` also with a
+touchscreen). See tests/frontend/README.md.
+
+``clip_robot`` (session): a robot registered through the API that uploads clips with its key
+(``ClipRobot.upload_clip``), as a robot does (docs/flywheel.md).
 """
 
 from __future__ import annotations

@@ -213,11 +213,17 @@ def _handle(page, key: str, end: int) -> tuple[float, float]:  # type: ignore[no
     return float(h.get_attribute("data-x")), float(h.get_attribute("data-y"))
 
 
-def _drag(page, key: str, end: int, to: tuple[float, float], steps: int = 20) -> None:  # type: ignore[no-untyped-def]
-    """Drag the handle with the mouse from its centre to frame pixel ``to``."""
+def _drag(
+    page, key: str, end: int, to: tuple[float, float], steps: int = 20, shot: str = ""
+) -> None:  # type: ignore[no-untyped-def]
+    """Drag the handle with the mouse from its centre to frame pixel ``to`` (``shot``: a
+    screenshot of that name on the way, the loupe showing)."""
     page.mouse.move(*_screen(page, *_handle(page, key, end)))
     page.mouse.down()
     page.mouse.move(*_screen(page, *to), steps=steps)
+    if shot:
+        expect(page.get_by_test_id("loupe")).to_have_count(1)
+        page.shot(shot)
     page.mouse.up()
 
 
@@ -296,8 +302,15 @@ def test_dragging_the_true_lines_stores_the_simulators_truth(page, live_fleet, s
     expect(page.get_by_test_id("readout")).to_have_attribute("data-state", "current")
     moves, started = 0, time.monotonic()
     for key, end in HANDLES:
-        _drag(page, key, end, tuple(want[key][end]))
+        _drag(
+            page,
+            key,
+            end,
+            tuple(want[key][end]),
+            shot="labelling-loupe" if key == "horizon" else "",
+        )
         moves += 20
+    expect(page.get_by_test_id("loupe")).to_have_count(0)
     dragged_s = time.monotonic() - started
     for key, _ in HANDLES[::2]:
         np.testing.assert_allclose(_line(page, key), want[key], atol=1e-3)
