@@ -22,6 +22,9 @@ export const SAFETY_STYLE = {
   estop: { fill: "#000", text: "#fff" },
 };
 
+const RATIO_RANGE = [0, 1];
+const SPEED_RANGE_MPS = [0, 1.2];
+const NO_DOTS = [];
 const num = (v) => typeof v === "number" && Number.isFinite(v);
 
 /** "M x y L x y …" through the finite points; a gap where a value is missing. */
@@ -179,8 +182,8 @@ export function ClipCharts({ frames, t0, index, labels, onSeek }) {
   return html`<div class="clip-charts" ref=${ref} data-testid="clip-charts">
     <${Chart} title="Heading (°):" testid="chart-heading" series=${s.heading} dots=${s.headingDots} minSpan=${5} unit="°" ...${common} />
     <${Chart} title="Lane position d (0 left row, 1 right row):" testid="chart-ratio" series=${s.ratio} dots=${s.ratioDots}
-      yRange=${[0, 1]} minSpan=${0.5} unit="" ...${common} />
-    <${Chart} title="Speed (m/s):" testid="chart-speed" series=${s.speed} dots=${[]} yRange=${[0, 1.2]} minSpan=${1} unit="" ...${common} />
+      yRange=${RATIO_RANGE} minSpan=${0.5} unit="" ...${common} />
+    <${Chart} title="Speed (m/s):" testid="chart-speed" series=${s.speed} dots=${NO_DOTS} yRange=${SPEED_RANGE_MPS} minSpan=${1} unit="" ...${common} />
     <div class="clip-chart" data-testid="chart-safety">
       <h3>Safety state</h3>
       <svg viewBox=${`0 0 ${width} 58`} width=${width} height="58" role="img" aria-label="safety state"

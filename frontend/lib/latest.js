@@ -1,12 +1,14 @@
 // @ts-check
 // Throttled "latest wins" calls: while a person drags a line, each move asks the server
 // again, but at most one request is in flight and a new one starts no sooner than
-// `intervalMs` after the last began; moves in between are folded into the newest, and an
-// answer to anything but the newest request sent is dropped (it describes lines that are
-// no longer on screen).
+// `intervalMs` after the last began; moves in between are folded into the newest. An
+// answer is handed on only if no request was sent after its own (an older one would
+// replace fresher values on screen): during a drag the answers keep coming, each a little
+// behind the finger, and the last is that of the lines where the finger let go.
 //
-//   const preview = latestOnly((lines, signal) => post(…), 100);
-//   preview.push(lines, (result) => show(result), (err) => showRefusal(err));
+//   const preview = latestOnly((body) => post("/labels/preview", body), 100);
+//   preview.push(body, (result) => show(result), (err) => showRefusal(err));
+//   preview.cancel();  // the frame changed: nothing pending is sent, no answer on the way shown
 
 /**
  * @template T, R
@@ -40,7 +42,7 @@ export function latestOnly(call, intervalMs) {
     lastStartMs = performance.now();
     started++;
     const mine = ++generation;
-    const newest = () => !stopped && mine === generation && pending === null;
+    const newest = () => !stopped && mine === generation;
     call(job.value)
       .then(
         (r) => newest() && job.ok(r),

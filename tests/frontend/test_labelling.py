@@ -217,11 +217,14 @@ def _drag(
     page, key: str, end: int, to: tuple[float, float], steps: int = 20, shot: str = ""
 ) -> None:  # type: ignore[no-untyped-def]
     """Drag the handle with the mouse from its centre to frame pixel ``to`` (``shot``: a
-    screenshot of that name on the way, the loupe showing)."""
+    screenshot of that name on the way, the loupe showing, and φ and d seen changing before
+    the button is let go)."""
+    before = page.get_by_test_id("readout").inner_text()
     page.mouse.move(*_screen(page, *_handle(page, key, end)))
     page.mouse.down()
     page.mouse.move(*_screen(page, *to), steps=steps)
     if shot:
+        expect(page.get_by_test_id("readout")).not_to_have_text(before)  # live, mid-drag
         expect(page.get_by_test_id("loupe")).to_have_count(1)
         page.shot(shot)
     page.mouse.up()
@@ -307,7 +310,7 @@ def test_dragging_the_true_lines_stores_the_simulators_truth(page, live_fleet, s
             key,
             end,
             tuple(want[key][end]),
-            shot="labelling-loupe" if key == "horizon" else "",
+            shot="labelling-loupe" if (key, end) == ("left_row", 1) else "",
         )
         moves += 20
     expect(page.get_by_test_id("loupe")).to_have_count(0)
