@@ -321,10 +321,17 @@ def test_dragging_the_true_lines_stores_the_simulators_truth(page, live_fleet, s
     expect(readout).to_have_attribute("data-state", "current")
     shown_heading = float(page.get_by_test_id("readout-heading").inner_text().rstrip("°"))
     assert shown_heading == pytest.approx(truth.heading_deg, abs=0.01 + HEADING_TOL_DEG)
-    # the throttle: far fewer previews than pointer moves, at most ~10 a second
+    # the throttle: fewer previews than pointer moves, one every 100 ms at most (the page's
+    # own clock when each request started, which has a few ms of jitter), ~10 a second
     during = [t for t in previews if started <= t <= started + dragged_s]
-    assert len(during) < moves / 3, (len(during), moves)
+    assert len(during) < moves, (len(during), moves)
     assert len(during) <= dragged_s * 10 + 2, (len(during), dragged_s)
+    starts_ms = page.evaluate(
+        """() => performance.getEntriesByType("resource")
+          .filter((e) => e.name.includes("/api/v1/labels/preview")).map((e) => e.startTime)"""
+    )
+    gaps_ms = np.diff(sorted(starts_ms))
+    assert len(starts_ms) >= len(during) and gaps_ms.min() >= 90.0, gaps_ms
     page.shot("labelling-dragged")
 
     page.get_by_test_id("save").click()
