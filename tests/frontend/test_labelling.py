@@ -467,11 +467,22 @@ def test_the_clip_plays_in_order_with_its_telemetry(page, sim_clip) -> None:  # 
     assert float(cursor.get_attribute("x1")) > x_start + 100  # the charts' cursor followed
     expect(page.get_by_test_id("frame-facts")).to_contain_text("stop")  # after the trigger
     page.shot("labelling-played", full_page=True)
-    # space pauses and plays on a laptop; ← steps back
+    # on a laptop: ← steps back, Shift+← ten frames, space plays and pauses
     page.keyboard.press("ArrowLeft")
     expect(page.get_by_test_id("frame-pos")).to_contain_text(f"Frame {FRAMES - 1} of")
     page.keyboard.press("Home")  # not a shortcut: nothing happens
     expect(page.get_by_test_id("frame-pos")).to_contain_text(f"Frame {FRAMES - 1} of")
+    page.keyboard.press("Shift+ArrowLeft")
+    page.keyboard.press("Shift+ArrowLeft")
+    expect(page.get_by_test_id("frame-pos")).to_contain_text(f"Frame 1 of {FRAMES}")
+    page.get_by_test_id("speed").click()  # ¼×: the clip plays for 4 s
+    expect(page.get_by_test_id("speed")).to_have_text("¼×")
+    page.keyboard.press(" ")
+    expect(page.get_by_test_id("play")).to_have_text("❚❚ Pause")
+    page.keyboard.press(" ")
+    expect(page.get_by_test_id("play")).to_have_text("▶ Play")
+    expect(page.get_by_test_id("speed")).to_have_text("¼×")  # space was not also its click
+    expect(page.get_by_test_id("frame-pos")).not_to_contain_text(f"Frame {FRAMES} of")
 
 
 def test_the_clip_is_reached_from_its_intervention_and_the_list(page, sim_clip) -> None:  # type: ignore[no-untyped-def]
