@@ -8,7 +8,7 @@ DEMO   := out/demo
 MODEL  := models/cropfollow-perception-sim-0.2.cfpkg
 MODEL_KEY := models/cropfollow-dev.pub
 
-.PHONY: test demo up bench lint format clean vendor
+.PHONY: test demo up bench lint format clean vendor flywheel-demo
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -81,6 +81,9 @@ demo: $(STAMP) $(CHROMIUM)  ## the main job, end to end on embedded defaults
 	# the tablet app against the served fleet demo, in headless Chromium: look at them
 	$(BIN)/cropfollow sim fleet-demo --serve --port 0 --out $(DEMO)/fleet-serve --screenshots $(DEMO)/ui
 	@echo "demo outputs are in $(DEMO)/ (the app's screens in $(DEMO)/ui/)"
+
+flywheel-demo: $(STAMP)  ## the data flywheel: clips → labels → dataset → fine-tune → canary → metrics
+	$(BIN)/cropfollow sim flywheel-demo --out out/flywheel
 
 bench: $(STAMP) $(CHROMIUM)  ## benchmarks and slow tests
 	$(BIN)/cropfollow bench render

@@ -80,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     for package in PACKAGES:
         package.register(sub, groups)
     _register_fleet_demo(groups["sim"])
+    _register_flywheel_demo(groups["sim"])
     return parser
 
 
@@ -142,6 +143,48 @@ def _register_fleet_demo(sim_sub: Subparsers) -> None:
         help="the public key that signed --rollout's package (the server and robots trust it)",
     )
     p.set_defaults(handler=_cmd_sim_fleet_demo)
+
+
+def _register_flywheel_demo(sim_sub: Subparsers) -> None:
+    p = sim_sub.add_parser(
+        "flywheel-demo",
+        help="the data flywheel: clips → labels → dataset → fine-tune → canary → metrics",
+        description=(
+            "A fleet server and ROBOTS simulated robots on the shipped model drive hard rows and "
+            "keep clips; the clips' frames are labelled through the labelling API from the "
+            "simulator's ground truth (standing in for a person); the labelled frames are "
+            "exported, the shipped network recovered and fine-tuned on them on CPU, evaluated "
+            "against the shipped model on held-out field runs, signed and rolled out to a "
+            "canary; every robot drives on, and the server's metres per intervention by model "
+            "version are printed (OUT/flywheel.json)."
+        ),
+    )
+    # defaults: cropfollow_tools.flywheel_demo.FlywheelOptions (not imported here: --help
+    # must not wait for the simulator)
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("--robots", type=int, help="default 2")
+    p.add_argument("--rows-before", type=int, help="rows per robot before the rollout (default 3)")
+    p.add_argument("--rows-after", type=int, help="rows per robot after it (default 2)")
+    p.add_argument("--row-length", type=float, help="metres per row (default 40)")
+    p.add_argument("--epochs", type=int, help="fine-tuning epochs (default 2)")
+    p.set_defaults(handler=_cmd_sim_flywheel_demo)
+
+
+def _cmd_sim_flywheel_demo(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from cropfollow_tools.flywheel_demo import FlywheelOptions, flywheel_demo
+
+    given = {
+        "robots": args.robots,
+        "rows_before": args.rows_before,
+        "rows_after": args.rows_after,
+        "row_length_m": args.row_length,
+        "epochs": args.epochs,
+    }
+    options = replace(FlywheelOptions(), **{k: v for k, v in given.items() if v is not None})
+    flywheel_demo(args.out, options, log=lambda m: print(m, flush=True))
+    return 0
 
 
 def _cmd_sim_fleet_demo(args: argparse.Namespace) -> int:
