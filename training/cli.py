@@ -177,6 +177,25 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--reason", metavar="R", help="only clips a person gave this reason")
     p.set_defaults(handler=_cmd_dataset_export)
 
+    p = groups["dataset"].add_parser(
+        "import",
+        help="a farm's own annotated frames, from any camera, as a dataset folder",
+        description=(
+            "Label DIR/annotations.jsonl (one annotation a line, its 'image' the image's path "
+            "inside DIR) through the ground-truthing geometry with --camera's calibration, and "
+            "write OUT/labels.csv and OUT/images/ for `cropfollow train` and `merge-datasets`. "
+            "A frame's run is its image's folder inside DIR (or --run). Refused annotations "
+            "are reported with their line and skipped."
+        ),
+    )
+    p.add_argument("folder", type=Path, metavar="DIR")
+    p.add_argument("--camera", type=Path, required=True, metavar="camera.json")
+    p.add_argument("--out", type=Path, required=True, metavar="OUT")
+    p.add_argument("--run", help="one run name for every frame (default: each image's folder)")
+    p.add_argument("--crop", default="", help="e.g. corn or soybean")
+    p.add_argument("--growth-stage", default="", help="e.g. early or late")
+    p.set_defaults(handler=_cmd_dataset_import)
+
     model_sub = groups["model"]
     p = model_sub.add_parser(
         "export",
@@ -248,6 +267,30 @@ def register(sub: Subparsers, groups: Groups) -> None:
     )
     p.add_argument("--out", type=Path, required=True, metavar="MODEL.cfpkg")
     p.set_defaults(handler=_cmd_model_pack)
+
+
+def _cmd_dataset_import(args: argparse.Namespace) -> int:
+    from cropfollow.cli import load_camera
+    from training.dataset_import import DatasetImportError, import_dataset
+
+    try:
+        r = import_dataset(
+            args.folder,
+            args.out,
+            load_camera(args.camera),
+            sys.stderr,
+            run=args.run,
+            crop=args.crop,
+            growth_stage=args.growth_stage,
+        )
+    except DatasetImportError as exc:
+        print(f"cropfollow dataset import: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {args.out / 'labels.csv'}: {r.imported} frames of {r.runs} run(s); "
+        f"{r.refused} refused (see above)"
+    )
+    return 1 if r.refused else 0
 
 
 def _cmd_dataset_export(args: argparse.Namespace) -> int:
