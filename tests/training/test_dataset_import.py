@@ -76,7 +76,7 @@ def test_annotated_frames_of_another_camera_import_as_their_poses(tmp_path: Path
 
 def test_refusals_keep_what_is_there(tmp_path: Path) -> None:
     src, _ = _folder(tmp_path)
-    with pytest.raises(DatasetImportError, match="no annotations.jsonl"):
+    with pytest.raises(DatasetImportError, match=r"no annotations\.jsonl"):
         import_dataset(tmp_path / "empty", tmp_path / "x", CAMERA, io.StringIO())
     import_dataset(src, tmp_path / "ds", CAMERA, io.StringIO())
     before = (tmp_path / "ds" / "labels.csv").read_bytes()
