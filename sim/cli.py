@@ -70,6 +70,15 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument(
         "--format", choices=("jpg", "png"), default="jpg", help="image format (default jpg)"
     )
+    p.add_argument(
+        "--randomise-camera",
+        action="store_true",
+        help=(
+            "draw each run's camera mount (pitch -5..15 deg down, roll +-5 deg, height "
+            "0.2-0.6 m) and horizontal field of view (80-115 deg) from the seed, and add "
+            "camera_* columns to labels.csv (default: the scenario's mount, default camera)"
+        ),
+    )
     p.set_defaults(handler=_cmd_sim_dataset)
 
     p = sim_sub.add_parser(
@@ -234,6 +243,7 @@ def _cmd_sim_dataset(args: argparse.Namespace) -> int:
             workers=args.workers,
             frames_per_run=args.frames_per_run,
             image_format=args.format,
+            randomise_camera=args.randomise_camera,
             progress=bar.update,
         )
     elapsed = time.perf_counter() - start

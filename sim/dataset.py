@@ -7,6 +7,11 @@ with plants is not an intervention here: a teleoperated robot brushing leaves is
 Every kept frame gets its label from the simulator's pose and an annotation drawn by
 ``cropfollow.rows.annotation_from_pose``. Runs are independent and seeded, so the output is
 the same for the same seed whatever the number of worker processes.
+
+With ``randomise_camera`` each run also draws its own camera mount (height, pitch, roll) and
+field of view (issue 16, part 1: a network trained on one mount learns that mount), renders
+and annotates its frames with that camera, and records it in labels.csv's ``camera_*``
+columns. Without it the output is exactly what it always was.
 """
 
 from __future__ import annotations
@@ -17,12 +22,13 @@ import math
 import os
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
+from cropfollow.camera import Camera
 from sim.scenario import Scenario
 from sim.world import SimWorld
 
@@ -39,6 +45,30 @@ LABEL_COLUMNS = (
     "roll_deg",
     "pitch_deg",
 )
+# Extra columns written only with randomise_camera: each frame's camera and mount, so that
+# evaluation can break results down by mount and relabel the annotations with their camera.
+CAMERA_COLUMNS = (
+    "camera_height_m",
+    "camera_pitch_deg",
+    "camera_roll_deg",
+    "camera_hfov_deg",
+    "camera_fx_px",
+    "camera_fy_px",
+    "camera_cx_px",
+    "camera_cy_px",
+)
+# Per-run camera mount ranges, uniform (issue 16, part 1: "pitch −5…15°, roll ±5°, height
+# 0.2–0.6 m"): the mounts of small under-canopy robots, from level to well down, and a
+# camera fitted slightly crooked. Pitch is down positive and roll positive when the camera's
+# right side goes down (cropfollow/camera.py). Terrain roll and pitch still add to the mount.
+MOUNT_PITCH_DEG = (-5.0, 15.0)  # issue 16
+MOUNT_ROLL_DEG = (-5.0, 5.0)  # issue 16
+MOUNT_HEIGHT_M = (0.2, 0.6)  # issue 16
+# Horizontal field of view 2·atan(width / 2fx), uniform. The issue asks for the field of view
+# to vary but gives no range; this one brackets the default camera's ≈101° (the OV2710's
+# calibration at 320x240), from narrower lenses up to the widest for which a pinhole without
+# distortion (not modelled) is still a fair stand-in.
+MOUNT_HFOV_DEG = (80.0, 115.0)
 FRAME_SPACING_M = 0.25  # travel between kept frames
 MAX_HEADING_DEG = 30.0  # zig-zag runs as the paper collected its data ("Data Collection and Ground Truthing"); ±30° covers its headings
 MAX_LATERAL_M = 0.24  # body-centre weave; with the camera ahead of it d spans ~0.1–0.9
@@ -86,12 +116,41 @@ class ZigZagDriver:
 
 
 @dataclass(frozen=True)
+class CameraMount:
+    """One run's camera: mount height, pitch (down positive), roll, horizontal field of view."""
+
+    height_m: float
+    pitch_deg: float
+    roll_deg: float
+    hfov_deg: float
+
+    def camera(self) -> Camera:
+        """The default camera with this field of view: fx and fy scaled alike (the default's
+        pixel aspect kept), principal point and the 320x240 size unchanged."""
+        base = Camera.default()
+        fx = 0.5 * base.width / math.tan(0.5 * math.radians(self.hfov_deg))
+        scale = fx / base.fx
+        return replace(base, fx=fx, fy=base.fy * scale)
+
+
+def draw_camera_mount(rng: np.random.Generator) -> CameraMount:
+    """A camera mount drawn uniformly from the MOUNT_* ranges."""
+    return CameraMount(
+        height_m=float(rng.uniform(*MOUNT_HEIGHT_M)),
+        pitch_deg=float(rng.uniform(*MOUNT_PITCH_DEG)),
+        roll_deg=float(rng.uniform(*MOUNT_ROLL_DEG)),
+        hfov_deg=float(rng.uniform(*MOUNT_HFOV_DEG)),
+    )
+
+
+@dataclass(frozen=True)
 class RunSpec:
     run: int
     scenario: Scenario
     frames: int
     out_dir: str
     image_format: str
+    mount: CameraMount | None = None  # None: the scenario's mount and the default camera
 
 
 def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
@@ -101,7 +160,27 @@ def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
     cv2.setNumThreads(1)
     sc = spec.scenario
     rng = np.random.default_rng([sc.seed, 99])
-    world = SimWorld(sc, physics_hz=DATA_PHYSICS_HZ, interventions=False, render_frames=False)
+    mount = spec.mount
+    camera = None
+    camera_cols: dict[str, str] = {}
+    if mount is not None:
+        sc = replace(
+            sc, camera=replace(sc.camera, height_m=mount.height_m, pitch_deg=mount.pitch_deg)
+        )
+        camera = mount.camera()
+        camera_cols = {
+            "camera_height_m": f"{mount.height_m:.4f}",
+            "camera_pitch_deg": f"{mount.pitch_deg:.4f}",
+            "camera_roll_deg": f"{mount.roll_deg:.4f}",
+            "camera_hfov_deg": f"{mount.hfov_deg:.4f}",
+            "camera_fx_px": f"{camera.fx:.6f}",
+            "camera_fy_px": f"{camera.fy:.6f}",
+            "camera_cx_px": f"{camera.cx:.6f}",
+            "camera_cy_px": f"{camera.cy:.6f}",
+        }
+    world = SimWorld(
+        sc, camera, physics_hz=DATA_PHYSICS_HZ, interventions=False, render_frames=False
+    )
     driver = ZigZagDriver(rng, speed_mps=sc.robot.speed_mps * float(rng.uniform(0.7, 1.3)))
     rows: list[tuple[dict[str, str], dict]] = []
     next_keep = float(rng.uniform(0.5, 1.5))
@@ -119,6 +198,9 @@ def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
             continue
         next_keep += FRAME_SPACING_M
         pose = world.camera_pose()
+        if mount is not None:
+            # the mount's roll about the optical axis, on top of the terrain's
+            pose = replace(pose, roll_rad=pose.roll_rad + math.radians(mount.roll_deg))
         truth = world.truth(pose)
         if truth.annotation is None:
             continue  # the camera is outside the lane or a row is out of view
@@ -142,6 +224,7 @@ def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
                     "lane_width_m": f"{truth.d_left_m + truth.d_right_m:.4f}",
                     "roll_deg": f"{truth.roll_deg:.4f}",
                     "pitch_deg": f"{truth.pitch_deg:.4f}",
+                    **camera_cols,
                 },
                 ann,
             )
@@ -156,17 +239,23 @@ def plan_runs(
     frames_per_run: int,
     out_dir: Path,
     image_format: str,
+    *,
+    randomise_camera: bool = False,
 ) -> list[RunSpec]:
-    """Runs cycle through the scenarios; each gets its own field seed."""
+    """Runs cycle through the scenarios; each gets its own field seed, and with
+    ``randomise_camera`` its own camera mount drawn from that seed."""
     runs = []
     made = 0
     i = 0
     while made < count:
         frames = min(frames_per_run, count - made)
         base = scenarios[i % len(scenarios)]
-        runs.append(
-            RunSpec(i, base.with_seed(seed * 100_003 + i), frames, str(out_dir), image_format)
+        run_seed = seed * 100_003 + i
+        # its own stream, so that the driver's and the field's draws stay as without it
+        mount = (
+            draw_camera_mount(np.random.default_rng([run_seed, 16])) if randomise_camera else None
         )
+        runs.append(RunSpec(i, base.with_seed(run_seed), frames, str(out_dir), image_format, mount))
         made += frames
         i += 1
     return runs
@@ -181,11 +270,14 @@ def write_dataset(
     workers: int | None = None,
     frames_per_run: int = 200,
     image_format: str = "jpg",
+    randomise_camera: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> int:
     """Write ``count`` labelled frames to ``out_dir``; return how many were written.
 
-    Refuses a folder that already holds a dataset, so nothing stored is overwritten.
+    ``randomise_camera`` draws each run's camera mount and field of view (``CameraMount``)
+    and adds the ``CAMERA_COLUMNS`` to labels.csv. Refuses a folder that already holds a
+    dataset, so nothing stored is overwritten.
     """
     if count <= 0:
         raise DatasetError(f"--count must be positive, got {count}")
@@ -196,7 +288,15 @@ def write_dataset(
             f"{out_dir} already holds a dataset; choose a new folder (nothing was changed)"
         )
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
-    runs = plan_runs(scenarios, count, seed, frames_per_run, out_dir, image_format)
+    runs = plan_runs(
+        scenarios,
+        count,
+        seed,
+        frames_per_run,
+        out_dir,
+        image_format,
+        randomise_camera=randomise_camera,
+    )
     workers = max(1, min(workers or os.cpu_count() or 1, len(runs)))
     results: dict[int, list[tuple[dict[str, str], dict]]] = {}
     if workers == 1:
@@ -218,7 +318,8 @@ def write_dataset(
         labels_tmp.open("w", newline="", encoding="utf-8") as lf,
         ann_tmp.open("w", encoding="utf-8") as af,
     ):
-        writer = csv.DictWriter(lf, fieldnames=LABEL_COLUMNS, lineterminator="\n")
+        columns = (*LABEL_COLUMNS, *CAMERA_COLUMNS) if randomise_camera else LABEL_COLUMNS
+        writer = csv.DictWriter(lf, fieldnames=columns, lineterminator="\n")
         writer.writeheader()
         for run in sorted(results):
             for row, ann in results[run]:
