@@ -65,13 +65,13 @@ demo: $(STAMP) $(CHROMIUM)  ## the main job, end to end on embedded defaults
 	$(BIN)/cropfollow model recover $(MODEL) --key $(MODEL_KEY) --data $(DEMO)/finetune-data \
 		--out $(DEMO)/sim-0.2-recovered.pt
 	$(BIN)/cropfollow train --data $(DEMO)/finetune-data --out $(DEMO)/finetune --model combined \
-		--sigma --input-size 160x120 --epochs 1 --lr 1e-5 --freeze-batch-norm --precision fp32 \
+		--sigma --input-size 160x120 --epochs 1 --lr 1e-5 --precision fp32 \
 		--init-checkpoint $(DEMO)/sim-0.2-recovered.pt
 	$(BIN)/cropfollow model export --checkpoint $(DEMO)/finetune/best.pt \
-		--data $(DEMO)/finetune-data --out $(DEMO)/finetune-export
+		--data $(DEMO)/finetune-data --out $(DEMO)/finetune-export --int8-optional
 	$(BIN)/cropfollow keys generate --out $(DEMO)/signer --name demo
 	$(BIN)/cropfollow model pack --export $(DEMO)/finetune-export --key $(DEMO)/signer/demo.key \
-		--version sim-0.2-ft1 --out $(DEMO)/sim-0.2-ft1.cfpkg
+		--version sim-0.2-ft1 --precision auto --out $(DEMO)/sim-0.2-ft1.cfpkg
 	$(BIN)/cropfollow evaluate --model $(DEMO)/sim-0.2-ft1.cfpkg --key $(DEMO)/signer/demo.pub \
 		--data $(DEMO)/dataset --split all --report $(DEMO)/perception-ft1
 	# the fleet: rows on the shipped model, then the second version rolled out through the

@@ -214,6 +214,11 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument(
         "--frames", type=int, default=300, help="validation frames for the checks (default 300)"
     )
+    p.add_argument(
+        "--int8-optional",
+        action="store_true",
+        help="an INT8 network off its accuracy target is reported, not an error (pack FP32)",
+    )
     p.set_defaults(handler=_cmd_model_export)
     p = model_sub.add_parser(
         "recover",
@@ -257,7 +262,12 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--key", type=Path, required=True, metavar="NAME.key")
     p.add_argument("--version", required=True, help="the package version, e.g. 2026.12.13-1")
     p.add_argument("--name", default="cropfollow-perception")
-    p.add_argument("--precision", choices=("int8", "fp32"), default="int8")
+    p.add_argument(
+        "--precision",
+        choices=("int8", "fp32", "auto"),
+        default="int8",
+        help="auto: INT8 where the export met its accuracy target, else FP32 (said so)",
+    )
     p.add_argument("--metrics", type=Path, help="evaluation metrics JSON to record in the manifest")
     p.add_argument(
         "--data",
@@ -402,13 +412,25 @@ def _cmd_study(args: argparse.Namespace) -> int:
 def _cmd_model_export(args: argparse.Namespace) -> int:
     from training.export import export
 
-    r = export(args.checkpoint, args.data, args.out, frames=args.frames)
+    r = export(
+        args.checkpoint,
+        args.data,
+        args.out,
+        frames=args.frames,
+        int8_required=not args.int8_optional,
+    )
     d = r.report["int8_vs_fp32_mean_l1"]
     print(
         f"exported {r.fp32} ({r.report['fp32_bytes'] / 1e6:.1f} MB) and {r.int8} ({r.report['int8_bytes'] / 1e6:.1f} MB); "
         f"torch vs onnxruntime max |Δ| {max(r.report['torch_vs_onnxruntime_max_abs'].values()):.1e}; "
         f"INT8 vs FP32 mean L1 {d['heading_deg']:.3f}° and {d['distance_ratio']:.4f}"
     )
+    if not r.report["int8_within_target"]:
+        print(
+            "INT8 misses its target against FP32 (≤ 0.1° and ≤ 0.005): pack the FP32 network "
+            "(`cropfollow model pack --precision fp32` or `auto`)",
+            file=sys.stderr,
+        )
     return 0
 
 
@@ -439,14 +461,26 @@ def _cmd_model_recover(args: argparse.Namespace) -> int:
 
 
 def _cmd_model_pack(args: argparse.Namespace) -> int:
+    import json
+
     from training.packaging import pack_export
 
+    precision = args.precision
+    if precision == "auto":
+        report = args.export / "export.json"
+        within = report.is_file() and json.loads(report.read_text()).get("int8_within_target")
+        precision = "int8" if within else "fp32"
+        print(
+            f"precision auto: {precision}"
+            + ("" if within else " (the INT8 export missed its accuracy target)"),
+            file=sys.stderr,
+        )
     data = pack_export(
         args.export,
         args.key,
         name=args.name,
         version=args.version,
-        precision=args.precision,
+        precision=precision,
         metrics_path=args.metrics,
         data=args.data,
     )

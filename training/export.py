@@ -156,8 +156,13 @@ class ExportResult:
     report: dict[str, Any]
 
 
-def export(checkpoint: Path, data: Path, out: Path, *, frames: int = 300) -> ExportResult:
-    """Export ``checkpoint`` to ``out``/model.fp32.onnx and model.int8.onnx, with checks."""
+def export(
+    checkpoint: Path, data: Path, out: Path, *, frames: int = 300, int8_required: bool = True
+) -> ExportResult:
+    """Export ``checkpoint`` to ``out``/model.fp32.onnx and model.int8.onnx, with checks.
+    An INT8 network off its FP32 one by more than the targets raises ExportError, unless
+    ``int8_required`` is False: then ``export.json`` says so (``int8_within_target``) and
+    `cropfollow model pack --precision auto` packs the FP32 one."""
     model, config, state = load_checkpoint(checkpoint)
     spec = InputSpec(config.model.input_width, config.model.input_height)
     out.mkdir(parents=True, exist_ok=True)
@@ -230,7 +235,7 @@ def export(checkpoint: Path, data: Path, out: Path, *, frames: int = 300) -> Exp
         "int8_bytes": int8.stat().st_size,
     }
     (out / "export.json").write_text(json.dumps(report, indent=2) + "\n")
-    if not int8_ok:
+    if not int8_ok and int8_required:
         raise ExportError(
             f"INT8 differs from FP32 by {diff['heading_deg']:.3f}° and {diff['distance_ratio']:.4f} mean L1 "
             f"(targets ≤ {INT8_HEADING_TOL_DEG}° and ≤ {INT8_RATIO_TOL}); FP32 export kept in {out}"

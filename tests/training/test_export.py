@@ -165,3 +165,41 @@ def test_model_pack_command_takes_the_vectors_frames_from_data(
     assert f"wrote {target}" in capsys.readouterr().out
     package = open_package(target.read_bytes(), [load_public_key(public)])
     assert package.manifest.test_vectors is not None
+
+
+def test_an_int8_miss_is_an_error_unless_optional_and_auto_packs_fp32(
+    tiny_run, tiny_data, signing, tmp_path, monkeypatch, capsys
+) -> None:
+    import argparse
+
+    import training.export as export_module
+    from training.cli import _cmd_model_pack
+
+    monkeypatch.setattr(export_module, "INT8_HEADING_TOL_DEG", 0.0)  # nothing meets it
+    with pytest.raises(export_module.ExportError, match="INT8 differs"):
+        export(tiny_run / "best.pt", tiny_data, tmp_path / "strict", frames=24)
+    r = export(tiny_run / "best.pt", tiny_data, tmp_path / "e", frames=24, int8_required=False)
+    assert r.report["int8_within_target"] is False
+    private, public = signing
+    args = argparse.Namespace(
+        export=tmp_path / "e",
+        key=private,
+        name="t",
+        version="0.2",
+        precision="auto",
+        metrics=None,
+        data=None,
+        out=tmp_path / "t.cfpkg",
+    )
+    assert _cmd_model_pack(args) == 0
+    assert "precision auto: fp32" in capsys.readouterr().err
+    package = open_package(args.out.read_bytes(), [load_public_key(public)])
+    assert package.manifest.precision == "fp32" and package.manifest.network == "model.fp32.onnx"
+    # an export within target packs INT8 under auto
+    monkeypatch.setattr(export_module, "INT8_HEADING_TOL_DEG", 0.1)
+    export(tiny_run / "best.pt", tiny_data, tmp_path / "ok", frames=24)
+    args.export, args.out = tmp_path / "ok", tmp_path / "ok.cfpkg"
+    assert _cmd_model_pack(args) == 0
+    assert (
+        open_package(args.out.read_bytes(), [load_public_key(public)]).manifest.precision == "int8"
+    )
