@@ -1,6 +1,7 @@
 """Offline evaluation: the paper's table (mean, median, 95th percentile of L1 error in heading
-and d) for the median-predictor baseline and the model, broken down by growth stage and crop,
-with σ calibration and plots, written as a markdown report.
+and d) for the median-predictor baseline and the model, broken down by growth stage, crop,
+scenario and (for randomised-camera datasets) camera mount, with σ calibration and plots,
+written as a markdown report.
 
 The model is a training checkpoint (torch) or a model package (onnxruntime, exactly the
 network the robot runs). The frames are the validation runs recorded with the model when
@@ -11,6 +12,7 @@ the median label of the folder's other frames (its training frames), as the pape
 
 from __future__ import annotations
 
+import csv
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +24,18 @@ import torch
 from cropfollow.modelpack import PACKAGE_SUFFIX, load_public_key, open_package
 from cropfollow.preprocess import InputSpec
 from training.data import FrameSet, LabelRow, load_frames, read_labels, to_input
+
+# Camera-mount bins of the breakdown, for datasets with camera_* columns
+# (`cropfollow sim dataset --randomise-camera` draws pitch -5..15° down and height 0.2-0.6 m,
+# sim/dataset.py MOUNT_*). Edges split that range into 5° and 0.1 m steps; the bins are open
+# at both ends so a mount outside the range still lands in one. The default mount (10° down,
+# 0.32 m) falls in the bins "10.." and "0.3..0.4".
+MOUNT_PITCH_BIN_EDGES_DEG: tuple[float, ...] = (0.0, 5.0, 10.0)
+MOUNT_HEIGHT_BIN_EDGES_M: tuple[float, ...] = (0.3, 0.4, 0.5)
+MOUNT_BIN_EDGES: dict[str, tuple[float, ...]] = {
+    "camera_pitch_deg": MOUNT_PITCH_BIN_EDGES_DEG,
+    "camera_height_m": MOUNT_HEIGHT_BIN_EDGES_M,
+}
 
 
 @dataclass(frozen=True)
@@ -49,6 +63,60 @@ def calibration(err: np.ndarray, sigma: np.ndarray) -> dict[str, float]:
     """Share of |error| within 1σ and 2σ (a calibrated Gaussian: 68.3% and 95.4%)."""
     z = np.abs(err) / np.maximum(sigma, 1e-12)
     return {"within_1sigma": float(np.mean(z <= 1.0)), "within_2sigma": float(np.mean(z <= 2.0))}
+
+
+def bin_label(value: float, edges: tuple[float, ...]) -> str:
+    """The bin of ``value`` between sorted ``edges``: "..e0", "e0..e1", ..., "eN.." (lower
+    edge inclusive, upper exclusive)."""
+    lower = [e for e in edges if e <= value]
+    upper = [e for e in edges if e > value]
+    lo = f"{lower[-1]:g}" if lower else ""
+    hi = f"{upper[0]:g}" if upper else ""
+    return f"{lo}..{hi}"
+
+
+def _bin_sort_key(label: str) -> float:
+    lo = label.split("..", 1)[0]
+    return float(lo) if lo else float("-inf")
+
+
+def read_extra_columns(data: Path, images: list[str]) -> dict[str, list[str]]:
+    """The scenario and camera mount columns of ``data/labels.csv`` for ``images`` in order;
+    a column the file lacks is left out, a frame without a value gets ""."""
+    wanted = ("scenario", *MOUNT_BIN_EDGES)
+    with (data / "labels.csv").open(newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        present = [c for c in wanted if c in (reader.fieldnames or [])]
+        by_image = {r["image"]: r for r in reader}
+    return {c: [(by_image[i].get(c) or "").strip() for i in images] for c in present}
+
+
+def breakdown_groups(rows: list[LabelRow], extra: dict[str, list[str]]) -> dict[str, np.ndarray]:
+    """Frame masks of the breakdown: growth stage, crop, scenario and camera-mount bins."""
+    groups: dict[str, np.ndarray] = {}
+    for attr in ("growth_stage", "crop"):
+        for value in sorted({getattr(r, attr) for r in rows if getattr(r, attr)}):
+            groups[f"{attr}={value}"] = np.array([getattr(r, attr) == value for r in rows])
+    scenarios = extra.get("scenario", [])
+    for value in sorted({v for v in scenarios if v}):
+        groups[f"scenario={value}"] = np.array([v == value for v in scenarios])
+    for column, edges in MOUNT_BIN_EDGES.items():
+        if column not in extra:
+            continue
+        labels = []
+        for n, v in enumerate(extra[column]):
+            if not v:
+                labels.append("")
+                continue
+            try:
+                labels.append(bin_label(float(v), edges))
+            except ValueError as exc:
+                raise ValueError(
+                    f"labels.csv: {column} of {rows[n].image} must be a number, got {v!r}"
+                ) from exc
+        for label in sorted({b for b in labels if b}, key=_bin_sort_key):
+            groups[f"{column}={label}"] = np.array([b == label for b in labels])
+    return groups
 
 
 class Predictor:
@@ -132,16 +200,24 @@ def evaluate(
         },
         "breakdown": {},
     }
-    groups: dict[str, dict[str, np.ndarray]] = {}
-    for attr in ("growth_stage", "crop"):
-        for value in sorted({getattr(r, attr) for r in eval_rows if getattr(r, attr)}):
-            mask = np.array([getattr(r, attr) == value for r in eval_rows])
-            groups[f"{attr}={value}"] = mask
-    for name, mask in groups.items():
+    extra = read_extra_columns(data, [r.image for r in eval_rows])
+    mount_columns = [c for c in MOUNT_BIN_EDGES if c in extra]
+    if mount_columns:
+        metrics["mount_bin_edges"] = {c: list(MOUNT_BIN_EDGES[c]) for c in mount_columns}
+    for name, mask in breakdown_groups(eval_rows, extra).items():
         tab = l1_table(pred["heading_deg"][mask], pred["distance_ratio"][mask], th[mask], td[mask])
+        # The same baseline predictor (the median label) on the subset's frames.
+        btab = l1_table(
+            np.full(int(mask.sum()), median_h),
+            np.full(int(mask.sum()), median_d),
+            th[mask],
+            td[mask],
+        )
         metrics["breakdown"][name] = {
             "frames": int(mask.sum()),
             **{k: v.__dict__ for k, v in tab.items()},
+            "median_baseline_l1": {k: v.__dict__ for k, v in btab.items()},
+            "baseline_over_model_mean_l1": {k: btab[k].mean / max(tab[k].mean, 1e-12) for k in tab},
         }
     if "heading_sigma_deg" in pred:
         metrics["sigma_calibration"] = {
@@ -209,16 +285,31 @@ def _markdown(m: dict[str, Any]) -> str:
     ]
     if m["breakdown"]:
         lines += [
-            "## By growth stage and crop",
+            "## By growth stage, crop, scenario and camera mount",
             "",
-            "| subset | frames | heading ° mean / median / p95 | d mean / median / p95 |",
-            "|---|---|---|---|",
+            "Model L1 error; baseline / model is the median baseline's mean L1 over the "
+            "model's on the same frames.",
+            "",
+            "| subset | frames | heading ° mean / median / p95 | d mean / median / p95 "
+            "| baseline / model heading | baseline / model d |",
+            "|---|---|---|---|---|---|",
         ]
         for name, b in m["breakdown"].items():
+            r = b["baseline_over_model_mean_l1"]
             lines.append(
-                f"| {name} | {b['frames']} | {_fmt(L1Stats(**b['heading_deg']), 2)} | {_fmt(L1Stats(**b['distance_ratio']), 4)} |"
+                f"| {name} | {b['frames']} | {_fmt(L1Stats(**b['heading_deg']), 2)} "
+                f"| {_fmt(L1Stats(**b['distance_ratio']), 4)} "
+                f"| {r['heading_deg']:.1f}x | {r['distance_ratio']:.1f}x |"
             )
         lines.append("")
+        if "mount_bin_edges" in m:
+            edges = "; ".join(
+                f"{c}: {', '.join(f'{e:g}' for e in es)}" for c, es in m["mount_bin_edges"].items()
+            )
+            lines += [
+                f"Camera-mount bins are lower..upper (lower inclusive), edges {edges}.",
+                "",
+            ]
     if "sigma_calibration" in m:
         c = m["sigma_calibration"]
         lines += [

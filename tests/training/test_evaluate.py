@@ -2,12 +2,24 @@
 
 from __future__ import annotations
 
+import csv
 import json
+import shutil
 
 import numpy as np
 import pytest
 
-from training.evaluate import L1Stats, calibration, evaluate, l1_table
+from training.data import LabelRow
+from training.evaluate import (
+    MOUNT_HEIGHT_BIN_EDGES_M,
+    MOUNT_PITCH_BIN_EDGES_DEG,
+    L1Stats,
+    bin_label,
+    breakdown_groups,
+    calibration,
+    evaluate,
+    l1_table,
+)
 
 
 def test_l1_table_on_known_errors() -> None:
@@ -62,3 +74,108 @@ def test_studies_write_their_tables(tiny_data, tmp_path) -> None:
     assert {(r["train"], r["test"]) for r in rows} == {
         (a, b) for a in ("early", "late", "early+late") for b in ("early", "late")
     }
+
+
+def test_heldout_suite_loads_and_no_training_suite_uses_it() -> None:
+    from sim.scenario import scenario_names, suite
+
+    heldout = suite("heldout")
+    names = {s.name for s in heldout}
+    assert names == {n for n in scenario_names() if n.startswith("heldout-")}
+    assert len(names) >= 3
+    assert not names & {s.name for s in suite("standard")}
+    # Each a different field: row spacing, stage, crop, row shape and light all vary.
+    combos = {
+        (s.crop.row_spacing_m, s.crop.kind, s.crop.growth_stage, s.rows.shape) for s in heldout
+    }
+    assert len(combos) == len(heldout)
+    assert len({s.crop.row_spacing_m for s in heldout}) == len(heldout)
+    assert len({s.lighting.sun_elevation_deg for s in heldout}) > 1
+    assert all(s.name.startswith("heldout-") for s in heldout)
+
+
+def test_bin_label_is_lower_inclusive_and_open_ended() -> None:
+    edges = MOUNT_PITCH_BIN_EDGES_DEG
+    assert edges == (0.0, 5.0, 10.0)
+    assert bin_label(-5.0, edges) == "..0"
+    assert bin_label(0.0, edges) == "0..5"
+    assert bin_label(9.99, edges) == "5..10"
+    assert bin_label(15.0, edges) == "10.."
+    assert bin_label(0.25, MOUNT_HEIGHT_BIN_EDGES_M) == "..0.3"
+    assert bin_label(0.45, MOUNT_HEIGHT_BIN_EDGES_M) == "0.4..0.5"
+
+
+def test_breakdown_groups_scenarios_and_mount_bins() -> None:
+    rows = [LabelRow(f"images/r{i}.jpg", 0.0, 0.5, str(i), "corn", "late") for i in range(4)]
+    extra = {
+        "scenario": ["a", "b", "a", ""],
+        "camera_pitch_deg": ["-2", "12.5", "3", ""],
+        "camera_height_m": ["0.55", "0.35", "0.35", "0.2"],
+    }
+    g = breakdown_groups(rows, extra)
+    assert g["scenario=a"].tolist() == [True, False, True, False]
+    assert g["scenario=b"].tolist() == [False, True, False, False]
+    assert g["camera_pitch_deg=..0"].tolist() == [True, False, False, False]
+    assert g["camera_pitch_deg=0..5"].tolist() == [False, False, True, False]
+    assert g["camera_pitch_deg=10.."].tolist() == [False, True, False, False]
+    assert g["camera_height_m=0.3..0.4"].tolist() == [False, True, True, False]
+    assert [k for k in g if k.startswith("camera_height_m")] == [
+        "camera_height_m=..0.3",
+        "camera_height_m=0.3..0.4",
+        "camera_height_m=0.5..",
+    ]
+    assert "growth_stage=late" in g and "crop=corn" in g
+    # Without the camera columns (a default dataset) there are no mount rows.
+    plain = breakdown_groups(rows, {"scenario": extra["scenario"]})
+    assert not any(k.startswith("camera_") for k in plain)
+    with pytest.raises(ValueError, match=r"camera_pitch_deg of images/r1.jpg must be a number"):
+        breakdown_groups(rows, {**extra, "camera_pitch_deg": ["1", "up", "", ""]})
+
+
+def _with_mounts(src, dst, mounts: dict[str, tuple[str, str]]) -> None:
+    """A copy of dataset ``src`` whose labels.csv has camera mount columns per run."""
+    shutil.copytree(src, dst)
+    with (src / "labels.csv").open(newline="") as f:
+        reader = csv.DictReader(f)
+        fields = [*(reader.fieldnames or []), "camera_pitch_deg", "camera_height_m"]
+        out = [
+            {**r, "camera_pitch_deg": mounts[r["run"]][0], "camera_height_m": mounts[r["run"]][1]}
+            for r in reader
+        ]
+    with (dst / "labels.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(out)
+
+
+def test_evaluate_breaks_down_by_scenario_and_mount(tiny_run, tiny_data, tmp_path) -> None:
+    plain = evaluate(tiny_run / "checkpoint.pt", tiny_data, tmp_path / "plain", split="all")
+    scen = {k: b["frames"] for k, b in plain["breakdown"].items() if k.startswith("scenario=")}
+    assert sum(scen.values()) == 72 and len(scen) == 2
+    assert "mount_bin_edges" not in plain
+    assert not any(k.startswith("camera_") for k in plain["breakdown"])
+    for b in plain["breakdown"].values():
+        r = b["baseline_over_model_mean_l1"]["heading_deg"]
+        base = b["median_baseline_l1"]["heading_deg"]["mean"]
+        assert r == pytest.approx(base / b["heading_deg"]["mean"])
+
+    runs = sorted({r["run"] for r in csv.DictReader((tiny_data / "labels.csv").open())})
+    levels = [("-3.0", "0.25"), ("12.0", "0.45")]
+    mounts = {run: levels[n % 2] for n, run in enumerate(runs)}
+    data = tmp_path / "mounts"
+    _with_mounts(tiny_data, data, mounts)
+    m = evaluate(tiny_run / "checkpoint.pt", data, tmp_path / "m", split="all")
+    assert m["mount_bin_edges"] == {
+        "camera_pitch_deg": [0.0, 5.0, 10.0],
+        "camera_height_m": [0.3, 0.4, 0.5],
+    }
+    pitch = {k: b["frames"] for k, b in m["breakdown"].items() if k.startswith("camera_pitch")}
+    height = {k: b["frames"] for k, b in m["breakdown"].items() if k.startswith("camera_height")}
+    assert set(pitch) == {"camera_pitch_deg=..0", "camera_pitch_deg=10.."}
+    assert set(height) == {"camera_height_m=..0.3", "camera_height_m=0.4..0.5"}
+    assert sum(pitch.values()) == sum(height.values()) == 72
+    # The same model on the same frames: the overall figures do not move.
+    assert m["model_l1"] == plain["model_l1"]
+    report = (tmp_path / "m" / "report.md").read_text()
+    assert "| camera_pitch_deg=10.. |" in report and "| scenario=" in report
+    assert "edges camera_pitch_deg: 0, 5, 10" in report
