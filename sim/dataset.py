@@ -9,7 +9,7 @@ Every kept frame gets its label from the simulator's pose and an annotation draw
 the same for the same seed whatever the number of worker processes.
 
 With ``randomise_camera`` each run also draws its own camera mount (height, pitch, roll) and
-field of view (issue 16, part 1: a network trained on one mount learns that mount), renders
+field of view (a network trained on one mount learns that mount), renders
 and annotates its frames with that camera, and records it in labels.csv's ``camera_*``
 columns. Without it the output is exactly what it always was.
 """
@@ -57,14 +57,15 @@ CAMERA_COLUMNS = (
     "camera_cx_px",
     "camera_cy_px",
 )
-# Per-run camera mount ranges, uniform (issue 16, part 1: "pitch −5…15°, roll ±5°, height
-# 0.2–0.6 m"): the mounts of small under-canopy robots, from level to well down, and a
-# camera fitted slightly crooked. Pitch is down positive and roll positive when the camera's
-# right side goes down (cropfollow/camera.py). Terrain roll and pitch still add to the mount.
-MOUNT_PITCH_DEG = (-5.0, 15.0)  # issue 16
-MOUNT_ROLL_DEG = (-5.0, 5.0)  # issue 16
-MOUNT_HEIGHT_M = (0.2, 0.6)  # issue 16
-# Horizontal field of view 2·atan(width / 2fx), uniform. The issue asks for the field of view
+# Per-run camera mount ranges, uniform: design choices bracketing the default mount
+# (sim/scenario.py CameraSpec: 0.32 m, 10° down): from slightly up through level to well
+# down, a camera fitted slightly crooked, and the heights of small under-canopy robots.
+# Pitch is down positive and roll positive when the camera's right side goes down
+# (cropfollow/camera.py). Terrain roll and pitch still add to the mount.
+MOUNT_PITCH_DEG = (-5.0, 15.0)  # [°] design choice, around the default 10°
+MOUNT_ROLL_DEG = (-5.0, 5.0)  # [°] design choice: a crooked fitting, not a tipped robot
+MOUNT_HEIGHT_M = (0.2, 0.6)  # [m] design choice, around the default 0.32 m
+# Horizontal field of view 2·atan(width / 2fx), uniform. A design choice like the mount:
 # to vary but gives no range; this one brackets the default camera's ≈101° (the OV2710's
 # calibration at 320x240), from narrower lenses up to the widest for which a pinhole without
 # distortion (not modelled) is still a fair stand-in.

@@ -22,16 +22,15 @@ from __future__ import annotations
 
 import base64
 import binascii
-import secrets
 import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import UTC, datetime
 
 from app.schemas.camera import CameraFrame
-from app.security import keyed_hash
+from app.services.image_tickets import ImageTicket, ImageTicketError, ImageTickets
 from app.services.links import Links
 from cropfollow.messages import (
     PREVIEW_LEASE_MAX_S,
@@ -66,7 +65,6 @@ TICKET_PREFIX = "cfc_"  # cf(c)amera: never taken for a token (cft_), robot key 
 # A frame ticket lasts four renewals: an <img> made with the ticket of the last renewal still
 # loads, and one lost renewal does not break the picture.
 TICKET_TTL_S = 4 * WATCH_S
-MAX_TICKETS = 10_000  # outstanding at once: bounds the memory signed-in users can fill
 
 
 class PreviewRefusedError(ValueError):
@@ -77,8 +75,7 @@ class PreviewRefusedError(ValueError):
         self.reason = reason
 
 
-class TicketRefusedError(ValueError):
-    """A frame ticket refused: unknown, expired, or for another robot; the message says which."""
+TicketRefusedError = ImageTicketError  # a frame ticket refused; the message says why
 
 
 @dataclass(frozen=True)
@@ -147,55 +144,33 @@ class LinkLease:
         return self.ends_s > 0 and now_s <= self.ends_s + LEASE_GRACE_S
 
 
-@dataclass(frozen=True)
-class FrameTicket:
-    user_id: int
-    token_hash: str  # the access token it was made with: it ends when that ends
-    robot_id: int
-    expires_s: float
+class FrameTickets(ImageTickets):
+    """Tickets for one robot's camera frames (``app.services.image_tickets``)."""
 
-
-@dataclass
-class FrameTickets:
-    ttl_s: float = TICKET_TTL_S
-    clock: Callable[[], float] = time.monotonic
-    _held: dict[str, FrameTicket] = field(default_factory=dict)  # by keyed hash
-    _lock: threading.Lock = field(default_factory=threading.Lock)
+    def __init__(
+        self, ttl_s: float = TICKET_TTL_S, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        super().__init__(
+            TICKET_PREFIX,
+            "frame ticket",
+            "POST /api/v1/robots/{id}/camera/watch for one",
+            "; each watch renewal answers a new one",
+            ttl_s,
+            clock,
+        )
 
     def issue(self, secret: str, user_id: int, token_hash: str, robot_id: int) -> str:
-        ticket = TICKET_PREFIX + secrets.token_urlsafe(32)
-        now = self.clock()
-        with self._lock:
-            for k in [k for k, t in self._held.items() if t.expires_s <= now]:
-                del self._held[k]
-            if len(self._held) >= MAX_TICKETS:
-                raise TicketRefusedError(
-                    f"{MAX_TICKETS} frame tickets are outstanding; try again in {self.ttl_s:.0f} s"
-                )
-            self._held[keyed_hash(secret, ticket)] = FrameTicket(
-                user_id, token_hash, robot_id, now + self.ttl_s
-            )
-        return ticket
+        return self.issue_for(secret, user_id, token_hash, str(robot_id))
 
-    def check(self, secret: str, ticket: str, robot_id: int) -> FrameTicket:
+    def check(self, secret: str, ticket: str, robot_id: int) -> ImageTicket:
         """The ticket's grant (it stays valid: an <img> loads many frames with it);
         TicketRefusedError when it does not open this robot's frames."""
-        with self._lock:
-            held = self._held.get(keyed_hash(secret, ticket))
-        if held is None:
-            raise TicketRefusedError(
-                "frame ticket not recognised; POST /api/v1/robots/{id}/camera/watch for one"
-            )
-        if held.expires_s <= self.clock():
-            raise TicketRefusedError(
-                f"frame ticket expired (they last {self.ttl_s:.0f} s; each watch renewal "
-                "answers a new one)"
-            )
-        if held.robot_id != robot_id:
-            raise TicketRefusedError(
-                f"this frame ticket is for robot {held.robot_id}'s camera, not robot {robot_id}'s"
-            )
-        return held
+        return self.check_for(
+            secret,
+            ticket,
+            str(robot_id),
+            lambda held: f"this frame ticket is for robot {held}'s camera, not robot {robot_id}'s",
+        )
 
 
 class Previews:

@@ -41,8 +41,8 @@ from robot_agent.clips.clipfile import (
 )
 from robot_agent.clips.ring import STAMP_EPS_S, ClipFrame, FrameRing
 
-BEFORE_S = 10.0  # [s] kept before a trigger (issue 15: "the 10 s before")
-AFTER_S = 5.0  # [s] kept after it (issue 15: "~5 s after"): the robot's reaction and stop
+BEFORE_S = 10.0  # [s] kept before a trigger: design choice, 6–8 m of approach at 0.6–0.8 m/s
+AFTER_S = 5.0  # [s] kept after it: design choice, the robot's reaction and stop
 MAX_CLIP_S = 30.0  # [s] a clip extended by merged triggers ends this long after its first
 # frame: bounds its memory and file (30 s at 15 FPS, 450 frames) and keeps uploads small
 MAX_RING_FRAMES = 1200  # [frames] BEFORE_S at 120 FPS: bounds memory whatever the camera
