@@ -138,6 +138,18 @@ def seed(
     return Seeded(field["id"], robots)
 
 
+REPORT_TIMEOUT_S = 60.0  # simulated robots connect and report within seconds
+
+
+def wait_for_robots(api: Api, ids: list[int]) -> None:
+    """Until every robot has reported its model (it is connected and serving)."""
+    deadline = time.monotonic() + REPORT_TIMEOUT_S
+    while not all(api.get(f"/robots/{i}")["model_version"] for i in ids):
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the simulated robots did not report in {REPORT_TIMEOUT_S:.0f} s")
+        time.sleep(0.2)
+
+
 def _fmt(g: dict[str, Any]) -> str:
     head = f"{g['distance_m']:7.1f} m, {g['interventions']:3d} interventions: "
     if g["m_per_intervention"] is None:
@@ -205,11 +217,7 @@ def fleet_demo(
             t.start()
             threads.append(t)
         ids = list(names)
-        deadline = time.monotonic() + 60
-        while not all(api.get(f"/robots/{i}")["model_version"] for i in ids):
-            if time.monotonic() > deadline:
-                raise RuntimeError("the simulated robots did not report in 60 s")
-            time.sleep(0.1)
+        wait_for_robots(api, ids)
         rows = _Rows(api, field["id"], ids, speed_mps, log)
         rows.drive_until(lambda i: rows.started[i] >= runs_per_robot)
         if rollout is not None:
@@ -437,12 +445,7 @@ class ServedFleet:
             )
             t.start()
             self._threads.append(t)
-        deadline = time.monotonic() + 60
-        ids = self.robot_ids
-        while not all(self.api.get(f"/robots/{i}")["model_version"] for i in ids):
-            if time.monotonic() > deadline:
-                raise RuntimeError("the simulated robots did not report in 60 s")
-            time.sleep(0.2)
+        wait_for_robots(self.api, self.robot_ids)
         self._own_run = {i: None for i in self.driving_ids}
 
     @property

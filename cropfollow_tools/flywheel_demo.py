@@ -38,6 +38,7 @@ from cropfollow_tools.fleet_demo import (
     _fmt,
     _Rows,
     seed,
+    wait_for_robots,
 )
 from cropfollow_tools.local_server import LocalServer
 from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL
@@ -355,11 +356,7 @@ def flywheel_demo(out: Path, o: FlywheelOptions, log=print) -> dict[str, Any]:  
             t.start()
             threads.append(t)
         ids = [seeded.robots[n][0] for n in names]
-        deadline = time.monotonic() + 60
-        while not all(admin.get(f"/robots/{i}")["model_version"] for i in ids):
-            if time.monotonic() > deadline:
-                raise RuntimeError("the simulated robots did not report in 60 s")
-            time.sleep(0.2)
+        wait_for_robots(admin, ids)
         log(f"1. {o.robots} robot(s) drive {o.rows_before} hard row(s) each on the shipped model")
         rows = _Rows(admin, seeded.field_id, ids, o.speed_mps, log)
         captured: dict[str, float] = {}  # run → when first seen (-1: captured)
