@@ -5,6 +5,13 @@ Frames (DESIGN.md, "Conventions"):
 - Image: x right, y down; integer coordinates are pixel centres, (0, 0) is the centre of the
   top-left pixel, so the image area spans [-0.5, width - 0.5] x [-0.5, height - 0.5].
 - Camera frame C: X right, Y down, Z forward (optical axis). x = fx X/Z + cx, y = fy Y/Z + cy.
+- Lens distortion (optional): OpenCV's radial-tangential model on the normalised coordinates
+  (x, y) = (X/Z, Y/Z), r² = x² + y²:
+  x_d = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2 x²),
+  y_d = y (1 + k1 r² + k2 r⁴ + k3 r⁶) + p1 (r² + 2 y²) + 2 p2 x y, then the pixel is
+  K (x_d, y_d, 1). ``project`` and every homography here stay pinhole ("undistorted"
+  pixels); ``distort_px`` and ``undistort_px`` move between those and the pixels a real lens
+  records.
 - Row frame W (the ground truth's world): origin on the ground below the camera centre,
   x along the crop rows (forward), y left, z up (REP 103).
 - Level frame L: at the camera centre, X right, Y down (along gravity), Z forward and
@@ -27,7 +34,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +44,8 @@ from numpy.typing import ArrayLike, NDArray
 FloatArray = NDArray[np.float64]
 
 # TerraSentia's front OV2710 camera (720p), calibrated at 832x468 (16:9). Only fx, cx and cy
-# were reported; square pixels (fy = fx) are assumed. Lens distortion is not modelled.
+# were reported; square pixels (fy = fx) are assumed. Its lens distortion was not reported,
+# so the default camera has none.
 OV2710_832X468_FX_PX = 342.69  # TerraSentia's OV2710 calibration at 832x468
 OV2710_832X468_CX_PX = 407.9  # TerraSentia's OV2710 calibration at 832x468
 OV2710_832X468_CY_PX = 221.8  # TerraSentia's OV2710 calibration at 832x468
@@ -45,6 +53,12 @@ MODEL_INPUT_WIDTH_PX = 320  # paper, "Perception Model": 320 x 240 RGB
 MODEL_INPUT_HEIGHT_PX = 240  # paper, "Perception Model"
 
 _CAMERA_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
+# OpenCV's distCoeffs order; optional in files, written only when one is nonzero.
+DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3")
+# Newton iterations of ``undistort_px``: it converges in a handful where the lens model is
+# invertible; the tolerance is in normalised coordinates (1e-12 ≈ 1e-10 px at fx ≈ 300).
+_UNDISTORT_MAX_ITERATIONS = 50
+_UNDISTORT_TOLERANCE = 1e-12
 
 
 class CameraError(ValueError):
@@ -76,7 +90,9 @@ _CAMERA_AXES_FROM_ROW = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0,
 
 @dataclass(frozen=True)
 class Camera:
-    """Pinhole intrinsics in pixels for images of ``width`` x ``height``."""
+    """Pinhole intrinsics in pixels for images of ``width`` x ``height``, and optionally
+    OpenCV's lens distortion coefficients (dimensionless, on normalised coordinates; see the
+    module docstring). All five zero (the default) is a pinhole camera."""
 
     fx: float
     fy: float
@@ -84,6 +100,11 @@ class Camera:
     cy: float
     width: int
     height: int
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+    k3: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("fx", "fy"):
@@ -102,6 +123,15 @@ class Camera:
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise CameraError(
                     f"camera {name} must be a positive whole number of pixels, got {value!r}"
+                )
+        for name in DISTORTION_KEYS:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise CameraError(f"camera {name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise CameraError(
+                    f"camera {name} must be a finite number (a distortion coefficient; "
+                    f"0 for none), got {value!r}"
                 )
 
     # -- construction and files -------------------------------------------------------------
@@ -135,17 +165,27 @@ class Camera:
             raise CameraError(
                 f"camera is missing {', '.join(missing)}; a camera file needs {', '.join(_CAMERA_KEYS)}"
             )
-        unknown = sorted(set(data) - set(_CAMERA_KEYS) - {"comment"})
+        unknown = sorted(set(data) - set(_CAMERA_KEYS) - set(DISTORTION_KEYS) - {"comment"})
         if unknown:
             raise CameraError(
                 f"camera has unknown key(s) {', '.join(unknown)}; allowed: "
-                f"{', '.join(_CAMERA_KEYS)} and an optional comment"
+                f"{', '.join(_CAMERA_KEYS)}, the optional distortion coefficients "
+                f"{', '.join(DISTORTION_KEYS)} and an optional comment"
             )
         values: dict[str, Any] = {}
         for key in ("fx", "fy", "cx", "cy"):
             value = data[key]
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise CameraError(f"camera {key} must be a number, got {value!r}")
+            values[key] = float(value)
+        for key in DISTORTION_KEYS:
+            if key not in data:
+                continue
+            value = data[key]
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise CameraError(
+                    f"camera {key} must be a number (a distortion coefficient), got {value!r}"
+                )
             values[key] = float(value)
         for key in ("width", "height"):
             value = data[key]
@@ -171,7 +211,13 @@ class Camera:
             raise CameraError(f"{path}: {exc}") from exc
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The camera as a JSON object; the distortion keys only when one is nonzero, so a
+        pinhole camera's file is what it was before distortion existed."""
+        data = asdict(self)
+        if not self.has_distortion:
+            for key in DISTORTION_KEYS:
+                del data[key]
+        return data
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
@@ -180,9 +226,11 @@ class Camera:
         """The same camera after resizing its images to ``width`` x ``height``.
 
         Pixel centres map as x' = (x + 0.5)·sx − 0.5 (OpenCV's resize convention).
+        The distortion coefficients act on normalised coordinates, so they carry over.
         """
         sx, sy = width / self.width, height / self.height
-        return Camera(
+        return replace(
+            self,
             fx=self.fx * sx,
             fy=self.fy * sy,
             cx=(self.cx + 0.5) * sx - 0.5,
@@ -192,13 +240,14 @@ class Camera:
         )
 
     def cropped(self, x0: int, y0: int, width: int, height: int) -> Camera:
-        """The same camera after cropping its images to the window at (x0, y0)."""
+        """The same camera after cropping its images to the window at (x0, y0); the
+        distortion coefficients carry over (they act on normalised coordinates)."""
         if x0 < 0 or y0 < 0 or x0 + width > self.width or y0 + height > self.height:
             raise CameraError(
                 f"crop window {width}x{height} at ({x0}, {y0}) does not fit in a "
                 f"{self.width}x{self.height} image"
             )
-        return Camera(self.fx, self.fy, self.cx - x0, self.cy - y0, width, height)
+        return replace(self, cx=self.cx - x0, cy=self.cy - y0, width=width, height=height)
 
     # -- matrices -------------------------------------------------------------------------
 
@@ -215,6 +264,83 @@ class Camera:
                 [0.0, 0.0, 1.0],
             ]
         )
+
+    # -- lens distortion --------------------------------------------------------------------
+
+    @property
+    def has_distortion(self) -> bool:
+        """Whether any distortion coefficient is nonzero."""
+        return any(getattr(self, k) != 0.0 for k in DISTORTION_KEYS)
+
+    @property
+    def distortion(self) -> FloatArray:
+        """(k1, k2, p1, p2, k3): OpenCV's ``distCoeffs`` order."""
+        return np.array([getattr(self, k) for k in DISTORTION_KEYS])
+
+    def _distort_normalised(self, x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
+        xd = x * radial + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
+        return xd, yd
+
+    def distort_px(self, points_px: ArrayLike) -> FloatArray:
+        """Pinhole (undistorted) pixels (N, 2) → the pixels the lens records them at (N, 2).
+
+        Equal to ``cv2.projectPoints`` of the rays through them with this K and distortion.
+        """
+        px = np.atleast_2d(np.asarray(points_px, dtype=float))
+        x = (px[:, 0] - self.cx) / self.fx
+        y = (px[:, 1] - self.cy) / self.fy
+        xd, yd = self._distort_normalised(x, y)
+        return np.stack([self.fx * xd + self.cx, self.fy * yd + self.cy], axis=1)
+
+    def undistort_px(self, points_px: ArrayLike) -> FloatArray:
+        """Recorded (distorted) pixels (N, 2) → pinhole pixels (N, 2): the inverse of
+        ``distort_px``, as ``cv2.undistortPoints(points, K, dist, P=K)`` gives it.
+
+        Solved by Newton's method from the distorted point, to 1e-12 in normalised
+        coordinates (OpenCV's default stops after 5 plain iterations, too early for a
+        strong wide-angle lens). Points where the lens model has no inverse nearby (beyond
+        the radius where it folds back) come back as NaN.
+        """
+        px = np.atleast_2d(np.asarray(points_px, dtype=float))
+        xd = (px[:, 0] - self.cx) / self.fx
+        yd = (px[:, 1] - self.cy) / self.fy
+        if not self.has_distortion:
+            return np.stack([self.fx * xd + self.cx, self.fy * yd + self.cy], axis=1)
+        x, y = xd.copy(), yd.copy()
+        k1, k2, k3, p1, p2 = self.k1, self.k2, self.k3, self.p1, self.p2
+        converged = np.zeros(len(px), dtype=bool)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            for _ in range(_UNDISTORT_MAX_ITERATIONS):
+                fx_, fy_ = self._distort_normalised(x, y)
+                ex, ey = fx_ - xd, fy_ - yd
+                r2 = x * x + y * y
+                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                d_radial = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))  # d radial / d r2
+                j11 = radial + x * d_radial * x + 2.0 * p1 * y + 6.0 * p2 * x
+                j12 = x * d_radial * y + 2.0 * p1 * x + 2.0 * p2 * y
+                j21 = y * d_radial * x + 2.0 * p1 * x + 2.0 * p2 * y
+                j22 = radial + y * d_radial * y + 6.0 * p1 * y + 2.0 * p2 * x
+                det = j11 * j22 - j12 * j21
+                dx = (j22 * ex - j12 * ey) / det
+                dy = (j11 * ey - j21 * ex) / det
+                x, y = x - dx, y - dy
+                converged = np.hypot(dx, dy) < _UNDISTORT_TOLERANCE
+                if converged.all():
+                    break
+            # a fold of the model: the Jacobian's determinant changes sign there
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            d_radial = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))
+            radially_increasing = radial + r2 * d_radial > 0.0  # d(r·radial)/dr
+            fx_, fy_ = self._distort_normalised(x, y)
+            residual = np.hypot(fx_ - xd, fy_ - yd)
+        ok = converged & radially_increasing & (residual < 1e-9) & np.isfinite(x) & np.isfinite(y)
+        x = np.where(ok, x, np.nan)
+        y = np.where(ok, y, np.nan)
+        return np.stack([self.fx * x + self.cx, self.fy * y + self.cy], axis=1)
 
     # -- projection -----------------------------------------------------------------------
 

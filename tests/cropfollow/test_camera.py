@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -50,7 +52,15 @@ def test_json_round_trip(tmp_path) -> None:
     ("data", "message"),
     [
         ({"fx": 1, "fy": 1, "cx": 1, "cy": 1, "width": 320}, "missing height"),
-        ({"fx": 1, "fy": 1, "cx": 1, "cy": 1, "width": 320, "height": 240, "k1": 0}, "unknown key"),
+        ({"fx": 1, "fy": 1, "cx": 1, "cy": 1, "width": 320, "height": 240, "k4": 0}, "unknown key"),
+        (
+            {"fx": 1, "fy": 1, "cx": 1, "cy": 1, "width": 320, "height": 240, "k2": "0.1"},
+            "k2 must be a number",
+        ),
+        (
+            {"fx": 1, "fy": 1, "cx": 1, "cy": 1, "width": 320, "height": 240, "p1": True},
+            "p1 must be a number",
+        ),
         (
             {"fx": -1, "fy": 1, "cx": 1, "cy": 1, "width": 320, "height": 240},
             "fx must be a positive",
@@ -144,3 +154,112 @@ def test_warp_image_moves_content_like_warp_points() -> None:
     assert (xs.min(), xs.max(), ys.min(), ys.max()) == (37, 40, 15, 18)
     rgb = np.dstack([img, img // 2, img // 4])
     assert warp_image(rgb, shift).shape == rgb.shape
+
+
+# A wide-angle board camera's lens (barrel), as OpenCV's calibration reports one.
+WIDE = Camera(200.0, 205.0, 161.3, 118.2, 320, 240, k1=-0.3, k2=0.08, p1=1e-3, p2=-7e-4)
+
+
+def _frame_grid(cam: Camera, step_px: float = 4.0) -> np.ndarray:
+    """Pixels over the whole image area, edges and corners included."""
+    xs = np.append(np.arange(-0.5, cam.width - 0.5, step_px), cam.width - 0.5)
+    ys = np.append(np.arange(-0.5, cam.height - 0.5, step_px), cam.height - 0.5)
+    gx, gy = np.meshgrid(xs, ys)
+    return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+@pytest.mark.parametrize("k1", [-0.35, -0.25, -0.1, -0.02, 0.05, 0.1])
+def test_undistort_inverts_distort_over_the_frame(k1: float) -> None:
+    cam = Camera(190.0, 190.0, 160.0, 119.5, 320, 240, k1=k1, k2=0.35 * abs(k1), p1=5e-4, p2=-5e-4)
+    recorded = _frame_grid(cam)  # every recorded pixel: where does its ray come from?
+    pinhole = cam.undistort_px(recorded)
+    assert np.isfinite(pinhole).all()
+    np.testing.assert_allclose(cam.distort_px(pinhole), recorded, atol=0.01)
+    # and the other way, from pinhole pixels over the frame
+    grid = _frame_grid(cam)
+    np.testing.assert_allclose(cam.undistort_px(cam.distort_px(grid)), grid, atol=0.01)
+
+
+def test_distortion_matches_opencv() -> None:
+    grid = _frame_grid(WIDE, 8.0)
+    rays = np.column_stack(
+        [(grid[:, 0] - WIDE.cx) / WIDE.fx, (grid[:, 1] - WIDE.cy) / WIDE.fy, np.ones(len(grid))]
+    )
+    projected, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), WIDE.K, WIDE.distortion)
+    np.testing.assert_allclose(WIDE.distort_px(grid), projected[:, 0], atol=1e-9)
+    recorded = WIDE.distort_px(grid)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+    opencv = cv2.undistortPoints(
+        recorded[:, None, :], WIDE.K, WIDE.distortion, R=np.eye(3), P=WIDE.K, criteria=criteria
+    )
+    np.testing.assert_allclose(WIDE.undistort_px(recorded), opencv[:, 0], atol=1e-6)
+    # barrel: a point off centre is recorded nearer the centre than the pinhole puts it
+    corner = np.array([[WIDE.cx + 150.0, WIDE.cy + 110.0]])
+    assert np.linalg.norm(WIDE.distort_px(corner) - [WIDE.cx, WIDE.cy]) < 150.0
+
+
+def test_zero_distortion_is_the_identity() -> None:
+    cam = Camera(131.8, 175.7, 156.6, 113.5, 320, 240)
+    assert not cam.has_distortion and WIDE.has_distortion
+    assert Camera(1.0, 1.0, 0.0, 0.0, 2, 2, p2=1e-6).has_distortion
+    grid = _frame_grid(cam, 16.0)
+    np.testing.assert_array_equal(cam.distort_px(grid), grid)
+    np.testing.assert_allclose(cam.undistort_px(grid), grid, atol=1e-12)
+    np.testing.assert_array_equal(cam.distortion, np.zeros(5))
+
+
+def test_undistort_beyond_the_fold_is_nan() -> None:
+    # k1 < 0 alone folds back at r = 1/sqrt(3|k1|): the recorded radius peaks there
+    cam = Camera(100.0, 100.0, 0.0, 0.0, 640, 480, k1=-0.3)
+    r_fold = 1.0 / math.sqrt(0.9)
+    r_max = r_fold * (1.0 - 0.3 * r_fold**2)
+    out = cam.undistort_px([[100.0 * 0.9 * r_max, 0.0], [100.0 * 1.1 * r_max, 0.0]])
+    assert np.isfinite(out[0]).all() and np.isnan(out[1]).all()
+    assert out[0, 0] < 100.0 * r_fold
+
+
+def test_pinhole_camera_file_is_unchanged_and_distortion_round_trips(tmp_path) -> None:
+    cam = Camera(300.0, 310.0, 160.2, 119.7, 320, 240)
+    assert list(cam.to_dict()) == ["fx", "fy", "cx", "cy", "width", "height"]
+    cam.save(tmp_path / "pinhole.json")
+    assert (tmp_path / "pinhole.json").read_text() == (
+        '{\n  "fx": 300.0,\n  "fy": 310.0,\n  "cx": 160.2,\n  "cy": 119.7,\n'
+        '  "width": 320,\n  "height": 240\n}\n'
+    )
+    WIDE.save(tmp_path / "wide.json")
+    data = json.loads((tmp_path / "wide.json").read_text())
+    assert (data["k1"], data["k2"], data["p1"], data["p2"], data["k3"]) == (
+        -0.3,
+        0.08,
+        1e-3,
+        -7e-4,
+        0.0,
+    )
+    assert Camera.load(tmp_path / "wide.json") == WIDE
+    # integers are numbers too; absent coefficients are zero
+    assert Camera.from_dict({**cam.to_dict(), "k1": -1}).k1 == -1.0
+    assert Camera.from_dict({**cam.to_dict(), "k2": 0.01}) == replace(cam, k2=0.01)
+
+
+@pytest.mark.parametrize("key", ["k1", "k2", "p1", "p2", "k3"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_non_finite_distortion_is_refused_naming_the_key(key: str, value: float) -> None:
+    data = {**Camera.default().to_dict(), key: value}
+    with pytest.raises(CameraError, match=f"camera {key} must be a finite number"):
+        Camera.from_dict(data)
+    with pytest.raises(CameraError, match=f"camera {key} must be a finite"):
+        Camera(1.0, 1.0, 0.0, 0.0, 2, 2, **{key: value})
+
+
+def test_resized_and_cropped_keep_the_distortion() -> None:
+    half = WIDE.resized(160, 120)
+    assert half.distortion.tolist() == WIDE.distortion.tolist()
+    # the same ray is recorded at the same relative position after resizing
+    ray_px = np.array([[20.0, 15.0], [300.0, 230.0]])
+    a = WIDE.distort_px(ray_px)
+    b = half.distort_px((ray_px + 0.5) * 0.5 - 0.5)
+    np.testing.assert_allclose((b + 0.5) * 2.0 - 0.5, a, atol=1e-9)
+    crop = WIDE.cropped(10, 20, 200, 150)
+    assert crop.distortion.tolist() == WIDE.distortion.tolist()
+    offset = np.array([10.0, 20.0])
+    np.testing.assert_allclose(crop.distort_px(ray_px - offset) + offset, a, atol=1e-9)
