@@ -378,7 +378,16 @@ def ground_truth_steps(
             raise ValueError(
                 f"stalk_horizon must be one of {STALK_HORIZONS}, got {stalk_horizon!r}"
             )
-    horizon = horizon_px = horizon_from_gravity(down, camera)
+    return steps_from_lines(horizon_from_gravity(down, camera), left, right, camera)
+
+
+def steps_from_lines(
+    horizon_px: FloatArray, left_px: FloatArray, right_px: FloatArray, camera: Camera
+) -> GroundTruthSteps:
+    """Steps 1–4 on a horizon and two row lines (homogeneous, pixels), without the check that
+    the rows vanish on the horizon: the keypoint model's decoding (``cropfollow.keypoints``)
+    takes the horizon from the robot's attitude and its row lines from the network."""
+    horizon, left, right = horizon_px, left_px, right_px
 
     # Step 1: roll.
     roll = roll_from_horizon(horizon, camera)

@@ -96,6 +96,16 @@ def register(sub: Subparsers, groups: Groups) -> None:
         action="store_true",
         help="keep the batch norms' statistics as they start (fine-tuning on few frames)",
     )
+    p.add_argument(
+        "--family",
+        choices=("regression", "keypoints"),
+        default="regression",
+        help="regression (default): the paper's network predicts φ and d; keypoints: it "
+        "predicts the rows' vanishing point and bottom crossings, φ and d come from geometry "
+        "with each camera's calibration (docs/perception.md). Keypoints ignore --model and "
+        "--sigma (one network, σ always); --init-checkpoint may be a combined regression "
+        "checkpoint of the same input size, whose trunk and head start it",
+    )
     p.add_argument("--resume", action="store_true", help="continue RUN from its checkpoint")
     p.set_defaults(handler=_cmd_train)
 
@@ -341,6 +351,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from training.train import TrainConfig, train
 
     w, h = parse_size(args.input_size)
+    if args.family == "keypoints":
+        return _train_keypoints(args, w, h)
     config = TrainConfig(
         data=str(args.data),
         out=str(args.out),
@@ -366,6 +378,43 @@ def _cmd_train(args: argparse.Namespace) -> int:
         )
 
     train(config, resume=args.resume, log=log)
+    return 0
+
+
+def _train_keypoints(args: argparse.Namespace, w: int, h: int) -> int:
+    from training.keypoint_model import KeypointConfig
+    from training.keypoint_train import KeypointTrainConfig, train_keypoints
+
+    if args.init or args.freeze_batch_norm:
+        raise SystemExit(
+            "--init and --freeze-batch-norm are for the regression family; start keypoints "
+            "from a regression checkpoint with --init-checkpoint"
+        )
+    config = KeypointTrainConfig(
+        data=str(args.data),
+        out=str(args.out),
+        model=KeypointConfig(w, h),
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        init_checkpoint=str(args.init_checkpoint) if args.init_checkpoint else None,
+        max_images=args.max_images,
+        augment=not args.no_augment,
+        precision=args.precision,
+    )
+
+    def log(m: dict) -> None:
+        print(
+            f"epoch {m['epoch']}: loss {m['train_loss']:.4f}, val heading L1 "
+            f"{m['val_heading_l1_deg']:.2f}°, d L1 {m['val_distance_l1']:.4f}, keypoints "
+            f"{m['val_keypoint_l1_px']:.2f} px, {m['val_decode_failures']} not decoded "
+            f"({m['seconds']:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    train_keypoints(config, resume=args.resume, log=log)
     return 0
 
 
