@@ -8,10 +8,15 @@ Every kept frame gets its label from the simulator's pose and an annotation draw
 ``cropfollow.rows.annotation_from_pose``. Runs are independent and seeded, so the output is
 the same for the same seed whatever the number of worker processes.
 
-With ``randomise_camera`` each run also draws its own camera mount (height, pitch, roll) and
-field of view (a network trained on one mount learns that mount), renders
-and annotates its frames with that camera, and records it in labels.csv's ``camera_*``
-columns. Without it the output is exactly what it always was.
+With ``randomise_camera`` each run also draws its own camera (``sim/dataset_camera.py``):
+mount height, pitch and roll, field of view, image size and pixel aspect from a list of real
+sensor modes, and a barrel lens distortion (a network trained on one camera learns that
+camera). Its frames are rendered as that lens records them (a pinhole render remapped
+through the distortion) and records the camera in labels.csv's ``camera_*`` columns
+(``camera_from_row`` rebuilds it). The annotations stay in the *pinhole* (undistorted) pixel
+coordinates of the run's camera matrix, so ``cropfollow.rows`` reads them with K alone, and
+the labels (φ, d) do not depend on the lens. Without it the output is exactly what it always
+was.
 """
 
 from __future__ import annotations
@@ -28,9 +33,17 @@ from pathlib import Path
 
 import numpy as np
 
-from cropfollow.camera import Camera
+from cropfollow.camera import Camera, CameraPose
+from cropfollow.rows import Annotation, annotation_from_pose
+from sim.dataset_camera import (
+    CAMERA_COLUMNS,
+    CameraMount,
+    LensRemap,
+    SensorNoise,
+    draw_camera_mount,
+)
 from sim.scenario import Scenario
-from sim.world import SimWorld
+from sim.world import FrameTruth, SimWorld
 
 LABEL_COLUMNS = (
     "image",
@@ -45,31 +58,6 @@ LABEL_COLUMNS = (
     "roll_deg",
     "pitch_deg",
 )
-# Extra columns written only with randomise_camera: each frame's camera and mount, so that
-# evaluation can break results down by mount and relabel the annotations with their camera.
-CAMERA_COLUMNS = (
-    "camera_height_m",
-    "camera_pitch_deg",
-    "camera_roll_deg",
-    "camera_hfov_deg",
-    "camera_fx_px",
-    "camera_fy_px",
-    "camera_cx_px",
-    "camera_cy_px",
-)
-# Per-run camera mount ranges, uniform: design choices bracketing the default mount
-# (sim/scenario.py CameraSpec: 0.32 m, 10° down): from slightly up through level to well
-# down, a camera fitted slightly crooked, and the heights of small under-canopy robots.
-# Pitch is down positive and roll positive when the camera's right side goes down
-# (cropfollow/camera.py). Terrain roll and pitch still add to the mount.
-MOUNT_PITCH_DEG = (-5.0, 15.0)  # [°] design choice, around the default 10°
-MOUNT_ROLL_DEG = (-5.0, 5.0)  # [°] design choice: a crooked fitting, not a tipped robot
-MOUNT_HEIGHT_M = (0.2, 0.6)  # [m] design choice, around the default 0.32 m
-# Horizontal field of view 2·atan(width / 2fx), uniform. A design choice like the mount:
-# to vary but gives no range; this one brackets the default camera's ≈101° (the OV2710's
-# calibration at 320x240), from narrower lenses up to the widest for which a pinhole without
-# distortion (not modelled) is still a fair stand-in.
-MOUNT_HFOV_DEG = (80.0, 115.0)
 FRAME_SPACING_M = 0.25  # travel between kept frames
 MAX_HEADING_DEG = 30.0  # zig-zag runs as the paper collected its data ("Data Collection and Ground Truthing"); ±30° covers its headings
 MAX_LATERAL_M = 0.24  # body-centre weave; with the camera ahead of it d spans ~0.1–0.9
@@ -117,34 +105,6 @@ class ZigZagDriver:
 
 
 @dataclass(frozen=True)
-class CameraMount:
-    """One run's camera: mount height, pitch (down positive), roll, horizontal field of view."""
-
-    height_m: float
-    pitch_deg: float
-    roll_deg: float
-    hfov_deg: float
-
-    def camera(self) -> Camera:
-        """The default camera with this field of view: fx and fy scaled alike (the default's
-        pixel aspect kept), principal point and the 320x240 size unchanged."""
-        base = Camera.default()
-        fx = 0.5 * base.width / math.tan(0.5 * math.radians(self.hfov_deg))
-        scale = fx / base.fx
-        return replace(base, fx=fx, fy=base.fy * scale)
-
-
-def draw_camera_mount(rng: np.random.Generator) -> CameraMount:
-    """A camera mount drawn uniformly from the MOUNT_* ranges."""
-    return CameraMount(
-        height_m=float(rng.uniform(*MOUNT_HEIGHT_M)),
-        pitch_deg=float(rng.uniform(*MOUNT_PITCH_DEG)),
-        roll_deg=float(rng.uniform(*MOUNT_ROLL_DEG)),
-        hfov_deg=float(rng.uniform(*MOUNT_HFOV_DEG)),
-    )
-
-
-@dataclass(frozen=True)
 class RunSpec:
     run: int
     scenario: Scenario
@@ -152,6 +112,25 @@ class RunSpec:
     out_dir: str
     image_format: str
     mount: CameraMount | None = None  # None: the scenario's mount and the default camera
+
+
+def _annotation(truth: FrameTruth, camera: Camera, scenario: Scenario) -> Annotation | None:
+    """What ``SimWorld.truth`` annotates, in ``camera``'s pinhole pixels (the world renders
+    a larger canvas with a lensed camera); None where the camera left the lane or a row is
+    out of view."""
+    if not 0.0 < truth.distance_ratio < 1.0:
+        return None
+    pose = CameraPose(truth.height_m, truth.roll_deg, truth.pitch_deg, truth.heading_deg)
+    try:
+        return annotation_from_pose(
+            camera,
+            pose,
+            truth.d_left_m + truth.d_right_m,
+            truth.distance_ratio,
+            horizon_visible=not scenario.canopy_closed,
+        )
+    except ValueError:
+        return None
 
 
 def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
@@ -162,26 +141,36 @@ def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
     sc = spec.scenario
     rng = np.random.default_rng([sc.seed, 99])
     mount = spec.mount
-    camera = None
+    lens: LensRemap | None = None
+    noise: SensorNoise | None = None
     camera_cols: dict[str, str] = {}
     if mount is not None:
+        camera = mount.camera()
+        camera_cols = mount.columns(camera)
+        lens = LensRemap(camera)
+        # the renderer draws the pinhole canvas without noise; the sensor adds it behind
+        # the lens, at the recorded frame's size
+        noise = SensorNoise(
+            sc.camera.noise_std,
+            camera.width,
+            camera.height,
+            np.random.default_rng([sc.seed, 16, 1]),
+        )
         sc = replace(
             sc, camera=replace(sc.camera, height_m=mount.height_m, pitch_deg=mount.pitch_deg)
         )
-        camera = mount.camera()
-        camera_cols = {
-            "camera_height_m": f"{mount.height_m:.4f}",
-            "camera_pitch_deg": f"{mount.pitch_deg:.4f}",
-            "camera_roll_deg": f"{mount.roll_deg:.4f}",
-            "camera_hfov_deg": f"{mount.hfov_deg:.4f}",
-            "camera_fx_px": f"{camera.fx:.6f}",
-            "camera_fy_px": f"{camera.fy:.6f}",
-            "camera_cx_px": f"{camera.cx:.6f}",
-            "camera_cy_px": f"{camera.cy:.6f}",
-        }
-    world = SimWorld(
-        sc, camera, physics_hz=DATA_PHYSICS_HZ, interventions=False, render_frames=False
-    )
+        render_sc = replace(sc, camera=replace(sc.camera, noise_std=0.0))
+        world = SimWorld(
+            render_sc,
+            lens.canvas,
+            physics_hz=DATA_PHYSICS_HZ,
+            interventions=False,
+            render_frames=False,
+        )
+    else:
+        world = SimWorld(
+            sc, None, physics_hz=DATA_PHYSICS_HZ, interventions=False, render_frames=False
+        )
     driver = ZigZagDriver(rng, speed_mps=sc.robot.speed_mps * float(rng.uniform(0.7, 1.3)))
     rows: list[tuple[dict[str, str], dict]] = []
     next_keep = float(rng.uniform(0.5, 1.5))
@@ -202,14 +191,21 @@ def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
         if mount is not None:
             # the mount's roll about the optical axis, on top of the terrain's
             pose = replace(pose, roll_rad=pose.roll_rad + math.radians(mount.roll_deg))
-        truth = world.truth(pose)
-        if truth.annotation is None:
+        if lens is None:
+            truth = world.truth(pose)
+            annotation = truth.annotation
+        else:
+            truth = world.truth(pose, annotation=False)
+            annotation = _annotation(truth, lens.camera, sc)
+        if annotation is None:
             continue  # the camera is outside the lane or a row is out of view
         name = f"images/r{spec.run:04d}_f{len(rows):05d}.{spec.image_format}"
         frame = world.render(pose, dt_s=FRAME_SPACING_M / max(driver.speed_mps, 0.1))
+        if lens is not None and noise is not None:
+            frame = noise.apply(lens.apply(frame))
         if not cv2.imwrite(str(image_dir / Path(name).name), frame, params):
             raise DatasetError(f"could not write {image_dir / Path(name).name}")
-        ann = truth.annotation.to_dict()
+        ann = annotation.to_dict()
         ann["image"] = name
         rows.append(
             (
@@ -276,8 +272,8 @@ def write_dataset(
 ) -> int:
     """Write ``count`` labelled frames to ``out_dir``; return how many were written.
 
-    ``randomise_camera`` draws each run's camera mount and field of view (``CameraMount``)
-    and adds the ``CAMERA_COLUMNS`` to labels.csv. Refuses a folder that already holds a
+    ``randomise_camera`` draws each run's camera (``CameraMount``: mount, field of view,
+    sensor mode, lens) and adds the ``CAMERA_COLUMNS`` to labels.csv. Refuses a folder that already holds a
     dataset, so nothing stored is overwritten.
     """
     if count <= 0:
