@@ -41,6 +41,12 @@ def register(sub: Subparsers, groups: Groups) -> None:
     )
     p.add_argument("--suite", metavar="NAME", help="a suite of scenarios (default: standard)")
     p.add_argument("--out", type=Path, required=True, metavar="sheet.png")
+    p.add_argument(
+        "--look",
+        choices=("classic", "field"),
+        default=None,
+        help="draw every scenario in this renderer look (default: each scenario's render.look)",
+    )
     p.set_defaults(handler=_cmd_sim_preview)
     p = sim_sub.add_parser(
         "dataset",
@@ -218,7 +224,7 @@ def _cmd_sim_preview(args: argparse.Namespace) -> int:
 
     from sim.preview import contact_sheet
 
-    sheet = contact_sheet(_scenarios(args.scenario, args.suite))
+    sheet = contact_sheet(_scenarios(args.scenario, args.suite), look=args.look)
     if not cv2.imwrite(str(args.out), sheet):
         raise OSError(f"could not write {args.out}")
     print(f"wrote {args.out} ({sheet.shape[1]}x{sheet.shape[0]})", file=sys.stderr)

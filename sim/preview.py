@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
@@ -18,11 +20,18 @@ TITLE_PX = 22
 CAPTION_PX = 16
 
 
-def contact_sheet(scenarios: list[Scenario], camera: Camera | None = None) -> np.ndarray:
-    """One row per scenario, one column per pose in PREVIEW_POSES; BGR uint8."""
+def contact_sheet(
+    scenarios: list[Scenario], camera: Camera | None = None, look: str | None = None
+) -> np.ndarray:
+    """One row per scenario, one column per pose in PREVIEW_POSES; BGR uint8.
+
+    ``look`` ("classic" or "field") overrides each scenario's ``render.look``; None keeps it.
+    """
     cam = camera or Camera.default()
     rows = []
     for sc in scenarios:
+        if look is not None:
+            sc = with_look(sc, look)
         field = generate_field(sc)
         renderer = Renderer(field, cam)
         tiles = []
@@ -45,9 +54,26 @@ def contact_sheet(scenarios: list[Scenario], camera: Camera | None = None) -> np
             tiles.append(np.vstack([frame, caption]))
         strip = np.hstack(tiles)
         title = np.full((TITLE_PX, strip.shape[1], 3), 15, np.uint8)
-        text = f"{sc.name}: {sc.crop.kind}, {sc.crop.growth_stage}, {sc.rows.shape} rows"
+        text = f"{sc.name} ({sc.render.look} look): {sc.crop.kind}, {sc.crop.growth_stage}, {sc.rows.shape} rows"
         cv2.putText(
             title, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA
         )
         rows.append(np.vstack([title, strip]))
     return np.vstack(rows)
+
+
+def with_look(scenario: Scenario, look: str) -> Scenario:
+    """The scenario drawn in another renderer look; refuses a look that does not exist."""
+    choices = fields_choices()
+    if look not in choices:
+        raise ValueError(f"unknown renderer look {look!r}; use one of {', '.join(choices)}")
+    return replace(scenario, render=replace(scenario.render, look=look))
+
+
+def fields_choices() -> tuple[str, ...]:
+    """The renderer looks a scenario's ``render.look`` may name."""
+    from dataclasses import fields
+
+    from sim.scenario import RenderSpec
+
+    return next(f.metadata["choices"] for f in fields(RenderSpec) if f.name == "look")

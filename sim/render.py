@@ -101,6 +101,14 @@ class Renderer:
         self.field = field
         self.camera = camera
         sc = field.scenario
+        # The field look (sim.render_field) draws the same field its own way; this class
+        # stays the entry point so that every caller gets the look its scenario asks for.
+        self._look = None
+        if sc.render.look == "field":
+            from sim.render_field import FieldRenderer
+
+            self._look = FieldRenderer(field, camera)
+            return
         light = sc.lighting
         sun = (1.0 - light.overcast) * math.sin(math.radians(max(light.sun_elevation_deg, 1.0)))
         self.scene_gain = 0.65 + 0.45 * sun
@@ -283,25 +291,13 @@ class Renderer:
             cv2.polylines(out, group, False, palette[k & 63], (k >> 6) & 0x1FFF, cv2.LINE_8, SHIFT)
 
     def _lens_leaf(self, leaf: LensLeaf, out: Image) -> None:
-        cam = self.camera
-        small = (cam.width // 4, cam.height // 4)
-        diag = math.hypot(*small)
-        mask = np.zeros((small[1], small[0]), np.uint8)
-        centre = (int(leaf.cx * small[0]), int(leaf.cy * small[1]))
-        axes = (max(1, int(0.5 * leaf.length * diag)), max(1, int(0.5 * leaf.width * diag)))
-        cv2.ellipse(mask, centre, axes, leaf.angle_deg, 0, 360, 255, -1)
-        mask = cv2.GaussianBlur(mask, (0, 0), 2.0)
-        alpha = cv2.resize(mask, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR).astype(
-            np.float32
-        )
-        alpha *= leaf.opacity / 255.0
-        leaf_bgr = np.array([30, 75, 45], np.float32)
-        blended = out.astype(np.float32) * (1 - alpha[:, :, None]) + leaf_bgr * alpha[:, :, None]
-        out[:] = np.clip(blended, 0, 255).astype(np.uint8)
+        lens_leaf_overlay(self.camera, leaf, out)
 
     # -- the frame ------------------------------------------------------------------------
 
     def render(self, pose: CameraWorldPose, effects: FrameEffects | None = None) -> Image:
+        if self._look is not None:
+            return self._look.render(pose, effects)
         fx = effects or FrameEffects()
         cam = self.camera
         r = pose.camera_from_world()
@@ -331,6 +327,24 @@ class Renderer:
             cv2.add(out, self.noise_add[oy : oy + cam.height, ox : ox + cam.width], dst=out)
             cv2.subtract(out, self.noise_sub[oy : oy + cam.height, ox : ox + cam.width], dst=out)
         return out
+
+
+def lens_leaf_overlay(cam: Camera, leaf: LensLeaf, out: Image) -> None:
+    """Blend a dark, out-of-focus leaf over the lens into ``out``."""
+    small = (cam.width // 4, cam.height // 4)
+    diag = math.hypot(*small)
+    mask = np.zeros((small[1], small[0]), np.uint8)
+    centre = (int(leaf.cx * small[0]), int(leaf.cy * small[1]))
+    axes = (max(1, int(0.5 * leaf.length * diag)), max(1, int(0.5 * leaf.width * diag)))
+    cv2.ellipse(mask, centre, axes, leaf.angle_deg, 0, 360, 255, -1)
+    mask = cv2.GaussianBlur(mask, (0, 0), 2.0)
+    alpha = cv2.resize(mask, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR).astype(
+        np.float32
+    )
+    alpha *= leaf.opacity / 255.0
+    leaf_bgr = np.array([30, 75, 45], np.float32)
+    blended = out.astype(np.float32) * (1 - alpha[:, :, None]) + leaf_bgr * alpha[:, :, None]
+    out[:] = np.clip(blended, 0, 255).astype(np.uint8)
 
 
 def render(

@@ -134,6 +134,48 @@ class CameraSpec:
 
 
 @dataclass(frozen=True)
+class RenderSpec:
+    """How frames are drawn. The "classic" look ignores every key here but ``look``."""
+
+    look: str = _f(
+        "classic",
+        "renderer look: classic (flat capsule leaves) or field (strap leaves, sky, camera model)",
+        choices=("classic", "field"),
+    )
+    exposure_ev: float = _f(
+        0.0, "field look: exposure compensation of the auto-exposure", -3.0, 3.0, "EV"
+    )
+    exposure_ev_jitter: float = _f(
+        0.25,
+        "field look: std of a run's exposure offset (cameras meter differently)",
+        0.0,
+        2.0,
+        "EV",
+    )
+    sunfleck_gain: float = _f(
+        3.5, "field look: direct sun over shade light; high values clip sunflecks", 1.0, 10.0
+    )
+    white_balance_jitter: float = _f(
+        0.06, "field look: relative std of a run's red and blue gains", 0.0, 0.3
+    )
+    gamma: float = _f(1.0, "field look: tone curve exponent (1 the palette as is)", 0.4, 2.5)
+    gamma_jitter: float = _f(0.08, "field look: std of a run's gamma", 0.0, 0.5)
+    vignetting: float = _f(0.35, "field look: light lost in the image corners", 0.0, 0.9)
+    jpeg_quality: int = _f(
+        80, "field look: JPEG quality of the camera's stream, ±10 per run (0: no JPEG)", 0, 100
+    )
+    rolling_shutter: float = _f(
+        1.0,
+        "field look: rolling-shutter skew and wobble per unit of motion (1: 25 ms readout)",
+        0.0,
+        5.0,
+    )
+    skyline: float = _f(
+        1.0, "field look: tree lines and buildings on the horizon (0 none, 1 typical)", 0.0, 2.0
+    )
+
+
+@dataclass(frozen=True)
 class SensorSpec:
     gyro_noise_radps: float = _f(0.005, "std of gyro white noise", 0.0, 0.5, "rad/s")
     gyro_bias_walk_radps: float = _f(0.0005, "gyro bias random walk per √s", 0.0, 0.05, "rad/s/√s")
@@ -162,6 +204,7 @@ class Scenario:
     camera: CameraSpec = field(default_factory=CameraSpec)
     sensors: SensorSpec = field(default_factory=SensorSpec)
     robot: RobotSpec = field(default_factory=RobotSpec)
+    render: RenderSpec = field(default_factory=RenderSpec)
 
     @property
     def canopy_closed(self) -> bool:
@@ -184,6 +227,7 @@ SECTIONS: dict[str, type] = {
     "camera": CameraSpec,
     "sensors": SensorSpec,
     "robot": RobotSpec,
+    "render": RenderSpec,
 }
 TOP_KEYS = ("name", "description", "seed", "base")
 
@@ -281,6 +325,11 @@ def _check_consistency(s: Scenario, source: str) -> None:
     if g.long_length_min_m > g.long_length_max_m:
         raise ScenarioError(
             f"{source}: gaps.long_length_min_m ({g.long_length_min_m:g}) exceeds gaps.long_length_max_m ({g.long_length_max_m:g})"
+        )
+    q = s.render.jpeg_quality
+    if 0 < q < 10:
+        raise ScenarioError(
+            f"{source}: render.jpeg_quality = {q} is too low to be a camera's; use 0 (off) or 10–100"
         )
     half_field = 0.5 * s.crop.row_spacing_m * (s.rows.count - 1)
     if s.rows.shape != "straight" and s.rows.curve_radius_m <= half_field + 0.5:

@@ -44,6 +44,15 @@ def register(sub: Subparsers, groups: Groups) -> None:
     )
     p.add_argument("--frames", type=int, default=200, help="frames per repeat (default 200)")
     p.add_argument("--repeats", type=int, default=5, help="repeats (default 5)")
+    p.add_argument(
+        "--look",
+        choices=("scenario", "classic", "field", "both"),
+        default="scenario",
+        help=(
+            "renderer look: each scenario's own (default), classic, field, or both side by "
+            "side on the same poses"
+        ),
+    )
     p.set_defaults(handler=_cmd_bench_render)
     p = bench_sub.add_parser(
         "perception",
@@ -220,7 +229,10 @@ def _cmd_bench_render(args: argparse.Namespace) -> int:
     from cropfollow_tools.bench.render import bench_render_suite
     from sim.scenario import suite
 
-    result = bench_render_suite(suite(args.suite), Camera.default(), args.frames, args.repeats)
+    looks = {"scenario": (None,), "both": ("classic", "field")}.get(args.look, (args.look,))
+    result = bench_render_suite(
+        suite(args.suite), Camera.default(), args.frames, args.repeats, looks
+    )
     _print(result.lines())
     return 0
 

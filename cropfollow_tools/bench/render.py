@@ -1,10 +1,11 @@
-"""`cropfollow bench render`: renderer frames per second on one core, per scenario of a suite."""
+"""`cropfollow bench render`: renderer frames per second on one core, per scenario of a suite
+and per renderer look (classic, field), with each frame's texture (Laplacian std)."""
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -12,6 +13,7 @@ import numpy as np
 from cropfollow.camera import Camera
 from sim.field import Field, generate_field
 from sim.render import CameraWorldPose, FrameEffects, Renderer
+from sim.render_field import laplacian_std
 from sim.scenario import Scenario
 
 TARGET_FPS = 200.0  # DESIGN.md, "Targets": renderer ≥ 200 frames/s at 320x240 on one core
@@ -25,11 +27,14 @@ class RenderBench:
     fps_max: float
     frame_ms_p50: float
     frame_ms_p99: float
+    look: str = "classic"
+    texture: float = 0.0  # median Laplacian std of the grey frames (issue 16's measure)
 
     def line(self) -> str:
         return (
-            f"{self.scenario:22} {self.fps_median:6.0f} frames/s (min {self.fps_min:.0f}, max "
-            f"{self.fps_max:.0f})  frame p50 {self.frame_ms_p50:.2f} ms, p99 {self.frame_ms_p99:.2f} ms"
+            f"{self.scenario:22} {self.look:8} {self.fps_median:6.0f} frames/s (min "
+            f"{self.fps_min:.0f}, max {self.fps_max:.0f})  frame p50 {self.frame_ms_p50:.2f} ms, "
+            f"p99 {self.frame_ms_p99:.2f} ms  texture {self.texture:.1f}"
         )
 
 
@@ -40,21 +45,37 @@ class RenderSuiteBench:
     scenarios: list[RenderBench]
 
     @property
+    def looks(self) -> list[str]:
+        return list(dict.fromkeys(b.look for b in self.scenarios))
+
+    def slowest(self, look: str | None = None) -> float:
+        """The slowest scenario's median frames/s, of one look or of all."""
+        return min(b.fps_median for b in self.scenarios if look is None or b.look == look)
+
+    @property
     def slowest_fps(self) -> float:
-        return min(b.fps_median for b in self.scenarios)
+        return self.slowest()
 
     @property
     def meets_target(self) -> bool:
         return self.slowest_fps >= TARGET_FPS
 
     def lines(self) -> list[str]:
-        return [
+        out = [
             f"bench render: 320x240, one core, {self.frames} frames x {self.repeats} repeats per "
-            f"scenario; target ≥ {TARGET_FPS:.0f} frames/s",
+            f"scenario and look; target ≥ {TARGET_FPS:.0f} frames/s; texture = median std of "
+            "the grey frame's Laplacian",
             *(b.line() for b in self.scenarios),
-            f"slowest scenario median: {self.slowest_fps:.0f} frames/s "
-            f"({'meets' if self.meets_target else 'MISSES'} the target)",
         ]
+        for look in self.looks:
+            fps = self.slowest(look)
+            texture = float(np.median([b.texture for b in self.scenarios if b.look == look]))
+            out.append(
+                f"slowest scenario median ({look}): {fps:.0f} frames/s "
+                f"({'meets' if fps >= TARGET_FPS else 'MISSES'} the target); median texture "
+                f"{texture:.1f}"
+            )
+        return out
 
 
 def driving_poses(field: Field, count: int, seed: int) -> list[CameraWorldPose]:
@@ -80,9 +101,17 @@ def driving_poses(field: Field, count: int, seed: int) -> list[CameraWorldPose]:
 
 
 def bench_render(
-    scenario: Scenario, camera: Camera, frames: int = 100, repeats: int = 5, seed: int = 0
+    scenario: Scenario,
+    camera: Camera,
+    frames: int = 100,
+    repeats: int = 5,
+    seed: int = 0,
+    look: str | None = None,
 ) -> RenderBench:
+    """Frames/s of one scenario in one look (None: the scenario's own ``render.look``)."""
     cv2.setNumThreads(1)  # the target is per core
+    if look is not None:
+        scenario = replace(scenario, render=replace(scenario.render, look=look))
     field = generate_field(scenario)
     renderer = Renderer(field, camera)
     poses = driving_poses(field, frames, seed)
@@ -94,13 +123,15 @@ def bench_render(
     ]
     for p, e in zip(poses[:5], effects[:5], strict=True):
         renderer.render(p, e)
-    fps, per_frame = [], []
-    for _ in range(repeats):
+    fps, per_frame, texture = [], [], []
+    for rep in range(repeats):
         start = time.perf_counter()
         for p, e in zip(poses, effects, strict=True):
             t0 = time.perf_counter()
-            renderer.render(p, e)
+            frame = renderer.render(p, e)
             per_frame.append(time.perf_counter() - t0)
+            if rep == 0:
+                texture.append(frame)
         fps.append(frames / (time.perf_counter() - start))
     ms = np.asarray(per_frame) * 1e3
     return RenderBench(
@@ -110,14 +141,30 @@ def bench_render(
         float(np.max(fps)),
         float(np.percentile(ms, 50)),
         float(np.percentile(ms, 99)),
+        scenario.render.look,
+        float(np.median([laplacian_std(f) for f in texture])),
     )
 
 
 def bench_render_suite(
-    scenarios: list[Scenario], camera: Camera, frames: int = 200, repeats: int = 5
+    scenarios: list[Scenario],
+    camera: Camera,
+    frames: int = 200,
+    repeats: int = 5,
+    looks: tuple[str | None, ...] = (None,),
 ) -> RenderSuiteBench:
+    """Each scenario in each look (None: the scenario's own), one after the other, so that
+    the looks are measured on the same poses and the same machine load."""
     if not scenarios:
         raise ValueError("bench render needs at least one scenario")
+    if not looks:
+        raise ValueError("bench render needs at least one look")
     return RenderSuiteBench(
-        frames, repeats, [bench_render(sc, camera, frames, repeats) for sc in scenarios]
+        frames,
+        repeats,
+        [
+            bench_render(sc, camera, frames, repeats, look=look)
+            for sc in scenarios
+            for look in looks
+        ],
     )

@@ -1,0 +1,810 @@
+"""The "field" look of the renderer (``[render] look = "field"``): a field as a camera sees it.
+
+Built from the same field as the classic look (``sim.field.Field``: the same plants in the
+same places, so the labels and annotations are unchanged) but drawn differently:
+
+- corn leaves are strap-shaped blades (filled polygons: a spine subdivided to 9 points, a
+  width that tapers from the collar to a pointed tip, a twist along the blade) with a lighter
+  midrib; stalks are green, with darker nodes and brace roots near the ground; soybean
+  leaves are trifoliates (three leaflets) on petioles branching from the stem;
+- each leaf is lit once, when the field is prepared: shade, or a hard sunfleck (sunlit
+  surfaces ``sunfleck_gain`` times brighter than shade, so they clip), Lambert on the blade's
+  normal towards the sun, translucent glow for sunlit blades above the camera, specular
+  midribs;
+- soil with clods in relief, cracks, residue, stones and hard canopy shadow; an equirectangular
+  sky panorama with the sun, clouds, tree lines and buildings, world-fixed by azimuth; under a
+  closed canopy a leafy ceiling plane with gaps to the sky;
+- a camera: auto-exposure with an exposure offset, white balance and gamma drawn per run,
+  vignetting, surface detail, motion blur, rolling-shutter skew and wobble, a leaf on the
+  lens, sensor noise and JPEG compression.
+
+Everything random here comes from its own generator (seeded by the scenario's seed), so the
+classic look's frames stay byte for byte what they were.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from cropfollow.camera import Camera
+from cropfollow.rows import horizon_from_gravity
+from sim.field import (
+    CORN_LEAF,
+    CORN_STALK,
+    SOY_LEAF,
+    TASSEL,
+    TEXTURE_PX,
+    TEXTURE_RES_M,
+    WEED,
+    Field,
+    sun_strength,
+)
+from sim.render import (
+    BAND_RATIO,
+    BEHIND_M,
+    LOD_RANGE_M,
+    NEAR_M,
+    NOISE_BANK_PX,
+    OUTER_ROW_SHARE_CLOSED,
+    PRIMITIVE_BUDGET,
+    SHIFT,
+    VIEW_CLOSED_M,
+    VIEW_EARLY_M,
+    WIDTH_STEP,
+    CameraWorldPose,
+    FrameEffects,
+    Image,
+    LensLeaf,
+)
+from sim.textures import (
+    CANOPY_TILE_PX,
+    CANOPY_TILE_RES_M,
+    DETAIL_TILE_PX,
+    PANORAMA_DEG_PER_PX,
+    PANORAMA_EL_RANGE_DEG,
+    PANORAMA_W_PX,
+    canopy_tile,
+    detail_tile,
+    sky_panorama,
+    soil_tile,
+)
+
+SEED_SALT = 0x5EED_F1E1D  # the field look's generator: scenario seed + this
+BLADE_POINTS = 9  # spine points of a corn blade after subdivision
+LEAFLET_POINTS = 8  # outline points of a soybean leaflet
+POLY_ALONE_M = 1.3  # nearer than this, each polygon is filled on its own (no even-odd holes)
+CEILING_FROM_EL_DEG = 4.0  # below this the closed canopy ahead is a dense wall of leaves
+SKY_FROM_EL_DEG = -0.8  # the panorama replaces the ground above this elevation (≈ 23 m away)
+SHADE_LEVELS = (0.42, 0.55, 0.7, 0.86)  # shaded surfaces: share of their albedo
+SUN_LEVELS = (0.7, 0.85, 1.0)  # sunlit surfaces: share of (albedo x sunfleck gain)
+AUTO_EXPOSURE_GREY = 92.0  # the auto-exposure aims at this mean grey level (of 255)
+CANOPY_CEILING_SHARE = 0.75  # the closed canopy's ceiling plane at this share of plant height
+DETAIL_AMOUNT = 0.2  # relative std of the surface detail tile
+READOUT_OVER_EXPOSURE = 0.75  # rolling-shutter readout (25 ms) over the blur's 1/30 s exposure
+JPEG_QUALITY_SPREAD = 10  # a run's JPEG quality: the scenario's ± this
+SUNLIT_PEAK = 1.5  # the brightest sunlit surface, as a multiple of its albedo
+MIDRIB_WIDTH_M = 0.008  # a corn midrib's visible width
+
+# Albedos (BGR) of the field look's materials, before light.
+ALBEDO_BGR = {
+    "corn_leaf": ((52, 128, 78), (44, 118, 82), (60, 140, 100), (70, 150, 140)),
+    "soy_leaf": ((50, 135, 80), (58, 150, 96), (70, 160, 120)),
+    "stalk": ((80, 165, 130), (100, 175, 150), (95, 150, 150)),
+    "node": ((60, 120, 100),),
+    "brace": ((120, 140, 175), (150, 160, 185)),
+    "tassel": ((120, 185, 205),),
+    "weed": ((60, 180, 140), (50, 150, 105)),
+    "midrib": ((150, 215, 190),),
+}
+
+
+@dataclass(frozen=True)
+class _Lines:
+    """Polylines in the world, sorted by s: (N, K, 3) points, width (m), palette index."""
+
+    points: NDArray[np.float32]
+    width_m: NDArray[np.float32]
+    colour: NDArray[np.int32]
+    s: NDArray[np.float64]
+    rank: NDArray[np.float32]
+    outer: NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class _Polys:
+    """Filled outlines in the world, sorted by s; ``centre`` is what LOD widening scales about."""
+
+    outline: NDArray[np.float32]  # (N, K, 3)
+    centre: NDArray[np.float32]  # (N, K, 3): spine points (blades) or leaflet centres
+    colour: NDArray[np.int32]
+    rib_colour: NDArray[np.int32]  # midrib palette index, -1 for none
+    s: NDArray[np.float64]
+    rank: NDArray[np.float32]
+    outer: NDArray[np.bool_]
+    blade: bool  # outline = spine + half-widths, then back along spine − half-widths
+
+
+class _Palette:
+    """Colours by (material, variant, light level), as BGR tuples for cv2."""
+
+    def __init__(self, direct: float, scale: float) -> None:
+        self.colours: list[tuple[float, float, float]] = []
+        self.index: dict[tuple[str, int, int], int] = {}
+        levels = [scale * k for k in (*SHADE_LEVELS, *(direct * s for s in SUN_LEVELS))]
+        for name, variants in ALBEDO_BGR.items():
+            for v, bgr in enumerate(variants):
+                for lvl, k in enumerate(levels):
+                    c = np.clip(np.asarray(bgr, np.float32) * k, 0, 255)
+                    self.index[(name, v, lvl)] = len(self.colours)
+                    self.colours.append(tuple(float(x) for x in c))
+        self.levels = len(levels)
+
+    def lookup(
+        self, name: str, variant: NDArray[np.int_], level: NDArray[np.int_]
+    ) -> NDArray[np.int32]:
+        n_var = len(ALBEDO_BGR[name])
+        base = self.index[(name, 0, 0)]
+        v = np.clip(variant, 0, n_var - 1)
+        return (base + v * self.levels + np.clip(level, 0, self.levels - 1)).astype(np.int32)
+
+
+def _subdivide(spine: NDArray[np.float64]) -> NDArray[np.float64]:
+    """One step of the 4-point scheme: (N, 5, 3) → (N, 9, 3), a smooth arch through the points."""
+    p = np.concatenate(
+        [2 * spine[:, :1] - spine[:, 1:2], spine, 2 * spine[:, -1:] - spine[:, -2:-1]], 1
+    )
+    mids = (-p[:, :-3] + 9 * p[:, 1:-2] + 9 * p[:, 2:-1] - p[:, 3:]) / 16.0
+    out = np.empty((len(spine), 2 * spine.shape[1] - 1, 3))
+    out[:, ::2] = spine
+    out[:, 1::2] = mids
+    return out
+
+
+def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
+
+
+class FieldRenderer:
+    """Draws one field in the field look for one camera (``sim.render.Renderer`` delegates)."""
+
+    def __init__(self, field: Field, camera: Camera) -> None:
+        self.field = field
+        self.camera = camera
+        sc = field.scenario
+        spec = sc.render
+        rng = np.random.default_rng(sc.seed + SEED_SALT)
+        light = sc.lighting
+        self.sun = sun_strength(sc)
+        self.direct = 1.0 + (spec.sunfleck_gain - 1.0) * self.sun
+        self.closed = sc.canopy_closed
+        self.view_m = VIEW_CLOSED_M if self.closed else VIEW_EARLY_M
+        el, az = (
+            math.radians(max(light.sun_elevation_deg, 1.0)),
+            math.radians(light.sun_azimuth_deg),
+        )
+        self.sun_dir = np.array(
+            [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
+        )
+        # Scene radiance is drawn in 8 bits with sunlit surfaces up to SUNLIT_PEAK x their
+        # albedo, so shade sits 1/direct below; the camera's exposure then decides what clips.
+        self.scale = SUNLIT_PEAK / self.direct
+        self.palette = _Palette(self.direct, self.scale)
+        self.colours = self.palette.colours
+        self._build_geometry(rng)
+        shade = self.scale * SHADE_LEVELS[2] * (1.0 - 0.3 * light.canopy_darkness)
+        self.soil = soil_tile(sc, rng, TEXTURE_PX, TEXTURE_RES_M, shade, self.direct)
+        self.panorama = sky_panorama(sc, rng, self.sun)
+        self.canopy = (
+            canopy_tile(rng, self.scale * SHADE_LEVELS[1], self.direct) if self.closed else None
+        )
+        far = np.asarray(ALBEDO_BGR["corn_leaf"][0]) * self.scale * SHADE_LEVELS[0]
+        self.far_canopy_img = np.empty((camera.height, camera.width, 3), np.uint8)
+        self.far_canopy_img[:] = np.clip(far, 0, 255).astype(np.uint8)
+        self.detail = detail_tile(rng, DETAIL_AMOUNT)
+        # Rays through a quarter-resolution grid of pixel centres, for the sky lookup.
+        qw, qh = (camera.width + 3) // 4, (camera.height + 3) // 4
+        xs = (np.arange(qw) + 0.5) * camera.width / qw - 0.5
+        ys = (np.arange(qh) + 0.5) * camera.height / qh - 0.5
+        gx, gy = np.meshgrid(xs, ys)
+        self.rays = np.stack(
+            [(gx - camera.cx) / camera.fx, (gy - camera.cy) / camera.fy, np.ones_like(gx)], axis=2
+        ).reshape(-1, 3)
+        self.quarter = (qw, qh)
+        yy, xx = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float32)
+        self.grid_x, self.grid_y = xx, yy
+        r2 = ((xx - camera.cx) / camera.cx) ** 2 + ((yy - camera.cy) / camera.cx) ** 2
+        vig = np.clip(1.0 - spec.vignetting * 0.5 * r2, 0.05, 1.0)
+        self.vignette = np.repeat(np.rint(vig * 255).astype(np.uint8)[:, :, None], 3, axis=2)
+        # Per run: how this camera meters, balances and compresses.
+        self.exposure = 2.0 ** (spec.exposure_ev + spec.exposure_ev_jitter * rng.standard_normal())
+        wb = np.clip(1.0 + spec.white_balance_jitter * rng.standard_normal(2), 0.6, 1.4)
+        self.wb_bgr = np.array([wb[0], 1.0, wb[1]])
+        self.gamma = float(
+            np.clip(spec.gamma + spec.gamma_jitter * rng.standard_normal(), 0.4, 2.5)
+        )
+        q = spec.jpeg_quality
+        self.jpeg_quality = (
+            int(np.clip(q + rng.integers(-JPEG_QUALITY_SPREAD, JPEG_QUALITY_SPREAD + 1), 10, 100))
+            if q > 0
+            else 0
+        )
+        noise = rng.standard_normal((NOISE_BANK_PX[1], NOISE_BANK_PX[0], 3)).astype(np.float32)
+        noise *= sc.camera.noise_std
+        self.noise_add = np.clip(noise, 0, 255).astype(np.uint8)
+        self.noise_sub = np.clip(-noise, 0, 255).astype(np.uint8)
+        self.f_mean = 0.5 * (camera.fx + camera.fy)
+        prim = field.primitives
+        density = len(prim.s) / max(float(prim.s[-1] - prim.s[0]), 1.0) if len(prim.s) else 1.0
+        self.lod_full_m = float(np.clip(PRIMITIVE_BUDGET / (3.0 * density), *LOD_RANGE_M))
+
+    # -- geometry, once per field ----------------------------------------------------------
+
+    def _level(
+        self, lit: NDArray[np.bool_], lambert: NDArray[np.float64], rng: np.random.Generator
+    ) -> NDArray[np.int_]:
+        """Light level per surface: a shade level, or a sun level by its Lambert factor."""
+        shade = rng.integers(0, len(SHADE_LEVELS), len(lit))
+        sunny = len(SHADE_LEVELS) + np.clip(
+            (lambert * len(SUN_LEVELS)).astype(int), 0, len(SUN_LEVELS) - 1
+        )
+        return np.where(lit, sunny, shade)
+
+    def _build_geometry(self, rng: np.random.Generator) -> None:
+        field = self.field
+        sc = field.scenario
+        prim = field.primitives
+        outer = (prim.row != field.left_row) & (prim.row != field.right_row) & (prim.row >= 0)
+        col = prim.colour
+        pal = self.palette
+        lines: list[tuple] = []
+        polys: list[tuple] = []
+        height = sc.crop.plant_height_m
+        cam_z = sc.camera.height_m
+
+        def add_lines(pts, width, colour, idx) -> None:
+            lines.append((pts, width, colour, prim.s[idx], prim.lod_rank[idx], outer[idx]))
+
+        # Stalks and soybean stems: green, with a lit stripe on the sun's side.
+        stalk = np.nonzero(np.isin(col, CORN_STALK))[0]
+        if len(stalk):
+            pts = prim.points[stalk].astype(np.float64)
+            low = col[stalk] == CORN_STALK[2]  # late corn's lowest segment, in the shade
+            variant = np.where(low, 2, rng.integers(0, 2, len(stalk)))
+            lit = rng.random(len(stalk)) < (0.35 * self.sun if self.closed else 0.8 * self.sun)
+            lit &= ~low
+            add_lines(
+                pts,
+                prim.width_m[stalk],
+                pal.lookup("stalk", variant, np.where(lit, len(SHADE_LEVELS), 2)),
+                stalk,
+            )
+            side = _unit(
+                np.cross(np.array([0.0, 0.0, 1.0]), np.cross(self.sun_dir, [0.0, 0.0, 1.0]))
+            )
+            off = np.asarray(side if np.isfinite(side).all() else [0.0, 1.0, 0.0])
+            stripe = pts + (0.3 * prim.width_m[stalk, None, None] * off[None, None, :])
+            if sc.crop.kind == "corn":
+                add_lines(
+                    stripe,
+                    prim.width_m[stalk] * 0.3,
+                    pal.lookup("stalk", np.ones(len(stalk), int), np.where(lit, 4, 3)),
+                    stalk,
+                )
+                # Nodes every ~0.18 m: a short dark band across the stalk.
+                a, b = pts[:, 0], pts[:, -1]
+                length = np.linalg.norm(b - a, axis=1)
+                per = np.maximum((length / 0.18).astype(int), 1)
+                k = int(per.max())
+                t = (np.arange(k) + 0.6)[None, :] * 0.18 / np.maximum(length[:, None], 1e-6)
+                ok = t < 1.0
+                which, j = np.nonzero(ok)
+                centre = a[which] + (b - a)[which] * t[which, j][:, None]
+                half = 0.7 * prim.width_m[stalk][which]
+                across = rng.uniform(0, np.pi, len(which))
+                d = (
+                    np.column_stack([np.cos(across), np.sin(across), np.zeros(len(which))])
+                    * half[:, None]
+                )
+                node_pts = np.stack([centre - d, centre, centre + d], axis=1)
+                nodes_idx = stalk[which]
+                add_lines(
+                    node_pts,
+                    np.full(len(which), 0.012, np.float32),
+                    pal.lookup("node", np.zeros(len(which), int), np.ones(len(which), int)),
+                    nodes_idx,
+                )
+                if sc.crop.growth_stage != "early":
+                    # Brace roots: from 4–15 cm up the stalk's base to the ground around it.
+                    base_i = np.nonzero(a[:, 2] < 0.01)[0]  # the stalks' lowest segments
+                    m = 5
+                    which = np.repeat(base_i, m)
+                    ang = rng.uniform(0, 2 * np.pi, len(which))
+                    top = a[which] + np.column_stack(
+                        [np.zeros((len(which), 2)), rng.uniform(0.04, 0.15, len(which))]
+                    )
+                    reach = rng.uniform(0.05, 0.12, len(which))
+                    foot = a[which] + np.column_stack(
+                        [reach * np.cos(ang), reach * np.sin(ang), np.zeros(len(which))]
+                    )
+                    knee = 0.5 * (top + foot) + np.array([0.0, 0.0, 0.02])
+                    root_pts = np.stack([top, knee, foot], axis=1)
+                    add_lines(
+                        root_pts,
+                        np.full(len(which), 0.007, np.float32),
+                        pal.lookup(
+                            "brace", rng.integers(0, 2, len(which)), rng.integers(1, 4, len(which))
+                        ),
+                        stalk[which],
+                    )
+        for kind, name in ((np.array([TASSEL]), "tassel"), (np.asarray(WEED), "weed")):
+            idx = np.nonzero(np.isin(col, kind))[0]
+            if len(idx):
+                lit = rng.random(len(idx)) < self.sun * 0.7
+                add_lines(
+                    prim.points[idx].astype(np.float64),
+                    prim.width_m[idx],
+                    pal.lookup(
+                        name,
+                        rng.integers(0, 2, len(idx)),
+                        np.where(lit, len(SHADE_LEVELS), 2),
+                    ),
+                    idx,
+                )
+
+        # Corn blades.
+        blade = np.nonzero(np.isin(col, CORN_LEAF))[0]
+        if len(blade):
+            spine = _subdivide(prim.points[blade].astype(np.float64))
+            n = len(blade)
+            tangent = _unit(np.gradient(spine, axis=1))
+            side = _unit(np.cross(np.array([0.0, 0.0, 1.0]), tangent))
+            twist = (
+                rng.normal(0, 0.35, (n, 1))
+                + rng.normal(0, 0.9, (n, 1)) * np.linspace(0, 1, BLADE_POINTS)[None, :]
+            )
+            up = np.cross(tangent, side)
+            side = side * np.cos(twist)[..., None] + up * np.sin(twist)[..., None]
+            t = np.linspace(0.0, 1.0, BLADE_POINTS)
+            profile = (0.45 + 0.55 * np.sin(0.5 * np.pi * np.minimum(t / 0.3, 1.0))) * (
+                1 - t**2
+            ) ** 0.6
+            half = 0.5 * prim.width_m[blade][:, None, None] * profile[None, :, None] * side
+            outline = np.concatenate([spine + half, (spine - half)[:, ::-1]], axis=1)
+            normal = _unit(np.cross(tangent, side)).mean(axis=1)
+            lambert = np.abs(_unit(normal) @ self.sun_dir)
+            z_frac = np.clip(spine[:, 0, 2] / max(height, 1e-3), 0, 1)
+            p_lit = self.sun * (
+                np.clip(z_frac, 0.1, 1.0) ** 2 * 0.55 + 0.05 if self.closed else 0.75
+            )
+            lit = rng.random(n) < p_lit
+            level = self._level(lit, lambert, rng)
+            # Sunlit blades above the camera are seen from below: light through them.
+            translucent = lit & (spine[:, 2, 2] > cam_z + 0.3)
+            level = np.where(translucent, len(SHADE_LEVELS) + len(SUN_LEVELS) - 1, level)
+            yellow = rng.random(n) < 0.05
+            variant = np.where(yellow, 3, np.where(translucent, 2, rng.integers(0, 3, n)))
+            colour = pal.lookup("corn_leaf", variant, level)
+            rib_level = np.where(lit, level, np.minimum(level + 1, len(SHADE_LEVELS) - 1))
+            rib = pal.lookup("midrib", np.zeros(n, int), rib_level)
+            polys.append(
+                (
+                    outline,
+                    spine,
+                    colour,
+                    rib,
+                    prim.s[blade],
+                    prim.lod_rank[blade],
+                    outer[blade],
+                    True,
+                )
+            )
+
+        # Soybean trifoliates: every other leaflet primitive becomes a petiole and three leaflets.
+        soy = np.nonzero(np.isin(col, SOY_LEAF))[0]
+        soy = soy[np.arange(len(soy)) % 2 == 0]
+        if len(soy):
+            pts = prim.points[soy].astype(np.float64)
+            n = len(soy)
+            centre = pts[:, SPINE_MID]
+            d = _unit(pts[:, -1] - pts[:, 0])
+            length = np.linalg.norm(pts[:, -1] - pts[:, 0], axis=1) * 0.75
+            # Petiole: from the nearest stem of its row (the plant base below, raised) to the leaf.
+            stem_top = centre.copy()
+            stem_top[:, :2] -= d[:, :2] * length[:, None] * 1.2
+            stem_top[:, 2] = np.maximum(centre[:, 2] * 0.7, 0.02)
+            petiole = np.stack([stem_top, 0.5 * (stem_top + centre) + [0, 0, 0.01], centre], axis=1)
+            add_lines(
+                petiole,
+                np.full(n, 0.004, np.float32),
+                pal.lookup("stalk", np.zeros(n, int), np.ones(n, int)),
+                soy,
+            )
+            side = _unit(np.cross(np.array([0.0, 0.0, 1.0]), d))
+            tilt = rng.normal(0, 0.35, (n, 1))
+            up = np.array([0.0, 0.0, 1.0])
+            u = np.linspace(0, 2 * np.pi, LEAFLET_POINTS, endpoint=False)
+            outlines, centres, cols = [], [], []
+            lit = rng.random(n) < (0.8 * self.sun)
+            for k, ang in enumerate((0.0, 1.25, -1.25)):
+                ca, sa = math.cos(ang), math.sin(ang)
+                dk = _unit(d * ca + side * sa + up * tilt * 0.5)
+                sk = _unit(np.cross(up, dk))
+                a_len = 0.5 * length * (1.0 if k == 0 else 0.85)
+                b_len = a_len * 0.55
+                ck = centre + dk * a_len[:, None] * (1.05 if k == 0 else 0.95)
+                ring = (
+                    ck[:, None, :]
+                    + np.cos(u)[None, :, None] * (a_len[:, None, None] * dk[:, None, :])
+                    + np.sin(u)[None, :, None]
+                    * (b_len[:, None, None] * sk[:, None, :])
+                    * (0.7 + 0.3 * np.cos(u))[None, :, None]
+                )
+                ring[:, :, 2] = np.maximum(ring[:, :, 2], 0.005)
+                outlines.append(ring)
+                centres.append(np.repeat(ck[:, None, :], LEAFLET_POINTS, axis=1))
+                normal = _unit(np.cross(dk, sk))
+                lambert = np.abs(normal @ self.sun_dir)
+                level = self._level(lit, lambert, rng)
+                cols.append(pal.lookup("soy_leaf", rng.integers(0, 3, n), level))
+            polys.append(
+                (
+                    np.concatenate(outlines),
+                    np.concatenate(centres),
+                    np.concatenate(cols),
+                    np.full(3 * n, -1, np.int32),
+                    np.tile(prim.s[soy], 3),
+                    np.tile(prim.lod_rank[soy], 3),
+                    np.tile(outer[soy], 3),
+                    False,
+                )
+            )
+
+        # One set of polylines (padded to the longest by repeating their last point), so that a
+        # frame slices, projects and groups them all at once.
+        k = max(x[0].shape[1] for x in lines)
+        padded = [
+            np.concatenate([x[0], np.repeat(x[0][:, -1:], k - x[0].shape[1], axis=1)], axis=1)
+            for x in lines
+        ]
+        merged = [
+            np.concatenate(padded),
+            *(np.concatenate([x[i] for x in lines]) for i in range(1, 6)),
+        ]
+        self.lines = [_sorted_lines(*merged)]
+        self.polys = [_sorted_polys(*x) for x in polys]
+
+    # -- layers -----------------------------------------------------------------------------
+
+    def _ground(self, r, c, top: int, out: Image) -> None:
+        cam = self.camera
+        tile_m = TEXTURE_PX * TEXTURE_RES_M
+        ox = math.floor(c[0] / tile_m) * tile_m
+        oy = math.floor(c[1] / tile_m) * tile_m
+        world_from_tex = np.array([[TEXTURE_RES_M, 0, ox], [0, TEXTURE_RES_M, oy], [0, 0, 1.0]])
+        h = cam.K @ np.column_stack([r[:, 0], r[:, 1], -r @ c]) @ world_from_tex
+        if top >= cam.height:
+            return
+        # Warp at half resolution and scale up, as the classic look does: the warp is the
+        # largest fixed cost, and surface detail goes on afterwards.
+        half_w, half_h = (cam.width + 1) // 2, (cam.height - top + 1) // 2
+        sx, sy = half_w / cam.width, half_h / (cam.height - top)
+        to_half = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, (0.5 - top) * sy - 0.5], [0, 0, 1.0]])
+        small = cv2.warpPerspective(
+            self.soil,
+            to_half @ h,
+            (half_w, half_h),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_WRAP,
+        )
+        cv2.resize(
+            small, (cam.width, cam.height - top), dst=out[top:], interpolation=cv2.INTER_LINEAR
+        )
+
+    def _sky(self, r, c, yaw: float, out: Image) -> tuple[Image, NDArray[np.uint8]] | None:
+        """The panorama where rays rise above SKY_FROM_EL_DEG; the canopy ceiling over it."""
+        cam = self.camera
+        world = self.rays @ r  # camera → world (r is orthonormal: rᵀ applied to row vectors)
+        cy, sy = math.cos(-yaw), math.sin(-yaw)
+        xr = world[:, 0] * cy - world[:, 1] * sy
+        yr = world[:, 0] * sy + world[:, 1] * cy
+        az = np.degrees(np.arctan2(yr, xr) + yaw)
+        el = np.degrees(np.arctan2(world[:, 2], np.hypot(world[:, 0], world[:, 1])))
+        qw, qh = self.quarter
+        # Continuous across the frame (the seam at ±180° from the yaw is behind the camera);
+        # the lookup wraps around 360° by itself.
+        mx = ((az + 180.0) / PANORAMA_DEG_PER_PX - 0.5).reshape(qh, qw)
+        mx -= math.floor(float(mx.min()) / PANORAMA_W_PX) * PANORAMA_W_PX
+        rows = self.panorama.shape[0]
+        my = np.clip((PANORAMA_EL_RANGE_DEG[1] - el) / PANORAMA_DEG_PER_PX - 0.5, 0, rows - 1)
+        my = my.reshape(qh, qw)
+        el_map = el.reshape(qh, qw).astype(np.float32)
+        size = (cam.width, cam.height)
+        big_x = cv2.resize(mx.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+        big_y = cv2.resize(my.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+        big_el = cv2.resize(el_map, size, interpolation=cv2.INTER_LINEAR)
+        mask = (big_el > SKY_FROM_EL_DEG).view(np.uint8)
+        if not mask.any():
+            return None
+        sky = cv2.remap(self.panorama, big_x, big_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        if self.canopy is not None:
+            self._ceiling(r, c, big_el, sky)
+        cv2.copyTo(sky, mask, out)
+        return sky, mask
+
+    def _ceiling(self, r, c, el: NDArray[np.float32], sky: Image) -> None:
+        cam = self.camera
+        z = CANOPY_CEILING_SHARE * self.field.scenario.crop.plant_height_m
+        tile_m = CANOPY_TILE_PX * CANOPY_TILE_RES_M
+        ox = math.floor(c[0] / tile_m) * tile_m
+        oy = math.floor(c[1] / tile_m) * tile_m
+        world_from_tex = np.array(
+            [[CANOPY_TILE_RES_M, 0, ox], [0, CANOPY_TILE_RES_M, oy], [0, 0, 1.0]]
+        )
+        # World (X, Y, z) → camera: r (p − c) = r₁X + r₂Y + (r₃ z − r c).
+        h = cam.K @ np.column_stack([r[:, 0], r[:, 1], r[:, 2] * z - r @ c]) @ world_from_tex
+        # Half resolution is plenty for leaves overhead; black texels are the gaps to the sky.
+        half = (cam.width // 2, cam.height // 2)
+        to_half = np.diag([half[0] / cam.width, half[1] / cam.height, 1.0])
+        small = cv2.warpPerspective(
+            self.canopy, to_half @ h, half, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_WRAP
+        )
+        layer = cv2.resize(small, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
+        # Only above the horizon does the camera see the ceiling's underside; towards the
+        # horizon the canopy ahead is a dense wall of leaves.
+        above = el > CEILING_FROM_EL_DEG
+        cv2.copyTo(self.far_canopy_img, (~above).view(np.uint8), sky)
+        leafy = (cv2.cvtColor(layer, cv2.COLOR_BGR2GRAY) > 0) & above
+        cv2.copyTo(layer, leafy.view(np.uint8), sky)
+
+    def _project(self, pts: NDArray[np.float32], r32, c32):
+        cam = self.camera
+        n, k = pts.shape[:2]
+        local = (pts.reshape(-1, 3) - c32) @ r32.T
+        z = local[:, 2]
+        zc = np.maximum(z, NEAR_M)
+        u = np.clip(cam.fx * local[:, 0] / zc + cam.cx, -4000, 4000).reshape(n, k)
+        v = np.clip(cam.fy * local[:, 1] / zc + cam.cy, -4000, 4000).reshape(n, k)
+        return u, v, z.reshape(n, k)
+
+    def _slice(self, s: NDArray[np.float64], rank, outer, s_cam: float):
+        i0, i1 = np.searchsorted(s, [s_cam - BEHIND_M, s_cam + self.view_m])
+        if i1 <= i0:
+            return None
+        ahead = np.abs(s[i0:i1] - s_cam)
+        share = np.minimum(1.0, (self.lod_full_m / np.maximum(ahead, 1e-3)) ** 2)
+        if self.closed:
+            share = np.where(outer[i0:i1], share * OUTER_ROW_SHARE_CLOSED, share)
+        keep = np.nonzero(rank[i0:i1] < share)[0]
+        return i0 + keep, share[keep]
+
+    def _plants(self, r, c, s_cam: float, out: Image) -> None:
+        cam = self.camera
+        r32, c32 = r.astype(np.float32), c.astype(np.float32)
+        ops: list[tuple[int, int, int, object]] = []  # (band, layer, colour, payload)
+        scale = float(1 << SHIFT)
+        log_band = math.log(BAND_RATIO)
+        for lines in self.lines:
+            got = self._slice(lines.s, lines.rank, lines.outer, s_cam)
+            if got is None or len(got[0]) == 0:
+                continue
+            idx, share = got
+            u, v, z = self._project(lines.points[idx], r32, c32)
+            zpos = np.maximum(z.mean(axis=1), NEAR_M)
+            raw = np.maximum(self.f_mean * lines.width_m[idx] / np.sqrt(share) / zpos, 1.0)
+            thick = np.minimum(
+                np.rint(np.exp(np.rint(np.log(raw) / WIDTH_STEP) * WIDTH_STEP)), 80
+            ).astype(np.int64)
+            vis = _visible(u, v, z, thick, cam)
+            if not vis.any():
+                continue
+            band = np.floor(np.log(zpos[vis] / NEAR_M) / log_band).astype(np.int64)
+            colour = lines.colour[idx][vis]
+            fixed = np.empty((int(vis.sum()), u.shape[1], 2), np.int32)
+            fixed[:, :, 0] = np.rint(u[vis] * scale)
+            fixed[:, :, 1] = np.rint(v[vis] * scale)
+            key = (band << 40) | (thick[vis] << 16) | colour
+            order = np.argsort(key, kind="stable")
+            key, fixed = key[order], fixed[order]
+            cuts = np.nonzero(np.diff(key))[0] + 1
+            for a, b in zip(
+                np.concatenate([[0], cuts]).tolist(),
+                np.concatenate([cuts, [len(key)]]).tolist(),
+                strict=True,
+            ):
+                k = int(key[a])
+                ops.append(
+                    (k >> 40, 0, len(ops), ("line", fixed[a:b], k & 0xFFFF, (k >> 16) & 0xFFFF))
+                )
+        for polys in self.polys:
+            got = self._slice(polys.s, polys.rank, polys.outer, s_cam)
+            if got is None or len(got[0]) == 0:
+                continue
+            idx, share = got
+            widen = (1.0 / np.sqrt(share)).astype(np.float32)[:, None, None]
+            centre = polys.centre[idx]
+            k_half = polys.outline.shape[1] // 2
+            # Blades widen about the matching spine point, leaflets about their centre.
+            spine = np.concatenate([centre, centre[:, ::-1]], axis=1) if polys.blade else centre
+            outline = spine + (polys.outline[idx] - spine) * widen
+            u, v, z = self._project(outline, r32, c32)
+            vis = _visible(u, v, z, np.ones(len(idx), np.int64), cam)
+            if not vis.any():
+                continue
+            zpos = np.maximum(z[vis].mean(axis=1), NEAR_M)
+            band = np.floor(np.log(zpos / NEAR_M) / log_band).astype(np.int64)
+            colour = polys.colour[idx][vis]
+            rib = polys.rib_colour[idx][vis]
+            fixed = np.empty((int(vis.sum()), u.shape[1], 2), np.int32)
+            fixed[:, :, 0] = np.rint(u[vis] * scale)
+            fixed[:, :, 1] = np.rint(v[vis] * scale)
+            alone = zpos < POLY_ALONE_M
+            key = (band << 17) | (alone.astype(np.int64) << 16) | colour
+            order = np.argsort(key, kind="stable")
+            key, fixed, rib, zs = key[order], fixed[order], rib[order], zpos[order]
+            cuts = np.nonzero(np.diff(key))[0] + 1
+            for a, b in zip(
+                np.concatenate([[0], cuts]).tolist(),
+                np.concatenate([cuts, [len(key)]]).tolist(),
+                strict=True,
+            ):
+                k = int(key[a])
+                ops.append((k >> 17, 1, len(ops), ("poly", fixed[a:b], k & 0xFFFF, (k >> 16) & 1)))
+                rib_px = self.f_mean * MIDRIB_WIDTH_M / float(zs[a])
+                if polys.blade and rib[a] >= 0 and rib_px > 0.6:  # midribs where they show
+                    edges = fixed[a:b]
+                    spine_px = (edges[:, :k_half:2] + edges[:, : k_half - 1 : -1][:, ::2]) // 2
+                    thick = max(1, round(rib_px))
+                    ops.append((k >> 17, 2, len(ops), ("line", spine_px, int(rib[a]), thick)))
+        ops.sort(key=lambda o: (-o[0], o[1], o[2]))
+        colours = self.colours
+        for _, _, _, (kind, pts, colour, extra) in ops:
+            bgr = colours[colour]
+            if kind == "line":
+                cv2.polylines(out, pts, False, bgr, int(extra), cv2.LINE_8, SHIFT)
+            elif extra:  # near polygons one at a time: fillPoly is even-odd within a call
+                for p in pts:
+                    cv2.fillPoly(out, [p], bgr, cv2.LINE_8, SHIFT)
+            else:
+                cv2.fillPoly(out, pts, bgr, cv2.LINE_8, SHIFT)
+
+    # -- the camera -----------------------------------------------------------------------
+
+    def _tone(self, out: Image, gain: float) -> None:
+        """Auto-exposure, white balance and gamma as one per-channel lookup table."""
+        grey = float(out[::6, ::6].mean())
+        ae = AUTO_EXPOSURE_GREY / max(grey, 4.0)
+        g = np.clip(ae, 0.25, 6.0) * self.exposure * gain
+        v = np.arange(256, dtype=np.float64)[:, None] / 255.0
+        lut = 255.0 * np.clip(v * g * self.wb_bgr[None, :], 0, 1) ** (1.0 / self.gamma)
+        cv2.LUT(out, np.rint(lut).astype(np.uint8).reshape(256, 1, 3), dst=out)
+
+    def _rolling_shutter(self, out: Image, fx: FrameEffects, spec_scale: float) -> Image:
+        cam = self.camera
+        skew = spec_scale * READOUT_OVER_EXPOSURE * fx.blur_x_px
+        wobble = spec_scale * 0.6 * fx.blur_y_px
+        if skew < 0.5 and wobble < 0.5:
+            return out
+        phase = (fx.noise_offset[0] * 0.6180339887) % 1.0
+        sign = 1.0 if fx.noise_offset[1] % 2 else -1.0
+        rows = np.arange(cam.height, dtype=np.float32)
+        shift = sign * skew * (rows / cam.height - 0.5) + wobble * np.sin(
+            2 * np.pi * (rows / (0.4 * cam.height) + phase)
+        )
+        map_x = self.grid_x + shift[:, None].astype(np.float32)
+        return cv2.remap(out, map_x, self.grid_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    def render(self, pose: CameraWorldPose, effects: FrameEffects | None = None) -> Image:
+        from sim.render import lens_leaf_overlay
+
+        fx = effects or FrameEffects()
+        cam = self.camera
+        spec = self.field.scenario.render
+        r = pose.camera_from_world()
+        c = np.array([pose.x_m, pose.y_m, pose.z_m])
+        s_cam, _, _ = self.field.centre.locate(pose.x_m, pose.y_m)
+        out = np.empty((cam.height, cam.width, 3), np.uint8)
+        horizon = horizon_from_gravity(r @ np.array([0.0, 0.0, -1.0]), cam)
+        top = _ground_top(horizon, cam)
+        if top > 0:
+            out[:top] = self.panorama[0, 0]
+        self._ground(r, c, top, out)
+        sky = self._sky(r, c, pose.yaw_rad, out)
+        self._plants(r, c, s_cam, out)
+        # The sky pixels no plant covers get no surface detail: find them before it goes on.
+        open_sky = None
+        if sky is not None:
+            same = cv2.cvtColor(cv2.absdiff(out, sky[0]), cv2.COLOR_BGR2GRAY) == 0
+            open_sky = (same & (sky[1] > 0)).view(np.uint8)
+        # Surface detail and vignetting multiply the scene's light, before the camera's curve.
+        w, h = DETAIL_TILE_PX
+        ox = (fx.noise_offset[0] * 7) % (w - cam.width + 1) if cam.width <= w else 0
+        oy = (fx.noise_offset[1] * 5) % (h - cam.height + 1) if cam.height <= h else 0
+        if cam.width <= w and cam.height <= h:
+            cv2.multiply(
+                out, self.detail[oy : oy + cam.height, ox : ox + cam.width], dst=out, scale=1 / 128
+            )
+        if open_sky is not None:
+            cv2.copyTo(sky[0], open_sky, out)
+        cv2.multiply(out, self.vignette, dst=out, scale=1 / 255)
+        self._tone(out, fx.gain)
+        kx, ky = round(fx.blur_x_px), round(fx.blur_y_px)
+        if kx >= 2 or ky >= 2:
+            cv2.blur(out, (max(kx, 1), max(ky, 1)), dst=out)
+        out = self._rolling_shutter(out, fx, spec.rolling_shutter)
+        if fx.lens_leaf is not None:
+            lens_leaf_overlay(cam, fx.lens_leaf, out)
+        nx = fx.noise_offset[0] % (NOISE_BANK_PX[0] - cam.width + 1)
+        ny = fx.noise_offset[1] % (NOISE_BANK_PX[1] - cam.height + 1)
+        if (
+            self.field.scenario.camera.noise_std > 0
+            and cam.width <= NOISE_BANK_PX[0]
+            and cam.height <= NOISE_BANK_PX[1]
+        ):
+            cv2.add(out, self.noise_add[ny : ny + cam.height, nx : nx + cam.width], dst=out)
+            cv2.subtract(out, self.noise_sub[ny : ny + cam.height, nx : nx + cam.width], dst=out)
+        if self.jpeg_quality:
+            ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+            if ok:
+                out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        return out
+
+
+SPINE_MID = 2  # the middle of a 5-point classic spine
+
+
+def _visible(u, v, z, thick, cam: Camera) -> NDArray[np.bool_]:
+    return (
+        (z.max(axis=1) > NEAR_M)
+        & (u.max(axis=1) > -thick)
+        & (u.min(axis=1) < cam.width + thick)
+        & (v.max(axis=1) > -thick)
+        & (v.min(axis=1) < cam.height + thick)
+    )
+
+
+def _ground_top(horizon: NDArray[np.float64], cam: Camera) -> int:
+    a, b, c = horizon
+    if abs(b) < 1e-9:
+        return 0
+    ys = [-(a * x + c) / b for x in (-0.5, cam.width - 0.5)]
+    return int(np.clip(math.floor(min(ys)) - 1, 0, cam.height))
+
+
+def _sorted_lines(pts, width, colour, s, rank, outer) -> _Lines:
+    o = np.argsort(s, kind="stable")
+    return _Lines(
+        pts[o].astype(np.float32),
+        np.asarray(width, np.float32)[o],
+        colour[o],
+        s[o],
+        rank[o],
+        outer[o],
+    )
+
+
+def _sorted_polys(outline, centre, colour, rib, s, rank, outer, blade) -> _Polys:
+    o = np.argsort(s, kind="stable")
+    return _Polys(
+        outline[o].astype(np.float32),
+        centre[o].astype(np.float32),
+        colour[o],
+        rib[o],
+        s[o],
+        rank[o],
+        outer[o],
+        blade,
+    )
+
+
+def laplacian_std(frame: Image) -> float:
+    """Texture as issue 16 measures it: the std of the Laplacian of the grey frame."""
+    grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    return float(cv2.Laplacian(grey, cv2.CV_64F).std())
+
+
+__all__ = ["FieldRenderer", "LensLeaf", "laplacian_std"]
