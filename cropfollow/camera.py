@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -371,6 +372,46 @@ class Camera:
             & (px[:, 1] >= lo)
             & (px[:, 1] <= self.height - 0.5 + tol_px)
         )
+
+
+def camera_from_label_row(row: Mapping[str, str]) -> Camera | None:
+    """A frame's camera, distortion included, from its labels.csv row's ``camera_*`` columns
+    (``cropfollow sim dataset --randomise-camera`` writes them: camera_fx_px, camera_fy_px,
+    camera_cx_px, camera_cy_px, camera_width_px, camera_height_px, camera_k1 … camera_k3).
+    None when the row has no camera columns (the dataset's frames are all one camera's).
+    Rows written before sizes and lenses were randomised lack the size and distortion
+    columns: those frames had the default camera's size without distortion, and that is
+    what comes back."""
+    if not row.get("camera_fx_px"):
+        return None
+
+    def number(key: str, default: str | None = None) -> float:
+        text = row.get(key) or default
+        if text is None:
+            raise CameraError(
+                f"labels.csv row has camera_fx_px but no {key}; a camera needs "
+                "camera_fx_px, camera_fy_px, camera_cx_px and camera_cy_px"
+            )
+        try:
+            return float(text)
+        except ValueError:
+            raise CameraError(f"labels.csv column {key} must be a number, got {text!r}") from None
+
+    def whole(key: str, default: int) -> int:
+        value = number(key, str(default))
+        if not value.is_integer():
+            raise CameraError(f"labels.csv column {key} must be a whole number, got {value!r}")
+        return int(value)
+
+    return Camera(
+        fx=number("camera_fx_px"),
+        fy=number("camera_fy_px"),
+        cx=number("camera_cx_px"),
+        cy=number("camera_cy_px"),
+        width=whole("camera_width_px", Camera.default().width),
+        height=whole("camera_height_px", Camera.default().height),
+        **{k: number(f"camera_{k}", "0") for k in DISTORTION_KEYS},
+    )
 
 
 @dataclass(frozen=True)

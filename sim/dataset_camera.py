@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from cropfollow.camera import DISTORTION_KEYS, Camera, CameraError
+from cropfollow.camera import DISTORTION_KEYS, Camera, CameraError, camera_from_label_row
 from sim.render import NOISE_BANK_PX
 
 # Extra labels.csv columns written only with randomise_camera: each frame's camera and mount,
@@ -84,9 +84,6 @@ SENSOR_MODES: tuple[tuple[int, int, float | None], ...] = (
 LENS_K1 = (-0.30, 0.0)
 LENS_K2_PER_K1 = (0.15, 0.35)
 LENS_TANGENTIAL_MAX = 1.0e-3  # |p1|, |p2| ≤ this, uniform
-# Rows written by --randomise-camera before sizes and lenses were drawn carry no size
-# columns: those frames were all the default camera's 320x240, without distortion.
-_SIZE_BEFORE_LENSES_PX = (320, 240)
 # Canvas margin beyond the outermost source pixel: bilinear sampling reads one pixel on.
 _CANVAS_MARGIN_PX = 2
 # Sensor noise added after the lens: a tile larger than the frame, read at a random offset
@@ -175,39 +172,9 @@ def draw_camera_mount(rng: np.random.Generator) -> CameraMount:
 
 def camera_from_row(row: dict[str, str]) -> Camera | None:
     """The frame's camera, distortion included, from its labels.csv row; None when the row
-    has no camera columns (a dataset written without --randomise-camera: the default
-    camera's frames). Rows written before sizes and lenses were drawn give 320x240 pinhole
-    cameras, which is what their frames were."""
-    if not row.get("camera_fx_px"):
-        return None
-
-    def number(key: str, default: str | None = None) -> float:
-        text = row.get(key) or default
-        if text is None:
-            raise CameraError(
-                f"labels.csv row has camera_fx_px but no {key}; a camera needs "
-                "camera_fx_px, camera_fy_px, camera_cx_px and camera_cy_px"
-            )
-        try:
-            return float(text)
-        except ValueError:
-            raise CameraError(f"labels.csv column {key} must be a number, got {text!r}") from None
-
-    def whole(key: str, default: int) -> int:
-        value = number(key, str(default))
-        if not value.is_integer():
-            raise CameraError(f"labels.csv column {key} must be a whole number, got {value!r}")
-        return int(value)
-
-    return Camera(
-        fx=number("camera_fx_px"),
-        fy=number("camera_fy_px"),
-        cx=number("camera_cx_px"),
-        cy=number("camera_cy_px"),
-        width=whole("camera_width_px", _SIZE_BEFORE_LENSES_PX[0]),
-        height=whole("camera_height_px", _SIZE_BEFORE_LENSES_PX[1]),
-        **{k: number(f"camera_{k}", "0") for k in DISTORTION_KEYS},
-    )
+    has no camera columns. The work is ``cropfollow.camera.camera_from_label_row``'s, so that
+    training (which may import only cropfollow) reads the same columns the same way."""
+    return camera_from_label_row(row)
 
 
 class LensRemap:

@@ -14,6 +14,7 @@ from cropfollow.camera import (
     Camera,
     CameraError,
     CameraPose,
+    camera_from_label_row,
     line_through,
     rotation_homography,
     rotation_x,
@@ -263,3 +264,32 @@ def test_resized_and_cropped_keep_the_distortion() -> None:
     assert crop.distortion.tolist() == WIDE.distortion.tolist()
     offset = np.array([10.0, 20.0])
     np.testing.assert_allclose(crop.distort_px(ray_px - offset) + offset, a, atol=1e-9)
+
+
+def test_camera_from_label_row() -> None:
+    row = {
+        "image": "images/r0000_f00000.jpg",
+        "camera_fx_px": "250.5",
+        "camera_fy_px": "251.0",
+        "camera_cx_px": "211.0",
+        "camera_cy_px": "119.5",
+        "camera_width_px": "424",
+        "camera_height_px": "240",
+        "camera_k1": "-0.2",
+        "camera_k2": "0.05",
+        "camera_p1": "0.0004",
+        "camera_p2": "-0.0002",
+        "camera_k3": "0.000000000",
+    }
+    assert camera_from_label_row(row) == Camera(
+        250.5, 251.0, 211.0, 119.5, 424, 240, k1=-0.2, k2=0.05, p1=4e-4, p2=-2e-4
+    )
+    assert camera_from_label_row({"image": "a.jpg", "camera_fx_px": ""}) is None
+    assert camera_from_label_row({"image": "a.jpg"}) is None
+    # a row from before sizes and lenses were written: the default camera's frame, no lens
+    intrinsics = {k: v for k, v in row.items() if k.endswith(("fx_px", "fy_px", "cx_px", "cy_px"))}
+    assert camera_from_label_row(intrinsics) == Camera(250.5, 251.0, 211.0, 119.5, 320, 240)
+    with pytest.raises(CameraError, match="camera_p1 must be a number"):
+        camera_from_label_row({**row, "camera_p1": "x"})
+    with pytest.raises(CameraError, match="camera height must be a positive whole"):
+        camera_from_label_row({**row, "camera_height_px": "0"})
