@@ -11,7 +11,7 @@ the same for the same seed whatever the number of worker processes.
 With ``randomise_camera`` each run also draws its own camera (``sim/dataset_camera.py``):
 mount height, pitch and roll, field of view, image size and pixel aspect from a list of real
 sensor modes, and a barrel lens distortion (a network trained on one camera learns that
-camera). Its frames are rendered as that lens records them (a pinhole render remapped
+camera). The run renders its frames as that lens records them (a pinhole render remapped
 through the distortion) and records the camera in labels.csv's ``camera_*`` columns
 (``camera_from_row`` rebuilds it). The annotations stay in the *pinhole* (undistorted) pixel
 coordinates of the run's camera matrix, so ``cropfollow.rows`` reads them with K alone, and
