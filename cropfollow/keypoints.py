@@ -45,6 +45,9 @@ FloatArray = NDArray[np.float64]
 # Order of the six coordinates everywhere (labels, network outputs, σ): the vanishing point,
 # then the left and the right row's bottom crossing, each (x, y) in pixels.
 KEYPOINT_COORDS = ("vp_x", "vp_y", "left_x", "left_y", "right_x", "right_y")
+# The keypoint network's output names (pixels of its input) and of their σ.
+KEYPOINT_OUTPUTS = tuple(f"{c}_px" for c in KEYPOINT_COORDS)
+KEYPOINT_SIGMA_OUTPUTS = tuple(f"{c}_sigma_px" for c in KEYPOINT_COORDS)
 # The Jacobian's step: a quarter pixel is far above float error and far below the network's
 # keypoint error, so the finite difference measures the local slope of the decoding.
 JACOBIAN_STEP_PX = 0.25
@@ -210,3 +213,56 @@ def mirror_keypoints(points: ArrayLike, width: int) -> FloatArray:
     p[..., 0] = (width - 1) - p[..., 0]
     p = p[:, [0, 2, 1]]
     return p.reshape(np.shape(points))
+
+
+# Reported for keypoints that do not decode (rows on the wrong side of the camera, a nudge
+# past a row line): φ 0 and d ½ with σ far beyond any real error, so that the estimator does
+# not move on it and safety reads the robot as blind. Finite, since an EKF takes σ² as R.
+BLIND_HEADING_SIGMA_DEG = 90.0
+BLIND_DISTANCE_SIGMA = 1.0
+
+
+@dataclass(frozen=True)
+class CameraGeometry:
+    """What decoding needs from a robot: its camera's calibration (any resolution of the same
+    field of view: frames are resized whole to the network's input) and the camera's roll and
+    pitch relative to the ground (the mount's, from calibration; an IMU may add the tilt)."""
+
+    camera: Camera
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("roll_deg", "pitch_deg"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and -45.0 <= v <= 45.0):
+                raise ValueError(
+                    f"camera mount {name} must be a number of degrees in −45…45, got {v}"
+                )
+
+    def decode(
+        self,
+        points: Sequence[float] | FloatArray,
+        sigma_px: Sequence[float] | FloatArray,
+        input_width: int,
+        input_height: int,
+        tilt_deg: tuple[float, float] = (0.0, 0.0),
+    ) -> RowDecoding:
+        """φ, d and σ from a keypoint network's outputs in input pixels; ``tilt_deg`` (roll,
+        pitch) is the robot's own tilt on top of the mount. Keypoints that do not decode give
+        the blind result (φ 0, d ½, σ ``BLIND_*``)."""
+        cam = self.camera.resized(input_width, input_height)
+        down = down_from_attitude(self.roll_deg + tilt_deg[0], self.pitch_deg + tilt_deg[1])
+        try:
+            r = decode_with_sigma(points, sigma_px, cam, down)
+        except KeypointError:
+            return RowDecoding(0.0, 0.5, BLIND_HEADING_SIGMA_DEG, BLIND_DISTANCE_SIGMA)
+        hs, ds = r.heading_sigma_deg, r.distance_ratio_sigma
+        if hs is None or ds is None or not (math.isfinite(hs) and math.isfinite(ds)):
+            return RowDecoding(0.0, 0.5, BLIND_HEADING_SIGMA_DEG, BLIND_DISTANCE_SIGMA)
+        return RowDecoding(
+            r.heading_deg,
+            r.distance_ratio,
+            min(hs, BLIND_HEADING_SIGMA_DEG),
+            min(ds, BLIND_DISTANCE_SIGMA),
+        )

@@ -34,6 +34,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from cropfollow.keypoints import KEYPOINT_OUTPUTS, KEYPOINT_SIGMA_OUTPUTS
 from cropfollow.messages import check_version
 from cropfollow.preprocess import InputSpec
 
@@ -108,6 +109,11 @@ class Manifest(BaseModel):
     created_utc: str
     architecture: str
     variant: Literal["separate", "combined"]
+    # the model family (docs/perception.md): regression networks output φ and d; keypoint
+    # networks output the rows' keypoints in input pixels, decoded with the robot's camera
+    # calibration and attitude (cropfollow.keypoints). Written only for keypoints, so that a
+    # regression package's manifest stays what robots before families accept.
+    family: Literal["regression", "keypoints"] = "regression"
     precision: Literal["fp32", "int8"]
     network: str  # the ONNX file to run
     input: dict[str, Any]  # cropfollow.preprocess.InputSpec.to_dict()
@@ -214,7 +220,12 @@ def pack(
             f"the manifest's network {manifest.network!r} is not among the packed files"
         )
     # a package without vectors keeps the manifest it had before the field existed
-    dump = manifest.model_dump(exclude={"test_vectors"} if manifest.test_vectors is None else None)
+    exclude = set()
+    if manifest.test_vectors is None:
+        exclude.add("test_vectors")
+    if manifest.family == "regression":
+        exclude.add("family")
+    dump = manifest.model_dump(exclude=exclude or None)
     manifest_bytes = json.dumps(dump, indent=2, sort_keys=True).encode() + b"\n"
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
@@ -343,6 +354,11 @@ def open_package(
 
 
 REQUIRED_OUTPUTS = ("heading_deg", "distance_ratio")  # what the estimator needs
+# a keypoint network's outputs: the keypoints and their σ, from which φ, d and their σ come
+REQUIRED_OUTPUTS_BY_FAMILY = {
+    "regression": REQUIRED_OUTPUTS,
+    "keypoints": KEYPOINT_OUTPUTS + KEYPOINT_SIGMA_OUTPUTS,
+}
 
 
 # -- test vectors --------------------------------------------------------------------------------
@@ -410,7 +426,7 @@ def check_network(package: Package, session: Any) -> InputSpec:
         )
     names = {o.name for o in session.get_outputs()}
     declared = {o.name for o in m.outputs}
-    missing = (declared | set(REQUIRED_OUTPUTS)) - names
+    missing = (declared | set(REQUIRED_OUTPUTS_BY_FAMILY[m.family])) - names
     if missing:
         raise PackageError(
             f"the network lacks the output(s) {', '.join(sorted(missing))} that the manifest declares"

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cropfollow.keypoints import CameraGeometry
 from cropfollow.messages import Command, DeployModelArgs
 from cropfollow.modelpack import load_public_key
 from robot_agent.agent import Agent, FramePerceiver
@@ -172,8 +173,10 @@ class FleetUpdater:
         config: UpdaterConfig | None = None,
         threads: int = DEFAULT_THREADS,
         transport: Any = None,  # httpx transport (tests)
+        geometry: CameraGeometry | None = None,  # the camera, for keypoint-family models
     ) -> None:
         self.reporter = reporter
+        self._geometry = geometry
         self._shadow_thresholds = shadow or ShadowThresholds()
         self._probation_config = probation or ProbationConfig()
         self._threads = threads
@@ -197,7 +200,7 @@ class FleetUpdater:
             self.updater.adopt(first_package)
             active = self.updater.active()
         assert active is not None
-        self.live = LiveModels(Perception(active.package, threads))
+        self.live = LiveModels(Perception(active.package, threads, geometry))
         reporter.model_version = active.ref.version
         reporter.updater = self
         self.updater.rereport()  # the server learns where a deploy stood before a restart
@@ -238,7 +241,7 @@ class FleetUpdater:
 
     def _start_shadow(self, cand: Candidate) -> Check:
         judge = ShadowJudge(self._shadow_thresholds)
-        self.live.set_shadow((Perception(cand.package, self._threads), judge))
+        self.live.set_shadow((Perception(cand.package, self._threads, self._geometry), judge))
         return judge
 
     def _start_probation(self, cand: Candidate) -> Check:
@@ -249,7 +252,9 @@ class FleetUpdater:
     def _on_activate(self, cand: Candidate) -> None:
         """The model that steers from the next frame on: the candidate (activation) or the
         previous one (a rollback); the shadow and probation slots are emptied."""
-        self.live.activate(lambda: Perception(cand.package, self._threads), cand.ref.version)
+        self.live.activate(
+            lambda: Perception(cand.package, self._threads, self._geometry), cand.ref.version
+        )
         self.reporter.model_version = cand.ref.version
         # the server learns which model steers before the updater's next state (the outbox
         # keeps order): a run started from then on is recorded with the model that drives it

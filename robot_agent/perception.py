@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cropfollow.keypoints import KEYPOINT_OUTPUTS, KEYPOINT_SIGMA_OUTPUTS, CameraGeometry
 from cropfollow.modelpack import (
     Package,
     PackageError,
@@ -46,10 +47,28 @@ def make_session(network: bytes, threads: int = DEFAULT_THREADS) -> Any:
 
 
 class Perception:
-    """One verb: ``predict(frame) → PerceptionResult``."""
+    """One verb: ``predict(frame) → PerceptionResult``.
 
-    def __init__(self, package: Package, threads: int = DEFAULT_THREADS) -> None:
+    A keypoint-family package (manifest ``family: keypoints``) needs the robot's
+    ``geometry`` (camera calibration and mount roll and pitch): its network gives the rows'
+    keypoints, and φ, d and their σ come from them by geometry (``cropfollow.keypoints``).
+    """
+
+    def __init__(
+        self,
+        package: Package,
+        threads: int = DEFAULT_THREADS,
+        geometry: CameraGeometry | None = None,
+    ) -> None:
         self.package = package
+        self.family = package.manifest.family
+        if self.family == "keypoints" and geometry is None:
+            raise PackageError(
+                f"{package.manifest.version} is a keypoint model: φ and d come from its "
+                "keypoints with the robot's camera calibration and mount; give the robot "
+                "them ([camera] calibration, mount_roll_deg and mount_pitch_deg in robot.toml)"
+            )
+        self.geometry = geometry
         try:
             self.session = make_session(package.network_bytes(), threads)
         except Exception as exc:  # onnxruntime raises its own types for a bad graph
@@ -67,12 +86,23 @@ class Perception:
 
     @classmethod
     def from_file(
-        cls, path: Path, trusted_keys: list[Path], threads: int = DEFAULT_THREADS
+        cls,
+        path: Path,
+        trusted_keys: list[Path],
+        threads: int = DEFAULT_THREADS,
+        geometry: CameraGeometry | None = None,
     ) -> Perception:
         keys = [load_public_key(k) for k in trusted_keys]
-        return cls(open_package(path, keys), threads)
+        return cls(open_package(path, keys), threads, geometry)
 
-    def predict_image(self, image_bgr: NDArray[np.uint8], stamp_s: float) -> PerceptionResult:
+    def predict_image(
+        self,
+        image_bgr: NDArray[np.uint8],
+        stamp_s: float,
+        tilt_deg: tuple[float, float] = (0.0, 0.0),
+    ) -> PerceptionResult:
+        """``tilt_deg``: the robot's (roll, pitch) on top of the camera mount, for keypoint
+        models (an IMU's; zero without one)."""
         x = prepare(image_bgr, self.spec)
         out = dict(
             zip(
@@ -81,6 +111,23 @@ class Perception:
                 strict=True,
             )
         )
+        if self.family == "keypoints":
+            assert self.geometry is not None
+            r = self.geometry.decode(
+                [float(out[n][0]) for n in KEYPOINT_OUTPUTS],
+                [float(out[n][0]) for n in KEYPOINT_SIGMA_OUTPUTS],
+                self.spec.width,
+                self.spec.height,
+                tilt_deg,
+            )
+            return PerceptionResult(
+                heading_deg=r.heading_deg,
+                distance_ratio=r.distance_ratio,
+                sigma_heading_deg=r.heading_sigma_deg,
+                sigma_ratio=r.distance_ratio_sigma,
+                stamp_s=stamp_s,
+                model_version=self.version,
+            )
         # the network's output names are the exporter's (training/export.py); the records'
         # σ names are the wire's (robot_agent.records)
         hs = out.get("heading_sigma_deg")

@@ -471,6 +471,7 @@ def run_configured(
         cfg.resolve(cfg.model.package),
         [cfg.resolve(k) for k in cfg.model.trusted_keys],
         threads=cfg.model.threads,
+        geometry=cfg.geometry(),
     )
     clock = MonotonicClock()
     ctx = AdapterContext(clock, perception.spec.width, perception.spec.height, cfg.config_dir)
@@ -563,6 +564,7 @@ def run_configured(
                 cfg.resolve(cfg.model.package),
                 threads=cfg.model.threads,
                 transport=None if tls is None else httpx.HTTPTransport(verify=tls),
+                geometry=cfg.geometry(),
             )
             say(
                 f"model updater: {cfg.resolve(cfg.model.updater_dir)} "

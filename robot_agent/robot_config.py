@@ -17,6 +17,7 @@ Relative paths are relative to the config file. Example::
     adapter = "opencv"
     source = 0                        # /dev/video0; or "rtsp://…", or a video file
     calibration = "camera.json"       # optional: intrinsics (cropfollow camera JSON)
+    mount_pitch_deg = 10.0            # optional: the mount, needed by keypoint models
 
     [drive]
     adapter = "dry-run"               # or your driver, "package.module:make"
@@ -48,6 +49,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from cropfollow.camera import Camera as CameraIntrinsics
 from cropfollow.camera import CameraError
+from cropfollow.keypoints import CameraGeometry
 from robot_agent.agent import CONTROL_HZ, CRUISE_SPEED_MPS, PID_HZ
 from robot_agent.clips.store import DEFAULT_QUOTA_BYTES
 from robot_agent.estimator import LANE_WIDTH_M
@@ -94,6 +96,14 @@ class AdapterSection(BaseModel):
 
 class CameraSection(AdapterSection):
     calibration: Path | None = Field(None, description="intrinsics JSON (cropfollow camera format)")
+    # the mount, for keypoint-family models (docs/perception.md): φ and d come from the
+    # network's keypoints with the calibration and the camera's attitude on level ground
+    mount_roll_deg: float | None = Field(
+        None, ge=-45, le=45, description="camera roll on level ground, right side down positive"
+    )
+    mount_pitch_deg: float | None = Field(
+        None, ge=-45, le=45, description="camera pitch on level ground, down positive"
+    )
 
 
 class LimitsSection(_Section):
@@ -162,6 +172,15 @@ class RobotConfig(_Section):
 
     def intrinsics(self) -> CameraIntrinsics | None:
         return None if self.camera.calibration is None else _intrinsics(self)
+
+    def geometry(self) -> CameraGeometry | None:
+        """The camera's calibration and mount for keypoint models; None unless [camera] has
+        a calibration and mount_pitch_deg (roll defaults to 0)."""
+        if self.camera.calibration is None or self.camera.mount_pitch_deg is None:
+            return None
+        return CameraGeometry(
+            _intrinsics(self), self.camera.mount_roll_deg or 0.0, self.camera.mount_pitch_deg
+        )
 
     def fleet_tls(self) -> ssl.SSLContext | None:
         """The TLS context of the fleet link: for an https:// server, one that verifies the

@@ -42,6 +42,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from cropfollow.camera import Camera
+from cropfollow.keypoints import CameraGeometry
 from cropfollow.messages import SYSTEMS, InterventionCause, System
 from cropfollow.stats import per_intervention
 from robot_agent.agent import Agent, AgentConfig, Hardware, model_perceiver
@@ -81,6 +83,13 @@ HELP_REASONS: dict[InterventionCause, str] = {
 STALL_HELP_REASON = (
     "stood still {stall_s:.0f} s at {s:.1f} m ({why}): move it on past the spot and resume"
 )
+
+
+def sim_geometry(spec: LoopSpec) -> CameraGeometry:
+    """The simulated robot's camera for keypoint models: the renderer's default camera and
+    the scenario's mount pitch (the calibration a real robot would have). The terrain's tilt
+    under the robot is not added: the agent's frames carry no IMU attitude yet."""
+    return CameraGeometry(Camera.default(), 0.0, spec.scenario.camera.pitch_deg)
 
 
 def _need(path: Path, what: str, option: str) -> Path:
@@ -266,7 +275,7 @@ def run_loop(
 
             model = _need(spec.model_path, "the model package", "--model")
             keys = [_need(k, "the trusted key", "--key") for k in spec.key_paths]
-            perception_model = Perception.from_file(model, keys)
+            perception_model = Perception.from_file(model, keys, geometry=sim_geometry(spec))
         else:
             error_model = ErrorModel.from_metrics(
                 _need(spec.metrics_path, "the error model's metrics", "--metrics")

@@ -20,12 +20,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cropfollow import __version__
+from cropfollow.camera import Camera
+from cropfollow.keypoints import CameraGeometry
 from robot_agent.fleet import RunOrder
 from robot_agent.probation import ProbationConfig
 from robot_agent.robot import FleetLink, RunOutcome, serve_runs
 from robot_agent.shadow import ShadowThresholds
 from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL, LoopSpec, run_loop
-from sim.scenario import load_scenario
+from sim.scenario import CameraSpec, load_scenario
 from sim.truth_log import TruthLog
 
 STAGE_SCENARIO = {"early": "early-straight", "late": "late-curved"}  # the shipped rows
@@ -104,6 +106,9 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
             spec.model_path,
             shadow=spec.shadow,
             probation=spec.probation,
+            # the simulated robot's camera and mount, for keypoint models: every shipped
+            # scenario keeps the default camera
+            geometry=CameraGeometry(Camera.default(), 0.0, CameraSpec().pitch_deg),
         )
 
     keeper = None

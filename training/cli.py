@@ -460,8 +460,10 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
 def _cmd_model_export(args: argparse.Namespace) -> int:
     from training.export import export
+    from training.keypoint_export import export_keypoints
+    from training.keypoint_train import is_keypoint_checkpoint
 
-    r = export(
+    r = (export_keypoints if is_keypoint_checkpoint(args.checkpoint) else export)(
         args.checkpoint,
         args.data,
         args.out,

@@ -136,23 +136,81 @@ class Predictor:
             self.name = (
                 f"{package.manifest.name} {package.manifest.version} ({package.manifest.precision})"
             )
+            self.family = package.manifest.family
             self._torch = None
         else:
+            from training.keypoint_train import is_keypoint_checkpoint, load_keypoint_checkpoint
             from training.train import load_checkpoint
 
-            model, config, state = load_checkpoint(source)
+            if is_keypoint_checkpoint(source):
+                model, kconfig, state = load_keypoint_checkpoint(source)
+                self.family = "keypoints"
+                self.spec = InputSpec(kconfig.model.input_width, kconfig.model.input_height)
+            else:
+                model, config, state = load_checkpoint(source)
+                self.family = "regression"
+                self.spec = InputSpec(config.model.input_width, config.model.input_height)
             self._torch = model
-            self.spec = InputSpec(config.model.input_width, config.model.input_height)
             self.validation_runs = list(state.get("val_runs", []))
             self.name = f"checkpoint {source} (epoch {state.get('epoch')})"
 
-    def __call__(self, frames: FrameSet) -> dict[str, np.ndarray]:
+    def __call__(self, frames: FrameSet, data: Path | None = None) -> dict[str, np.ndarray]:
+        """φ, d (and σ) per frame. A keypoint model's keypoints are decoded with each frame's
+        camera and attitude from ``data`` (``training.keypoint_data``), as a robot decodes
+        them with its calibration and IMU."""
+        if self.family == "keypoints":
+            return self._keypoints(frames, data)
         x = to_input(torch.from_numpy(frames.images), self.spec)
         if self._torch is not None:
             from training.train import predict
 
             return predict(self._torch, frames, self.spec)
         return self._run_onnx(self._sess, x.numpy())
+
+    def _keypoints(self, frames: FrameSet, data: Path | None) -> dict[str, np.ndarray]:
+        from cropfollow.keypoints import (
+            BLIND_DISTANCE_SIGMA,
+            BLIND_HEADING_SIGMA_DEG,
+            KEYPOINT_OUTPUTS,
+            KEYPOINT_SIGMA_OUTPUTS,
+            KeypointError,
+            decode_with_sigma,
+        )
+        from training.keypoint_data import read_keypoint_targets
+
+        if data is None:
+            raise ValueError("a keypoint model's predictions need the dataset's cameras")
+        if self._torch is not None:
+            from training.keypoint_train import predict_keypoints
+
+            points, sigma = predict_keypoints(self._torch, frames, self.spec)  # type: ignore[arg-type]
+        else:
+            out = self._run_onnx(
+                self._sess, to_input(torch.from_numpy(frames.images), self.spec).numpy()
+            )
+            points = np.stack([out[n] for n in KEYPOINT_OUTPUTS], axis=1)
+            sigma = np.stack([out[n] for n in KEYPOINT_SIGMA_OUTPUTS], axis=1)
+        targets = read_keypoint_targets(data, frames.rows, self.spec.width, self.spec.height)
+        n = len(frames)
+        res = {
+            "heading_deg": np.zeros(n),
+            "distance_ratio": np.full(n, 0.5),
+            "heading_sigma_deg": np.full(n, BLIND_HEADING_SIGMA_DEG),
+            "distance_ratio_sigma": np.full(n, BLIND_DISTANCE_SIGMA),
+            "decoded": np.zeros(n, bool),
+        }
+        for i in range(n):
+            try:
+                r = decode_with_sigma(points[i], sigma[i], targets.cameras[i], targets.down[i])
+            except KeypointError:
+                continue  # reported as the robot reports it: blind, φ 0 and d ½
+            res["heading_deg"][i], res["distance_ratio"][i] = r.heading_deg, r.distance_ratio
+            res["heading_sigma_deg"][i] = min(r.heading_sigma_deg or 0.0, BLIND_HEADING_SIGMA_DEG)
+            res["distance_ratio_sigma"][i] = min(
+                r.distance_ratio_sigma or 0.0, BLIND_DISTANCE_SIGMA
+            )
+            res["decoded"][i] = True
+        return res
 
 
 def _fmt(s: L1Stats, digits: int) -> str:
@@ -181,7 +239,7 @@ def evaluate(
     else:
         eval_rows, other = rows, []
     frames = load_frames(data, eval_rows, predictor.spec)
-    pred = predictor(frames)
+    pred = predictor(frames, data)
     base_rows: list[LabelRow] = other or eval_rows
     median_h = float(np.median([r.heading_deg for r in base_rows]))
     median_d = float(np.median([r.distance_ratio for r in base_rows]))
@@ -193,6 +251,7 @@ def evaluate(
         "data": str(data),
         "split": split,
         "frames": len(frames),
+        "family": predictor.family,
         "model_l1": {k: v.__dict__ for k, v in model_tab.items()},
         "median_baseline_l1": {k: v.__dict__ for k, v in base_tab.items()},
         "baseline_over_model_mean_l1": {
@@ -219,6 +278,9 @@ def evaluate(
             "median_baseline_l1": {k: v.__dict__ for k, v in btab.items()},
             "baseline_over_model_mean_l1": {k: btab[k].mean / max(tab[k].mean, 1e-12) for k in tab},
         }
+    if "decoded" in pred:
+        # keypoints that did not decode count with the blind result's error (φ 0, d ½)
+        metrics["not_decoded"] = int((~pred["decoded"]).sum())
     if "heading_sigma_deg" in pred:
         metrics["sigma_calibration"] = {
             "heading_deg": calibration(pred["heading_deg"] - th, pred["heading_sigma_deg"]),
@@ -272,6 +334,15 @@ def _markdown(m: dict[str, Any]) -> str:
         f"Model: {m['model']}  ",
         f"Data: `{m['data']}` ({m['split']} split, {m['frames']} frames)",
         "",
+    ]
+    if m.get("family") == "keypoints":
+        lines += [
+            "Family: keypoints — φ and d decoded from the predicted keypoints with each "
+            "frame's camera and attitude; "
+            f"{m.get('not_decoded', 0)} frame(s) did not decode and count as φ 0, d ½.",
+            "",
+        ]
+    lines += [
         "L1 error (the paper's table): mean | median | 95th percentile",
         "",
         "| predictor | heading ° (mean / median / p95) | d (mean / median / p95) |",

@@ -21,12 +21,23 @@ from cropfollow.modelpack import (
 from cropfollow.preprocess import InputSpec, normalise
 
 ARCHITECTURE = "resnet18-trunk+conv-fc-dropout (paper, Perception Model)"
+ARCHITECTURE_BY_FAMILY = {
+    "regression": ARCHITECTURE,
+    "keypoints": "resnet18-trunk+conv-fc-dropout + 1-D keypoint heatmaps (docs/perception.md)",
+}
 # Test vectors: the frames with the extreme heading and ratio among a few validation frames,
 # so a network that gives constants or mirrors φ → −φ misses them by far more than tolerance.
 VECTOR_CANDIDATE_FRAMES = 48
 # Tolerance by output unit: DESIGN.md's INT8 vs FP32 targets (0.1°, 0.005 ratio), which a
 # CPU with other vector instructions running the same graph stays far within.
-TOLERANCE_BY_UNIT = {"deg": 0.1, "1": 0.005}
+TOLERANCE_BY_UNIT = {"deg": 0.1, "1": 0.005, "px": 0.1}
+# A keypoint network's pixels: 0.1 px is about 0.1° of heading at 160x120 (fx ≈ 66 px: a
+# vanishing point moved by fx·tan 0.1° ≈ 0.12 px), the same budget as the regression outputs.
+# The frames that span a family's outputs: the extremes of these two.
+VECTOR_SPAN_OUTPUTS = {
+    "regression": ("heading_deg", "distance_ratio"),
+    "keypoints": ("vp_x_px", "left_x_px"),
+}
 
 
 def manifest_fields(
@@ -42,8 +53,9 @@ def manifest_fields(
         "name": name,
         "version": version,
         "created_utc": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "architecture": ARCHITECTURE,
+        "architecture": ARCHITECTURE_BY_FAMILY[export.get("family", "regression")],
         "variant": export["variant"],
+        "family": export.get("family", "regression"),
         "precision": precision,
         "network": network,
         "input": export["input"],
@@ -79,7 +91,7 @@ def make_test_vectors(
         values = session.run(names, {fields["input_name"]: normalise(frame, spec)[None]})
         outs.append({n: float(v.reshape(-1)[0]) for n, v in zip(names, values, strict=True)})
     picks: list[int] = []
-    for key in ("heading_deg", "distance_ratio"):
+    for key in VECTOR_SPAN_OUTPUTS[fields.get("family", "regression")]:
         column = [o[key] for o in outs]
         for i in (int(np.argmin(column)), int(np.argmax(column))):
             if i not in picks:

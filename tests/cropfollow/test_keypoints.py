@@ -127,3 +127,30 @@ def test_keypoints_that_cannot_be_decoded_say_why() -> None:
     with pytest.raises(KeypointError, match="wrong side"):
         # left and right swapped
         decode([160, 80, 300, 239.5, 20, 239.5], cam, down)
+
+
+def test_the_robot_geometry_decodes_at_input_size_and_reports_blind_on_failure() -> None:
+    from cropfollow.keypoints import (
+        BLIND_DISTANCE_SIGMA,
+        BLIND_HEADING_SIGMA_DEG,
+        CameraGeometry,
+    )
+
+    cam = Camera.default()  # calibration at 320x240; the network sees 160x120
+    pose = CameraPose(0.32, 0.0, 10.0, 6.0)
+    kp = keypoints_from_annotation(annotation_from_pose(cam, pose, 0.76, 0.45), cam)
+    geometry = CameraGeometry(cam, 0.0, 10.0)
+    r = geometry.decode(scale_keypoints(kp, cam, 160, 120), np.full(6, 0.5), 160, 120)
+    assert r.heading_deg == pytest.approx(6.0, abs=1e-6)
+    assert r.distance_ratio == pytest.approx(0.45, abs=1e-6)
+    assert 0 < r.heading_sigma_deg < 5
+    # the robot's tilt adds to the mount: 5° of pitch the wrong way moves d
+    tilted = geometry.decode(scale_keypoints(kp, cam, 160, 120), np.full(6, 0.5), 160, 120, (0, 5))
+    assert abs(tilted.distance_ratio - 0.45) > 0.005
+    blind = geometry.decode([80, 40, 150, 119.5, 10, 119.5], np.ones(6), 160, 120)
+    assert (blind.heading_sigma_deg, blind.distance_ratio_sigma) == (
+        BLIND_HEADING_SIGMA_DEG,
+        BLIND_DISTANCE_SIGMA,
+    )
+    with pytest.raises(ValueError, match="pitch_deg"):
+        CameraGeometry(cam, 0.0, 80.0)

@@ -119,3 +119,25 @@ def test_agent_run_drives_a_video_file_camera_and_logs_the_run(tmp_path, capsys)
     # no encoders, no gyro: safety stops the robot within its timeout, and says why
     assert controls[-1].speed_mps == 0.0 and controls[-1].safety == "stop"
     assert any("encoders silent" in r for r in controls[-1].reasons)
+
+
+def test_the_camera_mount_gives_the_keypoint_geometry(tmp_path) -> None:
+    from cropfollow.camera import Camera
+
+    Camera.default().save(tmp_path / "camera.json")
+    cfg = load_robot_config(_config(tmp_path))
+    assert cfg.geometry() is None  # no calibration, no mount: regression models only
+    text = (
+        _config(tmp_path)
+        .read_text()
+        .replace("[camera]\n", '[camera]\ncalibration = "camera.json"\nmount_pitch_deg = 8.5\n')
+    )
+    (tmp_path / "robot.toml").write_text(text)
+    cfg = load_robot_config(tmp_path / "robot.toml")
+    g = cfg.geometry()
+    assert g is not None and (g.roll_deg, g.pitch_deg) == (0.0, 8.5)
+    assert g.camera == Camera.default()
+    assert "mount_pitch_deg" not in cfg.camera.options()  # not passed to the camera adapter
+    (tmp_path / "robot.toml").write_text(text.replace("8.5", "80"))
+    with pytest.raises(RobotConfigError, match=r"\[camera\] mount_pitch_deg"):
+        load_robot_config(tmp_path / "robot.toml")
