@@ -84,7 +84,7 @@ SHADE_LEVELS = (0.42, 0.55, 0.7, 0.86)  # shaded surfaces: share of their albedo
 SUN_LEVELS = (0.7, 0.85, 1.0)  # sunlit surfaces: share of (albedo x sunfleck gain)
 AUTO_EXPOSURE_GREY = 92.0  # the auto-exposure aims at this mean grey level (of 255)
 CANOPY_CEILING_SHARE = 0.75  # the closed canopy's ceiling plane at this share of plant height
-DETAIL_AMOUNT = 0.2  # relative std of the surface detail tile
+DETAIL_AMOUNT = 0.12  # relative std of the surface detail tile
 READOUT_OVER_EXPOSURE = 0.75  # rolling-shutter readout (25 ms) over the blur's 1/30 s exposure
 JPEG_QUALITY_SPREAD = 10  # a run's JPEG quality: the scenario's ± this
 SUNLIT_PEAK = 1.5  # the brightest sunlit surface, as a multiple of its albedo
@@ -92,14 +92,14 @@ MIDRIB_WIDTH_M = 0.008  # a corn midrib's visible width
 
 # Albedos (BGR) of the field look's materials, before light.
 ALBEDO_BGR = {
-    "corn_leaf": ((52, 128, 78), (44, 118, 82), (60, 140, 100), (70, 150, 140)),
-    "soy_leaf": ((50, 135, 80), (58, 150, 96), (70, 160, 120)),
-    "stalk": ((80, 165, 130), (100, 175, 150), (95, 150, 150)),
-    "node": ((60, 120, 100),),
-    "brace": ((120, 140, 175), (150, 160, 185)),
-    "tassel": ((120, 185, 205),),
-    "weed": ((60, 180, 140), (50, 150, 105)),
-    "midrib": ((150, 215, 190),),
+    "corn_leaf": ((30, 120, 55), (28, 108, 62), (40, 138, 80), (50, 140, 120)),
+    "soy_leaf": ((30, 125, 60), (38, 140, 75), (45, 150, 95)),
+    "stalk": ((55, 150, 100), (70, 160, 115), (80, 140, 130)),
+    "node": ((45, 105, 80),),
+    "brace": ((110, 135, 170), (140, 155, 180)),
+    "tassel": ((110, 180, 200),),
+    "weed": ((45, 170, 120), (40, 140, 90)),
+    "midrib": ((85, 180, 135),),
 }
 
 
@@ -415,7 +415,7 @@ class FieldRenderer:
             length = np.linalg.norm(pts[:, -1] - pts[:, 0], axis=1) * 0.75
             # Petiole: from the nearest stem of its row (the plant base below, raised) to the leaf.
             stem_top = centre.copy()
-            stem_top[:, :2] -= d[:, :2] * length[:, None] * 1.2
+            stem_top[:, :2] -= d[:, :2] * length[:, None] * 0.6
             stem_top[:, 2] = np.maximum(centre[:, 2] * 0.7, 0.02)
             petiole = np.stack([stem_top, 0.5 * (stem_top + centre) + [0, 0, 0.01], centre], axis=1)
             add_lines(

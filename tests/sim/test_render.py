@@ -77,7 +77,8 @@ def test_effects_blur_noise_exposure_and_lens_leaf() -> None:
     assert covered[centre][..., 1].mean() > covered[centre][..., 2].mean()  # green-dark
 
 
-def test_annotated_rows_run_along_the_rendered_plants() -> None:
+@pytest.mark.parametrize("look", ["classic", "field"])
+def test_annotated_rows_run_along_the_rendered_plants(look: str) -> None:
     # The label's row lines must lie on the plants in the picture and the lane between them
     # must be soil: the renderer and the ground truth agree on where the rows are.
     sc = scenario_from_dict(
@@ -86,6 +87,7 @@ def test_annotated_rows_run_along_the_rendered_plants() -> None:
             "rows": {"row_length_m": 25.0},
             "camera": {"noise_std": 0.0},
             "gaps": {"rate_per_m": 0.0},
+            "render": {"look": look, "white_balance_jitter": 0.0},
         }
     )
     world = SimWorld(sc, render_frames=False)
@@ -121,7 +123,9 @@ def test_annotated_rows_run_along_the_rendered_plants() -> None:
         lane = float(green[px[inside, 1], px[inside, 0]].mean())
         rows = 0.5 * (share_green(*ann.left_row) + share_green(*ann.right_row))
         assert inside.sum() > 20
-        assert rows > 0.25 and rows > lane + 0.2, (ratio, heading, rows, lane)
+        # The field look's tapering blades cover less of the row line than capsules do.
+        least = 0.25 if look == "classic" else 0.15
+        assert rows > least and rows > lane + least, (ratio, heading, rows, lane)
 
 
 def test_labels_from_annotations_match_pose_labels() -> None:
@@ -158,3 +162,122 @@ def test_sun_azimuth_lights_the_leaves_that_face_it() -> None:
 
     # Sun from the left: the right row's leaves, reaching left into the lane, face it.
     assert balance(90.0) < balance(-90.0) - 5.0
+
+
+# sha256 of two frames per scenario (with gain, blur, noise and a lens leaf) rendered by the
+# classic look before the field look existed: the default output must not move by a bit.
+CLASSIC_SHA256 = {
+    "early-straight": "465def52beb6c78f5952155749c71fc9f213d0a8aa23aaee6035a27ce3d113b2",
+    "late-straight": "5ef64543d6dc61dea7a3423b1c4404a2097f9480ecf1c98d3920c10bae25215e",
+    "soybean-mid": "55823b6f3b9b340c54ee94bfd892dd1057d55a84214ab873388f5735738b6aca",
+    "late-weeds-occlusion": "16711b04ea8ba3915a401309d77d87e11282382e1fd965a0cdd33355ed1ee402",
+}
+
+
+@pytest.mark.parametrize("name", sorted(CLASSIC_SHA256))
+def test_classic_look_is_byte_identical_to_before(name: str) -> None:
+    import hashlib
+
+    field = generate_field(scenario_from_dict({"base": name, "rows": {"row_length_m": 25.0}}))
+    assert field.scenario.render.look == "classic"  # the default
+    renderer = Renderer(field, CAM)
+    digest = hashlib.sha256()
+    leaf = LensLeaf(0.3, 0.2, 10, 0.5, 0.2, 0.8)
+    for i, (heading, ratio) in enumerate(((0.0, 0.5), (20.0, 0.35))):
+        fx = FrameEffects(
+            gain=1.1, blur_x_px=3.0, noise_offset=(31 * i, 17 * i), lens_leaf=leaf if i else None
+        )
+        digest.update(renderer.render(pose_in_lane(field, 10.0, ratio, heading), fx).tobytes())
+    assert digest.hexdigest() == CLASSIC_SHA256[name]
+
+
+def _field_frame(
+    name: str, render: dict | None = None, effects: FrameEffects | None = None, **kw
+) -> np.ndarray:
+    overrides = dict(kw.pop("overrides", {}))
+    overrides["render"] = {"look": "field", **(render or {})}
+    return _frame(name, overrides, effects, **kw)
+
+
+def test_field_look_is_deterministic_textured_and_not_classic() -> None:
+    from sim.render_field import laplacian_std
+
+    for name in ("late-straight", "early-straight", "soybean-mid"):
+        field_look = _field_frame(name)
+        assert field_look.shape == (240, 320, 3) and field_look.dtype == np.uint8
+        np.testing.assert_array_equal(field_look, _field_frame(name))
+        classic = _frame(name)
+        assert not np.array_equal(field_look, classic)
+        # Issue 16's measure: real late-season frames ≈ 52, the classic look ≈ 12.
+        assert laplacian_std(field_look) > 1.8 * laplacian_std(classic), name
+
+
+def test_field_look_sunflecks_clip_in_sun_and_not_under_cloud() -> None:
+    quiet = {"camera": {"noise_std": 0.0}}
+    sun = {**quiet, "lighting": {"overcast": 0.0, "sun_elevation_deg": 60.0}}
+    cloud = {**quiet, "lighting": {"overcast": 1.0, "sun_elevation_deg": 60.0}}
+    sunny = _field_frame("late-straight", {"jpeg_quality": 0}, overrides=sun)
+    dull = _field_frame("late-straight", {"jpeg_quality": 0}, overrides=cloud)
+    clipped_sun = float((sunny.max(axis=2) >= 250).mean())
+    clipped_cloud = float((dull.max(axis=2) >= 250).mean())
+    assert clipped_sun > 0.01 and clipped_sun > 3 * clipped_cloud, (clipped_sun, clipped_cloud)
+
+
+def test_field_look_camera_parameters_do_what_they_say() -> None:
+    fixed = {"exposure_ev_jitter": 0.0, "gamma_jitter": 0.0, "white_balance_jitter": 0.0}
+    quiet = {"camera": {"noise_std": 0.0}}
+
+    def frame(**render) -> np.ndarray:
+        return _field_frame(
+            "early-straight", {**fixed, "jpeg_quality": 0, **render}, overrides=quiet
+        ).astype(float)
+
+    assert frame(exposure_ev=1.0).mean() > 1.3 * frame(exposure_ev=-1.0).mean()
+    flat, vignetted = frame(vignetting=0.0), frame(vignetting=0.8)
+    corner = (slice(0, 40), slice(0, 50))
+    centre = (slice(100, 140), slice(135, 185))
+    ratio_flat = flat[corner].mean() / flat[centre].mean()
+    assert vignetted[corner].mean() / vignetted[centre].mean() < 0.8 * ratio_flat
+    assert frame(gamma=1.6).mean() > frame(gamma=1.0).mean() + 10
+    jpeg = _field_frame("early-straight", {**fixed, "jpeg_quality": 20}, overrides=quiet).astype(
+        float
+    )
+    assert 0.5 < np.abs(jpeg - flat).mean() < 20
+    still = frame()
+    shaken = _field_frame(
+        "early-straight",
+        {**fixed, "jpeg_quality": 0, "rolling_shutter": 3.0},
+        FrameEffects(blur_y_px=1.0, blur_x_px=1.0, noise_offset=(0, 1)),
+        overrides=quiet,
+    ).astype(float)
+    no_shutter = _field_frame(
+        "early-straight",
+        {**fixed, "jpeg_quality": 0, "rolling_shutter": 0.0},
+        FrameEffects(blur_y_px=1.0, blur_x_px=1.0, noise_offset=(0, 1)),
+        overrides=quiet,
+    ).astype(float)
+    assert np.abs(shaken - no_shutter).mean() > 2.0
+    assert still.shape == shaken.shape
+
+
+def test_field_look_skyline_stays_put_as_the_camera_yaws() -> None:
+    # World-fixed silhouettes: turning the camera left by Δ moves the sky right by ≈ fx·tan Δ.
+    render = {"jpeg_quality": 0, "vignetting": 0.0, "skyline": 2.0}
+    quiet = {"camera": {"noise_std": 0.0, "pitch_deg": 0.0}}
+    a = _field_frame("early-straight", render, overrides=quiet, heading=0.0)
+    b = _field_frame("early-straight", render, overrides=quiet, heading=6.0)
+    # Rows 2–8 above the horizon (row cy for a level camera): tree tops and roofs.
+    rows = slice(round(CAM.cy) - 8, round(CAM.cy) - 2)
+    band_a = a[rows, 100:220].astype(float).mean(axis=(0, 2))
+    band_b = b[rows].astype(float).mean(axis=(0, 2))
+    errors = [np.abs(band_b[100 + k : 220 + k] - band_a).mean() for k in range(0, 30)]
+    expected = CAM.fx * np.tan(np.radians(6.0))
+    assert abs(int(np.argmin(errors)) - expected) <= 3, (np.argmin(errors), expected)
+    assert np.std(band_a) > 3.0  # there is a skyline to follow
+
+
+def test_field_look_sky_shows_early_and_canopy_closes_late() -> None:
+    early = _field_frame("early-straight").astype(float)
+    late = _field_frame("late-straight").astype(float)
+    assert early[:25, ..., 0].mean() > early[:25, ..., 2].mean() + 10  # blue sky on top
+    assert late[:40, ..., 1].mean() > late[:40, ..., 0].mean()  # green overhead

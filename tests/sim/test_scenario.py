@@ -105,3 +105,18 @@ def test_docs_hold_the_current_schema() -> None:
     assert schema_markdown() in docs, (
         "docs/scenarios.md is stale: paste `cropfollow sim schema` into it"
     )
+
+
+def test_render_section_picks_the_look_and_checks_its_values() -> None:
+    assert scenario_from_dict({}).render.look == "classic"
+    sc = scenario_from_dict({"render": {"look": "field", "jpeg_quality": 60, "gamma": 1.2}})
+    assert (sc.render.look, sc.render.jpeg_quality, sc.render.gamma) == ("field", 60, 1.2)
+    with pytest.raises(ScenarioError, match=r"render.look = 'photo' is not one of classic, field"):
+        scenario_from_dict({"render": {"look": "photo"}})
+    with pytest.raises(ScenarioError, match=r"render.jpeg_quality = 5 is too low"):
+        scenario_from_dict({"render": {"jpeg_quality": 5}})
+    with pytest.raises(ScenarioError, match=r"render.vignetting = 2 is out of range"):
+        scenario_from_dict({"render": {"vignetting": 2.0}})
+    with pytest.raises(ScenarioError, match=r"unknown key 'render.looks'; did you mean 'look'"):
+        scenario_from_dict({"render": {"looks": "field"}})
+    assert "`render.look`" in schema_markdown()
