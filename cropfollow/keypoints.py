@@ -83,7 +83,7 @@ def down_from_attitude(roll_deg: float, pitch_deg: float) -> FloatArray:
 
 
 def _distorted(camera: Camera) -> bool:
-    return bool(getattr(camera, "has_distortion", False))
+    return camera.has_distortion
 
 
 def keypoints_from_lines(

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from cropfollow.camera import Camera, CameraError
+from cropfollow.camera import Camera, CameraError, camera_from_label_row
 from cropfollow.keypoints import (
     KeypointError,
     down_from_attitude,
@@ -42,31 +42,14 @@ class KeypointTargets:
     down: NDArray[np.float64]
 
 
-DISTORTION_COLUMNS = ("k1", "k2", "p1", "p2", "k3")  # labels.csv camera_k1 ... camera_k3
-
-
-def _camera_of(row: dict[str, str], ann: Annotation, folder_camera: Camera) -> Camera:
-    """The frame's camera: its ``camera_*`` columns (sim dataset --randomise-camera), with the
-    image size from the columns or the annotation and lens distortion where the columns have
-    it; else the folder's camera."""
-    if not row.get("camera_fx_px"):
-        return folder_camera
-    w, h = ann.image_size
-    values: dict[str, float | int] = {
-        "fx": float(row["camera_fx_px"]),
-        "fy": float(row["camera_fy_px"]),
-        "cx": float(row["camera_cx_px"]),
-        "cy": float(row["camera_cy_px"]),
-        "width": int(row.get("camera_width_px") or w),
-        "height": int(row.get("camera_height_px") or h),
-    }
-    dist = {k: float(row[f"camera_{k}"]) for k in DISTORTION_COLUMNS if row.get(f"camera_{k}")}
-    if any(dist.values()):
-        values.update(dist)
+def _camera_of(row: dict[str, str], folder_camera: Camera) -> Camera:
+    """The frame's camera: its ``camera_*`` columns (sim dataset --randomise-camera), lens
+    distortion included, else the folder's camera."""
     try:
-        return Camera(**values)  # type: ignore[arg-type]
-    except (CameraError, TypeError) as exc:
-        raise DataError(f"labels.csv camera columns of {row.get('image')}: {exc}") from exc
+        cam = camera_from_label_row(row)
+    except CameraError as exc:
+        raise DataError(f"labels.csv, {row.get('image')}: {exc}") from exc
+    return folder_camera if cam is None else cam
 
 
 def read_keypoint_targets(
@@ -112,7 +95,7 @@ def read_keypoint_targets(
         if ann is None:
             raise DataError(f"{ann_path} has no annotation for {row.image} (listed in labels.csv)")
         raw = table.get(row.image, {})
-        cam = _camera_of(raw, ann, folder_camera)
+        cam = _camera_of(raw, folder_camera)
         small = cam.resized(width, height)
         cameras.append(small)
         if raw.get("roll_deg") and raw.get("pitch_deg"):

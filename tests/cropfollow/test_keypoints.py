@@ -154,3 +154,32 @@ def test_the_robot_geometry_decodes_at_input_size_and_reports_blind_on_failure()
     )
     with pytest.raises(ValueError, match="pitch_deg"):
         CameraGeometry(cam, 0.0, 80.0)
+
+
+def test_keypoints_of_a_distorted_lens_lie_where_the_lens_puts_the_rows() -> None:
+    pin = Camera(fx=160.0, fy=160.0, cx=159.5, cy=119.5, width=320, height=240)
+    lens = Camera(fx=160.0, fy=160.0, cx=159.5, cy=119.5, width=320, height=240, k1=-0.25, k2=0.07)
+    pose = CameraPose(0.35, 1.0, 9.0, 7.0)
+    ann = annotation_from_pose(pin, pose, 0.76, 0.35)  # the annotation is in pinhole pixels
+    kp_pin = keypoints_from_annotation(ann, pin)
+    kp_lens = keypoints_from_annotation(ann, lens)
+    # the bottom points lie on the frame's bottom edge where the lens records the rows: their
+    # pinhole sources lie on the annotated (pinhole) row lines
+    from cropfollow.camera import line_through
+
+    assert kp_lens[3] == pytest.approx(bottom_row_y(lens), abs=1e-6)
+    for seg, (x, y) in ((ann.left_row, kp_lens[2:4]), (ann.right_row, kp_lens[4:6])):
+        line = line_through(*seg)
+        src = lens.undistort_px([[x, y]])[0]
+        assert (
+            abs(line @ [src[0], src[1], 1.0]) / np.hypot(*line[:2]) < 0.01
+        )  # px: linear steps along the curve
+    assert abs(kp_lens[2] - kp_pin[2]) > 0.01 or abs(kp_lens[0] - kp_pin[0]) > 0.5
+    down = down_from_attitude(1.0, 9.0)
+    got = decode(kp_lens, lens, down)
+    assert got.heading_deg == pytest.approx(7.0, abs=1e-3)
+    assert got.distance_ratio == pytest.approx(0.35, abs=1e-4)
+    # decoded as if there were no lens, the same points are wrong
+    wrong = decode(kp_lens, pin, down)
+    assert abs(wrong.distance_ratio - 0.35) > 50 * abs(got.distance_ratio - 0.35)
+    assert abs(wrong.distance_ratio - 0.35) > 0.003
