@@ -65,6 +65,7 @@ def import_dataset(
         )
     (out / "images").mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, str]] = []
+    kept: list[dict] = []  # the annotations, renamed: the keypoint family learns from them
     refused = 0
     with annotations.open(encoding="utf-8") as f:
         for number, line in enumerate(f, start=1):
@@ -95,6 +96,7 @@ def import_dataset(
                 continue
             name = f"images/{number:06d}_{rel.name}"
             shutil.copyfile(image, out / name)
+            kept.append({**data, "image": name})
             rows.append(
                 {
                     "image": name,
@@ -117,5 +119,12 @@ def import_dataset(
         writer = csv.DictWriter(f, fieldnames=IMPORT_COLUMNS, lineterminator="\n")
         writer.writeheader()
         writer.writerows(rows)
+    # the annotations and the camera travel with the frames: the keypoint family's labels
+    # are the annotated row lines in this camera's image (training/keypoint_data.py)
+    fd, ann_tmp = tempfile.mkstemp(dir=out, prefix=".annotations-", suffix=".jsonl")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.writelines(json.dumps(a) + "\n" for a in kept)
+    camera.save(out / "camera.json")
+    Path(ann_tmp).replace(out / "annotations.jsonl")
     Path(tmp).replace(out / "labels.csv")
     return ImportResult(len(rows), refused, len({r["run"] for r in rows}))

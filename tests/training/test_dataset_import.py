@@ -65,6 +65,18 @@ def test_annotated_frames_of_another_camera_import_as_their_poses(tmp_path: Path
     assert [r.run for r in rows] == ["drive-a", "drive-a", "drive-b", "drive-b"]
     train, val = split_by_run(rows, seed=0)
     assert {r.run for r in train}.isdisjoint({r.run for r in val})
+    # the annotations and camera travel with the frames: keypoint labels of this camera that
+    # decode back to the labels
+    from training.keypoint_data import read_keypoint_targets
+    from training.keypoint_train import decode_all
+
+    assert Camera.load(tmp_path / "ds" / "camera.json") == CAMERA
+    targets = read_keypoint_targets(tmp_path / "ds", rows, 160, 120)
+    assert targets.cameras[0] == CAMERA.resized(160, 120)
+    heading, ratio, ok = decode_all(targets.points_px.astype(float), targets)
+    assert ok.all()
+    np.testing.assert_allclose(heading, [r.heading_deg for r in rows], atol=2e-3)
+    np.testing.assert_allclose(ratio, [r.distance_ratio for r in rows], atol=2e-4)
     # with another camera (the default 320x240) the geometry refuses these frames: the
     # calibration given is the one used, and nothing is written
     err = io.StringIO()
