@@ -1,5 +1,5 @@
 """`cropfollow bench perception`: perception latency on this machine, preprocessing +
-network, FP32 against INT8."""
+network (+ the geometry that decodes a keypoint model's outputs), FP32 against INT8."""
 
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cropfollow.camera import Camera
+from cropfollow.keypoints import KEYPOINT_OUTPUTS, KEYPOINT_SIGMA_OUTPUTS, CameraGeometry
 from cropfollow.preprocess import InputSpec, prepare
 from robot_agent.perception import make_session
 
@@ -67,19 +69,33 @@ def bench_perception(export_dir: Path, frames: int = 200, threads: int = 2) -> P
     name = report["input_name"]
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 256, (FRAME_HEIGHT, FRAME_WIDTH, 3), dtype=np.uint8)
+    family = report.get("family", "regression")
+    # the default camera, 10° down: decoding's cost does not depend on the mount
+    geometry = CameraGeometry(Camera.default(), 0.0, 10.0) if family == "keypoints" else None
     latency = {}
     for precision in PRECISIONS:
         sess = make_session((export_dir / f"model.{precision}.onnx").read_bytes(), threads)
         outputs = [o.name for o in sess.get_outputs()]
+        def once() -> None:
+            out = dict(zip(outputs, sess.run(outputs, {name: prepare(frame, spec)}), strict=True))
+            if geometry is not None:  # a keypoint model's φ, d and σ are the robot's work too
+                geometry.decode(
+                    [float(out[n][0]) for n in KEYPOINT_OUTPUTS],
+                    [float(out[n][0]) for n in KEYPOINT_SIGMA_OUTPUTS],
+                    spec.width,
+                    spec.height,
+                )
+
         for _ in range(10):
-            sess.run(outputs, {name: prepare(frame, spec)})
+            once()
         ms = []
         for _ in range(frames):
             t0 = time.perf_counter()
-            sess.run(outputs, {name: prepare(frame, spec)})
+            once()
             ms.append((time.perf_counter() - t0) * 1e3)
         v = np.asarray(ms)
         latency[precision] = Latency(
             float(np.median(v)), float(np.percentile(v, 95)), float(v.min()), float(v.max())
         )
-    return PerceptionBench(report["variant"], spec.width, spec.height, threads, frames, latency)
+    variant = report["variant"] if family == "regression" else f"{family} ({report['variant']})"
+    return PerceptionBench(variant, spec.width, spec.height, threads, frames, latency)
