@@ -76,8 +76,10 @@ def bench_perception(export_dir: Path, frames: int = 200, threads: int = 2) -> P
     for precision in PRECISIONS:
         sess = make_session((export_dir / f"model.{precision}.onnx").read_bytes(), threads)
         outputs = [o.name for o in sess.get_outputs()]
-        def once() -> None:
-            out = dict(zip(outputs, sess.run(outputs, {name: prepare(frame, spec)}), strict=True))
+
+        def once(sess: object = sess, outputs: list[str] = outputs) -> None:
+            run = sess.run(outputs, {name: prepare(frame, spec)})  # type: ignore[attr-defined]
+            out = dict(zip(outputs, run, strict=True))
             if geometry is not None:  # a keypoint model's φ, d and σ are the robot's work too
                 geometry.decode(
                     [float(out[n][0]) for n in KEYPOINT_OUTPUTS],
