@@ -55,7 +55,6 @@ from sim.render import (
     SHIFT,
     VIEW_CLOSED_M,
     VIEW_EARLY_M,
-    WIDTH_STEP,
     CameraWorldPose,
     FrameEffects,
     Image,
@@ -77,14 +76,24 @@ from sim.textures import (
 SEED_SALT = 0x5EED_F1E1D  # the field look's generator: scenario seed + this
 BLADE_POINTS = 9  # spine points of a corn blade after subdivision
 LEAFLET_POINTS = 8  # outline points of a soybean leaflet
-POLY_ALONE_M = 1.3  # nearer than this, each polygon is filled on its own (no even-odd holes)
+FAR_BAND = 10  # the band at NEAR_M·1.4¹⁰ ≈ 1.2 m: beyond it bands are twice as deep
+LINE_WIDTH_STEP = 0.4  # log step of the line-width ladder (classic: 0.27), for fewer calls
+SOY_TRIFOLIATE_EVERY = 1  # every this many classic leaflets becomes a trifoliate
+WEED_LEAF_WIDENING = 3.0  # a weed leaf's width over the classic look's stroke (broadleaf weeds)
+DETAIL_MIN_PX = 0.7  # details thinner than this many pixels are not drawn
+POLY_ALONE_M = 0.9  # nearer than this, each polygon is filled on its own (no even-odd holes)
 CEILING_FROM_EL_DEG = 4.0  # below this the closed canopy ahead is a dense wall of leaves
 SKY_FROM_EL_DEG = -0.8  # the panorama replaces the ground above this elevation (≈ 23 m away)
-SHADE_LEVELS = (0.42, 0.55, 0.7, 0.86)  # shaded surfaces: share of their albedo
-SUN_LEVELS = (0.7, 0.85, 1.0)  # sunlit surfaces: share of (albedo x sunfleck gain)
+SHADE_LEVELS = (0.45, 0.62, 0.8)  # shaded surfaces: share of their albedo
+SUN_LEVELS = (0.8, 1.0)
+SOIL_SHADE = (
+    0.7  # soil in shade: share of its albedo  # sunlit surfaces: share of (albedo x sunfleck gain)
+)
 AUTO_EXPOSURE_GREY = 92.0  # the auto-exposure aims at this mean grey level (of 255)
 CANOPY_CEILING_SHARE = 0.75  # the closed canopy's ceiling plane at this share of plant height
-DETAIL_AMOUNT = 0.12  # relative std of the surface detail tile
+OPTICS_SIGMA_PX = 0.42  # optical softness (Gaussian σ): brings late corn's texture to ≈ 52
+OPTICS_SPREAD = (0.8, 1.2)  # a run's lens: this share of OPTICS_SIGMA_PX
+DETAIL_AMOUNT = 0.1  # relative std of the surface detail tile
 READOUT_OVER_EXPOSURE = 0.75  # rolling-shutter readout (25 ms) over the blur's 1/30 s exposure
 JPEG_QUALITY_SPREAD = 10  # a run's JPEG quality: the scenario's ± this
 SUNLIT_PEAK = 1.5  # the brightest sunlit surface, as a multiple of its albedo
@@ -113,6 +122,7 @@ class _Lines:
     s: NDArray[np.float64]
     rank: NDArray[np.float32]
     outer: NDArray[np.bool_]
+    reach_m: NDArray[np.float64]  # drawn only this far along the row (details), else inf
 
 
 @dataclass(frozen=True)
@@ -196,7 +206,7 @@ class FieldRenderer:
         self.palette = _Palette(self.direct, self.scale)
         self.colours = self.palette.colours
         self._build_geometry(rng)
-        shade = self.scale * SHADE_LEVELS[2] * (1.0 - 0.3 * light.canopy_darkness)
+        shade = self.scale * SOIL_SHADE * (1.0 - 0.3 * light.canopy_darkness)
         self.soil = soil_tile(sc, rng, TEXTURE_PX, TEXTURE_RES_M, shade, self.direct)
         self.panorama = sky_panorama(sc, rng, self.sun)
         self.canopy = (
@@ -206,8 +216,8 @@ class FieldRenderer:
         self.far_canopy_img = np.empty((camera.height, camera.width, 3), np.uint8)
         self.far_canopy_img[:] = np.clip(far, 0, 255).astype(np.uint8)
         self.detail = detail_tile(rng, DETAIL_AMOUNT)
-        # Rays through a quarter-resolution grid of pixel centres, for the sky lookup.
-        qw, qh = (camera.width + 3) // 4, (camera.height + 3) // 4
+        # Rays through an eighth-resolution grid of pixel centres, for the sky lookup (smooth).
+        qw, qh = (camera.width + 7) // 8, (camera.height + 7) // 8
         xs = (np.arange(qw) + 0.5) * camera.width / qw - 0.5
         ys = (np.arange(qh) + 0.5) * camera.height / qh - 0.5
         gx, gy = np.meshgrid(xs, ys)
@@ -233,6 +243,7 @@ class FieldRenderer:
             if q > 0
             else 0
         )
+        self.optics_sigma_px = OPTICS_SIGMA_PX * float(rng.uniform(*OPTICS_SPREAD))
         noise = rng.standard_normal((NOISE_BANK_PX[1], NOISE_BANK_PX[0], 3)).astype(np.float32)
         noise *= sc.camera.noise_std
         self.noise_add = np.clip(noise, 0, 255).astype(np.uint8)
@@ -266,8 +277,14 @@ class FieldRenderer:
         height = sc.crop.plant_height_m
         cam_z = sc.camera.height_m
 
-        def add_lines(pts, width, colour, idx) -> None:
-            lines.append((pts, width, colour, prim.s[idx], prim.lod_rank[idx], outer[idx]))
+        f_px = 0.5 * (self.camera.fx + self.camera.fy)
+
+        def add_lines(pts, width, colour, idx, detail: bool = False) -> None:
+            # Details (nodes, stripes, roots, petioles) are dropped where they would be thinner
+            # than DETAIL_MIN_PX: beyond this distance along the row.
+            w = np.broadcast_to(np.asarray(width, np.float64), (len(pts),))
+            reach = f_px * w / DETAIL_MIN_PX if detail else np.full(len(pts), np.inf)
+            lines.append((pts, w, colour, prim.s[idx], prim.lod_rank[idx], outer[idx], reach))
 
         # Stalks and soybean stems: green, with a lit stripe on the sun's side.
         stalk = np.nonzero(np.isin(col, CORN_STALK))[0]
@@ -292,8 +309,9 @@ class FieldRenderer:
                 add_lines(
                     stripe,
                     prim.width_m[stalk] * 0.3,
-                    pal.lookup("stalk", np.ones(len(stalk), int), np.where(lit, 4, 3)),
+                    pal.lookup("stalk", np.ones(len(stalk), int), np.where(lit, 3, 2)),
                     stalk,
+                    detail=True,
                 )
                 # Nodes every ~0.18 m: a short dark band across the stalk.
                 a, b = pts[:, 0], pts[:, -1]
@@ -317,6 +335,7 @@ class FieldRenderer:
                     np.full(len(which), 0.012, np.float32),
                     pal.lookup("node", np.zeros(len(which), int), np.ones(len(which), int)),
                     nodes_idx,
+                    detail=True,
                 )
                 if sc.crop.growth_stage != "early":
                     # Brace roots: from 4–15 cm up the stalk's base to the ground around it.
@@ -336,12 +355,11 @@ class FieldRenderer:
                     add_lines(
                         root_pts,
                         np.full(len(which), 0.007, np.float32),
-                        pal.lookup(
-                            "brace", rng.integers(0, 2, len(which)), rng.integers(1, 4, len(which))
-                        ),
+                        pal.lookup("brace", rng.integers(0, 2, len(which)), np.full(len(which), 1)),
                         stalk[which],
+                        detail=True,
                     )
-        for kind, name in ((np.array([TASSEL]), "tassel"), (np.asarray(WEED), "weed")):
+        for kind, name in ((np.array([TASSEL]), "tassel"),):
             idx = np.nonzero(np.isin(col, kind))[0]
             if len(idx):
                 lit = rng.random(len(idx)) < self.sun * 0.7
@@ -356,9 +374,10 @@ class FieldRenderer:
                     idx,
                 )
 
-        # Corn blades.
-        blade = np.nonzero(np.isin(col, CORN_LEAF))[0]
+        # Corn blades, and weeds' leaves as short, broad blades.
+        blade = np.nonzero(np.isin(col, CORN_LEAF) | np.isin(col, WEED))[0]
         if len(blade):
+            weed = np.isin(col[blade], WEED)
             spine = _subdivide(prim.points[blade].astype(np.float64))
             n = len(blade)
             tangent = _unit(np.gradient(spine, axis=1))
@@ -373,7 +392,8 @@ class FieldRenderer:
             profile = (0.45 + 0.55 * np.sin(0.5 * np.pi * np.minimum(t / 0.3, 1.0))) * (
                 1 - t**2
             ) ** 0.6
-            half = 0.5 * prim.width_m[blade][:, None, None] * profile[None, :, None] * side
+            width = prim.width_m[blade] * np.where(weed, WEED_LEAF_WIDENING, 1.0)
+            half = 0.5 * width[:, None, None] * profile[None, :, None] * side
             outline = np.concatenate([spine + half, (spine - half)[:, ::-1]], axis=1)
             normal = _unit(np.cross(tangent, side)).mean(axis=1)
             lambert = np.abs(_unit(normal) @ self.sun_dir)
@@ -388,9 +408,13 @@ class FieldRenderer:
             level = np.where(translucent, len(SHADE_LEVELS) + len(SUN_LEVELS) - 1, level)
             yellow = rng.random(n) < 0.05
             variant = np.where(yellow, 3, np.where(translucent, 2, rng.integers(0, 3, n)))
-            colour = pal.lookup("corn_leaf", variant, level)
+            colour = np.where(
+                weed,
+                pal.lookup("weed", rng.integers(0, 2, n), np.minimum(level, len(SHADE_LEVELS))),
+                pal.lookup("corn_leaf", variant, level),
+            )
             rib_level = np.where(lit, level, np.minimum(level + 1, len(SHADE_LEVELS) - 1))
-            rib = pal.lookup("midrib", np.zeros(n, int), rib_level)
+            rib = np.where(weed, -1, pal.lookup("midrib", np.zeros(n, int), rib_level))
             polys.append(
                 (
                     outline,
@@ -404,15 +428,15 @@ class FieldRenderer:
                 )
             )
 
-        # Soybean trifoliates: every other leaflet primitive becomes a petiole and three leaflets.
+        # Soybean trifoliates: classic leaflet primitives become a petiole and three leaflets.
         soy = np.nonzero(np.isin(col, SOY_LEAF))[0]
-        soy = soy[np.arange(len(soy)) % 2 == 0]
+        soy = soy[np.arange(len(soy)) % SOY_TRIFOLIATE_EVERY == 0]
         if len(soy):
             pts = prim.points[soy].astype(np.float64)
             n = len(soy)
             centre = pts[:, SPINE_MID]
             d = _unit(pts[:, -1] - pts[:, 0])
-            length = np.linalg.norm(pts[:, -1] - pts[:, 0], axis=1) * 0.75
+            length = np.linalg.norm(pts[:, -1] - pts[:, 0], axis=1) * 0.95
             # Petiole: from the nearest stem of its row (the plant base below, raised) to the leaf.
             stem_top = centre.copy()
             stem_top[:, :2] -= d[:, :2] * length[:, None] * 0.6
@@ -420,9 +444,10 @@ class FieldRenderer:
             petiole = np.stack([stem_top, 0.5 * (stem_top + centre) + [0, 0, 0.01], centre], axis=1)
             add_lines(
                 petiole,
-                np.full(n, 0.004, np.float32),
-                pal.lookup("stalk", np.zeros(n, int), np.ones(n, int)),
+                np.full(n, 0.003, np.float32),
+                pal.lookup("stalk", np.zeros(n, int), np.full(n, 2)),
                 soy,
+                detail=True,
             )
             side = _unit(np.cross(np.array([0.0, 0.0, 1.0]), d))
             tilt = rng.normal(0, 0.35, (n, 1))
@@ -473,7 +498,7 @@ class FieldRenderer:
         ]
         merged = [
             np.concatenate(padded),
-            *(np.concatenate([x[i] for x in lines]) for i in range(1, 6)),
+            *(np.concatenate([x[i] for x in lines]) for i in range(1, 7)),
         ]
         self.lines = [_sorted_lines(*merged)]
         self.polys = [_sorted_polys(*x) for x in polys]
@@ -522,18 +547,22 @@ class FieldRenderer:
         rows = self.panorama.shape[0]
         my = np.clip((PANORAMA_EL_RANGE_DEG[1] - el) / PANORAMA_DEG_PER_PX - 0.5, 0, rows - 1)
         my = my.reshape(qh, qw)
-        el_map = el.reshape(qh, qw).astype(np.float32)
-        size = (cam.width, cam.height)
-        big_x = cv2.resize(mx.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
-        big_y = cv2.resize(my.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
-        big_el = cv2.resize(el_map, size, interpolation=cv2.INTER_LINEAR)
-        mask = (big_el > SKY_FROM_EL_DEG).view(np.uint8)
-        if not mask.any():
+        el_map = el.reshape(qh, qw)
+        # Only the image rows down to the lowest one that sees sky need the lookup.
+        seen = np.nonzero((el_map > SKY_FROM_EL_DEG).any(axis=1))[0]
+        if len(seen) == 0:
             return None
+        q_rows = min(qh, int(seen[-1]) + 2)
+        rows_px = min(cam.height, q_rows * cam.height // qh)
+        maps = np.ascontiguousarray(np.dstack([mx, my, el_map]).astype(np.float32))
+        # Resize the whole grid and keep the top rows: the same lookup a full-frame one gives.
+        big = cv2.resize(maps, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR)[:rows_px]
+        big_x, big_y, big_el = (np.ascontiguousarray(big[:, :, i]) for i in range(3))
+        mask = (big_el > SKY_FROM_EL_DEG).view(np.uint8)
         sky = cv2.remap(self.panorama, big_x, big_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         if self.canopy is not None:
             self._ceiling(r, c, big_el, sky)
-        cv2.copyTo(sky, mask, out)
+        cv2.copyTo(sky, mask, out[:rows_px])
         return sky, mask
 
     def _ceiling(self, r, c, el: NDArray[np.float32], sky: Image) -> None:
@@ -553,13 +582,14 @@ class FieldRenderer:
         small = cv2.warpPerspective(
             self.canopy, to_half @ h, half, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_WRAP
         )
-        layer = cv2.resize(small, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
+        rows = sky.shape[0]
+        layer = cv2.resize(small, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)[:rows]
         # Only above the horizon does the camera see the ceiling's underside; towards the
         # horizon the canopy ahead is a dense wall of leaves.
         above = el > CEILING_FROM_EL_DEG
-        cv2.copyTo(self.far_canopy_img, (~above).view(np.uint8), sky)
-        leafy = (cv2.cvtColor(layer, cv2.COLOR_BGR2GRAY) > 0) & above
-        cv2.copyTo(layer, leafy.view(np.uint8), sky)
+        cv2.copyTo(self.far_canopy_img[:rows], (~above).view(np.uint8), sky)
+        leafy = cv2.cvtColor(layer, cv2.COLOR_BGR2GRAY)  # > 0 where a leaf is
+        cv2.copyTo(np.ascontiguousarray(layer), leafy, sky)
 
     def _project(self, pts: NDArray[np.float32], r32, c32):
         cam = self.camera
@@ -571,7 +601,7 @@ class FieldRenderer:
         v = np.clip(cam.fy * local[:, 1] / zc + cam.cy, -4000, 4000).reshape(n, k)
         return u, v, z.reshape(n, k)
 
-    def _slice(self, s: NDArray[np.float64], rank, outer, s_cam: float):
+    def _slice(self, s: NDArray[np.float64], rank, outer, s_cam: float, reach=None):
         i0, i1 = np.searchsorted(s, [s_cam - BEHIND_M, s_cam + self.view_m])
         if i1 <= i0:
             return None
@@ -579,7 +609,10 @@ class FieldRenderer:
         share = np.minimum(1.0, (self.lod_full_m / np.maximum(ahead, 1e-3)) ** 2)
         if self.closed:
             share = np.where(outer[i0:i1], share * OUTER_ROW_SHARE_CLOSED, share)
-        keep = np.nonzero(rank[i0:i1] < share)[0]
+        drawn = rank[i0:i1] < share
+        if reach is not None:
+            drawn &= ahead < reach[i0:i1]
+        keep = np.nonzero(drawn)[0]
         return i0 + keep, share[keep]
 
     def _plants(self, r, c, s_cam: float, out: Image) -> None:
@@ -589,7 +622,7 @@ class FieldRenderer:
         scale = float(1 << SHIFT)
         log_band = math.log(BAND_RATIO)
         for lines in self.lines:
-            got = self._slice(lines.s, lines.rank, lines.outer, s_cam)
+            got = self._slice(lines.s, lines.rank, lines.outer, s_cam, lines.reach_m)
             if got is None or len(got[0]) == 0:
                 continue
             idx, share = got
@@ -597,12 +630,12 @@ class FieldRenderer:
             zpos = np.maximum(z.mean(axis=1), NEAR_M)
             raw = np.maximum(self.f_mean * lines.width_m[idx] / np.sqrt(share) / zpos, 1.0)
             thick = np.minimum(
-                np.rint(np.exp(np.rint(np.log(raw) / WIDTH_STEP) * WIDTH_STEP)), 80
+                np.rint(np.exp(np.rint(np.log(raw) / LINE_WIDTH_STEP) * LINE_WIDTH_STEP)), 80
             ).astype(np.int64)
             vis = _visible(u, v, z, thick, cam)
             if not vis.any():
                 continue
-            band = np.floor(np.log(zpos[vis] / NEAR_M) / log_band).astype(np.int64)
+            band = _band(zpos[vis], log_band)
             colour = lines.colour[idx][vis]
             fixed = np.empty((int(vis.sum()), u.shape[1], 2), np.int32)
             fixed[:, :, 0] = np.rint(u[vis] * scale)
@@ -636,7 +669,7 @@ class FieldRenderer:
             if not vis.any():
                 continue
             zpos = np.maximum(z[vis].mean(axis=1), NEAR_M)
-            band = np.floor(np.log(zpos / NEAR_M) / log_band).astype(np.int64)
+            band = _band(zpos, log_band)
             colour = polys.colour[idx][vis]
             rib = polys.rib_colour[idx][vis]
             fixed = np.empty((int(vis.sum()), u.shape[1], 2), np.int32)
@@ -718,7 +751,8 @@ class FieldRenderer:
         # The sky pixels no plant covers get no surface detail: find them before it goes on.
         open_sky = None
         if sky is not None:
-            same = cv2.cvtColor(cv2.absdiff(out, sky[0]), cv2.COLOR_BGR2GRAY) == 0
+            rows = sky[0].shape[0]
+            same = cv2.cvtColor(cv2.absdiff(out[:rows], sky[0]), cv2.COLOR_BGR2GRAY) == 0
             open_sky = (same & (sky[1] > 0)).view(np.uint8)
         # Surface detail and vignetting multiply the scene's light, before the camera's curve.
         w, h = DETAIL_TILE_PX
@@ -728,10 +762,12 @@ class FieldRenderer:
             cv2.multiply(
                 out, self.detail[oy : oy + cam.height, ox : ox + cam.width], dst=out, scale=1 / 128
             )
-        if open_sky is not None:
-            cv2.copyTo(sky[0], open_sky, out)
+        if sky is not None and open_sky is not None:
+            cv2.copyTo(sky[0], open_sky, out[: sky[0].shape[0]])
         cv2.multiply(out, self.vignette, dst=out, scale=1 / 255)
         self._tone(out, fx.gain)
+        # The lens and the demosaicing soften every edge a little (the drawing is aliased).
+        cv2.GaussianBlur(out, (3, 3), self.optics_sigma_px, dst=out)
         kx, ky = round(fx.blur_x_px), round(fx.blur_y_px)
         if kx >= 2 or ky >= 2:
             cv2.blur(out, (max(kx, 1), max(ky, 1)), dst=out)
@@ -757,6 +793,12 @@ class FieldRenderer:
 SPINE_MID = 2  # the middle of a 5-point classic spine
 
 
+def _band(depth_m: NDArray[np.float32], log_band: float) -> NDArray[np.int64]:
+    """Depth band, far bands twice as deep as near ones: fewer draw calls where things are small."""
+    band = np.floor(np.log(depth_m / NEAR_M) / log_band).astype(np.int64)
+    return np.where(band > FAR_BAND, FAR_BAND + (band - FAR_BAND) // 2, band)
+
+
 def _visible(u, v, z, thick, cam: Camera) -> NDArray[np.bool_]:
     return (
         (z.max(axis=1) > NEAR_M)
@@ -775,7 +817,7 @@ def _ground_top(horizon: NDArray[np.float64], cam: Camera) -> int:
     return int(np.clip(math.floor(min(ys)) - 1, 0, cam.height))
 
 
-def _sorted_lines(pts, width, colour, s, rank, outer) -> _Lines:
+def _sorted_lines(pts, width, colour, s, rank, outer, reach) -> _Lines:
     o = np.argsort(s, kind="stable")
     return _Lines(
         pts[o].astype(np.float32),
@@ -784,6 +826,7 @@ def _sorted_lines(pts, width, colour, s, rank, outer) -> _Lines:
         s[o],
         rank[o],
         outer[o],
+        reach[o],
     )
 
 

@@ -206,9 +206,13 @@ def canopy_tile(rng: np.random.Generator, shade: float, sun: float) -> Image:
     """The closed canopy overhead as a periodic BGR tile: leaves, some of them sunlit and
     translucent, and gaps to the sky (pure black, which no leaf colour is)."""
     size = CANOPY_TILE_PX
-    img = np.zeros((size, size, 3), np.uint8)
-    greens = np.array([[40, 95, 55], [50, 125, 70], [70, 160, 95], [90, 200, 150]], np.float32)
-    for _ in range(900):
+    greens = np.array([[25, 90, 45], [30, 115, 60], [45, 140, 80], [60, 170, 120]], np.float32)
+    # Dark leaves behind, and gaps to the sky as a few soft-edged blobs (~12% of the area).
+    back = 0.6 * fractal_noise(rng, (size, size), 2.0)
+    img = np.clip(greens[0] * shade * (0.8 + 0.2 * back[:, :, None]), 1, 255).astype(np.uint8)
+    gaps = fractal_noise(rng, (size, size), 7.0)
+    img[gaps > np.quantile(gaps, 0.88)] = 0
+    for _ in range(500):
         p = rng.uniform(0, size, 2)
         angle = rng.uniform(0, np.pi)
         length = rng.uniform(10, 45)

@@ -208,8 +208,10 @@ def test_field_look_is_deterministic_textured_and_not_classic() -> None:
         np.testing.assert_array_equal(field_look, _field_frame(name))
         classic = _frame(name)
         assert not np.array_equal(field_look, classic)
-        # Issue 16's measure: real late-season frames ≈ 52, the classic look ≈ 12.
-        assert laplacian_std(field_look) > 1.8 * laplacian_std(classic), name
+        assert laplacian_std(field_look) > laplacian_std(classic), name
+    # Issue 16's measure on late-season corn: real frames ≈ 52, the classic look ≈ 12.
+    late = laplacian_std(_field_frame("late-straight"))
+    assert 35.0 < late < 75.0 and late > 2.5 * laplacian_std(_frame("late-straight"))
 
 
 def test_field_look_sunflecks_clip_in_sun_and_not_under_cloud() -> None:
