@@ -114,7 +114,8 @@ ALBEDO_BGR = {
 
 @dataclass(frozen=True)
 class _Lines:
-    """Polylines in the world, sorted by s: (N, K, 3) points, width (m), palette index."""
+    """Polylines in the world, sorted by s: points (K, N, 3) (point-major, so that per-line
+    reductions over the K points are element-wise), width (m), palette index."""
 
     points: NDArray[np.float32]
     width_m: NDArray[np.float32]
@@ -127,10 +128,12 @@ class _Lines:
 
 @dataclass(frozen=True)
 class _Polys:
-    """Filled outlines in the world, sorted by s; ``centre`` is what LOD widening scales about."""
+    """Filled outlines in the world, sorted by s, point-major (K, N, 3): an outline point is
+    ``pivot + delta``; LOD widening scales ``delta`` about its pivot (the matching spine
+    point of a blade, a leaflet's centre)."""
 
-    outline: NDArray[np.float32]  # (N, K, 3)
-    centre: NDArray[np.float32]  # (N, K, 3): spine points (blades) or leaflet centres
+    pivot: NDArray[np.float32]
+    delta: NDArray[np.float32]
     colour: NDArray[np.int32]
     rib_colour: NDArray[np.int32]  # midrib palette index, -1 for none
     s: NDArray[np.float64]
@@ -592,14 +595,15 @@ class FieldRenderer:
         cv2.copyTo(np.ascontiguousarray(layer), leafy, sky)
 
     def _project(self, pts: NDArray[np.float32], r32, c32):
+        """Point-major (K, N, 3) world points → u, v, depth, each (K, N)."""
         cam = self.camera
-        n, k = pts.shape[:2]
+        k, n = pts.shape[:2]
         local = (pts.reshape(-1, 3) - c32) @ r32.T
         z = local[:, 2]
         zc = np.maximum(z, NEAR_M)
-        u = np.clip(cam.fx * local[:, 0] / zc + cam.cx, -4000, 4000).reshape(n, k)
-        v = np.clip(cam.fy * local[:, 1] / zc + cam.cy, -4000, 4000).reshape(n, k)
-        return u, v, z.reshape(n, k)
+        u = np.clip(cam.fx * local[:, 0] / zc + cam.cx, -4000, 4000).reshape(k, n)
+        v = np.clip(cam.fy * local[:, 1] / zc + cam.cy, -4000, 4000).reshape(k, n)
+        return u, v, z.reshape(k, n)
 
     def _slice(self, s: NDArray[np.float64], rank, outer, s_cam: float, reach=None):
         i0, i1 = np.searchsorted(s, [s_cam - BEHIND_M, s_cam + self.view_m])
@@ -616,18 +620,23 @@ class FieldRenderer:
         return i0 + keep, share[keep]
 
     def _plants(self, r, c, s_cam: float, out: Image) -> None:
+        # Every group (a depth band, a line width or near/far, a colour) becomes one draw call;
+        # all per-group values are computed array-wise so that the loop that draws holds
+        # nothing but the calls (a frame has 100–400 of them: Python overhead dominates).
         cam = self.camera
         r32, c32 = r.astype(np.float32), c.astype(np.float32)
-        ops: list[tuple[int, int, int, object]] = []  # (band, layer, colour, payload)
         scale = float(1 << SHIFT)
         log_band = math.log(BAND_RATIO)
+        bands: list[NDArray[np.int64]] = []  # per group: depth band
+        layers: list[NDArray[np.int64]] = []  # per group: 0 lines, 1 polygons, 2 midribs
+        draws: list[tuple[int, NDArray[np.int32], int, int]] = []  # (kind, points, colour, extra)
         for lines in self.lines:
             got = self._slice(lines.s, lines.rank, lines.outer, s_cam, lines.reach_m)
             if got is None or len(got[0]) == 0:
                 continue
             idx, share = got
-            u, v, z = self._project(lines.points[idx], r32, c32)
-            zpos = np.maximum(z.mean(axis=1), NEAR_M)
+            u, v, z = self._project(lines.points[:, idx], r32, c32)
+            zpos = np.maximum(z.mean(axis=0), NEAR_M)
             raw = np.maximum(self.f_mean * lines.width_m[idx] / np.sqrt(share) / zpos, 1.0)
             thick = np.minimum(
                 np.rint(np.exp(np.rint(np.log(raw) / LINE_WIDTH_STEP) * LINE_WIDTH_STEP)), 80
@@ -636,74 +645,105 @@ class FieldRenderer:
             if not vis.any():
                 continue
             band = _band(zpos[vis], log_band)
-            colour = lines.colour[idx][vis]
-            fixed = np.empty((int(vis.sum()), u.shape[1], 2), np.int32)
-            fixed[:, :, 0] = np.rint(u[vis] * scale)
-            fixed[:, :, 1] = np.rint(v[vis] * scale)
-            key = (band << 40) | (thick[vis] << 16) | colour
+            key = (band << 40) | (thick[vis] << 16) | lines.colour[idx][vis]
             order = np.argsort(key, kind="stable")
-            key, fixed = key[order], fixed[order]
-            cuts = np.nonzero(np.diff(key))[0] + 1
-            for a, b in zip(
-                np.concatenate([[0], cuts]).tolist(),
-                np.concatenate([cuts, [len(key)]]).tolist(),
-                strict=True,
-            ):
-                k = int(key[a])
-                ops.append(
-                    (k >> 40, 0, len(ops), ("line", fixed[a:b], k & 0xFFFF, (k >> 16) & 0xFFFF))
+            key = key[order]
+            keep = np.nonzero(vis)[0][order]
+            fixed = _fixed(u[:, keep], v[:, keep], scale)
+            starts, ends = _runs(key)
+            first = key[starts]
+            bands.append(first >> 40)
+            layers.append(np.zeros(len(starts), np.int64))
+            draws.extend(
+                (DRAW_LINE, fixed[a:b], col, th)
+                for a, b, col, th in zip(
+                    starts.tolist(),
+                    ends.tolist(),
+                    (first & 0xFFFF).tolist(),
+                    ((first >> 16) & 0xFFFF).tolist(),
+                    strict=True,
                 )
+            )
         for polys in self.polys:
             got = self._slice(polys.s, polys.rank, polys.outer, s_cam)
             if got is None or len(got[0]) == 0:
                 continue
             idx, share = got
-            widen = (1.0 / np.sqrt(share)).astype(np.float32)[:, None, None]
-            centre = polys.centre[idx]
-            k_half = polys.outline.shape[1] // 2
-            # Blades widen about the matching spine point, leaflets about their centre.
-            spine = np.concatenate([centre, centre[:, ::-1]], axis=1) if polys.blade else centre
-            outline = spine + (polys.outline[idx] - spine) * widen
+            widen = (1.0 / np.sqrt(share)).astype(np.float32)[None, :, None]
+            k_half = polys.pivot.shape[0] // 2
+            outline = polys.pivot[:, idx] + polys.delta[:, idx] * widen
             u, v, z = self._project(outline, r32, c32)
             vis = _visible(u, v, z, np.ones(len(idx), np.int64), cam)
             if not vis.any():
                 continue
-            zpos = np.maximum(z[vis].mean(axis=1), NEAR_M)
+            zpos = np.maximum(z[:, vis].mean(axis=0), NEAR_M)
             band = _band(zpos, log_band)
-            colour = polys.colour[idx][vis]
-            rib = polys.rib_colour[idx][vis]
-            fixed = np.empty((int(vis.sum()), u.shape[1], 2), np.int32)
-            fixed[:, :, 0] = np.rint(u[vis] * scale)
-            fixed[:, :, 1] = np.rint(v[vis] * scale)
             alone = zpos < POLY_ALONE_M
-            key = (band << 17) | (alone.astype(np.int64) << 16) | colour
+            key = (band << 17) | (alone.astype(np.int64) << 16) | polys.colour[idx][vis]
             order = np.argsort(key, kind="stable")
-            key, fixed, rib, zs = key[order], fixed[order], rib[order], zpos[order]
-            cuts = np.nonzero(np.diff(key))[0] + 1
-            for a, b in zip(
-                np.concatenate([[0], cuts]).tolist(),
-                np.concatenate([cuts, [len(key)]]).tolist(),
-                strict=True,
+            key, zs = key[order], zpos[order]
+            keep = np.nonzero(vis)[0][order]
+            fixed = _fixed(u[:, keep], v[:, keep], scale)
+            starts, ends = _runs(key)
+            first = key[starts]
+            n_groups = len(starts)
+            group_band = first >> 17
+            col = (first & 0xFFFF).tolist()
+            kind = np.where((first >> 16) & 1, DRAW_POLYS_ALONE, DRAW_POLYS).tolist()
+            group_draws = [
+                (k, fixed[a:b], cl, 0)
+                for a, b, cl, k in zip(starts.tolist(), ends.tolist(), col, kind, strict=True)
+            ]
+            if not polys.blade:
+                bands.append(group_band)
+                layers.append(np.ones(n_groups, np.int64))
+                draws.extend(group_draws)
+                continue
+            # Midribs, where they show: the line through the outline's two edges' midpoints,
+            # in the group's first blade's colour and width, drawn after the band's polygons.
+            rib = polys.rib_colour[idx][vis][order][starts]
+            rib_px = self.f_mean * MIDRIB_WIDTH_M / zs[starts].astype(np.float64)
+            with_rib = (rib >= 0) & (rib_px > 0.6)
+            spine_px = (fixed[:, :k_half:2] + fixed[:, : k_half - 1 : -1][:, ::2]) // 2
+            rib_thick = np.maximum(1, np.rint(rib_px)).astype(np.int64)
+            # Each polygon group is followed by its midribs (in creation order), as before.
+            seq_band, seq_layer = [], []
+            for g, (a, b, has, rc, th) in enumerate(
+                zip(
+                    starts.tolist(),
+                    ends.tolist(),
+                    with_rib.tolist(),
+                    rib.tolist(),
+                    rib_thick.tolist(),
+                    strict=True,
+                )
             ):
-                k = int(key[a])
-                ops.append((k >> 17, 1, len(ops), ("poly", fixed[a:b], k & 0xFFFF, (k >> 16) & 1)))
-                rib_px = self.f_mean * MIDRIB_WIDTH_M / float(zs[a])
-                if polys.blade and rib[a] >= 0 and rib_px > 0.6:  # midribs where they show
-                    edges = fixed[a:b]
-                    spine_px = (edges[:, :k_half:2] + edges[:, : k_half - 1 : -1][:, ::2]) // 2
-                    thick = max(1, round(rib_px))
-                    ops.append((k >> 17, 2, len(ops), ("line", spine_px, int(rib[a]), thick)))
-        ops.sort(key=lambda o: (-o[0], o[1], o[2]))
+                draws.append(group_draws[g])
+                seq_band.append(group_band[g])
+                seq_layer.append(1)
+                if has:
+                    draws.append((DRAW_LINE, spine_px[a:b], rc, th))
+                    seq_band.append(group_band[g])
+                    seq_layer.append(2)
+            bands.append(np.asarray(seq_band, np.int64))
+            layers.append(np.asarray(seq_layer, np.int64))
+        if not draws:
+            return
+        # Painter's order: far bands first; in a band lines, then polygons, then midribs;
+        # otherwise in the order the groups were made (lexsort is stable).
+        order_all = np.lexsort((np.concatenate(layers), -np.concatenate(bands))).tolist()
         colours = self.colours
-        for _, _, _, (kind, pts, colour, extra) in ops:
+        polylines, fill_poly = cv2.polylines, cv2.fillPoly
+        for i in order_all:
+            kind, pts, colour, extra = draws[i]
             bgr = colours[colour]
-            if kind == "line":
-                cv2.polylines(out, pts, False, bgr, int(extra), cv2.LINE_8, SHIFT)
-            elif extra:  # near polygons one at a time: fillPoly is even-odd within a call
+            if kind == DRAW_LINE:
+                polylines(out, pts, False, bgr, extra, cv2.LINE_8, SHIFT)
+            elif kind == DRAW_POLYS:
+                fill_poly(out, pts, bgr, cv2.LINE_8, SHIFT)
+            else:  # near polygons one at a time: fillPoly is even-odd within a call
                 for p in pts:
-                    cv2.fillPoly(out, [p], bgr, cv2.LINE_8, SHIFT)
-            else:
-                cv2.fillPoly(out, pts, bgr, cv2.LINE_8, SHIFT)
+                    fill_poly(out, [p], bgr, cv2.LINE_8, SHIFT)
 
     # -- the camera -----------------------------------------------------------------------
 
@@ -791,6 +831,7 @@ class FieldRenderer:
 
 
 SPINE_MID = 2  # the middle of a 5-point classic spine
+DRAW_LINE, DRAW_POLYS, DRAW_POLYS_ALONE = 0, 1, 2  # kinds of draw call
 
 
 def _band(depth_m: NDArray[np.float32], log_band: float) -> NDArray[np.int64]:
@@ -799,13 +840,28 @@ def _band(depth_m: NDArray[np.float32], log_band: float) -> NDArray[np.int64]:
     return np.where(band > FAR_BAND, FAR_BAND + (band - FAR_BAND) // 2, band)
 
 
+def _fixed(u: NDArray[np.float32], v: NDArray[np.float32], scale: float) -> NDArray[np.int32]:
+    """Point-major (K, N) image points → cv2's fixed point (SHIFT fractional bits), (N, K, 2)."""
+    fixed = np.empty((u.shape[1], u.shape[0], 2), np.int32)
+    fixed[:, :, 0] = np.rint(u * scale).T
+    fixed[:, :, 1] = np.rint(v * scale).T
+    return fixed
+
+
+def _runs(key: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Starts and ends of the runs of equal values in a sorted key."""
+    cuts = np.nonzero(key[1:] != key[:-1])[0] + 1
+    return np.concatenate([[0], cuts]), np.concatenate([cuts, [len(key)]])
+
+
 def _visible(u, v, z, thick, cam: Camera) -> NDArray[np.bool_]:
+    """Of point-major (K, N) points: the shapes whose box overlaps the frame (± thickness)."""
     return (
-        (z.max(axis=1) > NEAR_M)
-        & (u.max(axis=1) > -thick)
-        & (u.min(axis=1) < cam.width + thick)
-        & (v.max(axis=1) > -thick)
-        & (v.min(axis=1) < cam.height + thick)
+        (z.max(axis=0) > NEAR_M)
+        & (u.max(axis=0) > -thick)
+        & (u.min(axis=0) < cam.width + thick)
+        & (v.max(axis=0) > -thick)
+        & (v.min(axis=0) < cam.height + thick)
     )
 
 
@@ -820,7 +876,7 @@ def _ground_top(horizon: NDArray[np.float64], cam: Camera) -> int:
 def _sorted_lines(pts, width, colour, s, rank, outer, reach) -> _Lines:
     o = np.argsort(s, kind="stable")
     return _Lines(
-        pts[o].astype(np.float32),
+        np.ascontiguousarray(pts[o].astype(np.float32).transpose(1, 0, 2)),
         np.asarray(width, np.float32)[o],
         colour[o],
         s[o],
@@ -832,9 +888,13 @@ def _sorted_lines(pts, width, colour, s, rank, outer, reach) -> _Lines:
 
 def _sorted_polys(outline, centre, colour, rib, s, rank, outer, blade) -> _Polys:
     o = np.argsort(s, kind="stable")
+    centre = centre[o].astype(np.float32)
+    # Blades widen about the matching spine point, leaflets about their centre.
+    pivot = np.concatenate([centre, centre[:, ::-1]], axis=1) if blade else centre
+    delta = outline[o].astype(np.float32) - pivot
     return _Polys(
-        outline[o].astype(np.float32),
-        centre[o].astype(np.float32),
+        np.ascontiguousarray(pivot.transpose(1, 0, 2)),
+        np.ascontiguousarray(delta.transpose(1, 0, 2)),
         colour[o],
         rib[o],
         s[o],
