@@ -134,6 +134,9 @@ class _Polys:
 
     pivot: NDArray[np.float32]
     delta: NDArray[np.float32]
+    centroid: NDArray[np.float32]  # (N, 3), with the radius (m) of a sphere holding the outline
+    radius: NDArray[np.float32]
+    delta_max: NDArray[np.float32]  # the longest delta (m): how widening grows the sphere
     colour: NDArray[np.int32]
     rib_colour: NDArray[np.int32]  # midrib palette index, -1 for none
     s: NDArray[np.float64]
@@ -255,6 +258,10 @@ class FieldRenderer:
         prim = field.primitives
         density = len(prim.s) / max(float(prim.s[-1] - prim.s[0]), 1.0) if len(prim.s) else 1.0
         self.lod_full_m = float(np.clip(PRIMITIVE_BUDGET / (3.0 * density), *LOD_RANGE_M))
+        # How far along the row each primitive is drawn, LOD and detail culling in one number.
+        self.line_reach = [self._reach(x.rank, x.outer, x.reach_m) for x in self.lines]
+        self.poly_reach = [self._reach(x.rank, x.outer) for x in self.polys]
+        self.frustum = _frustum_planes(camera)
 
     # -- geometry, once per field ----------------------------------------------------------
 
@@ -557,10 +564,16 @@ class FieldRenderer:
             return None
         q_rows = min(qh, int(seen[-1]) + 2)
         rows_px = min(cam.height, q_rows * cam.height // qh)
-        maps = np.ascontiguousarray(np.dstack([mx, my, el_map]).astype(np.float32))
-        # Resize the whole grid and keep the top rows: the same lookup a full-frame one gives.
-        big = cv2.resize(maps, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR)[:rows_px]
-        big_x, big_y, big_el = (np.ascontiguousarray(big[:, :, i]) for i in range(3))
+        # Upsample only the grid rows these image rows interpolate from (one more below):
+        # at the same scale, the same lookup a full-frame resize gives.
+        q_in = min(qh, q_rows + 1)
+        size = (cam.width, q_in * cam.height // qh)
+        big_x, big_y, big_el = (
+            cv2.resize(
+                np.ascontiguousarray(m[:q_in], np.float32), size, interpolation=cv2.INTER_LINEAR
+            )[:rows_px]
+            for m in (mx, my, el_map)
+        )
         mask = (big_el > SKY_FROM_EL_DEG).view(np.uint8)
         sky = cv2.remap(self.panorama, big_x, big_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         if self.canopy is not None:
@@ -582,11 +595,21 @@ class FieldRenderer:
         # Half resolution is plenty for leaves overhead; black texels are the gaps to the sky.
         half = (cam.width // 2, cam.height // 2)
         to_half = np.diag([half[0] / cam.width, half[1] / cam.height, 1.0])
-        small = cv2.warpPerspective(
-            self.canopy, to_half @ h, half, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_WRAP
-        )
         rows = sky.shape[0]
-        layer = cv2.resize(small, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)[:rows]
+        # Only the half-resolution rows that the sky's rows come from; scaled up by exactly 2.
+        half_rows = min(half[1], (rows * half[1] + cam.height - 1) // cam.height)
+        small = cv2.warpPerspective(
+            self.canopy,
+            to_half @ h,
+            (half[0], half_rows),
+            flags=cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_WRAP,
+        )
+        layer = cv2.resize(
+            small,
+            (cam.width, half_rows * cam.height // half[1]),
+            interpolation=cv2.INTER_NEAREST,
+        )[:rows]
         # Only above the horizon does the camera see the ceiling's underside; towards the
         # horizon the canopy ahead is a dense wall of leaves.
         above = el > CEILING_FROM_EL_DEG
@@ -605,19 +628,34 @@ class FieldRenderer:
         v = np.clip(cam.fy * local[:, 1] / zc + cam.cy, -4000, 4000).reshape(k, n)
         return u, v, z.reshape(k, n)
 
-    def _slice(self, s: NDArray[np.float64], rank, outer, s_cam: float, reach=None):
+    def _reach(self, rank, outer, detail_m=None) -> NDArray[np.float64]:
+        """Distance along the row (m) within which a primitive is drawn.
+
+        Level of detail draws a primitive of LOD rank ρ at distance a when ρ < m·min(1, (L/a)²)
+        (m: the outer rows' share under a closed canopy, else 1), i.e. when ρ < m and
+        a < L·√(m/ρ); details are also cut at their own reach. Precomputed, a frame needs one
+        comparison per primitive."""
+        m = np.where(outer, OUTER_ROW_SHARE_CLOSED, 1.0) if self.closed else np.ones(len(rank))
+        rank = np.asarray(rank, np.float64)
+        with np.errstate(divide="ignore"):
+            lod = np.where(rank < m, self.lod_full_m * np.sqrt(m / rank), -1.0)
+        lod = np.where(lod > 1e-3, lod, -1.0)
+        return lod if detail_m is None else np.minimum(lod, detail_m)
+
+    def _share(self, ahead: NDArray[np.float64], outer) -> NDArray[np.float64]:
+        share = np.minimum(1.0, (self.lod_full_m / np.maximum(ahead, 1e-3)) ** 2)
+        if self.closed:
+            share = np.where(outer, share * OUTER_ROW_SHARE_CLOSED, share)
+        return share
+
+    def _slice(self, s: NDArray[np.float64], outer, reach, s_cam: float):
+        """Indices of the primitives drawn from s_cam, and their LOD share."""
         i0, i1 = np.searchsorted(s, [s_cam - BEHIND_M, s_cam + self.view_m])
         if i1 <= i0:
             return None
         ahead = np.abs(s[i0:i1] - s_cam)
-        share = np.minimum(1.0, (self.lod_full_m / np.maximum(ahead, 1e-3)) ** 2)
-        if self.closed:
-            share = np.where(outer[i0:i1], share * OUTER_ROW_SHARE_CLOSED, share)
-        drawn = rank[i0:i1] < share
-        if reach is not None:
-            drawn &= ahead < reach[i0:i1]
-        keep = np.nonzero(drawn)[0]
-        return i0 + keep, share[keep]
+        keep = np.nonzero(ahead < reach[i0:i1])[0]
+        return i0 + keep, self._share(ahead[keep], outer[i0 + keep])
 
     def _plants(self, r, c, s_cam: float, out: Image) -> None:
         # Every group (a depth band, a line width or near/far, a colour) becomes one draw call;
@@ -630,8 +668,8 @@ class FieldRenderer:
         bands: list[NDArray[np.int64]] = []  # per group: depth band
         layers: list[NDArray[np.int64]] = []  # per group: 0 lines, 1 polygons, 2 midribs
         draws: list[tuple[int, NDArray[np.int32], int, int]] = []  # (kind, points, colour, extra)
-        for lines in self.lines:
-            got = self._slice(lines.s, lines.rank, lines.outer, s_cam, lines.reach_m)
+        for lines, reach in zip(self.lines, self.line_reach, strict=True):
+            got = self._slice(lines.s, lines.outer, reach, s_cam)
             if got is None or len(got[0]) == 0:
                 continue
             idx, share = got
@@ -664,12 +702,22 @@ class FieldRenderer:
                     strict=True,
                 )
             )
-        for polys in self.polys:
-            got = self._slice(polys.s, polys.rank, polys.outer, s_cam)
+        for polys, reach in zip(self.polys, self.poly_reach, strict=True):
+            got = self._slice(polys.s, polys.outer, reach, s_cam)
             if got is None or len(got[0]) == 0:
                 continue
             idx, share = got
-            widen = (1.0 / np.sqrt(share)).astype(np.float32)[None, :, None]
+            widen = (1.0 / np.sqrt(share)).astype(np.float32)
+            # Cull by bounding sphere (widening grows it by at most (w − 1)·|delta|max) before
+            # projecting every outline point: only what may show goes on.
+            local = (polys.centroid[idx] - c32) @ r32.T
+            radius = polys.radius[idx] + (widen - 1.0) * polys.delta_max[idx]
+            near = local[:, 2] - radius <= NEAR_M
+            outside = (local @ self.frustum.T + radius[:, None] < 0).any(axis=1)
+            may_show = (local[:, 2] + radius > NEAR_M) & (near | ~outside)
+            if not may_show.all():
+                idx, share, widen = idx[may_show], share[may_show], widen[may_show]
+            widen = widen[None, :, None]
             k_half = polys.pivot.shape[0] // 2
             outline = polys.pivot[:, idx] + polys.delta[:, idx] * widen
             u, v, z = self._project(outline, r32, c32)
@@ -854,6 +902,21 @@ def _runs(key: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]
     return np.concatenate([[0], cuts]), np.concatenate([cuts, [len(key)]])
 
 
+def _frustum_planes(cam: Camera, margin_px: float = 1.0) -> NDArray[np.float32]:
+    """Unit normals (4, 3) of the planes through the camera centre bounding the frame, grown
+    by ``margin_px``, pointing in: n·P < 0 for a camera point P that projects outside."""
+    w, h = cam.width + margin_px, cam.height + margin_px
+    planes = np.array(
+        [
+            [cam.fx, 0.0, cam.cx + margin_px],  # u > −margin
+            [-cam.fx, 0.0, w - cam.cx],  # u < width + margin
+            [0.0, cam.fy, cam.cy + margin_px],
+            [0.0, -cam.fy, h - cam.cy],
+        ]
+    )
+    return (planes / np.linalg.norm(planes, axis=1, keepdims=True)).astype(np.float32)
+
+
 def _visible(u, v, z, thick, cam: Camera) -> NDArray[np.bool_]:
     """Of point-major (K, N) points: the shapes whose box overlaps the frame (± thickness)."""
     return (
@@ -891,10 +954,17 @@ def _sorted_polys(outline, centre, colour, rib, s, rank, outer, blade) -> _Polys
     centre = centre[o].astype(np.float32)
     # Blades widen about the matching spine point, leaflets about their centre.
     pivot = np.concatenate([centre, centre[:, ::-1]], axis=1) if blade else centre
-    delta = outline[o].astype(np.float32) - pivot
+    points = outline[o].astype(np.float32)
+    delta = points - pivot
+    centroid = points.mean(axis=1)
+    # A little slack over the exact radius: float32 rounding must not cull a visible edge.
+    radius = np.linalg.norm(points - centroid[:, None], axis=2).max(axis=1) * 1.01 + 1e-4
     return _Polys(
         np.ascontiguousarray(pivot.transpose(1, 0, 2)),
         np.ascontiguousarray(delta.transpose(1, 0, 2)),
+        centroid,
+        radius.astype(np.float32),
+        (np.linalg.norm(delta, axis=2).max(axis=1) * 1.01).astype(np.float32),
         colour[o],
         rib[o],
         s[o],
