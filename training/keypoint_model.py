@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 — the usual name
 from torch import Tensor, nn
 
-from cropfollow.keypoints import KEYPOINT_COORDS
+from cropfollow.keypoints import KEYPOINT_OUTPUTS, KEYPOINT_SIGMA_OUTPUTS
 from training.model import ModelConfig, RowNet
 
 BIN_PX = 0.5  # heatmap bin, in input pixels: sub-pixel labels at 160x120 (SimCC splits 2x)
@@ -36,8 +36,6 @@ Y_SPAN_HEIGHTS = (-0.5, 1.5)  # y bins from half a height above the frame to hal
 TARGET_SIGMA_BINS = 2.0  # label smoothing: a Gaussian of 1 input pixel
 L1_WEIGHT = 0.05  # per pixel of mean error, against a cross-entropy of a few nats
 SIGMA_FLOOR_PX = 0.1  # no keypoint is known better than this (the bin is 0.5 px)
-KEYPOINT_OUTPUTS = tuple(f"{c}_px" for c in KEYPOINT_COORDS)
-KEYPOINT_SIGMA_OUTPUTS = tuple(f"{c}_sigma_px" for c in KEYPOINT_COORDS)
 
 
 @dataclass(frozen=True)
