@@ -673,7 +673,7 @@ class FieldRenderer:
             if got is None or len(got[0]) == 0:
                 continue
             idx, share = got
-            u, v, z = self._project(lines.points[:, idx], r32, c32)
+            u, v, z = self._project(np.take(lines.points, idx, axis=1), r32, c32)
             zpos = np.maximum(z.mean(axis=0), NEAR_M)
             raw = np.maximum(self.f_mean * lines.width_m[idx] / np.sqrt(share) / zpos, 1.0)
             thick = np.minimum(
@@ -687,7 +687,7 @@ class FieldRenderer:
             order = np.argsort(key, kind="stable")
             key = key[order]
             keep = np.nonzero(vis)[0][order]
-            fixed = _fixed(u[:, keep], v[:, keep], scale)
+            fixed = _fixed(np.take(u, keep, axis=1), np.take(v, keep, axis=1), scale)
             starts, ends = _runs(key)
             first = key[starts]
             bands.append(first >> 40)
@@ -719,19 +719,21 @@ class FieldRenderer:
                 idx, share, widen = idx[may_show], share[may_show], widen[may_show]
             widen = widen[None, :, None]
             k_half = polys.pivot.shape[0] // 2
-            outline = polys.pivot[:, idx] + polys.delta[:, idx] * widen
+            # np.take along the point axis: about twice as fast as fancy indexing there.
+            outline = np.take(polys.pivot, idx, axis=1)
+            outline += np.take(polys.delta, idx, axis=1) * widen
             u, v, z = self._project(outline, r32, c32)
             vis = _visible(u, v, z, np.ones(len(idx), np.int64), cam)
             if not vis.any():
                 continue
-            zpos = np.maximum(z[:, vis].mean(axis=0), NEAR_M)
+            zpos = np.maximum(np.compress(vis, z, axis=1).mean(axis=0), NEAR_M)
             band = _band(zpos, log_band)
             alone = zpos < POLY_ALONE_M
             key = (band << 17) | (alone.astype(np.int64) << 16) | polys.colour[idx][vis]
             order = np.argsort(key, kind="stable")
             key, zs = key[order], zpos[order]
             keep = np.nonzero(vis)[0][order]
-            fixed = _fixed(u[:, keep], v[:, keep], scale)
+            fixed = _fixed(np.take(u, keep, axis=1), np.take(v, keep, axis=1), scale)
             starts, ends = _runs(key)
             first = key[starts]
             n_groups = len(starts)
