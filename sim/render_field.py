@@ -221,6 +221,8 @@ class FieldRenderer:
         far = np.asarray(ALBEDO_BGR["corn_leaf"][0]) * self.scale * SHADE_LEVELS[0]
         self.far_canopy_img = np.empty((camera.height, camera.width, 3), np.uint8)
         self.far_canopy_img[:] = np.clip(far, 0, 255).astype(np.uint8)
+        self.top_fill = np.empty_like(self.far_canopy_img)  # above the ground: the sky's top
+        self.top_fill[:] = self.panorama[0, 0]
         self.detail = detail_tile(rng, DETAIL_AMOUNT)
         # Rays through an eighth-resolution grid of pixel centres, for the sky lookup (smooth).
         qw, qh = (camera.width + 7) // 8, (camera.height + 7) // 8
@@ -235,7 +237,6 @@ class FieldRenderer:
         self.grid_x, self.grid_y = xx, yy
         r2 = ((xx - camera.cx) / camera.cx) ** 2 + ((yy - camera.cy) / camera.cx) ** 2
         vig = np.clip(1.0 - spec.vignetting * 0.5 * r2, 0.05, 1.0)
-        self.vignette = np.repeat(np.rint(vig * 255).astype(np.uint8)[:, :, None], 3, axis=2)
         # Per run: how this camera meters, balances and compresses.
         self.exposure = 2.0 ** (spec.exposure_ev + spec.exposure_ev_jitter * rng.standard_normal())
         wb = np.clip(1.0 + spec.white_balance_jitter * rng.standard_normal(2), 0.6, 1.4)
@@ -243,6 +244,16 @@ class FieldRenderer:
         self.gamma = float(
             np.clip(spec.gamma + spec.gamma_jitter * rng.standard_normal(), 0.4, 2.5)
         )
+        # The camera's per-pixel stages folded into two passes: one multiply by a map of
+        # vignetting x white balance (scaled per frame by the exposure; saturating, which is
+        # the clip) and one lookup table for the tone curve, the same for every channel.
+        self.wb_max = float(self.wb_bgr.max())
+        self.vignette_wb = np.rint(vig[:, :, None] * (self.wb_bgr / self.wb_max) * 255).astype(
+            np.uint8
+        )
+        self.vignette_sample = vig[::6, ::6, None].astype(np.float32)
+        levels = np.arange(256, dtype=np.float64) / 255.0
+        self.tone_lut = np.rint(255.0 * levels ** (1.0 / self.gamma)).astype(np.uint8)
         q = spec.jpeg_quality
         self.jpeg_quality = (
             int(np.clip(q + rng.integers(-JPEG_QUALITY_SPREAD, JPEG_QUALITY_SPREAD + 1), 10, 100))
@@ -798,13 +809,13 @@ class FieldRenderer:
     # -- the camera -----------------------------------------------------------------------
 
     def _tone(self, out: Image, gain: float) -> None:
-        """Auto-exposure, white balance and gamma as one per-channel lookup table."""
-        grey = float(out[::6, ::6].mean())
+        """Vignetting, auto-exposure (metered on the vignetted frame), white balance, the clip
+        and the tone curve: one saturating multiply and one lookup table."""
+        grey = float(np.mean(out[::6, ::6] * self.vignette_sample))
         ae = AUTO_EXPOSURE_GREY / max(grey, 4.0)
-        g = np.clip(ae, 0.25, 6.0) * self.exposure * gain
-        v = np.arange(256, dtype=np.float64)[:, None] / 255.0
-        lut = 255.0 * np.clip(v * g * self.wb_bgr[None, :], 0, 1) ** (1.0 / self.gamma)
-        cv2.LUT(out, np.rint(lut).astype(np.uint8).reshape(256, 1, 3), dst=out)
+        g = float(np.clip(ae, 0.25, 6.0)) * self.exposure * gain
+        cv2.multiply(out, self.vignette_wb, dst=out, scale=g * self.wb_max / 255.0)
+        cv2.LUT(out, self.tone_lut, dst=out)
 
     def _rolling_shutter(self, out: Image, fx: FrameEffects, spec_scale: float) -> Image:
         cam = self.camera
@@ -834,7 +845,7 @@ class FieldRenderer:
         horizon = horizon_from_gravity(r @ np.array([0.0, 0.0, -1.0]), cam)
         top = _ground_top(horizon, cam)
         if top > 0:
-            out[:top] = self.panorama[0, 0]
+            out[:top] = self.top_fill[:top]
         self._ground(r, c, top, out)
         sky = self._sky(r, c, pose.yaw_rad, out)
         self._plants(r, c, s_cam, out)
@@ -854,7 +865,6 @@ class FieldRenderer:
             )
         if sky is not None and open_sky is not None:
             cv2.copyTo(sky[0], open_sky, out[: sky[0].shape[0]])
-        cv2.multiply(out, self.vignette, dst=out, scale=1 / 255)
         self._tone(out, fx.gain)
         # The lens and the demosaicing soften every edge a little (the drawing is aliased).
         cv2.GaussianBlur(out, (3, 3), self.optics_sigma_px, dst=out)
@@ -934,8 +944,8 @@ def _ground_top(horizon: NDArray[np.float64], cam: Camera) -> int:
     a, b, c = horizon
     if abs(b) < 1e-9:
         return 0
-    ys = [-(a * x + c) / b for x in (-0.5, cam.width - 0.5)]
-    return int(np.clip(math.floor(min(ys)) - 1, 0, cam.height))
+    y = min(-(a * x + c) / b for x in (-0.5, cam.width - 0.5))
+    return min(max(math.floor(y) - 1, 0), cam.height)
 
 
 def _sorted_lines(pts, width, colour, s, rank, outer, reach) -> _Lines:
