@@ -52,6 +52,17 @@ class RenderSuiteBench:
         """The slowest scenario's median frames/s, of one look or of all."""
         return min(b.fps_median for b in self.scenarios if look is None or b.look == look)
 
+    def ratios(self, look: str = "field", base: str = "classic") -> dict[str, float]:
+        """Per scenario measured in both looks: how many times ``base``'s median frames/s
+        ``look``'s is slower by (its frame time over base's). Steadier than frames/s on a
+        loaded machine: both looks run one after the other under the same load."""
+        fps = {(b.scenario, b.look): b.fps_median for b in self.scenarios}
+        return {
+            name: fps[(name, base)] / fps[(name, look)]
+            for name in dict.fromkeys(b.scenario for b in self.scenarios)
+            if (name, look) in fps and (name, base) in fps
+        }
+
     @property
     def slowest_fps(self) -> float:
         return self.slowest()
@@ -67,6 +78,13 @@ class RenderSuiteBench:
             "the grey frame's Laplacian",
             *(b.line() for b in self.scenarios),
         ]
+        ratios = self.ratios()
+        if ratios:
+            out.append(
+                "field/classic frame time: "
+                + ", ".join(f"{name} {r:.2f}" for name, r in ratios.items())
+                + f" (median {float(np.median(list(ratios.values()))):.2f})"
+            )
         for look in self.looks:
             fps = self.slowest(look)
             texture = float(np.median([b.texture for b in self.scenarios if b.look == look]))
