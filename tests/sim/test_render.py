@@ -283,3 +283,33 @@ def test_field_look_sky_shows_early_and_canopy_closes_late() -> None:
     late = _field_frame("late-straight").astype(float)
     assert early[:25, ..., 0].mean() > early[:25, ..., 2].mean() + 10  # blue sky on top
     assert late[:40, ..., 1].mean() > late[:40, ..., 0].mean()  # green overhead
+
+
+def test_field_look_culling_and_lod_reach_draw_what_the_rules_say() -> None:
+    from dataclasses import replace
+
+    # Culling by bounding sphere only skips what could not show: with spheres so large that
+    # nothing is culled, every frame is the same, turned or off-centre.
+    sc = scenario_from_dict(
+        {"base": "soybean-mid", "rows": {"row_length_m": 25.0}, "render": {"look": "field"}}
+    )
+    field = generate_field(sc)
+    culled = Renderer(field, CAM)
+    uncut = Renderer(field, CAM)
+    look = uncut._look
+    look.polys = [replace(p, radius=np.full_like(p.radius, 1e6)) for p in look.polys]
+    for ratio, heading in ((0.5, 0.0), (0.3, 35.0), (0.7, -40.0)):
+        pose = pose_in_lane(field, 10.0, ratio, heading)
+        np.testing.assert_array_equal(culled.render(pose), uncut.render(pose))
+    # The precomputed reach draws exactly the primitives the LOD rule draws, rank < share,
+    # under an open canopy and a closed one (where outer rows get a smaller share).
+    late = Renderer(generate_field(replace(load_scenario("late-straight"), render=sc.render)), CAM)
+    rng = np.random.default_rng(3)
+    rank = rng.random(20000).astype(np.float32)
+    outer = rng.random(20000) < 0.5
+    ahead = rng.uniform(0.0, 14.0, 20000)
+    for fr, closed in ((culled._look, False), (late._look, True)):
+        by_rule = rank < fr._share(ahead, outer)
+        by_reach = ahead < fr._reach(rank, outer)
+        assert fr.closed == closed and by_rule.any() and not by_rule.all()
+        np.testing.assert_array_equal(by_rule, by_reach)
