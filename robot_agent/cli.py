@@ -126,9 +126,20 @@ def _cmd_agent_run(args: argparse.Namespace) -> int:
 
 
 def _verified(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from cropfollow.camera import Camera
+    from cropfollow.keypoints import CameraGeometry
+    from cropfollow.modelpack import load_public_key, open_package
     from robot_agent.perception import Perception
 
-    return Perception.from_file(args.package, args.key, threads=1)
+    package = open_package(args.package, [load_public_key(k) for k in args.key])
+    # verifying a keypoint package checks the package, not a robot: its smoke test decodes
+    # with the default camera 10° down (any camera gives finite numbers or the blind result)
+    geometry = (
+        CameraGeometry(Camera.default(), 0.0, 10.0)
+        if package.manifest.family == "keypoints"
+        else None
+    )
+    return Perception(package, threads=1, geometry=geometry)
 
 
 def _cmd_model_verify(args: argparse.Namespace) -> int:
@@ -141,7 +152,8 @@ def _cmd_model_verify(args: argparse.Namespace) -> int:
         return 1
     m = perception.package.manifest
     print(
-        f"OK {args.package}: {m.name} {m.version} ({m.variant}, {m.precision}), signed by {m.signer}"
+        f"OK {args.package}: {m.name} {m.version} ({m.family}, {m.variant}, {m.precision}), "
+        f"signed by {m.signer}"
     )
     return 0
 
@@ -161,7 +173,8 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
         return 0
     inp = m.input
     print(
-        f"{m.name} {m.version}  ({m.architecture}; {m.variant}, {m.precision}), created {m.created_utc}, signer {m.signer}"
+        f"{m.name} {m.version}  ({m.architecture}; {m.family}, {m.variant}, {m.precision}), "
+        f"created {m.created_utc}, signer {m.signer}"
     )
     print(
         f"input  {m.input_name}: RGB {inp['width']}x{inp['height']}, mean {inp['mean_rgb']}, std {inp['std_rgb']}"

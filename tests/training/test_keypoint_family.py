@@ -196,3 +196,16 @@ def test_a_regression_package_manifest_has_no_family_key(tiny_run, tiny_data, tm
     assert open_package(tmp_path / "r.cfpkg", [load_public_key(public)]).manifest.family == (
         "regression"
     )
+
+
+def test_model_verify_and_info_accept_a_keypoint_package(kp_package, capsys) -> None:
+    import argparse
+
+    from robot_agent.cli import _cmd_model_info, _cmd_model_verify
+
+    path, public, _ = kp_package
+    args = argparse.Namespace(package=path, key=[public], json=False)
+    assert _cmd_model_verify(args) == 0
+    assert "(keypoints, combined, fp32)" in capsys.readouterr().out
+    assert _cmd_model_info(args) == 0
+    assert "vp_x_px [px]" in capsys.readouterr().out
