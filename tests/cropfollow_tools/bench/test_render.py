@@ -28,3 +28,25 @@ def test_bench_render_command_prints_every_scenario_of_the_suite(capsys) -> None
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("bench render: 320x240") and out[-1].startswith("slowest scenario")
     assert any(line.startswith("early-straight") for line in out[1:-1])
+
+
+def test_the_field_classic_ratio_is_each_scenario_s_frame_time_ratio() -> None:
+    from cropfollow_tools.bench.render import RenderBench, RenderSuiteBench
+
+    def bench(name: str, look: str, fps: float) -> RenderBench:
+        return RenderBench(name, fps, fps, fps, 1e3 / fps, 1e3 / fps, look)
+
+    r = RenderSuiteBench(
+        5,
+        1,
+        [
+            bench("a", "classic", 300.0),
+            bench("a", "field", 100.0),
+            bench("b", "classic", 200.0),
+            bench("b", "field", 160.0),
+            bench("c", "classic", 250.0),  # measured in one look only: no ratio
+        ],
+    )
+    assert r.ratios() == {"a": pytest.approx(3.0), "b": pytest.approx(1.25)}
+    assert r.slowest("field") == 100.0 and r.slowest("classic") == 200.0
+    assert r.looks == ["classic", "field"]
