@@ -81,8 +81,9 @@ def register(sub: Subparsers, groups: Groups) -> None:
         action="store_true",
         help=(
             "draw each run's camera mount (pitch -5..15 deg down, roll +-5 deg, height "
-            "0.2-0.6 m) and horizontal field of view (80-115 deg) from the seed, and add "
-            "camera_* columns to labels.csv (default: the scenario's mount, default camera)"
+            "0.2-0.6 m), horizontal field of view (80-115 deg), image size (real sensor "
+            "modes) and barrel lens distortion from the seed, and add camera_* columns to "
+            "labels.csv (default: the scenario's mount, default camera)"
         ),
     )
     p.set_defaults(handler=_cmd_sim_dataset)
