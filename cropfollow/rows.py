@@ -427,6 +427,37 @@ def _check_on_horizon(vp: FloatArray, down: FloatArray, max_deg: float, what: st
         )
 
 
+def undistort_annotation(annotation: Annotation, camera: Camera) -> Annotation:
+    """An annotation drawn on a lens's recorded image, in the camera's pinhole pixels.
+
+    A person annotates the frame as the lens recorded it; the four steps need pinhole
+    (undistorted) lines, so every annotated point is undistorted with the calibration
+    (``Camera.undistort_px``). A straight segment along a row that the lens curves is taken
+    by its endpoints: annotate rows with short segments near where they matter on strongly
+    distorting lenses. Without distortion the annotation comes back as it is.
+    """
+    if not camera.has_distortion:
+        return annotation
+
+    def seg(s: Segment) -> Segment:
+        (x1, y1), (x2, y2) = camera.undistort_px([s[0], s[1]])
+        if not np.all(np.isfinite([x1, y1, x2, y2])):
+            raise AnnotationError(
+                "an annotated point lies where the lens calibration folds back (beyond its "
+                "valid radius); check the camera's distortion coefficients"
+            )
+        return ((float(x1), float(y1)), (float(x2), float(y2)))
+
+    return Annotation(
+        image=annotation.image,
+        image_size=annotation.image_size,
+        left_row=seg(annotation.left_row),
+        right_row=seg(annotation.right_row),
+        horizon=None if annotation.horizon is None else seg(annotation.horizon),
+        stalks=tuple(seg(s) for s in annotation.stalks),
+    )
+
+
 # -- the forward model -----------------------------------------------------------------------
 
 # Near clipping depth: a ground point closer than this to the camera plane is not drawn.

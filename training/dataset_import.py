@@ -24,7 +24,7 @@ from typing import TextIO
 import cv2
 
 from cropfollow.camera import Camera
-from cropfollow.rows import AnnotationError, label_from_annotation
+from cropfollow.rows import Annotation, AnnotationError, label_from_annotation, undistort_annotation
 
 IMPORT_COLUMNS = (
     "image", "heading_deg", "distance_ratio", "run", "crop", "growth_stage", "roll_deg",
@@ -79,7 +79,10 @@ def import_dataset(
                 refused += 1
                 continue
             try:
-                label = label_from_annotation(data, camera)
+                # annotated on the recorded image: pinhole lines for the geometry, and for
+                # the dataset's annotations.jsonl (the simulator's convention)
+                pinhole = undistort_annotation(Annotation.from_dict(data), camera)
+                label = label_from_annotation(pinhole, camera)
             except AnnotationError as exc:
                 print(f"{where}: {exc}", file=err)
                 refused += 1
@@ -96,7 +99,7 @@ def import_dataset(
                 continue
             name = f"images/{number:06d}_{rel.name}"
             shutil.copyfile(image, out / name)
-            kept.append({**data, "image": name})
+            kept.append({**pinhole.to_dict(), "image": name})
             rows.append(
                 {
                     "image": name,

@@ -6,9 +6,10 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer
 
 from app.schemas.base import RequestBody
+from cropfollow.camera import DISTORTION_KEYS
 from cropfollow.messages import MAX_DISTANCE_M, MAX_ID_CHARS, MAX_INT64, MAX_LABEL_CHARS
 
 ClipTrigger = Literal[
@@ -42,8 +43,8 @@ class _ClipFile(BaseModel):
 
 
 class CameraIntrinsics(BaseModel):
-    """A pinhole camera (``cropfollow.camera.Camera.to_dict()``): focal lengths and principal
-    point in pixels, for images of ``width`` x ``height``."""
+    """A camera (``cropfollow.camera.Camera.to_dict()``): focal lengths and principal point in
+    pixels, for images of ``width`` x ``height``, and its lens distortion (zero: a pinhole)."""
 
     model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
 
@@ -53,6 +54,23 @@ class CameraIntrinsics(BaseModel):
     cy: float
     width: int = Field(gt=0, le=100_000)
     height: int = Field(gt=0, le=100_000)
+    # lens distortion (OpenCV's order; cropfollow.camera.Camera): kept, never dropped, so
+    # that labels of a wide lens's frames are undistorted before the geometry
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+    k3: float = 0.0
+
+    @model_serializer(mode="wrap")
+    def _pinhole_keys_only(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # a camera without distortion reads as before the lens keys existed (as
+        # Camera.to_dict writes it)
+        data = handler(self)
+        if not any(data.get(k) for k in DISTORTION_KEYS):
+            for k in DISTORTION_KEYS:
+                data.pop(k, None)
+        return data
 
 
 class ClipTags(_ClipFile):

@@ -19,7 +19,13 @@ from app.db import now_utc
 from app.schemas.clips import AnnotationBody, CameraIntrinsics, LabelComputed
 from app.services.calibration import LabelCamera
 from app.services.clips import frame_url
-from cropfollow.rows import Annotation, AnnotationError, RowLabel, label_from_annotation
+from cropfollow.rows import (
+    Annotation,
+    AnnotationError,
+    RowLabel,
+    label_from_annotation,
+    undistort_annotation,
+)
 
 # LabelPublic's columns: the label and its clip's robot and run.
 COLUMNS = "l.*, c.robot_id, c.run_id"
@@ -57,7 +63,8 @@ def compute(
     raw: dict[str, Any] = body.model_dump()
     raw["image"] = body.image or image
     annotation = Annotation.from_dict(raw)
-    label = label_from_annotation(annotation, camera.camera)
+    # the tablet annotates the frame as the lens recorded it
+    label = label_from_annotation(undistort_annotation(annotation, camera.camera), camera.camera)
     values = (label.heading_deg, label.distance_ratio, label.roll_deg, label.pitch_deg)
     if not all(math.isfinite(v) for v in values):
         raise AnnotationError(

@@ -261,3 +261,21 @@ def test_who_may_label(fleet: Fleet, clip: str) -> None:
     assert put(fleet, clip, 0, drawn(), role="admin").status_code == 200
     listed = fleet.client.get(f"/api/v1/clips/{clip}/frames/0/labels", headers=fleet.auth("viewer"))
     assert listed.status_code == 200 and listed.json()["total"] == 1
+
+
+def test_a_lens_calibration_is_kept_and_labels_are_undistorted(fleet: Fleet, clip: str) -> None:
+    lens = Camera(fx=300.0, fy=300.0, cx=320.0, cy=240.0, width=640, height=480, k1=-0.2, k2=0.05)
+    url = f"/api/v1/robots/{fleet.robot_id}/camera-calibration"
+    r = fleet.client.put(url, json={"camera": lens.to_dict()}, headers=fleet.auth("admin"))
+    assert r.status_code == 200, r.text
+    assert r.json()["camera"]["k1"] == -0.2 and r.json()["camera"]["k2"] == 0.05
+    assert fleet.client.get(url, headers=fleet.auth("viewer")).json()["camera"] == lens.to_dict()
+    # a person draws on the recorded (distorted) 320x240 frame: the pinhole lines' points
+    # where the lens puts them
+    frames = lens.resized(320, 240)
+    body = drawn(frames)
+    for key in ("left_row", "right_row", "horizon"):
+        body[key] = [list(p) for p in frames.distort_px(body[key])]
+    got = put(fleet, clip, 0, body).json()
+    assert_pose(got)
+    assert got["camera"] == frames.to_dict()

@@ -204,3 +204,35 @@ def test_stalks_that_are_not_vertical_are_refused() -> None:
     data["stalks"] = [data["left_row"], data["right_row"]]
     with pytest.raises(AnnotationError):
         label_from_annotation(data, CAMERA)
+
+
+def test_an_annotation_on_a_lens_recorded_image_labels_after_undistortion() -> None:
+    from cropfollow.rows import Annotation, undistort_annotation
+
+    lens = Camera(fx=300.0, fy=300.0, cx=320.0, cy=240.0, width=640, height=480, k1=-0.2, k2=0.05)
+    pose = CameraPose(0.4, 1.5, 8.0, -9.0)
+    pin = annotation_from_pose(lens, pose, 0.76, 0.42)  # pinhole lines of this K
+
+    def recorded(seg):
+        (a, b) = lens.distort_px([seg[0], seg[1]])
+        return (tuple(a), tuple(b))
+
+    # what a person draws on the recorded frame: the same points where the lens put them
+    drawn = Annotation(
+        image=pin.image,
+        image_size=pin.image_size,
+        left_row=recorded(pin.left_row),
+        right_row=recorded(pin.right_row),
+        horizon=None if pin.horizon is None else recorded(pin.horizon),
+    )
+    label = label_from_annotation(undistort_annotation(drawn, lens), lens)
+    assert label.heading_deg == pytest.approx(-9.0, abs=1e-3)
+    assert label.distance_ratio == pytest.approx(0.42, abs=1e-4)
+    # taken as pinhole lines, the drawn points give another label (or are refused)
+    try:
+        wrong = label_from_annotation(drawn, lens)
+        assert abs(wrong.distance_ratio - 0.42) > 1e-3 or abs(wrong.heading_deg + 9.0) > 0.05
+    except ValueError:
+        pass
+    no_lens = Camera(fx=300.0, fy=300.0, cx=320.0, cy=240.0, width=640, height=480)
+    assert undistort_annotation(pin, no_lens) is pin

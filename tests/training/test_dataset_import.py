@@ -102,3 +102,22 @@ def test_refusals_keep_what_is_there(tmp_path: Path) -> None:
     )
     assert _cmd_dataset_import(args) == 1  # imported, with refused lines: says so
     assert {r.run for r in read_labels(tmp_path / "cmd")} == {"one"}
+
+
+def test_frames_of_a_lens_import_with_pinhole_annotations(tmp_path: Path) -> None:
+    lens = Camera(fx=520.0, fy=520.0, cx=320.0, cy=240.0, width=640, height=480, k1=-0.2, k2=0.05)
+    src = tmp_path / "farm"
+    pinhole = annotation_from_pose(lens, CameraPose(0.45, 2.0, 6.0, 5.0), LANE_M, 0.4)
+    body = {**pinhole.to_dict(), "image": "drive/f0.jpg"}
+    for key in ("left_row", "right_row", "horizon"):  # drawn on the recorded frame
+        body[key] = [list(p) for p in lens.distort_px(body[key])]
+    body["stalks"] = []
+    _frame(src / "drive/f0.jpg")
+    (src / "annotations.jsonl").write_text(json.dumps(body) + "\n")
+    import_dataset(src, tmp_path / "ds", lens, io.StringIO())
+    (row,) = read_labels(tmp_path / "ds")
+    assert row.heading_deg == pytest.approx(5.0, abs=TOL_DEG)
+    assert row.distance_ratio == pytest.approx(0.4, abs=TOL_RATIO)
+    kept = json.loads((tmp_path / "ds" / "annotations.jsonl").read_text())
+    np.testing.assert_allclose(kept["left_row"], pinhole.left_row, atol=1e-3)
+    assert Camera.load(tmp_path / "ds" / "camera.json") == lens
