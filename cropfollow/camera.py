@@ -465,9 +465,37 @@ def warp_points(homography: ArrayLike, points: ArrayLike) -> FloatArray:
         return h[:, :2] / h[:, 2:3]
 
 
+def cross3(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """a × b of two 3-vectors: ``np.cross``'s arithmetic without its generality, which costs
+    ten times more per call (the keypoint decoding runs a few hundred per frame)."""
+    a0, a1, a2 = np.asarray(a, dtype=float).reshape(3).tolist()
+    b0, b1, b2 = np.asarray(b, dtype=float).reshape(3).tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def warp_line(homography: ArrayLike, line: ArrayLike) -> FloatArray:
-    """Apply H to a homogeneous line l (a x + b y + c = 0): l' = H⁻ᵀ l, scaled to |(a, b)| = 1."""
-    out = np.linalg.solve(np.asarray(homography, dtype=float).T, np.asarray(line, dtype=float))
+    """Apply H to a homogeneous line l (a x + b y + c = 0): l' = H⁻ᵀ l, scaled to |(a, b)| = 1.
+
+    H⁻ᵀ ∝ the cofactor matrix of H (rows: the cross products of H's rows); the scale 1/det
+    goes with the normalisation, its sign is kept. Scalar arithmetic: a 3x3 solve through
+    numpy costs more in call overhead than in sums.
+    """
+    (a, b, c), (d, e, f), (g, h, i) = np.asarray(homography, dtype=float).tolist()
+    x, y, z = np.asarray(line, dtype=float).reshape(3).tolist()
+    c1 = (e * i - f * h, f * g - d * i, d * h - e * g)  # row 2 × row 3
+    c2 = (h * c - i * b, i * a - g * c, g * b - h * a)  # row 3 × row 1
+    c3 = (b * f - c * e, c * d - a * f, a * e - b * d)  # row 1 × row 2
+    det = a * c1[0] + b * c1[1] + c * c1[2]
+    if det == 0.0:
+        raise np.linalg.LinAlgError("the homography is singular")
+    sign = 1.0 if det > 0 else -1.0
+    out = np.array(
+        [
+            sign * (c1[0] * x + c1[1] * y + c1[2] * z),
+            sign * (c2[0] * x + c2[1] * y + c2[2] * z),
+            sign * (c3[0] * x + c3[1] * y + c3[2] * z),
+        ]
+    )
     return normalize_line(out)
 
 
@@ -490,7 +518,7 @@ def line_through(p: ArrayLike, q: ArrayLike) -> FloatArray:
     """The homogeneous line through two pixels, normalised (see ``normalize_line``)."""
     a = np.array([p[0], p[1], 1.0], dtype=float)
     b = np.array([q[0], q[1], 1.0], dtype=float)
-    return normalize_line(np.cross(a, b))
+    return normalize_line(cross3(a, b))
 
 
 def warp_image(

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cropfollow.camera import Camera, CameraPose, line_through
+from cropfollow.camera import Camera, CameraPose, cross3, line_through
 from cropfollow.rows import (
     Annotation,
     AnnotationError,
@@ -92,7 +92,7 @@ def keypoints_from_lines(
     """The six keypoint coordinates from the two row lines (homogeneous, pinhole pixels)."""
     left = np.asarray(left_px, dtype=float)
     right = np.asarray(right_px, dtype=float)
-    vp = np.cross(left, right)
+    vp = cross3(left, right)
     if abs(vp[2]) < 1e-12 * max(float(np.linalg.norm(vp)), 1e-300):
         raise KeypointError("the row lines are parallel in the image: no vanishing point")
     vp_px = vp[:2] / vp[2]

@@ -44,6 +44,7 @@ from cropfollow.camera import (
     Camera,
     CameraPose,
     FloatArray,
+    cross3,
     line_through,
     normalize_line,
     rotation_homography,
@@ -267,7 +268,7 @@ def pitch_from_level_horizon(horizon_px: ArrayLike, camera: Camera) -> float:
 
 def vanishing_point(left_px: ArrayLike, right_px: ArrayLike, camera: Camera) -> FloatArray:
     """The rows' vanishing direction (unit, camera frame, Z > 0) from their image lines."""
-    v = np.cross(camera.K.T @ np.asarray(left_px, dtype=float), camera.K.T @ np.asarray(right_px))
+    v = cross3(camera.K.T @ np.asarray(left_px, dtype=float), camera.K.T @ np.asarray(right_px))
     norm = np.linalg.norm(v)
     if norm == 0.0 or abs(v[2]) / norm < _PARALLEL_TOL:
         raise AnnotationError(
@@ -292,7 +293,7 @@ def ratio_from_rows(left_px: ArrayLike, right_px: ArrayLike, camera: Camera) -> 
     """
     left_n = camera.K.T @ np.asarray(left_px, dtype=float)
     right_n = camera.K.T @ np.asarray(right_px, dtype=float)
-    vp = np.cross(left_n, right_n)
+    vp = cross3(left_n, right_n)
     vp_x, vp_y = vp[0] / vp[2], vp[1] / vp[2]
     y_eval = vp_y + 1.0
     intercepts = []
