@@ -47,6 +47,20 @@ WIDTH_STEP = 0.27  # log step of the line-width ladder: widths within ~14% share
 COARSE_SPINE_M = 1.0  # beyond this depth a leaf is drawn through every other spine point
 SHIFT = 2  # sub-pixel bits for cv2 drawing
 NOISE_BANK_PX = (512, 384)  # noise tile, larger than a frame so offsets vary it
+NOISE_BANK_MARGIN_PX = 64  # a frame larger than the tile gets a tile this much larger
+
+
+def noise_bank_px(width: int, height: int) -> tuple[int, int]:
+    """The noise tile for frames of width x height: the standard tile when they fit in it
+    (so those frames stay what they always were), else one a margin larger than the frame."""
+    if width <= NOISE_BANK_PX[0] and height <= NOISE_BANK_PX[1]:
+        return NOISE_BANK_PX
+    return (
+        max(NOISE_BANK_PX[0], width + NOISE_BANK_MARGIN_PX),
+        max(NOISE_BANK_PX[1], height + NOISE_BANK_MARGIN_PX),
+    )
+
+
 SKY_ZENITH_BGR = np.array([205, 150, 95], np.float32)
 SKY_HORIZON_BGR = np.array([235, 215, 200], np.float32)
 CANOPY_LIGHT_BGR = np.array([70, 120, 95], np.float32)
@@ -128,7 +142,9 @@ class Renderer:
         )
         # Sensor noise, split into what it adds and what it takes for saturating uint8 maths.
         rng = np.random.default_rng(sc.seed + 7919)
-        noise = rng.standard_normal((NOISE_BANK_PX[1], NOISE_BANK_PX[0], 3)).astype(np.float32)
+        self.noise_bank = noise_bank_px(camera.width, camera.height)
+        bank_w, bank_h = self.noise_bank
+        noise = rng.standard_normal((bank_h, bank_w, 3)).astype(np.float32)
         noise *= sc.camera.noise_std
         self.noise_add = np.clip(noise, 0, 255).astype(np.uint8)
         self.noise_sub = np.clip(-noise, 0, 255).astype(np.uint8)
@@ -317,13 +333,9 @@ class Renderer:
             cv2.blur(out, (max(kx, 1), max(ky, 1)), dst=out)
         if fx.lens_leaf is not None:
             self._lens_leaf(fx.lens_leaf, out)
-        ox = fx.noise_offset[0] % (NOISE_BANK_PX[0] - cam.width + 1)
-        oy = fx.noise_offset[1] % (NOISE_BANK_PX[1] - cam.height + 1)
-        if (
-            self.field.scenario.camera.noise_std > 0
-            and cam.width <= NOISE_BANK_PX[0]
-            and cam.height <= NOISE_BANK_PX[1]
-        ):
+        ox = fx.noise_offset[0] % (self.noise_bank[0] - cam.width + 1)
+        oy = fx.noise_offset[1] % (self.noise_bank[1] - cam.height + 1)
+        if self.field.scenario.camera.noise_std > 0:
             cv2.add(out, self.noise_add[oy : oy + cam.height, ox : ox + cam.width], dst=out)
             cv2.subtract(out, self.noise_sub[oy : oy + cam.height, ox : ox + cam.width], dst=out)
         return out

@@ -49,7 +49,6 @@ from sim.render import (
     BEHIND_M,
     LOD_RANGE_M,
     NEAR_M,
-    NOISE_BANK_PX,
     OUTER_ROW_SHARE_CLOSED,
     PRIMITIVE_BUDGET,
     SHIFT,
@@ -59,6 +58,7 @@ from sim.render import (
     FrameEffects,
     Image,
     LensLeaf,
+    noise_bank_px,
 )
 from sim.textures import (
     CANOPY_TILE_PX,
@@ -261,7 +261,8 @@ class FieldRenderer:
             else 0
         )
         self.optics_sigma_px = OPTICS_SIGMA_PX * float(rng.uniform(*OPTICS_SPREAD))
-        noise = rng.standard_normal((NOISE_BANK_PX[1], NOISE_BANK_PX[0], 3)).astype(np.float32)
+        self.noise_bank = noise_bank_px(camera.width, camera.height)
+        noise = rng.standard_normal((self.noise_bank[1], self.noise_bank[0], 3)).astype(np.float32)
         noise *= sc.camera.noise_std
         self.noise_add = np.clip(noise, 0, 255).astype(np.uint8)
         self.noise_sub = np.clip(-noise, 0, 255).astype(np.uint8)
@@ -874,13 +875,9 @@ class FieldRenderer:
         out = self._rolling_shutter(out, fx, spec.rolling_shutter)
         if fx.lens_leaf is not None:
             lens_leaf_overlay(cam, fx.lens_leaf, out)
-        nx = fx.noise_offset[0] % (NOISE_BANK_PX[0] - cam.width + 1)
-        ny = fx.noise_offset[1] % (NOISE_BANK_PX[1] - cam.height + 1)
-        if (
-            self.field.scenario.camera.noise_std > 0
-            and cam.width <= NOISE_BANK_PX[0]
-            and cam.height <= NOISE_BANK_PX[1]
-        ):
+        nx = fx.noise_offset[0] % (self.noise_bank[0] - cam.width + 1)
+        ny = fx.noise_offset[1] % (self.noise_bank[1] - cam.height + 1)
+        if self.field.scenario.camera.noise_std > 0:
             cv2.add(out, self.noise_add[ny : ny + cam.height, nx : nx + cam.width], dst=out)
             cv2.subtract(out, self.noise_sub[ny : ny + cam.height, nx : nx + cam.width], dst=out)
         if self.jpeg_quality:

@@ -313,3 +313,31 @@ def test_field_look_culling_and_lod_reach_draw_what_the_rules_say() -> None:
         by_reach = ahead < fr._reach(rank, outer)
         assert fr.closed == closed and by_rule.any() and not by_rule.all()
         np.testing.assert_array_equal(by_rule, by_reach)
+
+
+@pytest.mark.parametrize("look", ["classic", "field"])
+@pytest.mark.parametrize("size", [(513, 300), (640, 480)])
+def test_frames_larger_than_the_noise_tile_get_noise(look: str, size: tuple[int, int]) -> None:
+    # frames wider than the 512x384 tile used to divide by zero (513) or go without noise
+    w, h = size
+    cam = Camera(fx=0.45 * w, fy=0.45 * w, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+    sc = scenario_from_dict(
+        {"base": "late-straight", "rows": {"row_length_m": 12.0}, "render": {"look": look}}
+    )
+    field = generate_field(sc)
+    quiet = scenario_from_dict(
+        {
+            "base": "late-straight",
+            "rows": {"row_length_m": 12.0},
+            "render": {"look": look},
+            "camera": {"noise_std": 0.0},
+        }
+    )
+    pose = pose_in_lane(field, 5.0, 0.5, 0.0)
+    a = Renderer(field, cam).render(pose, FrameEffects(noise_offset=(3, 5)))
+    b = Renderer(field, cam).render(pose, FrameEffects(noise_offset=(40, 17)))
+    c = Renderer(generate_field(quiet), cam).render(pose, FrameEffects(noise_offset=(3, 5)))
+    assert a.shape == (h, w, 3)
+    assert not np.array_equal(a, b)  # the noise moved with its offset
+    diff = a.astype(np.int16) - c.astype(np.int16)
+    assert 1.0 < float(diff.std()) < 10.0  # noise of about the scenario's std, not none
