@@ -108,6 +108,37 @@ class FrameEffects:
     lens_leaf: LensLeaf | None = None
 
 
+def warp_ground(
+    texture: Image,
+    cam: Camera,
+    r: NDArray[np.float64],
+    c: NDArray[np.float64],
+    top: int,
+    out: Image,
+) -> None:
+    """The periodic soil ``texture`` (TEXTURE_PX² texels of TEXTURE_RES_M) on the ground plane
+    seen from camera rotation ``r`` at ``c``, into ``out``'s rows from ``top`` down (both looks)."""
+    if top >= cam.height:
+        return
+    tile_m = TEXTURE_PX * TEXTURE_RES_M
+    ox = math.floor(c[0] / tile_m) * tile_m
+    oy = math.floor(c[1] / tile_m) * tile_m
+    # Texture pixel (u, v) ↔ world (ox + u·res, oy + v·res, 0).
+    world_from_tex = np.array([[TEXTURE_RES_M, 0, ox], [0, TEXTURE_RES_M, oy], [0, 0, 1.0]])
+    image_from_world = cam.K @ np.column_stack([r[:, 0], r[:, 1], -r @ c])
+    h = image_from_world @ world_from_tex
+    # Warp at half resolution and scale up: the soil is soft at this range anyway, and the
+    # warp is the renderer's largest fixed cost.
+    half_w, half_h = (cam.width + 1) // 2, (cam.height - top + 1) // 2
+    sx, sy = half_w / cam.width, half_h / (cam.height - top)
+    # Pixel centres: x_small = (x + 0.5)·sx − 0.5, y_small = (y − top + 0.5)·sy − 0.5.
+    to_half = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, (0.5 - top) * sy - 0.5], [0, 0, 1.0]])
+    small = cv2.warpPerspective(
+        texture, to_half @ h, (half_w, half_h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP
+    )
+    cv2.resize(small, (cam.width, cam.height - top), dst=out[top:], interpolation=cv2.INTER_LINEAR)
+
+
 class Renderer:
     """Draws one field for one camera; holds what is worth preparing once."""
 
@@ -163,34 +194,8 @@ class Renderer:
         horizon: NDArray[np.float64],
         out: Image,
     ) -> None:
-        cam = self.camera
-        tile_m = TEXTURE_PX * TEXTURE_RES_M
-        ox = math.floor(c[0] / tile_m) * tile_m
-        oy = math.floor(c[1] / tile_m) * tile_m
-        # Texture pixel (u, v) ↔ world (ox + u·res, oy + v·res, 0).
-        world_from_tex = np.array([[TEXTURE_RES_M, 0, ox], [0, TEXTURE_RES_M, oy], [0, 0, 1.0]])
-        image_from_world = cam.K @ np.column_stack([r[:, 0], r[:, 1], -r @ c])
-        h = image_from_world @ world_from_tex
         # Only the rows below the highest point of the horizon show ground.
-        top = self._ground_top(horizon)
-        if top >= cam.height:
-            return
-        # Warp at half resolution and scale up: the soil is soft at this range anyway, and the
-        # warp is the renderer's largest fixed cost.
-        half_w, half_h = (cam.width + 1) // 2, (cam.height - top + 1) // 2
-        sx, sy = half_w / cam.width, half_h / (cam.height - top)
-        # Pixel centres: x_small = (x + 0.5)·sx − 0.5, y_small = (y − top + 0.5)·sy − 0.5.
-        to_half = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, (0.5 - top) * sy - 0.5], [0, 0, 1.0]])
-        small = cv2.warpPerspective(
-            self.field.ground_texture,
-            to_half @ h,
-            (half_w, half_h),
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_WRAP,
-        )
-        cv2.resize(
-            small, (cam.width, cam.height - top), dst=out[top:], interpolation=cv2.INTER_LINEAR
-        )
+        warp_ground(self.field.ground_texture, self.camera, r, c, self._ground_top(horizon), out)
 
     def _ground_top(self, horizon: NDArray[np.float64]) -> int:
         """The first image row that can show ground (the horizon's highest point, clamped)."""

@@ -59,6 +59,7 @@ from sim.render import (
     Image,
     LensLeaf,
     noise_bank_px,
+    warp_ground,
 )
 from sim.textures import (
     CANOPY_TILE_PX,
@@ -91,7 +92,8 @@ SOIL_SHADE = (
 )
 AUTO_EXPOSURE_GREY = 92.0  # the auto-exposure aims at this mean grey level (of 255)
 CANOPY_CEILING_SHARE = 0.75  # the closed canopy's ceiling plane at this share of plant height
-OPTICS_SIGMA_PX = 0.42  # optical softness (Gaussian σ): brings late corn's texture to ≈ 52
+OPTICS_SIGMA_PX = 0.42  # optical softness (Gaussian σ), a design choice: late corn's texture
+# in the middle of the band tests/sim/test_render.py holds (`cropfollow bench render --look field`)
 OPTICS_SPREAD = (0.8, 1.2)  # a run's lens: this share of OPTICS_SIGMA_PX
 DETAIL_AMOUNT = 0.1  # relative std of the surface detail tile
 READOUT_OVER_EXPOSURE = 0.75  # rolling-shutter readout (25 ms) over the blur's 1/30 s exposure
@@ -528,29 +530,8 @@ class FieldRenderer:
     # -- layers -----------------------------------------------------------------------------
 
     def _ground(self, r, c, top: int, out: Image) -> None:
-        cam = self.camera
-        tile_m = TEXTURE_PX * TEXTURE_RES_M
-        ox = math.floor(c[0] / tile_m) * tile_m
-        oy = math.floor(c[1] / tile_m) * tile_m
-        world_from_tex = np.array([[TEXTURE_RES_M, 0, ox], [0, TEXTURE_RES_M, oy], [0, 0, 1.0]])
-        h = cam.K @ np.column_stack([r[:, 0], r[:, 1], -r @ c]) @ world_from_tex
-        if top >= cam.height:
-            return
-        # Warp at half resolution and scale up, as the classic look does: the warp is the
-        # largest fixed cost, and surface detail goes on afterwards.
-        half_w, half_h = (cam.width + 1) // 2, (cam.height - top + 1) // 2
-        sx, sy = half_w / cam.width, half_h / (cam.height - top)
-        to_half = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, (0.5 - top) * sy - 0.5], [0, 0, 1.0]])
-        small = cv2.warpPerspective(
-            self.soil,
-            to_half @ h,
-            (half_w, half_h),
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_WRAP,
-        )
-        cv2.resize(
-            small, (cam.width, cam.height - top), dst=out[top:], interpolation=cv2.INTER_LINEAR
-        )
+        # surface detail goes on afterwards
+        warp_ground(self.soil, self.camera, r, c, top, out)
 
     def _sky(self, r, c, yaw: float, out: Image) -> tuple[Image, NDArray[np.uint8]] | None:
         """The panorama where rays rise above SKY_FROM_EL_DEG; the canopy ceiling over it."""
@@ -984,7 +965,7 @@ def _sorted_polys(outline, centre, colour, rib, s, rank, outer, blade) -> _Polys
 
 
 def laplacian_std(frame: Image) -> float:
-    """Texture as issue 16 measures it: the std of the Laplacian of the grey frame."""
+    """Texture: the std of the Laplacian of the grey frame (high for hard edges and detail)."""
     grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
     return float(cv2.Laplacian(grey, cv2.CV_64F).std())
 

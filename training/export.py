@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from cropfollow.preprocess import InputSpec
-from training.data import load_frames, read_labels, split_by_run, to_input
+from training.data import LabelRow, load_frames, read_labels, split_by_run, to_input
 from training.model import PerceptionModel
 from training.train import TrainConfig, load_checkpoint
 
@@ -49,7 +49,8 @@ class ExportError(RuntimeError):
     """An export whose self-check failed."""
 
 
-def export_onnx(model: PerceptionModel, spec: InputSpec, path: Path) -> None:
+def export_onnx(model: Any, spec: InputSpec, path: Path) -> None:
+    """``model``: a module with ``output_names()`` (either family)."""
     model.eval()
     dummy = torch.zeros(1, 3, spec.height, spec.width)
     torch.onnx.export(
@@ -156,6 +157,56 @@ class ExportResult:
     report: dict[str, Any]
 
 
+def check_and_calibration_rows(
+    data: Path, seed: int, frames: int
+) -> tuple[list[LabelRow], list[LabelRow]]:
+    """The export's frames, drawn the same way for every family: up to ``frames`` validation
+    frames of the run split of ``seed`` (training frames where there are none) to check on,
+    and up to ``CALIBRATION_FRAMES`` training frames to calibrate INT8 with."""
+    train_rows, val_rows = split_by_run(read_labels(data), seed)
+    rng = np.random.default_rng(0)
+    check = (
+        [
+            val_rows[i]
+            for i in sorted(rng.choice(len(val_rows), min(frames, len(val_rows)), replace=False))
+        ]
+        if val_rows
+        else train_rows[:frames]
+    )
+    cal = [
+        train_rows[i]
+        for i in sorted(
+            rng.choice(len(train_rows), min(CALIBRATION_FRAMES, len(train_rows)), replace=False)
+        )
+    ]
+    return check, cal
+
+
+def onnx_pair(
+    model: Any, spec: InputSpec, out: Path, x_check: np.ndarray, x_cal: np.ndarray
+) -> tuple[Path, Path, dict[str, float], dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """FP32 ONNX checked against torch on ``x_check`` (ExportError beyond ORT_TOL), then INT8
+    calibrated on ``x_cal``: (fp32, int8, torch-vs-onnxruntime max |Δ| per output, the FP32
+    and the INT8 network's outputs on ``x_check``). ``model``: any module with
+    ``output_names()`` whose forward gives those outputs."""
+    fp32, int8 = out / "model.fp32.onnx", out / "model.int8.onnx"
+    export_onnx(model, spec, fp32)
+    with torch.no_grad():
+        torch_out = {
+            n: t.numpy()
+            for n, t in zip(model.output_names(), model(torch.from_numpy(x_check)), strict=True)
+        }
+    ort_fp32 = run_onnx(session(fp32), x_check)
+    parity = {n: float(np.max(np.abs(torch_out[n] - ort_fp32[n]))) for n in torch_out}
+    if max(parity.values()) > ORT_TOL:
+        raise ExportError(
+            f"torch and onnxruntime disagree by up to {max(parity.values()):.2e} in output "
+            f"units (tolerance {ORT_TOL:g}): {parity}"
+        )
+    quantize_int8(fp32, int8, x_cal)
+    return fp32, int8, parity, ort_fp32, run_onnx(session(int8), x_check)
+
+
 def export(
     checkpoint: Path, data: Path, out: Path, *, frames: int = 300, int8_required: bool = True
 ) -> ExportResult:
@@ -166,44 +217,14 @@ def export(
     model, config, state = load_checkpoint(checkpoint)
     spec = InputSpec(config.model.input_width, config.model.input_height)
     out.mkdir(parents=True, exist_ok=True)
-    rows = read_labels(data)
-    train_rows, val_rows = split_by_run(rows, config.seed)
-    rng = np.random.default_rng(0)
-    val_rows = (
-        [
-            val_rows[i]
-            for i in sorted(rng.choice(len(val_rows), min(frames, len(val_rows)), replace=False))
-        ]
-        if val_rows
-        else train_rows[:frames]
-    )
-    cal_rows = [
-        train_rows[i]
-        for i in sorted(
-            rng.choice(len(train_rows), min(CALIBRATION_FRAMES, len(train_rows)), replace=False)
-        )
-    ]
+    val_rows, cal_rows = check_and_calibration_rows(data, config.seed, frames)
     val = load_frames(data, val_rows, spec)
     cal = load_frames(data, cal_rows, spec)
     x_val = to_input(torch.from_numpy(val.images), spec).numpy()
     x_cal = to_input(torch.from_numpy(cal.images), spec).numpy()
 
     sigma_scale = calibrate_sigma(model, x_val, val) if config.model.sigma else None
-    fp32, int8 = out / "model.fp32.onnx", out / "model.int8.onnx"
-    export_onnx(model, spec, fp32)
-    with torch.no_grad():
-        torch_out = {
-            n: t.numpy()
-            for n, t in zip(model.output_names(), model(torch.from_numpy(x_val)), strict=True)
-        }
-    ort_fp32 = run_onnx(session(fp32), x_val)
-    parity = {n: float(np.max(np.abs(torch_out[n] - ort_fp32[n]))) for n in torch_out}
-    if max(parity.values()) > ORT_TOL:
-        raise ExportError(
-            f"torch and onnxruntime disagree by up to {max(parity.values()):.2e} (tolerance {ORT_TOL:g}): {parity}"
-        )
-    quantize_int8(fp32, int8, x_cal)
-    ort_int8 = run_onnx(session(int8), x_val)
+    fp32, int8, parity, ort_fp32, ort_int8 = onnx_pair(model, spec, out, x_val, x_cal)
     diff = {
         "heading_deg": float(np.mean(np.abs(ort_int8["heading_deg"] - ort_fp32["heading_deg"]))),
         "distance_ratio": float(

@@ -19,20 +19,16 @@ import torch
 
 from cropfollow.keypoints import KEYPOINT_OUTPUTS, KEYPOINT_SIGMA_OUTPUTS
 from cropfollow.preprocess import InputSpec
-from training.data import load_frames, read_labels, split_by_run, to_input
+from training.data import load_frames, to_input
 from training.export import (
-    CALIBRATION_FRAMES,
     INPUT_NAME,
     INT8_HEADING_TOL_DEG,
     INT8_RATIO_TOL,
-    ORT_TOL,
     SIGMA_COVERAGE,
     ExportError,
     ExportResult,
-    export_onnx,
-    quantize_int8,
-    run_onnx,
-    session,
+    check_and_calibration_rows,
+    onnx_pair,
 )
 from training.keypoint_data import read_keypoint_targets
 from training.keypoint_model import KeypointModel
@@ -75,45 +71,14 @@ def export_keypoints(
     w, h = config.model.input_width, config.model.input_height
     spec = InputSpec(w, h)
     out.mkdir(parents=True, exist_ok=True)
-    rows = read_labels(data)
-    train_rows, val_rows = split_by_run(rows, config.seed)
-    rng = np.random.default_rng(0)
-    val_rows = (
-        [
-            val_rows[i]
-            for i in sorted(rng.choice(len(val_rows), min(frames, len(val_rows)), replace=False))
-        ]
-        if val_rows
-        else train_rows[:frames]
-    )
-    cal_rows = [
-        train_rows[i]
-        for i in sorted(
-            rng.choice(len(train_rows), min(CALIBRATION_FRAMES, len(train_rows)), replace=False)
-        )
-    ]
+    val_rows, cal_rows = check_and_calibration_rows(data, config.seed, frames)
     val = load_frames(data, val_rows, spec)
     cal = load_frames(data, cal_rows, spec)
     targets = read_keypoint_targets(data, val_rows, w, h)
     x_val = to_input(torch.from_numpy(val.images), spec).numpy()
     x_cal = to_input(torch.from_numpy(cal.images), spec).numpy()
     sigma_scale = calibrate_keypoint_sigma(model, x_val, targets.points_px, targets.valid)
-    fp32, int8 = out / "model.fp32.onnx", out / "model.int8.onnx"
-    export_onnx(model, spec, fp32)  # type: ignore[arg-type]  # any module with output_names
-    with torch.no_grad():
-        torch_out = {
-            n: t.numpy()
-            for n, t in zip(model.output_names(), model(torch.from_numpy(x_val)), strict=True)
-        }
-    ort_fp32 = run_onnx(session(fp32), x_val)
-    parity = {n: float(np.max(np.abs(torch_out[n] - ort_fp32[n]))) for n in torch_out}
-    if max(parity.values()) > ORT_TOL:
-        raise ExportError(
-            f"torch and onnxruntime disagree by up to {max(parity.values()):.2e} px "
-            f"(tolerance {ORT_TOL:g}): {parity}"
-        )
-    quantize_int8(fp32, int8, x_cal)
-    ort_int8 = run_onnx(session(int8), x_val)
+    fp32, int8, parity, ort_fp32, ort_int8 = onnx_pair(model, spec, out, x_val, x_cal)
     h32, d32, ok32 = decode_all(_points(ort_fp32), targets)
     h8, d8, ok8 = decode_all(_points(ort_int8), targets)
     both = ok32 & ok8

@@ -40,7 +40,7 @@ from training.keypoint_model import (
     keypoint_loss,
     load_trunk_from_regression,
 )
-from training.train import PAPER_LR, PRECISIONS, cpu_has_bf16
+from training.train import PAPER_LR, precision_uses_bf16, save_epoch, validation_score
 
 FAMILY = "keypoints"
 # A frame whose keypoints do not decode (rows on the wrong side of the camera) counts with
@@ -67,9 +67,7 @@ class KeypointTrainConfig:
     family: str = FAMILY
 
     def uses_bf16(self) -> bool:
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        return cpu_has_bf16() if self.precision == "auto" else self.precision == "bf16"
+        return precision_uses_bf16(self.precision)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -233,7 +231,7 @@ def train_keypoints(
             "train_images": n,
             "val_images": len(val_set),
         }
-        score = val["heading_l1_deg"] / 10.0 + val["distance_l1"] / 0.1
+        score = validation_score(val)
         state = {
             "model": model.state_dict(),
             "optimiser": optimiser.state_dict(),
@@ -244,13 +242,7 @@ def train_keypoints(
             "best": min(best, score),
             "val_runs": sorted({r.run for r in val_rows}),
         }
-        torch.save(state, out / "checkpoint.pt.partial")
-        (out / "checkpoint.pt.partial").replace(ckpt_path)
-        if score < best:
-            best = score
-            torch.save(state, out / "best.pt")
-        with (out / "history.jsonl").open("a") as f:
-            f.write(json.dumps(metrics) + "\n")
+        best = save_epoch(out, state, score, best)
         if log:
             log(metrics)
     return metrics

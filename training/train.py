@@ -54,6 +54,13 @@ def cpu_has_bf16() -> bool:
         return False
 
 
+def precision_uses_bf16(precision: str) -> bool:
+    """Whether a ``--precision`` trains in bf16 autocast on this CPU."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    return cpu_has_bf16() if precision == "auto" else precision == "bf16"
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     data: str
@@ -78,11 +85,7 @@ class TrainConfig:
     precision: str = "auto"  # "fp32", "bf16" (CPU autocast) or "auto": bf16 where the CPU has it
 
     def uses_bf16(self) -> bool:
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.precision == "auto":
-            return cpu_has_bf16()
-        return self.precision == "bf16"
+        return precision_uses_bf16(self.precision)
 
     def milestones(self) -> list[int]:
         return sorted({max(1, round(m * self.epochs / PAPER_EPOCHS)) for m in PAPER_MILESTONES})
@@ -176,6 +179,24 @@ def select_rows(rows: list[LabelRow], config: TrainConfig) -> list[LabelRow]:
 
 def _rank() -> tuple[int, int]:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def validation_score(val: dict[str, float]) -> float:
+    """What best.pt is chosen by, for either family: heading L1 / 10° + d L1 / 0.1."""
+    return val["heading_l1_deg"] / 10.0 + val["distance_l1"] / 0.1
+
+
+def save_epoch(out: Path, state: dict[str, Any], score: float, best: float) -> float:
+    """Write an epoch's ``state``: checkpoint.pt (replaced whole), best.pt when ``score``
+    beats ``best``, a line of history.jsonl (``state["metrics"]``). Returns the new best."""
+    torch.save(state, out / "checkpoint.pt.partial")
+    (out / "checkpoint.pt.partial").replace(out / "checkpoint.pt")
+    if score < best:
+        best = score
+        torch.save(state, out / "best.pt")
+    with (out / "history.jsonl").open("a") as f:
+        f.write(json.dumps(state["metrics"]) + "\n")
+    return best
 
 
 def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[str, Any]:
@@ -297,7 +318,7 @@ def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[st
             "train_images": n,
             "val_images": len(val_set),
         }
-        score = val["heading_l1_deg"] / 10.0 + val["distance_l1"] / 0.1
+        score = validation_score(val)
         state = {
             "model": model.state_dict(),
             "optimiser": optimiser.state_dict(),
@@ -308,13 +329,7 @@ def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[st
             "best": min(best, score),
             "val_runs": split_val_runs,
         }
-        torch.save(state, out / "checkpoint.pt.partial")
-        (out / "checkpoint.pt.partial").replace(ckpt_path)
-        if score < best:
-            best = score
-            torch.save(state, out / "best.pt")
-        with (out / "history.jsonl").open("a") as f:
-            f.write(json.dumps(metrics) + "\n")
+        best = save_epoch(out, state, score, best)
         if log:
             log(metrics)
     if world > 1:

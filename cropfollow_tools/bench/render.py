@@ -28,7 +28,7 @@ class RenderBench:
     frame_ms_p50: float
     frame_ms_p99: float
     look: str = "classic"
-    texture: float = 0.0  # median Laplacian std of the grey frames (issue 16's measure)
+    texture: float = 0.0  # median std of the Laplacian of the grey frames (sim.render_field.laplacian_std)
 
     def line(self) -> str:
         return (

@@ -31,7 +31,7 @@ EXPECTED = {
     ("post", "/api/v1/robots/{robot_id}/runs"): "agronomist",
     ("post", "/api/v1/robots/{robot_id}/batch"): "robot",
     ("post", "/api/v1/robots/{robot_id}/camera/watch"): "viewer",
-    # clips and labels (issue 15)
+    # clips and labels (docs/server.md, "Clips and labels")
     ("post", "/api/v1/robots/{robot_id}/clips"): "robot",
     ("patch", "/api/v1/clips/{sha256}"): "robot",
     ("head", "/api/v1/clips/{sha256}"): "robot",

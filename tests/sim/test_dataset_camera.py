@@ -1,4 +1,4 @@
-"""Datasets with a randomised camera (issue 16): mounts, sensor modes and lenses that vary per
+"""Datasets with a randomised camera: mounts, sensor modes and lenses that vary per
 run within their ranges and repeat for the seed, annotations that label back with the run's
 own camera, the camera recorded in labels.csv and rebuilt from it, frames that are what the
 lens records, and a default dataset that is exactly what it was before."""

@@ -209,7 +209,7 @@ def test_field_look_is_deterministic_textured_and_not_classic() -> None:
         classic = _frame(name)
         assert not np.array_equal(field_look, classic)
         assert laplacian_std(field_look) > laplacian_std(classic), name
-    # Issue 16's measure on late-season corn: real frames ≈ 52, the classic look ≈ 12.
+    # late-season corn in the field look has several times the classic look's texture
     late = laplacian_std(_field_frame("late-straight"))
     assert 35.0 < late < 75.0 and late > 2.5 * laplacian_std(_frame("late-straight"))
 
