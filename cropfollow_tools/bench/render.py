@@ -28,7 +28,8 @@ class RenderBench:
     frame_ms_p50: float
     frame_ms_p99: float
     look: str = "classic"
-    texture: float = 0.0  # median std of the Laplacian of the grey frames (sim.render_field.laplacian_std)
+    # median std of the Laplacian of the grey frames (sim.render_field.laplacian_std)
+    texture: float = 0.0
 
     def line(self) -> str:
         return (
