@@ -158,6 +158,26 @@ def register(sub: Subparsers, groups: Groups) -> None:
         p.add_argument("--sigma", action="store_true")
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--init", type=Path, metavar="PATH", help="ImageNet ResNet-18 weights")
+        p.add_argument(
+            "--budget-images",
+            type=int,
+            metavar="N",
+            help="train every model for N frame-passes (epochs = ceil(N / its training frames)) "
+            "instead of --epochs, so each costs about the same compute",
+        )
+        p.add_argument(
+            "--eval-data",
+            type=Path,
+            metavar="DIR",
+            help="also measure every model on all frames of DIR (e.g. the held-out suite)",
+        )
+        p.add_argument("--threads", type=int, metavar="N", help="torch threads (default: all)")
+        p.add_argument(
+            "--precision",
+            choices=("auto", "fp32", "bf16"),
+            default="auto",
+            help="auto (default): bf16 autocast where the CPU runs bf16 natively, else fp32",
+        )
         if name == "data-efficiency":
             p.add_argument(
                 "--sizes", default="100,1000,all", help="training-set sizes (default 100,1000,all)"
@@ -446,14 +466,21 @@ def _cmd_study(args: argparse.Namespace) -> int:
         lr=args.lr,
         seed=args.seed,
         init=str(args.init) if args.init else None,
+        threads=args.threads,
+        precision=args.precision,
     )
+    if args.budget_images is not None and args.budget_images < 1:
+        raise SystemExit(f"--budget-images must be at least 1, got {args.budget_images}")
+    if args.eval_data is not None and not (args.eval_data / "labels.csv").is_file():
+        raise SystemExit(f"--eval-data {args.eval_data} holds no labels.csv (a dataset folder)")
+    opts = studies.StudyOptions(args.budget_images, args.eval_data)
     if args.study == "data-efficiency":
         sizes = [None if v.strip() == "all" else int(v) for v in args.sizes.split(",")]
-        rows = studies.data_efficiency(base, args.out, sizes)
+        rows = studies.data_efficiency(base, args.out, sizes, opts)
     elif args.study == "growth-stage":
-        rows = studies.growth_stage(base, args.out)
+        rows = studies.growth_stage(base, args.out, opts)
     else:
-        rows = studies.crop_transfer(base, args.out, [int(v) for v in args.k.split(",")])
+        rows = studies.crop_transfer(base, args.out, [int(v) for v in args.k.split(",")], opts)
     print((args.out / "table.md").read_text())
     return 0 if rows else 1
 

@@ -9,25 +9,91 @@ Every model is trained with the same recipe (``base``) and split, and evaluated 
 validation runs of the same folder with ``training.evaluate``. Results go to
 ``OUT/study.json``, ``OUT/table.md`` and ``OUT/study.png``; each model's run and report stay
 in ``OUT/models/``.
+
+``StudyOptions`` adds what a CPU budget needs: a fixed number of frame-passes per model
+(``budget_images``: a model on fewer frames trains for more epochs, so every model of a study
+costs about the same compute and the table compares what the data buys, not how long each
+model trained), and a second dataset every model is also measured on (``eval_data``, e.g.
+the held-out suite). Each row says how many epochs its model trained and for how many
+seconds.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+import math
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from training.data import read_labels, split_by_run
 from training.evaluate import evaluate
-from training.train import TrainConfig, train
+from training.train import TrainConfig, select_rows, train
 
 
-def _train_eval(base: TrainConfig, out: Path, name: str, **changes: Any) -> dict[str, Any]:
+@dataclass(frozen=True)
+class StudyOptions:
+    budget_images: int | None = None  # frame-passes per model; None: every model base.epochs
+    eval_data: Path | None = None  # also measure every model on all frames of this folder
+
+
+@dataclass(frozen=True)
+class _Trained:
+    val: dict[str, Any]  # metrics on the validation runs of the training folder
+    held: dict[str, Any] | None  # metrics on StudyOptions.eval_data, when given
+    epochs: int
+    train_seconds: float  # training time summed over epochs (validation not included)
+
+
+def train_images_for(config: TrainConfig) -> int:
+    """How many frames ``config`` trains on: its split's training runs, filtered and thinned."""
+    train_rows, _ = split_by_run(read_labels(Path(config.data)), config.seed)
+    return len(select_rows(train_rows, config))
+
+
+def _train_eval(
+    base: TrainConfig, out: Path, name: str, opts: StudyOptions, **changes: Any
+) -> _Trained:
     run = out / "models" / name
     config = replace(base, out=str(run), **changes)
+    if opts.budget_images is not None:
+        n = train_images_for(config)
+        if n == 0:
+            raise ValueError(f"study model {name!r} has no training frames in {base.data}")
+        config = replace(config, epochs=max(1, math.ceil(opts.budget_images / n)))
     if not (run / "checkpoint.pt").exists():
         train(config)
-    return evaluate(run / "checkpoint.pt", Path(base.data), run / "report", split="val")
+    history = [json.loads(x) for x in (run / "history.jsonl").read_text().splitlines()]
+    ckpt = run / "checkpoint.pt"
+    val = evaluate(ckpt, Path(base.data), run / "report", split="val")
+    held = None
+    if opts.eval_data is not None:
+        held = evaluate(ckpt, opts.eval_data, run / "report-eval-data", split="all")
+    return _Trained(val, held, len(history), sum(h["seconds"] for h in history))
+
+
+def _cost(t: _Trained) -> dict[str, Any]:
+    return {"epochs": t.epochs, "train_seconds": round(t.train_seconds, 1)}
+
+
+def _held(t: _Trained, key: str | None = None) -> dict[str, Any]:
+    """The eval-data columns of a row: overall, or the subset ``key`` of the breakdown."""
+    if t.held is None:
+        return {}
+    if key is None:
+        l1 = t.held["model_l1"]
+        h, d, n = l1["heading_deg"]["mean"], l1["distance_ratio"]["mean"], t.held["frames"]
+    else:
+        h, d, n = _subset(t.held, key)
+    return {"eval_frames": n, "eval_heading_l1_deg": h, "eval_distance_l1": d}
+
+
+_HELD_COLUMNS = ["eval_frames", "eval_heading_l1_deg", "eval_distance_l1"]
+_COST_COLUMNS = ["epochs", "train_seconds"]
+
+
+def _columns(columns: list[str], opts: StudyOptions) -> list[str]:
+    return columns + _COST_COLUMNS + (_HELD_COLUMNS if opts.eval_data is not None else [])
 
 
 def _subset(metrics: dict[str, Any], key: str) -> tuple[float, float, int]:
@@ -37,21 +103,27 @@ def _subset(metrics: dict[str, Any], key: str) -> tuple[float, float, int]:
     return b["heading_deg"]["mean"], b["distance_ratio"]["mean"], b["frames"]
 
 
-def data_efficiency(base: TrainConfig, out: Path, sizes: list[int | None]) -> list[dict[str, Any]]:
+def data_efficiency(
+    base: TrainConfig, out: Path, sizes: list[int | None], opts: StudyOptions | None = None
+) -> list[dict[str, Any]]:
+    opts = opts or StudyOptions()
     rows = []
     for scheme in ("frames", "runs"):
         for n in sizes:
             name = "all" if n is None else f"{scheme}_{n}"
-            m = _train_eval(base, out, name, max_images=n, subsample=scheme)
+            t = _train_eval(base, out, name, opts, max_images=n, subsample=scheme)
             rows.append(
                 {
                     "subsample": scheme if n is not None else "all",
                     "images": _train_images(out / "models" / name),
-                    "heading_l1_deg": m["model_l1"]["heading_deg"]["mean"],
-                    "distance_l1": m["model_l1"]["distance_ratio"]["mean"],
+                    "heading_l1_deg": t.val["model_l1"]["heading_deg"]["mean"],
+                    "distance_l1": t.val["model_l1"]["distance_ratio"]["mean"],
+                    **_cost(t),
+                    **_held(t),
                 }
             )
-    _write(out, "data-efficiency", rows, ["subsample", "images", "heading_l1_deg", "distance_l1"])
+    columns = ["subsample", "images", "heading_l1_deg", "distance_l1"]
+    _write(out, "data-efficiency", rows, _columns(columns, opts))
     _plot_efficiency(out, rows)
     return rows
 
@@ -62,12 +134,15 @@ def _train_images(run: Path) -> int:
     return int(json.loads(history[-1])["train_images"])
 
 
-def growth_stage(base: TrainConfig, out: Path) -> list[dict[str, Any]]:
+def growth_stage(
+    base: TrainConfig, out: Path, opts: StudyOptions | None = None
+) -> list[dict[str, Any]]:
+    opts = opts or StudyOptions()
     rows = []
     for stages in (("early",), ("late",), ("early", "late")):
-        m = _train_eval(base, out, "+".join(stages), stages=stages)
+        t = _train_eval(base, out, "+".join(stages), opts, stages=stages)
         for test in ("early", "late"):
-            h, d, n = _subset(m, f"growth_stage={test}")
+            h, d, n = _subset(t.val, f"growth_stage={test}")
             rows.append(
                 {
                     "train": "+".join(stages),
@@ -75,22 +150,23 @@ def growth_stage(base: TrainConfig, out: Path) -> list[dict[str, Any]]:
                     "frames": n,
                     "heading_l1_deg": h,
                     "distance_l1": d,
+                    **_cost(t),
+                    **_held(t, f"growth_stage={test}"),
                 }
             )
-    _write(
-        out,
-        "growth-stage generalisation",
-        rows,
-        ["train", "test", "frames", "heading_l1_deg", "distance_l1"],
-    )
+    columns = ["train", "test", "frames", "heading_l1_deg", "distance_l1"]
+    _write(out, "growth-stage generalisation", rows, _columns(columns, opts))
     _plot_bars(out, rows, "train", "test")
     return rows
 
 
-def crop_transfer(base: TrainConfig, out: Path, ks: list[int]) -> list[dict[str, Any]]:
+def crop_transfer(
+    base: TrainConfig, out: Path, ks: list[int], opts: StudyOptions | None = None
+) -> list[dict[str, Any]]:
+    opts = opts or StudyOptions()
     rows = []
-    corn = _train_eval(base, out, "corn", crops=("corn",))
-    h, d, n = _subset(corn, "crop=soybean")
+    corn = _train_eval(base, out, "corn", opts, crops=("corn",))
+    h, d, n = _subset(corn.val, "crop=soybean")
     rows.append(
         {
             "model": "corn, zero-shot",
@@ -98,14 +174,18 @@ def crop_transfer(base: TrainConfig, out: Path, ks: list[int]) -> list[dict[str,
             "frames": n,
             "heading_l1_deg": h,
             "distance_l1": d,
+            **_cost(corn),
+            **_held(corn, "crop=soybean"),
         }
     )
     corn_ckpt = str(out / "models" / "corn" / "checkpoint.pt")
     for k in ks:
         for label, init in (("corn, fine-tuned", corn_ckpt), ("from scratch", None)):
             name = f"{'finetune' if init else 'scratch'}_{k}"
-            m = _train_eval(base, out, name, crops=("soybean",), max_images=k, init_checkpoint=init)
-            h, d, n = _subset(m, "crop=soybean")
+            t = _train_eval(
+                base, out, name, opts, crops=("soybean",), max_images=k, init_checkpoint=init
+            )
+            h, d, n = _subset(t.val, "crop=soybean")
             rows.append(
                 {
                     "model": label,
@@ -113,14 +193,12 @@ def crop_transfer(base: TrainConfig, out: Path, ks: list[int]) -> list[dict[str,
                     "frames": n,
                     "heading_l1_deg": h,
                     "distance_l1": d,
+                    **_cost(t),
+                    **_held(t, "crop=soybean"),
                 }
             )
-    _write(
-        out,
-        "crop transfer (corn → soybean)",
-        rows,
-        ["model", "soybean_images", "frames", "heading_l1_deg", "distance_l1"],
-    )
+    columns = ["model", "soybean_images", "frames", "heading_l1_deg", "distance_l1"]
+    _write(out, "crop transfer (corn → soybean)", rows, _columns(columns, opts))
     _plot_bars(out, rows, "model", "soybean_images")
     return rows
 
@@ -131,7 +209,8 @@ def _write(out: Path, title: str, rows: list[dict[str, Any]], columns: list[str]
     lines = [
         f"# Study: {title}",
         "",
-        "Mean L1 on the validation runs.",
+        "Mean L1 on the validation runs"
+        + (" (eval_*: on every frame of the second dataset)." if "eval_frames" in columns else "."),
         "",
         "| " + " | ".join(columns) + " |",
         "|" + "---|" * len(columns),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -74,6 +75,44 @@ def test_studies_write_their_tables(tiny_data, tmp_path) -> None:
     assert {(r["train"], r["test"]) for r in rows} == {
         (a, b) for a in ("early", "late", "early+late") for b in ("early", "late")
     }
+
+
+def test_study_budget_sets_epochs_and_eval_data_adds_columns(tiny_data, tmp_path) -> None:
+    from training import studies
+    from training.train import TrainConfig
+
+    from .conftest import TINY
+
+    base = TrainConfig(
+        str(tiny_data), "", TINY, epochs=7, batch_size=16, lr=1e-3, seed=0, augment=False
+    )
+    assert studies.train_images_for(base) > 20
+    assert studies.train_images_for(replace(base, max_images=20)) == 20
+    opts = studies.StudyOptions(budget_images=40, eval_data=tiny_data)
+    rows = studies.data_efficiency(base, tmp_path / "eff", [20], opts)
+    assert [r["subsample"] for r in rows] == ["frames", "runs"]
+    # 40 frame-passes over 20 frames: two epochs, not base's seven
+    assert [r["epochs"] for r in rows] == [2, 2]
+    assert all(r["train_seconds"] > 0 for r in rows)
+    # the second dataset is measured whole (all 72 frames), beside the validation runs
+    assert [r["eval_frames"] for r in rows] == [72, 72]
+    assert all(r["eval_heading_l1_deg"] > 0 and r["eval_distance_l1"] > 0 for r in rows)
+    table = (tmp_path / "eff" / "table.md").read_text()
+    assert "| epochs | train_seconds | eval_frames |" in table
+    assert "every frame of the second dataset" in table
+    stored = json.loads((tmp_path / "eff" / "study.json").read_text())
+    assert stored["rows"][0]["epochs"] == 2
+
+
+def test_study_cli_refuses_a_bad_budget_and_eval_folder(tiny_data, tmp_path) -> None:
+    from cropfollow_tools.cli import main
+
+    common = ["study", "growth-stage", "--data", str(tiny_data), "--out", str(tmp_path / "s")]
+    with pytest.raises(SystemExit, match="--budget-images must be at least 1"):
+        main([*common, "--budget-images", "0"])
+    with pytest.raises(SystemExit, match=r"holds no labels\.csv"):
+        main([*common, "--eval-data", str(tmp_path)])
+    assert not (tmp_path / "s").exists()
 
 
 def test_heldout_suite_loads_and_no_training_suite_uses_it() -> None:
