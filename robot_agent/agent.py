@@ -31,7 +31,7 @@ import hashlib
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -193,11 +193,21 @@ class Agent:
 
     def _perceive_frame(self, frame: CameraFrame) -> Observation | None:
         assert self.perceiver is not None
-        obs = self.perceiver(frame)
+        obs = self.perceiver(self._with_tilt(frame))
         if self.log is not None and self._frames % self.config.log_frame_every == 0:
             self.log.frame(frame)
         self._frames += 1
         return obs
+
+    def _with_tilt(self, frame: CameraFrame) -> CameraFrame:
+        """The frame with the body's roll and pitch from the IMU, where the agent uses one
+        that measures them (a keypoint model adds them to its camera's mount)."""
+        if not self.config.use_imu or frame.tilt_deg is not None:
+            return frame
+        imu = self.hardware.imu.read()
+        if imu is None or imu.roll_deg is None or imu.pitch_deg is None:
+            return frame
+        return replace(frame, tilt_deg=(imu.roll_deg, imu.pitch_deg))
 
     def _scan_prior(self) -> RowPrior | None:
         """The estimate the LiDAR row fit searches around, once the EKF is confident."""

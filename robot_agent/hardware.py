@@ -17,19 +17,26 @@ from numpy.typing import NDArray
 
 @dataclass(frozen=True)
 class CameraFrame:
-    """One BGR uint8 frame (H, W, 3) and its capture time."""
+    """One BGR uint8 frame (H, W, 3) and its capture time; ``tilt_deg``: the body's (roll,
+    pitch) when it was captured, from the IMU, where the agent has one that measures them
+    (keypoint models add it to the camera's mount; None: level)."""
 
     image: NDArray[np.uint8]
     stamp_s: float
     seq: int
+    tilt_deg: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
 class ImuSample:
-    """Gyro yaw rate about the body's up axis (counter-clockwise positive), rad/s."""
+    """Gyro yaw rate about the body's up axis (counter-clockwise positive), rad/s; and, from
+    an IMU that fuses its accelerometer, the body's roll and pitch relative to gravity in
+    degrees (pitch nose-down positive, roll as the camera's; None from a gyro alone)."""
 
     stamp_s: float
     yaw_rate_radps: float
+    roll_deg: float | None = None
+    pitch_deg: float | None = None
 
 
 @dataclass(frozen=True)

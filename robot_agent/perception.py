@@ -142,5 +142,7 @@ class Perception:
         )
 
     def predict(self, frame: Any) -> PerceptionResult:
-        """A ``robot_agent.hardware.CameraFrame`` → its result, stamped with its capture time."""
-        return self.predict_image(frame.image, frame.stamp_s)
+        """A ``robot_agent.hardware.CameraFrame`` → its result, stamped with its capture time
+        (a keypoint model decodes with the frame's IMU tilt on top of the mount)."""
+        tilt = getattr(frame, "tilt_deg", None) or (0.0, 0.0)
+        return self.predict_image(frame.image, frame.stamp_s, tilt)

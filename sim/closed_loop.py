@@ -88,7 +88,8 @@ STALL_HELP_REASON = (
 def sim_geometry(spec: LoopSpec) -> CameraGeometry:
     """The simulated robot's camera for keypoint models: the renderer's default camera and
     the scenario's mount pitch (the calibration a real robot would have). The terrain's tilt
-    under the robot is not added: the agent's frames carry no IMU attitude yet."""
+    under the robot comes per frame from the IMU (``CameraFrame.tilt_deg``) when the run uses
+    the IMU."""
     return CameraGeometry(Camera.default(), 0.0, spec.scenario.camera.pitch_deg)
 
 

@@ -179,6 +179,10 @@ class RenderSpec:
 class SensorSpec:
     gyro_noise_radps: float = _f(0.005, "std of gyro white noise", 0.0, 0.5, "rad/s")
     gyro_bias_walk_radps: float = _f(0.0005, "gyro bias random walk per √s", 0.0, 0.05, "rad/s/√s")
+    # design choice: MEMS IMUs' fused roll/pitch are specified at a few tenths of a degree
+    attitude_noise_deg: float = _f(
+        0.3, "std of the IMU's roll and pitch (its accelerometer's attitude)", 0.0, 5.0, "deg"
+    )
     encoder_noise_mps: float = _f(0.01, "std of each wheel speed reading", 0.0, 0.5, "m/s")
     lidar_height_m: float = _f(0.50, "height of the LiDAR scan plane", 0.02, 2.0, "m")
     lidar_noise_m: float = _f(0.01, "std of LiDAR range noise", 0.0, 0.2, "m")

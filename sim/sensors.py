@@ -1,6 +1,8 @@
 """Sensor models: gyro, wheel encoders, a 2D LiDAR, and the camera's frame-to-frame effects.
 
 - Gyro: true yaw rate + bias (random walk) + white noise.
+- Inclinometer: the IMU's roll and pitch of the body (what an accelerometer's gravity vector
+  gives a fused IMU): the terrain's attitude under the robot + white noise.
 - Encoders: the wheels' surface speeds (which over-read the body's motion when it slips or
   skids) + white noise.
 - LiDAR: a Hokuyo UST-10LX-like planar scanner (270° field, 0.25° steps, 40 Hz, 10 m) at a
@@ -42,6 +44,17 @@ class Gyro:
             self.bias_walk_radps * math.sqrt(max(dt_s, 0.0)) * self.rng.standard_normal()
         )
         return true_yaw_rate_radps + self.bias_radps + self.noise_radps * self.rng.standard_normal()
+
+
+@dataclass
+class Inclinometer:
+    noise_deg: float
+    rng: np.random.Generator
+
+    def measure(self, roll_rad: float, pitch_rad: float) -> tuple[float, float]:
+        """(roll, pitch) in degrees, the renderer's and the labels' signs (pitch down +)."""
+        n = self.noise_deg * self.rng.standard_normal(2)
+        return math.degrees(roll_rad) + float(n[0]), math.degrees(pitch_rad) + float(n[1])
 
 
 @dataclass

@@ -37,6 +37,7 @@ from sim.sensors import (
     CameraEffects,
     Encoders,
     Gyro,
+    Inclinometer,
     lidar_obstacles,
     lidar_scan,
 )
@@ -115,6 +116,10 @@ class SimWorld:
             np.random.default_rng([scenario.seed, 3]),
         )
         self.encoders = Encoders(sens.encoder_noise_mps, np.random.default_rng([scenario.seed, 4]))
+        # its own stream, so that runs recorded before it existed draw the same numbers
+        self.inclinometer = Inclinometer(
+            sens.attitude_noise_deg, np.random.default_rng([scenario.seed, 7])
+        )
         self.effects = CameraEffects(
             scenario,
             self.camera_model.fx,
@@ -136,6 +141,7 @@ class SimWorld:
         self._frame: CameraFrame | None = None
         self._frame_read = True
         self._imu: ImuSample | None = None
+        self._attitude_deg: tuple[float, float] | None = None  # the IMU's (roll, pitch)
         self._odom: OdometrySample | None = None
         self._scan: LidarScan | None = None
         self._scan_read = True
@@ -287,10 +293,18 @@ class SimWorld:
     def _sample_sensors(self) -> None:
         st = self.body.state
         t = self.t_s
-        self._imu = ImuSample(t, self.gyro.measure(st.true_yaw_rate_radps, self.dt_s))
+        frame_due = (self.render_frames or self.frame_events) and t + 1e-9 >= self._next_frame_s
+        if frame_due:
+            # the IMU's attitude is sampled at the camera's rate: only frames use it, and
+            # locating the body on the terrain at the physics rate would cost the fast loop
+            self._attitude_deg = self.inclinometer.measure(*self._terrain())
+        roll_deg, pitch_deg = self._attitude_deg or (None, None)
+        self._imu = ImuSample(
+            t, self.gyro.measure(st.true_yaw_rate_radps, self.dt_s), roll_deg, pitch_deg
+        )
         left, right = self.encoders.measure(*self.body.wheel_speeds_mps())
         self._odom = OdometrySample(t, left, right)
-        if (self.render_frames or self.frame_events) and t + 1e-9 >= self._next_frame_s:
+        if frame_due:
             self._next_frame_s += 1.0 / self.scenario.camera.fps
             image = self.render() if self.render_frames else NO_PIXELS
             self._frame = CameraFrame(image, t, self._frame_seq)

@@ -147,6 +147,17 @@ def test_the_robot_geometry_decodes_at_input_size_and_reports_blind_on_failure()
     # the robot's tilt adds to the mount: 5° of pitch the wrong way moves d
     tilted = geometry.decode(scale_keypoints(kp, cam, 160, 120), np.full(6, 0.5), 160, 120, (0, 5))
     assert abs(tilted.distance_ratio - 0.45) > 0.005
+    # a robot on a side-hill: the camera is the mount plus the body's roll and pitch; the
+    # IMU's tilt given to decode recovers the pose exactly
+    hill = CameraPose(0.32, 2.0, 13.0, 6.0)
+    kp_hill = scale_keypoints(
+        keypoints_from_annotation(annotation_from_pose(cam, hill, 0.76, 0.45), cam), cam, 160, 120
+    )
+    on_hill = geometry.decode(kp_hill, np.full(6, 0.5), 160, 120, (2.0, 3.0))
+    assert on_hill.heading_deg == pytest.approx(6.0, abs=1e-6)
+    assert on_hill.distance_ratio == pytest.approx(0.45, abs=1e-6)
+    level = geometry.decode(kp_hill, np.full(6, 0.5), 160, 120)
+    assert abs(level.distance_ratio - 0.45) > 0.005 or abs(level.heading_deg - 6.0) > 0.3
     blind = geometry.decode([80, 40, 150, 119.5, 10, 119.5], np.ones(6), 160, 120)
     assert (blind.heading_sigma_deg, blind.distance_ratio_sigma) == (
         BLIND_HEADING_SIGMA_DEG,

@@ -114,6 +114,37 @@ def test_gyro_and_encoders_have_their_noise_and_slip() -> None:
     assert ratio == pytest.approx(1 / 0.9, rel=0.02)
 
 
+def test_the_imu_reports_the_terrain_attitude_the_camera_sees() -> None:
+    rough = {"roughness_roll_deg": 4.0, "roughness_pitch_deg": 3.0}
+    exact = _scenario(ground=rough, sensors={"attitude_noise_deg": 0.0})
+    w = SimWorld(exact, render_frames=False, frame_events=True)
+    mount = exact.camera.pitch_deg
+    seen = []
+    for _ in range(300):
+        w.drive.command(0.6, 0.0)
+        w.step()
+        frame = w.camera.read()
+        # at each frame captured now, the IMU's attitude is the camera's, less its mount
+        if frame is not None and abs(frame.stamp_s - w.t_s) < 1e-9:
+            imu, truth = w.imu.read(), w.truth(annotation=False)
+            assert imu.roll_deg == pytest.approx(truth.roll_deg, abs=1e-9)
+            assert imu.pitch_deg == pytest.approx(truth.pitch_deg - mount, abs=1e-9)
+            seen.append(imu.roll_deg)
+    assert len(seen) > 10 and np.std(seen) > 0.5  # the terrain really tilts the robot
+    noisy = SimWorld(_scenario(ground=rough), render_frames=False, frame_events=True)
+    err = []
+    for _ in range(3000):
+        noisy.drive.command(0.6, 0.0)
+        noisy.step()
+        if noisy.camera.read() is not None:
+            err.append(noisy.imu.read().roll_deg - noisy.truth(annotation=False).roll_deg)
+    assert np.std(err) == pytest.approx(0.3, rel=0.25)  # sensors.attitude_noise_deg default
+    # without frames nobody asks for the attitude: a gyro's sample
+    blind = SimWorld(exact, render_frames=False)
+    blind.step()
+    assert blind.imu.read().roll_deg is None
+
+
 def test_lidar_sees_late_rows_and_misses_early_plants() -> None:
     late = SimWorld(_scenario(), lidar=True, render_frames=False)
     scan = late.scan()

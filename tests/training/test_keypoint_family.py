@@ -169,6 +169,17 @@ def test_the_robot_needs_its_geometry_and_decodes_as_evaluation_does(kp_package,
         assert got.heading_deg == pytest.approx(want.heading_deg, abs=1e-4)
         assert got.distance_ratio == pytest.approx(want.distance_ratio, abs=1e-5)
         assert rgb.shape == (24, 32, 3)
+    # a frame the agent stamped with the IMU's tilt decodes with the tilt on top of the mount
+    from robot_agent.hardware import CameraFrame
+
+    points = [float(out[n][0]) for n in KEYPOINT_OUTPUTS]
+    sigmas = [float(out[n][0]) for n in KEYPOINT_SIGMA_OUTPUTS]
+    tilted = perception.predict(CameraFrame(bgr, 1.0, 0, tilt_deg=(1.5, 4.0)))
+    want = geometry.decode(points, sigmas, 32, 24, (1.5, 4.0))
+    assert tilted.heading_deg == pytest.approx(want.heading_deg, abs=1e-4)
+    assert tilted.distance_ratio == pytest.approx(want.distance_ratio, abs=1e-5)
+    level = perception.predict(CameraFrame(bgr, 1.0, 0))
+    assert level.distance_ratio == pytest.approx(got.distance_ratio, abs=1e-6)
 
 
 def test_evaluate_reports_a_keypoint_model_on_the_same_tables(kp_run, tiny_data, tmp_path) -> None:
