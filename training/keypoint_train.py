@@ -40,7 +40,13 @@ from training.keypoint_model import (
     keypoint_loss,
     load_trunk_from_regression,
 )
-from training.train import PAPER_LR, precision_uses_bf16, save_epoch, validation_score
+from training.train import (
+    PAPER_LR,
+    epoch_order,
+    precision_uses_bf16,
+    save_epoch,
+    validation_score,
+)
 
 FAMILY = "keypoints"
 # A frame whose keypoints do not decode (rows on the wrong side of the camera) counts with
@@ -187,10 +193,8 @@ def train_keypoints(
     n = len(train_set)
     for epoch in range(start_epoch, config.epochs):
         model.train()
-        order = torch.randperm(
-            n, generator=torch.Generator().manual_seed(config.seed * 1000 + epoch)
-        ).numpy()
-        steps = max(1, n // config.batch_size)
+        order = epoch_order(n, config.seed, epoch)
+        steps = max(1, len(order) // config.batch_size)
         total, started = 0.0, time.perf_counter()
         bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{config.epochs}", file=sys.stderr)
         for step in bar:

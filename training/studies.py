@@ -11,9 +11,10 @@ validation runs of the same folder with ``training.evaluate``. Results go to
 in ``OUT/models/``.
 
 ``StudyOptions`` adds what a CPU budget needs: a fixed number of frame-passes per model
-(``budget_images``: a model on fewer frames trains for more epochs, so every model of a study
-costs about the same compute and the table compares what the data buys, not how long each
-model trained), and a second dataset every model is also measured on (``eval_data``, e.g.
+(``budget_images``: a model on fewer frames goes through them more often, so every model of a
+study costs about the same compute and the table compares what the data buys, not how long
+each model trained; at most ``base.epochs`` validated epochs, each of several passes when
+needed), and a second dataset every model is also measured on (``eval_data``, e.g.
 the held-out suite). Each row says how many epochs its model trained and for how many
 seconds.
 """
@@ -42,6 +43,7 @@ class _Trained:
     val: dict[str, Any]  # metrics on the validation runs of the training folder
     held: dict[str, Any] | None  # metrics on StudyOptions.eval_data, when given
     epochs: int
+    frame_passes: int  # frames trained on, summed over epochs and passes
     train_seconds: float  # training time summed over epochs (validation not included)
 
 
@@ -60,7 +62,12 @@ def _train_eval(
         n = train_images_for(config)
         if n == 0:
             raise ValueError(f"study model {name!r} has no training frames in {base.data}")
-        config = replace(config, epochs=max(1, math.ceil(opts.budget_images / n)))
+        passes = max(1, math.ceil(opts.budget_images / n))
+        # as many validated epochs as base asks for at most; a model on few frames goes
+        # through them several times an epoch instead of validating after each pass
+        epochs = min(base.epochs, passes)
+        per_epoch = math.ceil(passes / epochs)
+        config = replace(config, epochs=epochs, passes_per_epoch=per_epoch)
     if not (run / "checkpoint.pt").exists():
         train(config)
     history = [json.loads(x) for x in (run / "history.jsonl").read_text().splitlines()]
@@ -69,11 +76,17 @@ def _train_eval(
     held = None
     if opts.eval_data is not None:
         held = evaluate(ckpt, opts.eval_data, run / "report-eval-data", split="all")
-    return _Trained(val, held, len(history), sum(h["seconds"] for h in history))
+    passes = json.loads((run / "config.json").read_text()).get("passes_per_epoch", 1)
+    frame_passes = sum(h["train_images"] for h in history) * passes
+    return _Trained(val, held, len(history), frame_passes, sum(h["seconds"] for h in history))
 
 
 def _cost(t: _Trained) -> dict[str, Any]:
-    return {"epochs": t.epochs, "train_seconds": round(t.train_seconds, 1)}
+    return {
+        "epochs": t.epochs,
+        "frame_passes": t.frame_passes,
+        "train_seconds": round(t.train_seconds, 1),
+    }
 
 
 def _held(t: _Trained, key: str | None = None) -> dict[str, Any]:
@@ -89,7 +102,7 @@ def _held(t: _Trained, key: str | None = None) -> dict[str, Any]:
 
 
 _HELD_COLUMNS = ["eval_frames", "eval_heading_l1_deg", "eval_distance_l1"]
-_COST_COLUMNS = ["epochs", "train_seconds"]
+_COST_COLUMNS = ["epochs", "frame_passes", "train_seconds"]
 
 
 def _columns(columns: list[str], opts: StudyOptions) -> list[str]:

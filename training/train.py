@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor, nn
 
 from cropfollow.preprocess import InputSpec
@@ -82,6 +83,10 @@ class TrainConfig:
     # augmented batches away from what the network was trained with
     freeze_batch_norm: bool = False
     threads: int | None = None
+    # each epoch goes through the training frames this many times, freshly shuffled each time,
+    # before it validates: a model on a few frames trains as long as one on many without
+    # spending most of its time validating (the studies' fixed compute budget)
+    passes_per_epoch: int = 1
     precision: str = "auto"  # "fp32", "bf16" (CPU autocast) or "auto": bf16 where the CPU has it
 
     def uses_bf16(self) -> bool:
@@ -175,6 +180,21 @@ def select_rows(rows: list[LabelRow], config: TrainConfig) -> list[LabelRow]:
         raise ValueError(f"subsample must be frames or runs, got {config.subsample!r}")
     pick = rng.choice(len(rows), config.max_images, replace=False)
     return [rows[i] for i in sorted(pick)]
+
+
+def epoch_order(n: int, seed: int, epoch: int, passes: int = 1) -> NDArray[np.int64]:
+    """The frames of one epoch in training order: ``passes`` shuffles of 0..n-1 (the first is
+    the one a one-pass epoch has always used, so runs keep their numbers)."""
+    if passes < 1:
+        raise ValueError(f"passes_per_epoch must be at least 1, got {passes}")
+    return np.concatenate(
+        [
+            torch.randperm(
+                n, generator=torch.Generator().manual_seed(seed * 1000 + epoch + 7919 * p)
+            ).numpy()
+            for p in range(passes)
+        ]
+    )
 
 
 def _rank() -> tuple[int, int]:
@@ -272,9 +292,7 @@ def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[st
             for m in model.modules():
                 if isinstance(m, nn.BatchNorm2d):
                     m.eval()
-        order = torch.randperm(
-            n, generator=torch.Generator().manual_seed(config.seed * 1000 + epoch)
-        ).numpy()
+        order = epoch_order(n, config.seed, epoch, config.passes_per_epoch)
         order = order[rank::world]
         steps = max(1, len(order) // config.batch_size)
         total, started = 0.0, time.perf_counter()

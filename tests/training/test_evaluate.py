@@ -93,15 +93,21 @@ def test_study_budget_sets_epochs_and_eval_data_adds_columns(tiny_data, tmp_path
     assert [r["subsample"] for r in rows] == ["frames", "runs"]
     # 40 frame-passes over 20 frames: two epochs, not base's seven
     assert [r["epochs"] for r in rows] == [2, 2]
+    assert [r["frame_passes"] for r in rows] == [40, 40]
     assert all(r["train_seconds"] > 0 for r in rows)
     # the second dataset is measured whole (all 72 frames), beside the validation runs
     assert [r["eval_frames"] for r in rows] == [72, 72]
     assert all(r["eval_heading_l1_deg"] > 0 and r["eval_distance_l1"] > 0 for r in rows)
     table = (tmp_path / "eff" / "table.md").read_text()
-    assert "| epochs | train_seconds | eval_frames |" in table
+    assert "| epochs | frame_passes | train_seconds | eval_frames |" in table
     assert "every frame of the second dataset" in table
     stored = json.loads((tmp_path / "eff" / "study.json").read_text())
     assert stored["rows"][0]["epochs"] == 2
+    # base allows one validated epoch: the same budget is two passes inside it
+    one = studies.data_efficiency(replace(base, epochs=1), tmp_path / "one", [20], opts)
+    assert [(r["epochs"], r["frame_passes"]) for r in one] == [(1, 40), (1, 40)]
+    history = (tmp_path / "one" / "models" / "frames_20" / "history.jsonl").read_text()
+    assert len(history.splitlines()) == 1
 
 
 def test_study_cli_refuses_a_bad_budget_and_eval_folder(tiny_data, tmp_path) -> None:

@@ -128,3 +128,16 @@ def test_precision_switch_is_validated_and_changes_the_arithmetic(
     a = load_checkpoint(seeded_run / "checkpoint.pt")[0].state_dict()
     b = load_checkpoint(out / "checkpoint.pt")[0].state_dict()
     assert any(not torch.equal(a[k], b[k]) for k in a if a[k].is_floating_point())
+
+
+def test_an_epoch_of_several_passes_shuffles_each_pass_and_keeps_the_first() -> None:
+    from training.train import epoch_order
+
+    one = epoch_order(10, seed=3, epoch=2)
+    assert sorted(one) == list(range(10))
+    two = epoch_order(10, seed=3, epoch=2, passes=2)
+    assert list(two[:10]) == list(one)  # a one-pass run's order is unchanged
+    assert sorted(two) == sorted(list(range(10)) * 2)
+    assert list(two[10:]) != list(one)  # the second pass is its own shuffle
+    with pytest.raises(ValueError, match="passes_per_epoch must be at least 1"):
+        epoch_order(10, seed=3, epoch=2, passes=0)
