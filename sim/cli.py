@@ -86,6 +86,15 @@ def register(sub: Subparsers, groups: Groups) -> None:
             "labels.csv (default: the scenario's mount, default camera)"
         ),
     )
+    p.add_argument(
+        "--randomise-robot",
+        action="store_true",
+        help=(
+            "draw each run's robot size (track 0.20-0.45 m; footprint and the camera's place "
+            "on the body scaled from TerraSentia's; a wider robot weaves less) and add robot_* "
+            "columns to labels.csv (default: the scenario's robot)"
+        ),
+    )
     p.set_defaults(handler=_cmd_sim_dataset)
 
     p = sim_sub.add_parser(
@@ -251,6 +260,7 @@ def _cmd_sim_dataset(args: argparse.Namespace) -> int:
             frames_per_run=args.frames_per_run,
             image_format=args.format,
             randomise_camera=args.randomise_camera,
+            randomise_robot=args.randomise_robot,
             progress=bar.update,
         )
     elapsed = time.perf_counter() - start

@@ -46,7 +46,7 @@ from cropfollow.camera import Camera
 from cropfollow.keypoints import CameraGeometry
 from cropfollow.messages import SYSTEMS, InterventionCause, System
 from cropfollow.stats import per_intervention
-from robot_agent.agent import Agent, AgentConfig, Hardware, model_perceiver
+from robot_agent.agent import EFFECTIVE_TRACK_M, Agent, AgentConfig, Hardware, model_perceiver
 from robot_agent.fleet import FleetReporter
 from robot_agent.hardware import CameraFrame
 from robot_agent.records import Observation, RunMeta
@@ -54,6 +54,7 @@ from robot_agent.robot import PAUSE_POLL_S, PAUSED_STATUS_S, fleet_step
 from robot_agent.run_log import RunLog
 from sim.noise_perception import ErrorModel, NoisePerceiver
 from sim.render import FrameEffects, Renderer
+from sim.robot import TRACK_M
 from sim.scenario import Scenario
 from sim.world import SimWorld
 
@@ -356,6 +357,9 @@ def run_loop(
                     use_imu=spec.use_imu,
                     cruise_speed_mps=speed,
                     lane_width_m=sc.crop.row_spacing_m,
+                    # the calibration a robot of this size would have (robot.toml); exactly
+                    # the default's for TerraSentia's track
+                    effective_track_m=EFFECTIVE_TRACK_M * sc.robot.track_m / TRACK_M,
                 ),
                 log,
             )

@@ -15,8 +15,10 @@ camera). The run renders its frames as that lens records them (a pinhole render 
 through the distortion) and records the camera in labels.csv's ``camera_*`` columns
 (``camera_from_row`` rebuilds it). The annotations stay in the *pinhole* (undistorted) pixel
 coordinates of the run's camera matrix, so ``cropfollow.rows`` reads them with K alone, and
-the labels (φ, d) do not depend on the lens. Without it the output is exactly what it always
-was.
+the labels (φ, d) do not depend on the lens. With ``randomise_robot`` each run also draws a
+robot size (``sim/dataset_robot.py``: track, footprint, the camera's place on the body, how
+far it weaves) and records it in ``robot_*`` columns. Without either the output is exactly
+what it always was.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from sim.dataset_camera import (
     SensorNoise,
     draw_camera_mount,
 )
+from sim.dataset_robot import ROBOT_COLUMNS, RobotSize, draw_robot_size
 from sim.scenario import Scenario
 from sim.world import FrameTruth, SimWorld
 
@@ -80,6 +83,7 @@ class ZigZagDriver:
     speed_mps: float
     target_m: float = 0.0
     heading_cap_rad: float = math.radians(15.0)
+    max_lateral_m: float = MAX_LATERAL_M  # a wider robot weaves less (sim/dataset_robot.py)
     hold_steps: int = 0  # physics steps left on a straight stretch
 
     def command(self, lateral_m: float, heading_rad: float, dt_s: float) -> tuple[float, float]:
@@ -96,7 +100,7 @@ class ZigZagDriver:
                 self.target_m = lateral_m
                 return self.speed_mps, 3.0 * (0.0 - heading_rad) + noise
             side = -1.0 if self.target_m > 0 else 1.0
-            self.target_m = side * float(self.rng.uniform(0.03, MAX_LATERAL_M))
+            self.target_m = side * float(self.rng.uniform(0.03, self.max_lateral_m))
             self.heading_cap_rad = math.radians(float(self.rng.uniform(5.0, MAX_HEADING_DEG)))
         want = float(
             np.clip(4.0 * (self.target_m - lateral_m), -self.heading_cap_rad, self.heading_cap_rad)
@@ -112,6 +116,7 @@ class RunSpec:
     out_dir: str
     image_format: str
     mount: CameraMount | None = None  # None: the scenario's mount and the default camera
+    robot: RobotSize | None = None  # None: the scenario's robot (TerraSentia's size)
 
 
 def _annotation(truth: FrameTruth, camera: Camera, scenario: Scenario) -> Annotation | None:
@@ -141,6 +146,22 @@ def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
     sc = spec.scenario
     rng = np.random.default_rng([sc.seed, 99])
     mount = spec.mount
+    robot_cols: dict[str, str] = {}
+    max_weave_m = MAX_LATERAL_M
+    if spec.robot is not None:
+        size = spec.robot
+        sc = replace(
+            sc,
+            robot=replace(
+                sc.robot,
+                track_m=size.track_m,
+                body_width_m=size.body_width_m,
+                body_length_m=size.body_length_m,
+            ),
+            camera=replace(sc.camera, forward_m=size.camera_forward_m),
+        )
+        robot_cols = size.columns()
+        max_weave_m = size.max_weave_m(MAX_LATERAL_M)
     lens: LensRemap | None = None
     noise: SensorNoise | None = None
     camera_cols: dict[str, str] = {}
@@ -171,7 +192,11 @@ def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
         world = SimWorld(
             sc, None, physics_hz=DATA_PHYSICS_HZ, interventions=False, render_frames=False
         )
-    driver = ZigZagDriver(rng, speed_mps=sc.robot.speed_mps * float(rng.uniform(0.7, 1.3)))
+    driver = ZigZagDriver(
+        rng,
+        speed_mps=sc.robot.speed_mps * float(rng.uniform(0.7, 1.3)),
+        max_lateral_m=max_weave_m,
+    )
     rows: list[tuple[dict[str, str], dict]] = []
     next_keep = float(rng.uniform(0.5, 1.5))
     image_dir = Path(spec.out_dir) / "images"
@@ -222,6 +247,7 @@ def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
                     "roll_deg": f"{truth.roll_deg:.4f}",
                     "pitch_deg": f"{truth.pitch_deg:.4f}",
                     **camera_cols,
+                    **robot_cols,
                 },
                 ann,
             )
@@ -238,9 +264,11 @@ def plan_runs(
     image_format: str,
     *,
     randomise_camera: bool = False,
+    randomise_robot: bool = False,
 ) -> list[RunSpec]:
     """Runs cycle through the scenarios; each gets its own field seed, and with
-    ``randomise_camera`` its own camera mount drawn from that seed."""
+    ``randomise_camera`` its own camera mount drawn from that seed (``randomise_robot``: its
+    own robot size)."""
     runs = []
     made = 0
     i = 0
@@ -252,7 +280,10 @@ def plan_runs(
         mount = (
             draw_camera_mount(np.random.default_rng([run_seed, 16])) if randomise_camera else None
         )
-        runs.append(RunSpec(i, base.with_seed(run_seed), frames, str(out_dir), image_format, mount))
+        robot = draw_robot_size(np.random.default_rng([run_seed, 17])) if randomise_robot else None
+        runs.append(
+            RunSpec(i, base.with_seed(run_seed), frames, str(out_dir), image_format, mount, robot)
+        )
         made += frames
         i += 1
     return runs
@@ -268,12 +299,14 @@ def write_dataset(
     frames_per_run: int = 200,
     image_format: str = "jpg",
     randomise_camera: bool = False,
+    randomise_robot: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> int:
     """Write ``count`` labelled frames to ``out_dir``; return how many were written.
 
     ``randomise_camera`` draws each run's camera (``CameraMount``: mount, field of view,
-    sensor mode, lens) and adds the ``CAMERA_COLUMNS`` to labels.csv. Refuses a folder that already holds a
+    sensor mode, lens) and adds the ``CAMERA_COLUMNS`` to labels.csv; ``randomise_robot``
+    draws each run's robot size (``RobotSize``) and adds the ``ROBOT_COLUMNS``. Refuses a folder that already holds a
     dataset, so nothing stored is overwritten.
     """
     if count <= 0:
@@ -293,6 +326,7 @@ def write_dataset(
         out_dir,
         image_format,
         randomise_camera=randomise_camera,
+        randomise_robot=randomise_robot,
     )
     workers = max(1, min(workers or os.cpu_count() or 1, len(runs)))
     results: dict[int, list[tuple[dict[str, str], dict]]] = {}
@@ -315,7 +349,11 @@ def write_dataset(
         labels_tmp.open("w", newline="", encoding="utf-8") as lf,
         ann_tmp.open("w", encoding="utf-8") as af,
     ):
-        columns = (*LABEL_COLUMNS, *CAMERA_COLUMNS) if randomise_camera else LABEL_COLUMNS
+        columns = (
+            *LABEL_COLUMNS,
+            *(CAMERA_COLUMNS if randomise_camera else ()),
+            *(ROBOT_COLUMNS if randomise_robot else ()),
+        )
         writer = csv.DictWriter(lf, fieldnames=columns, lineterminator="\n")
         writer.writeheader()
         for run in sorted(results):

@@ -1,4 +1,7 @@
-"""A skid-steer body the size of TerraSentia, with actuator lag, limits and slip.
+"""A skid-steer body (TerraSentia's size by default), with actuator lag, limits and slip.
+
+Its size is the scenario's (``[robot] track_m``, ``body_width_m``, ``body_length_m``): the
+track sets how wheel speeds differ in a turn, the footprint what touches a stalk.
 
 State: pose (x, y, yaw) in the world, and the actuated forward speed v and yaw rate ω. The
 drive follows commanded (v, ω) through first-order lags with acceleration and speed limits.
@@ -57,6 +60,9 @@ class SkidSteer:
     state: BodyState
     yaw_slip: float = 0.1
     speed_slip: float = 0.03
+    track_m: float = TRACK_M
+    body_width_m: float = BODY_WIDTH_M
+    body_length_m: float = BODY_LENGTH_M
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
     command_speed_mps: float = 0.0
     command_yaw_rate_radps: float = 0.0
@@ -99,7 +105,7 @@ class SkidSteer:
     def wheel_speeds_mps(self) -> tuple[float, float]:
         """(left, right) wheel surface speeds: what the motors turn, not what the body does."""
         s = self.state
-        half = 0.5 * SKID_FACTOR * TRACK_M
+        half = 0.5 * SKID_FACTOR * self.track_m
         return s.speed_mps - s.yaw_rate_radps * half, s.speed_mps + s.yaw_rate_radps * half
 
     def place(self, x_m: float, y_m: float, yaw_rad: float) -> None:
@@ -117,6 +123,6 @@ class SkidSteer:
         d = np.asarray(points_xy, float) - np.array([s.x_m, s.y_m])
         fwd = d[:, 0] * c + d[:, 1] * sn
         left = -d[:, 0] * sn + d[:, 1] * c
-        return (np.abs(fwd) <= 0.5 * BODY_LENGTH_M + margin_m) & (
-            np.abs(left) <= 0.5 * BODY_WIDTH_M + margin_m
+        return (np.abs(fwd) <= 0.5 * self.body_length_m + margin_m) & (
+            np.abs(left) <= 0.5 * self.body_width_m + margin_m
         )

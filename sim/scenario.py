@@ -193,6 +193,10 @@ class RobotSpec:
     speed_mps: float = _f(0.6, "cruise speed along the row", 0.05, 2.0, "m/s")
     yaw_slip: float = _f(0.1, "share of commanded yaw rate lost to skid", 0.0, 0.8)
     speed_slip: float = _f(0.03, "share of wheel speed lost to slip", 0.0, 0.5)
+    # TerraSentia's by default (sim/robot.py: EarthSense's published dimensions)
+    track_m: float = _f(0.26, "geometric track, wheel centre to wheel centre", 0.1, 1.5, "m")
+    body_width_m: float = _f(0.32, "footprint width, wheels included", 0.1, 1.6, "m")
+    body_length_m: float = _f(0.54, "footprint length", 0.1, 2.0, "m")
 
 
 @dataclass(frozen=True)
@@ -329,6 +333,12 @@ def _check_consistency(s: Scenario, source: str) -> None:
     if g.long_length_min_m > g.long_length_max_m:
         raise ScenarioError(
             f"{source}: gaps.long_length_min_m ({g.long_length_min_m:g}) exceeds gaps.long_length_max_m ({g.long_length_max_m:g})"
+        )
+    r = s.robot
+    if r.body_width_m < r.track_m:
+        raise ScenarioError(
+            f"{source}: robot.body_width_m ({r.body_width_m:g}) is less than robot.track_m "
+            f"({r.track_m:g}); the footprint includes the wheels, so make it at least the track"
         )
     q = s.render.jpeg_quality
     if 0 < q < 10:

@@ -107,6 +107,9 @@ class SimWorld:
             BodyState(float(x), float(y), float(h)),
             yaw_slip=scenario.robot.yaw_slip,
             speed_slip=scenario.robot.speed_slip,
+            track_m=scenario.robot.track_m,
+            body_width_m=scenario.robot.body_width_m,
+            body_length_m=scenario.robot.body_length_m,
             rng=np.random.default_rng([scenario.seed, 2]),
         )
         sens = scenario.sensors
