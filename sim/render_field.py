@@ -246,16 +246,31 @@ class FieldRenderer:
         self.gamma = float(
             np.clip(spec.gamma + spec.gamma_jitter * rng.standard_normal(), 0.4, 2.5)
         )
-        # The camera's per-pixel stages folded into two passes: one multiply by a map of
-        # vignetting x white balance (scaled per frame by the exposure; saturating, which is
-        # the clip) and one lookup table for the tone curve, the same for every channel.
-        self.wb_max = float(self.wb_bgr.max())
-        self.vignette_wb = np.rint(vig[:, :, None] * (self.wb_bgr / self.wb_max) * 255).astype(
-            np.uint8
-        )
-        self.vignette_sample = vig[::6, ::6, None].astype(np.float32)
+        # The tone curve x ↦ 255·(x/255)^(1/γ) is a power law, so it commutes with every gain:
+        # tone(g·v·w·d·x) = (g·w)^(1/γ)·v^(1/γ)·d^(1/γ)·tone(x). It is applied once, here, to
+        # what the scene is drawn from (palette, textures, surface detail, vignetting), and a
+        # frame's camera is one saturating multiply (vignetting x white balance x exposure;
+        # the saturation is the clip) instead of a multiply and a lookup per pixel.
+        inv = 1.0 / self.gamma
         levels = np.arange(256, dtype=np.float64) / 255.0
-        self.tone_lut = np.rint(255.0 * levels ** (1.0 / self.gamma)).astype(np.uint8)
+        tone_lut = np.rint(255.0 * levels**inv).astype(np.uint8)
+        self.colours = [
+            tuple(float(x) for x in 255.0 * (np.asarray(c) / 255.0) ** inv) for c in self.colours
+        ]
+        self.soil = cv2.LUT(self.soil, tone_lut)
+        self.panorama = cv2.LUT(self.panorama, tone_lut)
+        if self.canopy is not None:  # black (the gaps to the sky) stays black
+            self.canopy = cv2.LUT(self.canopy, tone_lut)
+        self.far_canopy_img = cv2.LUT(self.far_canopy_img, tone_lut)
+        self.top_fill = cv2.LUT(self.top_fill, tone_lut)
+        self.detail = np.clip(
+            np.rint(128.0 * (self.detail.astype(np.float64) / 128.0) ** inv), 0, 255
+        ).astype(np.uint8)
+        self.wb_max = float(self.wb_bgr.max())
+        self.vignette_wb = np.rint(
+            (vig[:, :, None] * (self.wb_bgr / self.wb_max)) ** inv * 255
+        ).astype(np.uint8)
+        self.vignette_sample = (vig[::6, ::6, None] ** inv).astype(np.float32)
         q = spec.jpeg_quality
         self.jpeg_quality = (
             int(np.clip(q + rng.integers(-JPEG_QUALITY_SPREAD, JPEG_QUALITY_SPREAD + 1), 10, 100))
@@ -568,7 +583,9 @@ class FieldRenderer:
             for m in (mx, my, el_map)
         )
         mask = (big_el > SKY_FROM_EL_DEG).view(np.uint8)
-        sky = cv2.remap(self.panorama, big_x, big_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        # Nearest texel: the panorama's texels are about a pixel (0.35° against 0.3–0.4° per pixel)
+        # and the optics soften the frame later; a quarter of a bilinear lookup's time.
+        sky = cv2.remap(self.panorama, big_x, big_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_WRAP)
         if self.canopy is not None:
             self._ceiling(r, c, big_el, sky)
         cv2.copyTo(sky, mask, out[:rows_px])
@@ -721,18 +738,28 @@ class FieldRenderer:
                 continue
             zpos = np.maximum(np.compress(vis, z, axis=1).mean(axis=0), NEAR_M)
             band = _band(zpos, log_band)
-            alone = zpos < POLY_ALONE_M
-            key = (band << 17) | (alone.astype(np.int64) << 16) | polys.colour[idx][vis]
+            near = zpos < POLY_ALONE_M
+            key = (band << 18) | (near.astype(np.int64) << 16) | polys.colour[idx][vis]
             order = np.argsort(key, kind="stable")
             key, zs = key[order], zpos[order]
             keep = np.nonzero(vis)[0][order]
-            fixed = _fixed(np.take(u, keep, axis=1), np.take(v, keep, axis=1), scale)
+            uk, vk = np.take(u, keep, axis=1), np.take(v, keep, axis=1)
+            if near.any():
+                # Near polygons that overlap another of their group are filled one by one
+                # (fillPoly is even-odd within a call); the rest of the group in one call.
+                crowded = _overlaps_in_group(key, uk, vk, (key >> 16) & 1 == 1)
+                if crowded.any():
+                    key = key | (crowded.astype(np.int64) << 17)
+                    again = np.argsort(key, kind="stable")
+                    key, zs, uk, vk = key[again], zs[again], uk[:, again], vk[:, again]
+                    order = order[again]
+            fixed = _fixed(uk, vk, scale)
             starts, ends = _runs(key)
             first = key[starts]
             n_groups = len(starts)
-            group_band = first >> 17
+            group_band = first >> 18
             col = (first & 0xFFFF).tolist()
-            kind = np.where((first >> 16) & 1, DRAW_POLYS_ALONE, DRAW_POLYS).tolist()
+            kind = np.where((first >> 17) & 1, DRAW_POLYS_ALONE, DRAW_POLYS).tolist()
             group_draws = [
                 (k, fixed[a:b], cl, 0)
                 for a, b, cl, k in zip(starts.tolist(), ends.tolist(), col, kind, strict=True)
@@ -792,12 +819,13 @@ class FieldRenderer:
 
     def _tone(self, out: Image, gain: float) -> None:
         """Vignetting, auto-exposure (metered on the vignetted frame), white balance, the clip
-        and the tone curve: one saturating multiply and one lookup table."""
-        grey = float(np.mean(out[::6, ::6] * self.vignette_sample))
+        and the tone curve (already in what ``out`` was drawn from): one saturating multiply."""
+        toned = float(np.mean(out[::6, ::6] * self.vignette_sample))
+        grey = 255.0 * (toned / 255.0) ** self.gamma  # the metered mean, before the tone curve
         ae = AUTO_EXPOSURE_GREY / max(grey, 4.0)
         g = float(np.clip(ae, 0.25, 6.0)) * self.exposure * gain
-        cv2.multiply(out, self.vignette_wb, dst=out, scale=g * self.wb_max / 255.0)
-        cv2.LUT(out, self.tone_lut, dst=out)
+        scale = (g * self.wb_max) ** (1.0 / self.gamma) / 255.0
+        cv2.multiply(out, self.vignette_wb, dst=out, scale=scale)
 
     def _rolling_shutter(self, out: Image, fx: FrameEffects, spec_scale: float) -> Image:
         cam = self.camera
@@ -876,6 +904,37 @@ def _band(depth_m: NDArray[np.float32], log_band: float) -> NDArray[np.int64]:
     """Depth band, far bands twice as deep as near ones: fewer draw calls where things are small."""
     band = np.floor(np.log(depth_m / NEAR_M) / log_band).astype(np.int64)
     return np.where(band > FAR_BAND, FAR_BAND + (band - FAR_BAND) // 2, band)
+
+
+def _overlaps_in_group(
+    key: NDArray[np.int64], u: NDArray[np.float32], v: NDArray[np.float32], among: NDArray[np.bool_]
+) -> NDArray[np.bool_]:
+    """Of shapes sorted by key (point-major (K, N) image points): those of ``among`` whose
+    bounding box overlaps another's of the same key and ``among``."""
+    crowded = np.zeros(len(key), bool)
+    sel = np.nonzero(among)[0]
+    if len(sel) < 2:
+        return crowded
+    starts, ends = _runs(key[sel])
+    size = ends - starts
+    multi = np.repeat(size > 1, size)
+    sel = sel[multi]
+    if len(sel) < 2:
+        return crowded
+    starts, ends = _runs(key[sel])
+    size = ends - starts
+    # Every ordered pair (i, j) within a group, i ≠ j.
+    per = np.repeat(size, size)  # each member's group size
+    first = np.repeat(starts, size)
+    i = np.repeat(np.arange(len(sel)), per)
+    j = np.repeat(first - np.cumsum(per) + per, per) + np.arange(int(per.sum()))
+    pair = i != j
+    i, j = i[pair], j[pair]
+    lo_u, hi_u = u[:, sel].min(axis=0), u[:, sel].max(axis=0)
+    lo_v, hi_v = v[:, sel].min(axis=0), v[:, sel].max(axis=0)
+    hit = (lo_u[i] <= hi_u[j]) & (lo_u[j] <= hi_u[i]) & (lo_v[i] <= hi_v[j]) & (lo_v[j] <= hi_v[i])
+    crowded[sel[i[hit]]] = True
+    return crowded
 
 
 def _fixed(u: NDArray[np.float32], v: NDArray[np.float32], scale: float) -> NDArray[np.int32]:
