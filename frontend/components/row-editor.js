@@ -1,5 +1,6 @@
 // @ts-check
-// A clip frame with lines over it: the model's rows (dashed yellow, what its φ and d imply),
+// A clip frame with lines over it: the model's rows (dashed yellow, what its φ and d imply;
+// curved where the camera's lens curves them),
 // and the person's annotation (left row, right row, horizon or stalks) whose endpoints are
 // dragged by touch, pen or mouse (Pointer Events, one pointer at a time). The SVG's user
 // units are the frame's pixels (x right, y down, (0, 0) the centre of the top-left pixel),
@@ -53,11 +54,24 @@ function moved(lines, key, i, end, p) {
 }
 
 function Segment({ seg, color, dashed = false, width }) {
+  if (seg.length > 2) return html`<${Path} points=${seg} color=${color} dashed=${dashed} width=${width} />`;
   const [[x1, y1], [x2, y2]] = seg;
   return html`<g>
     <line x1=${x1} y1=${y1} x2=${x2} y2=${y2} stroke="#000" stroke-width=${width * 2.2} stroke-linecap="round" />
     <line x1=${x1} y1=${y1} x2=${x2} y2=${y2} stroke=${color} stroke-width=${width}
       stroke-linecap="round" stroke-dasharray=${dashed ? `${width * 4} ${width * 3}` : undefined} />
+  </g>`;
+}
+
+/** A polyline drawn as Segment draws a line: a model row a lens curves (lib/rows.js
+ * modelRowPaths). */
+function Path({ points, color, dashed, width }) {
+  const pts = points.map(([x, y]) => `${x},${y}`).join(" ");
+  return html`<g>
+    <polyline points=${pts} fill="none" stroke="#000" stroke-width=${width * 2.2} stroke-linecap="round"
+      stroke-linejoin="round" />
+    <polyline points=${pts} fill="none" stroke=${color} stroke-width=${width} stroke-linecap="round"
+      stroke-linejoin="round" stroke-dasharray=${dashed ? `${width * 4} ${width * 3}` : undefined} />
   </g>`;
 }
 
@@ -105,7 +119,7 @@ function Drawing({ lines, model, unit, handles, dragging, frameW, frameH }) {
 
 /**
  * @param {{width: number, height: number, image: HTMLImageElement | null, imageUrl: string | null,
- *   lines: Lines | null, model: Lines | null, editable: boolean,
+ *   lines: Lines | null, model: {left_row: Point[], right_row: Point[]} | null, editable: boolean,
  *   onChange?: (lines: Lines, done: boolean) => void, note?: string}} props
  */
 export function RowEditor({ width, height, image, imageUrl, lines, model, editable, onChange, note }) {

@@ -16,7 +16,7 @@
 import { ApiError, can, get, post, request } from "../lib/api.js";
 import { latestOnly } from "../lib/latest.js";
 import { html, useEffect, useMemo, useRef, useState } from "../lib/preact.js";
-import { annotationFromPose, resizedCamera } from "../lib/rows.js";
+import { annotationFromPose, distortLines, modelRowPaths, resizedCamera } from "../lib/rows.js";
 import { state, useStore } from "../lib/store.js";
 import { loadFleet } from "../lib/stream.js";
 import { ClipCharts } from "../components/clip-charts.js";
@@ -289,7 +289,7 @@ export default function ClipScreen({ params, query }) {
     const p = frame?.perception;
     if (!cam || !p || typeof p.heading_deg !== "number" || typeof p.distance_ratio !== "number") return null;
     try {
-      return annotationFromPose(cam, poseOf(p), LANE_WIDTH_M, ratioOf(p), { horizonVisible: false, stalkDistancesM: [] });
+      return modelRowPaths(cam, poseOf(p), LANE_WIDTH_M, ratioOf(p)); // curved as the lens curves them
     } catch {
       return null; // a row out of view: nothing to draw
     }
@@ -306,7 +306,8 @@ export default function ClipScreen({ params, query }) {
     ]) {
       try {
         const lines = annotationFromPose(cam, pose, LANE_WIDTH_M, ratio, opts);
-        if (stalks ? lines.stalks.length >= 2 : lines.horizon) return lines;
+        // the person drags on the recorded frame: the endpoints go where the lens put them
+        if (stalks ? lines.stalks.length >= 2 : lines.horizon) return distortLines(cam, lines);
       } catch {
         /* the next try */
       }
