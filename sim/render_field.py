@@ -79,6 +79,7 @@ BLADE_POINTS = 9  # spine points of a corn blade after subdivision
 LEAFLET_POINTS = 8  # outline points of a soybean leaflet
 FAR_BAND = 10  # the band at NEAR_M·1.4¹⁰ ≈ 1.2 m: beyond it bands are twice as deep
 LINE_WIDTH_STEP = 0.4  # log step of the line-width ladder (classic: 0.27), for fewer calls
+SOY_MERGED_FROM_M = 1.2  # along the row beyond this a trifoliate is drawn as one polygon
 SOY_TRIFOLIATE_EVERY = 1  # every this many classic leaflets becomes a trifoliate
 WEED_LEAF_WIDENING = 3.0  # a weed leaf's width over the classic look's stroke (broadleaf weeds)
 DETAIL_MIN_PX = 0.7  # details thinner than this many pixels are not drawn
@@ -145,6 +146,9 @@ class _Polys:
     rank: NDArray[np.float32]
     outer: NDArray[np.bool_]
     blade: bool  # outline = spine + half-widths, then back along spine − half-widths
+    # Drawn from this far along the row up to this far (level of detail between two sets).
+    from_m: float = 0.0
+    until_m: float = math.inf
 
 
 class _Palette:
@@ -289,7 +293,7 @@ class FieldRenderer:
         self.lod_full_m = float(np.clip(PRIMITIVE_BUDGET / (3.0 * density), *LOD_RANGE_M))
         # How far along the row each primitive is drawn, LOD and detail culling in one number.
         self.line_reach = [self._reach(x.rank, x.outer, x.reach_m) for x in self.lines]
-        self.poly_reach = [self._reach(x.rank, x.outer) for x in self.polys]
+        self.poly_reach = [np.minimum(self._reach(x.rank, x.outer), x.until_m) for x in self.polys]
         self.frustum = _frustum_planes(camera)
 
     # -- geometry, once per field ----------------------------------------------------------
@@ -464,6 +468,8 @@ class FieldRenderer:
                     prim.lod_rank[blade],
                     outer[blade],
                     True,
+                    0.0,
+                    math.inf,
                 )
             )
 
@@ -515,18 +521,36 @@ class FieldRenderer:
                 lambert = np.abs(normal @ self.sun_dir)
                 level = self._level(lit, lambert, rng)
                 cols.append(pal.lookup("soy_leaf", rng.integers(0, 3, n), level))
-            polys.append(
-                (
-                    np.concatenate(outlines),
-                    np.concatenate(centres),
-                    np.concatenate(cols),
-                    np.full(3 * n, -1, np.int32),
-                    np.tile(prim.s[soy], 3),
-                    np.tile(prim.lod_rank[soy], 3),
-                    np.tile(outer[soy], 3),
-                    False,
-                )
+            leaflets = (
+                np.concatenate(outlines),
+                np.concatenate(centres),
+                np.concatenate(cols),
+                np.full(3 * n, -1, np.int32),
+                np.tile(prim.s[soy], 3),
+                np.tile(prim.lod_rank[soy], 3),
+                np.tile(outer[soy], 3),
+                False,
             )
+            # Far away a trifoliate is one polygon: the outer halves of its three leaflets
+            # (right, middle, left; each tip-side half, u = 270°…90°) and its centre, in the
+            # middle leaflet's colour — a third of the polygons where leaflets are a few pixels.
+            half = [6, 7, 0, 1, 2]
+            clover = np.concatenate(
+                [outlines[2][:, half], outlines[0][:, half], outlines[1][:, half], centre[:, None]],
+                axis=1,
+            )
+            merged = (
+                clover,
+                np.repeat(centre[:, None, :], clover.shape[1], axis=1),
+                cols[0],
+                np.full(n, -1, np.int32),
+                prim.s[soy],
+                prim.lod_rank[soy],
+                outer[soy],
+                False,
+            )
+            polys.append((*leaflets, 0.0, SOY_MERGED_FROM_M))
+            polys.append((*merged, SOY_MERGED_FROM_M, math.inf))
 
         # One set of polylines (padded to the longest by repeating their last point), so that a
         # frame slices, projects and groups them all at once.
@@ -658,13 +682,16 @@ class FieldRenderer:
             share = np.where(outer, share * OUTER_ROW_SHARE_CLOSED, share)
         return share
 
-    def _slice(self, s: NDArray[np.float64], outer, reach, s_cam: float):
+    def _slice(self, s: NDArray[np.float64], outer, reach, s_cam: float, from_m: float = 0.0):
         """Indices of the primitives drawn from s_cam, and their LOD share."""
         i0, i1 = np.searchsorted(s, [s_cam - BEHIND_M, s_cam + self.view_m])
         if i1 <= i0:
             return None
         ahead = np.abs(s[i0:i1] - s_cam)
-        keep = np.nonzero(ahead < reach[i0:i1])[0]
+        drawn = ahead < reach[i0:i1]
+        if from_m > 0.0:
+            drawn &= ahead >= from_m
+        keep = np.nonzero(drawn)[0]
         return i0 + keep, self._share(ahead[keep], outer[i0 + keep])
 
     def _plants(self, r, c, s_cam: float, out: Image) -> None:
@@ -713,7 +740,7 @@ class FieldRenderer:
                 )
             )
         for polys, reach in zip(self.polys, self.poly_reach, strict=True):
-            got = self._slice(polys.s, polys.outer, reach, s_cam)
+            got = self._slice(polys.s, polys.outer, reach, s_cam, polys.from_m)
             if got is None or len(got[0]) == 0:
                 continue
             idx, share = got
@@ -998,7 +1025,9 @@ def _sorted_lines(pts, width, colour, s, rank, outer, reach) -> _Lines:
     )
 
 
-def _sorted_polys(outline, centre, colour, rib, s, rank, outer, blade) -> _Polys:
+def _sorted_polys(
+    outline, centre, colour, rib, s, rank, outer, blade, from_m=0.0, until_m=math.inf
+) -> _Polys:
     o = np.argsort(s, kind="stable")
     centre = centre[o].astype(np.float32)
     # Blades widen about the matching spine point, leaflets about their centre.
@@ -1020,6 +1049,8 @@ def _sorted_polys(outline, centre, colour, rib, s, rank, outer, blade) -> _Polys
         rank[o],
         outer[o],
         blade,
+        from_m,
+        until_m,
     )
 
 
