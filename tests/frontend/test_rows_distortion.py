@@ -48,7 +48,7 @@ MOUNT_HEIGHT_M, MOUNT_PITCH_DEG, LANE_WIDTH_M = 0.32, 10.0, 0.76
 DRAFT_ROW_FAR_M = 3.0
 FRAMES = 3
 FPS = 15.0
-VIEW_FRAME, LABEL_FRAME = 1, 2
+VIEW_FRAME, LABEL_FRAME = 1, 2  # LABEL_FRAME is the last: saving stays on it
 
 
 def _lens_camera() -> Camera:
@@ -324,8 +324,10 @@ def test_a_label_on_a_lens_frame_is_shown_where_it_was_drawn(page, live_fleet, l
         h = [page.get_by_test_id(f"handle-{key}-{end}") for end in (0, 1)]
         shown = [[float(e.get_attribute("data-x")), float(e.get_attribute("data-y"))] for e in h]
         np.testing.assert_allclose(shown, LENS.distort_px(draft[key]), rtol=0, atol=PX_TOL)
+    page.shot("lens-label-suggested")
     page.get_by_test_id("save").click()
-    expect(page.get_by_test_id("saved")).to_contain_text(f"Saved frame {LABEL_FRAME + 1}")
+    # the clip's last frame: the screen stays on it and shows the label it saved
+    expect(page.get_by_test_id("lines-source")).to_contain_text("Saved by agronomist")
     (label,) = live_fleet.api(
         "viewer", "GET", f"/clips/{lens_clip.sha256}/frames/{LABEL_FRAME}/labels"
     )["items"]
