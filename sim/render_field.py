@@ -77,6 +77,7 @@ from sim.textures import (
 SEED_SALT = 0x5EED_F1E1D  # the field look's generator: scenario seed + this
 BLADE_POINTS = 9  # spine points of a corn blade after subdivision
 LEAFLET_POINTS = 8  # outline points of a soybean leaflet
+FAR_SHADE_BAND = 8  # beyond this band shaded surfaces share one shade level
 FAR_BAND = 10  # the band at NEAR_M·1.4¹⁰ ≈ 1.2 m: beyond it bands are twice as deep
 LINE_WIDTH_STEP = 0.4  # log step of the line-width ladder (classic: 0.27), for fewer calls
 SOY_MERGED_FROM_M = 1.2  # along the row beyond this a trifoliate is drawn as one polygon
@@ -101,6 +102,7 @@ READOUT_OVER_EXPOSURE = 0.75  # rolling-shutter readout (25 ms) over the blur's 
 JPEG_QUALITY_SPREAD = 10  # a run's JPEG quality: the scenario's ± this
 SUNLIT_PEAK = 1.5  # the brightest sunlit surface, as a multiple of its albedo
 MIDRIB_WIDTH_M = 0.008  # a corn midrib's visible width
+MIDRIB_MIN_PX = 0.6  # midribs thinner than this many pixels are not drawn
 
 # Albedos (BGR) of the field look's materials, before light.
 ALBEDO_BGR = {
@@ -694,6 +696,17 @@ class FieldRenderer:
         keep = np.nonzero(drawn)[0]
         return i0 + keep, self._share(ahead[keep], outer[i0 + keep])
 
+    def _far_shade(self, colour: NDArray[np.int32], band: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Palette indices, the shade levels merged into the middle one in bands beyond
+        FAR_SHADE_BAND: fewer colours there, so fewer draw groups (sunlit levels stay)."""
+        far = band > FAR_SHADE_BAND
+        if not far.any():
+            return colour
+        levels = self.palette.levels  # index = material base + variant·levels + level
+        level = colour % levels
+        shade = far & (level < len(SHADE_LEVELS))
+        return np.where(shade, colour - level + 1, colour)
+
     def _plants(self, r, c, s_cam: float, out: Image) -> None:
         # Every group (a depth band, a line width or near/far, a colour) becomes one draw call;
         # all per-group values are computed array-wise so that the loop that draws holds
@@ -720,7 +733,8 @@ class FieldRenderer:
             if not vis.any():
                 continue
             band = _band(zpos[vis], log_band)
-            key = (band << 40) | (thick[vis] << 16) | lines.colour[idx][vis]
+            colour = self._far_shade(lines.colour[idx][vis], band)
+            key = (band << 40) | (thick[vis] << 16) | colour
             order = np.argsort(key, kind="stable")
             key = key[order]
             keep = np.nonzero(vis)[0][order]
@@ -766,7 +780,8 @@ class FieldRenderer:
             zpos = np.maximum(np.compress(vis, z, axis=1).mean(axis=0), NEAR_M)
             band = _band(zpos, log_band)
             near = zpos < POLY_ALONE_M
-            key = (band << 18) | (near.astype(np.int64) << 16) | polys.colour[idx][vis]
+            colour = self._far_shade(polys.colour[idx][vis], band)
+            key = (band << 18) | (near.astype(np.int64) << 16) | colour
             order = np.argsort(key, kind="stable")
             key, zs = key[order], zpos[order]
             keep = np.nonzero(vis)[0][order]
@@ -800,7 +815,7 @@ class FieldRenderer:
             # in the group's first blade's colour and width, drawn after the band's polygons.
             rib = polys.rib_colour[idx][vis][order][starts]
             rib_px = self.f_mean * MIDRIB_WIDTH_M / zs[starts].astype(np.float64)
-            with_rib = (rib >= 0) & (rib_px > 0.6)
+            with_rib = (rib >= 0) & (rib_px > MIDRIB_MIN_PX)
             spine_px = (fixed[:, :k_half:2] + fixed[:, : k_half - 1 : -1][:, ::2]) // 2
             rib_thick = np.maximum(1, np.rint(rib_px)).astype(np.int64)
             # Each polygon group is followed by its midribs (in creation order), as before.
