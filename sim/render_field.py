@@ -24,6 +24,7 @@ classic look's frames stay byte for byte what they were.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -98,6 +99,7 @@ OPTICS_SIGMA_PX = 0.42  # optical softness (Gaussian σ), a design choice: late 
 # in the middle of the band tests/sim/test_render.py holds (`cropfollow bench render --look field`)
 OPTICS_SPREAD = (0.8, 1.2)  # a run's lens: this share of OPTICS_SIGMA_PX
 DETAIL_AMOUNT = 0.1  # relative std of the surface detail tile
+ROLLING_SHUTTER_STRIPS = 24  # a wobble (period 0.4 frame heights) in this many sheared strips
 READOUT_OVER_EXPOSURE = 0.75  # rolling-shutter readout (25 ms) over the blur's 1/30 s exposure
 JPEG_QUALITY_SPREAD = 10  # a run's JPEG quality: the scenario's ± this
 SUNLIT_PEAK = 1.5  # the brightest sunlit surface, as a multiple of its albedo
@@ -242,7 +244,6 @@ class FieldRenderer:
         ).reshape(-1, 3)
         self.quarter = (qw, qh)
         yy, xx = np.mgrid[0 : camera.height, 0 : camera.width].astype(np.float32)
-        self.grid_x, self.grid_y = xx, yy
         r2 = ((xx - camera.cx) / camera.cx) ** 2 + ((yy - camera.cy) / camera.cx) ** 2
         vig = np.clip(1.0 - spec.vignetting * 0.5 * r2, 0.05, 1.0)
         # Per run: how this camera meters, balances and compresses.
@@ -881,8 +882,26 @@ class FieldRenderer:
         shift = sign * skew * (rows / cam.height - 0.5) + wobble * np.sin(
             2 * np.pi * (rows / (0.4 * cam.height) + phase)
         )
-        map_x = self.grid_x + shift[:, None].astype(np.float32)
-        return cv2.remap(out, map_x, self.grid_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # The skew is a shear: one affine warp. A wobble is followed strip by strip, each strip
+        # a shear through its first and last row's shifts (piecewise linear, ≤ 0.06 of the
+        # wobble's amplitude off): cheaper than a per-pixel remap.
+        strips = 1 if wobble < 0.5 else ROLLING_SHUTTER_STRIPS
+        edges = np.linspace(0, cam.height, strips + 1).astype(int).tolist()
+        warped = np.empty_like(out)
+        for a, b in itertools.pairwise(edges):
+            s0, s1 = float(shift[a]), float(shift[b - 1])
+            k = (s1 - s0) / max(b - 1 - a, 1)
+            # warped(x, y) = out(x + s0 + k·(y − a), y), y counted from the strip's first row
+            m = np.array([[1.0, k, s0], [0.0, 1.0, float(a)]])
+            cv2.warpAffine(
+                out,
+                m,
+                (cam.width, b - a),
+                dst=warped[a:b],
+                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                borderMode=cv2.BORDER_REPLICATE,
+            )
+        return warped
 
     def render(self, pose: CameraWorldPose, effects: FrameEffects | None = None) -> Image:
         from sim.render import lens_leaf_overlay
