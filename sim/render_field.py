@@ -780,29 +780,20 @@ class FieldRenderer:
                 continue
             zpos = np.maximum(np.compress(vis, z, axis=1).mean(axis=0), NEAR_M)
             band = _band(zpos, log_band)
-            near = zpos < POLY_ALONE_M
+            alone = zpos < POLY_ALONE_M
             colour = self._far_shade(polys.colour[idx][vis], band)
-            key = (band << 18) | (near.astype(np.int64) << 16) | colour
+            key = (band << 17) | (alone.astype(np.int64) << 16) | colour
             order = np.argsort(key, kind="stable")
             key, zs = key[order], zpos[order]
             keep = np.nonzero(vis)[0][order]
             uk, vk = np.take(u, keep, axis=1), np.take(v, keep, axis=1)
-            if near.any():
-                # Near polygons that overlap another of their group are filled one by one
-                # (fillPoly is even-odd within a call); the rest of the group in one call.
-                crowded = _overlaps_in_group(key, uk, vk, (key >> 16) & 1 == 1)
-                if crowded.any():
-                    key = key | (crowded.astype(np.int64) << 17)
-                    again = np.argsort(key, kind="stable")
-                    key, zs, uk, vk = key[again], zs[again], uk[:, again], vk[:, again]
-                    order = order[again]
             fixed = _fixed(uk, vk, scale)
             starts, ends = _runs(key)
             first = key[starts]
             n_groups = len(starts)
-            group_band = first >> 18
+            group_band = first >> 17
             col = (first & 0xFFFF).tolist()
-            kind = np.where((first >> 17) & 1, DRAW_POLYS_ALONE, DRAW_POLYS).tolist()
+            kind = np.where((first >> 16) & 1, DRAW_POLYS_ALONE, DRAW_POLYS).tolist()
             group_draws = [
                 (k, fixed[a:b], cl, 0)
                 for a, b, cl, k in zip(starts.tolist(), ends.tolist(), col, kind, strict=True)
@@ -965,37 +956,6 @@ def _band(depth_m: NDArray[np.float32], log_band: float) -> NDArray[np.int64]:
     """Depth band, far bands twice as deep as near ones: fewer draw calls where things are small."""
     band = np.floor(np.log(depth_m / NEAR_M) / log_band).astype(np.int64)
     return np.where(band > FAR_BAND, FAR_BAND + (band - FAR_BAND) // 2, band)
-
-
-def _overlaps_in_group(
-    key: NDArray[np.int64], u: NDArray[np.float32], v: NDArray[np.float32], among: NDArray[np.bool_]
-) -> NDArray[np.bool_]:
-    """Of shapes sorted by key (point-major (K, N) image points): those of ``among`` whose
-    bounding box overlaps another's of the same key and ``among``."""
-    crowded = np.zeros(len(key), bool)
-    sel = np.nonzero(among)[0]
-    if len(sel) < 2:
-        return crowded
-    starts, ends = _runs(key[sel])
-    size = ends - starts
-    multi = np.repeat(size > 1, size)
-    sel = sel[multi]
-    if len(sel) < 2:
-        return crowded
-    starts, ends = _runs(key[sel])
-    size = ends - starts
-    # Every ordered pair (i, j) within a group, i ≠ j.
-    per = np.repeat(size, size)  # each member's group size
-    first = np.repeat(starts, size)
-    i = np.repeat(np.arange(len(sel)), per)
-    j = np.repeat(first - np.cumsum(per) + per, per) + np.arange(int(per.sum()))
-    pair = i != j
-    i, j = i[pair], j[pair]
-    lo_u, hi_u = u[:, sel].min(axis=0), u[:, sel].max(axis=0)
-    lo_v, hi_v = v[:, sel].min(axis=0), v[:, sel].max(axis=0)
-    hit = (lo_u[i] <= hi_u[j]) & (lo_u[j] <= hi_u[i]) & (lo_v[i] <= hi_v[j]) & (lo_v[j] <= hi_v[i])
-    crowded[sel[i[hit]]] = True
-    return crowded
 
 
 def _fixed(u: NDArray[np.float32], v: NDArray[np.float32], scale: float) -> NDArray[np.int32]:
