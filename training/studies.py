@@ -229,10 +229,16 @@ def _write(out: Path, title: str, rows: list[dict[str, Any]], columns: list[str]
         "|" + "---|" * len(columns),
     ]
     for r in rows:
-        cells = [f"{r[c]:.4f}" if isinstance(r[c], float) else str(r[c]) for c in columns]
+        cells = [_cell(c, r[c]) for c in columns]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "![study](study.png)", ""]
     (out / "table.md").write_text("\n".join(lines))
+
+
+def _cell(column: str, value: Any) -> str:
+    if not isinstance(value, float):
+        return str(value)
+    return f"{value:.0f}" if column.endswith("_seconds") else f"{value:.4f}"
 
 
 def _pyplot():  # type: ignore[no-untyped-def]

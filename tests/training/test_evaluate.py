@@ -100,6 +100,7 @@ def test_study_budget_sets_epochs_and_eval_data_adds_columns(tiny_data, tmp_path
     assert all(r["eval_heading_l1_deg"] > 0 and r["eval_distance_l1"] > 0 for r in rows)
     table = (tmp_path / "eff" / "table.md").read_text()
     assert "| epochs | frame_passes | train_seconds | eval_frames |" in table
+    assert f"| {rows[0]['train_seconds']:.0f} |" in table  # whole seconds
     assert "every frame of the second dataset" in table
     stored = json.loads((tmp_path / "eff" / "study.json").read_text())
     assert stored["rows"][0]["epochs"] == 2
