@@ -62,12 +62,13 @@ def _train_eval(
         n = train_images_for(config)
         if n == 0:
             raise ValueError(f"study model {name!r} has no training frames in {base.data}")
-        passes = max(1, math.ceil(opts.budget_images / n))
-        # as many validated epochs as base asks for at most; a model on few frames goes
-        # through them several times an epoch instead of validating after each pass
-        epochs = min(base.epochs, passes)
-        per_epoch = math.ceil(passes / epochs)
-        config = replace(config, epochs=epochs, passes_per_epoch=per_epoch)
+        # as many validated epochs as base asks for at most, each an equal share of the
+        # budget: a model on few frames goes through them several times an epoch instead of
+        # validating after each pass
+        epochs = min(base.epochs, max(1, math.ceil(opts.budget_images / n)))
+        config = replace(
+            config, epochs=epochs, frames_per_epoch=math.ceil(opts.budget_images / epochs)
+        )
     if not (run / "checkpoint.pt").exists():
         train(config)
     history = [json.loads(x) for x in (run / "history.jsonl").read_text().splitlines()]
@@ -77,7 +78,8 @@ def _train_eval(
     if opts.eval_data is not None:
         held = evaluate(ckpt, opts.eval_data, run / "report-eval-data", split="all")
     passes = json.loads((run / "config.json").read_text()).get("passes_per_epoch", 1)
-    frame_passes = sum(h["train_images"] for h in history) * passes
+    # runs from before epochs recorded their frames went through all frames ``passes`` times
+    frame_passes = sum(h.get("frames_trained", h["train_images"] * passes) for h in history)
     return _Trained(val, held, len(history), frame_passes, sum(h["seconds"] for h in history))
 
 

@@ -87,6 +87,9 @@ class TrainConfig:
     # before it validates: a model on a few frames trains as long as one on many without
     # spending most of its time validating (the studies' fixed compute budget)
     passes_per_epoch: int = 1
+    # or: each epoch trains on exactly this many frames, drawn from as many shuffles as that
+    # needs (the last one cut short), so a budget of frame-passes is met exactly
+    frames_per_epoch: int | None = None
     precision: str = "auto"  # "fp32", "bf16" (CPU autocast) or "auto": bf16 where the CPU has it
 
     def uses_bf16(self) -> bool:
@@ -182,9 +185,16 @@ def select_rows(rows: list[LabelRow], config: TrainConfig) -> list[LabelRow]:
     return [rows[i] for i in sorted(pick)]
 
 
-def epoch_order(n: int, seed: int, epoch: int, passes: int = 1) -> NDArray[np.int64]:
+def epoch_order(
+    n: int, seed: int, epoch: int, passes: int = 1, frames: int | None = None
+) -> NDArray[np.int64]:
     """The frames of one epoch in training order: ``passes`` shuffles of 0..n-1 (the first is
-    the one a one-pass epoch has always used, so runs keep their numbers)."""
+    the one a one-pass epoch has always used, so runs keep their numbers), or with ``frames``
+    the first ``frames`` of as many shuffles as that takes."""
+    if frames is not None:
+        if frames < 1:
+            raise ValueError(f"frames_per_epoch must be at least 1, got {frames}")
+        return epoch_order(n, seed, epoch, -(-frames // n))[:frames]
     if passes < 1:
         raise ValueError(f"passes_per_epoch must be at least 1, got {passes}")
     return np.concatenate(
@@ -292,7 +302,7 @@ def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[st
             for m in model.modules():
                 if isinstance(m, nn.BatchNorm2d):
                     m.eval()
-        order = epoch_order(n, config.seed, epoch, config.passes_per_epoch)
+        order = epoch_order(n, config.seed, epoch, config.passes_per_epoch, config.frames_per_epoch)
         order = order[rank::world]
         steps = max(1, len(order) // config.batch_size)
         total, started = 0.0, time.perf_counter()
@@ -334,6 +344,7 @@ def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[st
             "seconds": time.perf_counter() - started,
             **{f"val_{k}": v for k, v in val.items()},
             "train_images": n,
+            "frames_trained": steps * config.batch_size * world,
             "val_images": len(val_set),
         }
         score = validation_score(val)

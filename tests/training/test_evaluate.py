@@ -88,12 +88,13 @@ def test_study_budget_sets_epochs_and_eval_data_adds_columns(tiny_data, tmp_path
     )
     assert studies.train_images_for(base) > 20
     assert studies.train_images_for(replace(base, max_images=20)) == 20
-    opts = studies.StudyOptions(budget_images=40, eval_data=tiny_data)
+    opts = studies.StudyOptions(budget_images=48, eval_data=tiny_data)
     rows = studies.data_efficiency(base, tmp_path / "eff", [20], opts)
     assert [r["subsample"] for r in rows] == ["frames", "runs"]
-    # 40 frame-passes over 20 frames: two epochs, not base's seven
-    assert [r["epochs"] for r in rows] == [2, 2]
-    assert [r["frame_passes"] for r in rows] == [40, 40]
+    # 48 frame-passes over 20 frames: three epochs (not base's seven) of 16 frames each, the
+    # budget exactly (whole passes would have made it 60)
+    assert [r["epochs"] for r in rows] == [3, 3]
+    assert [r["frame_passes"] for r in rows] == [48, 48]
     assert all(r["train_seconds"] > 0 for r in rows)
     # the second dataset is measured whole (all 72 frames), beside the validation runs
     assert [r["eval_frames"] for r in rows] == [72, 72]
@@ -103,10 +104,10 @@ def test_study_budget_sets_epochs_and_eval_data_adds_columns(tiny_data, tmp_path
     assert f"| {rows[0]['train_seconds']:.0f} |" in table  # whole seconds
     assert "every frame of the second dataset" in table
     stored = json.loads((tmp_path / "eff" / "study.json").read_text())
-    assert stored["rows"][0]["epochs"] == 2
-    # base allows one validated epoch: the same budget is two passes inside it
+    assert stored["rows"][0]["epochs"] == 3
+    # base allows one validated epoch: the same budget is 2.4 passes inside it
     one = studies.data_efficiency(replace(base, epochs=1), tmp_path / "one", [20], opts)
-    assert [(r["epochs"], r["frame_passes"]) for r in one] == [(1, 40), (1, 40)]
+    assert [(r["epochs"], r["frame_passes"]) for r in one] == [(1, 48), (1, 48)]
     history = (tmp_path / "one" / "models" / "frames_20" / "history.jsonl").read_text()
     assert len(history.splitlines()) == 1
 

@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -141,3 +142,10 @@ def test_an_epoch_of_several_passes_shuffles_each_pass_and_keeps_the_first() -> 
     assert list(two[10:]) != list(one)  # the second pass is its own shuffle
     with pytest.raises(ValueError, match="passes_per_epoch must be at least 1"):
         epoch_order(10, seed=3, epoch=2, passes=0)
+    # an epoch of a set number of frames: whole shuffles, the last one cut short
+    cut = epoch_order(10, seed=3, epoch=2, frames=25)
+    assert len(cut) == 25 and list(cut[:20]) == list(epoch_order(10, 3, 2, passes=3)[:20])
+    assert np.bincount(cut, minlength=10).tolist().count(3) == 5  # half the frames a third time
+    assert list(epoch_order(10, seed=3, epoch=2, frames=4)) == list(one[:4])
+    with pytest.raises(ValueError, match="frames_per_epoch must be at least 1"):
+        epoch_order(10, seed=3, epoch=2, frames=0)
