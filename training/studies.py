@@ -69,9 +69,11 @@ def _train_eval(
         config = replace(
             config, epochs=epochs, frames_per_epoch=math.ceil(opts.budget_images / epochs)
         )
-    if not (run / "checkpoint.pt").exists():
-        train(config)
-    history = [json.loads(x) for x in (run / "history.jsonl").read_text().splitlines()]
+    history_path = run / "history.jsonl"
+    done = len(history_path.read_text().splitlines()) if history_path.exists() else 0
+    if done < config.epochs:  # not trained yet, or interrupted: go on from its last epoch
+        train(config, resume=(run / "checkpoint.pt").exists())
+    history = [json.loads(x) for x in history_path.read_text().splitlines()]
     ckpt = run / "checkpoint.pt"
     val = evaluate(ckpt, Path(base.data), run / "report", split="val")
     held = None

@@ -110,6 +110,15 @@ def test_study_budget_sets_epochs_and_eval_data_adds_columns(tiny_data, tmp_path
     assert [(r["epochs"], r["frame_passes"]) for r in one] == [(1, 48), (1, 48)]
     history = (tmp_path / "one" / "models" / "frames_20" / "history.jsonl").read_text()
     assert len(history.splitlines()) == 1
+    # a study run again reuses finished models, and an interrupted one goes on from the
+    # epoch it reached (here: the one-epoch models asked for three)
+    mtime = (tmp_path / "one" / "models" / "frames_20" / "checkpoint.pt").stat().st_mtime_ns
+    studies.data_efficiency(replace(base, epochs=1), tmp_path / "one", [20], opts)
+    assert (tmp_path / "one" / "models" / "frames_20" / "checkpoint.pt").stat().st_mtime_ns == mtime
+    more = studies.data_efficiency(replace(base, epochs=3), tmp_path / "one", [20], opts)
+    assert [r["epochs"] for r in more] == [3, 3]
+    history = (tmp_path / "one" / "models" / "frames_20" / "history.jsonl").read_text()
+    assert [json.loads(x)["epoch"] for x in history.splitlines()] == [1, 2, 3]
 
 
 def test_study_cli_refuses_a_bad_budget_and_eval_folder(tiny_data, tmp_path) -> None:
