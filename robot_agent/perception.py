@@ -26,6 +26,7 @@ from cropfollow.modelpack import (
     open_package,
 )
 from cropfollow.preprocess import prepare
+from robot_agent.hardware import CameraFrame
 from robot_agent.records import PerceptionResult
 
 DEFAULT_THREADS = 2  # the robot's NUC-class CPU; the paper's ran the model at about 20 FPS
@@ -141,8 +142,7 @@ class Perception:
             model_version=self.version,
         )
 
-    def predict(self, frame: Any) -> PerceptionResult:
-        """A ``robot_agent.hardware.CameraFrame`` → its result, stamped with its capture time
-        (a keypoint model decodes with the frame's IMU tilt on top of the mount)."""
-        tilt = getattr(frame, "tilt_deg", None) or (0.0, 0.0)
-        return self.predict_image(frame.image, frame.stamp_s, tilt)
+    def predict(self, frame: CameraFrame) -> PerceptionResult:
+        """A camera frame → its result, stamped with its capture time (a keypoint model
+        decodes with the frame's IMU tilt on top of the mount)."""
+        return self.predict_image(frame.image, frame.stamp_s, frame.tilt_deg or (0.0, 0.0))

@@ -149,19 +149,9 @@ def _drive_run(spec: RunSpec) -> list[tuple[dict[str, str], dict]]:
     robot_cols: dict[str, str] = {}
     max_weave_m = MAX_LATERAL_M
     if spec.robot is not None:
-        size = spec.robot
-        sc = replace(
-            sc,
-            robot=replace(
-                sc.robot,
-                track_m=size.track_m,
-                body_width_m=size.body_width_m,
-                body_length_m=size.body_length_m,
-            ),
-            camera=replace(sc.camera, forward_m=size.camera_forward_m),
-        )
-        robot_cols = size.columns()
-        max_weave_m = size.max_weave_m(MAX_LATERAL_M)
+        sc = spec.robot.applied_to(sc)
+        robot_cols = spec.robot.columns()
+        max_weave_m = spec.robot.max_weave_m(MAX_LATERAL_M)
     lens: LensRemap | None = None
     noise: SensorNoise | None = None
     camera_cols: dict[str, str] = {}

@@ -10,11 +10,12 @@ same clearance to the row lines as the default robot has.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from sim.robot import BODY_LENGTH_M, BODY_WIDTH_M, TRACK_M
+from sim.scenario import Scenario
 
 # [m] design choice: narrower than TerraSentia up to a body that still leaves ~0.1 m of a
 # 0.76 m lane either side; the footprint keeps TerraSentia's wheel overhang and proportions
@@ -41,6 +42,19 @@ class RobotSize:
     @property
     def camera_forward_m(self) -> float:
         return CAMERA_FORWARD_SHARE * self.body_length_m
+
+    def applied_to(self, scenario: Scenario) -> Scenario:
+        """The scenario with this robot's body and the camera at its place on it."""
+        return replace(
+            scenario,
+            robot=replace(
+                scenario.robot,
+                track_m=self.track_m,
+                body_width_m=self.body_width_m,
+                body_length_m=self.body_length_m,
+            ),
+            camera=replace(scenario.camera, forward_m=self.camera_forward_m),
+        )
 
     def max_weave_m(self, default_weave_m: float) -> float:
         """The body-centre weave that leaves this body the default robot's clearance."""

@@ -786,8 +786,7 @@ class FieldRenderer:
             order = np.argsort(key, kind="stable")
             key, zs = key[order], zpos[order]
             keep = np.nonzero(vis)[0][order]
-            uk, vk = np.take(u, keep, axis=1), np.take(v, keep, axis=1)
-            fixed = _fixed(uk, vk, scale)
+            fixed = _fixed(np.take(u, keep, axis=1), np.take(v, keep, axis=1), scale)
             starts, ends = _runs(key)
             first = key[starts]
             n_groups = len(starts)

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from robot_agent.estimator import LANE_WIDTH_M
+from sim.robot import BODY_LENGTH_M, BODY_WIDTH_M, TRACK_M
 
 SCENARIO_DIR = "scenarios"
 
@@ -194,9 +195,9 @@ class RobotSpec:
     yaw_slip: float = _f(0.1, "share of commanded yaw rate lost to skid", 0.0, 0.8)
     speed_slip: float = _f(0.03, "share of wheel speed lost to slip", 0.0, 0.5)
     # TerraSentia's by default (sim/robot.py: EarthSense's published dimensions)
-    track_m: float = _f(0.26, "geometric track, wheel centre to wheel centre", 0.1, 1.5, "m")
-    body_width_m: float = _f(0.32, "footprint width, wheels included", 0.1, 1.6, "m")
-    body_length_m: float = _f(0.54, "footprint length", 0.1, 2.0, "m")
+    track_m: float = _f(TRACK_M, "geometric track, wheel centre to wheel centre", 0.1, 1.5, "m")
+    body_width_m: float = _f(BODY_WIDTH_M, "footprint width, wheels included", 0.1, 1.6, "m")
+    body_length_m: float = _f(BODY_LENGTH_M, "footprint length", 0.1, 2.0, "m")
 
 
 @dataclass(frozen=True)

@@ -85,12 +85,7 @@ def register(sub: Subparsers, groups: Groups) -> None:
         metavar="CKPT",
         help="fine-tune: start from the weights of a CropFollow checkpoint of the same model",
     )
-    p.add_argument(
-        "--precision",
-        choices=("auto", "fp32", "bf16"),
-        default="auto",
-        help="auto (default): bf16 autocast where the CPU runs bf16 natively, else fp32",
-    )
+    _training_precision_arg(p)
     p.add_argument(
         "--freeze-batch-norm",
         action="store_true",
@@ -162,8 +157,8 @@ def register(sub: Subparsers, groups: Groups) -> None:
             "--budget-images",
             type=int,
             metavar="N",
-            help="train every model for N frame-passes (epochs = ceil(N / its training frames)) "
-            "instead of --epochs, so each costs about the same compute",
+            help="train every model on N frames in all (several passes over a small training "
+            "set, at most --epochs validated epochs), so each costs about the same compute",
         )
         p.add_argument(
             "--eval-data",
@@ -172,12 +167,7 @@ def register(sub: Subparsers, groups: Groups) -> None:
             help="also measure every model on all frames of DIR (e.g. the held-out suite)",
         )
         p.add_argument("--threads", type=int, metavar="N", help="torch threads (default: all)")
-        p.add_argument(
-            "--precision",
-            choices=("auto", "fp32", "bf16"),
-            default="auto",
-            help="auto (default): bf16 autocast where the CPU runs bf16 natively, else fp32",
-        )
+        _training_precision_arg(p)
         if name == "data-efficiency":
             p.add_argument(
                 "--sizes", default="100,1000,all", help="training-set sizes (default 100,1000,all)"
@@ -307,6 +297,15 @@ def register(sub: Subparsers, groups: Groups) -> None:
     )
     p.add_argument("--out", type=Path, required=True, metavar="MODEL.cfpkg")
     p.set_defaults(handler=_cmd_model_pack)
+
+
+def _training_precision_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16"),
+        default="auto",
+        help="auto (default): bf16 autocast where the CPU runs bf16 natively, else fp32",
+    )
 
 
 def _cmd_dataset_import(args: argparse.Namespace) -> int:

@@ -13,8 +13,8 @@ in ``OUT/models/``.
 ``StudyOptions`` adds what a CPU budget needs: a fixed number of frame-passes per model
 (``budget_images``: a model on fewer frames goes through them more often, so every model of a
 study costs about the same compute and the table compares what the data buys, not how long
-each model trained; at most ``base.epochs`` validated epochs, each of several passes when
-needed), and a second dataset every model is also measured on (``eval_data``, e.g.
+each model trained; at most ``base.epochs`` validated epochs, each an equal share of the
+budget), and a second dataset every model is also measured on (``eval_data``, e.g.
 the held-out suite). Each row says how many epochs its model trained and for how many
 seconds.
 """
@@ -43,7 +43,8 @@ class _Trained:
     val: dict[str, Any]  # metrics on the validation runs of the training folder
     held: dict[str, Any] | None  # metrics on StudyOptions.eval_data, when given
     epochs: int
-    frame_passes: int  # frames trained on, summed over epochs and passes
+    train_images: int  # the model's training frames
+    frame_passes: int  # frames trained on, summed over epochs
     train_seconds: float  # training time summed over epochs (validation not included)
 
 
@@ -79,10 +80,15 @@ def _train_eval(
     held = None
     if opts.eval_data is not None:
         held = evaluate(ckpt, opts.eval_data, run / "report-eval-data", split="all")
-    passes = json.loads((run / "config.json").read_text()).get("passes_per_epoch", 1)
-    # runs from before epochs recorded their frames went through all frames ``passes`` times
-    frame_passes = sum(h.get("frames_trained", h["train_images"] * passes) for h in history)
-    return _Trained(val, held, len(history), frame_passes, sum(h["seconds"] for h in history))
+    return _Trained(
+        val,
+        held,
+        epochs=len(history),
+        train_images=int(history[-1]["train_images"]),
+        # runs from before epochs recorded it went through their frames once an epoch
+        frame_passes=sum(h.get("frames_trained", h["train_images"]) for h in history),
+        train_seconds=sum(h["seconds"] for h in history),
+    )
 
 
 def _cost(t: _Trained) -> dict[str, Any]:
@@ -125,14 +131,17 @@ def data_efficiency(
 ) -> list[dict[str, Any]]:
     opts = opts or StudyOptions()
     rows = []
+    trained: dict[str, _Trained] = {}  # "all" is one model, in both schemes' rows
     for scheme in ("frames", "runs"):
         for n in sizes:
             name = "all" if n is None else f"{scheme}_{n}"
-            t = _train_eval(base, out, name, opts, max_images=n, subsample=scheme)
+            if name not in trained:
+                trained[name] = _train_eval(base, out, name, opts, max_images=n, subsample=scheme)
+            t = trained[name]
             rows.append(
                 {
                     "subsample": scheme if n is not None else "all",
-                    "images": _train_images(out / "models" / name),
+                    "images": t.train_images,
                     "heading_l1_deg": t.val["model_l1"]["heading_deg"]["mean"],
                     "distance_l1": t.val["model_l1"]["distance_ratio"]["mean"],
                     **_cost(t),
@@ -143,12 +152,6 @@ def data_efficiency(
     _write(out, "data-efficiency", rows, _columns(columns, opts))
     _plot_efficiency(out, rows)
     return rows
-
-
-def _train_images(run: Path) -> int:
-    """How many frames the run at ``run`` trained on (from its history)."""
-    history = (run / "history.jsonl").read_text().splitlines()
-    return int(json.loads(history[-1])["train_images"])
 
 
 def growth_stage(

@@ -83,12 +83,10 @@ class TrainConfig:
     # augmented batches away from what the network was trained with
     freeze_batch_norm: bool = False
     threads: int | None = None
-    # each epoch goes through the training frames this many times, freshly shuffled each time,
-    # before it validates: a model on a few frames trains as long as one on many without
-    # spending most of its time validating (the studies' fixed compute budget)
-    passes_per_epoch: int = 1
-    # or: each epoch trains on exactly this many frames, drawn from as many shuffles as that
-    # needs (the last one cut short), so a budget of frame-passes is met exactly
+    # each epoch trains on exactly this many frames, drawn from as many fresh shuffles as that
+    # needs (the last one cut short), before it validates: a model on a few frames trains as
+    # long as one on many without spending most of its time validating, and a budget of
+    # frame-passes is met exactly (the studies'). None: each frame once an epoch
     frames_per_epoch: int | None = None
     precision: str = "auto"  # "fp32", "bf16" (CPU autocast) or "auto": bf16 where the CPU has it
 
@@ -302,7 +300,7 @@ def train(config: TrainConfig, resume: bool = False, log: Any = None) -> dict[st
             for m in model.modules():
                 if isinstance(m, nn.BatchNorm2d):
                     m.eval()
-        order = epoch_order(n, config.seed, epoch, config.passes_per_epoch, config.frames_per_epoch)
+        order = epoch_order(n, config.seed, epoch, frames=config.frames_per_epoch)
         order = order[rank::world]
         steps = max(1, len(order) // config.batch_size)
         total, started = 0.0, time.perf_counter()
