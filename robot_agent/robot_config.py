@@ -54,7 +54,7 @@ from robot_agent.agent import CONTROL_HZ, CRUISE_SPEED_MPS, PID_HZ
 from robot_agent.clips.store import DEFAULT_QUOTA_BYTES
 from robot_agent.estimator import LANE_WIDTH_M
 
-MAX_SPEED_MPS = 1.2  # the TerraSentia-class drive's top speed (sim/robot.py MAX_SPEED_MPS)
+MAX_SPEED_MPS = 1.6  # the TerraSentia-class drive's top speed (sim/robot.py MAX_SPEED_MPS)
 
 
 class RobotConfigError(ValueError):

@@ -113,7 +113,11 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--system", choices=("cropfollow", "lidar", "oracle"), default="cropfollow")
     p.add_argument("--no-imu", action="store_true", help="the paper's w/o IMU variant")
     p.add_argument("--fps", type=float, help="camera frame rate (default: the scenario's)")
-    p.add_argument("--speed", type=float, help="cruise speed m/s (default: the scenario's)")
+    p.add_argument(
+        "--speed",
+        type=float,
+        help="cruise speed m/s, at most the body's top speed (sim/robot.py MAX_SPEED_MPS; default: the scenario's)",
+    )
     p.add_argument("--distance", type=float, default=100.0, metavar="M", help="default 100")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--perception", choices=("noise", "model"), default="noise")
@@ -300,21 +304,29 @@ def _cmd_sim_run(args: argparse.Namespace) -> int:
     result = run_loop(spec)
     m = result.metrics
     lo, hi = m["m_per_intervention_95"]
+    pushed = f", pushed {m['pushed_m']:.1f} m by people" if m["pushed_m"] > 0 else ""
     print(
         f"{m['scenario']} / {m['system']}{'' if m['imu'] else ' w/o IMU'} / {m['perception']}, "
-        f"{m['fps']:g} FPS, {m['speed_mps']:g} m/s, seed {m['seed']}: {m['distance_m']:.1f} m"
-        f"{'' if m['completed'] else ' (gave up: time limit)'}"
+        f"{m['fps']:g} FPS, {m['speed_mps']:g} m/s commanded (drove "
+        f"{m['driven_speed_mps']:.2f} m/s), seed {m['seed']}: {m['distance_m']:.1f} m driven"
+        f"{pushed}{'' if m['completed'] else ' (gave up: time limit)'}"
     )
     causes = ", ".join(f"{k} {v}" for k, v in m["interventions_by_cause"].items()) or "none"
-    print(
-        f"interventions: {m['interventions']} ({causes}); m per intervention "
-        f"{m['m_per_intervention']:.0f} (95%: {lo:.0f}–{hi:.0f})"
+    per = (
+        f"m per intervention {m['m_per_intervention']:.0f} (95%: {lo:.0f}–{hi:.0f})"
+        if m["could_run"]
+        else "could not run"
+    )
+    print(f"interventions: {m['interventions']} ({causes}); {per}")
+    track = (
+        f"cross-track RMSE {m['cross_track_rmse_m'] * 100:.1f} cm, p95 "
+        f"{m['cross_track_p95_m'] * 100:.1f} cm; heading RMSE {m['heading_rmse_deg']:.2f}°"
+        if m["could_run"]
+        else "could not run: people moved it further than it drove, so no RMSE"
     )
     print(
-        f"cross-track RMSE {m['cross_track_rmse_m'] * 100:.1f} cm, p95 "
-        f"{m['cross_track_p95_m'] * 100:.1f} cm; heading RMSE {m['heading_rmse_deg']:.2f}°; "
-        f"control step p50 {m['control_p50_ms']:.2f} ms, p99 {m['control_p99_ms']:.2f} ms; "
-        f"{m['realtime_factor']:.1f}x real time"
+        f"{track}; control step p50 {m['control_p50_ms']:.2f} ms, p99 "
+        f"{m['control_p99_ms']:.2f} ms; {m['realtime_factor']:.1f}x real time"
     )
     if args.json:
         write_json(m, args.json)

@@ -54,7 +54,7 @@ from robot_agent.robot import PAUSE_POLL_S, PAUSED_STATUS_S, fleet_step
 from robot_agent.run_log import RunLog
 from sim.noise_perception import ErrorModel, NoisePerceiver
 from sim.render import FrameEffects, Renderer
-from sim.robot import TRACK_M
+from sim.robot import MAX_SPEED_MPS, TRACK_M
 from sim.scenario import Scenario
 from sim.world import SimWorld
 
@@ -68,6 +68,7 @@ STALL_S = 5.0  # stopped by safety this long: a person has had to come
 STALL_PUSH_M = 1.0  # ... and moves it on this far along the row before restarting it
 MAX_TIME_FACTOR = 4.0  # give up at this multiple of distance / cruise speed
 TRACE_HZ = 10.0  # trajectory samples per second kept for metrics and plots
+MOVING_MPS = 0.05  # the body moves (its own true speed above this): time that counts as driving
 ORACLE_SIGMA_HEADING_DEG = 0.5
 ORACLE_SIGMA_RATIO = 0.01
 # The shipped model, its key and its measured errors, in the repository's models/ (resolved
@@ -129,8 +130,11 @@ class LoopSpec:
             raise ValueError(f"--distance must be positive, got {self.distance_m}")
         if self.fps is not None and not 0.5 <= self.fps <= 60:
             raise ValueError(f"--fps must lie in 0.5–60, got {self.fps}")
-        if self.speed_mps is not None and not 0.05 <= self.speed_mps <= 2.0:
-            raise ValueError(f"--speed must lie in 0.05–2.0 m/s, got {self.speed_mps}")
+        if self.speed_mps is not None and not 0.05 <= self.speed_mps <= MAX_SPEED_MPS:
+            raise ValueError(
+                f"--speed must lie in 0.05–{MAX_SPEED_MPS:g} m/s, got {self.speed_mps:g}: the "
+                f"simulated body's top speed is {MAX_SPEED_MPS:g} m/s (sim/robot.py MAX_SPEED_MPS)"
+            )
 
 
 @dataclass
@@ -147,6 +151,18 @@ class LoopResult:
     metrics: dict[str, Any] = field(default_factory=dict)
     end_reason: str = ""  # completed, stopped, estop (a fleet command), fault (time limit)
     field_seeds: list[int] = field(default_factory=list)  # each row's field, in driving order
+    pushed_m: float = 0.0  # of distance_m, what people moved a stopped robot on (not driven)
+    moving_s: float = 0.0  # time the body itself moved (true speed above MOVING_MPS)
+
+    @property
+    def driven_m(self) -> float:
+        """Metres the robot drove itself: the distance covered less what people pushed it."""
+        return max(0.0, self.distance_m - self.pushed_m)
+
+    @property
+    def could_run(self) -> bool:
+        """False when people moved the robot further than it drove: no autonomy to score."""
+        return self.driven_m > self.pushed_m
 
 
 def _oracle(world: SimWorld):  # type: ignore[no-untyped-def]
@@ -304,11 +320,13 @@ def run_loop(
         "offset_m": [],
         "heading_deg": [],
         "half_width_m": [],
+        "driven_m": [],  # metres driven by the robot itself up to the sample (pushes excluded)
     }
     interventions: list[dict[str, Any]] = []
     control_ms: list[float] = []
     updates: dict[str, int] = {}
     done_m, sim_t, row = 0.0, 0.0, 0
+    pushed_m, moving_s = 0.0, 0.0
     field_seeds: list[int] = []
     rng = np.random.default_rng([spec.seed, 17])
     previews = _PreviewFrames()
@@ -381,6 +399,8 @@ def run_loop(
                 world.step()
                 agent.tick()
                 step += 1
+                if world.body.state.true_speed_mps > MOVING_MPS:
+                    moving_s += world.dt_s
                 now_s, s_m = sim_t + world.t_s, row_start + world.distance_m
                 if live_models is not None:
                     live_models.after_tick(agent, s_m, now_s)
@@ -473,6 +493,8 @@ def run_loop(
                         # the person drives it past the spot it stopped at, then restarts it
                         s_now, _, _ = world.lane_position()
                         world.place_in_lane(s_now + STALL_PUSH_M)
+                        # the world counts the move as progress along the row: it is not driven
+                        pushed_m += max(0.0, world.lane_position()[0] - s_now)
                         agent.reset_safety("intervention: stopped robot moved on and restarted")
                         stalled_since = None
                 else:
@@ -484,6 +506,7 @@ def run_loop(
                     trace["offset_m"].append(0.5 * (dr - dl))
                     trace["heading_deg"].append(math.degrees(heading))
                     trace["half_width_m"].append(0.5 * (dl + dr))
+                    trace["driven_m"].append(row_start + world.distance_m - pushed_m)
             done_m = row_start + world.distance_m
             sim_t += world.t_s
             control_ms += agent.control_ms
@@ -509,16 +532,47 @@ def run_loop(
         done_m >= spec.distance_m - 1e-6,
         end_reason=end_reason or ("completed" if done_m >= spec.distance_m - 1e-6 else "fault"),
         field_seeds=field_seeds,
+        pushed_m=pushed_m,
+        moving_s=moving_s,
     )
     result.metrics = loop_metrics(result)
     return result
 
 
+def _driven_weights(trace: dict[str, list[float]]) -> np.ndarray:
+    """Each trajectory sample's weight: the metres the robot drove itself since the previous
+    sample, so that a robot standing still (or being pushed) adds nothing to an RMSE."""
+    driven = np.asarray(trace.get("driven_m", []), float)
+    return np.diff(driven, prepend=0.0).clip(min=0.0) if len(driven) else driven
+
+
+def _weighted_rms(values: list[float], weights: np.ndarray) -> float:
+    if not len(values) or not weights.sum() > 0:
+        return math.nan
+    v = np.asarray(values, float)
+    return float(np.sqrt(np.sum(weights * v**2) / weights.sum()))
+
+
+def _weighted_p95_abs(values: list[float], weights: np.ndarray) -> float:
+    if not len(values) or not weights.sum() > 0:
+        return math.nan
+    v = np.abs(np.asarray(values, float))
+    order = np.argsort(v)
+    cum = np.cumsum(weights[order]) / weights.sum()
+    return float(v[order][min(int(np.searchsorted(cum, 0.95)), len(v) - 1)])
+
+
 def loop_metrics(r: LoopResult) -> dict[str, Any]:
+    """The run's figures. Distances are what the robot drove itself: metres a person pushed
+    a stopped robot on are not driven metres (``pushed_m``), and a robot that people moved
+    further than it drove "could not run" (``could_run`` false: its RMSEs are NaN, written
+    as null). RMSEs weight each trajectory sample by the metres driven since the last one,
+    so standing still adds nothing."""
     n = len(r.interventions)
-    per = per_intervention(r.distance_m, n)
-    offsets = np.asarray(r.trace["offset_m"]) if r.trace["offset_m"] else np.zeros(1)
-    headings = np.asarray(r.trace["heading_deg"]) if r.trace["heading_deg"] else np.zeros(1)
+    driven = r.driven_m
+    per = per_intervention(driven, n)
+    weights = _driven_weights(r.trace)
+    could_run = r.could_run
     causes: dict[str, int] = {}
     for iv in r.interventions:
         key = iv["cause"].split(":")[0]
@@ -534,16 +588,27 @@ def loop_metrics(r: LoopResult) -> dict[str, Any]:
         "speed_mps": r.spec.speed_mps or r.spec.scenario.robot.speed_mps,
         "seed": r.spec.seed,
         "field_seeds": r.field_seeds,  # paired comparisons drive the same fields
-        "distance_m": r.distance_m,
+        "distance_m": driven,  # driven by the robot itself
+        "covered_m": r.distance_m,  # along the row, pushes included
+        "pushed_m": r.pushed_m,
+        "could_run": could_run,
+        # the speed actually driven: metres driven over the time the body moved
+        "driven_speed_mps": driven / r.moving_s if r.moving_s > 0 else 0.0,
         "completed": r.completed,
         "interventions": n,
         "m_per_intervention": per.point_or_inf_m(),
         # distance per intervention, 95% (Garwood): D / upper rate … D / lower rate
         "m_per_intervention_95": list(per.interval_or_inf_m()),
         "interventions_by_cause": causes,
-        "cross_track_rmse_m": float(np.sqrt(np.mean(offsets**2))),
-        "cross_track_p95_m": float(np.percentile(np.abs(offsets), 95)),
-        "heading_rmse_deg": float(np.sqrt(np.mean(headings**2))),
+        "cross_track_rmse_m": _weighted_rms(r.trace["offset_m"], weights)
+        if could_run
+        else math.nan,
+        "cross_track_p95_m": _weighted_p95_abs(r.trace["offset_m"], weights)
+        if could_run
+        else math.nan,
+        "heading_rmse_deg": _weighted_rms(r.trace["heading_deg"], weights)
+        if could_run
+        else math.nan,
         "control_p50_ms": float(np.median(ms)),
         "control_p99_ms": float(np.percentile(ms, 99)),
         "perception_updates": total_updates,
@@ -588,10 +653,14 @@ def trajectory_plot(r: LoopResult, path: Path) -> None:
         x, _ = px(iv["s_m"], 0.0)
         cv2.line(img, (int(x), pad), (int(x), h - pad), (0, 0, 220), 1)
     m = r.metrics
+    rmse = (
+        f"cross-track RMSE {m['cross_track_rmse_m'] * 100:.1f} cm"
+        if m["could_run"]
+        else f"could not run (pushed {m['pushed_m']:.0f} m)"
+    )
     title = (
         f"{m['scenario']} / {m['system']}{'' if m['imu'] else ' w/o IMU'} / {m['perception']}: "
-        f"{m['distance_m']:.0f} m, {m['interventions']} interventions, "
-        f"cross-track RMSE {m['cross_track_rmse_m'] * 100:.1f} cm"
+        f"{m['distance_m']:.0f} m driven, {m['interventions']} interventions, {rmse}"
     )
     cv2.putText(img, title, (pad, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(

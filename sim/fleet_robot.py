@@ -162,7 +162,7 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
             if truth is not None:
                 truth.close()
         log(f"run {a.run_id}: {len(result.interventions)} intervention(s)")
-        return RunOutcome(result.distance_m, result.end_reason)
+        return RunOutcome(result.driven_m, result.end_reason)  # pushes are not driven
 
     try:
         with link:

@@ -28,7 +28,9 @@ BODY_WIDTH_M = 0.32  # TerraSentia footprint with wheels, approximate
 SKID_FACTOR = 1.5  # effective track / geometric track for a 4-wheel skid-steer on soil
 TAU_SPEED_S = 0.20  # actuator lag on forward speed
 TAU_YAW_RATE_S = 0.12  # actuator lag on yaw rate
-MAX_SPEED_MPS = 1.2
+# The paper's robot was driven at 1.4 m/s "or more" (stress testing: oscillations from
+# latency set in there, not the drive); the top speed leaves the speed loop headroom over it.
+MAX_SPEED_MPS = 1.6
 MAX_YAW_RATE_RADPS = 2.0
 MAX_ACCEL_MPS2 = 1.5
 MAX_YAW_ACCEL_RADPS2 = 6.0

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from robot_agent.estimator import LANE_WIDTH_M
-from sim.robot import BODY_LENGTH_M, BODY_WIDTH_M, TRACK_M
+from sim.robot import BODY_LENGTH_M, BODY_WIDTH_M, MAX_SPEED_MPS, TRACK_M
 
 SCENARIO_DIR = "scenarios"
 
@@ -191,7 +191,9 @@ class SensorSpec:
 
 @dataclass(frozen=True)
 class RobotSpec:
-    speed_mps: float = _f(0.6, "cruise speed along the row", 0.05, 2.0, "m/s")
+    speed_mps: float = _f(
+        0.6, "cruise speed along the row, at most the body's top speed", 0.05, MAX_SPEED_MPS, "m/s"
+    )
     yaw_slip: float = _f(0.1, "share of commanded yaw rate lost to skid", 0.0, 0.8)
     speed_slip: float = _f(0.03, "share of wheel speed lost to slip", 0.0, 0.5)
     # TerraSentia's by default (sim/robot.py: EarthSense's published dimensions)
@@ -271,7 +273,10 @@ def _value(section: str, spec: Any, key: str, value: Any, source: str) -> Any:
         value = float(value)
     lo, hi, unit = meta.get("lo"), meta.get("hi"), meta.get("unit") or ""
     if (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise ScenarioError(f"{where} = {value:g} is out of range [{lo:g}, {hi:g}] {unit}".rstrip())
+        raise ScenarioError(
+            f"{where} = {value:g} is out of range [{lo:g}, {hi:g}] {unit}".rstrip()
+            + f" ({meta['doc']})"
+        )
     return value
 
 

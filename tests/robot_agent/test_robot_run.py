@@ -86,7 +86,7 @@ def test_the_config_names_the_bad_key(tmp_path) -> None:
     ):
         load_robot_config(_config(tmp_path, "[limits]\ncruise_speed = 0.5\n"))
     with pytest.raises(
-        RobotConfigError, match=r"\[limits\] cruise_speed_mps: .*less than or equal to 1.2"
+        RobotConfigError, match=r"\[limits\] cruise_speed_mps: .*less than or equal to 1.6"
     ):
         load_robot_config(_config(tmp_path, "[limits]\ncruise_speed_mps = 5.0\n"))
     with pytest.raises(RobotConfigError, match=r"\[fleet\] server: .*http://"):

@@ -4,13 +4,16 @@ real-time mode."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from robot_agent.replay import replay
 from robot_agent.run_log import read_log
-from sim.closed_loop import LoopSpec, run_loop
+from sim.closed_loop import LoopResult, LoopSpec, loop_metrics, run_loop
 from sim.noise_perception import ErrorComponent
-from sim.scenario import load_scenario, scenario_from_dict
+from sim.robot import MAX_SPEED_MPS
+from sim.scenario import ScenarioError, load_scenario, scenario_from_dict
 
 
 def _metrics(tmp_path, component_h=(3.0, 0.05), component_d=(0.04, 0.04)) -> object:
@@ -70,6 +73,52 @@ def test_lidar_cannot_drive_early_season_and_says_why() -> None:
     assert r.metrics["interventions_by_cause"] == {"stalled": r.metrics["interventions"]}
     assert all("perception stale" in iv["note"] for iv in r.interventions)
     assert r.metrics["m_per_intervention"] <= 1.5
+    # the metres people pushed it are not driven metres, and a run that could not drive has
+    # no RMSE (a robot standing in the lane centre would score a perfect one)
+    m = r.metrics
+    assert m["pushed_m"] >= 3.0 and m["covered_m"] >= 4.0
+    assert m["distance_m"] == pytest.approx(m["covered_m"] - m["pushed_m"])
+    assert m["distance_m"] < m["pushed_m"] and m["could_run"] is False
+    assert math.isnan(m["cross_track_rmse_m"]) and math.isnan(m["heading_rmse_deg"])
+
+
+def test_a_stopped_robot_adds_nothing_to_the_rmse() -> None:
+    """Each trajectory sample weighs the metres driven since the last one: standing still in
+    the lane centre for most of a run leaves the RMSE of the metres driven."""
+    spec = LoopSpec(load_scenario("late-straight"), distance_m=2.0)
+    n_still, n_moving = 900, 100
+    trace = {
+        "distance_m": [0.0] * n_still + [0.02 * (i + 1) for i in range(n_moving)],
+        "offset_m": [0.0] * n_still + [0.10] * n_moving,
+        "heading_deg": [0.0] * n_still + [-2.0] * n_moving,
+        "half_width_m": [0.38] * (n_still + n_moving),
+        "driven_m": [0.0] * n_still + [0.02 * (i + 1) for i in range(n_moving)],
+    }
+    r = LoopResult(spec, 2.0, [], trace, [1.0], {}, 100.0, 1.0, True)
+    m = loop_metrics(r)
+    assert m["cross_track_rmse_m"] == pytest.approx(0.10)
+    assert m["cross_track_p95_m"] == pytest.approx(0.10)
+    assert m["heading_rmse_deg"] == pytest.approx(2.0)
+    assert m["could_run"] is True and m["distance_m"] == 2.0
+
+
+def test_speeds_the_body_cannot_reach_are_refused_with_the_limit() -> None:
+    with pytest.raises(ValueError, match=rf"top speed is {MAX_SPEED_MPS:g} m/s"):
+        LoopSpec(load_scenario("late-straight"), speed_mps=MAX_SPEED_MPS + 0.1)
+    with pytest.raises(ScenarioError, match=r"robot.speed_mps = 2 is out of range .*top speed"):
+        scenario_from_dict({"robot": {"speed_mps": 2.0}})
+
+
+def test_the_papers_top_speed_is_driven_and_reported(tmp_path) -> None:
+    """--speed 1.4 (the paper's speed study) drives 1.4 m/s less the wheels' slip, and the
+    metrics say the speed driven beside the one commanded."""
+    sc = load_scenario("late-straight")
+    r = run_loop(LoopSpec(sc, distance_m=20.0, speed_mps=1.4, metrics_path=_metrics(tmp_path)))
+    m = r.metrics
+    assert m["speed_mps"] == 1.4
+    # start-up included: within 6% below the commanded speed less slip (it was 1.16 when the
+    # body clamped at 1.2 m/s)
+    assert 0.94 * 1.4 * (1 - sc.robot.speed_slip) <= m["driven_speed_mps"] <= 1.4
 
 
 def test_lidar_drives_late_season_rows() -> None:
