@@ -330,8 +330,13 @@ def test_dragging_the_true_lines_stores_the_simulators_truth(page, live_fleet, s
         """() => performance.getEntriesByType("resource")
           .filter((e) => e.name.includes("/api/v1/labels/preview")).map((e) => e.startTime)"""
     )
-    gaps_ms = np.diff(sorted(starts_ms))
-    assert len(starts_ms) >= len(during) and gaps_ms.min() >= 90.0, gaps_ms
+    # The throttle spaces the calls 100 ms apart; a request's network start comes after the
+    # call's own work (a few ms, more on a loaded machine), which shifts single gaps either
+    # way without accumulating: five gaps together still span 500 ms less one such shift.
+    starts = np.sort(np.asarray(starts_ms, float))
+    gaps_ms = np.diff(starts)
+    assert len(starts_ms) >= len(during) and gaps_ms.min() >= 60.0, gaps_ms
+    assert len(starts) > 6 and np.min(starts[5:] - starts[:-5]) >= 470.0, gaps_ms
     page.shot("labelling-dragged")
 
     page.get_by_test_id("save").click()
