@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from robot_agent.box_qp import BoxQp
 from robot_agent.estimator import EstimatorState
 
 if TYPE_CHECKING:
@@ -104,10 +105,9 @@ def rollout(
     rho: NDArray[np.float64], ds_m: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """States 1..N of the unicycle from the origin under curvatures ρ₀..ρ_{N−1}."""
-    theta_all = np.concatenate([[0.0], np.cumsum(rho) * ds_m])  # θ₀..θ_N
-    x = np.cumsum(np.cos(theta_all[:-1])) * ds_m
-    y = np.cumsum(np.sin(theta_all[:-1])) * ds_m
-    return x, y, theta_all[1:]
+    theta = np.cumsum(rho) * ds_m  # θ₁..θ_N
+    steps = np.concatenate([[0.0], theta[:-1]])  # θ₀..θ_{N−1}: the heading of each step
+    return np.cumsum(np.cos(steps)) * ds_m, np.cumsum(np.sin(steps)) * ds_m, theta
 
 
 def cross_track(
@@ -117,6 +117,60 @@ def cross_track(
     return -s * (x - line.px_m) + c * (y - line.py_m)
 
 
+def _linearise(
+    rho: NDArray[np.float64], line: ReferenceLine, ds_m: float, strict_lower: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """(d_e, ∂d_e/∂ρ, θ₁..θ_N) at ρ in closed form. With αₖ = θₖ − ψ (k = 0..N−1, the
+    heading of step k relative to the line), position i = 1..N is Δs Σ_{k<i} (cos θₖ, sin θₖ),
+    so d_e,i = Δs Σ_{k<i} sin αₖ + (sin ψ pₓ − cos ψ p_y), and since θₖ depends on ρⱼ for
+    j < k with ∂θₖ/∂ρⱼ = Δs: ∂d_e,i/∂ρⱼ = Δs² Σ_{j<k<i} cos αₖ = Δs² (Gᵢ₋₁ − Gⱼ) for j < i − 1,
+    G the prefix sums of cos α (zero otherwise)."""
+    n = len(rho)
+    theta = rho.cumsum()  # the method: np.cumsum's wrapper costs more than the sum here
+    theta *= ds_m
+    alpha = np.empty(n)
+    alpha[0] = -line.psi_rad
+    np.subtract(theta[:-1], line.psi_rad, out=alpha[1:])
+    s, c = math.sin(line.psi_rad), math.cos(line.psi_rad)
+    de = np.sin(alpha).cumsum()
+    de *= ds_m
+    de += s * line.px_m - c * line.py_m
+    g = np.cos(alpha).cumsum()
+    jac = np.subtract.outer(g, g)
+    jac *= strict_lower  # Δs² below the diagonal, 0 elsewhere
+    return de, jac, theta
+
+
+def _scaled_strict_lower(n: int, ds_m: float) -> NDArray[np.float64]:
+    """Δs² on the strictly lower triangle: the mask (and scale) of the Jacobian."""
+    return np.tri(n, k=-1) * (ds_m * ds_m)
+
+
+def cross_track_jacobian(
+    rho: NDArray[np.float64], line: ReferenceLine, ds_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """d_e(ρ̄) and ∂d_e/∂ρ at ρ̄: ∂xᵢ/∂ρⱼ = −Δs² Σ_{j<k<i} sin θₖ (and cos for y)."""
+    de, jac, _ = _linearise(rho, line, ds_m, _scaled_strict_lower(len(rho), ds_m))
+    return de, jac
+
+
+def _cost(
+    de: NDArray[np.float64],
+    theta: NDArray[np.float64],
+    rho: NDArray[np.float64],
+    psi_rad: float,
+    rho_prev: float,
+    wd: NDArray[np.float64],
+    wh: NDArray[np.float64],
+    w_delta_rho: float,
+) -> float:
+    dh = theta - psi_rad
+    drho = np.empty(len(rho))  # ρᵢ − ρᵢ₋₁ with ρ₋₁ = rho_prev (np.diff's wrapper is slower)
+    drho[0] = rho[0] - rho_prev
+    np.subtract(rho[1:], rho[:-1], out=drho[1:])
+    return float(wd @ (de * de) + wh @ (dh * dh) + w_delta_rho * (drho @ drho))
+
+
 def nonlinear_cost(
     rho: NDArray[np.float64], line: ReferenceLine, rho_prev: float, config: MpcConfig
 ) -> float:
@@ -124,29 +178,7 @@ def nonlinear_cost(
     wd, wh = config.weights()
     x, y, theta = rollout(rho, config.ds_m)
     de = cross_track(x, y, line)
-    dh = theta - line.psi_rad
-    drho = np.diff(np.concatenate([[rho_prev], rho]))
-    return float(wd @ de**2 + wh @ dh**2 + config.w_delta_rho * drho @ drho)
-
-
-def cross_track_jacobian(
-    rho: NDArray[np.float64], line: ReferenceLine, ds_m: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """d_e(ρ̄) and ∂d_e/∂ρ at ρ̄: ∂xᵢ/∂ρⱼ = −Δs² Σ_{j<k<i} sin θₖ (and cos for y)."""
-    n = len(rho)
-    x, y, _ = rollout(rho, ds_m)
-    theta_all = np.concatenate([[0.0], np.cumsum(rho) * ds_m])
-    s_t, c_t = np.sin(theta_all[:n]), np.cos(theta_all[:n])  # θ₀..θ_{N−1}, used by steps
-    # positions i = 1..N use θ_0..θ_{i-1}; θ_k depends on ρ_j for j < k
-    cs_s, cs_c = np.cumsum(s_t), np.cumsum(c_t)  # prefix sums over k
-    i = np.arange(1, n + 1)[:, None]  # position index
-    j = np.arange(n)[None, :]  # curvature index
-    # Σ_{k=j+1}^{i-1} f_k = F[i-1] - F[j]   (empty when j + 1 > i - 1)
-    mask = j < i - 1
-    dx = -(ds_m**2) * np.where(mask, cs_s[i - 1] - cs_s[j], 0.0)
-    dy = (ds_m**2) * np.where(mask, cs_c[i - 1] - cs_c[j], 0.0)
-    s, c = math.sin(line.psi_rad), math.cos(line.psi_rad)
-    return cross_track(x, y, line), -s * dx + c * dy
+    return _cost(de, theta, rho, line.psi_rad, rho_prev, wd, wh, config.w_delta_rho)
 
 
 @dataclass(frozen=True)
@@ -219,26 +251,74 @@ class _OsqpQp:
         return np.asarray(res.x, dtype=float), "optimal"
 
 
+class _DenseQp:
+    """The condensed QP of ``_OsqpQp`` solved exactly by the dense active-set method of
+    ``robot_agent.box_qp``: no solver interface between the step and the maths, the default
+    backend (a step p50 and p99 in docs/simulator.md, `cropfollow bench control`)."""
+
+    def __init__(self, config: MpcConfig) -> None:
+        n, ds = config.horizon, config.ds_m
+        self.wd, self.wh = config.weights()
+        self.wd2 = 2.0 * self.wd
+        lower = np.tril(np.ones((n, n))) * ds
+        diff = np.eye(n) - np.eye(n, k=-1)
+        self.fixed = 2.0 * (lower.T @ (self.wh[:, None] * lower))
+        self.fixed += 2.0 * config.w_delta_rho * diff.T @ diff
+        self.heading_q = 2.0 * lower.T @ self.wh  # q's heading term is −ψ times this
+        self.w_delta_rho = config.w_delta_rho
+        limit = 1.0 / config.r_min_m
+        self.box = BoxQp(np.full(n, -limit), np.full(n, limit))
+
+    def solve(
+        self,
+        jac: NDArray[np.float64],
+        offset: NDArray[np.float64],
+        psi: float,
+        rho_prev: float,
+        guess: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64] | None, str]:
+        weighted = self.wd2[:, None] * jac  # 2 w_d J
+        p = jac.T @ weighted
+        p += self.fixed
+        q = offset @ weighted
+        q -= psi * self.heading_q
+        q[0] -= 2.0 * self.w_delta_rho * rho_prev
+        result = self.box.solve(p, q, guess)
+        if not result.solved or not np.isfinite(result.x).all():
+            return None, f"box QP not solved in {result.iterations} iterations"
+        return result.x, "optimal"
+
+
+BACKENDS = ("dense", "osqp", "cvxpy")
+
+
 @dataclass
 class Mpc:
     """Successive linearisation around the shifted previous plan; ``solve`` per control step.
-        backend "osqp" (default) is the condensed QP in OSQP; "cvxpy" the same problem compiled
-        by cvxpy with Parameters (``controller_reference``) — the readable reference that tests
-    compare against, imported only when chosen."""
+    backend "dense" (default) solves the condensed QP exactly with ``robot_agent.box_qp``;
+    "osqp" is the same QP in OSQP; "cvxpy" the same problem compiled by cvxpy with
+    Parameters (``controller_reference``) — the readable reference that tests compare
+    against, imported only when chosen."""
 
     config: MpcConfig = field(default_factory=MpcConfig)
-    backend: str = "osqp"
+    backend: str = "dense"
 
     def __post_init__(self) -> None:
-        if self.backend not in ("osqp", "cvxpy"):
-            raise ValueError(f"MPC backend must be osqp or cvxpy, got {self.backend!r}")
-        if self.backend == "osqp":
-            self._qp: _OsqpQp | CvxpyQp = _OsqpQp(self.config)
+        if self.backend not in BACKENDS:
+            raise ValueError(
+                f"MPC backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}"
+            )
+        if self.backend == "dense":
+            self._qp: _DenseQp | _OsqpQp | CvxpyQp = _DenseQp(self.config)
+        elif self.backend == "osqp":
+            self._qp = _OsqpQp(self.config)
         else:  # the reference: cvxpy is imported only when it is asked for
             from robot_agent.controller_reference import CvxpyQp
 
             self._qp = CvxpyQp(self.config)
         self._previous: NDArray[np.float64] | None = None
+        self._strict_lower = _scaled_strict_lower(self.config.horizon, self.config.ds_m)
+        self._weights = self.config.weights()
 
     def reset(self) -> None:
         self._previous = None
@@ -250,29 +330,25 @@ class Mpc:
             guess = np.zeros(cfg.horizon)
         else:  # the previous plan, shifted by one step
             guess = np.concatenate([self._previous[1:], self._previous[-1:]])
-        rho = np.clip(guess, -limit, limit)
+        rho = guess.clip(-limit, limit)
         converged, status, iterations = False, "not solved", 0
         for _ in range(cfg.max_iterations):
             iterations += 1
-            de0, jac = cross_track_jacobian(rho, line, cfg.ds_m)
+            de0, jac, _ = _linearise(rho, line, cfg.ds_m, self._strict_lower)
             new, status = self._qp.solve(jac, de0 - jac @ rho, line.psi_rad, rho_prev, rho)
             if new is None:
                 break
-            new = np.clip(new, -limit, limit)
-            step = float(np.max(np.abs(new - rho)))
+            new = new.clip(-limit, limit)
+            step = float(abs(new - rho).max())
             rho = new
             if step < cfg.rho_tolerance:
                 converged = True
                 break
         self._previous = rho
-        return MpcResult(
-            rho,
-            iterations,
-            converged,
-            nonlinear_cost(rho, line, rho_prev, cfg),
-            (time.perf_counter() - t0) * 1e3,
-            status,
-        )
+        de, _, theta = _linearise(rho, line, cfg.ds_m, self._strict_lower)
+        wd, wh = self._weights
+        cost = _cost(de, theta, rho, line.psi_rad, rho_prev, wd, wh, cfg.w_delta_rho)
+        return MpcResult(rho, iterations, converged, cost, (time.perf_counter() - t0) * 1e3, status)
 
 
 # ---- low level: yaw-rate PID ------------------------------------------------------------

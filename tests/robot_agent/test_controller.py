@@ -112,3 +112,30 @@ def test_pid_tracks_a_lagging_plant_and_does_not_wind_up() -> None:
     assert out == pytest.approx(0.3) and sat.integral < 1.0
     # once the reference drops, the output leaves the limit at once (no wound-up integral)
     assert sat.step(0.0, 0.2, dt) < 0.0
+
+
+def test_dense_backend_is_the_default_and_matches_cvxpy_and_osqp() -> None:
+    assert Mpc(CFG).backend == "dense"
+    dense, osqp_mpc, ref = Mpc(CFG), Mpc(CFG, backend="osqp"), Mpc(CFG, backend="cvxpy")
+    rho_prev = 0.0
+    for heading_deg, left_m in [(10.0, 0.05), (8.0, 0.04), (-25.0, 0.2), (30.0, -0.25)]:
+        line = ReferenceLine.from_state(math.radians(heading_deg), left_m)
+        a, b, c = (
+            dense.solve(line, rho_prev),
+            osqp_mpc.solve(line, rho_prev),
+            ref.solve(line, rho_prev),
+        )
+        assert a.status == "optimal" and (a.converged, a.iterations) == (b.converged, b.iterations)
+        np.testing.assert_allclose(a.rho, b.rho, atol=1e-7)  # OSQP at eps 1e-9
+        np.testing.assert_allclose(a.rho, c.rho, atol=2e-4)  # cvxpy's OSQP at eps 1e-8
+        assert a.cost == pytest.approx(b.cost, rel=1e-9, abs=1e-12)
+        rho_prev = a.rho_now
+
+
+def test_dense_backend_holds_the_curvature_limit_exactly() -> None:
+    cfg = MpcConfig(w_delta_rho=1.0)
+    line = ReferenceLine.from_state(math.radians(40.0), 0.3)
+    a, b = Mpc(cfg).solve(line), Mpc(cfg, backend="osqp").solve(line)
+    limit = 1.0 / cfg.r_min_m
+    assert np.max(np.abs(a.rho)) == limit  # on the bound, not a solver tolerance inside it
+    np.testing.assert_allclose(a.rho, b.rho, atol=1e-6)
