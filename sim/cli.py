@@ -159,6 +159,31 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.set_defaults(handler=_cmd_sim_eval)
 
     p = sim_sub.add_parser(
+        "fit-errors",
+        help="fit the conditional error model: the network's errors per crop, stage, condition",
+        description=(
+            "An oracle drives each scenario while every frame it reads is rendered and given to "
+            "the network; its errors against the truth are fitted per crop, growth stage and "
+            "frame condition (a gap in a lane row in view, a weedy lane, clear): bias, median "
+            "and p95, and the σ the network reported. The file is a --metrics file for sim "
+            "run and sim eval (noise perception)."
+        ),
+    )
+    p.add_argument("--suite", default="standard", metavar="NAME")
+    p.add_argument("--scenario", action="append", metavar="NAME|FILE", help="instead of a suite")
+    p.add_argument(
+        "--seeds",
+        default="100,101",
+        help="comma-separated seeds (default 100,101: fields apart from sim eval's 0, 1, ...)",
+    )
+    p.add_argument("--distance", type=float, default=40.0, metavar="M", help="per run (default 40)")
+    p.add_argument("--fps", type=float, default=20.0, help="frame rate (default 20)")
+    p.add_argument("--model", type=Path, metavar="PACKAGE", help="default: the shipped model")
+    p.add_argument("--key", type=Path, action="append", metavar="NAME.pub")
+    p.add_argument("--out", type=Path, required=True, metavar="ERRORS.json")
+    p.set_defaults(handler=_cmd_sim_fit_errors)
+
+    p = sim_sub.add_parser(
         "robot",
         help="a simulated robot that connects to a fleet server and drives the runs it is given",
         description=(
@@ -332,6 +357,45 @@ def _cmd_sim_run(args: argparse.Namespace) -> int:
         write_json(m, args.json)
         trajectory_plot(result, args.json.with_suffix(".png"))
         print(f"wrote {args.json} and {args.json.with_suffix('.png')}")
+    return 0
+
+
+def _cmd_sim_fit_errors(args: argparse.Namespace) -> int:
+    from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL
+    from sim.error_fit import collect, fit, write
+    from sim.scenario import load_scenario, suite
+
+    try:
+        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    except ValueError:
+        print(f"--seeds must be comma-separated whole numbers, got {args.seeds!r}", file=sys.stderr)
+        return 2
+    if not seeds or not args.distance > 0:
+        print("--seeds needs at least one seed and --distance a positive length", file=sys.stderr)
+        return 2
+    scenarios = [load_scenario(s) for s in args.scenario] if args.scenario else suite(args.suite)
+    model = args.model or DEFAULT_MODEL
+    errors = collect(
+        scenarios,
+        seeds,
+        args.distance,
+        model,
+        tuple(args.key or [DEFAULT_KEY]),
+        args.fps,
+        progress=lambda m: print(m, flush=True),
+    )
+    content = fit(errors, Path(model).name, [s.name for s in scenarios])
+    write(content, args.out)
+    for b in content["conditional"]["bins"]:
+        h, d = b["heading_deg"], b["distance_ratio"]
+        print(
+            f"{b['crop']} {b['growth_stage']} {b['condition']}: {b['frames']} frames, heading "
+            f"bias {h['bias']:+.2f}° median {h['median']:.2f}° p95 {h['p95']:.2f}° σ "
+            f"{h['sigma_core'] or float('nan'):.2f}/{h['sigma_wide'] or float('nan'):.2f}°; d bias "
+            f"{d['bias']:+.3f} median {d['median']:.3f} p95 {d['p95']:.3f} σ "
+            f"{d['sigma_core'] or float('nan'):.3f}/{d['sigma_wide'] or float('nan'):.3f}"
+        )
+    print(f"wrote {args.out} ({len(errors)} frames)")
     return 0
 
 

@@ -182,6 +182,14 @@ def _oracle(world: SimWorld):  # type: ignore[no-untyped-def]
     return run
 
 
+def _observed(perceiver, world: SimWorld, observe):  # type: ignore[no-untyped-def]
+    def run(frame: CameraFrame) -> Observation | None:
+        observe(world, frame)
+        return perceiver(frame)  # type: ignore[no-any-return]
+
+    return run
+
+
 def _ask_and_wait(
     fleet: FleetReporter,
     agent: Agent,
@@ -259,6 +267,7 @@ def run_loop(
     on_tick: Callable[[], Any] | None = None,
     clips: ClipTap | None = None,
     truth: TruthLog | None = None,
+    observe: Callable[[SimWorld, CameraFrame], Any] | None = None,
 ) -> LoopResult:
     """Drive the agent in the simulated field until ``spec.distance_m`` is covered.
 
@@ -274,7 +283,9 @@ def run_loop(
     from the robot's updater (``robot_agent.ota``: the active one steers, a candidate in
     shadow runs beside it, a model on probation is watched) instead of ``spec.model_path``;
     ``on_tick`` is called after every control tick (the updater's step). ``truth`` (a
-    ``sim.truth_log.TruthLog``) records the ground truth of every frame the agent reads."""
+    ``sim.truth_log.TruthLog``) records the ground truth of every frame the agent reads.
+    ``observe(world, frame)`` is shown every camera frame the agent reads, rendered, before
+    the perceiver sees it (``sim.error_fit`` measures the network on an oracle's run so)."""
     if live_models is not None and not (spec.system == "cropfollow" and spec.perception == "model"):
         raise ValueError("live_models needs the cropfollow system with perception 'model'")
     if ask_for_help and fleet is None:
@@ -336,7 +347,8 @@ def run_loop(
             field_seeds.append(sc.seed)
             world = SimWorld(
                 sc,
-                render_frames=spec.system == "cropfollow" and spec.perception == "model",
+                render_frames=(spec.system == "cropfollow" and spec.perception == "model")
+                or observe is not None,
                 frame_events=spec.system != "lidar",
                 lidar=spec.system == "lidar",
             )
@@ -353,6 +365,8 @@ def run_loop(
                 perceiver = _oracle(world)
             else:
                 perceiver = None
+            if observe is not None and perceiver is not None:
+                perceiver = _observed(perceiver, world, observe)
             if clips is not None and perceiver is not None:
                 perceiver = clips.perceiver(perceiver)
                 # frame events carry no pixels without rendering: the clip renders its own

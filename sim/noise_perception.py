@@ -7,12 +7,21 @@ model's median L1, and a wide component (4× the core) whose share makes the 95t
 match the model's p95 — filtered in time by an AR(1) process (neighbouring frames see nearly
 the same scene, so a real model's errors are correlated). The reported σ is the core σ
 scaled by the component the error came from, as a heteroscedastic model would report.
+
+A conditional model (``cropfollow sim fit-errors``, ``sim.error_fit``) holds such a mixture per
+crop, growth stage and frame condition (``sim.error_conditions``: a gap in a lane row in
+view, a weedy lane, clear), fitted to the network's own errors on rendered frames, with the
+bias of its errors (a network can sit a steady few centimetres to one side) and the σ it
+actually reported on its near and its far misses — so that a network that stays confident in
+a gap is modelled as confident. A frame whose (crop, stage, condition) was not fitted on
+``MIN_BIN_FRAMES`` frames uses (crop, stage) over all conditions, then the overall errors.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,10 +29,13 @@ import numpy as np
 
 from robot_agent.hardware import CameraFrame
 from robot_agent.records import Observation
+from sim.error_conditions import CONDITIONS, FrameConditions
 
 WIDE_FACTOR = 4.0  # the wide component's σ relative to the core's
 FRAME_CORRELATION = 0.6  # AR(1) coefficient of the error between consecutive frames
 HALF_NORMAL_MEDIAN = 0.6745  # median of |N(0, 1)|
+MIN_BIN_FRAMES = 40  # fewer frames than this fit no p95 worth using: the bin falls back
+CONDITIONAL_FORMAT = 1  # the "conditional" block's format in a metrics file
 
 
 def _tail(t: float, sigma: float) -> float:
@@ -61,25 +73,108 @@ class ErrorComponent:
 
 
 @dataclass(frozen=True)
+class OutputErrors:
+    """One output's errors in one bin: the mixture of |e − bias|, the bias, and the σ the
+    network reported on frames the core explains and on the rest (None: report the
+    mixture's own σ, as the unconditional model does)."""
+
+    errors: ErrorComponent
+    bias: float = 0.0
+    sigma_core: float | None = None
+    sigma_wide: float | None = None
+
+    @classmethod
+    def from_dict(cls, d: dict[str, float | None]) -> OutputErrors:
+        med, p95 = d["median"], d["p95"]
+        if med is None or p95 is None:
+            raise ValueError("median and p95 must be numbers")
+        return cls(
+            ErrorComponent.fit(float(med), float(max(p95, med))),
+            float(d.get("bias") or 0.0),
+            None if d.get("sigma_core") is None else float(d["sigma_core"]),  # type: ignore[arg-type]
+            None if d.get("sigma_wide") is None else float(d["sigma_wide"]),  # type: ignore[arg-type]
+        )
+
+
+@dataclass(frozen=True)
+class BinErrors:
+    heading_deg: OutputErrors
+    ratio: OutputErrors
+    frames: int = 0
+
+
+BinKey = tuple[str, str, str]  # crop, growth stage, condition ("*": any)
+
+
+@dataclass(frozen=True)
 class ErrorModel:
     heading_deg: ErrorComponent
     ratio: ErrorComponent
     source: str
+    bins: dict[BinKey, BinErrors] = field(default_factory=dict)  # empty: unconditional
+
+    @property
+    def conditional(self) -> bool:
+        return bool(self.bins)
+
+    def describe(self) -> str:
+        """What the model is, in words, for reports."""
+        if not self.bins:
+            return f"the network's overall median and p95 errors ({self.source})"
+        fitted = sorted({k for k in self.bins if k[2] != "*"})
+        frames = sum(self.bins[k].frames for k in fitted)
+        return (
+            f"the network's errors fitted per crop, growth stage and condition "
+            f"({len(fitted)} bins, {frames} rendered frames; {self.source})"
+        )
+
+    @property
+    def overall(self) -> BinErrors:
+        return BinErrors(OutputErrors(self.heading_deg), OutputErrors(self.ratio))
+
+    def for_frame(self, crop: str, stage: str, condition: str) -> BinErrors:
+        for key in ((crop, stage, condition), (crop, stage, "*")):
+            b = self.bins.get(key)
+            if b is not None and b.frames >= MIN_BIN_FRAMES:
+                return b
+        return self.overall
 
     @classmethod
     def from_metrics(cls, path: Path) -> ErrorModel:
-        """From an evaluation report's metrics.json (``cropfollow evaluate``)."""
+        """From an evaluation report's metrics.json (``cropfollow evaluate``), or a fitted
+        conditional model (``cropfollow sim fit-errors``: the same ``model_l1`` and a
+        ``conditional`` block)."""
         data = json.loads(Path(path).read_text())
         try:
             m = data["model_l1"]
             h = ErrorComponent.fit(m["heading_deg"]["median"], m["heading_deg"]["p95"])
             d = ErrorComponent.fit(m["distance_ratio"]["median"], m["distance_ratio"]["p95"])
-        except (KeyError, TypeError) as exc:
+        except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(
                 f"{path} lacks model_l1.heading_deg / model_l1.distance_ratio median and p95; "
                 "give the metrics.json that `cropfollow evaluate` writes"
             ) from exc
-        return cls(h, d, str(path))
+        bins: dict[BinKey, BinErrors] = {}
+        block = data.get("conditional")
+        if block is not None:
+            try:
+                if block["format"] != CONDITIONAL_FORMAT:
+                    raise ValueError(f"format {block['format']!r}, this reader reads 1")
+                for b in block["bins"]:
+                    key = (str(b["crop"]), str(b["growth_stage"]), str(b["condition"]))
+                    if key[2] not in (*CONDITIONS, "*"):
+                        raise ValueError(f"condition {key[2]!r} is not one of {CONDITIONS}")
+                    bins[key] = BinErrors(
+                        OutputErrors.from_dict(b["heading_deg"]),
+                        OutputErrors.from_dict(b["distance_ratio"]),
+                        int(b["frames"]),
+                    )
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(
+                    f"{path}: its conditional error model cannot be read ({exc}); fit it again "
+                    "with `cropfollow sim fit-errors`"
+                ) from exc
+        return cls(h, d, str(path), bins)
 
 
 @dataclass
@@ -90,22 +185,39 @@ class NoisePerceiver:
     model: ErrorModel
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
     _state: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    # the frame's condition now (default: sim.error_conditions.FrameConditions of the world)
+    conditions: Callable[[], str] | None = None
+    conditions_seen: dict[str, int] = field(default_factory=dict)  # frames per condition
+    _overall: BinErrors | None = None
 
-    def _draw(self, c: ErrorComponent, i: int) -> tuple[float, float]:
+    def _draw(self, out: OutputErrors, i: int) -> tuple[float, float]:
+        c = out.errors
         wide = self.rng.uniform() < c.wide_share
         sigma = c.sigma * (WIDE_FACTOR if wide else 1.0)
         a = FRAME_CORRELATION
         self._state[i] = (
             a * self._state[i] + math.sqrt(1 - a * a) * sigma * self.rng.standard_normal()
         )
-        return self._state[i], sigma
+        reported = out.sigma_wide if wide else out.sigma_core
+        return out.bias + self._state[i], sigma if reported is None else reported
 
     def __call__(self, frame: CameraFrame) -> Observation | None:
         truth = self.world.truth(annotation=False)  # type: ignore[attr-defined]
         if not 0.0 < truth.distance_ratio < 1.0:
             return None  # outside the lane: the model's output would be meaningless
-        eh, sh = self._draw(self.model.heading_deg, 0)
-        ed, sd = self._draw(self.model.ratio, 1)
+        if self.model.conditional:
+            if self.conditions is None:
+                self.conditions = FrameConditions(self.world)  # type: ignore[arg-type]
+            condition = self.conditions()
+            self.conditions_seen[condition] = self.conditions_seen.get(condition, 0) + 1
+            crop = self.world.scenario.crop  # type: ignore[attr-defined]
+            errors = self.model.for_frame(crop.kind, crop.growth_stage, condition)
+        else:
+            if self._overall is None:
+                self._overall = self.model.overall
+            errors = self._overall
+        eh, sh = self._draw(errors.heading_deg, 0)
+        ed, sd = self._draw(errors.ratio, 1)
         return Observation(
             truth.heading_deg + eh, truth.distance_ratio + ed, sh, sd, frame.stamp_s, "noise"
         )
