@@ -280,8 +280,38 @@ def _value(section: str, spec: Any, key: str, value: Any, source: str) -> Any:
     return value
 
 
-def scenario_from_dict(data: dict[str, Any], source: str = "scenario", _depth: int = 0) -> Scenario:
-    """Build and validate a scenario from parsed TOML."""
+def _is_file_ref(base: str) -> bool:
+    return base.endswith(".toml") or "/" in base or "\\" in base
+
+
+def _base_file(base: str, base_dir: Path | None, source: str) -> tuple[dict[str, Any], Path]:
+    """A ``base`` that names a TOML file: relative to the including file's folder."""
+    path = Path(base).expanduser()
+    if not path.is_absolute():
+        path = (base_dir or Path.cwd()) / path
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        where = f" (relative to {base_dir})" if base_dir and not Path(base).is_absolute() else ""
+        raise ScenarioError(
+            f"{source}: base file {base!r}{where} cannot be read: {exc.strerror or exc}; give "
+            "a shipped scenario's name or the path of a scenario file"
+        ) from exc
+    try:
+        return tomllib.loads(text), path
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: base file {path} is not valid TOML: {exc}") from exc
+
+
+def scenario_from_dict(
+    data: dict[str, Any],
+    source: str = "scenario",
+    _depth: int = 0,
+    base_dir: Path | None = None,
+) -> Scenario:
+    """Build and validate a scenario from parsed TOML. ``base`` names a shipped scenario, or
+    a scenario file (a path ending in .toml, relative to ``base_dir``: the folder of the file
+    being read) whose values this one overrides."""
     if not isinstance(data, dict):
         raise ScenarioError(f"{source}: a scenario is a TOML table")
     unknown = [k for k in data if k not in TOP_KEYS and k not in SECTIONS]
@@ -295,9 +325,14 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario", _depth: i
         base = data["base"]
         if not isinstance(base, str):
             raise ScenarioError(
-                f"{source}: base must be the name of a shipped scenario, got {base!r}"
+                f"{source}: base must be the name of a shipped scenario or a scenario file's "
+                f"path, got {base!r}"
             )
-        scenario = scenario_from_dict(_named_dict(base), f"scenario {base!r}", _depth + 1)
+        if _is_file_ref(base):
+            base_data, base_path = _base_file(base, base_dir, source)
+            scenario = scenario_from_dict(base_data, str(base_path), _depth + 1, base_path.parent)
+        else:
+            scenario = scenario_from_dict(_named_dict(base), f"scenario {base!r}", _depth + 1)
     else:
         scenario = Scenario()
     top: dict[str, Any] = {}
@@ -371,7 +406,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise ScenarioError(f"{path} is not valid TOML: {exc}") from exc
-        return scenario_from_dict(data, str(path))
+        return scenario_from_dict(data, str(path), base_dir=path.resolve().parent)
     return scenario_from_dict(_named_dict(str(name_or_path)), f"scenario {name_or_path!r}")
 
 
@@ -410,7 +445,10 @@ def schema_markdown() -> str:
     out.append("| `name` | `custom` | | | the scenario's name |")
     out.append("| `description` | | | | one line for people |")
     out.append("| `seed` | `0` | ≥ 0 | | random seed of the field and every noise source |")
-    out.append("| `base` | | a shipped name | | start from that scenario and override |")
+    out.append(
+        "| `base` | | a shipped name, or a scenario file's path (.toml, relative to this file) "
+        "| | start from that scenario and override |"
+    )
     for section, cls in SECTIONS.items():
         for f in fields(cls):
             m = f.metadata

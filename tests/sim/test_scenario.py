@@ -120,3 +120,30 @@ def test_render_section_picks_the_look_and_checks_its_values() -> None:
     with pytest.raises(ScenarioError, match=r"unknown key 'render.looks'; did you mean 'look'"):
         scenario_from_dict({"render": {"looks": "field"}})
     assert "`render.look`" in schema_markdown()
+
+
+def test_a_base_can_be_a_scenario_file_relative_to_the_one_that_names_it(tmp_path) -> None:
+    (tmp_path / "fields").mkdir()
+    (tmp_path / "fields" / "north.toml").write_text(
+        'base = "late-straight"\nname = "north"\n[crop]\nrow_spacing_m = 0.9\n'
+    )
+    (tmp_path / "runs").mkdir()
+    run = tmp_path / "runs" / "north-low-sun.toml"
+    run.write_text(
+        'base = "../fields/north.toml"\nname = "north-low-sun"\n[lighting]\nsun_elevation_deg = 8.0\n'
+    )
+    sc = load_scenario(run)
+    assert (sc.name, sc.crop.row_spacing_m, sc.lighting.sun_elevation_deg) == (
+        "north-low-sun",
+        0.9,
+        8.0,
+    )
+    assert sc.crop.growth_stage == "late"  # from the shipped scenario under the file
+    missing = tmp_path / "runs" / "bad.toml"
+    missing.write_text('base = "../fields/south.toml"\n')
+    with pytest.raises(ScenarioError, match=r"base file '../fields/south.toml' \(relative to"):
+        load_scenario(missing)
+    loop = tmp_path / "loop.toml"
+    loop.write_text('base = "loop.toml"\n')
+    with pytest.raises(ScenarioError, match="nest too deep"):
+        load_scenario(loop)
