@@ -21,8 +21,24 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+try:  # LAPACK's gesv as numpy's gufunc, without np.linalg.solve's wrapper (half its cost here)
+    from numpy.linalg._umath_linalg import solve1 as _gesv
+except ImportError:  # another numpy's layout: the public function, same LAPACK routine
+    _gesv = None
+
 MAX_ITERATIONS_PER_VARIABLE = 10  # far above what a strictly convex problem needs (≤ 2n typ.)
 KKT_TOLERANCE = 1e-12  # a multiplier this negative (relative to the gradient's scale) is noise
+
+
+def _solve(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """a⁻¹b; NaN for a singular a (numpy warns; the callers report it unsolved) where
+    np.linalg.solve would raise — an errstate to silence it would cost as much again."""
+    if _gesv is None:
+        try:
+            return np.linalg.solve(a, b)
+        except np.linalg.LinAlgError:
+            return np.full(len(b), np.nan)
+    return _gesv(a, b, signature="dd->d")  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True)
@@ -61,9 +77,11 @@ class BoxQp:
         if p.shape != (n, n) or q.shape != (n,):
             raise ValueError(f"box QP needs P ({n}, {n}) and q ({n},), got {p.shape}, {q.shape}")
         # The unconstrained minimiser, when it lies in the box, is the answer (P ≻ 0).
-        x = np.linalg.solve(p, -q)
+        x = _solve(p, -q)
         if (x >= self.lower).all() and (x <= self.upper).all():
             return BoxQpResult(x, 1, True, 0)
+        if not np.isfinite(x).all():
+            return BoxQpResult(x, 1, False, 0)  # P is singular: not a problem this solves
         return _active_set(p, q, self.lower, self.upper, guess)
 
 
@@ -100,7 +118,7 @@ def _active_set(
         if free.any():
             idx = np.flatnonzero(free)
             step = np.zeros(n)
-            step[idx] = -np.linalg.solve(p[np.ix_(idx, idx)], g[idx])
+            step[idx] = -_solve(p[np.ix_(idx, idx)], g[idx])
             # the longest feasible fraction of the step, and the bound that stops it
             room = np.full(n, np.inf)
             down, up = free & (step < 0.0), free & (step > 0.0)

@@ -30,7 +30,6 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import NDArray
 
 # paper, supplementary: Q and R diagonals for (dL, dR, φ, ω)
@@ -141,7 +140,7 @@ def process_jacobian(x: NDArray[np.float64], u: ControlInput, dt_s: float) -> ND
     )
 
 
-_H = np.hstack([np.eye(3), np.zeros((3, 1))])  # identity measurement on (dL, dR, φ)
+_I4 = np.eye(4)
 
 
 def measurement_vector(m: Measurement, lane_width_m: float) -> NDArray[np.float64]:
@@ -167,10 +166,38 @@ def measurement_covariance(m: Measurement, config: EstimatorConfig) -> NDArray[n
     return jac @ sig @ jac.T
 
 
-def _residual(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+def measurement_residual(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
     y = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
     y[2] = wrap(float(y[2]))
     return y
+
+
+@dataclass
+class Ekf:
+    """The filter's state x and covariance P, and the EKF's update for the identity
+    measurement H = [I₃ 0] on (dL, dR, φ) — filterpy's ``ExtendedKalmanFilter.update``
+    (Joseph form) written out for this H, so that H Pᵀ and H P Hᵀ are slices rather than
+    products and none of its per-call bookkeeping (copies, likelihood caches) is paid at
+    the camera rate. The tests hold it equal to filterpy's."""
+
+    x: NDArray[np.float64]
+    P: NDArray[np.float64]
+
+    def innovation(
+        self, z: NDArray[np.float64], r: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(y, S): the residual z − Hx (heading wrapped) and its covariance H P Hᵀ + R."""
+        return measurement_residual(z, self.x[:3]), self.P[:3, :3] + r
+
+    def update(
+        self, y: NDArray[np.float64], s: NDArray[np.float64], r: NDArray[np.float64]
+    ) -> None:
+        """K = P Hᵀ S⁻¹; x ← x + K y; P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ."""
+        k = self.P[:, :3] @ np.linalg.inv(s)
+        self.x = self.x + k @ y
+        i_kh = _I4.copy()
+        i_kh[:, :3] -= k
+        self.P = i_kh @ self.P @ i_kh.T + k @ r @ k.T
 
 
 @dataclass
@@ -189,21 +216,21 @@ class Estimator:
 
     config: EstimatorConfig = field(default_factory=EstimatorConfig)
     stamp_s: float = 0.0
-    _ekf: ExtendedKalmanFilter = field(init=False, repr=False)
+    _ekf: Ekf = field(init=False, repr=False)
     _history: deque[_Step] = field(init=False, repr=False)
     _rejections: int = field(init=False, default=0)
     _initialised: bool = field(init=False, default=False)
 
     def __post_init__(self) -> None:
-        self._ekf = ExtendedKalmanFilter(dim_x=4, dim_z=3)
         w = self.config.lane_width_m
-        self._ekf.x = np.array([w / 2, w / 2, 0.0, 0.0])
-        self._ekf.P = np.diag(np.square(INITIAL_SIGMA))
+        self._ekf = Ekf(np.array([w / 2, w / 2, 0.0, 0.0]), np.diag(np.square(INITIAL_SIGMA)))
         self._history = deque()
+        # Q per second of prediction: the paper's per-step Q over its step
+        self._q_rate = np.diag(self.config.q_per_step) / self.config.q_step_s
 
     # ---- prediction -------------------------------------------------------------------
     def _q(self, dt_s: float) -> NDArray[np.float64]:
-        return np.diag(self.config.q_per_step) * (dt_s / self.config.q_step_s)
+        return self._q_rate * dt_s
 
     def _predict_raw(self, u: ControlInput, dt_s: float) -> None:
         ekf = self._ekf
@@ -262,8 +289,7 @@ class Estimator:
 
     def _fuse(self, z: NDArray[np.float64], r: NDArray[np.float64]) -> UpdateResult:
         ekf = self._ekf
-        y = _residual(z, _H @ ekf.x)
-        s = _H @ ekf.P @ _H.T + r
+        y, s = ekf.innovation(z, r)
         nis = float(y @ np.linalg.solve(s, y))
         if nis > self.config.gate_chi2:
             self._rejections += 1
@@ -272,7 +298,7 @@ class Estimator:
             self._reset_to(z, r)
             return UpdateResult(RESET, nis, tuple(y))
         self._rejections = 0
-        ekf.update(z, lambda _x: _H, lambda x: _H @ x, R=r, residual=_residual)
+        ekf.update(y, s, r)
         ekf.x[2] = wrap(float(ekf.x[2]))
         return UpdateResult(ACCEPTED, nis, tuple(y))
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +32,10 @@ SPINE_POINTS = 5
 TEXTURE_PX = 512  # ground texture tile, periodic
 TEXTURE_RES_M = 0.008  # metres per texture pixel: a 4.1 m tile
 WANDER_WAVELENGTH_M = 9.0  # rows wander slowly, as a planter drifts
+# A located point farther than this from its nearest centre-line sample is searched for over
+# the whole line, not from a hint: the rows' curves (radius ≥ several metres) never come back
+# within it of themselves, so the nearest sample near a hint is the nearest of all.
+LOCATE_HINT_RANGE_M = 2.0
 
 # Palette indices. Colours are BGR; the renderer scales them by the frame's lighting.
 PALETTE_BGR = np.array(
@@ -83,25 +88,64 @@ class CentreLine:
             np.interp(s, self.s, self.heading),
         )
 
-    def locate(self, x: float, y: float) -> tuple[float, float, float]:
-        """(s, lateral offset e, tangent heading) of the nearest centre-line point; e left +."""
-        d2 = (self.x - x) ** 2 + (self.y - y) ** 2
-        i = int(np.argmin(d2))
+    @cached_property
+    def _xy(self) -> tuple[list[float], list[float]]:
+        """The samples as Python floats: a hinted search touches a few, without numpy."""
+        return self.x.tolist(), self.y.tolist()
+
+    def nearest_index(self, x: float, y: float, near_s: float | None = None) -> int:
+        """Index of the centre-line sample nearest (x, y). With ``near_s`` (where the point
+        was a moment ago) the search walks downhill from there instead of scanning the whole
+        line: the same sample (the first of equals, as np.argmin), since the squared distance
+        is unimodal along the line within LOCATE_HINT_RANGE_M of it."""
+        if near_s is not None:
+            xs, ys = self._xy
+            last = len(xs) - 1
+            i = min(max(round((near_s - self._s_list[0]) / CENTRE_DS_M), 0), last)
+            dx, dy = xs[i] - x, ys[i] - y
+            d2 = dx * dx + dy * dy
+            while i < last:  # uphill in s while that is closer
+                dx, dy = xs[i + 1] - x, ys[i + 1] - y
+                nxt = dx * dx + dy * dy
+                if not nxt < d2:
+                    break
+                i, d2 = i + 1, nxt
+            while i > 0:  # downhill in s while closer or as close (np.argmin keeps the first)
+                dx, dy = xs[i - 1] - x, ys[i - 1] - y
+                prv = dx * dx + dy * dy
+                if not prv <= d2:
+                    break
+                i, d2 = i - 1, prv
+            if d2 <= LOCATE_HINT_RANGE_M * LOCATE_HINT_RANGE_M:
+                return i
+        return int(np.argmin((self.x - x) ** 2 + (self.y - y) ** 2))
+
+    def locate(self, x: float, y: float, near_s: float | None = None) -> tuple[float, float, float]:
+        """(s, lateral offset e, tangent heading) of the nearest centre-line point; e left +.
+        ``near_s``: a hint, the arc length the point was at a moment ago (see
+        ``nearest_index``); the answer is the same with or without it."""
+        i = self.nearest_index(x, y, near_s)
+        xs, ys = self._xy
+        ss = self._s_list
         # Refine on the segment next to the nearest sample.
-        j = min(max(i, 1), len(self.s) - 1)
-        x0, y0, x1, y1 = self.x[j - 1], self.y[j - 1], self.x[j], self.y[j]
+        j = min(max(i, 1), len(ss) - 1)
+        x0, y0, x1, y1 = xs[j - 1], ys[j - 1], xs[j], ys[j]
         dx, dy = x1 - x0, y1 - y0
         t = ((x - x0) * dx + (y - y0) * dy) / (dx * dx + dy * dy)
-        if i == j and t > 1.0 and j + 1 < len(self.s):
+        if i == j and t > 1.0 and j + 1 < len(ss):
             j += 1
-            x0, y0, x1, y1 = self.x[j - 1], self.y[j - 1], self.x[j], self.y[j]
+            x0, y0, x1, y1 = xs[j - 1], ys[j - 1], xs[j], ys[j]
             dx, dy = x1 - x0, y1 - y0
             t = ((x - x0) * dx + (y - y0) * dy) / (dx * dx + dy * dy)
-        s = self.s[j - 1] + t * (self.s[j] - self.s[j - 1])
+        s = ss[j - 1] + t * (ss[j] - ss[j - 1])
         heading = math.atan2(dy, dx)
         px, py = x0 + t * dx, y0 + t * dy
         e = -(x - px) * math.sin(heading) + (y - py) * math.cos(heading)
         return float(s), float(e), heading
+
+    @cached_property
+    def _s_list(self) -> list[float]:
+        return self.s.tolist()
 
 
 def centre_line(scenario: Scenario) -> CentreLine:
@@ -198,11 +242,25 @@ class Field:
         amp, k, phase = self.row_wander[row]
         return self.row_offsets_m[row] + amp * np.sin(k * np.asarray(s) + phase)
 
+    @cached_property
+    def _row_params(self) -> list[tuple[float, float, float, float]]:
+        """(offset, wander amplitude, wavenumber, phase) of each row as Python floats."""
+        return [
+            (float(o), float(a), float(k), float(ph))
+            for o, (a, k, ph) in zip(self.row_offsets_m, self.row_wander, strict=True)
+        ]
+
+    def row_offset_at(self, row: int, s_m: float) -> float:
+        """``row_offset`` at one arc length, without numpy's per-call cost (every physics
+        tick asks it); equal to it to the last bit or two of sin."""
+        offset, amp, k, phase = self._row_params[row]
+        return offset + amp * math.sin(k * s_m + phase)
+
     def lane_distances(self, s: float, e: float) -> tuple[float, float]:
         """(d_L, d_R): perpendicular distances from a point at (s, e) to the lane's rows."""
         return (
-            float(self.row_offset(self.left_row, s)) - e,
-            e - float(self.row_offset(self.right_row, s)),
+            self.row_offset_at(self.left_row, s) - e,
+            e - self.row_offset_at(self.right_row, s),
         )
 
     @property

@@ -46,6 +46,10 @@ PHYSICS_HZ = 100.0
 START_S_M = 0.5  # where a run starts, along the row
 END_MARGIN_M = 1.0  # a run ends this far before the row's end
 CONTACT_WINDOW_M = 0.6  # stalks this far along the row from the body are checked for contact
+# One check's clearance bound covers the body while it stays this far along the row from where
+# it was computed (the bound's stalks are those within CONTACT_WINDOW_M + this of it).
+CONTACT_BOUND_REACH_M = 0.3
+CONTACT_BOUND_SLACK_M = 1e-9  # rounding margin: a bound this close to touching is rechecked
 
 NO_PIXELS = np.zeros((0, 0, 3), np.uint8)  # a frame event's image when frames are not rendered
 STALK_CONTACT: InterventionCause = "stalk_contact"
@@ -59,6 +63,18 @@ class Intervention:
     cause: InterventionCause  # STALK_CONTACT or LANE_DEPARTURE
     x_m: float
     y_m: float
+
+
+@dataclass(frozen=True)
+class _ContactBound:
+    """Where the body was at the last stalk-contact check, and its clearance then."""
+
+    s_m: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    clearance_m: float  # min over the window's stalks of the footprint gap g (see _clearance)
+    reach_m: float  # the farthest of those stalks from the body's centre
 
 
 @dataclass(frozen=True)
@@ -133,6 +149,8 @@ class SimWorld:
         self._obstacles = (
             lidar_obstacles(self.field, scenario.sensors.lidar_height_m) if lidar else None
         )
+        self._s_m = start_s_m  # the body's arc length: also the hint for locating it
+        self._contact_bound: _ContactBound | None = None
         self.t_s = 0.0
         self.interventions: list[Intervention] = []
         self.distance_m = 0.0  # driven along the row (progress in s)
@@ -148,7 +166,6 @@ class SimWorld:
         self._odom: OdometrySample | None = None
         self._scan: LidarScan | None = None
         self._scan_read = True
-        self._s_m = start_s_m
         # Hardware ports (robot_agent.hardware Protocols).
         self.camera = _CameraPort(self)
         self.imu = _ImuPort(self)
@@ -163,12 +180,12 @@ class SimWorld:
     def lane_position(self) -> tuple[float, float, float]:
         """(s, lateral offset e, heading error) of the body centre."""
         st = self.body.state
-        s, e, tangent = self.field.centre.locate(st.x_m, st.y_m)
+        s, e, tangent = self.field.centre.locate(st.x_m, st.y_m, self._s_m)
         return s, e, wrap(st.yaw_rad - tangent)
 
     def _terrain(self) -> tuple[float, float]:
         st = self.body.state
-        s, e, _ = self.field.centre.locate(st.x_m, st.y_m)
+        s, e, _ = self.field.centre.locate(st.x_m, st.y_m, self._s_m)
         return self.field.terrain.attitude(s, e)
 
     def camera_pose(self) -> CameraWorldPose:
@@ -187,8 +204,10 @@ class SimWorld:
     def truth(self, pose: CameraWorldPose | None = None, annotation: bool = True) -> FrameTruth:
         """The ground truth of the camera at ``pose`` (default: now); ``annotation=False``
         skips projecting the synthetic row annotation (the costly part)."""
+        # the camera is a few decimetres ahead of the body: the body's s is a close hint
+        hint = None if pose is not None else self._s_m
         p = pose or self.camera_pose()
-        s, e, tangent = self.field.centre.locate(p.x_m, p.y_m)
+        s, e, tangent = self.field.centre.locate(p.x_m, p.y_m, hint)
         d_left, d_right = self.field.lane_distances(s, e)
         heading = wrap(p.yaw_rad - tangent)
         width = d_left + d_right
@@ -263,13 +282,10 @@ class SimWorld:
 
     def _check_intervention(self, s: float, e: float) -> None:
         f = self.field
-        lo, hi = np.searchsorted(f.stalk_s, [s - CONTACT_WINDOW_M, s + CONTACT_WINDOW_M])
         cause: InterventionCause | None = None
-        if hi > lo and bool(
-            np.any(self.body.footprint_contains(f.stalk_xy[lo:hi], f.stalk_radius_m[lo:hi]))
-        ):
+        if self._stalk_contact(s):
             cause = STALK_CONTACT
-        elif e > float(f.row_offset(f.left_row, s)) or e < float(f.row_offset(f.right_row, s)):
+        elif e > f.row_offset_at(f.left_row, s) or e < f.row_offset_at(f.right_row, s):
             cause = LANE_DEPARTURE
         if cause is None:
             return
@@ -277,19 +293,68 @@ class SimWorld:
         self.interventions.append(Intervention(self.t_s, s, cause, st.x_m, st.y_m))
         self.place_in_lane(s)
 
+    def _stalk_contact(self, s: float) -> bool:
+        """``_stalk_contact_exact``, skipped while the last clearance bound proves it False:
+        the body has not moved or turned enough since to reach any stalk that check's window
+        could hold."""
+        b = self._contact_bound
+        if b is not None and abs(s - b.s_m) <= CONTACT_BOUND_REACH_M:
+            st = self.body.state
+            moved = math.hypot(st.x_m - b.x_m, st.y_m - b.y_m)
+            turned = abs(wrap(st.yaw_rad - b.yaw_rad))
+            if b.clearance_m - moved - turned * b.reach_m > CONTACT_BOUND_SLACK_M:
+                return False
+        if self._stalk_contact_exact(s):
+            self._contact_bound = None
+            return True
+        self._contact_bound = self._clearance(s)
+        return False
+
+    def _stalk_contact_exact(self, s: float) -> bool:
+        """Does the body's footprint hold a stalk within CONTACT_WINDOW_M of s along the row?"""
+        f = self.field
+        lo, hi = np.searchsorted(f.stalk_s, [s - CONTACT_WINDOW_M, s + CONTACT_WINDOW_M])
+        return bool(
+            hi > lo
+            and np.any(self.body.footprint_contains(f.stalk_xy[lo:hi], f.stalk_radius_m[lo:hi]))
+        )
+
+    def _clearance(self, s: float) -> _ContactBound:
+        """The body's clearance now to every stalk within CONTACT_WINDOW_M +
+        CONTACT_BOUND_REACH_M of s. A stalk is in the footprint when g = max(|f| − (L/2 + r),
+        |l| − (W/2 + r)) ≤ 0, (f, l) its body-frame position; g is 1-Lipschitz in (f, l),
+        which moves by at most |Δc| + |Δψ|·|q − c| when the body's centre c moves by Δc and
+        it turns by Δψ — so no such stalk is reached while min g > |Δc| + |Δψ|·max |q − c|."""
+        f, body = self.field, self.body
+        st = body.state
+        reach = CONTACT_WINDOW_M + CONTACT_BOUND_REACH_M
+        lo, hi = np.searchsorted(f.stalk_s, [s - reach, s + reach])
+        if hi == lo:
+            return _ContactBound(s, st.x_m, st.y_m, st.yaw_rad, math.inf, 0.0)
+        d = f.stalk_xy[lo:hi] - np.array([st.x_m, st.y_m])
+        r = f.stalk_radius_m[lo:hi]
+        c, sn = math.cos(st.yaw_rad), math.sin(st.yaw_rad)
+        fwd = d[:, 0] * c + d[:, 1] * sn
+        left = -d[:, 0] * sn + d[:, 1] * c
+        gap = np.maximum(
+            np.abs(fwd) - (0.5 * body.body_length_m + r),
+            np.abs(left) - (0.5 * body.body_width_m + r),
+        )
+        distance = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+        return _ContactBound(s, st.x_m, st.y_m, st.yaw_rad, float(gap.min()), float(distance.max()))
+
     def place_body(self, x_m: float, y_m: float, yaw_rad: float) -> None:
         """Put the robot down at a world pose, standing, and look up where that is along the
         row (for tools that sample poses; a run's interventions use ``place_in_lane``)."""
         self.body.place(x_m, y_m, yaw_rad)
-        self._s_m = self.lane_position()[0]
+        st = self.body.state
+        self._s_m = self.field.centre.locate(st.x_m, st.y_m)[0]  # anywhere: no hint
 
     def place_in_lane(self, s_m: float) -> None:
         """Put the robot down in the lane centre at arc length s, along the row, standing."""
         f = self.field
         s_m = min(s_m, f.row_end_m - END_MARGIN_M)
-        centre = 0.5 * (
-            float(f.row_offset(f.left_row, s_m)) + float(f.row_offset(f.right_row, s_m))
-        )
+        centre = 0.5 * (f.row_offset_at(f.left_row, s_m) + f.row_offset_at(f.right_row, s_m))
         x, y, h = f.centre.at(s_m)
         self.body.place(float(x - centre * math.sin(h)), float(y + centre * math.cos(h)), float(h))
 

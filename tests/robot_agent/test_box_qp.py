@@ -79,3 +79,10 @@ def test_bad_input_is_refused_with_the_reason() -> None:
         BoxQp(np.zeros(2), np.zeros(3))
     with pytest.raises(ValueError, match=r"P \(2, 2\)"):
         BoxQp(np.zeros(2), np.ones(2)).solve(np.eye(3), np.zeros(3))
+
+
+def test_a_singular_hessian_is_reported_unsolved() -> None:
+    box = BoxQp(np.full(2, -1.0), np.full(2, 1.0))
+    with np.errstate(invalid="ignore"):
+        result = box.solve(np.zeros((2, 2)), np.ones(2))
+    assert not result.solved

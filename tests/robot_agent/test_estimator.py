@@ -15,10 +15,12 @@ from robot_agent.estimator import (
     RESET,
     TOO_OLD,
     ControlInput,
+    Ekf,
     Estimator,
     EstimatorConfig,
     Measurement,
     measurement_covariance,
+    measurement_residual,
     process,
 )
 
@@ -173,3 +175,25 @@ def test_sigma_gives_the_measurement_covariance_and_lane_width_couples_dl_dr() -
     assert sum_var == pytest.approx(EstimatorConfig().lane_width_sigma_m ** 2)
     paper = measurement_covariance(Measurement(0.0, 0.3), EstimatorConfig())
     np.testing.assert_allclose(np.diag(paper), [0.05, 0.05, 0.05])
+
+
+def test_ekf_update_equals_filterpys() -> None:
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    h = np.hstack([np.eye(3), np.zeros((3, 1))])
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        a = rng.normal(size=(4, 4))
+        x, p = rng.normal(size=4), a @ a.T + 0.01 * np.eye(4)
+        b = rng.normal(size=(3, 3))
+        r = b @ b.T + 0.01 * np.eye(3)
+        z = x[:3] + rng.normal(size=3)
+        z[2] = x[2] + rng.uniform(3.0, 3.2)  # a heading residual that must be wrapped
+        ref = ExtendedKalmanFilter(dim_x=4, dim_z=3)
+        ref.x, ref.P = x.copy(), p.copy()
+        ref.update(z, lambda _x: h, lambda s: h @ s, R=r, residual=measurement_residual)
+        ours = Ekf(x.copy(), p.copy())
+        y, s = ours.innovation(z, r)
+        ours.update(y, s, r)
+        np.testing.assert_allclose(ours.x, ref.x, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(ours.P, ref.P, rtol=1e-10, atol=1e-14)
