@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -235,8 +236,18 @@ class Field:
     stalk_radius_m: FloatArray  # (P,)
     stalk_height_m: FloatArray  # (P,)
     stalk_s: FloatArray  # (P,) sorted
-    ground_texture: NDArray[np.uint8]  # (TEXTURE_PX, TEXTURE_PX, 3) BGR, periodic
+    # the random stream's state where the ground texture is drawn from: the texture is made
+    # when first asked for (rendering), not for runs that never render a frame
+    texture_rng_state: dict[str, Any]
     terrain: Terrain
+
+    @cached_property
+    def ground_texture(self) -> NDArray[np.uint8]:
+        """(TEXTURE_PX, TEXTURE_PX, 3) BGR, periodic: ``ground_texture`` from the saved
+        stream, so the same as if it had been made with the field."""
+        rng = np.random.Generator(np.random.PCG64())
+        rng.bit_generator.state = self.texture_rng_state
+        return ground_texture(self.scenario, rng)
 
     def row_offset(self, row: int, s: FloatArray | float) -> FloatArray:
         amp, k, phase = self.row_wander[row]
@@ -541,9 +552,17 @@ def generate_field(scenario: Scenario) -> Field:
         stalk_radius_m=np.concatenate(stalk_r)[st_order],
         stalk_height_m=np.concatenate(stalk_h)[st_order],
         stalk_s=st_s[st_order],
-        ground_texture=ground_texture(scenario, rng),
+        texture_rng_state=_skip_texture(scenario, rng),
         terrain=terrain(scenario, rng),
     )
+
+
+def _skip_texture(scenario: Scenario, rng: np.random.Generator) -> dict[str, Any]:
+    """Advance ``rng`` past the ground texture's draws without making it (its FFTs and
+    lines are most of a field's generation); returns the state to make it from later."""
+    state = rng.bit_generator.state
+    ground_texture(scenario, rng, compose=False)
+    return state
 
 
 def _periodic_noise(
@@ -552,6 +571,7 @@ def _periodic_noise(
     scale_px: float,
     stretch: float = 1.0,
     angle_rad: float = 0.0,
+    compose: bool = True,
 ) -> NDArray[np.float32]:
     """Zero-mean, unit-std noise smoothed over ``scale_px``, periodic over the tile.
 
@@ -559,6 +579,8 @@ def _periodic_noise(
     axis, which is world +x, towards +v, world +y).
     """
     white = rng.standard_normal((size, size))
+    if not compose:  # the draws only (``_skip_texture``)
+        return np.zeros((size, size), np.float32)
     f = np.fft.fftfreq(size)
     kx, ky = np.meshgrid(f, f)
     along = kx * math.cos(angle_rad) + ky * math.sin(angle_rad)
@@ -580,8 +602,12 @@ def _sun_side(azimuth: NDArray[np.float64], scenario: Scenario) -> NDArray[np.in
     return np.rint(sun_strength(scenario) * 1.4 * toward).astype(int)
 
 
-def ground_texture(scenario: Scenario, rng: np.random.Generator) -> NDArray[np.uint8]:
-    """A periodic tile of soil, clods, residue and (in sun) canopy shadow, BGR uint8."""
+def ground_texture(
+    scenario: Scenario, rng: np.random.Generator, compose: bool = True
+) -> NDArray[np.uint8]:
+    """A periodic tile of soil, clods, residue and (in sun) canopy shadow, BGR uint8.
+    ``compose=False`` makes every random draw, in order, and none of the work (a blank tile):
+    what ``_skip_texture`` advances the stream by."""
     import cv2
 
     g, light = scenario.ground, scenario.lighting
@@ -590,9 +616,9 @@ def ground_texture(scenario: Scenario, rng: np.random.Generator) -> NDArray[np.u
     wet = np.array([48, 62, 82], np.float32)
     soil = dry + (wet - dry) * g.soil_moisture
     n = (
-        0.55 * _periodic_noise(rng, size, 18)
-        + 0.3 * _periodic_noise(rng, size, 4)
-        + 0.25 * _periodic_noise(rng, size, 1.0)
+        0.55 * _periodic_noise(rng, size, 18, compose=compose)
+        + 0.3 * _periodic_noise(rng, size, 4, compose=compose)
+        + 0.25 * _periodic_noise(rng, size, 1.0, compose=compose)
     )
     tex = soil[None, None, :] * (1.0 + 0.16 * n[:, :, None])
     # Clods and stones: small bright and dark specks.
@@ -611,6 +637,8 @@ def ground_texture(scenario: Scenario, rng: np.random.Generator) -> NDArray[np.u
             float(c) for c in residue_colours[rng.integers(0, 3)] * rng.uniform(0.85, 1.1)
         )
         thick = int(rng.integers(1, 4))
+        if not compose:
+            continue
         for ox in (-size, 0, size):
             for oy in (-size, 0, size):
                 cv2.line(
@@ -625,8 +653,8 @@ def ground_texture(scenario: Scenario, rng: np.random.Generator) -> NDArray[np.u
     azimuth = math.radians(light.sun_azimuth_deg)
     early = scenario.crop.growth_stage == "early" and not scenario.canopy_closed
     if sun > 0.05:
-        mask = _periodic_noise(rng, size, 6 if early else 10, stretch, azimuth)
-        mask += 0.5 * _periodic_noise(rng, size, 3, stretch, azimuth)
+        mask = _periodic_noise(rng, size, 6 if early else 10, stretch, azimuth, compose)
+        mask += 0.5 * _periodic_noise(rng, size, 3, stretch, azimuth, compose)
         shadow = 1.0 - 0.45 * sun * (mask > (1.3 if early else 0.2))
         img = np.clip(img.astype(np.float32) * shadow[:, :, None], 0, 255).astype(np.uint8)
     return img
