@@ -1,0 +1,79 @@
+"""The row's curvature, from successive perception results and the robot's own motion.
+
+The robot's heading to the row φ (perception, DESIGN.md: robot yaw less row direction, CCW
+positive) and its own yaw ψ (integrated gyro) give the row's direction in a fixed frame,
+ψ_row = ψ − φ, at each perception result. The row's curvature is how that direction turns
+per metre along the row, κ = dψ_row/ds (1/m, positive to the left), estimated as the
+weighted least-squares slope of ψ_row against distance driven over the last ``WINDOW_M``
+metres. A constant bias of φ or a slow gyro bias cancel in the slope; the slope's standard
+error says how far it can be trusted, and the estimate is shrunk towards a straight row by
+κ² / (κ² + se²), so that noise on a straight row does not bend the reference.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+WINDOW_M = 3.0  # design choice: a 9 m radius turns 19° in 3 m, clearly above φ's noise
+MIN_SPAN_M = 1.0  # fewer metres of results than this: no estimate (straight)
+MAX_CURVATURE_PER_M = 1.0 / 0.7  # paper: R_min = 0.7 m, what the MPC can drive at all
+DEFAULT_SIGMA_RAD = math.radians(3.0)  # a result without σ: the network's typical error
+
+
+@dataclass
+class RowCurvature:
+    window_m: float = WINDOW_M
+    min_span_m: float = MIN_SPAN_M
+    _s_m: float = 0.0
+    _yaw_rad: float = 0.0
+    _samples: deque[tuple[float, float, float]] = field(default_factory=deque)  # s, ψ_row, w
+
+    def move(self, ds_m: float, dyaw_rad: float) -> None:
+        """The robot's motion since the last call: metres along the row and yaw turned."""
+        if not (math.isfinite(ds_m) and math.isfinite(dyaw_rad)):
+            raise ValueError(f"motion must be finite, got ds {ds_m}, dyaw {dyaw_rad}")
+        self._s_m += max(0.0, ds_m)  # reversing does not unwind the row
+        self._yaw_rad += dyaw_rad
+
+    def observe(self, heading_to_row_rad: float, sigma_rad: float | None = None) -> None:
+        """A perception result at the current pose."""
+        if not math.isfinite(heading_to_row_rad):
+            return
+        sigma = sigma_rad if sigma_rad is not None and sigma_rad > 0 else DEFAULT_SIGMA_RAD
+        self._samples.append((self._s_m, self._yaw_rad - heading_to_row_rad, sigma**-2))
+        while self._samples and self._samples[0][0] < self._s_m - self.window_m:
+            self._samples.popleft()
+
+    def reset(self) -> None:
+        """A person moved the robot (an intervention): what came before says nothing now."""
+        self._samples.clear()
+
+    def estimate(self) -> tuple[float, float]:
+        """(κ in 1/m, its standard error); (0, inf) without enough span of results."""
+        if len(self._samples) < 3 or self._samples[-1][0] - self._samples[0][0] < self.min_span_m:
+            return 0.0, math.inf
+        sw = sx = sy = 0.0
+        for s, y, w in self._samples:
+            sw += w
+            sx += w * s
+            sy += w * y
+        mx, my = sx / sw, sy / sw
+        sxx = sxy = 0.0
+        for s, y, w in self._samples:
+            sxx += w * (s - mx) ** 2
+            sxy += w * (s - mx) * (y - my)
+        if sxx <= 0.0:
+            return 0.0, math.inf
+        return sxy / sxx, math.sqrt(1.0 / sxx)
+
+    @property
+    def curvature_per_m(self) -> float:
+        """The curvature the reference should follow: the estimate shrunk by its noise and
+        held within what the MPC can drive."""
+        k, se = self.estimate()
+        if not math.isfinite(se):
+            return 0.0
+        shrunk = k * k * k / (k * k + se * se) if k != 0.0 else 0.0
+        return max(-MAX_CURVATURE_PER_M, min(MAX_CURVATURE_PER_M, shrunk))
