@@ -18,6 +18,13 @@ Both clocks share one scheduling core: ``_read_capture`` (the primary sensor),
 ``_control_slot`` (predict, safety and MPC when due, then the PID). The record types are in
 ``robot_agent.records``; the robot process around the agent is ``robot_agent.robot``.
 
+A perception result that does not see a row (``Observation.row_visibility``,
+``robot_agent.row_visibility``) is not fused: in a long gap the network's φ and d are guesses
+(d near ½, φ off by several degrees) with a σ that looks confident, so the EKF coasts on the
+encoders and the gyro instead, and safety slows and then asks for help
+(``robot_agent.safety``). The one exception is an estimate that a person has just reset (the
+robot put back in the lane): the first result starts it, as the only estimate there is.
+
 A control step also runs at once when a perception result has just been fused, so a frame
 reaches the motors after its inference, not after the next 20 Hz slot (DESIGN.md's ≤ 50 ms
 frame-to-command budget). Either way the estimator predicts at the control rate with v from
@@ -28,6 +35,7 @@ track), fuses each perception result at its capture time, and the PID tracks ω 
 from __future__ import annotations
 
 import hashlib
+import math
 import threading
 import time
 from collections import deque
@@ -59,6 +67,7 @@ from robot_agent.hardware import (
 )
 from robot_agent.lidar_rows import LIDAR_FORWARD_M, RowPrior, fit_rows
 from robot_agent.records import ControlRecord, Observation
+from robot_agent.row_visibility import unseen_rows
 from robot_agent.run_log import RunLog
 from robot_agent.safety import Safety, SafetyConfig, output_problem
 
@@ -67,6 +76,7 @@ CONTROL_HZ = 20.0  # DESIGN.md: control at 20 Hz
 PID_HZ = 100.0  # the gyro's rate
 PERCEPTION_LATENCY_S = 0.03  # lock-step: capture → result (`cropfollow bench perception`: INT8 p50 7.4 ms, p95 11.4 ms; plus frame transfer and margin)
 EFFECTIVE_TRACK_M = 0.39  # skid-steer effective track of TerraSentia (1.5 × 0.26 m geometric)
+ROW_NOT_SEEN = "row_not_seen"  # the outcome of a result not fused because a row was not seen
 
 
 class FramePerceiver(Protocol):
@@ -176,7 +186,7 @@ class Agent:
         odo = self.hardware.odometry.read()
         imu = self.hardware.imu.read()
         if odo is not None:
-            self.safety.observe_odometry(odo.stamp_s)
+            self.safety.observe_odometry(odo.stamp_s, odo.speed_mps)
         if imu is not None:
             self.safety.observe_imu(imu.stamp_s)
         v = 0.0 if odo is None else odo.speed_mps
@@ -232,8 +242,12 @@ class Agent:
     def _fuse(self, obs: Observation) -> None:
         values = (obs.heading_deg, obs.distance_ratio, obs.sigma_heading_deg, obs.sigma_ratio)
         problem = output_problem(*values)
+        unseen = unseen_rows(obs.row_visibility)
         result = None
-        if problem is None:
+        if problem is None and unseen and self.estimator.state.initialised:
+            result = UpdateResult(ROW_NOT_SEEN, math.nan)  # coast: see the module's notes
+            self.updates.append(result)
+        elif problem is None:
             m = Measurement(*values)
             result = self.estimator.update(m, obs.stamp_s)
             self.updates.append(result)
@@ -241,7 +255,10 @@ class Agent:
                 self._fused_stamps.append(obs.stamp_s)
         # one health record per result, with the estimator's verdict (a rejected one is unhealthy)
         self.safety.observe_perception(
-            obs.stamp_s, *values, gated=result is not None and result.outcome == GATED
+            obs.stamp_s,
+            *values,
+            gated=result is not None and result.outcome == GATED,
+            rows_unseen=None if obs.row_visibility is None else unseen,
         )
         if self.log is not None:
             self.log.perception(obs, result, problem)

@@ -28,6 +28,7 @@ from cropfollow.modelpack import (
 from cropfollow.preprocess import prepare
 from robot_agent.hardware import CameraFrame
 from robot_agent.records import PerceptionResult
+from robot_agent.row_visibility import DEFAULT_VISIBILITY, VisibilityConfig, row_visibility
 
 DEFAULT_THREADS = 2  # the robot's NUC-class CPU; the paper's ran the model at about 20 FPS
 
@@ -53,6 +54,11 @@ class Perception:
     A keypoint-family package (manifest ``family: keypoints``) needs the robot's
     ``geometry`` (camera calibration and mount roll and pitch): its network gives the rows'
     keypoints, and φ, d and their σ come from them by geometry (``cropfollow.keypoints``).
+
+    With a ``geometry`` (either family), each result also says how visible each row is where
+    it puts them (``row_visibility``: ``robot_agent.row_visibility`` with ``visibility``, the
+    lane width and camera height; None disables it), so that the agent knows a row it cannot
+    see from one the network merely guesses.
     """
 
     def __init__(
@@ -60,8 +66,10 @@ class Perception:
         package: Package,
         threads: int = DEFAULT_THREADS,
         geometry: CameraGeometry | None = None,
+        visibility: VisibilityConfig | None = DEFAULT_VISIBILITY,
     ) -> None:
         self.package = package
+        self.visibility = visibility
         self.family = package.manifest.family
         if self.family == "keypoints" and geometry is None:
             raise PackageError(
@@ -92,9 +100,10 @@ class Perception:
         trusted_keys: list[Path],
         threads: int = DEFAULT_THREADS,
         geometry: CameraGeometry | None = None,
+        visibility: VisibilityConfig | None = DEFAULT_VISIBILITY,
     ) -> Perception:
         keys = [load_public_key(k) for k in trusted_keys]
-        return cls(open_package(path, keys), threads, geometry)
+        return cls(open_package(path, keys), threads, geometry, visibility)
 
     def predict_image(
         self,
@@ -121,25 +130,40 @@ class Perception:
                 self.spec.height,
                 tilt_deg,
             )
-            return PerceptionResult(
-                heading_deg=r.heading_deg,
-                distance_ratio=r.distance_ratio,
-                sigma_heading_deg=r.heading_sigma_deg,
-                sigma_ratio=r.distance_ratio_sigma,
-                stamp_s=stamp_s,
-                model_version=self.version,
-            )
-        # the network's output names are the exporter's (training/export.py); the records'
-        # σ names are the wire's (robot_agent.records)
-        hs = out.get("heading_sigma_deg")
-        ds = out.get("distance_ratio_sigma")
+            heading, ratio = r.heading_deg, r.distance_ratio
+            sigmas = (r.heading_sigma_deg, r.distance_ratio_sigma)
+        else:
+            # the network's output names are the exporter's (training/export.py); the records'
+            # σ names are the wire's (robot_agent.records)
+            hs = out.get("heading_sigma_deg")
+            ds = out.get("distance_ratio_sigma")
+            heading, ratio = float(out["heading_deg"][0]), float(out["distance_ratio"][0])
+            sigmas = (None if hs is None else float(hs[0]), None if ds is None else float(ds[0]))
         return PerceptionResult(
-            heading_deg=float(out["heading_deg"][0]),
-            distance_ratio=float(out["distance_ratio"][0]),
-            sigma_heading_deg=None if hs is None else float(hs[0]),
-            sigma_ratio=None if ds is None else float(ds[0]),
+            heading_deg=heading,
+            distance_ratio=ratio,
+            sigma_heading_deg=sigmas[0],
+            sigma_ratio=sigmas[1],
             stamp_s=stamp_s,
             model_version=self.version,
+            row_visibility=self._visibility(image_bgr, heading, ratio, tilt_deg),
+        )
+
+    def _visibility(
+        self,
+        image_bgr: NDArray[np.uint8],
+        heading_deg: float,
+        ratio: float,
+        tilt_deg: tuple[float, float],
+    ) -> tuple[float, float] | None:
+        """Row visibility where this result puts the rows; None without a geometry, with the
+        check disabled, or for a result that is not finite (safety refuses it anyway)."""
+        if self.geometry is None or self.visibility is None:
+            return None
+        if not (math.isfinite(heading_deg) and math.isfinite(ratio)) or image_bgr.ndim != 3:
+            return None
+        return row_visibility(
+            image_bgr, heading_deg, ratio, self.geometry, self.visibility, tilt_deg
         )
 
     def predict(self, frame: CameraFrame) -> PerceptionResult:

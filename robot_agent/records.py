@@ -35,6 +35,9 @@ class Observation:
     sigma_ratio: float | None
     stamp_s: float
     source: str
+    # (left, right) row visibility in [0, 1] (robot_agent.row_visibility): is there crop where
+    # this result puts each row? None when not measured (no camera geometry, a LiDAR fit)
+    row_visibility: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,7 @@ class PerceptionResult:
     sigma_ratio: float | None
     stamp_s: float  # capture time of the frame
     model_version: str
+    row_visibility: tuple[float, float] | None = None  # (left, right), see Observation
 
     def observation(self) -> Observation:
         return Observation(
@@ -56,6 +60,7 @@ class PerceptionResult:
             self.sigma_ratio,
             self.stamp_s,
             f"model {self.model_version}",
+            self.row_visibility,
         )
 
 

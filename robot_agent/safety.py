@@ -3,15 +3,23 @@
 States, most severe first:
 - ESTOP: latched by an operator or a fault handler; only ``reset()`` clears it.
 - HELP: perception has been unhealthy (σ or innovation too large, or its outputs invalid)
-  for too long; the robot stops and asks a person. Latched until ``reset()``: a model that
-  has lost the row does not get to decide on its own that it has found it again.
+  for too long, or a row has not been seen for ``blind_help_after_m`` of driving; the robot
+  stops and asks a person. Latched until ``reset()``: a model that has lost the row does not
+  get to decide on its own that it has found it again.
 - STOP: a sensor is missing (camera disconnected or frozen, IMU or encoders silent, perception
   stale for long); clears by itself once the sensor is back.
-- SLOW: perception is late but not yet stale; drive at reduced speed.
+- SLOW: perception is late but not yet stale, or a row is not seen (the estimator coasts on
+  odometry and the gyro meanwhile); drive at reduced speed.
 - NOMINAL.
 
 The agent feeds observations as they happen (``observe_*``) and asks ``check(now_s)`` once
 per control step; ``check`` returns the decision and records every state change as an event.
+
+A row is judged over the last ``blind_window_m`` driven (odometry's distance, so standing
+still judges nothing): it is *lost* once at least ``blind_lost_share`` of the results there
+did not see it (``robot_agent.row_visibility``), and found again when the share falls below
+``blind_found_share``. Single frames that miss a row (a leaf, a short emergence gap) do not
+slow the robot; a row missing for a metre does.
 """
 
 from __future__ import annotations
@@ -43,6 +51,19 @@ UNHEALTHY_WINDOW_S = 2.0  # perception health is judged over this window
 UNHEALTHY_SHARE = 0.8  # ... and is unhealthy when this share of its results are
 SLOW_SPEED_SCALE = 0.5
 MIN_HEALTH_RESULTS = 5  # judge health on at least this many results
+# Rows not seen (docs/perception.md, "Knowing when a row is not seen").
+BLIND_WINDOW_M = 1.0  # judge each row over the last metre driven: 25 results at 0.6 m/s, 15 FPS
+BLIND_LOST_SHARE = (
+    0.5  # lost at this share of results not seeing it (per frame: 2.8% on normal rows)
+)
+BLIND_FOUND_SHARE = (
+    0.25  # found again below this share (hysteresis: 66% hit per frame in late corn)
+)
+BLIND_MIN_RESULTS = 5  # judge a row on at least this many results in the window
+# Coasting on odometry and the gyro: an EKF heading off by 2° drifts 10 cm in 3 m, half the
+# 22 cm between TerraSentia's side (0.32 m wide) and a row 0.38 m from the lane centre.
+BLIND_HELP_AFTER_M = 3.0
+ROWS = ("left", "right")
 
 
 @dataclass(frozen=True)
@@ -58,6 +79,10 @@ class SafetyConfig:
     unhealthy_window_s: float = UNHEALTHY_WINDOW_S
     unhealthy_share: float = UNHEALTHY_SHARE
     slow_speed_scale: float = SLOW_SPEED_SCALE
+    blind_window_m: float = BLIND_WINDOW_M
+    blind_lost_share: float = BLIND_LOST_SHARE
+    blind_found_share: float = BLIND_FOUND_SHARE
+    blind_help_after_m: float = BLIND_HELP_AFTER_M
     use_imu: bool = True
     sensor_name: str = "camera"  # the primary sensor (the LiDAR baseline watches its scanner)
 
@@ -109,6 +134,15 @@ class Safety:
     _health: deque[tuple[float, bool]] = field(init=False, default_factory=deque)
     _last_imu_s: float | None = field(init=False, default=None)
     _last_odometry_s: float | None = field(init=False, default=None)
+    _last_speed_mps: float = field(init=False, default=0.0)
+    _odometer_m: float = field(init=False, default=0.0)  # distance driven, from the encoders
+    # per row: (odometer, not seen) of the results in the window, and where it was lost
+    _row_history: dict[str, deque[tuple[float, bool]]] = field(
+        init=False, default_factory=lambda: {r: deque() for r in ROWS}
+    )
+    _lost_since_m: dict[str, float | None] = field(
+        init=False, default_factory=lambda: dict.fromkeys(ROWS)
+    )
 
     # ---- observations -----------------------------------------------------------------
     def observe_frame(self, stamp_s: float, digest: bytes) -> None:
@@ -124,9 +158,11 @@ class Safety:
         sigma_heading_deg: float | None = None,
         sigma_ratio: float | None = None,
         gated: bool = False,
+        rows_unseen: tuple[str, ...] | None = None,
     ) -> str | None:
-        """A perception result (``gated``: the estimator rejected it). Returns why the output
-        is unusable, or None when it may be fused."""
+        """A perception result (``gated``: the estimator rejected it; ``rows_unseen``: the
+        rows, "left" and/or "right", it did not see, None when visibility is not measured).
+        Returns why the output is unusable, or None when it may be fused."""
         problem = output_problem(heading_deg, ratio, sigma_heading_deg, sigma_ratio)
         confident = (
             sigma_heading_deg is None or sigma_heading_deg <= self.config.max_sigma_heading_deg
@@ -135,13 +171,52 @@ class Safety:
         self._health.append((stamp_s, healthy))
         if problem is None:
             self._last_good_perception_s = stamp_s
+            if rows_unseen is not None:
+                self._observe_rows(rows_unseen)
         return problem
+
+    def _observe_rows(self, rows_unseen: tuple[str, ...]) -> None:
+        unknown = set(rows_unseen) - set(ROWS)
+        if unknown:
+            raise ValueError(f"rows_unseen names rows {sorted(unknown)}; rows are {ROWS}")
+        cfg, odo = self.config, self._odometer_m
+        for row in ROWS:
+            history = self._row_history[row]
+            history.append((odo, row in rows_unseen))
+            while history and history[0][0] < odo - cfg.blind_window_m:
+                history.popleft()
+            if len(history) < BLIND_MIN_RESULTS:
+                continue
+            share = sum(1 for _, unseen in history if unseen) / len(history)
+            if self._lost_since_m[row] is None and share >= cfg.blind_lost_share:
+                self._lost_since_m[row] = next(m for m, unseen in history if unseen)
+            elif self._lost_since_m[row] is not None and share < cfg.blind_found_share:
+                self._lost_since_m[row] = None
 
     def observe_imu(self, stamp_s: float) -> None:
         self._last_imu_s = stamp_s
 
-    def observe_odometry(self, stamp_s: float) -> None:
+    def observe_odometry(self, stamp_s: float, speed_mps: float | None = None) -> None:
+        """An encoder sample; with its speed, safety keeps the distance driven (how far a
+        row has gone unseen)."""
+        if self._last_odometry_s is not None and stamp_s > self._last_odometry_s:
+            self._odometer_m += abs(self._last_speed_mps) * (stamp_s - self._last_odometry_s)
+        if speed_mps is not None and math.isfinite(speed_mps):
+            self._last_speed_mps = speed_mps
         self._last_odometry_s = stamp_s
+
+    @property
+    def odometer_m(self) -> float:
+        """Distance driven since start, from the encoders' speeds."""
+        return self._odometer_m
+
+    def blind_m(self) -> dict[str, float]:
+        """Per lost row, how far the robot has driven since it was lost."""
+        return {
+            row: self._odometer_m - since
+            for row, since in self._lost_since_m.items()
+            if since is not None
+        }
 
     # ---- operator ---------------------------------------------------------------------
     def estop(self, now_s: float, reason: str = "e-stop pressed") -> SafetyDecision:
@@ -152,6 +227,9 @@ class Safety:
         """Clear a latched e-stop or help request (an explicit operator action)."""
         self._latched = None
         self._health.clear()
+        for row in ROWS:  # the person has seen where the robot is: judge the rows afresh
+            self._row_history[row].clear()
+            self._lost_since_m[row] = None
         return self.check(now_s)
 
     # ---- decision ---------------------------------------------------------------------
@@ -198,6 +276,22 @@ class Safety:
                         f"perception unhealthy: {bad:.0%} of results in {cfg.unhealthy_window_s:.0f} s "
                         "were invalid, uncertain or rejected",
                     ),
+                )
+        blind = self.blind_m()
+        if blind:
+            rows = " and ".join(blind) + (" rows" if len(blind) > 1 else " row")
+            far = max(blind.values())
+            if far >= cfg.blind_help_after_m:
+                self._latched = self._latched or (
+                    HELP,
+                    (
+                        f"cannot see the {rows} for {far:.1f} m (a gap or a blocked view): "
+                        "check that the robot is in its lane, then resume",
+                    ),
+                )
+            else:
+                found.append(
+                    (SLOW, f"cannot see the {rows} ({far:.1f} m so far): slowing on odometry")
                 )
         if self._latched is not None:
             found.append((self._latched[0], self._latched[1][0]))

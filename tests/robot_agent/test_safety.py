@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from robot_agent.safety import ESTOP, HELP, NOMINAL, SLOW, STOP, Safety, SafetyConfig
 
 DT = 0.05
@@ -22,6 +24,8 @@ def _feed(
     sigma=1.0,
     gated=False,
     frozen=False,
+    speed=0.6,
+    unseen=None,
 ):
     t = t0
     decision = None
@@ -32,11 +36,12 @@ def _feed(
         if frames:
             safety.observe_frame(t, b"same" if frozen else k.to_bytes(4, "little"))
         if perception:
-            safety.observe_perception(t, heading, 0.5, sigma, 0.03, gated=gated)
+            rows = unseen(k) if callable(unseen) else unseen
+            safety.observe_perception(t, heading, 0.5, sigma, 0.03, gated=gated, rows_unseen=rows)
         if imu:
             safety.observe_imu(t)
         if odo:
-            safety.observe_odometry(t)
+            safety.observe_odometry(t, speed)
         decision = safety.check(t)
     return t, decision
 
@@ -112,3 +117,53 @@ def test_estop_latches_over_everything_until_reset() -> None:
     assert d.state == ESTOP
     assert s.reset(t).state == NOMINAL
     assert [e.state for e in s.events] == [ESTOP, NOMINAL]
+
+
+def test_a_row_not_seen_slows_then_asks_for_help_with_the_row_and_distance() -> None:
+    s = Safety()
+    t, d = _feed(s, 0.0, 2.0, unseen=())  # both rows seen: 1.2 m driven, nominal
+    assert d.state == NOMINAL and abs(s.odometer_m - 1.2) < 0.05
+    t, d = _feed(s, t, t + 1.0, unseen=("left",))  # 0.6 m without the left row: lost
+    assert d.state == SLOW and d.speed_scale == 0.5
+    assert d.reasons[0].startswith("cannot see the left row (") and "so far" in d.reasons[0]
+    assert 0.0 < s.blind_m()["left"] < 1.0 and "right" not in s.blind_m()
+    # the robot drives on at half speed: 3 m take a while longer
+    t, d = _feed(s, t, t + 8.0, unseen=("left",), speed=0.3)
+    assert d.state == HELP and not d.may_drive
+    assert d.reasons[0].startswith("cannot see the left row for 3.0 m")
+    helped = next(e for e in s.events if e.state == HELP)
+    assert helped.previous == SLOW
+    # a help request stays latched, whatever the camera sees next
+    t, d = _feed(s, t, t + 3.0, unseen=())
+    assert d.state == HELP
+    assert s.reset(t).state == NOMINAL and s.blind_m() == {}
+
+
+def test_single_missed_frames_and_a_standing_robot_do_not_slow() -> None:
+    s = Safety()
+    # one result in ten misses the right row (a leaf, a short gap): never lost
+    t, d = _feed(s, 0.0, 20.0, unseen=lambda k: ("right",) if k % 10 == 0 else ())
+    assert d.state == NOMINAL and not s.events
+    # standing still, nothing is driven blind: the distance without the rows does not grow
+    t, _ = _feed(s, t, t + 10.0, unseen=("left", "right"), speed=0.0)
+    before = s.blind_m()  # lost, counted from the misses of the last metre driven
+    t, d = _feed(s, t, t + 10.0, unseen=("left", "right"), speed=0.0)
+    assert s.blind_m() == before and all(m <= 1.0 for m in before.values())
+    assert d.state != HELP
+
+
+def test_both_rows_lost_name_both_and_found_again_clears_slow() -> None:
+    s = Safety()
+    t, _ = _feed(s, 0.0, 1.0, unseen=())
+    t, d = _feed(s, t, t + 1.5, unseen=("left", "right"))
+    assert d.state == SLOW and "cannot see the left and right rows" in d.reasons[0]
+    t, d = _feed(s, t, t + 2.0, unseen=())  # the rows are back within 3 m: drive on
+    assert d.state == NOMINAL and s.blind_m() == {}
+
+
+def test_rows_unseen_must_name_rows_and_none_means_not_measured() -> None:
+    s = Safety()
+    with pytest.raises(ValueError, match="middle"):
+        s.observe_perception(0.0, 0.0, 0.5, 1.0, 0.03, rows_unseen=("middle",))
+    _, d = _feed(s, 0.0, 10.0, unseen=None)  # no visibility measured: nothing tracked
+    assert d.state == NOMINAL and s.blind_m() == {}

@@ -1,0 +1,135 @@
+"""Row visibility: crop where perception puts a row, on drawn and on rendered frames."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from cropfollow.camera import Camera, CameraPose
+from cropfollow.keypoints import CameraGeometry
+from robot_agent.row_visibility import (
+    VisibilityConfig,
+    canopy_closed,
+    row_evidence,
+    row_visibility,
+    seen,
+    unseen_rows,
+)
+
+CAMERA = Camera.default()
+PITCH_DEG = 10.0
+HEIGHT_M = 0.32
+GEOMETRY = CameraGeometry(CAMERA, 0.0, PITCH_DEG)
+W = 0.76
+SOIL_BGR = (70, 95, 120)
+SKY_BGR = (230, 200, 170)
+LEAF_BGR = (40, 150, 60)
+STALK_BGR = (40, 70, 95)  # brown like the soil (excess green ≈ 0): its shape tells it apart
+
+
+def _frame(
+    d: float,
+    heading_deg: float,
+    rows: tuple[bool, bool],
+    *,
+    canopy: bool,
+    seed: int = 0,
+) -> np.ndarray:
+    """Soil in perspective (texture stretched across, as a ground plane looks from 0.3 m up),
+    sky or a leaf canopy in the top third, and plants drawn on the rows that exist: green
+    tufts under an open sky, brown upright stalks under a canopy."""
+    rng = np.random.default_rng(seed)
+    h, w = CAMERA.height, CAMERA.width
+    noise = cv2.GaussianBlur(rng.normal(0, 1, (h, w)).astype(np.float32), (9, 3), 0)
+    img = np.clip(np.array(SOIL_BGR)[None, None] * (1 + 1.0 * noise[..., None]), 0, 255)
+    img = img.astype(np.uint8)
+    img[: h // 3] = LEAF_BGR if canopy else SKY_BGR
+    pose = CameraPose(HEIGHT_M, 0.0, PITCH_DEG, heading_deg)
+    for present, lateral in zip(rows, (d * W, -(1 - d) * W), strict=True):
+        if not present:
+            continue
+        for x in np.arange(0.3, 8.0, 0.18):
+            top_m = 0.6 if canopy else 0.25
+            base, top = CAMERA.project(pose.to_camera([[x, lateral, 0.0], [x, lateral, top_m]]))
+            if not np.isfinite([base, top]).all():
+                continue
+            depth = float(pose.to_camera([[x, lateral, 0.0]])[0, 2])
+            thick = max(1, round((0.025 if canopy else 0.08) * CAMERA.fx / depth))
+            colour = STALK_BGR if canopy else LEAF_BGR
+            p, q = tuple(int(v) for v in base), tuple(int(v) for v in top)
+            cv2.line(img, p, q, colour, thick)
+    return img
+
+
+@pytest.mark.parametrize("canopy", [False, True])
+def test_both_rows_seen_and_a_missing_row_is_not(canopy: bool) -> None:
+    d, heading = 0.45, 3.0
+    both = row_visibility(_frame(d, heading, (True, True), canopy=canopy), heading, d, GEOMETRY)
+    assert all(seen(v) for v in both), both
+    no_left = _frame(d, heading, (False, True), canopy=canopy)
+    left, right = row_visibility(no_left, heading, d, GEOMETRY)
+    assert not seen(left) and seen(right), (left, right)
+    assert unseen_rows((left, right)) == ("left",)
+    no_right = _frame(d, heading, (True, False), canopy=canopy)
+    assert unseen_rows(row_visibility(no_right, heading, d, GEOMETRY)) == ("right",)
+    bare = _frame(d, heading, (False, False), canopy=canopy)
+    assert unseen_rows(row_visibility(bare, heading, d, GEOMETRY)) == ("left", "right")
+
+
+def test_the_check_looks_where_perception_puts_the_row() -> None:
+    """A prediction 0.3 of a lane off puts the bands on soil: the rows are there, but not
+    where perception says, and the check says so."""
+    img = _frame(0.5, 0.0, (True, True), canopy=False)
+    assert unseen_rows(row_visibility(img, 0.0, 0.5, GEOMETRY)) == ()
+    assert "left" in unseen_rows(row_visibility(img, 0.0, 0.2, GEOMETRY))
+
+
+def test_canopy_detection_and_evidence_fields() -> None:
+    open_sky = _frame(0.5, 0.0, (True, True), canopy=False)
+    closed = _frame(0.5, 0.0, (True, True), canopy=True)
+    assert not canopy_closed(open_sky) and canopy_closed(closed)
+    left, right = row_evidence(closed, 0.0, 0.5, GEOMETRY)
+    assert left.canopy_closed and right.canopy_closed
+    assert left.upright > 0.0 and left.pixels >= 40  # stalks: vertical edges dominate
+
+
+def test_a_row_out_of_view_is_not_seen() -> None:
+    # heading 60° (turned left across the lane): the right row's band lies outside the frame
+    img = _frame(0.5, 0.0, (True, True), canopy=False)
+    _, right = row_evidence(img, 60.0, 0.5, GEOMETRY)
+    assert right.pixels < 40 and math.isnan(right.green)
+    assert row_visibility(img, 60.0, 0.5, GEOMETRY)[1] == 0.0
+
+
+def test_bad_input_is_refused_with_a_message() -> None:
+    with pytest.raises(ValueError, match="BGR frame"):
+        row_visibility(np.zeros((240, 320), np.uint8), 0.0, 0.5, GEOMETRY)
+    with pytest.raises(ValueError, match="lane width"):
+        VisibilityConfig(lane_width_m=0.0)
+    assert unseen_rows(None) == ()
+
+
+def _rendered(scenario: str, seed: int, s_m: float) -> tuple[np.ndarray, float, float]:
+    """A rendered frame of the closed loop's row-0 field for (scenario, seed), from the lane
+    centre at ``s_m``, with the true heading and ratio (the check's own error, not the
+    network's)."""
+    from sim.closed_loop import LoopSpec, _scenario_for
+    from sim.scenario import load_scenario
+    from sim.world import SimWorld
+
+    sc = _scenario_for(LoopSpec(load_scenario(scenario), seed=seed), 0)
+    world = SimWorld(sc)
+    world.place_in_lane(s_m)
+    t = world.truth(annotation=False)
+    return world.render(dt_s=1 / 15), t.heading_deg, t.distance_ratio
+
+
+def test_rendered_early_field_with_a_long_gap_in_the_left_row() -> None:
+    # early-long-gaps, seed 0: the left row is missing from 7.6 m to 20.6 m
+    img, heading, d = _rendered("early-long-gaps", 0, 3.0)
+    assert unseen_rows(row_visibility(img, heading, d, GEOMETRY)) == ()
+    img, heading, d = _rendered("early-long-gaps", 0, 12.0)
+    assert unseen_rows(row_visibility(img, heading, d, GEOMETRY)) == ("left",)
