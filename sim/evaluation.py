@@ -23,12 +23,13 @@ from sim.closed_loop import (
     DEFAULT_KEY,
     DEFAULT_METRICS,
     DEFAULT_MODEL,
+    LoopResult,
     LoopSpec,
-    run_loop,
     trajectory_plot,
     write_json,
 )
 from sim.scenario import Scenario
+from sim.sweep import SweepPlan, run_sweep
 
 PAPER_FPS = (22.0, 10.0, 5.0, 2.3)  # paper: frame-rate study
 PAPER_SPEEDS_MPS = (0.6, 1.0, 1.4)  # paper: speed study
@@ -47,6 +48,19 @@ class EvalConfig:
     metrics_path: Path = DEFAULT_METRICS  # the error model's source (noise perception)
     model_path: Path = DEFAULT_MODEL  # the network (model perception)
     key_paths: tuple[Path, ...] = (DEFAULT_KEY,)
+    # Where the runs go (sim.sweep): local processes (None: every core; 1: in this process,
+    # one by one) or, with ray_address ("auto", "local", "host:port", "ray://host:port"),
+    # one Ray task per run; the report is the same either way.
+    workers: int | None = None
+    ray_address: str | None = None
+
+
+@dataclass(frozen=True)
+class _PlannedRun:
+    study: str  # the table it counts in: systems, fps, speed, gaps
+    label: dict[str, Any]  # its cell
+    spec: LoopSpec
+    plot: Path | None  # where its trajectory plot goes (the first seed of a cell's scenario)
 
 
 @dataclass
@@ -116,14 +130,18 @@ def _table(title: str, keys: list[str], summaries: list[dict[str, Any]]) -> list
 def run_eval(
     config: EvalConfig, report: Path, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
+    """Run every study's paired runs (``config.workers`` local processes, or on Ray at
+    ``config.ray_address``) and write ``report``/report.md, metrics.json and a trajectory
+    plot of each cell's first seed per scenario. The report is the same whatever runs it:
+    every run is determined by its spec (``sim.sweep``)."""
+    # the runs' placement is checked before any run starts
+    SweepPlan(config.workers, config.ray_address)
     report.mkdir(parents=True, exist_ok=True)
     say = progress or (lambda _m: None)
     results: dict[str, list[dict[str, Any]]] = {}
+    planned: list[_PlannedRun] = []
 
-    def cells(
-        name: str, specs: Iterable[tuple[dict[str, Any], Scenario, dict[str, Any]]]
-    ) -> list[dict[str, Any]]:
-        grouped: dict[tuple, Cell] = {}
+    def plan(name: str, specs: Iterable[tuple[dict[str, Any], Scenario, dict[str, Any]]]) -> str:
         for label, sc, kw in specs:
             for seed in config.seeds:
                 spec = LoopSpec(
@@ -139,19 +157,87 @@ def run_eval(
                     model_path=config.model_path,
                     key_paths=config.key_paths,
                 )
-                r = run_loop(spec)
-                key = tuple(sorted(label.items()))
-                grouped.setdefault(key, Cell(label, [])).runs.append(r.metrics)
                 tag = "_".join(str(v) for v in label.values()).replace(" ", "-").replace("/", "-")
-                if seed == config.seeds[0]:
-                    trajectory_plot(r, report / "trajectories" / f"{name}_{tag}_{sc.name}.png")
-                say(
-                    f"{name} {label} {sc.name} seed {seed}: {r.metrics['distance_m']:.0f} m, "
-                    f"{r.metrics['interventions']} interventions ({r.wall_s:.0f} s)"
+                plot = (
+                    report / "trajectories" / f"{name}_{tag}_{sc.name}.png"
+                    if seed == config.seeds[0]
+                    else None
                 )
-        out = [c.summary() for c in grouped.values()]
-        results[name] = out
-        return out
+                planned.append(_PlannedRun(name, label, spec, plot))
+        return name
+
+    tables: list[tuple[str, list[str], str]] = []  # (title, label keys, study) in report order
+    if "systems" in config.studies:
+        specs = []
+        for sc in config.scenarios:
+            for system in ("lidar", "cropfollow"):
+                for imu in (True, False):
+                    label = {
+                        "stage": sc.crop.growth_stage,
+                        "system": system,
+                        "IMU": "with" if imu else "without",
+                    }
+                    specs.append((label, sc, {"system": system, "use_imu": imu}))
+        tables.append(
+            (
+                "(i) Interventions by growth stage, system and IMU",
+                ["stage", "system", "IMU"],
+                plan("systems", specs),
+            )
+        )
+    if "fps" in config.studies:
+        specs = [
+            ({"fps": fps, "IMU": "with" if imu else "without"}, sc, {"fps": fps, "use_imu": imu})
+            for sc in config.scenarios
+            for fps in PAPER_FPS
+            for imu in (True, False)
+        ]
+        tables.append(("(ii) CropFollow across frame rates", ["fps", "IMU"], plan("fps", specs)))
+    if "speed" in config.studies:
+        specs = [
+            ({"speed_mps": v}, sc, {"speed_mps": v})
+            for sc in config.scenarios
+            for v in PAPER_SPEEDS_MPS
+        ]
+        tables.append(("(iii) CropFollow across speeds", ["speed_mps"], plan("speed", specs)))
+    if "gaps" in config.studies:
+        gap_scenarios = [s for s in config.scenarios if s.gaps.long_rate_per_m > 0] or list(
+            config.scenarios
+        )
+        specs = [
+            ({"scenario": sc.name, "system": system}, sc, {"system": system})
+            for sc in gap_scenarios
+            for system in ("lidar", "cropfollow", "oracle")
+        ]
+        tables.append(("(iv) Gap crossing", ["scenario", "system"], plan("gaps", specs)))
+
+    # a plot's path is one cell's scenario: drawn from the last run planned for it, as when
+    # the runs wrote it one after the other (a scenario listed twice has two such runs)
+    plot_by = {p.plot: i for i, p in enumerate(planned) if p.plot is not None}
+    finished = 0
+
+    def on_result(i: int, r: LoopResult) -> None:
+        nonlocal finished
+        finished += 1
+        run = planned[i]
+        if run.plot is not None and plot_by[run.plot] == i:
+            trajectory_plot(r, run.plot)
+        say(
+            f"[{finished}/{len(planned)}] {run.study} {run.label} {run.spec.scenario.name} "
+            f"seed {run.spec.seed}: {r.metrics['distance_m']:.0f} m, "
+            f"{r.metrics['interventions']} interventions ({r.wall_s:.0f} s)"
+        )
+
+    run_metrics = run_sweep(
+        [p.spec for p in planned], config.workers, config.ray_address, on_result
+    )
+    # the cells, filled in the order the serial evaluation ran them
+    grouped: dict[str, dict[tuple, Cell]] = {}
+    for run, m in zip(planned, run_metrics, strict=True):
+        key = tuple(sorted(run.label.items()))
+        grouped.setdefault(run.study, {}).setdefault(key, Cell(run.label, [])).runs.append(m)
+    for _title, _keys, study in tables:
+        results[study] = [c.summary() for c in grouped.get(study, {}).values()]
 
     lines = [
         "# Closed-loop evaluation in simulation",
@@ -165,47 +251,8 @@ def run_eval(
         "intervals on the intervention rate. Everything here is measured in the simulator.",
         "",
     ]
-    if "systems" in config.studies:
-        specs = []
-        for sc in config.scenarios:
-            for system in ("lidar", "cropfollow"):
-                for imu in (True, False):
-                    label = {
-                        "stage": sc.crop.growth_stage,
-                        "system": system,
-                        "IMU": "with" if imu else "without",
-                    }
-                    specs.append((label, sc, {"system": system, "use_imu": imu}))
-        lines += _table(
-            "(i) Interventions by growth stage, system and IMU",
-            ["stage", "system", "IMU"],
-            cells("systems", specs),
-        )
-    if "fps" in config.studies:
-        specs = [
-            ({"fps": fps, "IMU": "with" if imu else "without"}, sc, {"fps": fps, "use_imu": imu})
-            for sc in config.scenarios
-            for fps in PAPER_FPS
-            for imu in (True, False)
-        ]
-        lines += _table("(ii) CropFollow across frame rates", ["fps", "IMU"], cells("fps", specs))
-    if "speed" in config.studies:
-        specs = [
-            ({"speed_mps": v}, sc, {"speed_mps": v})
-            for sc in config.scenarios
-            for v in PAPER_SPEEDS_MPS
-        ]
-        lines += _table("(iii) CropFollow across speeds", ["speed_mps"], cells("speed", specs))
-    if "gaps" in config.studies:
-        gap_scenarios = [s for s in config.scenarios if s.gaps.long_rate_per_m > 0] or list(
-            config.scenarios
-        )
-        specs = [
-            ({"scenario": sc.name, "system": system}, sc, {"system": system})
-            for sc in gap_scenarios
-            for system in ("lidar", "cropfollow", "oracle")
-        ]
-        lines += _table("(iv) Gap crossing", ["scenario", "system"], cells("gaps", specs))
+    for title, keys, study in tables:
+        lines += _table(title, keys, results[study])
     headline = None
     if "systems" in results:
         cf = [s for s in results["systems"] if s["system"] == "cropfollow" and s["IMU"] == "with"]
