@@ -72,7 +72,8 @@ class BoxQp:
         guess: NDArray[np.float64] | None = None,
     ) -> BoxQpResult:
         """The minimiser of ½xᵀPx + qᵀx in the box (P symmetric positive definite); ``guess``
-        seeds the working set when the unconstrained minimiser leaves the box."""
+        seeds the working set when the unconstrained minimiser leaves the box. A solved
+        result is finite and in the box."""
         n = len(self.lower)
         if p.shape != (n, n) or q.shape != (n,):
             raise ValueError(f"box QP needs P ({n}, {n}) and q ({n},), got {p.shape}, {q.shape}")
@@ -82,7 +83,10 @@ class BoxQp:
             return BoxQpResult(x, 1, True, 0)
         if not np.isfinite(x).all():
             return BoxQpResult(x, 1, False, 0)  # P is singular: not a problem this solves
-        return _active_set(p, q, self.lower, self.upper, guess)
+        result = _active_set(p, q, self.lower, self.upper, guess)
+        if result.solved and not np.isfinite(result.x).all():
+            return BoxQpResult(result.x, result.iterations, False, result.active)
+        return result
 
 
 def solve_box_qp(

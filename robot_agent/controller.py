@@ -117,6 +117,22 @@ def cross_track(
     return -s * (x - line.px_m) + c * (y - line.py_m)
 
 
+def _cross_track_closed(
+    rho: NDArray[np.float64], line: ReferenceLine, ds_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(d_e, θ₁..θ_N) at ρ: ``_linearise`` without the Jacobian."""
+    theta = rho.cumsum()
+    theta *= ds_m
+    alpha = np.empty(len(rho))
+    alpha[0] = -line.psi_rad
+    np.subtract(theta[:-1], line.psi_rad, out=alpha[1:])
+    s, c = math.sin(line.psi_rad), math.cos(line.psi_rad)
+    de = np.sin(alpha).cumsum()
+    de *= ds_m
+    de += s * line.px_m - c * line.py_m
+    return de, theta
+
+
 def _linearise(
     rho: NDArray[np.float64], line: ReferenceLine, ds_m: float, strict_lower: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
@@ -259,7 +275,7 @@ class _DenseQp:
     def __init__(self, config: MpcConfig) -> None:
         n, ds = config.horizon, config.ds_m
         self.wd, self.wh = config.weights()
-        self.wd2 = 2.0 * self.wd
+        self.wd2 = 2.0 * self.wd[:, None]
         lower = np.tril(np.ones((n, n))) * ds
         diff = np.eye(n) - np.eye(n, k=-1)
         self.fixed = 2.0 * (lower.T @ (self.wh[:, None] * lower))
@@ -277,14 +293,14 @@ class _DenseQp:
         rho_prev: float,
         guess: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64] | None, str]:
-        weighted = self.wd2[:, None] * jac  # 2 w_d J
+        weighted = self.wd2 * jac  # 2 w_d J (wd2 a column)
         p = jac.T @ weighted
         p += self.fixed
         q = offset @ weighted
         q -= psi * self.heading_q
         q[0] -= 2.0 * self.w_delta_rho * rho_prev
         result = self.box.solve(p, q, guess)
-        if not result.solved or not np.isfinite(result.x).all():
+        if not result.solved:
             return None, f"box QP not solved in {result.iterations} iterations"
         return result.x, "optimal"
 
@@ -345,7 +361,7 @@ class Mpc:
                 converged = True
                 break
         self._previous = rho
-        de, _, theta = _linearise(rho, line, cfg.ds_m, self._strict_lower)
+        de, theta = _cross_track_closed(rho, line, cfg.ds_m)
         wd, wh = self._weights
         cost = _cost(de, theta, rho, line.psi_rad, rho_prev, wd, wh, cfg.w_delta_rho)
         return MpcResult(rho, iterations, converged, cost, (time.perf_counter() - t0) * 1e3, status)

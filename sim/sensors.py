@@ -53,8 +53,10 @@ class Inclinometer:
 
     def measure(self, roll_rad: float, pitch_rad: float) -> tuple[float, float]:
         """(roll, pitch) in degrees, the renderer's and the labels' signs (pitch down +)."""
-        n = self.noise_deg * self.rng.standard_normal(2)
-        return math.degrees(roll_rad) + float(n[0]), math.degrees(pitch_rad) + float(n[1])
+        a, b = self.rng.standard_normal(2).tolist()  # Python floats: cheaper than indexing
+        return math.degrees(roll_rad) + self.noise_deg * a, math.degrees(
+            pitch_rad
+        ) + self.noise_deg * b
 
 
 @dataclass
@@ -63,8 +65,8 @@ class Encoders:
     rng: np.random.Generator
 
     def measure(self, left_mps: float, right_mps: float) -> tuple[float, float]:
-        n = self.noise_mps * self.rng.standard_normal(2)
-        return left_mps + float(n[0]), right_mps + float(n[1])
+        a, b = self.rng.standard_normal(2).tolist()  # Python floats: cheaper than indexing
+        return left_mps + self.noise_mps * a, right_mps + self.noise_mps * b
 
 
 def lidar_angles() -> NDArray[np.float64]:
