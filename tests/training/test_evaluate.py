@@ -137,9 +137,11 @@ def test_heldout_suite_loads_and_no_training_suite_uses_it() -> None:
 
     heldout = suite("heldout")
     names = {s.name for s in heldout}
-    assert names == {n for n in scenario_names() if n.startswith("heldout-")}
-    assert len(names) >= 3
-    assert not names & {s.name for s in suite("standard")}
+    # the closed-loop suite holds the perception suite and the fields a new user tried
+    fields = {s.name for s in suite("heldout-fields")}
+    assert names < fields and fields == {n for n in scenario_names() if n.startswith("heldout-")}
+    assert len(names) >= 3 and len(fields) >= 10
+    assert not fields & {s.name for s in suite("standard")}
     # Each a different field: row spacing, stage, crop, row shape and light all vary.
     combos = {
         (s.crop.row_spacing_m, s.crop.kind, s.crop.growth_stage, s.rows.shape) for s in heldout
