@@ -346,7 +346,7 @@ class Mpc:
             guess = np.zeros(cfg.horizon)
         else:  # the previous plan, shifted by one step
             guess = np.concatenate([self._previous[1:], self._previous[-1:]])
-        rho = guess.clip(-limit, limit)
+        rho = np.minimum(np.maximum(guess, -limit), limit)  # np.clip's wrapper costs more
         converged, status, iterations = False, "not solved", 0
         for _ in range(cfg.max_iterations):
             iterations += 1
@@ -354,7 +354,7 @@ class Mpc:
             new, status = self._qp.solve(jac, de0 - jac @ rho, line.psi_rad, rho_prev, rho)
             if new is None:
                 break
-            new = new.clip(-limit, limit)
+            new = np.minimum(np.maximum(new, -limit), limit)
             step = float(abs(new - rho).max())
             rho = new
             if step < cfg.rho_tolerance:

@@ -180,11 +180,28 @@ class Terrain:
     lateral_wavenumber: FloatArray
 
     def attitude(self, s: float, e: float) -> tuple[float, float]:
-        """(roll, pitch) in radians of the ground at (s, e)."""
-        arg = self.wavenumber * s + self.lateral_wavenumber * e
-        roll = float(np.sum(self.roll_amp_rad * np.sin(arg + self.phase_roll)))
-        pitch = float(np.sum(self.pitch_amp_rad * np.sin(arg + self.phase_pitch)))
+        """(roll, pitch) in radians of the ground at (s, e): a sum of six sines, in Python
+        floats (numpy's per-call cost is most of it at one point)."""
+        roll = pitch = 0.0
+        for k, k_lat, a_roll, ph_roll, a_pitch, ph_pitch in self._terms:
+            arg = k * s + k_lat * e
+            roll += a_roll * math.sin(arg + ph_roll)
+            pitch += a_pitch * math.sin(arg + ph_pitch)
         return roll, pitch
+
+    @cached_property
+    def _terms(self) -> list[tuple[float, float, float, float, float, float]]:
+        return list(
+            zip(
+                self.wavenumber.tolist(),
+                self.lateral_wavenumber.tolist(),
+                self.roll_amp_rad.tolist(),
+                self.phase_roll.tolist(),
+                self.pitch_amp_rad.tolist(),
+                self.phase_pitch.tolist(),
+                strict=True,
+            )
+        )
 
 
 def terrain(scenario: Scenario, rng: np.random.Generator) -> Terrain:
@@ -580,7 +597,7 @@ def _periodic_noise(
     """
     white = rng.standard_normal((size, size))
     if not compose:  # the draws only (``_skip_texture``)
-        return np.zeros((size, size), np.float32)
+        return np.zeros((0, 0), np.float32)
     f = np.fft.fftfreq(size)
     kx, ky = np.meshgrid(f, f)
     along = kx * math.cos(angle_rad) + ky * math.sin(angle_rad)
@@ -615,16 +632,16 @@ def ground_texture(
     dry = np.array([118, 140, 165], np.float32)  # BGR light brown
     wet = np.array([48, 62, 82], np.float32)
     soil = dry + (wet - dry) * g.soil_moisture
-    n = (
-        0.55 * _periodic_noise(rng, size, 18, compose=compose)
-        + 0.3 * _periodic_noise(rng, size, 4, compose=compose)
-        + 0.25 * _periodic_noise(rng, size, 1.0, compose=compose)
-    )
-    tex = soil[None, None, :] * (1.0 + 0.16 * n[:, :, None])
+    coarse, mid, fine = (_periodic_noise(rng, size, px, compose=compose) for px in (18, 4, 1.0))
     # Clods and stones: small bright and dark specks.
     specks = rng.random((size, size)) < 0.004
-    tex[specks] *= rng.choice([0.6, 1.35], int(specks.sum()))[:, None]
-    img = np.clip(tex, 0, 255).astype(np.uint8)
+    speck_gain = rng.choice([0.6, 1.35], int(specks.sum()))
+    img = np.zeros((size, size, 3), np.uint8)
+    if compose:
+        n = 0.55 * coarse + 0.3 * mid + 0.25 * fine
+        tex = soil[None, None, :] * (1.0 + 0.16 * n[:, :, None])
+        tex[specks] *= speck_gain[:, None]
+        img = np.clip(tex, 0, 255).astype(np.uint8)
     # Residue: stalk and leaf fragments, drawn in each periodic copy so the tile wraps.
     count = int(g.residue_cover * 900)
     residue_colours = np.array([[130, 165, 185], [150, 180, 196], [105, 130, 150]], np.float32)
@@ -632,13 +649,13 @@ def ground_texture(
         length = rng.uniform(8, 45)
         angle = rng.uniform(0, np.pi)
         x0, y0 = rng.uniform(0, size, 2)
-        x1, y1 = x0 + length * np.cos(angle), y0 + length * np.sin(angle)
-        colour = tuple(
-            float(c) for c in residue_colours[rng.integers(0, 3)] * rng.uniform(0.85, 1.1)
-        )
+        shade = rng.integers(0, 3)
+        brightness = rng.uniform(0.85, 1.1)
         thick = int(rng.integers(1, 4))
         if not compose:
             continue
+        x1, y1 = x0 + length * np.cos(angle), y0 + length * np.sin(angle)
+        colour = tuple(float(c) for c in residue_colours[shade] * brightness)
         for ox in (-size, 0, size):
             for oy in (-size, 0, size):
                 cv2.line(
@@ -654,7 +671,10 @@ def ground_texture(
     early = scenario.crop.growth_stage == "early" and not scenario.canopy_closed
     if sun > 0.05:
         mask = _periodic_noise(rng, size, 6 if early else 10, stretch, azimuth, compose)
-        mask += 0.5 * _periodic_noise(rng, size, 3, stretch, azimuth, compose)
+        detail = _periodic_noise(rng, size, 3, stretch, azimuth, compose)
+        if not compose:
+            return img
+        mask += 0.5 * detail
         shadow = 1.0 - 0.45 * sun * (mask > (1.3 if early else 0.2))
         img = np.clip(img.astype(np.float32) * shadow[:, :, None], 0, 255).astype(np.uint8)
     return img

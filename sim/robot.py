@@ -70,6 +70,11 @@ class SkidSteer:
     command_yaw_rate_radps: float = 0.0
     _w_yaw: float = 0.0
     _w_lat: float = 0.0
+    # (dt, lag and disturbance factors) of the last step: the physics step is nearly always
+    # the same dt, and four exp/sqrt per tick add up in the fast loop
+    _factors: tuple[float, float, float, float, float] = field(
+        default=(math.nan, 0.0, 0.0, 0.0, 0.0), init=False, repr=False
+    )
 
     def command(self, speed_mps: float, yaw_rate_radps: float) -> None:
         if not (math.isfinite(speed_mps) and math.isfinite(yaw_rate_radps)):
@@ -79,17 +84,26 @@ class SkidSteer:
             yaw_rate_radps, -MAX_YAW_RATE_RADPS, MAX_YAW_RATE_RADPS
         )
 
+    def _step_factors(self, dt_s: float) -> tuple[float, float, float, float, float]:
+        if self._factors[0] != dt_s:
+            a = math.exp(-dt_s / DISTURBANCE_TAU_S)
+            self._factors = (
+                dt_s,
+                1 - math.exp(-dt_s / TAU_SPEED_S),
+                1 - math.exp(-dt_s / TAU_YAW_RATE_S),
+                a,
+                math.sqrt(1 - a * a),
+            )
+        return self._factors
+
     def step(self, dt_s: float) -> None:
         s = self.state
-        dv = (self.command_speed_mps - s.speed_mps) * (1 - math.exp(-dt_s / TAU_SPEED_S))
-        dw = (self.command_yaw_rate_radps - s.yaw_rate_radps) * (
-            1 - math.exp(-dt_s / TAU_YAW_RATE_S)
-        )
+        _, lag_speed, lag_yaw, a, b = self._step_factors(dt_s)
+        dv = (self.command_speed_mps - s.speed_mps) * lag_speed
+        dw = (self.command_yaw_rate_radps - s.yaw_rate_radps) * lag_yaw
         s.speed_mps += _clamp(dv, -MAX_ACCEL_MPS2 * dt_s, MAX_ACCEL_MPS2 * dt_s)
         s.yaw_rate_radps += _clamp(dw, -MAX_YAW_ACCEL_RADPS2 * dt_s, MAX_YAW_ACCEL_RADPS2 * dt_s)
         # Disturbances: Ornstein–Uhlenbeck, scaled with speed (a parked robot does not drift).
-        a = math.exp(-dt_s / DISTURBANCE_TAU_S)
-        b = math.sqrt(1 - a * a)
         self._w_yaw = a * self._w_yaw + b * DISTURBANCE_YAW_RADPS * self.rng.standard_normal()
         self._w_lat = a * self._w_lat + b * DISTURBANCE_LATERAL_MPS * self.rng.standard_normal()
         moving = min(1.0, abs(s.speed_mps) / 0.2)
@@ -97,12 +111,11 @@ class SkidSteer:
         s.true_yaw_rate_radps = s.yaw_rate_radps * (1 - self.yaw_slip) + moving * self._w_yaw
         lateral = moving * self._w_lat
         mid_yaw = s.yaw_rad + 0.5 * s.true_yaw_rate_radps * dt_s
-        s.x_m += (s.true_speed_mps * math.cos(mid_yaw) - lateral * math.sin(mid_yaw)) * dt_s
-        s.y_m += (s.true_speed_mps * math.sin(mid_yaw) + lateral * math.cos(mid_yaw)) * dt_s
-        s.yaw_rad = math.atan2(
-            math.sin(s.yaw_rad + s.true_yaw_rate_radps * dt_s),
-            math.cos(s.yaw_rad + s.true_yaw_rate_radps * dt_s),
-        )
+        c, sn = math.cos(mid_yaw), math.sin(mid_yaw)
+        s.x_m += (s.true_speed_mps * c - lateral * sn) * dt_s
+        s.y_m += (s.true_speed_mps * sn + lateral * c) * dt_s
+        yaw = s.yaw_rad + s.true_yaw_rate_radps * dt_s
+        s.yaw_rad = math.atan2(math.sin(yaw), math.cos(yaw))
 
     def wheel_speeds_mps(self) -> tuple[float, float]:
         """(left, right) wheel surface speeds: what the motors turn, not what the body does."""
