@@ -6,11 +6,11 @@ spec's seed and the row (``sim.closed_loop._scenario_for``), and its perception 
 runs in or on what ran before it there, so a sweep's results are the serial run's whatever
 the number of workers or where they run; ``run_sweep`` returns them in the specs' order.
 
-Local workers are processes started with "spawn" (never fork: a parent holding threads, a
-server or a Ray driver must not be copied mid-flight); each takes one spec at a time. On
-Ray each run is one task using one CPU. The cluster's nodes need this package installed
-and the specs' files (model package, key, error-model metrics) at the same paths, as on a
-shared file system.
+Local workers are processes forked from a fresh single-threaded "forkserver" ("spawn" where
+there is none), never forked from the caller: a parent holding threads, a server or a Ray
+driver must not be copied mid-flight. Each takes one spec at a time. On Ray each run is one
+task using one CPU. The cluster's nodes need this package installed and the specs' files
+(model package, key, error-model metrics) at the same paths, as on a shared file system.
 """
 
 from __future__ import annotations
@@ -30,7 +30,16 @@ RAY_CONNECT_TIMEOUT_S = 5.0  # a reachable head answers a TCP connect well withi
 LOCAL_RAY = "local"  # start a Ray instance on this machine for the sweep, and stop it after
 RAY_CLIENT_PREFIX = "ray://"
 
+# The metrics measured on the wall clock (sim.closed_loop.loop_metrics): the only ones that
+# may differ between two runs of one spec, whoever runs them.
+WALL_CLOCK_METRICS = frozenset({"wall_s", "realtime_factor", "control_p50_ms", "control_p99_ms"})
+
 OnResult = Callable[[int, LoopResult], None]
+
+
+def simulated_metrics(metrics: dict[str, Any]) -> dict[str, Any]:
+    """A run's metrics less those measured on the wall clock: what a sweep reproduces."""
+    return {k: v for k, v in metrics.items() if k not in WALL_CLOCK_METRICS}
 
 
 def local_cores() -> int:
@@ -139,7 +148,13 @@ def _run_on_ray_worker(index: int, spec: LoopSpec) -> LoopResult:
 def _run_in_processes(specs: list[LoopSpec], workers: int, done: Callable) -> None:
     import multiprocessing
 
-    ctx = multiprocessing.get_context("spawn")
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        # workers fork from a fresh single-threaded server that has imported the simulator
+        # once, instead of each importing it anew (seconds each)
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["sim.closed_loop"])
+    else:
+        ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init) as pool:
         pending = {pool.submit(_run_one, i, s): i for i, s in enumerate(specs)}
         try:
@@ -153,8 +168,8 @@ def _run_in_processes(specs: list[LoopSpec], workers: int, done: Callable) -> No
                         raise RuntimeError(
                             f"a sweep worker process died during run {i} ({describe(specs[i])}): "
                             "killed, out of memory (give fewer workers), or started from a "
-                            'script without an `if __name__ == "__main__":` guard (workers '
-                            "are spawned and import the main module)"
+                            'script without an `if __name__ == "__main__":` guard (new '
+                            "processes import the main module)"
                         ) from exc
                     done(i, result)
         except BaseException:

@@ -210,6 +210,50 @@ def register(sub: Subparsers, groups: Groups) -> None:
         "--frames", type=int, default=40, help="frames per scenario and direction (default 40)"
     )
     p.set_defaults(handler=_cmd_bench_shadow)
+    p = bench_sub.add_parser(
+        "closed-loop",
+        help="closed-loop real-time factor per mode, and a sweep's time on 1, 2, … workers",
+        description=(
+            "Run one closed-loop run of DISTANCE metres per mode REPEATS times in this process "
+            "(noise: the error model; model: the network on rendered frames; oracle; lidar) "
+            "and print median, min and max of the real-time factor, per wall second and per "
+            "CPU second (per core); then time a sweep of RUNS runs on 1 worker (in this "
+            "process) and on each of WORKERS worker processes, with how many times faster "
+            "than serial each is and whether its results equal the serial run's. Targets at "
+            "20 FPS, per core: noise ≥ 100x, model ≥ 5x."
+        ),
+    )
+    p.add_argument("--scenario", default="late-straight", metavar="NAME|FILE")
+    p.add_argument("--distance", type=float, default=20.0, help="metres a run (default 20)")
+    p.add_argument("--repeats", type=int, default=3, help="runs per mode (default 3)")
+    p.add_argument(
+        "--mode",
+        action="append",
+        choices=("noise", "model", "oracle", "lidar"),
+        help="(repeatable) default: noise, model, oracle",
+    )
+    p.add_argument("--fps", type=float, default=20.0, help="camera frames/s (default 20)")
+    p.add_argument("--speed", type=float, default=0.6, help="m/s (default 0.6)")
+    p.add_argument(
+        "--workers",
+        default=None,
+        metavar="N,N,…",
+        help="worker counts of the sweep, e.g. 1,2,4 (default: 1, 2, 4, … up to the cores; "
+        "0: no sweep)",
+    )
+    p.add_argument("--sweep-runs", type=int, metavar="RUNS", help="default: twice the most workers")
+    p.add_argument(
+        "--sweep-mode",
+        choices=("noise", "model", "oracle", "lidar"),
+        default="noise",
+        help="the sweep's runs (default noise)",
+    )
+    p.add_argument("--sweep-repeats", type=int, default=1, help="per worker count (default 1)")
+    p.add_argument("--model", type=Path, metavar="PACKAGE", help="default: the shipped model")
+    p.add_argument("--key", type=Path, action="append", metavar="NAME.pub")
+    p.add_argument("--metrics", type=Path, metavar="metrics.json", help="noise mode's source")
+    p.add_argument("--json", type=Path, metavar="OUT.json", help="also write the figures here")
+    p.set_defaults(handler=_cmd_bench_closed_loop)
 
 
 def _print(lines: list[str]) -> None:
@@ -343,3 +387,39 @@ def _cmd_bench_train(args: argparse.Namespace) -> int:
     )
     _print(result.lines())
     return 0
+
+
+def _worker_list(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        counts = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--workers takes worker counts like 1,2,4; got {text!r}") from None
+    return [] if counts == [0] else counts
+
+
+def _cmd_bench_closed_loop(args: argparse.Namespace) -> int:
+    from cropfollow_tools.bench.closed_loop import DEFAULT_MODES, bench_closed_loop
+    from sim.closed_loop import DEFAULT_KEY, DEFAULT_METRICS, DEFAULT_MODEL
+    from sim.scenario import load_scenario
+
+    result = bench_closed_loop(
+        load_scenario(args.scenario),
+        args.distance,
+        args.repeats,
+        tuple(args.mode or DEFAULT_MODES),
+        args.fps,
+        args.speed,
+        _worker_list(args.workers),
+        args.sweep_runs,
+        args.sweep_mode,
+        args.sweep_repeats,
+        args.model or DEFAULT_MODEL,
+        tuple(args.key or [DEFAULT_KEY]),
+        args.metrics or DEFAULT_METRICS,
+    )
+    _print(result.lines())
+    if args.json:
+        args.json.write_text(json.dumps(result.to_json(), indent=2) + "\n")
+    return 0 if all(t.same_results for t in result.sweeps) else 1

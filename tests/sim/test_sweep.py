@@ -11,15 +11,12 @@ import pytest
 
 from sim.closed_loop import LoopResult, LoopSpec
 from sim.scenario import scenario_from_dict
-from sim.sweep import SweepPlan, local_cores, run_sweep
-
-# measured on the wall clock: the only metrics that may differ between two runs of a spec
-WALL_FIELDS = {"wall_s", "realtime_factor", "control_p50_ms", "control_p99_ms"}
+from sim.sweep import SweepPlan, local_cores, run_sweep, simulated_metrics
 
 
 def simulated(metrics: dict) -> str:
     """The simulated metrics as JSON text, where a NaN equals itself."""
-    return json.dumps({k: v for k, v in metrics.items() if k not in WALL_FIELDS}, sort_keys=True)
+    return json.dumps(simulated_metrics(metrics), sort_keys=True)
 
 
 def small_specs() -> list[LoopSpec]:

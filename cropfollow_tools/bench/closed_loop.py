@@ -1,0 +1,255 @@
+"""`cropfollow bench closed-loop`: how fast the closed loop runs on this machine.
+
+Two parts. (1) The real-time factor of one run per mode — the kinematic loop with the
+model's error model (``noise``), the network on rendered frames (``model``), perfect
+perception (``oracle``), the LiDAR baseline (``lidar``) — run one after the other in this
+process, median and spread over repeats: simulated seconds per wall second, and per CPU
+second of this process (onnxruntime's threads included), the figure that says what one core
+gives. (2) A sweep of RUNS runs timed on 1, 2, … workers against the serial run of the same
+command: its wall time, how many times faster than serial, per worker, and whether every
+run's simulated metrics equal the serial run's.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.closed_loop import DEFAULT_KEY, DEFAULT_METRICS, DEFAULT_MODEL, LoopSpec, run_loop
+from sim.scenario import Scenario
+from sim.sweep import local_cores, run_sweep, simulated_metrics
+
+MODES = ("noise", "model", "oracle", "lidar")
+DEFAULT_MODES = ("noise", "model", "oracle")
+# issue 17: at 20 FPS, per core: the error model's kinematic loop ≥ 100x real time, the
+# network on rendered frames ≥ 5x
+TARGET_REALTIME_PER_CORE = {"noise": 100.0, "model": 5.0}
+
+
+def mode_spec(
+    scenario: Scenario,
+    mode: str,
+    distance_m: float,
+    fps: float,
+    speed_mps: float,
+    seed: int = 0,
+    model_path: Path = DEFAULT_MODEL,
+    key_paths: tuple[Path, ...] = (DEFAULT_KEY,),
+    metrics_path: Path = DEFAULT_METRICS,
+) -> LoopSpec:
+    """One closed-loop run of a bench mode."""
+    if mode not in MODES:
+        raise ValueError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
+    system = mode if mode in ("oracle", "lidar") else "cropfollow"
+    return LoopSpec(
+        scenario,
+        system=system,  # type: ignore[arg-type]
+        fps=fps,
+        speed_mps=speed_mps,
+        distance_m=distance_m,
+        seed=seed,
+        perception="model" if mode == "model" else "noise",
+        model_path=model_path,
+        key_paths=key_paths,
+        metrics_path=metrics_path,
+    )
+
+
+def spread(values: list[float]) -> dict[str, float]:
+    return {
+        "median": float(np.median(values)),
+        "min": float(np.min(values)),
+        "max": float(np.max(values)),
+    }
+
+
+@dataclass(frozen=True)
+class ModeBench:
+    mode: str
+    sim_s: list[float]  # each repeat's simulated time
+    wall_s: list[float]
+    cpu_s: list[float]  # this process's CPU time, all its threads
+    distance_m: float
+
+    @property
+    def realtime(self) -> dict[str, float]:
+        """Simulated seconds per wall second."""
+        return spread([s / w for s, w in zip(self.sim_s, self.wall_s, strict=True)])
+
+    @property
+    def realtime_per_cpu(self) -> dict[str, float]:
+        """Simulated seconds per CPU second: real-time factor per core."""
+        return spread([s / max(c, 1e-9) for s, c in zip(self.sim_s, self.cpu_s, strict=True)])
+
+    def line(self) -> str:
+        rt, cpu = self.realtime, self.realtime_per_cpu
+        target = TARGET_REALTIME_PER_CORE.get(self.mode)
+        verdict = (
+            f"; target ≥ {target:.0f}x per core: {'met' if cpu['median'] >= target else 'MISSED'}"
+            if target
+            else ""
+        )
+        return (
+            f"{self.mode:7} {rt['median']:6.1f}x real time (min {rt['min']:.1f}, max "
+            f"{rt['max']:.1f}); per CPU second {cpu['median']:6.1f}x (min {cpu['min']:.1f}, "
+            f"max {cpu['max']:.1f}){verdict}"
+        )
+
+
+@dataclass(frozen=True)
+class SweepTiming:
+    workers: int
+    wall_s: list[float]  # each repeat
+    same_results: bool  # every run's simulated metrics equal the serial run's
+
+    @property
+    def median_s(self) -> float:
+        return float(np.median(self.wall_s))
+
+
+@dataclass(frozen=True)
+class ClosedLoopBench:
+    scenario: str
+    distance_m: float
+    fps: float
+    speed_mps: float
+    repeats: int
+    cores: int
+    modes: list[ModeBench]
+    sweep_mode: str
+    sweep_runs: int
+    sweeps: list[SweepTiming] = field(default_factory=list)
+
+    @property
+    def serial_s(self) -> float | None:
+        serial = [t for t in self.sweeps if t.workers == 1]
+        return serial[0].median_s if serial else None
+
+    def speedup(self, t: SweepTiming) -> float | None:
+        return None if self.serial_s is None else self.serial_s / t.median_s
+
+    def lines(self) -> list[str]:
+        out = [
+            f"bench closed-loop: {self.scenario}, {self.distance_m:g} m a run at "
+            f"{self.speed_mps:g} m/s and {self.fps:g} FPS, {self.repeats} repeats each, one "
+            f"after the other in this process; this machine has {self.cores} cores",
+            *(m.line() for m in self.modes),
+        ]
+        if self.sweeps:
+            out.append(
+                f"sweep: {self.sweep_runs} runs ({self.sweep_mode}, seeds 0–"
+                f"{self.sweep_runs - 1}) on 1 worker (in this process) and on worker "
+                "processes (their start included); median wall time over repeats"
+            )
+            for t in self.sweeps:
+                ratio = self.speedup(t)
+                cmp = (
+                    ""
+                    if ratio is None or t.workers == 1
+                    else f", {ratio:.2f}x faster than serial ({ratio / t.workers:.0%} per worker)"
+                )
+                out.append(
+                    f"  workers {t.workers:3}: {t.median_s:7.1f} s (min {min(t.wall_s):.1f}, max "
+                    f"{max(t.wall_s):.1f}){cmp}; the serial results: "
+                    f"{'identical' if t.same_results else 'DIFFERENT'}"
+                )
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        for m, row in zip(self.modes, d["modes"], strict=True):
+            row["realtime"] = m.realtime
+            row["realtime_per_cpu"] = m.realtime_per_cpu
+        for t, row in zip(self.sweeps, d["sweeps"], strict=True):
+            row["median_s"] = t.median_s
+            row["speedup"] = self.speedup(t)
+        return d
+
+
+def worker_counts(cores: int) -> list[int]:
+    """1, 2, 4, … and the core count itself."""
+    counts, n = [], 1
+    while n < cores:
+        counts.append(n)
+        n *= 2
+    return [*counts, cores]
+
+
+def bench_closed_loop(
+    scenario: Scenario,
+    distance_m: float = 20.0,
+    repeats: int = 3,
+    modes: tuple[str, ...] = DEFAULT_MODES,
+    fps: float = 20.0,
+    speed_mps: float = 0.6,
+    workers: list[int] | None = None,
+    sweep_runs: int | None = None,
+    sweep_mode: str = "noise",
+    sweep_repeats: int = 1,
+    model_path: Path = DEFAULT_MODEL,
+    key_paths: tuple[Path, ...] = (DEFAULT_KEY,),
+    metrics_path: Path = DEFAULT_METRICS,
+) -> ClosedLoopBench:
+    """Time each mode's run REPEATS times, then a sweep on each worker count (1 first: the
+    serial run the others are compared with). ``workers``: None: 1, 2, 4, … up to the cores;
+    [] skips the sweep. ``sweep_runs``: None: twice the largest worker count."""
+    if repeats < 1 or sweep_repeats < 1:
+        raise ValueError("--repeats and --sweep-repeats must be at least 1")
+    cores = local_cores()
+    counts = worker_counts(cores) if workers is None else sorted(set(workers))
+    if any(n < 1 for n in counts):
+        raise ValueError(f"--workers must be at least 1 each, got {counts}")
+    if counts and counts[0] != 1:
+        counts = [1, *counts]  # the serial run every ratio is against
+    runs = sweep_runs if sweep_runs is not None else 2 * max(counts, default=1)
+    if counts and runs < 1:
+        raise ValueError(f"--sweep-runs must be at least 1, got {runs}")
+
+    def spec(mode: str, seed: int = 0) -> LoopSpec:
+        return mode_spec(
+            scenario, mode, distance_m, fps, speed_mps, seed, model_path, key_paths, metrics_path
+        )
+
+    mode_benches = []
+    for mode in modes:
+        s = spec(mode)
+        sims, walls, cpus = [], [], []
+        for _ in range(repeats):
+            wall0, cpu0 = time.perf_counter(), time.process_time()
+            r = run_loop(s)
+            walls.append(time.perf_counter() - wall0)
+            cpus.append(time.process_time() - cpu0)
+            sims.append(r.sim_time_s)
+        mode_benches.append(ModeBench(mode, sims, walls, cpus, distance_m))
+    sweeps: list[SweepTiming] = []
+    if counts:
+        specs = [spec(sweep_mode, seed) for seed in range(runs)]
+        serial: list[str] | None = None
+        for n in counts:
+            walls, same = [], True
+            for _ in range(sweep_repeats):
+                wall0 = time.perf_counter()
+                metrics = run_sweep(specs, workers=n)
+                walls.append(time.perf_counter() - wall0)
+                # as JSON text: a NaN (a run that could not drive has no RMSE) equals itself
+                got = [json.dumps(simulated_metrics(m), sort_keys=True) for m in metrics]
+                serial = got if serial is None else serial
+                same = same and got == serial
+            sweeps.append(SweepTiming(n, walls, same))
+    return ClosedLoopBench(
+        scenario.name,
+        distance_m,
+        fps,
+        speed_mps,
+        repeats,
+        cores,
+        mode_benches,
+        sweep_mode,
+        runs,
+        sweeps,
+    )
