@@ -22,8 +22,12 @@ A perception result that does not see a row (``Observation.row_visibility``,
 ``robot_agent.row_visibility``) is not fused: in a long gap the network's φ and d are guesses
 (d near ½, φ off by several degrees) with a σ that looks confident, so the EKF coasts on the
 encoders and the gyro instead, and safety slows and then asks for help
-(``robot_agent.safety``). The one exception is an estimate that a person has just reset (the
-robot put back in the lane): the first result starts it, as the only estimate there is.
+(``robot_agent.safety``). The network's φ bends already as a gap comes into view, seconds
+before the check (which looks at the near rows) misses the row; so when safety declares a
+row lost, the estimate is rewound ``REWIND_S`` (to a copy kept then) and the encoder and gyro
+inputs since are replayed without the measurements. After an operator's reset the robot
+starts from where the person put it (the lane centre, along the row: the estimator's prior),
+so a restart in a gap coasts from there; otherwise the first result starts the estimate.
 
 A control step also runs at once when a perception result has just been fused, so a frame
 reaches the motors after its inference, not after the next 20 Hz slot (DESIGN.md's ≤ 50 ms
@@ -34,6 +38,7 @@ track), fuses each perception result at its capture time, and the PID tracks ω 
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import math
 import threading
@@ -77,6 +82,10 @@ PID_HZ = 100.0  # the gyro's rate
 PERCEPTION_LATENCY_S = 0.03  # lock-step: capture → result (`cropfollow bench perception`: INT8 p50 7.4 ms, p95 11.4 ms; plus frame transfer and margin)
 EFFECTIVE_TRACK_M = 0.39  # skid-steer effective track of TerraSentia (1.5 × 0.26 m geometric)
 ROW_NOT_SEEN = "row_not_seen"  # the outcome of a result not fused because a row was not seen
+# How far back a lost row rewinds the estimate: the network's φ went wrong 2–3 s before the
+# row was declared lost in early-long-gaps seeds 0 and 4 (docs/perception.md), plus margin.
+REWIND_S = 5.0
+SNAPSHOT_EVERY_S = 0.5  # copies of the estimator kept for a rewind, one per this period
 
 
 class FramePerceiver(Protocol):
@@ -174,6 +183,11 @@ class Agent:
         self._controlled_stamps: list[float] = []  # seen by a control step, not yet commanded
         self._lock = threading.Lock()
         self.last_record: ControlRecord | None = None
+        # for a rewind when a row is lost: estimator copies and the inputs since
+        self._snapshots: deque[tuple[float, Estimator]] = deque()
+        self._inputs: deque[tuple[float, ControlInput, float]] = deque()
+        self._placed = False  # an operator has put the robot in the lane centre (reset)
+        self.rewinds = 0
 
     @property
     def frames_perceived(self) -> int:
@@ -244,7 +258,7 @@ class Agent:
         problem = output_problem(*values)
         unseen = unseen_rows(obs.row_visibility)
         result = None
-        if problem is None and unseen and self.estimator.state.initialised:
+        if problem is None and unseen and (self.estimator.state.initialised or self._placed):
             result = UpdateResult(ROW_NOT_SEEN, math.nan)  # coast: see the module's notes
             self.updates.append(result)
         elif problem is None:
@@ -254,14 +268,44 @@ class Agent:
             if result.used:
                 self._fused_stamps.append(obs.stamp_s)
         # one health record per result, with the estimator's verdict (a rejected one is unhealthy)
+        lost_before = set(self.safety.blind_m())
         self.safety.observe_perception(
             obs.stamp_s,
             *values,
             gated=result is not None and result.outcome == GATED,
             rows_unseen=None if obs.row_visibility is None else unseen,
         )
+        if set(self.safety.blind_m()) - lost_before:
+            self._rewind()
         if self.log is not None:
             self.log.perception(obs, result, problem)
+
+    def _remember(self, now: float, u: ControlInput, dt: float) -> None:
+        """Keep the inputs and, every ``SNAPSHOT_EVERY_S``, a copy of the estimator, for the
+        last ``REWIND_S`` and one period more."""
+        self._inputs.append((now, u, dt))
+        if not self._snapshots or now - self._snapshots[-1][0] >= SNAPSHOT_EVERY_S:
+            self._snapshots.append((now, copy.deepcopy(self.estimator)))
+        keep_s = now - REWIND_S - SNAPSHOT_EVERY_S
+        while len(self._snapshots) > 1 and self._snapshots[1][0] <= now - REWIND_S:
+            self._snapshots.popleft()
+        while self._inputs and self._inputs[0][0] < keep_s:
+            self._inputs.popleft()
+
+    def _rewind(self) -> None:
+        """A row was just declared lost: go back to the estimate of ``REWIND_S`` ago (or the
+        oldest kept) and replay the encoder and gyro inputs since, without the measurements."""
+        if not self._snapshots:
+            return
+        stamp, kept = self._snapshots[0]
+        estimator = copy.deepcopy(kept)
+        for t, u, dt in self._inputs:
+            if t > stamp + 1e-9:
+                estimator.predict(u, dt)
+        self.estimator = estimator
+        self._snapshots.clear()
+        self._fused_stamps = []
+        self.rewinds += 1
 
     # ---- the control law -----------------------------------------------------------------
     def _control(self, now: float, v: float, omega: float | None) -> ControlRecord:
@@ -274,11 +318,12 @@ class Agent:
         if self.log is not None:
             self.log.input(now, u, dt)
         state = self.estimator.predict(u, dt)
+        self._remember(now, u, dt)
         decision = self.safety.check(now)
         self._log_safety_events()
         rho = 0.0
         mpc_ms = 0.0
-        if decision.may_drive and state.initialised:
+        if decision.may_drive and (state.initialised or self._placed):
             speed = self.config.cruise_speed_mps * decision.speed_scale
             result = self.mpc.solve(ReferenceLine.from_estimate(state), self._rho)
             rho, mpc_ms = result.rho_now, result.solve_ms
@@ -390,6 +435,9 @@ class Agent:
             )
             self._last_predict_s = now
             self._pending.clear()
+            self._snapshots.clear()
+            self._inputs.clear()
+            self._placed = True  # the estimator's prior: the lane centre, along the row
             self.mpc.reset()
             self.pid.reset()
 

@@ -60,9 +60,12 @@ BLIND_FOUND_SHARE = (
     0.25  # found again below this share (hysteresis: 66% hit per frame in late corn)
 )
 BLIND_MIN_RESULTS = 5  # judge a row on at least this many results in the window
-# Coasting on odometry and the gyro: an EKF heading off by 2° drifts 10 cm in 3 m, half the
-# 22 cm between TerraSentia's side (0.32 m wide) and a row 0.38 m from the lane centre.
-BLIND_HELP_AFTER_M = 3.0
+# Coasting on odometry and the gyro from an estimate whose φ the network bent as the gap came
+# into view: in early-long-gaps seed 4 the robot drifted 14 cm towards the missing row in the
+# 1.5 m after it was declared lost and 20 cm in 2.6 m (docs/perception.md). The distance is
+# counted from the first miss in the judging window, up to BLIND_WINDOW_M before the loss, so
+# 2 m here is at most 2 m (and at least 1 m) driven after it.
+BLIND_HELP_AFTER_M = 2.0
 ROWS = ("left", "right")
 
 

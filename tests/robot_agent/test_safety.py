@@ -130,7 +130,7 @@ def test_a_row_not_seen_slows_then_asks_for_help_with_the_row_and_distance() -> 
     # the robot drives on at half speed: 3 m take a while longer
     t, d = _feed(s, t, t + 8.0, unseen=("left",), speed=0.3)
     assert d.state == HELP and not d.may_drive
-    assert d.reasons[0].startswith("cannot see the left row for 3.0 m")
+    assert d.reasons[0].startswith("cannot see the left row for 2.0 m")
     helped = next(e for e in s.events if e.state == HELP)
     assert helped.previous == SLOW
     # a help request stays latched, whatever the camera sees next

@@ -1,0 +1,54 @@
+"""Closed loop on rendered frames with the shipped network, through a long gap in one row:
+the robot either stays in its lane (on odometry, the gyro and the row it still sees) or stops
+and asks for help, naming the row it cannot see; it never leaves the lane believing it is
+centred (issue 17, "blind-but-confident")."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim.closed_loop import DEFAULT_MODEL, LoopSpec, run_loop
+from sim.scenario import load_scenario
+
+pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped model is absent")
+
+LEAVES_LANE = ("lane_departure", "stalk_contact")
+
+
+def _gap_run(seed: int, distance_m: float):  # type: ignore[no-untyped-def]
+    return run_loop(
+        LoopSpec(
+            load_scenario("early-long-gaps"),
+            perception="model",
+            distance_m=distance_m,
+            seed=seed,
+        )
+    )
+
+
+def _check_never_leaves_the_lane_believing_it_is_centred(result, row: str) -> None:  # type: ignore[no-untyped-def]
+    causes = [iv["cause"] for iv in result.interventions]
+    assert not any(c in LEAVES_LANE for c in causes), result.interventions
+    off = np.abs(np.asarray(result.trace["offset_m"]))
+    half = np.asarray(result.trace["half_width_m"])
+    assert (off < half).all()  # the body centre stayed between the rows throughout
+    asks = [iv for iv in result.interventions if iv["cause"] == "stalled"]
+    assert asks, "the robot drove through the gap without stopping to ask"
+    assert all(iv["note"].startswith(f"cannot see the {row} row for") for iv in asks), asks
+    assert result.updates.get("row_not_seen", 0) > 0  # results in the gap were not fused
+
+
+def test_left_row_missing_for_8_m_the_robot_stops_and_asks() -> None:
+    # early-long-gaps, seed 4: the left row is missing from 2.8 m to 10.7 m
+    result = _gap_run(seed=4, distance_m=5.0)
+    _check_never_leaves_the_lane_believing_it_is_centred(result, "left")
+
+
+@pytest.mark.slow
+def test_left_row_missing_for_13_m_the_robot_stops_and_asks() -> None:
+    # early-long-gaps, seed 0: the left row is missing from 7.6 m to 20.6 m; before the fix
+    # the network said d ≈ 0.4–0.6 with σ under safety's limits while the robot drifted to
+    # the missing row and left the lane at 13.5 m (docs/perception.md)
+    result = _gap_run(seed=0, distance_m=20.0)
+    _check_never_leaves_the_lane_believing_it_is_centred(result, "left")
