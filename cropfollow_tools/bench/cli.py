@@ -218,8 +218,8 @@ def register(sub: Subparsers, groups: Groups) -> None:
             "(noise: the error model; model: the network on rendered frames; oracle; lidar) "
             "and print median, min and max of the real-time factor, per wall second and per "
             "CPU second (per core); then time a sweep of RUNS runs on 1 worker (in this "
-            "process) and on each of WORKERS worker processes, with how many times faster "
-            "than serial each is and whether its results equal the serial run's. Targets at "
+            "process) and on each of WORKERS worker processes, with its speed against the "
+            "serial run's and whether its results equal the serial run's. Targets at "
             "20 FPS, per core: noise ≥ 100x, model ≥ 5x."
         ),
     )
@@ -249,6 +249,11 @@ def register(sub: Subparsers, groups: Groups) -> None:
         help="the sweep's runs (default noise)",
     )
     p.add_argument("--sweep-repeats", type=int, default=1, help="per worker count (default 1)")
+    p.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="also run the sweep on Ray: auto, local (started here), host:port, ray://host:port",
+    )
     p.add_argument("--model", type=Path, metavar="PACKAGE", help="default: the shipped model")
     p.add_argument("--key", type=Path, action="append", metavar="NAME.pub")
     p.add_argument("--metrics", type=Path, metavar="metrics.json", help="noise mode's source")
@@ -415,6 +420,7 @@ def _cmd_bench_closed_loop(args: argparse.Namespace) -> int:
         args.sweep_runs,
         args.sweep_mode,
         args.sweep_repeats,
+        args.ray,
         args.model or DEFAULT_MODEL,
         tuple(args.key or [DEFAULT_KEY]),
         args.metrics or DEFAULT_METRICS,

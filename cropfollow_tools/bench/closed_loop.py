@@ -13,6 +13,7 @@ run's simulated metrics equal the serial run's.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -103,9 +104,10 @@ class ModeBench:
 
 @dataclass(frozen=True)
 class SweepTiming:
-    workers: int
+    workers: int  # local processes (0: on Ray)
     wall_s: list[float]  # each repeat
     same_results: bool  # every run's simulated metrics equal the serial run's
+    ray_address: str | None = None  # on Ray: the address it was given (its start included)
 
     @property
     def median_s(self) -> float:
@@ -124,6 +126,9 @@ class ClosedLoopBench:
     sweep_mode: str
     sweep_runs: int
     sweeps: list[SweepTiming] = field(default_factory=list)
+    # the 1-minute load average as the bench began (None where the OS has none): other work
+    # on the cores slows a sweep's workers as much as it helps them
+    load_average: float | None = None
 
     @property
     def serial_s(self) -> float | None:
@@ -137,7 +142,12 @@ class ClosedLoopBench:
         out = [
             f"bench closed-loop: {self.scenario}, {self.distance_m:g} m a run at "
             f"{self.speed_mps:g} m/s and {self.fps:g} FPS, {self.repeats} repeats each, one "
-            f"after the other in this process; this machine has {self.cores} cores",
+            f"after the other in this process; this machine has {self.cores} cores"
+            + (
+                f" (load average {self.load_average:.1f} when it began)"
+                if self.load_average is not None
+                else ""
+            ),
             *(m.line() for m in self.modes),
         ]
         if self.sweeps:
@@ -151,10 +161,12 @@ class ClosedLoopBench:
                 cmp = (
                     ""
                     if ratio is None or t.workers == 1
-                    else f", {ratio:.2f}x faster than serial ({ratio / t.workers:.0%} per worker)"
+                    else f", {ratio:.2f}x the serial speed"
+                    + (f" ({ratio / t.workers:.0%} per worker)" if t.workers else "")
                 )
+                where = f"ray {t.ray_address}" if t.ray_address else f"workers {t.workers:3}"
                 out.append(
-                    f"  workers {t.workers:3}: {t.median_s:7.1f} s (min {min(t.wall_s):.1f}, max "
+                    f"  {where}: {t.median_s:7.1f} s (min {min(t.wall_s):.1f}, max "
                     f"{max(t.wall_s):.1f}){cmp}; the serial results: "
                     f"{'identical' if t.same_results else 'DIFFERENT'}"
                 )
@@ -191,20 +203,24 @@ def bench_closed_loop(
     sweep_runs: int | None = None,
     sweep_mode: str = "noise",
     sweep_repeats: int = 1,
+    ray_address: str | None = None,
     model_path: Path = DEFAULT_MODEL,
     key_paths: tuple[Path, ...] = (DEFAULT_KEY,),
     metrics_path: Path = DEFAULT_METRICS,
 ) -> ClosedLoopBench:
     """Time each mode's run REPEATS times, then a sweep on each worker count (1 first: the
     serial run the others are compared with). ``workers``: None: 1, 2, 4, … up to the cores;
-    [] skips the sweep. ``sweep_runs``: None: twice the largest worker count."""
+    [] skips the sweep. ``sweep_runs``: None: twice the largest worker count.
+    ``ray_address``: the sweep also on Ray (``sim.sweep.run_sweep``'s addresses), after the
+    serial run."""
     if repeats < 1 or sweep_repeats < 1:
         raise ValueError("--repeats and --sweep-repeats must be at least 1")
     cores = local_cores()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     counts = worker_counts(cores) if workers is None else sorted(set(workers))
     if any(n < 1 for n in counts):
         raise ValueError(f"--workers must be at least 1 each, got {counts}")
-    if counts and counts[0] != 1:
+    if (counts or ray_address) and (not counts or counts[0] != 1):
         counts = [1, *counts]  # the serial run every ratio is against
     runs = sweep_runs if sweep_runs is not None else 2 * max(counts, default=1)
     if counts and runs < 1:
@@ -230,17 +246,20 @@ def bench_closed_loop(
     if counts:
         specs = [spec(sweep_mode, seed) for seed in range(runs)]
         serial: list[str] | None = None
-        for n in counts:
+        places: list[tuple[int | None, str | None]] = [(n, None) for n in counts]
+        if ray_address is not None:
+            places.append((None, ray_address))
+        for n, address in places:
             walls, same = [], True
             for _ in range(sweep_repeats):
                 wall0 = time.perf_counter()
-                metrics = run_sweep(specs, workers=n)
+                metrics = run_sweep(specs, workers=n, ray_address=address)
                 walls.append(time.perf_counter() - wall0)
                 # as JSON text: a NaN (a run that could not drive has no RMSE) equals itself
                 got = [json.dumps(simulated_metrics(m), sort_keys=True) for m in metrics]
                 serial = got if serial is None else serial
                 same = same and got == serial
-            sweeps.append(SweepTiming(n, walls, same))
+            sweeps.append(SweepTiming(n or 0, walls, same, address))
     return ClosedLoopBench(
         scenario.name,
         distance_m,
@@ -252,4 +271,5 @@ def bench_closed_loop(
         sweep_mode,
         runs,
         sweeps,
+        load,
     )

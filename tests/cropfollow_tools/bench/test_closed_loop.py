@@ -28,7 +28,7 @@ def test_the_bench_times_each_mode_and_a_sweep_against_the_serial_run() -> None:
     assert r.speedup(r.sweeps[1]) == pytest.approx(r.sweeps[0].median_s / r.sweeps[1].median_s)
     lines = r.lines()
     assert lines[1].startswith("noise") and "per CPU second" in lines[1]
-    assert "faster than serial" in lines[-1] and "identical" in lines[-1]
+    assert "the serial speed" in lines[-1] and "identical" in lines[-1]
     d = json.loads(json.dumps(r.to_json()))
     assert d["sweeps"][1]["speedup"] == pytest.approx(r.speedup(r.sweeps[1]))
 
