@@ -16,7 +16,7 @@ that saturates the curvature limit is found again in about one iteration.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -55,6 +55,8 @@ class BoxQp:
 
     lower: NDArray[np.float64]
     upper: NDArray[np.float64]
+    # r when the box is |xᵢ| ≤ r for every i (the MPC's): one test instead of two
+    radius: float | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         if self.lower.ndim != 1 or self.lower.shape != self.upper.shape:
@@ -64,6 +66,9 @@ class BoxQp:
             )
         if not (self.lower <= self.upper).all():
             raise ValueError("box QP needs lower ≤ upper in every coordinate: swap the bounds")
+        r = float(self.upper[0]) if len(self.upper) else 0.0
+        if (self.upper == r).all() and (self.lower == -r).all():
+            object.__setattr__(self, "radius", r)
 
     def solve(
         self,
@@ -79,7 +84,12 @@ class BoxQp:
             raise ValueError(f"box QP needs P ({n}, {n}) and q ({n},), got {p.shape}, {q.shape}")
         # The unconstrained minimiser, when it lies in the box, is the answer (P ≻ 0).
         x = _solve(p, -q)
-        if (x >= self.lower).all() and (x <= self.upper).all():
+        inside = (
+            abs(x).max() <= self.radius
+            if self.radius is not None
+            else (x >= self.lower).all() and (x <= self.upper).all()
+        )
+        if inside:
             return BoxQpResult(x, 1, True, 0)
         if not np.isfinite(x).all():
             return BoxQpResult(x, 1, False, 0)  # P is singular: not a problem this solves

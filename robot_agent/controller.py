@@ -284,6 +284,10 @@ class _DenseQp:
         self.w_delta_rho = config.w_delta_rho
         limit = 1.0 / config.r_min_m
         self.box = BoxQp(np.full(n, -limit), np.full(n, limit))
+        # q's terms that do not depend on the linearisation, for the (ψ, ρ₋₁) last seen: the
+        # same for every iteration of a control step
+        self._q_key: tuple[float, float] | None = None
+        self._q_const = np.zeros(n)
 
     def solve(
         self,
@@ -296,9 +300,12 @@ class _DenseQp:
         weighted = self.wd2 * jac  # 2 w_d J (wd2 a column)
         p = jac.T @ weighted
         p += self.fixed
+        if self._q_key != (psi, rho_prev):
+            self._q_key = (psi, rho_prev)
+            self._q_const = psi * self.heading_q
+            self._q_const[0] += 2.0 * self.w_delta_rho * rho_prev
         q = offset @ weighted
-        q -= psi * self.heading_q
-        q[0] -= 2.0 * self.w_delta_rho * rho_prev
+        q -= self._q_const
         result = self.box.solve(p, q, guess)
         if not result.solved:
             return None, f"box QP not solved in {result.iterations} iterations"
