@@ -1,26 +1,22 @@
 """Row visibility: is there crop where perception says each row is?
 
 The regression network answers φ and d on every frame, also when a row is missing for
-metres (a long emergence gap): then it keeps answering d ≈ ½ with σ below safety's limits
-(issue 17, "blind-but-confident"). This check asks the image itself. The predicted rows
-(φ, d, the lane width W and the camera's height, roll and pitch) are projected into the frame
-as a thin band standing on each row line: ground points ``FORWARD_M`` ahead of the camera
-along the row, ±``LATERAL_M`` across it, up to ``HEIGHT_M`` above the ground — where stalk
-bases and the lowest leaves are (and, under an open sky, a far band ``FAR_FORWARD_M`` ahead). Two kinds of evidence say a row stands there:
+metres (a long emergence gap): early in the season it then keeps answering d near ½ with σ
+under safety's limits while the robot drifts into the gap (issue 17, "blind-but-confident").
+This check asks the image itself. The predicted rows (φ, d, the lane width W and the
+camera's height, roll and pitch) are projected into the frame as thin bands standing on
+each row line: ground points ``FORWARD_M`` (near) and ``FAR_FORWARD_M`` (far) ahead of the
+camera along the row, ±``LATERAL_M`` across it, up to ``HEIGHT_M`` above the ground — where
+the plants stand. The evidence is the bands' mean excess green (2G − R − B) / (R + G + B):
+plants on soil are green, soil and residue are not. A row's visibility is the smaller of
+its two bands' green scaled so that ``GREEN_THRESHOLD`` maps to ½, in [0, 1]; a row is
+*seen* at ≥ ½.
 
-- green: the mean excess green (2G − R − B) / (R + G + B) of the band's pixels. Plants on
-  soil (early corn, soybean) are green, soil and residue are not.
-- upright: how much the band's gradient energy is across (vertical edges) rather than along
-  (horizontal edges) the image, (ΣIx² − ΣIy²) / (ΣIx² + ΣIy²) in [−1, 1]. Late in the season
-  the stalks' lower parts are brown like soil, but they stand upright; soil does not.
-
-Upright structure also comes from residue straws and shadow edges on open soil, so it counts
-only under a closed canopy: when the top third of the frame is mostly green (``CANOPY_*``;
-early corn and soybean show sky and soil there, late corn and mid soybean leaves). Each kind
-of evidence is scaled so that its threshold maps to ½, and a row's visibility is the larger
-of those that count, in [0, 1]: a row is *seen* at ≥ ½. The thresholds were chosen on rendered frames of the
-standard suite and of long-gap fields, with the shipped model's own φ and d (docs/perception.md,
-"Knowing when a row is not seen", gives the command and the rates).
+Under a closed canopy (the top third of the frame mostly leaves: late corn, mid soybean)
+leaves hang into every band and the stalks' lower parts are brown like soil, so green says
+nothing there; the check abstains (``row_visibility`` returns None) and the network's answer
+stands as before. The thresholds and their false-alarm and hit rates on rendered frames with
+the shipped network's own φ and d: docs/perception.md, "Knowing when a row is not seen".
 """
 
 from __future__ import annotations
@@ -28,35 +24,31 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from cropfollow.camera import Camera, CameraPose
 from cropfollow.keypoints import CameraGeometry
 
-# The band on each row line. Near the camera the rows leave the frame through its sides; far
-# out a row is a few pixels wide and the neighbouring rows crowd in.
+# The bands on each row line. Near the camera the rows leave the frame through its sides;
+# far out a row is a few pixels wide. The far band shows a gap before the robot reaches it.
 FORWARD_M = (0.5, 2.5)  # [m] ahead of the camera along the row
 FORWARD_SAMPLES = 12
+FAR_FORWARD_M = (2.5, 4.0)  # [m]
+FAR_FORWARD_SAMPLES = 8
 LATERAL_M = (
     0.05  # [m] either side of the row line: plant offset std 1.5 cm + d error (σ ≈ 0.04 × W)
 )
 LATERAL_SAMPLES = 5
-HEIGHT_M = 0.3  # [m] above the ground: stalk bases and lowest leaves, under the canopy
+HEIGHT_M = 0.3  # [m] above the ground: the plants of an early field, the lowest leaves later
 HEIGHT_SAMPLES = 6
-# Under an open sky the row further out is checked too: there a gap shows before the robot
-# reaches it, while the network's heading already bends towards the rows it still sees.
-FAR_FORWARD_M = (2.5, 4.0)  # [m]
-FAR_FORWARD_SAMPLES = 8
-MIN_BAND_PIXELS = 40  # fewer of the band's 360 samples in the frame: the row is out of view
+MIN_BAND_PIXELS = 40  # fewer of the near band's 360 samples in the frame: out of view
 
 # Thresholds (measured: docs/perception.md, "Knowing when a row is not seen").
-GREEN_THRESHOLD = 0.20  # excess green; plants on soil give 0.3–0.5, soil and residue ≤ 0.17
-UPRIGHT_THRESHOLD = -0.10  # gradient orientation; stalks give > 0, bare soil about −0.3
+GREEN_THRESHOLD = 0.20  # excess green: bands on early plants 0.3–0.5, on soil and residue ≤ 0.17
 SEEN_AT = 0.5  # visibility at or above this: the row is seen
 CANOPY_GREEN = 0.15  # a pixel of excess green above this is leaf (soil, sky, residue: below)
-CANOPY_CLOSED_AT = 0.5  # share of leaf pixels in the frame's top third (early ≤ 0.34, late ≥ 0.58)
+CANOPY_CLOSED_AT = 0.5  # share of leaf pixels in the top third: early ≤ 0.34, late ≥ 0.58
 
 CAMERA_HEIGHT_M = 0.32  # [m] the simulator's and TerraSentia's camera over level ground
 LANE_WIDTH_M = 0.76  # [m] corn in 30-inch rows (robot_agent.estimator.LANE_WIDTH_M)
@@ -71,7 +63,6 @@ class VisibilityConfig:
     lane_width_m: float = LANE_WIDTH_M
     camera_height_m: float = CAMERA_HEIGHT_M
     green_threshold: float = GREEN_THRESHOLD
-    upright_threshold: float = UPRIGHT_THRESHOLD
 
     def __post_init__(self) -> None:
         if not (self.lane_width_m > 0 and self.camera_height_m > 0):
@@ -79,8 +70,8 @@ class VisibilityConfig:
                 "row visibility needs a positive lane width and camera height, got "
                 f"{self.lane_width_m} m and {self.camera_height_m} m"
             )
-        if not -1.0 < self.upright_threshold < 1.0 or not self.green_threshold > 0:
-            raise ValueError("the upright threshold lies in (−1, 1) and the green one above 0")
+        if not self.green_threshold > 0:
+            raise ValueError(f"the green threshold must be above 0, got {self.green_threshold}")
 
 
 DEFAULT_VISIBILITY = VisibilityConfig()  # frozen: a shared default, never changed
@@ -90,9 +81,7 @@ DEFAULT_VISIBILITY = VisibilityConfig()  # frozen: a shared default, never chang
 class RowEvidence:
     green: float  # mean excess green of the near band (nan: out of view)
     far_green: float  # ... of the far band (nan: out of view)
-    upright: float  # gradient orientation of the near band in [−1, 1] (nan: out of view)
     pixels: int  # near-band samples inside the frame
-    canopy_closed: bool  # the frame's top third is mostly leaves: upright evidence counts
 
 
 def seen(visibility: float) -> bool:
@@ -120,16 +109,6 @@ def canopy_closed(image_bgr: NDArray[np.uint8]) -> bool:
     return float(np.mean(top > CANOPY_GREEN)) >= CANOPY_CLOSED_AT
 
 
-def _grid(forward_m: tuple[float, float], samples: int) -> NDArray[np.float64]:
-    x, lat, z = np.meshgrid(
-        np.linspace(*forward_m, samples),
-        np.linspace(-LATERAL_M, LATERAL_M, LATERAL_SAMPLES),
-        np.linspace(0.0, HEIGHT_M, HEIGHT_SAMPLES),
-        indexing="ij",
-    )
-    return np.stack([x.ravel(), lat.ravel(), z.ravel()], axis=1)
-
-
 def band_pixels(
     camera: Camera,
     pose: CameraPose,
@@ -141,8 +120,13 @@ def band_pixels(
     of the camera (negative: right) from ``forward_m`` ahead, in the row frame of ``pose``;
     only those in the frame. Near the camera several samples fall on one pixel, which then
     counts several times: the band's mean weights the ground evenly, not the pixels."""
-    pts = _grid(forward_m, samples)
-    pts[:, 1] += lateral_m
+    x, lat, z = np.meshgrid(
+        np.linspace(*forward_m, samples),
+        lateral_m + np.linspace(-LATERAL_M, LATERAL_M, LATERAL_SAMPLES),
+        np.linspace(0.0, HEIGHT_M, HEIGHT_SAMPLES),
+        indexing="ij",
+    )
+    pts = np.stack([x.ravel(), lat.ravel(), z.ravel()], axis=1)
     px = camera.project(pose.to_camera(pts))
     px = px[np.isfinite(px).all(axis=1)]
     px = px[camera.contains(px)]
@@ -150,18 +134,6 @@ def band_pixels(
     ij[:, 0] = np.clip(ij[:, 0], 0, camera.width - 1)
     ij[:, 1] = np.clip(ij[:, 1], 0, camera.height - 1)
     return ij
-
-
-def _upright(grey: NDArray[np.float32], ij: NDArray[np.int64]) -> float:
-    """(ΣIx² − ΣIy²) / (ΣIx² + ΣIy²) at the pixels ``ij``, with Sobel gradients computed on
-    the pixels' bounding box only."""
-    x0, y0 = np.maximum(ij.min(axis=0) - 1, 0)
-    x1, y1 = ij.max(axis=0) + 2
-    roi = grey[y0:y1, x0:x1]
-    gx = cv2.Sobel(roi, cv2.CV_32F, 1, 0, ksize=3)[ij[:, 1] - y0, ij[:, 0] - x0]
-    gy = cv2.Sobel(roi, cv2.CV_32F, 0, 1, ksize=3)[ij[:, 1] - y0, ij[:, 0] - x0]
-    ex, ey = float(np.sum(gx * gx)), float(np.sum(gy * gy))
-    return (ex - ey) / (ex + ey) if ex + ey > 0 else -1.0
 
 
 def _green(image_bgr: NDArray[np.uint8], ij: NDArray[np.int64]) -> float:
@@ -178,7 +150,7 @@ def row_evidence(
     config: VisibilityConfig = DEFAULT_VISIBILITY,
     tilt_deg: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[RowEvidence, RowEvidence]:
-    """The green and upright evidence on the (left, right) row lines perception predicts."""
+    """The green on the (left, right) row lines where perception puts them."""
     if image_bgr.ndim != 3 or image_bgr.shape[2] != 3:
         raise ValueError(f"row visibility needs a BGR frame (H, W, 3), got {image_bgr.shape}")
     h, w = image_bgr.shape[:2]
@@ -192,35 +164,23 @@ def row_evidence(
         heading_deg,
     )
     d = min(max(distance_ratio, 0.0), 1.0)
-    closed = canopy_closed(image_bgr)
-    grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32) if closed else None
     out = []
     for lateral in (d * config.lane_width_m, -(1.0 - d) * config.lane_width_m):
-        ij = band_pixels(cam, pose, lateral)
+        near = band_pixels(cam, pose, lateral)
         far = band_pixels(cam, pose, lateral, FAR_FORWARD_M, FAR_FORWARD_SAMPLES)
-        green = _green(image_bgr, ij)
-        upright = math.nan
-        if math.isfinite(green):
-            upright = _upright(grey, ij) if grey is not None else -1.0
-        out.append(RowEvidence(green, _green(image_bgr, far), upright, len(ij), closed))
+        out.append(RowEvidence(_green(image_bgr, near), _green(image_bgr, far), len(near)))
     return out[0], out[1]
 
 
 def visibility_from(evidence: RowEvidence, config: VisibilityConfig = DEFAULT_VISIBILITY) -> float:
-    """One row's visibility in [0, 1] (½ at a threshold; 0 when out of view). Under an open
-    sky the row must be green near and far (where the far band is in view); under a closed
-    canopy the near band must be green or upright."""
-    if not (math.isfinite(evidence.green) and math.isfinite(evidence.upright)):
+    """One row's visibility in [0, 1]: ½ at the green threshold, the smaller of the near and
+    the far band (the far one where it is in view); 0 when the near band is out of view."""
+    if not math.isfinite(evidence.green):
         return 0.0
     green = evidence.green
-    if evidence.canopy_closed:
-        upright = 0.5 * (evidence.upright + 1.0) / (config.upright_threshold + 1.0)
-        score = max(0.5 * green / config.green_threshold, upright)
-    else:
-        if math.isfinite(evidence.far_green):
-            green = min(green, evidence.far_green)
-        score = 0.5 * green / config.green_threshold
-    return float(min(max(score, 0.0), 1.0))
+    if math.isfinite(evidence.far_green):
+        green = min(green, evidence.far_green)
+    return float(min(max(0.5 * green / config.green_threshold, 0.0), 1.0))
 
 
 def row_visibility(
@@ -230,7 +190,10 @@ def row_visibility(
     geometry: CameraGeometry,
     config: VisibilityConfig = DEFAULT_VISIBILITY,
     tilt_deg: tuple[float, float] = (0.0, 0.0),
-) -> tuple[float, float]:
-    """(left, right) visibility in [0, 1] of the rows where perception puts them."""
+) -> tuple[float, float] | None:
+    """(left, right) visibility in [0, 1] of the rows where perception puts them; None under
+    a closed canopy, where the check cannot tell (the module's notes)."""
+    if image_bgr.ndim == 3 and canopy_closed(image_bgr):
+        return None
     left, right = row_evidence(image_bgr, heading_deg, distance_ratio, geometry, config, tilt_deg)
     return visibility_from(left, config), visibility_from(right, config)

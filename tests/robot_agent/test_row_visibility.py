@@ -27,7 +27,7 @@ W = 0.76
 SOIL_BGR = (70, 95, 120)
 SKY_BGR = (230, 200, 170)
 LEAF_BGR = (40, 150, 60)
-STALK_BGR = (40, 70, 95)  # brown like the soil (excess green ≈ 0): its shape tells it apart
+STALK_BGR = (40, 70, 95)  # brown like the soil (excess green ≈ 0)
 
 
 def _frame(
@@ -64,19 +64,26 @@ def _frame(
     return img
 
 
-@pytest.mark.parametrize("canopy", [False, True])
-def test_both_rows_seen_and_a_missing_row_is_not(canopy: bool) -> None:
+def test_both_rows_seen_and_a_missing_row_is_not() -> None:
     d, heading = 0.45, 3.0
-    both = row_visibility(_frame(d, heading, (True, True), canopy=canopy), heading, d, GEOMETRY)
-    assert all(seen(v) for v in both), both
-    no_left = _frame(d, heading, (False, True), canopy=canopy)
-    left, right = row_visibility(no_left, heading, d, GEOMETRY)
-    assert not seen(left) and seen(right), (left, right)
-    assert unseen_rows((left, right)) == ("left",)
-    no_right = _frame(d, heading, (True, False), canopy=canopy)
+    both = row_visibility(_frame(d, heading, (True, True), canopy=False), heading, d, GEOMETRY)
+    assert both is not None and all(seen(v) for v in both), both
+    no_left = row_visibility(_frame(d, heading, (False, True), canopy=False), heading, d, GEOMETRY)
+    assert no_left is not None and not seen(no_left[0]) and seen(no_left[1]), no_left
+    assert unseen_rows(no_left) == ("left",)
+    no_right = _frame(d, heading, (True, False), canopy=False)
     assert unseen_rows(row_visibility(no_right, heading, d, GEOMETRY)) == ("right",)
-    bare = _frame(d, heading, (False, False), canopy=canopy)
+    bare = _frame(d, heading, (False, False), canopy=False)
     assert unseen_rows(row_visibility(bare, heading, d, GEOMETRY)) == ("left", "right")
+
+
+def test_under_a_closed_canopy_the_check_abstains() -> None:
+    """Leaves overhead and brown stalks: green tells nothing, so nothing is claimed either
+    way, with the rows or without them."""
+    for rows in ((True, True), (False, True)):
+        img = _frame(0.45, 3.0, rows, canopy=True)
+        assert canopy_closed(img)
+        assert row_visibility(img, 3.0, 0.45, GEOMETRY) is None
 
 
 def test_the_check_looks_where_perception_puts_the_row() -> None:
@@ -87,13 +94,19 @@ def test_the_check_looks_where_perception_puts_the_row() -> None:
     assert "left" in unseen_rows(row_visibility(img, 0.0, 0.2, GEOMETRY))
 
 
-def test_canopy_detection_and_evidence_fields() -> None:
-    open_sky = _frame(0.5, 0.0, (True, True), canopy=False)
-    closed = _frame(0.5, 0.0, (True, True), canopy=True)
-    assert not canopy_closed(open_sky) and canopy_closed(closed)
-    left, right = row_evidence(closed, 0.0, 0.5, GEOMETRY)
-    assert left.canopy_closed and right.canopy_closed
-    assert left.upright > 0.0 and left.pixels >= 40  # stalks: vertical edges dominate
+def test_evidence_near_and_far() -> None:
+    img = _frame(0.5, 0.0, (True, True), canopy=False)
+    assert not canopy_closed(img)
+    left, right = row_evidence(img, 0.0, 0.5, GEOMETRY)
+    assert left.pixels >= 40 and left.green > 0.2 and left.far_green > 0.2 and right.green > 0.2
+    # a gap that starts 3 m ahead shows in the far band first: the row is not seen
+    pose = CameraPose(HEIGHT_M, 0.0, PITCH_DEG, 0.0)
+    ahead = img.copy()
+    near_px = CAMERA.project(pose.to_camera([[2.6, 0.38, 0.0]]))[0]
+    ahead[: int(near_px[1]) + 2, : CAMERA.width // 2] = SOIL_BGR  # the left row from ~2.6 m on
+    left, _ = row_evidence(ahead, 0.0, 0.5, GEOMETRY)
+    assert left.green > 0.2 and left.far_green < 0.1
+    assert unseen_rows(row_visibility(ahead, 0.0, 0.5, GEOMETRY)) == ("left",)
 
 
 def test_a_row_out_of_view_is_not_seen() -> None:
@@ -101,7 +114,8 @@ def test_a_row_out_of_view_is_not_seen() -> None:
     img = _frame(0.5, 0.0, (True, True), canopy=False)
     _, right = row_evidence(img, 60.0, 0.5, GEOMETRY)
     assert right.pixels < 40 and math.isnan(right.green)
-    assert row_visibility(img, 60.0, 0.5, GEOMETRY)[1] == 0.0
+    vis = row_visibility(img, 60.0, 0.5, GEOMETRY)
+    assert vis is not None and vis[1] == 0.0
 
 
 def test_bad_input_is_refused_with_a_message() -> None:

@@ -1,0 +1,146 @@
+"""The row-visibility thresholds measured on rendered frames with the shipped network's own φ
+and d: false alarms on rows that are there (the standard suite) and hits on rows that are
+not (long-gap fields). Prints the table docs/perception.md quotes:
+
+    .venv/bin/python -m pytest tests/robot_agent/test_row_visibility_calibration.py -m slow -s
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL, LoopSpec, _scenario_for, sim_geometry
+from sim.scenario import load_scenario, suite
+from sim.world import SimWorld
+
+FIELDS = 2  # fields per scenario (closed-loop seeds 100 and 101, row 0)
+POSES = 30  # frames per field
+PRESENT = 5  # plants of a row in 0.5–2.5 m ahead: the row is there
+BAND_M = (0.5, 2.5)  # the check's near band
+
+
+def _row_plants(world: SimWorld, s_m: float) -> tuple[int, int]:
+    """Plants of the (left, right) row between BAND_M ahead of the camera."""
+    f = world.field
+    ss = f.stalk_s
+    cx, cy, ch = f.centre.at(ss)
+    counts = []
+    for row in (f.left_row, f.right_row):
+        off = f.row_offset(row, ss)
+        near = np.hypot(
+            f.stalk_xy[:, 0] - (cx - off * np.sin(ch)), f.stalk_xy[:, 1] - (cy + off * np.cos(ch))
+        )
+        sel = (near < 0.12) & (ss > s_m + BAND_M[0]) & (ss < s_m + BAND_M[1])
+        counts.append(int(sel.sum()))
+    return counts[0], counts[1]
+
+
+def _measure(names: list[str]) -> dict[str, dict[str, list[bool]]]:
+    """Per scenario: 'present' (row there: not seen?), 'absent' (row missing: not seen?) and
+    'abstained' (per frame: a closed canopy, nothing judged)."""
+    from robot_agent.perception import Perception
+    from robot_agent.row_visibility import unseen_rows
+
+    rng = np.random.default_rng(5)
+    out: dict[str, dict[str, list[bool]]] = {}
+    for name in names:
+        base = load_scenario(name)
+        perception = Perception.from_file(
+            DEFAULT_MODEL, [DEFAULT_KEY], geometry=sim_geometry(LoopSpec(base))
+        )
+        rec = out.setdefault(name, {"present": [], "absent": [], "abstained": []})
+        for k in range(FIELDS):
+            world = SimWorld(_scenario_for(LoopSpec(base, seed=100 + k), 0))
+            f = world.field
+            for _ in range(POSES):
+                s = rng.uniform(2.0, base.rows.row_length_m - 4.0)
+                x, y, hdg = f.centre.at(s)
+                centre = 0.5 * (
+                    float(f.row_offset(f.left_row, s)) + float(f.row_offset(f.right_row, s))
+                )
+                e = centre + rng.uniform(-0.08, 0.08)
+                yaw = float(hdg) + math.radians(rng.uniform(-6.0, 6.0))
+                world.place_body(float(x - e * math.sin(hdg)), float(y + e * math.cos(hdg)), yaw)
+                image = world.render(dt_s=1 / 15)
+                t = world.truth(annotation=False)
+                tilt = (t.roll_deg, t.pitch_deg - base.camera.pitch_deg)
+                visibility = perception.predict_image(image, 0.0, tilt).row_visibility
+                rec["abstained"].append(visibility is None)  # a closed canopy
+                if visibility is None:
+                    continue
+                unseen = unseen_rows(visibility)
+                for row, plants in zip(("left", "right"), _row_plants(world, t.s_m), strict=True):
+                    if plants >= PRESENT:
+                        rec["present"].append(row in unseen)
+                    elif plants == 0:
+                        rec["absent"].append(row in unseen)
+    return out
+
+
+def _share(flags: list[bool]) -> str:
+    return f"{np.mean(flags):.3f} of {len(flags)}" if flags else "–"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped model is absent")
+def test_false_alarms_are_rare_on_the_standard_suite_and_gaps_are_found() -> None:
+    standard = [s.name for s in suite("standard")]
+    gaps = ["early-long-gaps", "late-long-gaps"]
+    table = _measure(standard + gaps)
+    print("\nscenario | frames abstained | rows there, not seen | rows missing, not seen")
+    for name, rec in table.items():
+        print(
+            f"{name} | {_share(rec['abstained'])} | {_share(rec['present'])} | "
+            f"{_share(rec['absent'])}"
+        )
+    present = [v for n in standard for v in table[n]["present"]]
+    early_missing = table["early-long-gaps"]["absent"]
+    late_abstained = table["late-long-gaps"]["abstained"]
+    print(f"standard suite, rows there: {_share(present)} judged not seen")
+    print(f"early-long-gaps, rows missing: {_share(early_missing)} judged not seen")
+    print(f"late-long-gaps: {_share(late_abstained)} of frames abstained (closed canopy)")
+    assert np.mean(present) <= 0.02  # per frame; safety judges a metre of frames
+    assert np.mean(early_missing) >= 0.9
+    assert np.mean(late_abstained) >= 0.9  # late corn: a closed canopy, the check abstains
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped model is absent")
+def test_false_alarms_on_sim_dataset_frames_of_the_standard_suite(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """What ``cropfollow sim dataset --suite standard --count 400 --frames-per-run 25 --seed
+    31 --format png`` writes (zig-zag drives, both rows in every field but the gaps'): the
+    share of rows the check says it does not see, per scenario, on the frames it judges."""
+    import csv
+
+    import cv2
+
+    from robot_agent.perception import Perception
+    from robot_agent.row_visibility import unseen_rows
+    from sim.dataset import write_dataset
+
+    scenarios = suite("standard")
+    pitch_by_name = {sc.name: sc.camera.pitch_deg for sc in scenarios}
+    write_dataset(scenarios, 400, tmp_path, 31, workers=1, frames_per_run=25, image_format="png")
+    perception = Perception.from_file(
+        DEFAULT_MODEL, [DEFAULT_KEY], geometry=sim_geometry(LoopSpec(scenarios[0]))
+    )
+    by: dict[str, list[bool]] = {}
+    with (tmp_path / "labels.csv").open() as fh:
+        for row in csv.DictReader(fh):
+            image = cv2.imread(str(tmp_path / row["image"]))
+            mount = pitch_by_name[row["scenario"]]  # the frame's pitch is mount + terrain
+            tilt = (float(row["roll_deg"]), float(row["pitch_deg"]) - mount)
+            visibility = perception.predict_image(image, 0.0, tilt).row_visibility
+            if visibility is None:
+                continue  # a closed canopy: nothing judged
+            unseen = unseen_rows(visibility)
+            by.setdefault(row["scenario"], []).extend([r in unseen for r in ("left", "right")])
+    print("\nscenario | rows judged not seen (sim dataset frames)")
+    for name, flags in by.items():
+        print(f"{name} | {_share(flags)}")
+    every = [v for flags in by.values() for v in flags]
+    print(f"all | {_share(every)}")
+    assert np.mean(every) <= 0.02
