@@ -25,6 +25,7 @@ rejections the filter re-initialises from the measurement rather than lock itsel
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -200,8 +201,11 @@ class Ekf:
         self.P = i_kh @ self.P @ i_kh.T + k @ r @ k.T
 
 
-@dataclass
+@dataclass(frozen=True)
 class _Step:
+    """One prediction, kept for rewinding; never changed once made (its arrays neither),
+    so copies of the estimator share it."""
+
     stamp_s: float  # time at the start of the step
     x: NDArray[np.float64]  # state at the start
     p: NDArray[np.float64]
@@ -229,6 +233,17 @@ class Estimator:
         self._q_rate = np.diag(self.config.q_per_step) / self.config.q_step_s
 
     # ---- prediction -------------------------------------------------------------------
+    def __deepcopy__(self, memo: dict[int, object]) -> Estimator:
+        """An independent copy without copying the history's steps one by one: they are
+        immutable and shared, and only the filter's x and P are copied. (The agent keeps
+        such copies to rewind to; ``copy.deepcopy`` of every array of 1.5 s of history was
+        a fifth of a fast closed-loop run.)"""
+        new = copy.copy(self)
+        new._ekf = Ekf(self._ekf.x.copy(), self._ekf.P.copy())
+        new._history = deque(self._history)
+        memo[id(self)] = new
+        return new
+
     def _q(self, dt_s: float) -> NDArray[np.float64]:
         return self._q_rate * dt_s
 

@@ -197,3 +197,32 @@ def test_ekf_update_equals_filterpys() -> None:
         ours.update(y, s, r)
         np.testing.assert_allclose(ours.x, ref.x, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(ours.P, ref.P, rtol=1e-10, atol=1e-14)
+
+
+def test_a_deep_copy_is_independent_and_goes_on_as_the_original_would() -> None:
+    import copy
+
+    est = Estimator(EstimatorConfig())
+    est.update(Measurement(2.0, 0.45, 1.0, 0.02), 0.0)
+    for k in range(30):
+        est.predict(ControlInput(0.6, 0.02), DT)
+        if k % 3 == 0:
+            est.update(Measurement(1.5, 0.47, 1.0, 0.02), est.stamp_s - 0.04)  # a late frame
+    snap = copy.deepcopy(est)
+    before = snap.state
+    # the original goes on, rewinding into the history both share
+    est.update(Measurement(-3.0, 0.52, 1.0, 0.02), est.stamp_s - 0.3)
+    est.predict(ControlInput(0.6, -0.1), DT)
+    after = snap.state
+    assert (after.d_left_m, after.heading_rad, after.stamp_s) == (
+        before.d_left_m,
+        before.heading_rad,
+        before.stamp_s,
+    )
+    np.testing.assert_array_equal(after.covariance, before.covariance)
+    # the copy, given the same inputs, does exactly what the original did
+    snap.update(Measurement(-3.0, 0.52, 1.0, 0.02), snap.stamp_s - 0.3)
+    snap.predict(ControlInput(0.6, -0.1), DT)
+    assert snap.state.heading_rad == est.state.heading_rad
+    np.testing.assert_array_equal(snap.state.covariance, est.state.covariance)
+    assert snap.state.heading_rad != before.heading_rad
