@@ -142,6 +142,7 @@ def process_jacobian(x: NDArray[np.float64], u: ControlInput, dt_s: float) -> ND
 
 
 _I4 = np.eye(4)
+_F_TEMPLATE = np.diag([1.0, 1.0, 1.0, 0.0])  # process_jacobian without its two v cos φ Δt terms
 
 
 def measurement_vector(m: Measurement, lane_width_m: float) -> NDArray[np.float64]:
@@ -248,9 +249,16 @@ class Estimator:
         return self._q_rate * dt_s
 
     def _predict_raw(self, u: ControlInput, dt_s: float) -> None:
+        """``process`` and ``process_jacobian`` inlined on Python floats (the same
+        operations, so the same numbers): they run at the control rate and on every replay."""
         ekf = self._ekf
-        f = process_jacobian(ekf.x, u, dt_s)
-        ekf.x = process(ekf.x, u, dt_s)
+        dl, dr, phi, _ = ekf.x.tolist()
+        v, w = u.speed_mps, u.yaw_rate_radps
+        ds = v * math.sin(phi) * dt_s
+        c = v * math.cos(phi) * dt_s
+        f = _F_TEMPLATE.copy()
+        f[0, 2], f[1, 2] = -c, c
+        ekf.x = np.array([dl - ds, dr + ds, wrap(phi + w * dt_s), w])
         ekf.P = f @ ekf.P @ f.T + self._q(dt_s)
 
     def predict(self, u: ControlInput, dt_s: float) -> EstimatorState:

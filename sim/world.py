@@ -151,6 +151,8 @@ class SimWorld:
         )
         self._s_m = start_s_m  # the body's arc length: also the hint for locating it
         self._contact_bound: _ContactBound | None = None
+        self._lane_pose: tuple[float, float, float] | None = None  # lane_position's pose
+        self._lane = (0.0, 0.0, 0.0)
         self.t_s = 0.0
         self.interventions: list[Intervention] = []
         self.distance_m = 0.0  # driven along the row (progress in s)
@@ -178,14 +180,18 @@ class SimWorld:
     # -- geometry -------------------------------------------------------------------------
 
     def lane_position(self) -> tuple[float, float, float]:
-        """(s, lateral offset e, heading error) of the body centre."""
+        """(s, lateral offset e, heading error) of the body centre. Kept for the pose it was
+        found at: the step, the terrain under a frame and the run's trace all ask it of
+        the same pose."""
         st = self.body.state
-        s, e, tangent = self.field.centre.locate(st.x_m, st.y_m, self._s_m)
-        return s, e, wrap(st.yaw_rad - tangent)
+        pose = (st.x_m, st.y_m, st.yaw_rad)
+        if pose != self._lane_pose:
+            s, e, tangent = self.field.centre.locate(st.x_m, st.y_m, self._s_m)
+            self._lane_pose, self._lane = pose, (s, e, wrap(st.yaw_rad - tangent))
+        return self._lane
 
     def _terrain(self) -> tuple[float, float]:
-        st = self.body.state
-        s, e, _ = self.field.centre.locate(st.x_m, st.y_m, self._s_m)
+        s, e, _ = self.lane_position()
         return self.field.terrain.attitude(s, e)
 
     def camera_pose(self) -> CameraWorldPose:
