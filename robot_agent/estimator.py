@@ -161,17 +161,43 @@ def measurement_covariance(m: Measurement, config: EstimatorConfig) -> NDArray[n
     if not config.use_sigma or m.sigma_ratio is None or m.sigma_heading_deg is None:
         return np.diag(config.r_paper)
     w, d = config.lane_width_m, m.distance_ratio
-    jac = np.array([[w, d, 0.0], [-w, 1.0 - d, 0.0], [0.0, 0.0, 1.0]])
-    sig = np.diag(
-        [m.sigma_ratio**2, config.lane_width_sigma_m**2, math.radians(m.sigma_heading_deg) ** 2]
+    # J Σ Jᵀ with J = [[W, d, 0], [−W, 1 − d, 0], [0, 0, 1]], Σ = diag(σ_d², σ_W², σ_φ²),
+    # multiplied out (3x3 products in numpy cost more than the sums at the camera rate)
+    ratio_var = (w * m.sigma_ratio) ** 2
+    width_var = config.lane_width_sigma_m**2
+    r01 = -ratio_var + d * (1.0 - d) * width_var
+    return np.array(
+        [
+            [ratio_var + d * d * width_var, r01, 0.0],
+            [r01, ratio_var + (1.0 - d) ** 2 * width_var, 0.0],
+            [0.0, 0.0, math.radians(m.sigma_heading_deg) ** 2],
+        ]
     )
-    return jac @ sig @ jac.T
 
 
 def measurement_residual(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
     y = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
     y[2] = wrap(float(y[2]))
     return y
+
+
+def inverse_3x3(m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The inverse of a 3x3 matrix by cofactors, on Python floats (np.linalg.inv's wrapper
+    costs more than the arithmetic at this size); the innovation covariance S it inverts is
+    positive definite, so well away from singular."""
+    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    co_a, co_b, co_c = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * co_a + b * co_b + c * co_c
+    if det == 0.0 or not math.isfinite(det):
+        raise ValueError(f"cannot invert a singular 3x3 matrix (det {det}): {m.tolist()}")
+    k = 1.0 / det
+    return np.array(
+        [
+            [co_a * k, (c * h - b * i) * k, (b * f - c * e) * k],
+            [co_b * k, (a * i - c * g) * k, (c * d - a * f) * k],
+            [co_c * k, (b * g - a * h) * k, (a * e - b * d) * k],
+        ]
+    )
 
 
 @dataclass
@@ -192,10 +218,15 @@ class Ekf:
         return measurement_residual(z, self.x[:3]), self.P[:3, :3] + r
 
     def update(
-        self, y: NDArray[np.float64], s: NDArray[np.float64], r: NDArray[np.float64]
+        self,
+        y: NDArray[np.float64],
+        s: NDArray[np.float64],
+        r: NDArray[np.float64],
+        s_inv: NDArray[np.float64] | None = None,
     ) -> None:
-        """K = P Hᵀ S⁻¹; x ← x + K y; P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ."""
-        k = self.P[:, :3] @ np.linalg.inv(s)
+        """K = P Hᵀ S⁻¹; x ← x + K y; P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ (``s_inv``: S⁻¹
+        when the caller has it)."""
+        k = self.P[:, :3] @ (inverse_3x3(s) if s_inv is None else s_inv)
         self.x = self.x + k @ y
         i_kh = _I4.copy()
         i_kh[:, :3] -= k
@@ -313,7 +344,8 @@ class Estimator:
     def _fuse(self, z: NDArray[np.float64], r: NDArray[np.float64]) -> UpdateResult:
         ekf = self._ekf
         y, s = ekf.innovation(z, r)
-        nis = float(y @ np.linalg.solve(s, y))
+        s_inv = inverse_3x3(s)
+        nis = float(y @ s_inv @ y)
         if nis > self.config.gate_chi2:
             self._rejections += 1
             if self._rejections <= self.config.max_consecutive_rejections:
@@ -321,7 +353,7 @@ class Estimator:
             self._reset_to(z, r)
             return UpdateResult(RESET, nis, tuple(y))
         self._rejections = 0
-        ekf.update(y, s, r)
+        ekf.update(y, s, r, s_inv)
         ekf.x[2] = wrap(float(ekf.x[2]))
         return UpdateResult(ACCEPTED, nis, tuple(y))
 

@@ -226,3 +226,20 @@ def test_a_deep_copy_is_independent_and_goes_on_as_the_original_would() -> None:
     assert snap.state.heading_rad == est.state.heading_rad
     np.testing.assert_array_equal(snap.state.covariance, est.state.covariance)
     assert snap.state.heading_rad != before.heading_rad
+
+
+def test_inverse_3x3_and_the_covariance_closed_form() -> None:
+    from robot_agent.estimator import inverse_3x3
+
+    rng = np.random.default_rng(9)
+    for _ in range(100):
+        a = rng.normal(size=(3, 3))
+        m = a @ a.T + 0.05 * np.eye(3)
+        np.testing.assert_allclose(inverse_3x3(m) @ m, np.eye(3), atol=1e-9)
+    with pytest.raises(ValueError, match="singular"):
+        inverse_3x3(np.ones((3, 3)))
+    cfg = EstimatorConfig()
+    m = Measurement(4.0, 0.3, 1.5, 0.04)
+    jac = np.array([[W, 0.3, 0.0], [-W, 0.7, 0.0], [0.0, 0.0, 1.0]])
+    sig = np.diag([0.04**2, cfg.lane_width_sigma_m**2, math.radians(1.5) ** 2])
+    np.testing.assert_allclose(measurement_covariance(m, cfg), jac @ sig @ jac.T, rtol=1e-12)
