@@ -146,7 +146,7 @@ class Perception:
             sigma_ratio=sigmas[1],
             stamp_s=stamp_s,
             model_version=self.version,
-            row_visibility=self._visibility(image_bgr, heading, ratio, tilt_deg),
+            row_visibility=self._visibility(image_bgr, heading, ratio, sigmas[1], tilt_deg),
         )
 
     def _visibility(
@@ -154,6 +154,7 @@ class Perception:
         image_bgr: NDArray[np.uint8],
         heading_deg: float,
         ratio: float,
+        sigma_ratio: float | None,
         tilt_deg: tuple[float, float],
     ) -> tuple[float, float] | None:
         """Row visibility where this result puts the rows; None without a geometry, with the
@@ -163,7 +164,7 @@ class Perception:
         if not (math.isfinite(heading_deg) and math.isfinite(ratio)) or image_bgr.ndim != 3:
             return None
         return row_visibility(
-            image_bgr, heading_deg, ratio, self.geometry, self.visibility, tilt_deg
+            image_bgr, heading_deg, ratio, self.geometry, self.visibility, tilt_deg, sigma_ratio
         )
 
     def predict(self, frame: CameraFrame) -> PerceptionResult:

@@ -14,8 +14,10 @@ its two bands' green scaled so that ``GREEN_THRESHOLD`` maps to ½, in [0, 1]; a
 
 Under a closed canopy (the top third of the frame mostly leaves: late corn, mid soybean)
 leaves hang into every band and the stalks' lower parts are brown like soil, so green says
-nothing there; the check abstains (``row_visibility`` returns None) and the network's answer
-stands as before. The thresholds and their false-alarm and hit rates on rendered frames with
+nothing there. There the network's own σ of d tells: it stays near 0.04 on rows that are
+there and rises to 0.08–0.10 when both rows are gone (while d still says ½); both rows get
+the visibility ``½ · CANOPY_SIGMA_RATIO / σ_d`` (capped at 1), so they count as not seen from
+``CANOPY_SIGMA_RATIO`` on. A network without σ gives None there (not measured). The thresholds and their false-alarm and hit rates on rendered frames with
 the shipped network's own φ and d: docs/perception.md, "Knowing when a row is not seen".
 """
 
@@ -49,6 +51,10 @@ GREEN_THRESHOLD = 0.20  # excess green: bands on early plants 0.3–0.5, on soil
 SEEN_AT = 0.5  # visibility at or above this: the row is seen
 CANOPY_GREEN = 0.15  # a pixel of excess green above this is leaf (soil, sky, residue: below)
 CANOPY_CLOSED_AT = 0.5  # share of leaf pixels in the top third: early ≤ 0.34, late ≥ 0.58
+# Under a closed canopy: the σ of d from which both rows count as not seen. On 411 late and
+# mid-season frames with both rows there σ_d never reached it (p99 0.075); in
+# heldout-long-gaps seed 4, where both rows are gone for 8.7 m, 84% of frames did.
+CANOPY_SIGMA_RATIO = 0.08
 
 CAMERA_HEIGHT_M = 0.32  # [m] the simulator's and TerraSentia's camera over level ground
 LANE_WIDTH_M = 0.76  # [m] corn in 30-inch rows (robot_agent.estimator.LANE_WIDTH_M)
@@ -183,6 +189,15 @@ def visibility_from(evidence: RowEvidence, config: VisibilityConfig = DEFAULT_VI
     return float(min(max(0.5 * green / config.green_threshold, 0.0), 1.0))
 
 
+def visibility_from_sigma(sigma_ratio: float | None) -> tuple[float, float] | None:
+    """Both rows' visibility under a closed canopy, from the network's σ of d (None: the
+    network has no σ)."""
+    if sigma_ratio is None or not math.isfinite(sigma_ratio):
+        return None
+    v = 1.0 if sigma_ratio <= 0 else min(1.0, 0.5 * CANOPY_SIGMA_RATIO / sigma_ratio)
+    return v, v
+
+
 def row_visibility(
     image_bgr: NDArray[np.uint8],
     heading_deg: float,
@@ -190,10 +205,11 @@ def row_visibility(
     geometry: CameraGeometry,
     config: VisibilityConfig = DEFAULT_VISIBILITY,
     tilt_deg: tuple[float, float] = (0.0, 0.0),
+    sigma_ratio: float | None = None,
 ) -> tuple[float, float] | None:
-    """(left, right) visibility in [0, 1] of the rows where perception puts them; None under
-    a closed canopy, where the check cannot tell (the module's notes)."""
+    """(left, right) visibility in [0, 1] of the rows where perception puts them; under a
+    closed canopy, from ``sigma_ratio`` (the network's σ of d) instead (the module's notes)."""
     if image_bgr.ndim == 3 and canopy_closed(image_bgr):
-        return None
+        return visibility_from_sigma(sigma_ratio)
     left, right = row_evidence(image_bgr, heading_deg, distance_ratio, geometry, config, tilt_deg)
     return visibility_from(left, config), visibility_from(right, config)

@@ -11,12 +11,14 @@ import pytest
 from cropfollow.camera import Camera, CameraPose
 from cropfollow.keypoints import CameraGeometry
 from robot_agent.row_visibility import (
+    CANOPY_SIGMA_RATIO,
     VisibilityConfig,
     canopy_closed,
     row_evidence,
     row_visibility,
     seen,
     unseen_rows,
+    visibility_from_sigma,
 )
 
 CAMERA = Camera.default()
@@ -77,13 +79,18 @@ def test_both_rows_seen_and_a_missing_row_is_not() -> None:
     assert unseen_rows(row_visibility(bare, heading, d, GEOMETRY)) == ("left", "right")
 
 
-def test_under_a_closed_canopy_the_check_abstains() -> None:
-    """Leaves overhead and brown stalks: green tells nothing, so nothing is claimed either
-    way, with the rows or without them."""
+def test_under_a_closed_canopy_the_network_sigma_tells() -> None:
+    """Leaves overhead and brown stalks: green tells nothing, so both rows' visibility comes
+    from the network's σ of d, with the rows in the frame or without them."""
     for rows in ((True, True), (False, True)):
         img = _frame(0.45, 3.0, rows, canopy=True)
         assert canopy_closed(img)
-        assert row_visibility(img, 3.0, 0.45, GEOMETRY) is None
+        assert row_visibility(img, 3.0, 0.45, GEOMETRY) is None  # no σ: not measured
+        confident = row_visibility(img, 3.0, 0.45, GEOMETRY, sigma_ratio=0.04)
+        assert confident == (1.0, 1.0)
+        unsure = row_visibility(img, 3.0, 0.45, GEOMETRY, sigma_ratio=0.1)
+        assert unseen_rows(unsure) == ("left", "right")
+    assert visibility_from_sigma(CANOPY_SIGMA_RATIO) == (0.5, 0.5)  # the threshold: ½
 
 
 def test_the_check_looks_where_perception_puts_the_row() -> None:

@@ -39,10 +39,11 @@ def _row_plants(world: SimWorld, s_m: float) -> tuple[int, int]:
 
 
 def _measure(names: list[str]) -> dict[str, dict[str, list[bool]]]:
-    """Per scenario: 'present' (row there: not seen?), 'absent' (row missing: not seen?) and
-    'abstained' (per frame: a closed canopy, nothing judged)."""
+    """Per scenario: 'present' (row there: not seen?), 'absent' (row missing: not seen?),
+    'both_gone' (per frame with neither row: both not seen?) and 'canopy' (per frame: a
+    closed canopy, where the network's σ of d decides)."""
     from robot_agent.perception import Perception
-    from robot_agent.row_visibility import unseen_rows
+    from robot_agent.row_visibility import canopy_closed, unseen_rows
 
     rng = np.random.default_rng(5)
     out: dict[str, dict[str, list[bool]]] = {}
@@ -51,7 +52,7 @@ def _measure(names: list[str]) -> dict[str, dict[str, list[bool]]]:
         perception = Perception.from_file(
             DEFAULT_MODEL, [DEFAULT_KEY], geometry=sim_geometry(LoopSpec(base))
         )
-        rec = out.setdefault(name, {"present": [], "absent": [], "abstained": []})
+        rec = out.setdefault(name, {"present": [], "absent": [], "canopy": [], "both_gone": []})
         for k in range(FIELDS):
             world = SimWorld(_scenario_for(LoopSpec(base, seed=100 + k), 0))
             f = world.field
@@ -67,16 +68,16 @@ def _measure(names: list[str]) -> dict[str, dict[str, list[bool]]]:
                 image = world.render(dt_s=1 / 15)
                 t = world.truth(annotation=False)
                 tilt = (t.roll_deg, t.pitch_deg - base.camera.pitch_deg)
-                visibility = perception.predict_image(image, 0.0, tilt).row_visibility
-                rec["abstained"].append(visibility is None)  # a closed canopy
-                if visibility is None:
-                    continue
-                unseen = unseen_rows(visibility)
-                for row, plants in zip(("left", "right"), _row_plants(world, t.s_m), strict=True):
-                    if plants >= PRESENT:
+                rec["canopy"].append(canopy_closed(image))
+                unseen = unseen_rows(perception.predict_image(image, 0.0, tilt).row_visibility)
+                plants = _row_plants(world, t.s_m)
+                for row, n in zip(("left", "right"), plants, strict=True):
+                    if n >= PRESENT:
                         rec["present"].append(row in unseen)
-                    elif plants == 0:
+                    elif n == 0:
                         rec["absent"].append(row in unseen)
+                if max(plants) == 0:
+                    rec["both_gone"].append(len(unseen) == 2)
     return out
 
 
@@ -90,21 +91,25 @@ def test_false_alarms_are_rare_on_the_standard_suite_and_gaps_are_found() -> Non
     standard = [s.name for s in suite("standard")]
     gaps = ["early-long-gaps", "late-long-gaps"]
     table = _measure(standard + gaps)
-    print("\nscenario | frames abstained | rows there, not seen | rows missing, not seen")
+    print(
+        "\nscenario | closed canopy (frames) | rows there, not seen | rows missing, not seen "
+        "| frames without either row, both not seen"
+    )
     for name, rec in table.items():
         print(
-            f"{name} | {_share(rec['abstained'])} | {_share(rec['present'])} | "
-            f"{_share(rec['absent'])}"
+            f"{name} | {_share(rec['canopy'])} | {_share(rec['present'])} | "
+            f"{_share(rec['absent'])} | {_share(rec['both_gone'])}"
         )
     present = [v for n in standard for v in table[n]["present"]]
     early_missing = table["early-long-gaps"]["absent"]
-    late_abstained = table["late-long-gaps"]["abstained"]
+    late_missing = table["late-long-gaps"]["absent"]
     print(f"standard suite, rows there: {_share(present)} judged not seen")
     print(f"early-long-gaps, rows missing: {_share(early_missing)} judged not seen")
-    print(f"late-long-gaps: {_share(late_abstained)} of frames abstained (closed canopy)")
+    print(f"late-long-gaps, rows missing: {_share(late_missing)} judged not seen")
     assert np.mean(present) <= 0.02  # per frame; safety judges a metre of frames
     assert np.mean(early_missing) >= 0.9
-    assert np.mean(late_abstained) >= 0.9  # late corn: a closed canopy, the check abstains
+    # under a closed canopy one missing row rarely moves the network's σ (nor its d: it
+    # kept the lane through such gaps); measured, not required
 
 
 @pytest.mark.slow
@@ -112,7 +117,7 @@ def test_false_alarms_are_rare_on_the_standard_suite_and_gaps_are_found() -> Non
 def test_false_alarms_on_sim_dataset_frames_of_the_standard_suite(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """What ``cropfollow sim dataset --suite standard --count 400 --frames-per-run 25 --seed
     31 --format png`` writes (zig-zag drives, both rows in every field but the gaps'): the
-    share of rows the check says it does not see, per scenario, on the frames it judges."""
+    share of rows the check says it does not see, per scenario."""
     import csv
 
     import cv2
@@ -133,10 +138,7 @@ def test_false_alarms_on_sim_dataset_frames_of_the_standard_suite(tmp_path) -> N
             image = cv2.imread(str(tmp_path / row["image"]))
             mount = pitch_by_name[row["scenario"]]  # the frame's pitch is mount + terrain
             tilt = (float(row["roll_deg"]), float(row["pitch_deg"]) - mount)
-            visibility = perception.predict_image(image, 0.0, tilt).row_visibility
-            if visibility is None:
-                continue  # a closed canopy: nothing judged
-            unseen = unseen_rows(visibility)
+            unseen = unseen_rows(perception.predict_image(image, 0.0, tilt).row_visibility)
             by.setdefault(row["scenario"], []).extend([r in unseen for r in ("left", "right")])
     print("\nscenario | rows judged not seen (sim dataset frames)")
     for name, flags in by.items():
