@@ -35,7 +35,8 @@ def _check_never_leaves_the_lane_believing_it_is_centred(result, row: str) -> No
     assert (off < half).all()  # the body centre stayed between the rows throughout
     asks = [iv for iv in result.interventions if iv["cause"] == "stalled"]
     assert asks, "the robot drove through the gap without stopping to ask"
-    assert all(iv["note"].startswith(f"cannot see the {row} row for") for iv in asks), asks
+    rows = f"{row} rows" if " and " in row else f"{row} row"
+    assert all(iv["note"].startswith(f"cannot see the {rows} for") for iv in asks), asks
     assert result.updates.get("row_not_seen", 0) > 0  # results in the gap were not fused
 
 
@@ -52,3 +53,14 @@ def test_left_row_missing_for_13_m_the_robot_stops_and_asks() -> None:
     # the missing row and left the lane at 13.5 m (docs/perception.md)
     result = _gap_run(seed=0, distance_m=20.0)
     _check_never_leaves_the_lane_believing_it_is_centred(result, "left")
+
+
+@pytest.mark.slow
+def test_late_corn_both_rows_missing_the_robot_stops_and_asks() -> None:
+    # heldout-long-gaps (late corn), seed 4: the right row is missing from 5.1 m to 23.1 m
+    # and the left one from 14.4 m on, so neither is there from 14.4 m to 23.1 m; before the
+    # fix the robot left its lane at 18.8 m believing d ≈ ½ (docs/perception.md)
+    result = run_loop(
+        LoopSpec(load_scenario("heldout-long-gaps"), perception="model", distance_m=25.0, seed=4)
+    )
+    _check_never_leaves_the_lane_believing_it_is_centred(result, "left and right")
