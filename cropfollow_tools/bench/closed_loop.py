@@ -141,7 +141,8 @@ class ClosedLoopBench:
     def lines(self) -> list[str]:
         out = [
             f"bench closed-loop: {self.scenario}, {self.distance_m:g} m a run at "
-            f"{self.speed_mps:g} m/s and {self.fps:g} FPS, {self.repeats} repeats each, one "
+            f"{self.speed_mps:g} m/s and {self.fps:g} FPS, {self.repeats} "
+            f"repeat{'s' if self.repeats != 1 else ''} each, one "
             f"after the other in this process; this machine has {self.cores} cores"
             + (
                 f" (load average {self.load_average:.1f} when it began)"
