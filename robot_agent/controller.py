@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -117,22 +118,6 @@ def cross_track(
     return -s * (x - line.px_m) + c * (y - line.py_m)
 
 
-def _cross_track_closed(
-    rho: NDArray[np.float64], line: ReferenceLine, ds_m: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(d_e, θ₁..θ_N) at ρ: ``_linearise`` without the Jacobian."""
-    theta = rho.cumsum()
-    theta *= ds_m
-    alpha = np.empty(len(rho))
-    alpha[0] = -line.psi_rad
-    np.subtract(theta[:-1], line.psi_rad, out=alpha[1:])
-    s, c = math.sin(line.psi_rad), math.cos(line.psi_rad)
-    de = np.sin(alpha).cumsum()
-    de *= ds_m
-    de += s * line.px_m - c * line.py_m
-    return de, theta
-
-
 def _linearise(
     rho: NDArray[np.float64], line: ReferenceLine, ds_m: float, strict_lower: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
@@ -202,9 +187,17 @@ class MpcResult:
     rho: NDArray[np.float64]  # the planned curvatures [1/m]
     iterations: int
     converged: bool
-    cost: float  # exact nonlinear cost of the plan
     solve_ms: float
     status: str
+    line: ReferenceLine  # the problem solved: its reference, ρ₋₁ and weights
+    rho_prev: float
+    config: MpcConfig
+
+    @cached_property
+    def cost(self) -> float:
+        """The exact nonlinear cost of the plan, evaluated when asked (benchmarks and tests
+        do; a control step does not need it, so ``solve_ms`` does not include it)."""
+        return nonlinear_cost(self.rho, self.line, self.rho_prev, self.config)
 
     @property
     def rho_now(self) -> float:
@@ -341,7 +334,6 @@ class Mpc:
             self._qp = CvxpyQp(self.config)
         self._previous: NDArray[np.float64] | None = None
         self._strict_lower = _scaled_strict_lower(self.config.horizon, self.config.ds_m)
-        self._weights = self.config.weights()
 
     def reset(self) -> None:
         self._previous = None
@@ -368,10 +360,8 @@ class Mpc:
                 converged = True
                 break
         self._previous = rho
-        de, theta = _cross_track_closed(rho, line, cfg.ds_m)
-        wd, wh = self._weights
-        cost = _cost(de, theta, rho, line.psi_rad, rho_prev, wd, wh, cfg.w_delta_rho)
-        return MpcResult(rho, iterations, converged, cost, (time.perf_counter() - t0) * 1e3, status)
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        return MpcResult(rho, iterations, converged, solve_ms, status, line, rho_prev, cfg)
 
 
 # ---- low level: yaw-rate PID ------------------------------------------------------------
