@@ -156,6 +156,18 @@ def register(sub: Subparsers, groups: Groups) -> None:
         default="systems,fps,speed,gaps",
         help="comma-separated subset of systems,fps,speed,gaps (default: all)",
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="local processes the runs spread over (default: every core; 1: one by one here)",
+    )
+    p.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="run on a Ray cluster instead: auto, local, host:port or ray://host:port "
+        "(pip install 'cropfollow[ray]'); the report is the local run's",
+    )
     p.set_defaults(handler=_cmd_sim_eval)
 
     p = sim_sub.add_parser(
@@ -421,6 +433,8 @@ def _cmd_sim_eval(args: argparse.Namespace) -> int:
         metrics_path=args.metrics or DEFAULT_METRICS,
         model_path=args.model or DEFAULT_MODEL,
         key_paths=tuple(args.key or [DEFAULT_KEY]),
+        workers=args.workers,
+        ray_address=args.ray,
     )
     run_eval(config, args.report, progress=lambda line: print(line, file=sys.stderr, flush=True))
     print((args.report / "report.md").read_text())

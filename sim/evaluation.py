@@ -69,11 +69,23 @@ class Cell:
     runs: list[dict[str, Any]]
 
     def summary(self) -> dict[str, Any]:
-        dist = sum(r["distance_m"] for r in self.runs)
+        dist = sum(r["distance_m"] for r in self.runs)  # driven by the robot itself
+        pushed = sum(r.get("pushed_m", 0.0) for r in self.runs)
         n = sum(r["interventions"] for r in self.runs)
         per = per_intervention(dist, n)
-        rmse = math.sqrt(
-            sum(r["cross_track_rmse_m"] ** 2 * r["distance_m"] for r in self.runs) / max(dist, 1e-9)
+        # runs that could not drive have no RMSE (sim.closed_loop.loop_metrics): the cell's
+        # is over those that could, weighted by the metres each drove
+        ran = [r for r in self.runs if r.get("could_run", True)]
+        ran_m = sum(r["distance_m"] for r in ran)
+        rmse = (
+            math.sqrt(sum(r["cross_track_rmse_m"] ** 2 * r["distance_m"] for r in ran) / ran_m)
+            if ran_m > 0
+            else math.nan
+        )
+        speed = (
+            sum(r.get("driven_speed_mps", 0.0) * r["distance_m"] for r in self.runs) / dist
+            if dist > 0
+            else 0.0
         )
         causes: dict[str, int] = {}
         for r in self.runs:
@@ -90,6 +102,10 @@ class Cell:
             # the fields its runs drove: the same for every system of a paired study
             "fields": sorted({f for r in self.runs for f in r["field_seeds"]}),
             "cross_track_rmse_m": rmse,
+            "pushed_m": pushed,
+            # people moved it further than it drove: no autonomy to score
+            "could_run": dist > pushed,
+            "driven_speed_mps": round(speed, 2),
             "completed": all(r["completed"] for r in self.runs),
         }
 
@@ -101,11 +117,19 @@ def _fmt_m(v: float) -> str:
 def _row(s: dict[str, Any], keys: list[str]) -> str:
     lo, hi = s["m_per_intervention_95"]
     causes = ", ".join(f"{k} {v}" for k, v in sorted(s["causes"].items())) or "—"
+    could_run = s.get("could_run", True)
+    per = (
+        f"{_fmt_m(s['m_per_intervention'])} ({_fmt_m(lo)}–{_fmt_m(hi)})"
+        if could_run
+        else "could not run"
+    )
+    rmse = s["cross_track_rmse_m"]
     cells = [str(s[k]) for k in keys] + [
         f"{s['distance_m']:,.0f}",
+        f"{s.get('pushed_m', 0.0):,.0f}",
         str(s["interventions"]),
-        f"{_fmt_m(s['m_per_intervention'])} ({_fmt_m(lo)}–{_fmt_m(hi)})",
-        f"{s['cross_track_rmse_m'] * 100:.1f}",
+        per,
+        f"{rmse * 100:.1f}" if could_run and math.isfinite(rmse) else "—",
         causes,
     ]
     return "| " + " | ".join(cells) + " |"
@@ -114,7 +138,8 @@ def _row(s: dict[str, Any], keys: list[str]) -> str:
 def _table(title: str, keys: list[str], summaries: list[dict[str, Any]]) -> list[str]:
     head = [
         *keys,
-        "distance (m)",
+        "driven (m)",
+        "pushed by people (m)",
         "interventions",
         "m / intervention (95%)",
         "cross-track RMSE (cm)",
@@ -125,6 +150,15 @@ def _table(title: str, keys: list[str], summaries: list[dict[str, Any]]) -> list
         + [_row(s, keys) for s in summaries]
         + [""]
     )
+
+
+def _perception_words(config: EvalConfig) -> str:
+    """Which perception produced the tables, in words."""
+    if config.perception == "noise":
+        from sim.noise_perception import ErrorModel
+
+        return "an error model of " + ErrorModel.from_metrics(config.metrics_path).describe()
+    return f"the network {config.model_path} on rendered frames"
 
 
 def run_eval(
@@ -199,7 +233,13 @@ def run_eval(
             for sc in config.scenarios
             for v in PAPER_SPEEDS_MPS
         ]
-        tables.append(("(iii) CropFollow across speeds", ["speed_mps"], plan("speed", specs)))
+        tables.append(
+            (
+                "(iii) CropFollow across speeds (commanded, and driven: metres over the time moving)",
+                ["speed_mps", "driven_speed_mps"],
+                plan("speed", specs),
+            )
+        )
     if "gaps" in config.studies:
         gap_scenarios = [s for s in config.scenarios if s.gaps.long_rate_per_m > 0] or list(
             config.scenarios
@@ -244,8 +284,7 @@ def run_eval(
         "",
         f"Scenarios: {', '.join(s.name for s in config.scenarios)}; seeds {list(config.seeds)} "
         f"(paired: every system drives the same fields); {config.distance_m:.0f} m per run; "
-        f"CropFollow perception: **{config.perception}** ("
-        f"{config.metrics_path if config.perception == 'noise' else config.model_path}); "
+        f"CropFollow perception: **{config.perception}**, {_perception_words(config)}; "
         f"{config.fps:g} FPS and "
         f"{config.speed_mps:g} m/s unless a table varies them. Intervals are exact 95% Poisson "
         "intervals on the intervention rate. Everything here is measured in the simulator.",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 from sim.closed_loop import LoopSpec, run_loop
 from sim.evaluation import EvalConfig, run_eval
@@ -34,3 +35,21 @@ def test_eval_tables_pair_systems_on_the_same_fields(tmp_path) -> None:
     assert metrics["headline"]["distance_m"] > 3.5
     assert list((tmp_path / "trajectories").glob("*.png")) and "![" in report
     json.loads((tmp_path / "metrics.json").read_text())  # infinities written as null: valid JSON
+
+
+def test_a_system_that_could_not_run_is_reported_so_without_an_rmse(tmp_path) -> None:
+    """LiDAR in early corn only stands and is pushed: its metres are people's, not driven."""
+    sc = scenario_from_dict({"base": "early-straight", "rows": {"row_length_m": 8.0}})
+    config = EvalConfig((sc,), seeds=(0,), distance_m=3.0, studies=("systems",), workers=1)
+    metrics = run_eval(config, tmp_path)
+    cells = {(c["system"], c["IMU"]): c for c in metrics["tables"]["systems"]}
+    lidar, camera = cells[("lidar", "with")], cells[("cropfollow", "with")]
+    assert lidar["could_run"] is False and lidar["pushed_m"] >= 2.5 > lidar["distance_m"]
+    assert math.isnan(lidar["cross_track_rmse_m"])
+    written = json.loads((tmp_path / "metrics.json").read_text())["tables"]["systems"]
+    assert [c["cross_track_rmse_m"] for c in written if c["system"] == "lidar"] == [None, None]
+    assert camera["could_run"] is True and camera["pushed_m"] == 0 and camera["distance_m"] > 2.5
+    rows = [r for r in (tmp_path / "report.md").read_text().splitlines() if "| lidar | with |" in r]
+    assert len(rows) == 1 and "could not run" in rows[0] and "| — |" in rows[0]
+    report = (tmp_path / "report.md").read_text()
+    assert "an error model of the network's overall median and p95 errors" in report
