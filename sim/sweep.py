@@ -213,10 +213,9 @@ def _run_on_ray(specs: list[LoopSpec], address: str, done: Callable) -> None:
     if not ray.is_initialized():
         _check_reachable(address)
         try:
-            if address == LOCAL_RAY:
-                ray.init(include_dashboard=False)
-            else:
-                ray.init(address=address)
+            # "local" starts a new instance even where RAY_ADDRESS names a cluster
+            kwargs = {"include_dashboard": False} if address == LOCAL_RAY else {}
+            ray.init(address=address, **kwargs)
         except ConnectionError as exc:
             raise ValueError(
                 f"could not connect to a Ray cluster at {address!r}: {exc} (start one with "
