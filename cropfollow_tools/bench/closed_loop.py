@@ -108,10 +108,17 @@ class SweepTiming:
     wall_s: list[float]  # each repeat
     same_results: bool  # every run's simulated metrics equal the serial run's
     ray_address: str | None = None  # on Ray: the address it was given (its start included)
+    run_wall_s: list[float] = field(default_factory=list)  # each run's own, the last repeat
 
     @property
     def median_s(self) -> float:
         return float(np.median(self.wall_s))
+
+    @property
+    def concurrency(self) -> float:
+        """Runs going at once on average: the runs' own wall time over the sweep's. Below
+        the worker count: starting the workers, the last runs' tail, or too few runs."""
+        return sum(self.run_wall_s) / self.wall_s[-1] if self.run_wall_s else 0.0
 
 
 @dataclass(frozen=True)
@@ -137,6 +144,14 @@ class ClosedLoopBench:
 
     def speedup(self, t: SweepTiming) -> float | None:
         return None if self.serial_s is None else self.serial_s / t.median_s
+
+    def run_slowdown(self, t: SweepTiming) -> float | None:
+        """A run's median wall time in this sweep over the serial sweep's: above 1 when the
+        runs compete for the cores (the machine's other work, or more workers than cores)."""
+        serial = [s for s in self.sweeps if s.workers == 1 and s.run_wall_s]
+        if not serial or not t.run_wall_s:
+            return None
+        return float(np.median(t.run_wall_s) / np.median(serial[0].run_wall_s))
 
     def lines(self) -> list[str]:
         out = [
@@ -166,9 +181,16 @@ class ClosedLoopBench:
                     + (f" ({ratio / t.workers:.0%} per worker)" if t.workers else "")
                 )
                 where = f"ray {t.ray_address}" if t.ray_address else f"workers {t.workers:3}"
+                slower = self.run_slowdown(t)
+                load = (
+                    ""
+                    if slower is None or t.workers == 1
+                    else f"; {t.concurrency:.1f} runs at once on average, each run "
+                    f"{slower:.2f}x its serial time"
+                )
                 out.append(
                     f"  {where}: {t.median_s:7.1f} s (min {min(t.wall_s):.1f}, max "
-                    f"{max(t.wall_s):.1f}){cmp}; the serial results: "
+                    f"{max(t.wall_s):.1f}){cmp}{load}; the serial results: "
                     f"{'identical' if t.same_results else 'DIFFERENT'}"
                 )
         return out
@@ -181,6 +203,8 @@ class ClosedLoopBench:
         for t, row in zip(self.sweeps, d["sweeps"], strict=True):
             row["median_s"] = t.median_s
             row["speedup"] = self.speedup(t)
+            row["concurrency"] = t.concurrency
+            row["run_slowdown"] = self.run_slowdown(t)
         return d
 
 
@@ -251,7 +275,7 @@ def bench_closed_loop(
         if ray_address is not None:
             places.append((None, ray_address))
         for n, address in places:
-            walls, same = [], True
+            walls, same, run_walls = [], True, []
             for _ in range(sweep_repeats):
                 wall0 = time.perf_counter()
                 metrics = run_sweep(specs, workers=n, ray_address=address)
@@ -260,7 +284,8 @@ def bench_closed_loop(
                 got = [json.dumps(simulated_metrics(m), sort_keys=True) for m in metrics]
                 serial = got if serial is None else serial
                 same = same and got == serial
-            sweeps.append(SweepTiming(n or 0, walls, same, address))
+                run_walls = [m["wall_s"] for m in metrics]
+            sweeps.append(SweepTiming(n or 0, walls, same, address, run_walls))
     return ClosedLoopBench(
         scenario.name,
         distance_m,

@@ -24,11 +24,16 @@ def test_the_bench_times_each_mode_and_a_sweep_against_the_serial_run() -> None:
     # 1 worker is added: the serial run each ratio is against
     assert [t.workers for t in r.sweeps] == [1, 2]
     assert all(t.same_results for t in r.sweeps)
-    assert r.speedup(r.sweeps[0]) == 1.0
+    assert r.speedup(r.sweeps[0]) == 1.0 and r.run_slowdown(r.sweeps[0]) == 1.0
+    # the runs' own wall times: each within its sweep's, and together at most workers x it
+    for t in r.sweeps:
+        assert len(t.run_wall_s) == 2 and max(t.run_wall_s) <= t.wall_s[-1]
+        assert 0.0 < t.concurrency <= t.workers + 1e-9
     assert r.speedup(r.sweeps[1]) == pytest.approx(r.sweeps[0].median_s / r.sweeps[1].median_s)
     lines = r.lines()
     assert lines[1].startswith("noise") and "per CPU second" in lines[1]
-    assert "the serial speed" in lines[-1] and "identical" in lines[-1]
+    assert "the serial speed" in lines[-1] and "runs at once" in lines[-1]
+    assert lines[-1].endswith("the serial results: identical")
     d = json.loads(json.dumps(r.to_json()))
     assert d["sweeps"][1]["speedup"] == pytest.approx(r.speedup(r.sweeps[1]))
 
