@@ -8,6 +8,8 @@ Every cell sums paired runs — the same seeds and therefore the same fields for
 and reports distance, interventions, metres per intervention with its 95% Poisson interval,
 and cross-track RMSE. The markdown report names the perception mode: "noise" cells use the
 model's error model, "model" cells the shipped network on rendered frames.
+Every run is planned first and the lot goes to every local core or to a Ray cluster
+(``sim.sweep``); the report is the same wherever they ran.
 """
 
 from __future__ import annotations
