@@ -5,12 +5,11 @@ metres (a long emergence gap): early in the season it then keeps answering d nea
 under safety's limits while the robot drifts into the gap (issue 17, "blind-but-confident").
 This check asks the image itself. The predicted rows (φ, d, the lane width W and the
 camera's height, roll and pitch) are projected into the frame as thin bands standing on
-each row line: ground points ``FORWARD_M`` (near) and ``FAR_FORWARD_M`` (far) ahead of the
-camera along the row, ±``LATERAL_M`` across it, up to ``HEIGHT_M`` above the ground — where
-the plants stand. The evidence is the bands' mean excess green (2G − R − B) / (R + G + B):
-plants on soil are green, soil and residue are not. A row's visibility is the smaller of
-its two bands' green scaled so that ``GREEN_THRESHOLD`` maps to ½, in [0, 1]; a row is
-*seen* at ≥ ½.
+each row line: ground points ``FORWARD_M`` ahead of the camera along the row, ±``LATERAL_M``
+across it, up to ``HEIGHT_M`` above the ground — where
+the plants stand on it. The evidence is the bands' mean excess green (2G − R − B) / (R + G + B):
+plants on soil are green, soil and residue are not. A row's visibility is its band's green
+scaled so that ``GREEN_THRESHOLD`` maps to ½, in [0, 1]; a row is *seen* at ≥ ½.
 
 Under a closed canopy (the top third of the frame mostly leaves: late corn, mid soybean)
 leaves hang into every band and the stalks' lower parts are brown like soil, so green says
@@ -32,22 +31,24 @@ from numpy.typing import NDArray
 from cropfollow.camera import Camera, CameraPose
 from cropfollow.keypoints import CameraGeometry
 
-# The bands on each row line. Near the camera the rows leave the frame through its sides;
-# far out a row is a few pixels wide. The far band shows a gap before the robot reaches it.
+# The band on each row line. Nearer the camera the rows leave the frame through its sides;
+# further out a row is a pixel or two wide (8 cm soybean at 2.5–4 m: too little green).
 FORWARD_M = (0.5, 2.5)  # [m] ahead of the camera along the row
 FORWARD_SAMPLES = 12
-FAR_FORWARD_M = (2.5, 4.0)  # [m]
-FAR_FORWARD_SAMPLES = 8
 LATERAL_M = (
     0.05  # [m] either side of the row line: plant offset std 1.5 cm + d error (σ ≈ 0.04 × W)
 )
 LATERAL_SAMPLES = 5
-HEIGHT_M = 0.3  # [m] above the ground: the plants of an early field, the lowest leaves later
-HEIGHT_SAMPLES = 6
-MIN_BAND_PIXELS = 40  # fewer of the near band's 360 samples in the frame: out of view
+# Low, so that a band over a gap looks at the soil just behind the row line, not past it at
+# the next row's plants (a 0.3 m band did: its mean green over a gap matched 8 cm soybean's).
+HEIGHT_M = 0.1  # [m] above the ground: plant bases and the lowest leaves
+HEIGHT_SAMPLES = 3
+MIN_BAND_PIXELS = 40  # fewer of the near band's 180 samples in the frame: out of view
 
 # Thresholds (measured: docs/perception.md, "Knowing when a row is not seen").
-GREEN_THRESHOLD = 0.20  # excess green: bands on early plants 0.3–0.5, on soil and residue ≤ 0.17
+GREEN_THRESHOLD = (
+    0.07  # excess green: bands on early plants 0.14–0.5 (8 cm soybean the least), soil ≈ 0
+)
 SEEN_AT = 0.5  # visibility at or above this: the row is seen
 CANOPY_GREEN = 0.15  # a pixel of excess green above this is leaf (soil, sky, residue: below)
 CANOPY_CLOSED_AT = 0.5  # share of leaf pixels in the top third: early ≤ 0.34, late ≥ 0.58
@@ -85,9 +86,8 @@ DEFAULT_VISIBILITY = VisibilityConfig()  # frozen: a shared default, never chang
 
 @dataclass(frozen=True)
 class RowEvidence:
-    green: float  # mean excess green of the near band (nan: out of view)
-    far_green: float  # ... of the far band (nan: out of view)
-    pixels: int  # near-band samples inside the frame
+    green: float  # mean excess green of the band (nan: out of view)
+    pixels: int  # band samples inside the frame
 
 
 def seen(visibility: float) -> bool:
@@ -172,21 +172,17 @@ def row_evidence(
     d = min(max(distance_ratio, 0.0), 1.0)
     out = []
     for lateral in (d * config.lane_width_m, -(1.0 - d) * config.lane_width_m):
-        near = band_pixels(cam, pose, lateral)
-        far = band_pixels(cam, pose, lateral, FAR_FORWARD_M, FAR_FORWARD_SAMPLES)
-        out.append(RowEvidence(_green(image_bgr, near), _green(image_bgr, far), len(near)))
+        ij = band_pixels(cam, pose, lateral)
+        out.append(RowEvidence(_green(image_bgr, ij), len(ij)))
     return out[0], out[1]
 
 
 def visibility_from(evidence: RowEvidence, config: VisibilityConfig = DEFAULT_VISIBILITY) -> float:
-    """One row's visibility in [0, 1]: ½ at the green threshold, the smaller of the near and
-    the far band (the far one where it is in view); 0 when the near band is out of view."""
+    """One row's visibility in [0, 1]: ½ at the green threshold; 0 when the band is out of
+    view."""
     if not math.isfinite(evidence.green):
         return 0.0
-    green = evidence.green
-    if math.isfinite(evidence.far_green):
-        green = min(green, evidence.far_green)
-    return float(min(max(0.5 * green / config.green_threshold, 0.0), 1.0))
+    return float(min(max(0.5 * evidence.green / config.green_threshold, 0.0), 1.0))
 
 
 def visibility_from_sigma(sigma_ratio: float | None) -> tuple[float, float] | None:

@@ -39,6 +39,7 @@ def _frame(
     *,
     canopy: bool,
     seed: int = 0,
+    more_rows_m: tuple[float, ...] = (),
 ) -> np.ndarray:
     """Soil in perspective (texture stretched across, as a ground plane looks from 0.3 m up),
     sky or a leaf canopy in the top third, and plants drawn on the rows that exist: green
@@ -50,9 +51,8 @@ def _frame(
     img = img.astype(np.uint8)
     img[: h // 3] = LEAF_BGR if canopy else SKY_BGR
     pose = CameraPose(HEIGHT_M, 0.0, PITCH_DEG, heading_deg)
-    for present, lateral in zip(rows, (d * W, -(1 - d) * W), strict=True):
-        if not present:
-            continue
+    laterals = [lat for there, lat in zip(rows, (d * W, -(1 - d) * W), strict=True) if there]
+    for lateral in [*laterals, *more_rows_m]:
         for x in np.arange(0.3, 8.0, 0.18):
             top_m = 0.6 if canopy else 0.25
             base, top = CAMERA.project(pose.to_camera([[x, lateral, 0.0], [x, lateral, top_m]]))
@@ -101,19 +101,18 @@ def test_the_check_looks_where_perception_puts_the_row() -> None:
     assert "left" in unseen_rows(row_visibility(img, 0.0, 0.2, GEOMETRY))
 
 
-def test_evidence_near_and_far() -> None:
+def test_the_band_looks_at_the_ground_on_the_row_line() -> None:
+    """Over a gap the band sees the soil just behind the row line, not the next row's plants
+    further out (a taller band looked past the gap at them)."""
     img = _frame(0.5, 0.0, (True, True), canopy=False)
     assert not canopy_closed(img)
     left, right = row_evidence(img, 0.0, 0.5, GEOMETRY)
-    assert left.pixels >= 40 and left.green > 0.2 and left.far_green > 0.2 and right.green > 0.2
-    # a gap that starts 3 m ahead shows in the far band first: the row is not seen
-    pose = CameraPose(HEIGHT_M, 0.0, PITCH_DEG, 0.0)
-    ahead = img.copy()
-    near_px = CAMERA.project(pose.to_camera([[2.6, 0.38, 0.0]]))[0]
-    ahead[: int(near_px[1]) + 2, : CAMERA.width // 2] = SOIL_BGR  # the left row from ~2.6 m on
-    left, _ = row_evidence(ahead, 0.0, 0.5, GEOMETRY)
-    assert left.green > 0.2 and left.far_green < 0.1
-    assert unseen_rows(row_visibility(ahead, 0.0, 0.5, GEOMETRY)) == ("left",)
+    assert left.pixels >= 40 and left.green > 0.14 and right.green > 0.14
+    # the left row gone and the next row out (1.14 m left of the camera) still there
+    beyond = _frame(0.5, 0.0, (False, True), canopy=False, more_rows_m=(1.5 * W,))
+    left, _ = row_evidence(beyond, 0.0, 0.5, GEOMETRY)
+    assert abs(left.green) < 0.05
+    assert unseen_rows(row_visibility(beyond, 0.0, 0.5, GEOMETRY)) == ("left",)
 
 
 def test_a_row_out_of_view_is_not_seen() -> None:
