@@ -15,6 +15,7 @@ evaluation report.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +48,10 @@ class FrameErrors:
     ratio_err: list[float] = field(default_factory=list)
     heading_sigma_deg: list[float] = field(default_factory=list)
     ratio_sigma: list[float] = field(default_factory=list)
+    heading_true_deg: list[float] = field(default_factory=list)
+    ratio_true: list[float] = field(default_factory=list)
+    run: list[int] = field(default_factory=list)  # which run (and row) the frame came from
+    stamp_s: list[float] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.crop)
@@ -58,6 +63,7 @@ class _Collector:
 
     net: Callable[[CameraFrame], Any]
     out: FrameErrors
+    run: int = 0
     _conditions: dict[int, FrameConditions] = field(default_factory=dict)
 
     def __call__(self, world: SimWorld, frame: CameraFrame) -> None:
@@ -72,6 +78,10 @@ class _Collector:
         o.crop.append(crop.kind)
         o.stage.append(crop.growth_stage)
         o.condition.append(cond())
+        o.run.append(self.run * 1000 + len(self._conditions))  # a row's world is its own
+        o.stamp_s.append(frame.stamp_s)
+        o.heading_true_deg.append(truth.heading_deg)
+        o.ratio_true.append(truth.distance_ratio)
         o.heading_err_deg.append(obs.heading_deg - truth.heading_deg)
         o.ratio_err.append(obs.distance_ratio - truth.distance_ratio)
         nan = float("nan")  # a model without σ outputs reports none
@@ -91,6 +101,7 @@ def collect(
     from robot_agent.perception import Perception
 
     out = FrameErrors()
+    run = 0
     for sc in scenarios:
         for seed in seeds:
             spec = LoopSpec(sc, system="oracle", distance_m=distance_m, seed=seed, fps=fps)
@@ -104,13 +115,29 @@ def collect(
                 model_path, list(key_paths), geometry=sim_geometry(spec)
             )
             before = len(out)
-            run_loop(spec, observe=_Collector(model_perceiver(perception), out))
+            run_loop(spec, observe=_Collector(model_perceiver(perception), out, run))
+            run += 1
             if progress:
                 progress(f"{sc.name} seed {seed}: {len(out) - before} frames")
     return out
 
 
-def _output_bin(err: np.ndarray, sigma: np.ndarray) -> dict[str, float | None]:
+def _correlation_s(centred: np.ndarray, run: np.ndarray, stamp_s: np.ndarray) -> float | None:
+    """The AR(1) time constant of the errors: from the lag-one correlation of consecutive
+    frames of the same run (τ = −Δt / ln ρ); 0 for errors that do not persist, None when
+    the bin has no consecutive frames."""
+    pair = (run[1:] == run[:-1]) & (np.diff(stamp_s) > 0)
+    if pair.sum() < MIN_WIDE_FRAMES:
+        return None
+    a, b = centred[:-1][pair], centred[1:][pair]
+    rho = float(np.sum(a * b) / max(np.sqrt(np.sum(a * a) * np.sum(b * b)), 1e-12))
+    dt = float(np.median(np.diff(stamp_s)[pair]))
+    return -dt / math.log(rho) if 0.0 < rho < 1.0 else (0.0 if rho <= 0.0 else None)
+
+
+def _output_bin(
+    err: np.ndarray, sigma: np.ndarray, run: np.ndarray, stamp_s: np.ndarray
+) -> dict[str, float | None]:
     bias = float(np.median(err))
     centred = np.abs(err - bias)
     median, p95 = float(np.median(centred)), float(np.percentile(centred, 95))
@@ -126,6 +153,7 @@ def _output_bin(err: np.ndarray, sigma: np.ndarray) -> dict[str, float | None]:
     sigma_wide = reported(~near) if (~near & known).sum() >= MIN_WIDE_FRAMES else sigma_core
     return {
         "bias": bias,
+        "correlation_s": _correlation_s(err - bias, run, stamp_s),
         "median": median,
         "p95": max(p95, median),
         "sigma_core": sigma_core,
@@ -143,6 +171,9 @@ def fit(errors: FrameErrors, model: str, scenarios: Sequence[str]) -> dict[str, 
     crop, stage, cond = (np.asarray(a) for a in (errors.crop, errors.stage, errors.condition))
     eh, ed = np.asarray(errors.heading_err_deg), np.asarray(errors.ratio_err)
     sh, sd = np.asarray(errors.heading_sigma_deg), np.asarray(errors.ratio_sigma)
+    run, stamp = np.asarray(errors.run), np.asarray(errors.stamp_s, float)
+    if len(run) != len(errors) or len(stamp) != len(errors):  # no sequence: no persistence
+        run, stamp = np.arange(len(errors)), np.zeros(len(errors))
     bins = []
     for c, g in sorted(set(zip(crop.tolist(), stage.tolist(), strict=True))):
         pair = (crop == c) & (stage == g)
@@ -154,8 +185,8 @@ def fit(errors: FrameErrors, model: str, scenarios: Sequence[str]) -> dict[str, 
                     "growth_stage": g,
                     "condition": k,
                     "frames": int(sel.sum()),
-                    "heading_deg": _output_bin(eh[sel], sh[sel]),
-                    "distance_ratio": _output_bin(ed[sel], sd[sel]),
+                    "heading_deg": _output_bin(eh[sel], sh[sel], run[sel], stamp[sel]),
+                    "distance_ratio": _output_bin(ed[sel], sd[sel], run[sel], stamp[sel]),
                 }
             )
 

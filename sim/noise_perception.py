@@ -82,6 +82,7 @@ class OutputErrors:
     bias: float = 0.0
     sigma_core: float | None = None
     sigma_wide: float | None = None
+    correlation_s: float | None = None  # AR(1) time constant; None: FRAME_CORRELATION a frame
 
     @classmethod
     def from_dict(cls, d: dict[str, float | None]) -> OutputErrors:
@@ -93,6 +94,7 @@ class OutputErrors:
             float(d.get("bias") or 0.0),
             None if d.get("sigma_core") is None else float(d["sigma_core"]),  # type: ignore[arg-type]
             None if d.get("sigma_wide") is None else float(d["sigma_wide"]),  # type: ignore[arg-type]
+            None if d.get("correlation_s") is None else float(d["correlation_s"]),  # type: ignore[arg-type]
         )
 
 
@@ -189,12 +191,17 @@ class NoisePerceiver:
     conditions: Callable[[], str] | None = None
     conditions_seen: dict[str, int] = field(default_factory=dict)  # frames per condition
     _overall: BinErrors | None = None
+    _last_stamp_s: float | None = None
+    _dt_s: float = 0.0  # since the previous frame
 
     def _draw(self, out: OutputErrors, i: int) -> tuple[float, float]:
         c = out.errors
         wide = self.rng.uniform() < c.wide_share
         sigma = c.sigma * (WIDE_FACTOR if wide else 1.0)
-        a = FRAME_CORRELATION
+        if out.correlation_s is None:
+            a = FRAME_CORRELATION
+        else:  # the errors' own persistence, at whatever rate frames come
+            a = math.exp(-self._dt_s / out.correlation_s) if out.correlation_s > 0 else 0.0
         self._state[i] = (
             a * self._state[i] + math.sqrt(1 - a * a) * sigma * self.rng.standard_normal()
         )
@@ -205,6 +212,8 @@ class NoisePerceiver:
         truth = self.world.truth(annotation=False)  # type: ignore[attr-defined]
         if not 0.0 < truth.distance_ratio < 1.0:
             return None  # outside the lane: the model's output would be meaningless
+        last, self._last_stamp_s = self._last_stamp_s, frame.stamp_s
+        self._dt_s = 0.0 if last is None else max(0.0, frame.stamp_s - last)
         if self.model.conditional:
             if self.conditions is None:
                 self.conditions = FrameConditions(self.world)  # type: ignore[arg-type]

@@ -4,6 +4,7 @@ the shipped network on rendered frames."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -24,7 +25,13 @@ def _errors(n_clear: int = 600, n_gap: int = 200) -> FrameErrors:
         e.stage += ["late"] * n
         e.condition += [cond] * n
         e.heading_err_deg += list(rng.normal(1.0, 2.0, n))
-        e.ratio_err += list(rng.normal(bias, spread, n))
+        # AR(1) at 20 FPS with a 0.1 s time constant: ρ = e^(−0.5) from frame to frame
+        rho, ar = math.exp(-0.05 / 0.1), np.zeros(n)
+        for i in range(n):
+            ar[i] = (rho * ar[i - 1] if i else 0.0) + math.sqrt(1 - rho**2) * rng.normal()
+        e.ratio_err += list(bias + spread * ar)
+        e.run += [len(e.run)] * n  # one run per condition
+        e.stamp_s += list(0.05 * np.arange(n))
         e.heading_sigma_deg += [2.0] * n
         e.ratio_sigma += [sigma] * n
     return e
@@ -39,6 +46,8 @@ def test_fit_recovers_each_bins_bias_spread_and_reported_sigma(tmp_path) -> None
     assert gap["median"] == pytest.approx(0.01 * 0.6745, rel=0.15)
     assert clear["median"] == pytest.approx(0.03 * 0.6745, rel=0.1)
     assert gap["sigma_core"] == 0.02 and clear["sigma_core"] == 0.05
+    assert clear["correlation_s"] == pytest.approx(0.1, rel=0.25)
+    assert bins["clear"]["heading_deg"]["correlation_s"] < 0.02  # white: nothing persists
     assert bins["clear"]["heading_deg"]["bias"] == pytest.approx(1.0, abs=0.25)
     # the overall errors as `cropfollow evaluate` reports them: |e|, not centred
     assert content["model_l1"]["distance_ratio"]["median"] > gap["median"]

@@ -100,8 +100,8 @@ def _draws(model: ErrorModel, condition: str, n: int = 4000) -> tuple[np.ndarray
     from sim.noise_perception import NoisePerceiver
 
     p = NoisePerceiver(_World(), model, np.random.default_rng(3), conditions=lambda: condition)
-    frame = CameraFrame(np.zeros((0, 0, 3), np.uint8), 0.0, 0)
-    obs = [p(frame) for _ in range(n)]
+    pixels = np.zeros((0, 0, 3), np.uint8)
+    obs = [p(CameraFrame(pixels, 0.05 * i, i)) for i in range(n)]  # 20 FPS
     return np.array([o.distance_ratio - 0.5 for o in obs]), np.array([o.sigma_ratio for o in obs])
 
 
@@ -160,3 +160,13 @@ def test_a_broken_conditional_block_is_refused_with_the_fix(tmp_path) -> None:
         _conditional(tmp_path, [{"crop": "corn", "growth_stage": "late", "condition": "gap"}])
     with pytest.raises(ValueError, match="condition 'fog' is not one of"):
         _conditional(tmp_path, [_bin("fog", 100, 0.0, 0.02, 0.02)])
+
+
+def test_a_bins_errors_persist_for_its_fitted_time_whatever_the_frame_rate(tmp_path) -> None:
+    slow = _bin("clear", 500, 0.0, 0.02, 0.02)
+    slow["distance_ratio"]["correlation_s"] = 0.5  # e^(−0.05/0.5) = 0.905 a frame at 20 FPS
+    err, _ = _draws(_conditional(tmp_path, [slow]), "clear", n=20000)
+    assert np.corrcoef(err[:-1], err[1:])[0, 1] == pytest.approx(0.905, abs=0.02)
+    plain = _bin("clear", 500, 0.0, 0.02, 0.02)  # no fitted persistence: 0.6 a frame
+    err, _ = _draws(_conditional(tmp_path, [plain]), "clear", n=20000)
+    assert np.corrcoef(err[:-1], err[1:])[0, 1] == pytest.approx(0.6, abs=0.03)
