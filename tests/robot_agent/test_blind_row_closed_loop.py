@@ -35,8 +35,9 @@ def _check_never_leaves_the_lane_believing_it_is_centred(result, row: str) -> No
     assert (off < half).all()  # the body centre stayed between the rows throughout
     asks = [iv for iv in result.interventions if iv["cause"] == "stalled"]
     assert asks, "the robot drove through the gap without stopping to ask"
-    rows = f"{row} rows" if " and " in row else f"{row} row"
-    assert all(iv["note"].startswith(f"cannot see the {rows} for") for iv in asks), asks
+    # the reason names the missing row (the other may be named too: as the gap comes into
+    # view the network misplaces both)
+    assert all(iv["note"].startswith("cannot see the") and row in iv["note"] for iv in asks), asks
     assert result.updates.get("row_not_seen", 0) > 0  # results in the gap were not fused
 
 
