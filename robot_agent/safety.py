@@ -53,18 +53,17 @@ SLOW_SPEED_SCALE = 0.5
 MIN_HEALTH_RESULTS = 5  # judge health on at least this many results
 # Rows not seen (docs/perception.md, "Knowing when a row is not seen").
 BLIND_WINDOW_M = 1.0  # judge each row over the last metre driven: 25 results at 0.6 m/s, 15 FPS
-BLIND_LOST_SHARE = (
-    0.5  # lost at this share of results not seeing it (per frame: 2.8% on normal rows)
-)
-BLIND_FOUND_SHARE = (
-    0.25  # found again below this share (hysteresis: 66% hit per frame in late corn)
-)
+# lost at this share of a metre's results missing it (per frame, 0.1% of rows there missed)
+BLIND_LOST_SHARE = 0.5
+# found again below this share: the hysteresis keeps a gap lost through the odd green frame
+# (weeds, leaves of the next row)
+BLIND_FOUND_SHARE = 0.25
 BLIND_MIN_RESULTS = 5  # judge a row on at least this many results in the window
-# Coasting on odometry and the gyro from an estimate whose φ the network bent as the gap came
-# into view: in early-long-gaps seed 4 the robot drifted 14 cm towards the missing row in the
-# 1.5 m after it was declared lost and 20 cm in 2.6 m (docs/perception.md). The distance is
-# counted from the first miss in the judging window, up to BLIND_WINDOW_M before the loss, so
-# 2 m here is at most 2 m (and at least 1 m) driven after it.
+# Coasting on odometry and the gyro keeps the estimate's heading error at the gap: in
+# early-long-gaps seed 4 help after 3 m without the agent's rewind let the robot leave its
+# lane first, help after 2 m with it stops the robot inside (docs/perception.md). The
+# distance counts from the first miss in the judging window, up to BLIND_WINDOW_M before the
+# loss, so 2 m here is 1–2 m driven after it.
 BLIND_HELP_AFTER_M = 2.0
 ROWS = ("left", "right")
 
