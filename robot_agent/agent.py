@@ -82,8 +82,9 @@ PID_HZ = 100.0  # the gyro's rate
 PERCEPTION_LATENCY_S = 0.03  # lock-step: capture → result (`cropfollow bench perception`: INT8 p50 7.4 ms, p95 11.4 ms; plus frame transfer and margin)
 EFFECTIVE_TRACK_M = 0.39  # skid-steer effective track of TerraSentia (1.5 × 0.26 m geometric)
 ROW_NOT_SEEN = "row_not_seen"  # the outcome of a result not fused because a row was not seen
-# How far back a lost row rewinds the estimate: the network's φ went wrong 2–3 s before the
-# row was declared lost in early-long-gaps seeds 0 and 4 (docs/perception.md), plus margin.
+# How far back a lost row rewinds the estimate: the network's φ bends as a gap comes into
+# view, before the band (0.5–2.5 m ahead) misses the row and the judging metre declares it
+# lost; 5 s at 0.6 m/s reaches 3 m back, before both.
 REWIND_S = 5.0
 SNAPSHOT_EVERY_S = 0.5  # copies of the estimator kept for a rewind, one per this period
 
