@@ -80,26 +80,44 @@ class MpcConfig:
 
 @dataclass(frozen=True)
 class ReferenceLine:
-    """The lane centre in the robot frame: through (px, py) with heading psi_rad."""
+    """The lane centre in the robot frame: through (px, py) with heading psi_rad there, and
+    bending with the row's curvature (1/m, positive to the left; 0: the paper's straight
+    line). On a curved row a straight reference cuts the corner: its far waypoints lie
+    inside the bend."""
 
     px_m: float
     py_m: float
     psi_rad: float
+    curvature_per_m: float = 0.0
 
     @classmethod
-    def from_state(cls, heading_rad: float, left_offset_m: float) -> ReferenceLine:
+    def from_state(
+        cls, heading_rad: float, left_offset_m: float, curvature_per_m: float = 0.0
+    ) -> ReferenceLine:
         s, c = math.sin(heading_rad), math.cos(heading_rad)
-        return cls(-left_offset_m * s, -left_offset_m * c, -heading_rad)
+        return cls(-left_offset_m * s, -left_offset_m * c, -heading_rad, curvature_per_m)
 
     @classmethod
-    def from_estimate(cls, state: EstimatorState) -> ReferenceLine:
-        return cls.from_state(state.heading_rad, state.left_offset_m)
+    def from_estimate(cls, state: EstimatorState, curvature_per_m: float = 0.0) -> ReferenceLine:
+        return cls.from_state(state.heading_rad, state.left_offset_m, curvature_per_m)
+
+    def local(
+        self, x: NDArray[np.float64], y: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Points in the line's own frame: t along it from (px, py), n to its left."""
+        s, c = math.sin(self.psi_rad), math.cos(self.psi_rad)
+        dx, dy = x - self.px_m, y - self.py_m
+        return c * dx + s * dy, -s * dx + c * dy
 
     def waypoints(self, n: int, ds_m: float) -> NDArray[np.float64]:
-        i = np.arange(n + 1)[:, None] * ds_m
-        return np.array([self.px_m, self.py_m]) + i * np.array(
-            [math.cos(self.psi_rad), math.sin(self.psi_rad)]
-        )
+        arc = np.arange(n + 1) * ds_m
+        k = self.curvature_per_m
+        if k == 0.0:
+            t, v = arc, np.zeros(n + 1)
+        else:  # along the circle of radius 1/κ tangent at (px, py)
+            t, v = np.sin(k * arc) / k, (1.0 - np.cos(k * arc)) / k
+        s, c = math.sin(self.psi_rad), math.cos(self.psi_rad)
+        return np.stack([self.px_m + c * t - s * v, self.py_m + s * t + c * v], 1)
 
 
 def rollout(
@@ -111,21 +129,55 @@ def rollout(
     return np.cumsum(np.cos(steps)) * ds_m, np.cumsum(np.sin(steps)) * ds_m, theta
 
 
+def _arc_distance(
+    t: NDArray[np.float64], n: NDArray[np.float64], k: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Signed distance (left +) of points (t, n) of the line's frame from the circle of
+    curvature κ tangent to the t axis at the origin, and q = κ·|P − C| (C its centre):
+    d = (1 − q)/κ, written (2n − κ(t² + n²))/(1 + q) so that κ → 0 gives n exactly."""
+    q = np.sqrt((k * t) ** 2 + (1.0 - k * n) ** 2)
+    return (2.0 * n - k * (t * t + n * n)) / (1.0 + q), q
+
+
 def cross_track(
     x: NDArray[np.float64], y: NDArray[np.float64], line: ReferenceLine
 ) -> NDArray[np.float64]:
-    s, c = math.sin(line.psi_rad), math.cos(line.psi_rad)
-    return -s * (x - line.px_m) + c * (y - line.py_m)
+    """Signed distance of the points from the reference, left positive."""
+    t, n = line.local(x, y)
+    if line.curvature_per_m == 0.0:
+        return n
+    return _arc_distance(t, n, line.curvature_per_m)[0]
+
+
+def reference_heading(
+    x: NDArray[np.float64], y: NDArray[np.float64], line: ReferenceLine
+) -> NDArray[np.float64] | float:
+    """The reference's direction beside each point: ψ on a straight line, ψ plus the angle
+    the arc has turned to the point's foot on a curved one."""
+    k = line.curvature_per_m
+    if k == 0.0:
+        return line.psi_rad
+    t, n = line.local(x, y)
+    # κ(P − C) = q (sin β, −cos β) for either sign of κ: β, the arc's turn to the foot
+    return line.psi_rad + np.arctan2(k * t, 1.0 - k * n)
 
 
 def _linearise(
     rho: NDArray[np.float64], line: ReferenceLine, ds_m: float, strict_lower: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+) -> tuple[
+    NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | float
+]:
     """(d_e, ∂d_e/∂ρ, θ₁..θ_N) at ρ in closed form. With αₖ = θₖ − ψ (k = 0..N−1, the
     heading of step k relative to the line), position i = 1..N is Δs Σ_{k<i} (cos θₖ, sin θₖ),
     so d_e,i = Δs Σ_{k<i} sin αₖ + (sin ψ pₓ − cos ψ p_y), and since θₖ depends on ρⱼ for
     j < k with ∂θₖ/∂ρⱼ = Δs: ∂d_e,i/∂ρⱼ = Δs² Σ_{j<k<i} cos αₖ = Δs² (Gᵢ₋₁ − Gⱼ) for j < i − 1,
-    G the prefix sums of cos α (zero otherwise)."""
+    G the prefix sums of cos α (zero otherwise).
+
+    On a curved reference (κ ≠ 0) each position's (t, n) in the line's frame enter the arc
+    distance d(t, n) (``_arc_distance``), so ∂d_e,i/∂ρⱼ = ∂d/∂n ∂nᵢ/∂ρⱼ + ∂d/∂t ∂tᵢ/∂ρⱼ with
+    ∂n/∂ρ as above, ∂t/∂ρ the same with −sin α, ∂d/∂n = (1 − κn)/q and ∂d/∂t = −κt/q; the
+    heading reference of each position is the arc's direction at its foot, held fixed over
+    one QP (the 4th value: ψ itself on a straight line)."""
     n = len(rho)
     theta = rho.cumsum()  # the method: np.cumsum's wrapper costs more than the sum here
     theta *= ds_m
@@ -133,13 +185,23 @@ def _linearise(
     alpha[0] = -line.psi_rad
     np.subtract(theta[:-1], line.psi_rad, out=alpha[1:])
     s, c = math.sin(line.psi_rad), math.cos(line.psi_rad)
+    k = line.curvature_per_m
+    if k != 0.0:
+        gs, gc = np.sin(alpha).cumsum(), np.cos(alpha).cumsum()
+        nn = gs * ds_m + (s * line.px_m - c * line.py_m)  # the positions in the line's frame
+        tt = gc * ds_m - (c * line.px_m + s * line.py_m)
+        de, q = _arc_distance(tt, nn, k)
+        d_dn, d_dt = (1.0 - k * nn) / q, -k * tt / q
+        jac = d_dn[:, None] * np.subtract.outer(gc, gc) - d_dt[:, None] * np.subtract.outer(gs, gs)
+        jac *= strict_lower
+        return de, jac, theta, line.psi_rad + np.arctan2(k * tt, 1.0 - k * nn)
     de = np.sin(alpha).cumsum()
     de *= ds_m
     de += s * line.px_m - c * line.py_m
     g = np.cos(alpha).cumsum()
     jac = np.subtract.outer(g, g)
     jac *= strict_lower  # Δs² below the diagonal, 0 elsewhere
-    return de, jac, theta
+    return de, jac, theta, line.psi_rad
 
 
 def _scaled_strict_lower(n: int, ds_m: float) -> NDArray[np.float64]:
@@ -151,7 +213,7 @@ def cross_track_jacobian(
     rho: NDArray[np.float64], line: ReferenceLine, ds_m: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """d_e(ρ̄) and ∂d_e/∂ρ at ρ̄: ∂xᵢ/∂ρⱼ = −Δs² Σ_{j<k<i} sin θₖ (and cos for y)."""
-    de, jac, _ = _linearise(rho, line, ds_m, _scaled_strict_lower(len(rho), ds_m))
+    de, jac, _, _ = _linearise(rho, line, ds_m, _scaled_strict_lower(len(rho), ds_m))
     return de, jac
 
 
@@ -159,7 +221,7 @@ def _cost(
     de: NDArray[np.float64],
     theta: NDArray[np.float64],
     rho: NDArray[np.float64],
-    psi_rad: float,
+    psi_rad: NDArray[np.float64] | float,
     rho_prev: float,
     wd: NDArray[np.float64],
     wh: NDArray[np.float64],
@@ -179,7 +241,8 @@ def nonlinear_cost(
     wd, wh = config.weights()
     x, y, theta = rollout(rho, config.ds_m)
     de = cross_track(x, y, line)
-    return _cost(de, theta, rho, line.psi_rad, rho_prev, wd, wh, config.w_delta_rho)
+    psi = reference_heading(x, y, line)
+    return _cost(de, theta, rho, psi, rho_prev, wd, wh, config.w_delta_rho)
 
 
 @dataclass(frozen=True)
@@ -244,12 +307,12 @@ class _OsqpQp:
         self,
         jac: NDArray[np.float64],
         offset: NDArray[np.float64],
-        psi: float,
+        psi: float | NDArray[np.float64],
         rho_prev: float,
         guess: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64] | None, str]:
         p = self.fixed + 2.0 * jac.T @ (self.wd[:, None] * jac)
-        q = 2.0 * jac.T @ (self.wd * offset) - 2.0 * psi * self.lower.T @ self.wh
+        q = 2.0 * jac.T @ (self.wd * offset) - 2.0 * self.lower.T @ (self.wh * psi)
         q[0] -= 2.0 * self.w_delta_rho * rho_prev
         self.solver.update(Px=p[self.rows, self.cols], q=q)
         self.solver.warm_start(x=guess)
@@ -274,6 +337,7 @@ class _DenseQp:
         self.fixed = 2.0 * (lower.T @ (self.wh[:, None] * lower))
         self.fixed += 2.0 * config.w_delta_rho * diff.T @ diff
         self.heading_q = 2.0 * lower.T @ self.wh  # q's heading term is −ψ times this
+        self.heading_qm = 2.0 * lower.T * self.wh[None, :]  # ... and −this @ ψ for a ψ per step
         self.w_delta_rho = config.w_delta_rho
         limit = 1.0 / config.r_min_m
         self.box = BoxQp(np.full(n, -limit), np.full(n, limit))
@@ -286,14 +350,18 @@ class _DenseQp:
         self,
         jac: NDArray[np.float64],
         offset: NDArray[np.float64],
-        psi: float,
+        psi: float | NDArray[np.float64],
         rho_prev: float,
         guess: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64] | None, str]:
         weighted = self.wd2 * jac  # 2 w_d J (wd2 a column)
         p = jac.T @ weighted
         p += self.fixed
-        if self._q_key != (psi, rho_prev):
+        if not isinstance(psi, float):  # a curved reference: a heading per step
+            self._q_key = None
+            self._q_const = self.heading_qm @ psi
+            self._q_const[0] += 2.0 * self.w_delta_rho * rho_prev
+        elif self._q_key != (psi, rho_prev):
             self._q_key = (psi, rho_prev)
             self._q_const = psi * self.heading_q
             self._q_const[0] += 2.0 * self.w_delta_rho * rho_prev
@@ -349,8 +417,8 @@ class Mpc:
         converged, status, iterations = False, "not solved", 0
         for _ in range(cfg.max_iterations):
             iterations += 1
-            de0, jac, _ = _linearise(rho, line, cfg.ds_m, self._strict_lower)
-            new, status = self._qp.solve(jac, de0 - jac @ rho, line.psi_rad, rho_prev, rho)
+            de0, jac, _, psi = _linearise(rho, line, cfg.ds_m, self._strict_lower)
+            new, status = self._qp.solve(jac, de0 - jac @ rho, psi, rho_prev, rho)
             if new is None:
                 break
             new = np.minimum(np.maximum(new, -limit), limit)

@@ -24,7 +24,7 @@ class CvxpyQp:
         self.rho = cp.Variable(n)
         self.jac = cp.Parameter((n, n))
         self.offset = cp.Parameter(n)  # d_e(ρ̄) − J ρ̄
-        self.psi = cp.Parameter()
+        self.psi = cp.Parameter(n)  # the reference's heading beside each step
         self.rho_prev = cp.Parameter()
         lower = np.tril(np.ones((n, n))) * ds  # θ₁..θ_N = Δs L ρ
         de = self.jac @ self.rho + self.offset
@@ -44,12 +44,13 @@ class CvxpyQp:
         self,
         jac: NDArray[np.float64],
         offset: NDArray[np.float64],
-        psi: float,
+        psi: float | NDArray[np.float64],
         rho_prev: float,
         guess: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64] | None, str]:
         self.jac.value, self.offset.value = jac, offset
-        self.psi.value, self.rho_prev.value = psi, rho_prev
+        self.psi.value = np.broadcast_to(np.asarray(psi, float), self.psi.shape).copy()
+        self.rho_prev.value = rho_prev
         self.rho.value = guess
         self.problem.solve(solver=cp.OSQP, warm_start=True, eps_abs=1e-8, eps_rel=1e-8)
         value = None if self.rho.value is None else np.asarray(self.rho.value, dtype=float)
