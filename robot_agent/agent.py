@@ -72,6 +72,7 @@ from robot_agent.hardware import (
 )
 from robot_agent.lidar_rows import LIDAR_FORWARD_M, RowPrior, fit_rows
 from robot_agent.records import ControlRecord, Observation
+from robot_agent.row_curvature import RowCurvature
 from robot_agent.row_visibility import unseen_rows
 from robot_agent.run_log import RunLog
 from robot_agent.safety import Safety, SafetyConfig, output_problem
@@ -124,6 +125,9 @@ class AgentConfig:
     lidar_forward_m: float = LIDAR_FORWARD_M
     mpc_backend: str = "osqp"
     log_frame_every: int = 20  # keep one frame in this many in the run log
+    # the reference bends with the row's curvature from successive results (False: the
+    # paper's straight line, which cuts the corners of a curved row)
+    follow_curvature: bool = True
 
     def __post_init__(self) -> None:
         if self.system not in ("cropfollow", "lidar"):
@@ -171,6 +175,7 @@ class Agent:
         self.safety = Safety(SafetyConfig(use_imu=cfg.use_imu, sensor_name=sensor), start_s=now)
         self.mpc = Mpc(MpcConfig(), backend=cfg.mpc_backend)
         self.pid = YawRatePid()
+        self.curvature = RowCurvature()
         self._pending: deque[tuple[float, Observation | None]] = deque()
         self._next_control_s = now
         self._last_predict_s = now
@@ -268,6 +273,10 @@ class Agent:
             self.updates.append(result)
             if result.used:
                 self._fused_stamps.append(obs.stamp_s)
+                sigma = obs.sigma_heading_deg
+                self.curvature.observe(
+                    math.radians(obs.heading_deg), None if sigma is None else math.radians(sigma)
+                )
         # one health record per result, with the estimator's verdict (a rejected one is unhealthy)
         lost_before = set(self.safety.blind_m())
         self.safety.observe_perception(
@@ -320,13 +329,15 @@ class Agent:
             self.log.input(now, u, dt)
         state = self.estimator.predict(u, dt)
         self._remember(now, u, dt)
+        self.curvature.move(u.speed_mps * math.cos(state.heading_rad) * dt, u.yaw_rate_radps * dt)
         decision = self.safety.check(now)
         self._log_safety_events()
         rho = 0.0
         mpc_ms = 0.0
         if decision.may_drive and (state.initialised or self._placed):
             speed = self.config.cruise_speed_mps * decision.speed_scale
-            result = self.mpc.solve(ReferenceLine.from_estimate(state), self._rho)
+            kappa = self.curvature.curvature_per_m if self.config.follow_curvature else 0.0
+            result = self.mpc.solve(ReferenceLine.from_estimate(state, kappa), self._rho)
             rho, mpc_ms = result.rho_now, result.solve_ms
             self._speed_cmd, self._yaw_ref, self._rho = speed, rho * speed, rho
         else:
@@ -439,6 +450,7 @@ class Agent:
             self._snapshots.clear()
             self._inputs.clear()
             self._placed = True  # the estimator's prior: the lane centre, along the row
+            self.curvature.reset()  # moved by a person: the row's bend is measured anew
             self.mpc.reset()
             self.pid.reset()
 

@@ -118,6 +118,7 @@ class LoopSpec:
     key_paths: tuple[Path, ...] = (DEFAULT_KEY,)
     metrics_path: Path = DEFAULT_METRICS
     log_path: Path | None = None
+    follow_curvature: bool = True  # False: the paper's straight reference line
 
     def __post_init__(self) -> None:
         if self.system not in SYSTEMS:
@@ -332,6 +333,7 @@ def run_loop(
         "heading_deg": [],
         "half_width_m": [],
         "driven_m": [],  # metres driven by the robot itself up to the sample (pushes excluded)
+        "row_curvature_per_m": [],  # the lane centre's curvature there, left +
     }
     interventions: list[dict[str, Any]] = []
     control_ms: list[float] = []
@@ -392,6 +394,7 @@ def run_loop(
                     # the calibration a robot of this size would have (robot.toml); exactly
                     # the default's for TerraSentia's track
                     effective_track_m=EFFECTIVE_TRACK_M * sc.robot.track_m / TRACK_M,
+                    follow_curvature=spec.follow_curvature,
                 ),
                 log,
             )
@@ -521,6 +524,9 @@ def run_loop(
                     trace["heading_deg"].append(math.degrees(heading))
                     trace["half_width_m"].append(0.5 * (dl + dr))
                     trace["driven_m"].append(row_start + world.distance_m - pushed_m)
+                    trace["row_curvature_per_m"].append(
+                        float(np.interp(s, world.field.centre.s, world.field.centre.curvature))
+                    )
             done_m = row_start + world.distance_m
             sim_t += world.t_s
             control_ms += agent.control_ms
@@ -576,6 +582,24 @@ def _weighted_p95_abs(values: list[float], weights: np.ndarray) -> float:
     return float(v[order][min(int(np.searchsorted(cum, 0.95)), len(v) - 1)])
 
 
+CORNER_MIN_CURVATURE_PER_M = 1.0 / 20.0  # bends this tight or tighter count as corners
+
+
+def _corner_cut(trace: dict[str, list[float]], weights: np.ndarray) -> float:
+    """How far the robot sat inside the bends, on average over the metres it drove where the
+    row bends with a radius of 20 m or less (m, positive inside; NaN without such bends):
+    the offset from the lane centre towards the bend's centre."""
+    k = np.asarray(trace.get("row_curvature_per_m", []), float)
+    if not len(k) or len(k) != len(weights):
+        return math.nan
+    bend = np.abs(k) >= CORNER_MIN_CURVATURE_PER_M
+    w = weights * bend
+    if not w.sum() > 0:
+        return math.nan
+    inside = np.asarray(trace["offset_m"], float) * np.sign(k)
+    return float(np.sum(w * inside) / w.sum())
+
+
 def loop_metrics(r: LoopResult) -> dict[str, Any]:
     """The run's figures. Distances are what the robot drove itself: metres a person pushed
     a stopped robot on are not driven metres (``pushed_m``), and a robot that people moved
@@ -623,6 +647,8 @@ def loop_metrics(r: LoopResult) -> dict[str, Any]:
         "heading_rmse_deg": _weighted_rms(r.trace["heading_deg"], weights)
         if could_run
         else math.nan,
+        "corner_cut_m": _corner_cut(r.trace, weights) if could_run else math.nan,
+        "follow_curvature": r.spec.follow_curvature,
         "control_p50_ms": float(np.median(ms)),
         "control_p99_ms": float(np.percentile(ms, 99)),
         "perception_updates": total_updates,

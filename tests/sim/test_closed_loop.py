@@ -266,3 +266,17 @@ def test_shipped_defaults_work_from_any_directory_and_a_missing_file_is_named(
                 metrics_path=tmp_path / "missing.json",
             )
         )
+
+
+def test_on_a_9_m_s_curve_the_reference_bends_with_the_row() -> None:
+    """The paper's straight reference swings the robot wide of every bend; the row's
+    curvature, estimated from successive results, keeps it within 5 cm of the lane centre."""
+    sc = load_scenario("heldout-scurve-9m")
+    cut = {}
+    for follow in (False, True):
+        spec = LoopSpec(sc, system="oracle", distance_m=24.0, fps=20.0, follow_curvature=follow)
+        m = run_loop(spec).metrics
+        assert m["interventions"] == 0
+        cut[follow] = m["corner_cut_m"]
+    assert cut[False] < -0.05  # outside the bends by more than 5 cm
+    assert abs(cut[True]) < 0.05
