@@ -128,6 +128,11 @@ def register(sub: Subparsers, groups: Groups) -> None:
     )
     p.add_argument("--json", type=Path, metavar="OUT.json", help="write the metrics here")
     p.add_argument("--log", type=Path, metavar="RUN.mcap", help="record the run (MCAP)")
+    p.add_argument(
+        "--straight-reference",
+        action="store_true",
+        help="the paper's straight reference line instead of one that bends with the row",
+    )
     p.set_defaults(handler=_cmd_sim_run)
     p = sim_sub.add_parser(
         "eval",
@@ -337,6 +342,7 @@ def _cmd_sim_run(args: argparse.Namespace) -> int:
         key_paths=tuple(args.key or [DEFAULT_KEY]),
         metrics_path=args.metrics or DEFAULT_METRICS,
         log_path=args.log,
+        follow_curvature=not args.straight_reference,
     )
     result = run_loop(spec)
     m = result.metrics
@@ -365,6 +371,13 @@ def _cmd_sim_run(args: argparse.Namespace) -> int:
         f"{track}; control step p50 {m['control_p50_ms']:.2f} ms, p99 "
         f"{m['control_p99_ms']:.2f} ms; {m['realtime_factor']:.1f}x real time"
     )
+    if m["could_run"] and m["corner_cut_m"] == m["corner_cut_m"]:  # NaN: no bends
+        reference = "straight reference" if args.straight_reference else "reference follows the row"
+        side = "inside" if m["corner_cut_m"] >= 0 else "outside"
+        print(
+            f"on bends of 20 m radius or less ({reference}): {abs(m['corner_cut_m']) * 100:.1f} cm "
+            f"{side} the lane centre on average"
+        )
     if args.json:
         write_json(m, args.json)
         trajectory_plot(result, args.json.with_suffix(".png"))
