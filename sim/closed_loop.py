@@ -51,6 +51,7 @@ from robot_agent.fleet import FleetReporter
 from robot_agent.hardware import CameraFrame
 from robot_agent.records import Observation, RunMeta
 from robot_agent.robot import PAUSE_POLL_S, PAUSED_STATUS_S, fleet_step
+from robot_agent.row_visibility import VisibilityConfig
 from robot_agent.run_log import RunLog
 from sim.noise_perception import ErrorModel, NoisePerceiver
 from sim.render import FrameEffects, Renderer
@@ -93,6 +94,15 @@ def sim_geometry(spec: LoopSpec) -> CameraGeometry:
     under the robot comes per frame from the IMU (``CameraFrame.tilt_deg``) when the run uses
     the IMU."""
     return CameraGeometry(Camera.default(), 0.0, spec.scenario.camera.pitch_deg)
+
+
+def sim_visibility(spec: LoopSpec) -> VisibilityConfig:
+    """The row-visibility check's robot facts: the scenario's lane width and camera height
+    (the defaults are TerraSentia's in 0.76 m rows, which misplace the check elsewhere)."""
+    return VisibilityConfig(
+        lane_width_m=spec.scenario.crop.row_spacing_m,
+        camera_height_m=spec.scenario.camera.height_m,
+    )
 
 
 def _need(path: Path, what: str, option: str) -> Path:
@@ -305,7 +315,9 @@ def run_loop(
 
             model = _need(spec.model_path, "the model package", "--model")
             keys = [_need(k, "the trusted key", "--key") for k in spec.key_paths]
-            perception_model = Perception.from_file(model, keys, geometry=sim_geometry(spec))
+            perception_model = Perception.from_file(
+                model, keys, geometry=sim_geometry(spec), visibility=sim_visibility(spec)
+            )
         else:
             error_model = ErrorModel.from_metrics(
                 _need(spec.metrics_path, "the error model's metrics", "--metrics")

@@ -25,7 +25,14 @@ import numpy as np
 
 from robot_agent.agent import model_perceiver
 from robot_agent.hardware import CameraFrame
-from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL, LoopSpec, run_loop, sim_geometry
+from sim.closed_loop import (
+    DEFAULT_KEY,
+    DEFAULT_MODEL,
+    LoopSpec,
+    run_loop,
+    sim_geometry,
+    sim_visibility,
+)
 from sim.error_conditions import FrameConditions
 from sim.noise_perception import CONDITIONAL_FORMAT, MIN_BIN_FRAMES, ErrorComponent
 from sim.scenario import Scenario
@@ -112,7 +119,10 @@ def collect(
                 if not Path(path).is_file():
                     raise ValueError(f"{what} {path} does not exist: give one with --model/--key")
             perception = Perception.from_file(
-                model_path, list(key_paths), geometry=sim_geometry(spec)
+                model_path,
+                list(key_paths),
+                geometry=sim_geometry(spec),
+                visibility=sim_visibility(spec),
             )
             before = len(out)
             run_loop(spec, observe=_Collector(model_perceiver(perception), out, run))

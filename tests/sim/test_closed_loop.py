@@ -280,3 +280,12 @@ def test_on_a_9_m_s_curve_the_reference_bends_with_the_row() -> None:
         cut[follow] = m["corner_cut_m"]
     assert cut[False] < -0.05  # outside the bends by more than 5 cm
     assert abs(cut[True]) < 0.05
+
+
+def test_the_row_check_is_told_the_scenarios_lane_and_camera_height() -> None:
+    from sim.closed_loop import sim_visibility
+
+    v = sim_visibility(LoopSpec(load_scenario("heldout-narrow-060")))
+    assert (v.lane_width_m, v.camera_height_m) == (0.60, 0.32)
+    wide = scenario_from_dict({"base": "late-straight", "crop": {"row_spacing_m": 0.9}})
+    assert sim_visibility(LoopSpec(wide)).lane_width_m == 0.9
