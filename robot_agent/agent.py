@@ -123,7 +123,7 @@ class AgentConfig:
     lane_width_m: float = LANE_WIDTH_M
     effective_track_m: float = EFFECTIVE_TRACK_M
     lidar_forward_m: float = LIDAR_FORWARD_M
-    mpc_backend: str = "osqp"
+    mpc_backend: str = "dense"  # robot_agent.box_qp: exact, no solver interface per step
     log_frame_every: int = 20  # keep one frame in this many in the run log
     # the reference bends with the row's curvature from successive results (False: the
     # paper's straight line, which cuts the corners of a curved row)

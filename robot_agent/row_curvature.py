@@ -20,6 +20,9 @@ WINDOW_M = 3.0  # design choice: a 9 m radius turns 19° in 3 m, clearly above �
 MIN_SPAN_M = 1.0  # fewer metres of results than this: no estimate (straight)
 MAX_CURVATURE_PER_M = 1.0 / 0.7  # paper: R_min = 0.7 m, what the MPC can drive at all
 DEFAULT_SIGMA_RAD = math.radians(3.0)  # a result without σ: the network's typical error
+# Below this the row counts as straight: over the MPC's 4 m horizon a 1 km radius is 8 mm,
+# and the straight reference's solve is about half the curved one's
+STRAIGHT_BELOW_PER_M = 1e-3
 
 
 @dataclass
@@ -76,4 +79,6 @@ class RowCurvature:
         if not math.isfinite(se):
             return 0.0
         shrunk = k * k * k / (k * k + se * se) if k != 0.0 else 0.0
+        if abs(shrunk) < STRAIGHT_BELOW_PER_M:
+            return 0.0
         return max(-MAX_CURVATURE_PER_M, min(MAX_CURVATURE_PER_M, shrunk))

@@ -114,7 +114,9 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument(
         "--gap-states", type=int, default=100, help="steps also solved exactly (default 100)"
     )
-    p.add_argument("--backend", choices=("osqp", "cvxpy"), default="osqp", help="default osqp")
+    p.add_argument(
+        "--backend", choices=("dense", "osqp", "cvxpy"), default="dense", help="default dense"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(handler=_cmd_bench_control)
     p = bench_sub.add_parser(

@@ -63,7 +63,7 @@ class ControlBench:
 
 
 def bench_control(
-    steps: int = 1000, gap_states: int = 100, seed: int = 0, backend: str = "osqp"
+    steps: int = 1000, gap_states: int = 100, seed: int = 0, backend: str = "dense"
 ) -> ControlBench:
     cfg = MpcConfig()
     mpc = Mpc(cfg, backend=backend)

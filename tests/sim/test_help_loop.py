@@ -158,8 +158,10 @@ def test_a_person_answers_each_request_through_the_api_and_the_run_goes_on(
     assert acks
     assert [a["answer"] for a in answered] == ["resume", "skip_row"]
     assert [iv.get("answer") for iv in result.interventions] == ["resume", "skip_row"]
-    # the skip ended the row where it stood, completed, short of the distance asked for
-    assert result.end_reason == "completed" and result.distance_m < spec.distance_m - 0.2
+    # the skip ended the row where it stood (where it asked), completed, short of the
+    # distance asked for
+    assert result.end_reason == "completed" and result.distance_m < spec.distance_m
+    assert result.distance_m == pytest.approx(result.interventions[1]["s_m"], abs=0.05)
     assert ended["end_reason"] == "completed"
     assert ended["distance_m"] == pytest.approx(result.distance_m)
     # counted once: the robot's two stalls are the server's two interventions, both answers

@@ -7,7 +7,7 @@ from cropfollow_tools.bench.control import TARGET_GAP, bench_control
 
 def test_bench_control_returns_timing_and_gap() -> None:
     r = bench_control(steps=40, gap_states=4)
-    assert r.backend == "osqp" and r.steps == 40 and r.gap_states == 4
+    assert r.backend == "dense" and r.steps == 40 and r.gap_states == 4
     assert 0.0 < r.p50_ms <= r.p99_ms <= r.max_ms
     # a relative cost gap: the reference optimum is exact, so only float rounding (~1e-16)
     # takes it below zero
