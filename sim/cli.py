@@ -159,7 +159,15 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument(
         "--studies",
         default="systems,fps,speed,gaps",
-        help="comma-separated subset of systems,fps,speed,gaps (default: all)",
+        help="comma-separated subset of systems,fps,speed,gaps (default: all), or headline: "
+        "CropFollow with IMU alone, a row a scenario",
+    )
+    p.add_argument(
+        "--target",
+        type=float,
+        metavar="M",
+        help="metres per intervention the headline is judged against (default: the product's "
+        "2,000 m, sim/evaluation.py)",
     )
     p.add_argument(
         "--workers",
@@ -430,9 +438,13 @@ def _cmd_sim_eval(args: argparse.Namespace) -> int:
 
     scenarios = [load_scenario(s) for s in args.scenario] if args.scenario else suite(args.suite)
     studies = tuple(s.strip() for s in args.studies.split(",") if s.strip())
-    unknown = set(studies) - {"systems", "fps", "speed", "gaps"}
+    unknown = set(studies) - {"headline", "systems", "fps", "speed", "gaps"}
     if unknown:
-        raise ValueError(f"unknown --studies {sorted(unknown)}; choose from systems,fps,speed,gaps")
+        raise ValueError(
+            f"unknown --studies {sorted(unknown)}; choose from headline,systems,fps,speed,gaps"
+        )
+    if args.target is not None and not args.target > 0:
+        raise ValueError(f"--target must be a positive distance in metres, got {args.target:g}")
     if args.seeds < 1:
         raise ValueError("--seeds must be at least 1")
     from sim.closed_loop import DEFAULT_KEY, DEFAULT_METRICS, DEFAULT_MODEL
@@ -448,6 +460,7 @@ def _cmd_sim_eval(args: argparse.Namespace) -> int:
         key_paths=tuple(args.key or [DEFAULT_KEY]),
         workers=args.workers,
         ray_address=args.ray,
+        **({} if args.target is None else {"target_m": args.target}),
     )
     run_eval(config, args.report, progress=lambda line: print(line, file=sys.stderr, flush=True))
     print((args.report / "report.md").read_text())

@@ -47,6 +47,8 @@ class EvalConfig:
     fps: float = 20.0  # the paper ran at about 20 FPS
     speed_mps: float = 0.6
     studies: tuple[str, ...] = ("systems", "fps", "speed", "gaps")
+    # the distance per intervention the headline is judged against (m): the product's
+    target_m: float = TARGET_M_PER_INTERVENTION
     metrics_path: Path = DEFAULT_METRICS  # the error model's source (noise perception)
     model_path: Path = DEFAULT_MODEL  # the network (model perception)
     key_paths: tuple[Path, ...] = (DEFAULT_KEY,)
@@ -203,6 +205,17 @@ def run_eval(
         return name
 
     tables: list[tuple[str, list[str], str]] = []  # (title, label keys, study) in report order
+    if "headline" in config.studies:
+        # CropFollow as it ships (IMU, the evaluation's speed and rate), one row a scenario:
+        # the runs the headline is measured on, without the other systems' cost
+        specs = [({"scenario": sc.name}, sc, {}) for sc in config.scenarios]
+        tables.append(
+            (
+                "CropFollow with IMU, by scenario",
+                ["scenario", "driven_speed_mps"],
+                plan("headline", specs),
+            )
+        )
     if "systems" in config.studies:
         specs = []
         for sc in config.scenarios:
@@ -295,8 +308,11 @@ def run_eval(
     for title, keys, study in tables:
         lines += _table(title, keys, results[study])
     headline = None
-    if "systems" in results:
-        cf = [s for s in results["systems"] if s["system"] == "cropfollow" and s["IMU"] == "with"]
+    target = config.target_m
+    if "headline" in results or "systems" in results:
+        cf = results.get("headline") or [
+            s for s in results["systems"] if s["system"] == "cropfollow" and s["IMU"] == "with"
+        ]
         if cf:
             dist = sum(s["distance_m"] for s in cf)
             n = sum(s["interventions"] for s in cf)
@@ -306,15 +322,15 @@ def run_eval(
                 "interventions": n,
                 "m_per_intervention": per.point_or_inf_m(),
                 "m_per_intervention_95": list(per.interval_or_inf_m()),
-                "target_m": TARGET_M_PER_INTERVENTION,
+                "target_m": target,
             }
             low = headline["m_per_intervention_95"][0]
-            if low >= TARGET_M_PER_INTERVENTION:
+            if low >= target:
                 verdict = "**shown**: the interval's lower bound is above it"
-            elif headline["m_per_intervention"] >= TARGET_M_PER_INTERVENTION:
+            elif headline["m_per_intervention"] >= target:
                 verdict = (
                     "**not yet shown**: the point estimate meets it but the lower bound does not "
-                    f"(it would take ≥ {TARGET_M_PER_INTERVENTION * poisson_interval(0)[1]:,.0f} m without an "
+                    f"(it would take ≥ {target * poisson_interval(0)[1]:,.0f} m without an "
                     "intervention)"
                 )
             else:
@@ -327,7 +343,7 @@ def run_eval(
                 f"{_fmt_m(headline['m_per_intervention'])} m per intervention "
                 f"(95%: {_fmt_m(headline['m_per_intervention_95'][0])}–"
                 f"{_fmt_m(headline['m_per_intervention_95'][1])}); target ≥ "
-                f"{TARGET_M_PER_INTERVENTION:,.0f} m: {verdict}.",
+                f"{target:,.0f} m: {verdict}.",
                 "",
             ]
     plots = sorted((report / "trajectories").glob("*.png"))

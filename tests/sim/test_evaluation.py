@@ -53,3 +53,15 @@ def test_a_system_that_could_not_run_is_reported_so_without_an_rmse(tmp_path) ->
     assert len(rows) == 1 and "could not run" in rows[0] and "| — |" in rows[0]
     report = (tmp_path / "report.md").read_text()
     assert "an error model of the network's overall median and p95 errors" in report
+
+
+def test_the_headline_study_drives_cropfollow_alone_and_judges_the_target_given(tmp_path) -> None:
+    sc = scenario_from_dict({"base": "late-straight", "rows": {"row_length_m": 8.0}})
+    config = EvalConfig((sc,), seeds=(0, 1), distance_m=3.0, studies=("headline",), target_m=500)
+    metrics = run_eval(config, tmp_path)
+    (cell,) = metrics["tables"]["headline"]
+    assert cell["scenario"] == sc.name and cell["runs"] == 2 and cell["distance_m"] > 5.5
+    assert metrics["headline"]["target_m"] == 500 and metrics["headline"]["distance_m"] > 5.5
+    report = (tmp_path / "report.md").read_text()
+    assert "CropFollow with IMU, by scenario" in report and "target ≥ 500 m" in report
+    assert "lidar" not in report  # the other systems are not driven
