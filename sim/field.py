@@ -37,6 +37,19 @@ WANDER_WAVELENGTH_M = 9.0  # rows wander slowly, as a planter drifts
 # the whole line, not from a hint: the rows' curves (radius ≥ several metres) never come back
 # within it of themselves, so the nearest sample near a hint is the nearest of all.
 LOCATE_HINT_RANGE_M = 2.0
+# Weeds this tall or taller stand on a stem the body cannot push through (waterhemp, giant
+# ragweed, pigweed: stems 1–3 cm thick at 1–3 m): they are obstacles for stalk contact.
+STURDY_WEED_HEIGHT_M = 0.8
+WEED_STEM_DIAMETER_M = 0.015
+# A leaning stalk is an obstacle where it is lower than the body: TerraSentia stands about
+# 0.35 m tall (approximate; its mast above is thin), so the part of a stalk below this height
+# is what it runs into. Design choice, with a few centimetres of margin.
+LODGED_CONTACT_HEIGHT_M = 0.4
+LODGED_CONTACT_STEP_M = 0.04  # obstacle circles every this far along a lodged stalk's lean
+# Independent random streams (np.random.default_rng([seed, N])) for the features added after
+# the main stream was fixed: their draws leave every older field as it was.
+LODGED_STREAM = 11
+PLANTER_STREAM = 12
 
 # Palette indices. Colours are BGR; the renderer scales them by the frame's lighting.
 PALETTE_BGR = np.array(
@@ -178,11 +191,14 @@ class Terrain:
     phase_roll: FloatArray
     phase_pitch: FloatArray
     lateral_wavenumber: FloatArray
+    # the sustained slope: roll right side down +, pitch nose down + (the camera's signs)
+    roll_offset_rad: float = 0.0
+    pitch_offset_rad: float = 0.0
 
     def attitude(self, s: float, e: float) -> tuple[float, float]:
-        """(roll, pitch) in radians of the ground at (s, e): a sum of six sines, in Python
-        floats (numpy's per-call cost is most of it at one point)."""
-        roll = pitch = 0.0
+        """(roll, pitch) in radians of the ground at (s, e): the sustained slope plus a sum
+        of six sines, in Python floats (numpy's per-call cost is most of it at one point)."""
+        roll, pitch = self.roll_offset_rad, self.pitch_offset_rad
         for k, k_lat, a_roll, ph_roll, a_pitch, ph_pitch in self._terms:
             arg = k * s + k_lat * e
             roll += a_roll * math.sin(arg + ph_roll)
@@ -218,6 +234,9 @@ def terrain(scenario: Scenario, rng: np.random.Generator) -> Terrain:
         phase_roll=rng.uniform(0, 2 * np.pi, n),
         phase_pitch=rng.uniform(0, 2 * np.pi, n),
         lateral_wavenumber=rng.uniform(-2.0, 2.0, n),
+        # left side up is the camera's right side down (+ roll); uphill ahead is nose up
+        roll_offset_rad=math.radians(g.side_slope_deg),
+        pitch_offset_rad=-math.radians(g.slope_deg),
     )
 
 
@@ -257,6 +276,10 @@ class Field:
     # when first asked for (rendering), not for runs that never render a frame
     texture_rng_state: dict[str, Any]
     terrain: Terrain
+    # (P,) −1 for a plant standing in its row; an id ≥ 0 for an obstacle in a lane that a
+    # person moves out of the way at an intervention (a tall weed, a lodged stalk: all the
+    # circles of one share its id). None: no such obstacles.
+    stalk_obstacle_id: NDArray[np.int64] | None = None
 
     @cached_property
     def ground_texture(self) -> NDArray[np.uint8]:
@@ -371,6 +394,12 @@ def generate_field(scenario: Scenario) -> Field:
             rng.uniform(0, 2 * np.pi, k),
         ]
     )
+    if rows.planter_rows > 0:
+        offsets, wander = _planter_passes(
+            scenario, left_row, np.random.default_rng([scenario.seed, PLANTER_STREAM])
+        )
+    gap_row = {"both": None, "left": left_row, "right": right_row}[scenario.gaps.rows]
+    lodged_rng = np.random.default_rng([scenario.seed, LODGED_STREAM])
 
     prim_pts: list[FloatArray] = []
     prim_w: list[FloatArray] = []
@@ -379,6 +408,8 @@ def generate_field(scenario: Scenario) -> Field:
     prim_row: list[NDArray[np.int8]] = []
     prim_straight: list[NDArray[np.bool_]] = []
     stalk_xy, stalk_r, stalk_h, stalk_s = [], [], [], []
+    stalk_id: list[NDArray[np.int64]] = []  # obstacle ids, beside stalk_xy (see Field)
+    next_id = 0
 
     def add(
         points: FloatArray, width: FloatArray, colour: NDArray[np.int_], s: FloatArray, row: int
@@ -399,10 +430,13 @@ def generate_field(scenario: Scenario) -> Field:
         s = _plant_positions(
             crop.plant_spacing_m, crop.plant_spacing_jitter, ROW_START_M, rows.row_length_m, rng
         )
-        s = s[_gap_mask(s, scenario, rng)]
+        kept = _gap_mask(s, scenario, rng)
+        if gap_row is None or row == gap_row:
+            s = s[kept]
         n = len(s)
         if n == 0:
             continue
+        first_primitive = len(prim_pts)
         amp, kw, ph = wander[row]
         lateral = (
             offsets[row] + amp * np.sin(kw * s + ph) + crop.plant_offset_m * rng.standard_normal(n)
@@ -413,6 +447,7 @@ def generate_field(scenario: Scenario) -> Field:
         )
         base = np.column_stack([x, y, np.zeros(n)])
         stalk_xy.append(np.column_stack([x, y]))
+        stalk_id.append(np.full(n, -1, np.int64))
         stalk_r.append(np.full(n, 0.5 * crop.stalk_diameter_m))
         stalk_s.append(s)
         # The side of the lane this row's leaves face: across the row, towards both lanes.
@@ -513,6 +548,23 @@ def generate_field(scenario: Scenario) -> Field:
             shade = np.clip(shade.ravel() + _sun_side(az.ravel(), scenario), 0, 3)
             width = crop.leaf_width_m * np.clip(1 + 0.2 * rng.standard_normal(n * m), 0.5, 1.5)
             add(spines, width, np.asarray(SOY_LEAF)[shade], np.repeat(s, m), row)
+        if crop.lodged_per_m > 0:
+            xy, radius, top_z, at_s, plant = _lodge(
+                scenario,
+                s,
+                base,
+                tangent,
+                height,
+                prim_pts[first_primitive:],
+                prim_s[first_primitive:],
+                lodged_rng,
+            )
+            stalk_xy.append(xy)
+            stalk_r.append(radius)
+            stalk_h.append(top_z)
+            stalk_s.append(at_s)
+            stalk_id.append(next_id + plant)
+            next_id += int(plant.max(initial=-1)) + 1
 
     # Weeds: low rosettes in the lanes.
     g = scenario.ground
@@ -535,6 +587,17 @@ def generate_field(scenario: Scenario) -> Field:
             rng.uniform(0.5, 1.2, n_weeds * m),
             np.full(n_weeds * m, 0.6),
         )
+        sturdy = h >= STURDY_WEED_HEIGHT_M
+        if sturdy.any():
+            # A tall weed: its leaves spread up a stem (not a rosette metres wide), and the
+            # stem is an obstacle. No extra draws: fields without tall weeds stay as they were.
+            tall = np.repeat(sturdy, m)
+            up = np.tile((np.arange(m) + 1.0) / (m + 1), n_weeds)
+            spines = spines.copy()
+            lift = (up * np.repeat(h, m))[:, None] * tall[:, None]
+            spines[:, :, 2] += lift
+            start = spines[:, :1, :]
+            spines[tall] = start[tall] + 0.35 * (spines[tall] - start[tall])
         add(
             spines,
             np.repeat(np.maximum(h * 0.12, 0.01), m),
@@ -542,6 +605,22 @@ def generate_field(scenario: Scenario) -> Field:
             np.repeat(s, m),
             -1,
         )
+        if sturdy.any():
+            foot = np.column_stack([x[sturdy], y[sturdy], np.zeros(int(sturdy.sum()))])
+            top = foot + np.column_stack([np.zeros((len(foot), 2)), h[sturdy]])
+            add(
+                _straight(foot, top),
+                np.full(len(foot), WEED_STEM_DIAMETER_M),
+                np.full(len(foot), WEED[1]),
+                s[sturdy],
+                -1,
+            )
+            stalk_xy.append(foot[:, :2])
+            stalk_r.append(np.full(len(foot), 0.5 * WEED_STEM_DIAMETER_M))
+            stalk_h.append(h[sturdy])
+            stalk_s.append(s[sturdy])
+            stalk_id.append(next_id + np.arange(len(foot), dtype=np.int64))
+            next_id += len(foot)
 
     points = np.concatenate(prim_pts).astype(np.float32)
     s_all = np.concatenate(prim_s)
@@ -571,6 +650,97 @@ def generate_field(scenario: Scenario) -> Field:
         stalk_s=st_s[st_order],
         texture_rng_state=_skip_texture(scenario, rng),
         terrain=terrain(scenario, rng),
+        stalk_obstacle_id=np.concatenate(stalk_id)[st_order] if next_id else None,
+    )
+
+
+def _planter_passes(
+    scenario: Scenario, left_row: int, rng: np.random.Generator
+) -> tuple[FloatArray, FloatArray]:
+    """Row offsets and wander when a planter of N rows sowed the field: the rows of one pass
+    sit at the planter's spacing and move together (one offset jitter, one wander for the
+    pass); the guess row between two passes is as wide as the driver's pass-to-pass aim made
+    it (row spacing + ``guess_row_offset_m``). Rows are counted from the right; the robot's
+    lane (rows left_row − 1 and left_row) sits in the middle of a pass, or between two."""
+    crop, rows = scenario.crop, scenario.rows
+    k, n = rows.count, rows.planter_rows
+    first = left_row if rows.lane == "guess-row" else left_row - n // 2
+    passes = np.floor_divide(np.arange(k) - first, n)
+    gaps = np.full(k - 1, crop.row_spacing_m)
+    gaps[passes[1:] != passes[:-1]] += rows.guess_row_offset_m
+    nominal = np.concatenate([[0.0], np.cumsum(gaps)])
+    nominal -= 0.5 * (nominal[left_row] + nominal[left_row - 1])
+    ids, index = np.unique(passes, return_inverse=True)
+    count = len(ids)
+    shift = crop.row_spacing_jitter_m * rng.standard_normal(count)
+    wander = np.column_stack(
+        [
+            crop.row_wander_m * rng.uniform(0.3, 1.0, count),
+            2 * np.pi / (WANDER_WAVELENGTH_M * rng.uniform(0.6, 1.6, count)),
+            rng.uniform(0, 2 * np.pi, count),
+        ]
+    )
+    return nominal + shift[index], wander[index]
+
+
+def _lodge(
+    scenario: Scenario,
+    s: FloatArray,
+    base: FloatArray,
+    tangent: FloatArray,
+    height: FloatArray,
+    points: list[FloatArray],
+    prim_s: list[FloatArray],
+    rng: np.random.Generator,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.int64]]:
+    """Tip some of one row's plants (``s``, ``base``, ``tangent`` and ``height`` of each) over
+    into a neighbouring lane: every primitive of such a plant (matched by its exact ``s``) is
+    turned about the row's direction through its base, in place in ``points``. Returns the
+    obstacle circles (xy, radius, height, s) along each lodged stalk where it is lower than
+    LODGED_CONTACT_HEIGHT_M, so the body runs into it there, and which lodged plant (0, 1, …)
+    each circle belongs to."""
+    crop = scenario.crop
+    n = len(s)
+    count = min(n, int(rng.poisson(crop.lodged_per_m * (s[-1] - s[0]))))
+    pick = np.sort(rng.choice(n, count, replace=False))
+    lean = np.radians(rng.uniform(crop.lodged_lean_min_deg, crop.lodged_lean_max_deg, count))
+    side = np.where(rng.random(count) < 0.5, 1.0, -1.0)  # +1 into the lane on the left
+    s_lodged = s[pick]
+    for pts, ps in zip(points, prim_s, strict=True):
+        hit = np.isin(ps, s_lodged)
+        if not hit.any():
+            continue
+        j = np.searchsorted(s_lodged, ps[hit])
+        h = tangent[pick][j]
+        axis = np.column_stack([np.cos(h), np.sin(h), np.zeros(len(j))])[:, None, :]
+        angle = (-side * lean)[j][:, None, None]  # about the tangent: z turns towards ±left
+        v = pts[hit] - base[pick][j][:, None, :]
+        cross = np.cross(np.broadcast_to(axis, v.shape), v)
+        dot = np.sum(axis * v, axis=2, keepdims=True)
+        turned = v * np.cos(angle) + cross * np.sin(angle) + axis * dot * (1 - np.cos(angle))
+        turned = base[pick][j][:, None, :] + turned
+        turned[:, :, 2] = np.maximum(turned[:, :, 2], 0.005)
+        pts[hit] = turned
+    # Obstacles: from the base out along the lean, as far as the stalk stays under the body.
+    reach = np.minimum(
+        height[pick] * np.sin(lean), LODGED_CONTACT_HEIGHT_M * np.tan(np.minimum(lean, 1.5))
+    )
+    steps = np.maximum(np.ceil(reach / LODGED_CONTACT_STEP_M).astype(int), 0)
+    owner = np.repeat(np.arange(count), steps)
+    along = (np.arange(len(owner)) - np.repeat(np.cumsum(steps) - steps, steps) + 1.0) * (
+        LODGED_CONTACT_STEP_M
+    )
+    along = np.minimum(along, reach[owner])
+    h = tangent[pick][owner]
+    normal = np.column_stack([-np.sin(h), np.cos(h)]) * side[owner][:, None]
+    xy = base[pick][owner, :2] + along[:, None] * normal
+    z = along / np.tan(np.maximum(lean[owner], 1e-3))
+    return (
+        xy,
+        np.full(len(owner), 0.5 * crop.stalk_diameter_m),
+        z,
+        s[pick][owner],
+        owner.astype(np.int64),
     )
 
 

@@ -10,9 +10,10 @@ Skid steering loses part of the commanded turn (``yaw_slip``) and wheels slip fo
 stalks brushing the wheels) adds yaw rate and sideways drift.
 
     ẋ = v_t cos ψ − u_t sin ψ      ẏ = v_t sin ψ + u_t cos ψ      ψ̇ = ω_t
-    v_t = v (1 − speed_slip)       ω_t = ω (1 − yaw_slip) + w_ω    u_t = w_u
+    v_t = v (1 − speed_slip)       ω_t = ω (1 − yaw_slip) + w_ω    u_t = w_u − |v_t| sin θ / C
 
-with w_ω, w_u Ornstein–Uhlenbeck disturbances.
+with w_ω, w_u Ornstein–Uhlenbeck disturbances, and θ the side slope (left side up +) down
+which the body creeps on a side-hill (SIDEHILL_CORNERING_STIFFNESS_PER_RAD = C).
 """
 
 from __future__ import annotations
@@ -37,6 +38,13 @@ MAX_YAW_ACCEL_RADPS2 = 6.0
 DISTURBANCE_YAW_RADPS = 0.04  # std of the yaw-rate disturbance
 DISTURBANCE_LATERAL_MPS = 0.01  # std of the sideways drift
 DISTURBANCE_TAU_S = 0.8  # correlation time of both disturbances
+# Side-hill creep. Holding the body on a side slope θ takes a side force m·g·sin θ from the
+# tyres, which they give by slipping sideways at a slip angle α = sin θ / C, C the side force
+# per unit load per radian of slip angle; rolling at speed v the body then creeps downhill at
+# v·tan α ≈ v·sin θ / C, and not at all standing (static friction holds it). Design choice:
+# C = 5 /rad, the low end of off-road tyres' cornering stiffness on soil (5–10 /rad), since a
+# skid-steer's wheels already slip: on a 5° side-hill at 0.6 m/s, 1 cm/s downhill.
+SIDEHILL_CORNERING_STIFFNESS_PER_RAD = 5.0
 
 
 def _clamp(v: float, lo: float, hi: float) -> float:
@@ -66,6 +74,8 @@ class SkidSteer:
     body_width_m: float = BODY_WIDTH_M
     body_length_m: float = BODY_LENGTH_M
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+    # sustained side slope under the body, left side up +: it creeps towards its right
+    side_slope_rad: float = 0.0
     command_speed_mps: float = 0.0
     command_yaw_rate_radps: float = 0.0
     _w_yaw: float = 0.0
@@ -110,6 +120,12 @@ class SkidSteer:
         s.true_speed_mps = s.speed_mps * (1 - self.speed_slip)
         s.true_yaw_rate_radps = s.yaw_rate_radps * (1 - self.yaw_slip) + moving * self._w_yaw
         lateral = moving * self._w_lat
+        if self.side_slope_rad:
+            lateral -= (
+                abs(s.true_speed_mps)
+                * math.sin(self.side_slope_rad)
+                / SIDEHILL_CORNERING_STIFFNESS_PER_RAD
+            )
         mid_yaw = s.yaw_rad + 0.5 * s.true_yaw_rate_radps * dt_s
         c, sn = math.cos(mid_yaw), math.sin(mid_yaw)
         s.x_m += (s.true_speed_mps * c - lateral * sn) * dt_s

@@ -70,6 +70,19 @@ class CropSpec:
     leaf_across_row: float = _f(
         0.6, "how much leaves point across the row, into the lanes (0 random, 1 all)", 0.0, 1.0
     )
+    lodged_per_m: float = _f(
+        0.0, "lodged stalks per metre of row, leaning or fallen into a lane", 0.0, 2.0, "1/m"
+    )
+    lodged_lean_min_deg: float = _f(
+        30.0, "smallest lean of a lodged stalk from vertical", 5.0, 90.0, "°"
+    )
+    lodged_lean_max_deg: float = _f(
+        80.0,
+        "largest lean of a lodged stalk from vertical (90: flat on the ground)",
+        5.0,
+        90.0,
+        "°",
+    )
 
 
 @dataclass(frozen=True)
@@ -85,6 +98,24 @@ class RowSpec:
     s_period_m: float = _f(
         40.0, "length of one full left-right period of an S-curve", 5.0, 1000.0, "m"
     )
+    planter_rows: int = _f(
+        0,
+        "rows a planter sows in one pass; they share one offset and wander (0: every row on its own)",
+        0,
+        24,
+    )
+    guess_row_offset_m: float = _f(
+        0.0,
+        "the guess row between two planter passes: its spacing minus crop.row_spacing_m",
+        -0.3,
+        0.3,
+        "m",
+    )
+    lane: str = _f(
+        "in-pass",
+        "with planter passes: the robot's lane inside a pass, or the guess row between two",
+        choices=("in-pass", "guess-row"),
+    )
 
 
 @dataclass(frozen=True)
@@ -97,17 +128,34 @@ class GapSpec:
     long_rate_per_m: float = _f(0.0, "long gaps (several metres) per metre of row", 0.0, 0.5, "1/m")
     long_length_min_m: float = _f(2.0, "shortest long gap", 0.0, 50.0, "m")
     long_length_max_m: float = _f(5.0, "longest long gap", 0.0, 50.0, "m")
+    rows: str = _f(
+        "both",
+        "rows with gaps: both (every row) or only the lane's left or right row",
+        choices=("both", "left", "right"),
+    )
 
 
 @dataclass(frozen=True)
 class GroundSpec:
     weeds_per_m2: float = _f(0.0, "weed plants per square metre of lane", 0.0, 50.0, "1/m²")
-    weed_height_m: float = _f(0.15, "mean weed height", 0.01, 1.5, "m")
+    weed_height_m: float = _f(
+        0.15, "mean weed height; weeds of 0.8 m or more have a stem the body hits", 0.01, 3.0, "m"
+    )
     residue_cover: float = _f(0.2, "share of the soil covered by crop residue", 0.0, 1.0)
     soil_moisture: float = _f(0.4, "0 dry and light, 1 wet and dark soil", 0.0, 1.0)
     roughness_roll_deg: float = _f(1.0, "std of terrain roll under the robot", 0.0, 15.0, "°")
     roughness_pitch_deg: float = _f(1.0, "std of terrain pitch under the robot", 0.0, 15.0, "°")
     roughness_wavelength_m: float = _f(0.8, "typical length of a bump", 0.1, 20.0, "m")
+    slope_deg: float = _f(
+        0.0, "sustained slope along the rows, uphill ahead positive", -15.0, 15.0, "°"
+    )
+    side_slope_deg: float = _f(
+        0.0,
+        "sustained slope across the rows, left side up positive; the body drifts downhill",
+        -15.0,
+        15.0,
+        "°",
+    )
 
 
 @dataclass(frozen=True)
@@ -380,6 +428,22 @@ def _check_consistency(s: Scenario, source: str) -> None:
         raise ScenarioError(
             f"{source}: robot.body_width_m ({r.body_width_m:g}) is less than robot.track_m "
             f"({r.track_m:g}); the footprint includes the wheels, so make it at least the track"
+        )
+    c = s.crop
+    if c.lodged_lean_min_deg > c.lodged_lean_max_deg:
+        raise ScenarioError(
+            f"{source}: crop.lodged_lean_min_deg ({c.lodged_lean_min_deg:g}) exceeds "
+            f"crop.lodged_lean_max_deg ({c.lodged_lean_max_deg:g})"
+        )
+    if s.rows.lane == "in-pass" and s.rows.planter_rows == 1:
+        raise ScenarioError(
+            f"{source}: rows.planter_rows = 1 puts every lane between two passes; use "
+            'rows.lane = "guess-row", 0 (no passes) or 2 or more'
+        )
+    if s.rows.planter_rows == 0 and (s.rows.guess_row_offset_m != 0.0 or s.rows.lane != "in-pass"):
+        raise ScenarioError(
+            f"{source}: rows.guess_row_offset_m and rows.lane need planter passes; set "
+            "rows.planter_rows (rows per pass, e.g. 8)"
         )
     q = s.render.jpeg_quality
     if 0 < q < 10:

@@ -127,7 +127,11 @@ class SimWorld:
             body_width_m=scenario.robot.body_width_m,
             body_length_m=scenario.robot.body_length_m,
             rng=np.random.default_rng([scenario.seed, 2]),
+            side_slope_rad=math.radians(scenario.ground.side_slope_deg),
         )
+        # obstacles in a lane (tall weeds, lodged stalks) a person has moved out of the way
+        ids = self.field.stalk_obstacle_id
+        self._cleared = None if ids is None else np.zeros(len(ids), bool)
         sens = scenario.sensors
         self.gyro = Gyro(
             sens.gyro_noise_radps,
@@ -297,6 +301,8 @@ class SimWorld:
             return
         st = self.body.state
         self.interventions.append(Intervention(self.t_s, s, cause, st.x_m, st.y_m))
+        if cause == STALK_CONTACT:
+            self._clear_obstacles(s)
         self.place_in_lane(s)
 
     def _stalk_contact(self, s: float) -> bool:
@@ -320,10 +326,27 @@ class SimWorld:
         """Does the body's footprint hold a stalk within CONTACT_WINDOW_M of s along the row?"""
         f = self.field
         lo, hi = np.searchsorted(f.stalk_s, [s - CONTACT_WINDOW_M, s + CONTACT_WINDOW_M])
-        return bool(
-            hi > lo
-            and np.any(self.body.footprint_contains(f.stalk_xy[lo:hi], f.stalk_radius_m[lo:hi]))
-        )
+        if hi <= lo:
+            return False
+        inside = self.body.footprint_contains(f.stalk_xy[lo:hi], f.stalk_radius_m[lo:hi])
+        if self._cleared is None:
+            return bool(np.any(inside))
+        inside &= ~self._cleared[lo:hi]
+        return bool(np.any(inside))
+
+    def _clear_obstacles(self, s: float) -> None:
+        """What the person does at a stalk contact besides putting the robot back: moves the
+        lane obstacles it touched (a tall weed pulled, a lodged stalk lifted aside) out of
+        the way, every circle of each; a row's own plants stay."""
+        f = self.field
+        if self._cleared is None or f.stalk_obstacle_id is None:
+            return
+        lo, hi = np.searchsorted(f.stalk_s, [s - CONTACT_WINDOW_M, s + CONTACT_WINDOW_M])
+        inside = self.body.footprint_contains(f.stalk_xy[lo:hi], f.stalk_radius_m[lo:hi])
+        touched = f.stalk_obstacle_id[lo:hi][inside & ~self._cleared[lo:hi]]
+        touched = touched[touched >= 0]
+        if len(touched):
+            self._cleared |= np.isin(f.stalk_obstacle_id, touched)
 
     def _clearance(self, s: float) -> _ContactBound:
         """The body's clearance now to every stalk within CONTACT_WINDOW_M +
