@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -72,6 +72,7 @@ from sim.textures import (
     canopy_tile,
     detail_tile,
     sky_panorama,
+    soil_lit_share,
     soil_tile,
 )
 
@@ -105,6 +106,41 @@ JPEG_QUALITY_SPREAD = 10  # a run's JPEG quality: the scenario's ± this
 SUNLIT_PEAK = 1.5  # the brightest sunlit surface, as a multiple of its albedo
 MIDRIB_WIDTH_M = 0.008  # a corn midrib's visible width
 MIDRIB_MIN_PX = 0.6  # midribs thinner than this many pixels are not drawn
+
+# Row shadows (direct sun through the rows between a ground point and the sun).
+SHADOW_PROFILE_PX = 160  # samples of the shadow profile across the rows (≈ 2 cm in 0.76 m rows)
+SHADOW_PROFILE_ROWS = 2.0  # the profile spans the camera's lateral offset ± this many spacings
+SHADOW_LEAF_G = 0.5  # leaf projection on a ray (Ross-Nilson G for randomly oriented leaves)
+SHADOW_CLUMPING = 0.7  # Nilson clumping index of row crops: leaves bunch on the rows, gaps open
+SHADOW_STALK_SLAB_M = 0.06  # lateral spread of a row's stalks (planter scatter and braces)
+SHADOW_PENUMBRA_M = 0.02  # shadow edge blur: the sun's 0.53° over a few metres to the leaves
+SHADOW_OVERCAST_BLUR_M = 0.15  # extra blur at full overcast: light from the whole sky
+SHADOW_MAX_ROWS = 40  # rows beyond the field's own, repeated at its spacing towards the sun
+SHADOW_ONE = 64.0  # the shadow map's uint8 value for a factor of 1 (up to 4x brighter)
+
+# Sun in the image. The sun is 10⁴–10⁵ times brighter than the shaded canopy: in view it
+# clips and the lens scatters part of its light over the whole frame (veiling glare), blooms
+# around it and leaves ghosts of the aperture on the line through the image centre.
+SUN_DISC_PX = 3  # radius of the window whose open sky says the sun is visible (≈ 1.3°)
+GLARE_VEIL_DN = 38.0  # black level raised by a clear sun in view (of 255; ≈ 15% of full
+# scale, as phone and small-robot cameras pointed near a low sun show)
+GLARE_CONTRAST = 0.22  # share of the scene's contrast the veil takes (the exposure drops too)
+GLARE_OFF_FRAME_DEG = 7.0  # a sun this far outside the frame gives 1/e of the glare: a
+# small lens's barrel and front element still catch it, a few tens of degrees away not
+GLARE_MIN_STRENGTH = 0.01  # weaker glare is not drawn (under half a grey level)
+LEAF_GLOW_SHARE = 0.3  # glare of a sun behind leaves: light through them and their edges
+GLARE_BLOOM_DEG = 1.8  # the clipped bloom around the disc falls by 1/e over this angle
+GLARE_HALO_DEG = 9.0  # the wide halo (scatter in the lens) falls by 1/e over this angle
+GLARE_RAY_COUNT = 6  # diffraction spikes of a six-bladed aperture
+GHOSTS = ((0.45, 0.035, 0.9), (0.85, 0.06, 0.6), (1.35, 0.1, 0.45))  # (position on the line
+# from the sun through the centre, 0 sun, 1 mirrored; radius / image width; brightness)
+GHOST_TINTS_BGR = (  # anti-reflection coatings tint ghosts: green, magenta, amber
+    np.array([0.55, 1.0, 0.45]),
+    np.array([1.0, 0.45, 0.9]),
+    np.array([0.4, 0.75, 1.0]),
+)
+GHOST_GAIN = 0.12  # a ghost's peak over the clipped sun (about 30 grey levels at most)
+GLARE_WARM_BELOW_DEG = 15.0  # a sun lower than this is yellow-orange (long path through air)
 
 # Albedos (BGR) of the field look's materials, before light.
 ALBEDO_BGR = {
@@ -298,6 +334,21 @@ class FieldRenderer:
         self.line_reach = [self._reach(x.rank, x.outer, x.reach_m) for x in self.lines]
         self.poly_reach = [np.minimum(self._reach(x.rank, x.outer), x.until_m) for x in self.polys]
         self.frustum = _frustum_planes(camera)
+        # The sun at its true elevation (the leaves' light takes at least 1°) for the glare.
+        el_true = math.radians(light.sun_elevation_deg)
+        self.sun_dir_true = np.array(
+            [math.cos(el_true) * math.cos(az), math.cos(el_true) * math.sin(az), math.sin(el_true)]
+        )
+        self.sun_power = 1.0 - light.overcast  # an overcast sun is a bright patch, not a disc
+        self.glare_colour = glare_bgr(light.sun_elevation_deg)
+        self.glare_sprites: tuple[Image, list[Image]] | None = None  # made when first needed
+        self.foliage = row_foliage(field)
+        self.soil_lit_share = soil_lit_share(sc)
+        self.shadow_cache: tuple[tuple, tuple] | None = None
+        # Switches for comparisons (tests, studies): both on in every frame otherwise.
+        self.glare_on = True
+        self.row_shadows_on = True
+        self.last_glare = 0.0  # the last frame's glare strength (see _glare)
 
     # -- geometry, once per field ----------------------------------------------------------
 
@@ -571,12 +622,97 @@ class FieldRenderer:
 
     # -- layers -----------------------------------------------------------------------------
 
-    def _ground(self, r, c, top: int, out: Image) -> None:
-        # surface detail goes on afterwards
-        warp_ground(self.soil, self.camera, r, c, top, out)
+    def _ground(self, r, c, lane: tuple[float, float, float], top: int, out: Image) -> None:
+        """The soil tile on the ground plane (as ``sim.render.warp_ground``) with the rows'
+        shadows: a factor by lateral offset in the lane frame at the camera, warped onto the
+        same half-resolution ground before it is scaled up. Surface detail goes on after."""
+        cam = self.camera
+        shadow = self._row_shadow(*lane) if self.row_shadows_on else None
+        if shadow is None or top >= cam.height:
+            warp_ground(self.soil, cam, r, c, top, out)
+            return
+        tile_m = TEXTURE_PX * TEXTURE_RES_M
+        ox = math.floor(c[0] / tile_m) * tile_m
+        oy = math.floor(c[1] / tile_m) * tile_m
+        world_from_tex = np.array([[TEXTURE_RES_M, 0, ox], [0, TEXTURE_RES_M, oy], [0, 0, 1.0]])
+        image_from_world = cam.K @ np.column_stack([r[:, 0], r[:, 1], -r @ c])
+        half_w, half_h = (cam.width + 1) // 2, (cam.height - top + 1) // 2
+        sx, sy = half_w / cam.width, half_h / (cam.height - top)
+        to_half = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, (0.5 - top) * sy - 0.5], [0, 0, 1.0]])
+        small = cv2.warpPerspective(
+            self.soil,
+            to_half @ image_from_world @ world_from_tex,
+            (half_w, half_h),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_WRAP,
+        )
+        # Half-resolution pixel → ground point (X, Y) → lateral offset n in the lane frame at
+        # the camera (origin (x0, y0), heading h; left +) → profile texel (n − n0)/dn.
+        profile, n0, dn, (x0, y0, heading) = shadow
+        sh, ch = math.sin(heading), math.cos(heading)
+        to_texel = np.array(
+            [[-sh / dn, ch / dn, (x0 * sh - y0 * ch - n0) / dn], [0, 0, 0.5], [0, 0, 1.0]]
+        )
+        texel_from_pixel = to_texel @ np.linalg.inv(to_half @ image_from_world)
+        factor = cv2.warpPerspective(
+            profile,
+            texel_from_pixel,
+            (half_w, half_h),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        cv2.multiply(small, factor, dst=small, scale=1.0 / SHADOW_ONE)
+        cv2.resize(
+            small, (cam.width, cam.height - top), dst=out[top:], interpolation=cv2.INTER_LINEAR
+        )
 
-    def _sky(self, r, c, yaw: float, out: Image) -> tuple[Image, NDArray[np.uint8]] | None:
-        """The panorama where rays rise above SKY_FROM_EL_DEG; the canopy ceiling over it."""
+    def _row_shadow(self, s_cam: float, x0: float, y0: float, heading: float):
+        """The ground's light across the rows at ``s_cam``, as a factor on the soil tile:
+        (profile (2, N, 3) uint8 with SHADOW_ONE = 1, n0, dn, lane frame), or None without
+        sun. The tile's light is shade + direct sun on its sunflecks (share p); with the rows'
+        shadow the direct sun reaching the ground at n is T(n) (``direct_sun_share``), so the
+        tile is scaled by (1 + (D − 1)·T(n)) / (1 + (D − 1)·p): darker where the rows stand
+        between the ground and the sun, brighter where it comes in under the leaves."""
+        light = self.field.scenario.lighting
+        gain = self.direct - 1.0  # direct over shade light, less one: 0 fully overcast
+        if gain < 0.02:
+            return None
+        field = self.field
+        # The lane's rows at the camera; the rows beyond at the lane's width (the row spacing,
+        # as it is here) on either side. The profile is relative to the right row, so it only
+        # changes when the lane's width does by 5 mm or the rows' direction by 0.3° (under a
+        # twentieth of a shadow band's width either way).
+        right = field.row_offset_at(field.right_row, s_cam)
+        spacing = field.row_offset_at(field.left_row, s_cam) - right
+        key = (round(heading / math.radians(0.3)), round(spacing / 0.005))
+        if self.shadow_cache is not None and self.shadow_cache[0] == key:
+            profile, n0, dn = self.shadow_cache[1]
+            return profile, n0 + right, dn, (x0, y0, heading)
+        spacing = 0.005 * key[1]
+        rows = spacing * np.arange(-1.0, 3.0)
+        n0 = -SHADOW_PROFILE_ROWS * spacing
+        n1 = (1.0 + SHADOW_PROFILE_ROWS) * spacing
+        dn = (n1 - n0) / (4 * SHADOW_PROFILE_PX - 1)
+        n = n0 + dn * np.arange(4 * SHADOW_PROFILE_PX)
+        across = math.radians(light.sun_azimuth_deg) - heading
+        share = direct_sun_share(n, rows, self.foliage, light.sun_elevation_deg, across)
+        blur_m = SHADOW_PENUMBRA_M + SHADOW_OVERCAST_BLUR_M * light.overcast
+        share = cv2.GaussianBlur(share[None, :], (0, 1), blur_m / dn)[0]
+        factor = (1.0 + gain * share) / (1.0 + gain * self.soil_lit_share)
+        # The tile was drawn through the tone curve, which commutes with gains: factor^(1/γ).
+        level = np.clip(np.rint(SHADOW_ONE * factor ** (1.0 / self.gamma)), 0, 255)
+        profile = np.ascontiguousarray(
+            np.broadcast_to(level.astype(np.uint8)[None, :, None], (2, len(n), 3))
+        )
+        self.shadow_cache = (key, (profile, n0, dn))
+        return profile, n0 + right, dn, (x0, y0, heading)
+
+    def _sky(
+        self, r, c, yaw: float, out: Image, sun_win: tuple[int, int, int, int] | None = None
+    ) -> tuple[Image, NDArray[np.uint8], NDArray[np.bool_] | None] | None:
+        """The panorama where rays rise above SKY_FROM_EL_DEG; the canopy ceiling over it.
+        With ``sun_win`` (rows y0:y1, columns x0:x1 around the sun's pixel) also where in that
+        window the sky is open (no ceiling leaf, no wall of leaves), else None."""
         cam = self.camera
         world = self.rays @ r  # camera → world (r is orthonormal: rᵀ applied to row vectors)
         cy, sy = math.cos(-yaw), math.sin(-yaw)
@@ -613,10 +749,18 @@ class FieldRenderer:
         # Nearest texel: the panorama's texels are about a pixel (0.35° against 0.3–0.4° per pixel)
         # and the optics soften the frame later; a quarter of a bilinear lookup's time.
         sky = cv2.remap(self.panorama, big_x, big_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_WRAP)
+        win = None
+        if sun_win is not None and sun_win[1] <= rows_px:
+            y0, y1, x0, x1 = sun_win
+            win = sky[y0:y1, x0:x1].copy()
         if self.canopy is not None:
             self._ceiling(r, c, big_el, sky)
         cv2.copyTo(sky, mask, out[:rows_px])
-        return sky, mask
+        clear = None
+        if win is not None and sun_win is not None:
+            y0, y1, x0, x1 = sun_win
+            clear = (sky[y0:y1, x0:x1] == win).all(axis=2) & (mask[y0:y1, x0:x1] > 0)
+        return sky, mask, clear
 
     def _ceiling(self, r, c, el: NDArray[np.float32], sky: Image) -> None:
         cam = self.camera
@@ -893,6 +1037,76 @@ class FieldRenderer:
             )
         return warped
 
+    def sun_clear_from(self, c: NDArray[np.float64]) -> float:
+        """Share of the direct sun reaching the camera at ``c`` through the rows (the rows'
+        foliage model of the row shadows, at the camera's height): what a sun outside the
+        frame shines through onto the lens."""
+        light = self.field.scenario.lighting
+        s_cam, e, heading = self.field.centre.locate(float(c[0]), float(c[1]))
+        rows = np.array(
+            [self.field.row_offset_at(k, s_cam) for k in range(len(self.field.row_offsets_m))]
+        )
+        f = self.foliage
+        z = float(c[2])
+        raised = replace(
+            f,
+            leaf_low_m=max(f.leaf_low_m - z, 0.0),
+            top_m=max(f.top_m - z, 0.0),
+            stalk_top_m=max(f.stalk_top_m - z, 0.0),
+        )
+        across = math.radians(light.sun_azimuth_deg) - heading
+        share = direct_sun_share(np.array([e]), rows, raised, light.sun_elevation_deg, across)
+        return float(share[0])
+
+    def _glare(self, out: Image, sun: SunView, visible: float, c: NDArray[np.float64]) -> float:
+        """Veiling glare, bloom, spikes and ghosts of the sun on the toned frame; returns the
+        glare's strength (1: a clear sun in the frame, unoccluded; 0: none drawn).
+
+        The strength is the light of the sun that reaches the lens (its disc's open share,
+        measured in the frame; leaves over it still pass LEAF_GLOW_SHARE; outside the frame,
+        the rows' transmission towards it) times how much of it the lens scatters into the
+        frame, which falls off with the angle outside the field of view."""
+        cam = self.camera
+        if sun.in_frame:
+            clear = visible + (1.0 - visible) * LEAF_GLOW_SHARE
+        else:
+            through = self.sun_clear_from(c)
+            clear = through + (1.0 - through) * LEAF_GLOW_SHARE
+        strength = self.sun_power * clear * math.exp(-sun.outside_deg / GLARE_OFF_FRAME_DEG)
+        if strength < GLARE_MIN_STRENGTH:
+            return 0.0
+        if self.glare_sprites is None:
+            ghosts = [
+                ghost_sprite(max(2, round(frac * cam.width)), self.glare_colour * tint)
+                for (_, frac, _), tint in zip(GHOSTS, GHOST_TINTS_BGR, strict=True)
+            ]
+            self.glare_sprites = (glare_sprite(cam, self.glare_colour), ghosts)
+        sprite, ghosts = self.glare_sprites
+        h, w = cam.height, cam.width
+        # The sprite's centre sits on the sun's pixel (clamped: beyond a frame's size outside
+        # only the far halo would reach in, and the veil stands for it).
+        u = min(max(sun.u_px, -w), 2.0 * w - 1)
+        v = min(max(sun.v_px, -h), 2.0 * h - 1)
+        x0 = min(max(round((3 * w - 1) / 2 - u), 0), 2 * w)
+        y0 = min(max(round((3 * h - 1) / 2 - v), 0), 2 * h)
+        cv2.addWeighted(
+            out,
+            1.0 - GLARE_CONTRAST * strength,
+            sprite[y0 : y0 + h, x0 : x0 + w],
+            strength,
+            0.0,
+            dst=out,
+        )
+        veil = GLARE_VEIL_DN * strength * self.glare_colour
+        cv2.add(out, (*(float(x) for x in veil), 0.0), dst=out)
+        if sun.in_front and sun.outside_deg < 2.0 * GLARE_OFF_FRAME_DEG:
+            # Ghosts: on the line from the sun through the image centre.
+            for (pos, _, bright), ghost in zip(GHOSTS, ghosts, strict=True):
+                gx = u + 2.0 * pos * (cam.cx - u)
+                gy = v + 2.0 * pos * (cam.cy - v)
+                _add_sprite(out, ghost, gx, gy, strength * bright * GHOST_GAIN)
+        return strength
+
     def render(self, pose: CameraWorldPose, effects: FrameEffects | None = None) -> Image:
         from sim.render import lens_leaf_overlay
 
@@ -907,9 +1121,17 @@ class FieldRenderer:
         top = _ground_top(horizon, cam)
         if top > 0:
             out[:top] = self.top_fill[:top]
-        self._ground(r, c, top, out)
-        sky = self._sky(r, c, pose.yaw_rad, out)
+        x0, y0, heading = (float(v) for v in self.field.centre.at(s_cam))
+        self._ground(r, c, (s_cam, x0, y0, heading), top, out)
+        sun = sun_view(cam, r, self.sun_dir_true) if self.glare_on and self.sun_power > 0 else None
+        sun_win = _sun_window(sun, cam) if sun is not None else None
+        sky = self._sky(r, c, pose.yaw_rad, out, sun_win)
         self._plants(r, c, s_cam, out)
+        visible = 0.0  # the share of the sun's disc that shows (open sky, no plant over it)
+        if sky is not None and sky[2] is not None and sun_win is not None:
+            y0_, y1_, x0_, x1_ = sun_win
+            clear = sky[2] & (out[y0_:y1_, x0_:x1_] == sky[0][y0_:y1_, x0_:x1_]).all(axis=2)
+            visible = float(clear.mean())
         # The sky pixels no plant covers get no surface detail: find them before it goes on.
         open_sky = None
         if sky is not None:
@@ -927,6 +1149,8 @@ class FieldRenderer:
         if sky is not None and open_sky is not None:
             cv2.copyTo(sky[0], open_sky, out[: sky[0].shape[0]])
         self._tone(out, fx.gain)
+        if sun is not None:
+            self.last_glare = self._glare(out, sun, visible, c)
         # The lens and the demosaicing soften every edge a little (the drawing is aliased).
         cv2.GaussianBlur(out, (3, 3), self.optics_sigma_px, dst=out)
         kx, ky = round(fx.blur_x_px), round(fx.blur_y_px)
@@ -1045,6 +1269,235 @@ def _sorted_polys(
         from_m,
         until_m,
     )
+
+
+@dataclass(frozen=True)
+class RowFoliage:
+    """What a row puts between the ground and a low sun, measured from the field's plants:
+    leaves from ``leaf_low_m`` to ``top_m`` in bands by distance from the row (band k spans
+    ``leaf_edges_m[k]``…``leaf_edges_m[k + 1]`` on either side) with leaf area density
+    ``leaf_density[k]`` (m² of leaf per m³: dense at the row, sparse at the leaf tips over the
+    lane), and a thin slab of stalks ``SHADOW_STALK_SLAB_M`` wide up to ``stalk_top_m`` with
+    ``stalk_density`` (m² of stalk side per m³)."""
+
+    leaf_edges_m: tuple[float, ...]
+    leaf_low_m: float
+    top_m: float
+    leaf_density: tuple[float, ...]
+    stalk_top_m: float
+    stalk_density: float
+
+    def slabs(self) -> list[tuple[float, float, float, float, float]]:
+        """(offset from the row, width, bottom, top, optical depth per metre of ray) of the
+        row's slabs; leaves' projection is SHADOW_LEAF_G x SHADOW_CLUMPING, stalks' 1."""
+        out = [(0.0, SHADOW_STALK_SLAB_M, 0.0, self.stalk_top_m, self.stalk_density)]
+        edges = self.leaf_edges_m
+        for k, rho in enumerate(self.leaf_density):
+            a, b = edges[k], edges[k + 1]
+            kk = rho * SHADOW_LEAF_G * SHADOW_CLUMPING
+            for side in (-1.0, 1.0):
+                out.append((side * 0.5 * (a + b), b - a, self.leaf_low_m, self.top_m, kk))
+        return [x for x in out if x[4] > 0.0 and x[3] > x[2]]
+
+
+SHADOW_LEAF_BANDS = 4  # bands of leaf density by distance from the row
+
+
+def row_foliage(field: Field) -> RowFoliage:
+    """Measure the rows' foliage from the primitives (leaf and stalk polylines of the rows)."""
+    prim = field.primitives
+    in_row = prim.row >= 0
+    leaf = in_row & np.isin(prim.colour, (*CORN_LEAF, *SOY_LEAF))
+    stalk = in_row & np.isin(prim.colour, CORN_STALK)
+    rows = np.unique(prim.row[in_row])
+    length_m = max(float(prim.s[-1] - prim.s[0]), 1.0) if len(prim.s) else 1.0
+    row_m = length_m * max(len(rows), 1)
+
+    def lateral(sel: NDArray[np.bool_]) -> NDArray[np.float64]:
+        # Each segment midpoint's offset from its own row, across the row (row frame at s).
+        pts = prim.points[sel].astype(np.float64)
+        mid = 0.5 * (pts[:, 1:] + pts[:, :-1])
+        x, y, h = field.centre.at(prim.s[sel])
+        e = -(mid[:, :, 0] - x[:, None]) * np.sin(h)[:, None]
+        e += (mid[:, :, 1] - y[:, None]) * np.cos(h)[:, None]
+        amp, k, phase = field.row_wander[prim.row[sel]].T
+        row = field.row_offsets_m[prim.row[sel]] + amp * np.sin(k * prim.s[sel] + phase)
+        return e - row[:, None]
+
+    def seg_area_m2(sel: NDArray[np.bool_]) -> NDArray[np.float64]:
+        pts = prim.points[sel].astype(np.float64)
+        seg = np.linalg.norm(np.diff(pts, axis=2 - 1), axis=2)
+        return seg * prim.width_m[sel][:, None]
+
+    height = field.scenario.crop.plant_height_m
+    if leaf.any():
+        z = prim.points[leaf][:, :, 2]
+        low, top = (float(v) for v in np.percentile(z, [10.0, 98.0]))
+        top = max(top, low + 0.05)
+        off = np.abs(lateral(leaf)).ravel()
+        # Blades are drawn with a tapering profile (mean ≈ 0.7 of their width).
+        area = 0.7 * seg_area_m2(leaf).ravel()
+        reach = max(float(np.percentile(off, 95.0)), 0.02)
+        edges = np.linspace(0.0, reach, SHADOW_LEAF_BANDS + 1)
+        per_band, _ = np.histogram(np.minimum(off, reach), edges, weights=area)
+        density = per_band / row_m / (2.0 * np.diff(edges) * (top - low))
+        edges_t = tuple(float(v) for v in edges)
+        density_t = tuple(float(v) for v in density)
+    else:
+        low, top, edges_t, density_t = 0.0, height, (0.0, 0.02), (0.0,)
+    if stalk.any():
+        stalk_top = float(np.percentile(prim.points[stalk][:, :, 2], 98.0))
+        stalk_area = float(seg_area_m2(stalk).sum())
+        stalk_density = stalk_area / row_m / (SHADOW_STALK_SLAB_M * max(stalk_top, 0.05))
+    else:
+        stalk_top, stalk_density = 0.0, 0.0
+    return RowFoliage(edges_t, low, top, density_t, stalk_top, stalk_density)
+
+
+def direct_sun_share(
+    n_m: NDArray[np.float64],
+    rows_m: NDArray[np.float64],
+    foliage: RowFoliage,
+    sun_elevation_deg: float,
+    sun_across_rad: float,
+) -> NDArray[np.float64]:
+    """Share of the direct sun reaching the ground at lateral offsets ``n_m`` (left +) through
+    rows at ``rows_m``: exp(−optical depth) along the ray towards the sun, which rises at the
+    sun's elevation and crosses the rows at ``sun_across_rad`` (the sun's azimuth relative to
+    the row direction: 0 down the row, π/2 square across it from the left). The ray's
+    horizontal distance t meets a row's slab where its lateral position n + t·sin(β) is
+    within the slab and its height t·tan(el) within the slab's heights; each metre of ray
+    there adds density x projection (G x clumping for leaves, 1 for stalks seen from the
+    side) of optical depth. Far from the camera the rows go on at the field's spacing."""
+    tan_el = math.tan(math.radians(max(sun_elevation_deg, 0.5)))
+    sec_el = math.sqrt(1.0 + tan_el * tan_el)
+    sin_b = math.sin(sun_across_rad)
+    # Rows repeated at the spacing, towards the sun, as far as the tallest shadow reaches.
+    spacing = float(np.median(np.diff(np.sort(rows_m)))) if len(rows_m) > 1 else 1.0
+    reach = foliage.top_m / tan_el * abs(sin_b) + spacing + foliage.leaf_edges_m[-1]
+    lo, hi = float(rows_m.min()), float(rows_m.max())
+    extra_n = min(SHADOW_MAX_ROWS, math.ceil(reach / max(spacing, 0.1)))
+    more = spacing * np.arange(1, extra_n + 1)
+    rows = np.concatenate([np.sort(rows_m), hi + more, lo - more])
+    n = n_m[:, None]
+    depth = np.zeros(len(n_m))
+    for offset, width, z_lo, z_hi, k in foliage.slabs():
+        t_lo, t_hi = z_lo / tan_el, z_hi / tan_el  # where the ray is within the slab's heights
+        centre = rows[None, :] + offset
+        if abs(sin_b) > 1e-6:
+            a = (centre - 0.5 * width - n) / sin_b
+            b = (centre + 0.5 * width - n) / sin_b
+            enter, leave = np.minimum(a, b), np.maximum(a, b)
+        else:  # down the row: inside a slab all the way, or never
+            inside = np.abs(centre - n) < 0.5 * width
+            enter = np.where(inside, -np.inf, np.inf)
+            leave = np.where(inside, np.inf, -np.inf)
+        path = np.minimum(leave, t_hi) - np.maximum(np.maximum(enter, t_lo), 0.0)
+        depth += k * sec_el * np.clip(path, 0.0, None).sum(axis=1)
+    return np.exp(-depth)
+
+
+@dataclass(frozen=True)
+class SunView:
+    """Where the sun is for one camera pose: its pixel (u, v) (possibly outside the frame),
+    whether it is in front of the camera and in the frame, and how far (°) outside the frame
+    it is (0 inside)."""
+
+    u_px: float
+    v_px: float
+    in_front: bool
+    in_frame: bool
+    outside_deg: float
+
+
+def sun_view(cam: Camera, r: NDArray[np.float64], sun_dir: NDArray[np.float64]) -> SunView:
+    """The sun's pixel through the pinhole model of ``cropfollow.camera`` (camera frame: X
+    right, Y down, Z forward; u = fx X/Z + cx), and its angle to the nearest frame pixel."""
+    x, y, z = (float(v) for v in r @ sun_dir)
+    w, h = cam.width, cam.height
+    if z > 1e-9:
+        u, v = cam.fx * x / z + cam.cx, cam.fy * y / z + cam.cy
+        uc, vc = min(max(u, -0.5), w - 0.5), min(max(v, -0.5), h - 0.5)
+    else:
+        # Behind the camera: the nearest frame pixel lies on the border, towards (X, Y).
+        du, dv = cam.fx * x, cam.fy * y
+        if math.hypot(du, dv) < 1e-12:
+            du = 1.0
+        t = min(_to_border(du, cam.cx, w), _to_border(dv, cam.cy, h))
+        uc, vc = cam.cx + t * du, cam.cy + t * dv
+        u, v = cam.cx + 1e6 * du, cam.cy + 1e6 * dv  # "at infinity" in that direction
+    inside = z > 1e-9 and -0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5
+    ray = np.array([(uc - cam.cx) / cam.fx, (vc - cam.cy) / cam.fy, 1.0])
+    cos = float(np.dot(ray / np.linalg.norm(ray), [x, y, z]))
+    outside = 0.0 if inside else math.degrees(math.acos(min(max(cos, -1.0), 1.0)))
+    return SunView(u, v, z > 1e-9, inside, outside)
+
+
+def _sun_window(sun: SunView, cam: Camera) -> tuple[int, int, int, int] | None:
+    """Rows y0:y1 and columns x0:x1 of the SUN_DISC_PX window around the sun's pixel, when
+    the sun is in the frame."""
+    if not sun.in_frame:
+        return None
+    u, v = round(sun.u_px), round(sun.v_px)
+    x0, x1 = max(u - SUN_DISC_PX, 0), min(u + SUN_DISC_PX + 1, cam.width)
+    y0, y1 = max(v - SUN_DISC_PX, 0), min(v + SUN_DISC_PX + 1, cam.height)
+    return (y0, y1, x0, x1) if x1 > x0 and y1 > y0 else None
+
+
+def _add_sprite(out: Image, sprite: Image, cx: float, cy: float, weight: float) -> None:
+    """Add ``weight`` x ``sprite`` centred at (cx, cy), clipped to the frame."""
+    sh, sw = sprite.shape[:2]
+    x0, y0 = round(cx - (sw - 1) / 2), round(cy - (sh - 1) / 2)
+    a0, b0 = max(x0, 0), max(y0, 0)
+    a1, b1 = min(x0 + sw, out.shape[1]), min(y0 + sh, out.shape[0])
+    if a1 <= a0 or b1 <= b0:
+        return
+    roi = out[b0:b1, a0:a1]
+    cv2.addWeighted(roi, 1.0, sprite[b0 - y0 : b1 - y0, a0 - x0 : a1 - x0], weight, 0.0, dst=roi)
+
+
+def _to_border(step: float, centre: float, size: int) -> float:
+    """How many ``step``s from ``centre`` reach the frame's edge (pixel centres −0.5 … size−0.5)."""
+    if step > 0:
+        return (size - 0.5 - centre) / step
+    if step < 0:
+        return (-0.5 - centre) / step
+    return math.inf
+
+
+def glare_bgr(sun_elevation_deg: float) -> NDArray[np.float64]:
+    """The glare's colour (BGR, brightest channel 1): a low sun is yellow-orange, since the
+    long path through the air scatters its blue away; higher up it is white."""
+    warm = min(max(1.0 - sun_elevation_deg / GLARE_WARM_BELOW_DEG, 0.0), 1.0)
+    return np.array([1.0 - 0.45 * warm, 1.0 - 0.18 * warm, 1.0])
+
+
+def glare_sprite(cam: Camera, colour_bgr: NDArray[np.float64]) -> Image:
+    """The sun's bloom, halo and diffraction spikes around the centre of a (3H, 3W) image, in
+    grey levels of the frame (255: the clip), by the angle to the sun (the pixels' angular
+    size from fx and fy): the clipped disc, a bloom and a halo falling exponentially with
+    angle, and GLARE_RAY_COUNT spikes."""
+    h, w = 3 * cam.height, 3 * cam.width
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    ax = (xx - (w - 1) / 2) / cam.fx
+    ay = (yy - (h - 1) / 2) / cam.fy
+    theta = np.degrees(np.hypot(ax, ay))  # small angles; the halo far out is faint anyway
+    phi = np.arctan2(ay, ax)
+    level = 255.0 * np.exp(-theta / GLARE_BLOOM_DEG) + 90.0 * np.exp(-theta / GLARE_HALO_DEG)
+    spikes = np.abs(np.cos(0.5 * GLARE_RAY_COUNT * phi)) ** 60
+    level += 110.0 * spikes * np.exp(-theta / (2.5 * GLARE_BLOOM_DEG))
+    level = np.where(theta < 1.0, 255.0, level)
+    img = np.clip(level[:, :, None] * colour_bgr[None, None, :].astype(np.float32), 0, 255)
+    return img.astype(np.uint8)
+
+
+def ghost_sprite(radius_px: int, colour_bgr: NDArray[np.float64]) -> Image:
+    """One lens ghost: a soft-edged disc (the aperture's image after two reflections)."""
+    size = 2 * radius_px + 3
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) - (size - 1) / 2
+    r = np.hypot(xx, yy) / max(radius_px, 1)
+    level = 255.0 * np.clip(1.2 - r, 0.0, 1.0) ** 0.7 * (0.6 + 0.4 * r.clip(0, 1))
+    return np.clip(level[:, :, None] * colour_bgr[None, None, :], 0, 255).astype(np.uint8)
 
 
 def laplacian_std(frame: Image) -> float:

@@ -9,6 +9,7 @@ Colours are BGR; values are scene radiance in 8-bit units before the camera's ex
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -49,6 +50,14 @@ def _wrap_offsets(size: int) -> list[tuple[int, int]]:
     return [(ox, oy) for ox in (-size, 0, size) for oy in (-size, 0, size)]
 
 
+def soil_lit_share(scenario: Scenario) -> float:
+    """The share of the soil tile in sunflecks (the canopy's dappled shadow): under a closed
+    canopy few, under early plants most. The field look's row shadows are relative to it."""
+    closed = scenario.canopy_closed
+    early = scenario.crop.growth_stage == "early" and not closed
+    return 0.12 if closed else (0.85 if early else 0.45)
+
+
 def soil_tile(
     scenario: Scenario, rng: np.random.Generator, size: int, res_m: float, shade: float, sun: float
 ) -> Image:
@@ -85,22 +94,12 @@ def soil_tile(
         poly = np.rint(np.asarray(pts)).astype(np.int32)
         for ox, oy in _wrap_offsets(size):
             cv2.polylines(tile, [poly + np.array([ox, oy], np.int32)], False, crack, 1)
-    # Residue: straw fragments with a lit edge, and small pale stones.
-    straw = np.array([[135, 175, 200], [155, 190, 210], [100, 130, 155]], np.float32)
-    for _ in range(int(g.residue_cover * 1400)):
-        length = rng.uniform(6, 50)
-        angle = rng.uniform(0, np.pi)
-        x0, y0 = rng.uniform(0, size, 2)
-        d = np.array([math.cos(angle), math.sin(angle)])
-        base = straw[rng.integers(0, 3)] * rng.uniform(0.8, 1.15)
-        thick = int(rng.integers(1, 4))
-        dark = tuple(float(c) for c in base * 0.6)
-        lit = tuple(float(c) for c in np.minimum(base * 1.1, 255))
-        for ox, oy in _wrap_offsets(size):
-            p0 = (int(x0 + ox), int(y0 + oy))
-            p1 = (int(x0 + ox + length * d[0]), int(y0 + oy + length * d[1]))
-            cv2.line(tile, p0, p1, dark, thick + 1)
-            cv2.line(tile, p0, p1, lit, thick)
+    # Residue: straw fragments with a lit edge (their own stream, so that the draws after
+    # them do not depend on how many there are), and small pale stones.
+    draw_residue(
+        tile,
+        residue_strokes(np.random.default_rng(int(rng.integers(2**63))), g.residue_cover, size),
+    )
     stones = rng.random((size, size)) < 0.003
     tile[stones] = np.clip(tile[stones].astype(np.float32) * 1.6, 0, 255).astype(np.uint8)
     # Light: shade everywhere, hard-edged sunflecks where the canopy lets the sun through,
@@ -109,13 +108,100 @@ def soil_tile(
     mask = fractal_noise(rng, (size, size), 9, stretch, az) + 0.6 * fractal_noise(
         rng, (size, size), 2.5, stretch, az
     )
-    closed = scenario.canopy_closed
-    early = scenario.crop.growth_stage == "early" and not closed
-    lit_share = 0.12 if closed else (0.85 if early else 0.45)
+    lit_share = soil_lit_share(scenario)
     threshold = float(np.quantile(mask, 1.0 - lit_share))
     lit = cv2.GaussianBlur((mask > threshold).astype(np.float32), (0, 0), 0.7)
     gain = shade * (1.0 + (sun - 1.0) * lit)
     return np.clip(tile.astype(np.float32) * gain[:, :, None], 0, 255).astype(np.uint8)
+
+
+RESIDUE_LENGTH_PX = (6.0, 50.0)  # straw fragment length, uniform: 5–40 cm at 8 mm texels
+RESIDUE_THICK_PX = (1, 2, 3)  # the lit stroke's width; the shaded edge under it is one wider
+RESIDUE_COVER_MAX = 0.95  # a cover of 1 would need infinitely many random strokes
+STRAW_BGR = ((135, 175, 200), (155, 190, 210), (100, 130, 155))
+
+
+@dataclass(frozen=True)
+class ResidueStrokes:
+    """Straw fragments on a periodic tile: start points (N, 2) and ends (N, 2) in texels,
+    the lit stroke's width (N,), and each fragment's base colour (N, 3), BGR."""
+
+    start: NDArray[np.float64]
+    end: NDArray[np.float64]
+    thick: NDArray[np.int64]
+    colour: NDArray[np.float64]
+    size: int
+
+
+# What cv2.line covers with a stroke of thickness w (the shaded stroke, lit width + 1):
+# texels per texel of length and at the two ends together, a least-squares fit over 400
+# random strokes of 6–50 texels each (OpenCV's thick lines are not exactly w wide).
+RESIDUE_FOOTPRINT_PX = {2: (2.89, 7.5), 3: (4.79, 16.7), 4: (4.87, 14.7)}
+
+
+def residue_stroke_area_px() -> float:
+    """Expected footprint (texels²) of one fragment: its shaded stroke, length L and
+    thickness w = lit + 1 drawn independently (RESIDUE_FOOTPRINT_PX)."""
+    mean_l = 0.5 * sum(RESIDUE_LENGTH_PX)
+    per = [RESIDUE_FOOTPRINT_PX[w + 1] for w in RESIDUE_THICK_PX]
+    return float(np.mean([k * mean_l + ends for k, ends in per]))
+
+
+def residue_count(cover: float, size: int) -> int:
+    """Fragments whose union covers the share ``cover`` of a size² tile: N random strokes of
+    area a cover 1 − exp(−N·a/A) of an area A (a Boolean model: each texel is missed by
+    every stroke independently), so N = −ln(1 − c)·A/a, with c capped at RESIDUE_COVER_MAX."""
+    if not 0.0 <= cover <= 1.0:
+        raise ValueError(f"residue cover must be in [0, 1] (a share of the soil), got {cover}")
+    c = min(cover, RESIDUE_COVER_MAX)
+    return round(-math.log1p(-c) * size * size / residue_stroke_area_px())
+
+
+def residue_strokes(rng: np.random.Generator, cover: float, size: int) -> ResidueStrokes:
+    """Random straw fragments that cover the share ``cover`` of a periodic size² tile."""
+    n = residue_count(cover, size)
+    length = rng.uniform(*RESIDUE_LENGTH_PX, n)
+    angle = rng.uniform(0.0, np.pi, n)
+    start = rng.uniform(0.0, size, (n, 2))
+    end = start + length[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+    straw = np.asarray(STRAW_BGR, np.float64)
+    colour = straw[rng.integers(0, len(straw), n)] * rng.uniform(0.8, 1.15, n)[:, None]
+    thick = np.asarray(RESIDUE_THICK_PX)[rng.integers(0, len(RESIDUE_THICK_PX), n)]
+    return ResidueStrokes(start, end, thick, colour, size)
+
+
+def _stroke_copies(strokes: ResidueStrokes):
+    """(i, p0, p1) for every stroke and every periodic copy of it that reaches the tile."""
+    size = strokes.size
+    lo = np.minimum(strokes.start, strokes.end) - 4.0
+    hi = np.maximum(strokes.start, strokes.end) + 4.0
+    for ox, oy in _wrap_offsets(size):
+        reach = (lo[:, 0] + ox < size) & (hi[:, 0] + ox > 0) & (lo[:, 1] + oy < size)
+        reach &= hi[:, 1] + oy > 0
+        off = np.array([ox, oy])
+        p0 = (strokes.start + off).astype(int).tolist()
+        p1 = (strokes.end + off).astype(int).tolist()
+        for i in np.nonzero(reach)[0].tolist():
+            yield i, tuple(p0[i]), tuple(p1[i])
+
+
+def draw_residue(tile: Image, strokes: ResidueStrokes) -> None:
+    """Each fragment: a shaded stroke one texel wider under a lit one (a lit and a shaded edge)."""
+    thick = strokes.thick.tolist()
+    dark = (strokes.colour * 0.6).tolist()
+    lit = np.minimum(strokes.colour * 1.1, 255).tolist()
+    for i, p0, p1 in _stroke_copies(strokes):
+        cv2.line(tile, p0, p1, dark[i], thick[i] + 1)
+        cv2.line(tile, p0, p1, lit[i], thick[i])
+
+
+def residue_mask(strokes: ResidueStrokes) -> NDArray[np.bool_]:
+    """Where the fragments lie on the tile: the same strokes ``draw_residue`` draws."""
+    mask = np.zeros((strokes.size, strokes.size), np.uint8)
+    thick = strokes.thick.tolist()
+    for i, p0, p1 in _stroke_copies(strokes):
+        cv2.line(mask, p0, p1, 255, thick[i] + 1)
+    return mask > 0
 
 
 def _skyline_profile(
