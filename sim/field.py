@@ -41,10 +41,17 @@ LOCATE_HINT_RANGE_M = 2.0
 # ragweed, pigweed: stems 1–3 cm thick at 1–3 m): they are obstacles for stalk contact.
 STURDY_WEED_HEIGHT_M = 0.8
 WEED_STEM_DIAMETER_M = 0.015
+# A tall weed's leaves are a share of a rosette's of its height (a 1.8 m waterhemp or giant
+# ragweed has leaves of 0.2–0.4 m, a few centimetres wide), spread up the stem.
+TALL_WEED_LEAF_SHARE = 0.2
+TALL_WEED_LEAF_WIDTH_M = 0.05
 # A leaning stalk is an obstacle where it is lower than the body: TerraSentia stands about
 # 0.35 m tall (approximate; its mast above is thin), so the part of a stalk below this height
 # is what it runs into. Design choice, with a few centimetres of margin.
 LODGED_CONTACT_HEIGHT_M = 0.4
+# Below this height a lodged stalk is a 2–3 cm log on the soil that the wheels (TerraSentia's
+# are about 0.17 m across, approximate) climb over: not an obstacle. Design choice.
+LODGED_CLIMB_HEIGHT_M = 0.06
 LODGED_CONTACT_STEP_M = 0.04  # obstacle circles every this far along a lodged stalk's lean
 # Independent random streams (np.random.default_rng([seed, N])) for the features added after
 # the main stream was fixed: their draws leave every older field as it was.
@@ -597,10 +604,11 @@ def generate_field(scenario: Scenario) -> Field:
             lift = (up * np.repeat(h, m))[:, None] * tall[:, None]
             spines[:, :, 2] += lift
             start = spines[:, :1, :]
-            spines[tall] = start[tall] + 0.35 * (spines[tall] - start[tall])
+            spines[tall] = start[tall] + TALL_WEED_LEAF_SHARE * (spines[tall] - start[tall])
+        width = np.where(sturdy, TALL_WEED_LEAF_WIDTH_M, np.maximum(h * 0.12, 0.01))
         add(
             spines,
-            np.repeat(np.maximum(h * 0.12, 0.01), m),
+            np.repeat(width, m),
             rng.choice(np.asarray(WEED), n_weeds * m),
             np.repeat(s, m),
             -1,
@@ -696,9 +704,9 @@ def _lodge(
     """Tip some of one row's plants (``s``, ``base``, ``tangent`` and ``height`` of each) over
     into a neighbouring lane: every primitive of such a plant (matched by its exact ``s``) is
     turned about the row's direction through its base, in place in ``points``. Returns the
-    obstacle circles (xy, radius, height, s) along each lodged stalk where it is lower than
-    LODGED_CONTACT_HEIGHT_M, so the body runs into it there, and which lodged plant (0, 1, …)
-    each circle belongs to."""
+    obstacle circles (xy, radius, height, s) along each lodged stalk where it is higher than
+    LODGED_CLIMB_HEIGHT_M and lower than LODGED_CONTACT_HEIGHT_M, so the body runs into it,
+    and which lodged plant (0, 1, …) each circle belongs to."""
     crop = scenario.crop
     n = len(s)
     count = min(n, int(rng.poisson(crop.lodged_per_m * (s[-1] - s[0]))))
@@ -721,14 +729,15 @@ def _lodge(
         turned = base[pick][j][:, None, :] + turned
         turned[:, :, 2] = np.maximum(turned[:, :, 2], 0.005)
         pts[hit] = turned
-    # Obstacles: from the base out along the lean, as far as the stalk stays under the body.
-    reach = np.minimum(
-        height[pick] * np.sin(lean), LODGED_CONTACT_HEIGHT_M * np.tan(np.minimum(lean, 1.5))
-    )
-    steps = np.maximum(np.ceil(reach / LODGED_CONTACT_STEP_M).astype(int), 0)
+    # Obstacles: along the lean where the stalk is higher than the wheels climb and lower
+    # than the body, so the body runs into it there (a stalk flat on the soil is driven over).
+    tan_lean = np.tan(np.minimum(lean, 1.55))
+    start = LODGED_CLIMB_HEIGHT_M * tan_lean
+    reach = np.minimum(height[pick] * np.sin(lean), LODGED_CONTACT_HEIGHT_M * tan_lean)
+    steps = np.maximum(np.ceil((reach - start) / LODGED_CONTACT_STEP_M).astype(int), 0)
     owner = np.repeat(np.arange(count), steps)
-    along = (np.arange(len(owner)) - np.repeat(np.cumsum(steps) - steps, steps) + 1.0) * (
-        LODGED_CONTACT_STEP_M
+    along = start[owner] + LODGED_CONTACT_STEP_M * (
+        np.arange(len(owner)) - np.repeat(np.cumsum(steps) - steps, steps) + 0.5
     )
     along = np.minimum(along, reach[owner])
     h = tangent[pick][owner]
