@@ -1360,6 +1360,7 @@ def direct_sun_share(
     foliage: RowFoliage,
     sun_elevation_deg: float,
     sun_across_rad: float,
+    repeat_rows: bool = True,
 ) -> NDArray[np.float64]:
     """Share of the direct sun reaching the ground at lateral offsets ``n_m`` (left +) through
     rows at ``rows_m``: exp(−optical depth) along the ray towards the sun, which rises at the
@@ -1368,7 +1369,8 @@ def direct_sun_share(
     horizontal distance t meets a row's slab where its lateral position n + t·sin(β) is
     within the slab and its height t·tan(el) within the slab's heights; each metre of ray
     there adds density x projection (G x clumping for leaves, 1 for stalks seen from the
-    side) of optical depth. Far from the camera the rows go on at the field's spacing."""
+    side) of optical depth. Far from the camera the rows go on at the field's spacing
+    (``repeat_rows``; without it the rows given stand alone)."""
     tan_el = math.tan(math.radians(max(sun_elevation_deg, 0.5)))
     sec_el = math.sqrt(1.0 + tan_el * tan_el)
     sin_b = math.sin(sun_across_rad)
@@ -1376,7 +1378,7 @@ def direct_sun_share(
     spacing = float(np.median(np.diff(np.sort(rows_m)))) if len(rows_m) > 1 else 1.0
     reach = foliage.top_m / tan_el * abs(sin_b) + spacing + foliage.leaf_edges_m[-1]
     lo, hi = float(rows_m.min()), float(rows_m.max())
-    extra_n = min(SHADOW_MAX_ROWS, math.ceil(reach / max(spacing, 0.1)))
+    extra_n = min(SHADOW_MAX_ROWS, math.ceil(reach / max(spacing, 0.1))) if repeat_rows else 0
     more = spacing * np.arange(1, extra_n + 1)
     rows = np.concatenate([np.sort(rows_m), hi + more, lo - more])
     n = n_m[:, None]
