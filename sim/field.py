@@ -37,6 +37,12 @@ WANDER_WAVELENGTH_M = 9.0  # rows wander slowly, as a planter drifts
 # the whole line, not from a hint: the rows' curves (radius ≥ several metres) never come back
 # within it of themselves, so the nearest sample near a hint is the nearest of all.
 LOCATE_HINT_RANGE_M = 2.0
+# Residue: the mean area of one residue line on the tile (8–45 px long, 1–3 px thick, as
+# cv2.line draws it): 84.2 px, measured over 40,000 lines drawn alone (±0.3 px standard error).
+# residue_line_count turns a cover into a count with it; tests/sim/test_field_residue.py
+# measures the cover of whole tiles.
+RESIDUE_LINE_AREA_PX = 84.2
+RESIDUE_MAX_COVER = 0.95  # full cover would take endless lines; above this the soil shows 5%
 # Weeds this tall or taller stand on a stem the body cannot push through (waterhemp, giant
 # ragweed, pigweed: stems 1–3 cm thick at 1–3 m): they are obstacles for stalk contact.
 STURDY_WEED_HEIGHT_M = 0.8
@@ -171,7 +177,8 @@ class CentreLine:
 
 def centre_line(scenario: Scenario) -> CentreLine:
     rows = scenario.rows
-    s = np.arange(ROW_START_M - 1.0, rows.row_length_m + 5.0 + CENTRE_DS_M, CENTRE_DS_M)
+    # the lane's line runs on over the headland beyond the row end (open ground, no plants)
+    s = np.arange(ROW_START_M - 1.0, rows.row_length_m + rows.headland_m + CENTRE_DS_M, CENTRE_DS_M)
     if rows.shape == "straight":
         kappa = np.zeros_like(s)
     elif rows.shape == "arc":
@@ -798,12 +805,24 @@ def _sun_side(azimuth: NDArray[np.float64], scenario: Scenario) -> NDArray[np.in
     return np.rint(sun_strength(scenario) * 1.4 * toward).astype(int)
 
 
+def residue_line_count(cover: float) -> int:
+    """Residue lines to draw on the tile for a share ``cover`` of it: lines dropped at random
+    cover 1 − exp(−N·a/A) of a tile of area A (a the mean area of one), so N = −ln(1 − c)·A/a,
+    with c capped at RESIDUE_MAX_COVER."""
+    c = min(cover, RESIDUE_MAX_COVER)
+    return round(-math.log1p(-c) * TEXTURE_PX * TEXTURE_PX / RESIDUE_LINE_AREA_PX)
+
+
 def ground_texture(
-    scenario: Scenario, rng: np.random.Generator, compose: bool = True
+    scenario: Scenario,
+    rng: np.random.Generator,
+    compose: bool = True,
+    residue_mask: NDArray[np.uint8] | None = None,
 ) -> NDArray[np.uint8]:
     """A periodic tile of soil, clods, residue and (in sun) canopy shadow, BGR uint8.
     ``compose=False`` makes every random draw, in order, and none of the work (a blank tile):
-    what ``_skip_texture`` advances the stream by."""
+    what ``_skip_texture`` advances the stream by. ``residue_mask`` (TEXTURE_PX², zeros):
+    the residue lines are drawn into it too, 255 where residue lies (to measure its cover)."""
     import cv2
 
     g, light = scenario.ground, scenario.lighting
@@ -822,7 +841,7 @@ def ground_texture(
         tex[specks] *= speck_gain[:, None]
         img = np.clip(tex, 0, 255).astype(np.uint8)
     # Residue: stalk and leaf fragments, drawn in each periodic copy so the tile wraps.
-    count = int(g.residue_cover * 900)
+    count = residue_line_count(g.residue_cover)
     residue_colours = np.array([[130, 165, 185], [150, 180, 196], [105, 130, 150]], np.float32)
     for _ in range(count):
         length = rng.uniform(8, 45)
@@ -837,9 +856,10 @@ def ground_texture(
         colour = tuple(float(c) for c in residue_colours[shade] * brightness)
         for ox in (-size, 0, size):
             for oy in (-size, 0, size):
-                cv2.line(
-                    img, (int(x0 + ox), int(y0 + oy)), (int(x1 + ox), int(y1 + oy)), colour, thick
-                )
+                a, b = (int(x0 + ox), int(y0 + oy)), (int(x1 + ox), int(y1 + oy))
+                cv2.line(img, a, b, colour, thick)
+                if residue_mask is not None:
+                    cv2.line(residue_mask, a, b, 255, thick)
     # Shadows of leaves on the ground: dappled in sun, faint under cloud, long and cast along
     # the sun's azimuth when it is low; early plants cast only small ones.
     sun = sun_strength(scenario)

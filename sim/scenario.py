@@ -98,6 +98,14 @@ class RowSpec:
     s_period_m: float = _f(
         40.0, "length of one full left-right period of an S-curve", 5.0, 1000.0, "m"
     )
+    headland_m: float = _f(
+        5.0,
+        "open ground beyond the rows' end (the headland, where a robot turns): the camera sees "
+        "the rows end and the lane's line runs on over it",
+        1.0,
+        100.0,
+        "m",
+    )
     planter_rows: int = _f(
         0,
         "rows a planter sows in one pass; they share one offset and wander (0: every row on its own)",
@@ -141,7 +149,12 @@ class GroundSpec:
     weed_height_m: float = _f(
         0.15, "mean weed height; weeds of 0.8 m or more have a stem the body hits", 0.01, 3.0, "m"
     )
-    residue_cover: float = _f(0.2, "share of the soil covered by crop residue", 0.0, 1.0)
+    residue_cover: float = _f(
+        0.0562,
+        "share of the soil covered by crop residue (measured on the tile, at most 0.95)",
+        0.0,
+        1.0,
+    )
     soil_moisture: float = _f(0.4, "0 dry and light, 1 wet and dark soil", 0.0, 1.0)
     roughness_roll_deg: float = _f(1.0, "std of terrain roll under the robot", 0.0, 15.0, "°")
     roughness_pitch_deg: float = _f(1.0, "std of terrain pitch under the robot", 0.0, 15.0, "°")
