@@ -41,9 +41,9 @@ DISTURBANCE_TAU_S = 0.8  # correlation time of both disturbances
 # Side-hill creep. Holding the body on a side slope θ takes a side force m·g·sin θ from the
 # tyres, which they give by slipping sideways at a slip angle α = sin θ / C, C the side force
 # per unit load per radian of slip angle; rolling at speed v the body then creeps downhill at
-# v·tan α ≈ v·sin θ / C, and not at all standing (static friction holds it). Design choice:
-# C = 5 /rad, the low end of off-road tyres' cornering stiffness on soil (5–10 /rad), since a
-# skid-steer's wheels already slip: on a 5° side-hill at 0.6 m/s, 1 cm/s downhill.
+# v·tan α ≈ v·sin θ / C, and not at all standing (static friction holds it). Design choice,
+# not fitted to a robot: C = 5 /rad (a side force of a tenth of the load at 1.1° of slip, a
+# soft tyre on loose soil): on a 6° side-hill at 0.6 m/s, 1.2 cm/s downhill.
 SIDEHILL_CORNERING_STIFFNESS_PER_RAD = 5.0
 
 

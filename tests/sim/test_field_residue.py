@@ -6,7 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.field import RESIDUE_MAX_COVER, TEXTURE_PX, ground_texture, residue_line_count
+from sim.field import (
+    RESIDUE_LINE_AREA_PX,
+    RESIDUE_MAX_COVER,
+    TEXTURE_PX,
+    ground_texture,
+    residue_line_count,
+)
 from sim.scenario import scenario_from_dict
 
 
@@ -27,3 +33,12 @@ def test_no_residue_and_the_cap() -> None:
     assert _measured_cover(0.0, 1) == 0.0
     assert residue_line_count(1.0) == residue_line_count(RESIDUE_MAX_COVER)
     assert residue_line_count(0.5) > 2 * residue_line_count(0.25)  # overlap: more than linear
+
+
+def test_the_line_area_constant_is_what_a_tile_measures() -> None:
+    """RESIDUE_LINE_AREA_PX from a light tile's own lines (little overlap), over seeds."""
+    cover = 0.2
+    count = residue_line_count(cover)
+    measured = np.mean([_measured_cover(cover, seed) for seed in (3, 4, 5, 6)])
+    area = -np.log1p(-measured) * TEXTURE_PX * TEXTURE_PX / count
+    assert area == pytest.approx(RESIDUE_LINE_AREA_PX, rel=0.05)
