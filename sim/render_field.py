@@ -108,7 +108,7 @@ MIDRIB_WIDTH_M = 0.008  # a corn midrib's visible width
 MIDRIB_MIN_PX = 0.6  # midribs thinner than this many pixels are not drawn
 
 # Row shadows (direct sun through the rows between a ground point and the sun).
-SHADOW_PROFILE_PX = 160  # samples of the shadow profile across the rows (≈ 2 cm in 0.76 m rows)
+SHADOW_PROFILE_PX = 320  # samples of the shadow profile (5 lane widths: 1.2 cm in 0.76 m rows)
 SHADOW_PROFILE_ROWS = 2.0  # the profile spans the camera's lateral offset ± this many spacings
 SHADOW_LEAF_G = 0.5  # leaf projection on a ray (Ross-Nilson G for randomly oriented leaves)
 SHADOW_CLUMPING = 0.7  # Nilson clumping index of row crops: leaves bunch on the rows, gaps open
@@ -116,6 +116,7 @@ SHADOW_STALK_SLAB_M = 0.06  # lateral spread of a row's stalks (planter scatter 
 SHADOW_PENUMBRA_M = 0.02  # shadow edge blur: the sun's 0.53° over a few metres to the leaves
 SHADOW_OVERCAST_BLUR_M = 0.15  # extra blur at full overcast: light from the whole sky
 SHADOW_MAX_ROWS = 40  # rows beyond the field's own, repeated at its spacing towards the sun
+SHADOW_CACHE_SIZE = 64  # rows' shadow profiles kept per renderer (each a few kB)
 SHADOW_ONE = 64.0  # the shadow map's uint8 value for a factor of 1 (up to 4x brighter)
 
 # Sun in the image. The sun is 10⁴–10⁵ times brighter than the shaded canopy: in view it
@@ -127,8 +128,9 @@ GLARE_VEIL_DN = 38.0  # black level raised by a clear sun in view (of 255; ≈ 1
 GLARE_CONTRAST = 0.22  # share of the scene's contrast the veil takes (the exposure drops too)
 GLARE_OFF_FRAME_DEG = 7.0  # a sun this far outside the frame gives 1/e of the glare: a
 # small lens's barrel and front element still catch it, a few tens of degrees away not
-GLARE_MIN_STRENGTH = 0.01  # weaker glare is not drawn (under half a grey level)
-LEAF_GLOW_SHARE = 0.3  # glare of a sun behind leaves: light through them and their edges
+GLARE_MIN_STRENGTH = 0.03  # weaker glare is not drawn (a veil of about one grey level)
+LEAF_GLOW_SHARE = 0.45  # glare of a sun behind leaves: light through them (corn leaves pass
+# 5–10% of sunlight, still far brighter than the shade) and round their edges
 GLARE_BLOOM_DEG = 1.8  # the clipped bloom around the disc falls by 1/e over this angle
 GLARE_HALO_DEG = 9.0  # the wide halo (scatter in the lens) falls by 1/e over this angle
 GLARE_RAY_COUNT = 6  # diffraction spikes of a six-bladed aperture
@@ -344,7 +346,10 @@ class FieldRenderer:
         self.glare_sprites: tuple[Image, list[Image]] | None = None  # made when first needed
         self.foliage = row_foliage(field)
         self.soil_lit_share = soil_lit_share(sc)
-        self.shadow_cache: tuple[tuple, tuple] | None = None
+        # Rows' shadow profiles by lane (see _lane): a field has a few dozen lane widths and,
+        # in bends, directions; at most SHADOW_CACHE_SIZE are kept.
+        self.shadow_cache: dict[tuple, tuple] = {}
+        self.sun_clear_cache: dict[tuple, tuple[NDArray[np.float64], float, float]] = {}
         # Switches for comparisons (tests, studies): both on in every frame otherwise.
         self.glare_on = True
         self.row_shadows_on = True
@@ -653,22 +658,43 @@ class FieldRenderer:
         to_texel = np.array(
             [[-sh / dn, ch / dn, (x0 * sh - y0 * ch - n0) / dn], [0, 0, 0.5], [0, 0, 1.0]]
         )
-        texel_from_pixel = to_texel @ np.linalg.inv(to_half @ image_from_world)
-        factor = cv2.warpPerspective(
+        # The factor map at half the ground's resolution again (shadows are soft: a map pixel
+        # is about 1 cm of lane near the camera), one channel, then scaled up and made BGR.
+        q_w, q_h = (half_w + 1) // 2, (half_h + 1) // 2
+        qx, qy = half_w / q_w, half_h / q_h  # quarter pixel centre → half-resolution pixel
+        half_from_quarter = np.array([[qx, 0, 0.5 * qx - 0.5], [0, qy, 0.5 * qy - 0.5], [0, 0, 1]])
+        texel_from_pixel = to_texel @ np.linalg.inv(to_half @ image_from_world) @ half_from_quarter
+        quarter = cv2.warpPerspective(
             profile,
             texel_from_pixel,
-            (half_w, half_h),
+            (q_w, q_h),
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_REPLICATE,
+        )
+        factor = cv2.cvtColor(
+            cv2.resize(quarter, (half_w, half_h), interpolation=cv2.INTER_LINEAR),
+            cv2.COLOR_GRAY2BGR,
         )
         cv2.multiply(small, factor, dst=small, scale=1.0 / SHADOW_ONE)
         cv2.resize(
             small, (cam.width, cam.height - top), dst=out[top:], interpolation=cv2.INTER_LINEAR
         )
 
+    def _lane(self, s_cam: float, heading: float) -> tuple[tuple[int, int], float, float]:
+        """The lane at ``s_cam`` for the rows' shadows: (cache key, right row's offset, lane
+        width). The rows beyond stand at the lane's width (the row spacing, as it is here) on
+        either side, and shadows are computed relative to the right row, so they change only
+        when the lane's width does by 1 cm or the rows' direction by 0.3° (under a twentieth
+        of a shadow band's width either way)."""
+        field = self.field
+        right = field.row_offset_at(field.right_row, s_cam)
+        width = field.row_offset_at(field.left_row, s_cam) - right
+        key = (round(heading / math.radians(0.3)), round(width / 0.01))
+        return key, right, 0.01 * key[1]
+
     def _row_shadow(self, s_cam: float, x0: float, y0: float, heading: float):
         """The ground's light across the rows at ``s_cam``, as a factor on the soil tile:
-        (profile (2, N, 3) uint8 with SHADOW_ONE = 1, n0, dn, lane frame), or None without
+        (profile (2, N) uint8 with SHADOW_ONE = 1, n0, dn, lane frame), or None without
         sun. The tile's light is shade + direct sun on its sunflecks (share p); with the rows'
         shadow the direct sun reaching the ground at n is T(n) (``direct_sun_share``), so the
         tile is scaled by (1 + (D − 1)·T(n)) / (1 + (D − 1)·p): darker where the rows stand
@@ -677,23 +703,15 @@ class FieldRenderer:
         gain = self.direct - 1.0  # direct over shade light, less one: 0 fully overcast
         if gain < 0.02:
             return None
-        field = self.field
-        # The lane's rows at the camera; the rows beyond at the lane's width (the row spacing,
-        # as it is here) on either side. The profile is relative to the right row, so it only
-        # changes when the lane's width does by 5 mm or the rows' direction by 0.3° (under a
-        # twentieth of a shadow band's width either way).
-        right = field.row_offset_at(field.right_row, s_cam)
-        spacing = field.row_offset_at(field.left_row, s_cam) - right
-        key = (round(heading / math.radians(0.3)), round(spacing / 0.005))
-        if self.shadow_cache is not None and self.shadow_cache[0] == key:
-            profile, n0, dn = self.shadow_cache[1]
+        key, right, spacing = self._lane(s_cam, heading)
+        if key in self.shadow_cache:
+            profile, n0, dn = self.shadow_cache[key]
             return profile, n0 + right, dn, (x0, y0, heading)
-        spacing = 0.005 * key[1]
         rows = spacing * np.arange(-1.0, 3.0)
         n0 = -SHADOW_PROFILE_ROWS * spacing
         n1 = (1.0 + SHADOW_PROFILE_ROWS) * spacing
-        dn = (n1 - n0) / (4 * SHADOW_PROFILE_PX - 1)
-        n = n0 + dn * np.arange(4 * SHADOW_PROFILE_PX)
+        dn = (n1 - n0) / (SHADOW_PROFILE_PX - 1)
+        n = n0 + dn * np.arange(SHADOW_PROFILE_PX)
         across = math.radians(light.sun_azimuth_deg) - heading
         share = direct_sun_share(n, rows, self.foliage, light.sun_elevation_deg, across)
         blur_m = SHADOW_PENUMBRA_M + SHADOW_OVERCAST_BLUR_M * light.overcast
@@ -702,9 +720,11 @@ class FieldRenderer:
         # The tile was drawn through the tone curve, which commutes with gains: factor^(1/γ).
         level = np.clip(np.rint(SHADOW_ONE * factor ** (1.0 / self.gamma)), 0, 255)
         profile = np.ascontiguousarray(
-            np.broadcast_to(level.astype(np.uint8)[None, :, None], (2, len(n), 3))
+            np.broadcast_to(level.astype(np.uint8)[None, :], (2, len(n)))
         )
-        self.shadow_cache = (key, (profile, n0, dn))
+        if len(self.shadow_cache) >= SHADOW_CACHE_SIZE:
+            self.shadow_cache.clear()
+        self.shadow_cache[key] = (profile, n0, dn)
         return profile, n0 + right, dn, (x0, y0, heading)
 
     def _sky(
@@ -1037,28 +1057,38 @@ class FieldRenderer:
             )
         return warped
 
-    def sun_clear_from(self, c: NDArray[np.float64]) -> float:
-        """Share of the direct sun reaching the camera at ``c`` through the rows (the rows'
-        foliage model of the row shadows, at the camera's height): what a sun outside the
-        frame shines through onto the lens."""
-        light = self.field.scenario.lighting
-        s_cam, e, heading = self.field.centre.locate(float(c[0]), float(c[1]))
-        rows = np.array(
-            [self.field.row_offset_at(k, s_cam) for k in range(len(self.field.row_offsets_m))]
-        )
-        f = self.foliage
-        z = float(c[2])
-        raised = replace(
-            f,
-            leaf_low_m=max(f.leaf_low_m - z, 0.0),
-            top_m=max(f.top_m - z, 0.0),
-            stalk_top_m=max(f.stalk_top_m - z, 0.0),
-        )
-        across = math.radians(light.sun_azimuth_deg) - heading
-        share = direct_sun_share(np.array([e]), rows, raised, light.sun_elevation_deg, across)
-        return float(share[0])
+    def sun_clear_from(self, s_cam: float, e_m: float, heading: float, z_m: float) -> float:
+        """Share of the direct sun reaching a camera at lateral offset ``e_m`` and height
+        ``z_m`` through the rows (the rows' shadow model, raised to the camera): what a sun
+        outside the frame shines through onto the lens. Kept while the lane and the camera
+        move less than 1 cm."""
+        key, right, spacing = self._lane(s_cam, heading)
+        key = (*key, round(z_m / 0.01))
+        if key not in self.sun_clear_cache:
+            light = self.field.scenario.lighting
+            f = self.foliage
+            z = 0.01 * key[2]
+            raised = replace(
+                f,
+                leaf_low_m=max(f.leaf_low_m - z, 0.0),
+                top_m=max(f.top_m - z, 0.0),
+                stalk_top_m=max(f.stalk_top_m - z, 0.0),
+            )
+            across = math.radians(light.sun_azimuth_deg) - heading
+            rows = spacing * np.arange(-1.0, 3.0)
+            n0, dn = -0.5 * spacing, 0.01
+            n = n0 + dn * np.arange(round(2.0 * spacing / dn) + 1)
+            share = direct_sun_share(n, rows, raised, light.sun_elevation_deg, across)
+            if len(self.sun_clear_cache) >= SHADOW_CACHE_SIZE:
+                self.sun_clear_cache.clear()
+            self.sun_clear_cache[key] = (share, n0, dn)
+        share, n0, dn = self.sun_clear_cache[key]
+        i = min(max(round((e_m - right - n0) / dn), 0), len(share) - 1)
+        return float(share[i])
 
-    def _glare(self, out: Image, sun: SunView, visible: float, c: NDArray[np.float64]) -> float:
+    def _glare(
+        self, out: Image, sun: SunView, visible: float, at: tuple[float, float, float, float]
+    ) -> float:
         """Veiling glare, bloom, spikes and ghosts of the sun on the toned frame; returns the
         glare's strength (1: a clear sun in the frame, unoccluded; 0: none drawn).
 
@@ -1067,12 +1097,15 @@ class FieldRenderer:
         the rows' transmission towards it) times how much of it the lens scatters into the
         frame, which falls off with the angle outside the field of view."""
         cam = self.camera
+        reach = self.sun_power * math.exp(-sun.outside_deg / GLARE_OFF_FRAME_DEG)
+        if reach < GLARE_MIN_STRENGTH:
+            return 0.0
         if sun.in_frame:
             clear = visible + (1.0 - visible) * LEAF_GLOW_SHARE
         else:
-            through = self.sun_clear_from(c)
+            through = self.sun_clear_from(*at)
             clear = through + (1.0 - through) * LEAF_GLOW_SHARE
-        strength = self.sun_power * clear * math.exp(-sun.outside_deg / GLARE_OFF_FRAME_DEG)
+        strength = reach * clear
         if strength < GLARE_MIN_STRENGTH:
             return 0.0
         if self.glare_sprites is None:
@@ -1097,8 +1130,6 @@ class FieldRenderer:
             0.0,
             dst=out,
         )
-        veil = GLARE_VEIL_DN * strength * self.glare_colour
-        cv2.add(out, (*(float(x) for x in veil), 0.0), dst=out)
         if sun.in_front and sun.outside_deg < 2.0 * GLARE_OFF_FRAME_DEG:
             # Ghosts: on the line from the sun through the image centre.
             for (pos, _, bright), ghost in zip(GHOSTS, ghosts, strict=True):
@@ -1115,7 +1146,7 @@ class FieldRenderer:
         spec = self.field.scenario.render
         r = pose.camera_from_world()
         c = np.array([pose.x_m, pose.y_m, pose.z_m])
-        s_cam, _, _ = self.field.centre.locate(pose.x_m, pose.y_m)
+        s_cam, e_cam, _ = self.field.centre.locate(pose.x_m, pose.y_m)
         out = np.empty((cam.height, cam.width, 3), np.uint8)
         horizon = horizon_from_gravity(r @ np.array([0.0, 0.0, -1.0]), cam)
         top = _ground_top(horizon, cam)
@@ -1150,7 +1181,7 @@ class FieldRenderer:
             cv2.copyTo(sky[0], open_sky, out[: sky[0].shape[0]])
         self._tone(out, fx.gain)
         if sun is not None:
-            self.last_glare = self._glare(out, sun, visible, c)
+            self.last_glare = self._glare(out, sun, visible, (s_cam, e_cam, heading, pose.z_m))
         # The lens and the demosaicing soften every edge a little (the drawing is aliased).
         cv2.GaussianBlur(out, (3, 3), self.optics_sigma_px, dst=out)
         kx, ky = round(fx.blur_x_px), round(fx.blur_y_px)
@@ -1380,7 +1411,9 @@ def direct_sun_share(
     lo, hi = float(rows_m.min()), float(rows_m.max())
     extra_n = min(SHADOW_MAX_ROWS, math.ceil(reach / max(spacing, 0.1))) if repeat_rows else 0
     more = spacing * np.arange(1, extra_n + 1)
-    rows = np.concatenate([np.sort(rows_m), hi + more, lo - more])
+    # Only the rows on the sun's side can stand between the ground here and the sun.
+    beyond = hi + more if sin_b > 0 else lo - more if sin_b < 0 else more[:0]
+    rows = np.concatenate([np.sort(rows_m), beyond])
     n = n_m[:, None]
     depth = np.zeros(len(n_m))
     for offset, width, z_lo, z_hi, k in foliage.slabs():
@@ -1475,22 +1508,24 @@ def glare_bgr(sun_elevation_deg: float) -> NDArray[np.float64]:
 
 
 def glare_sprite(cam: Camera, colour_bgr: NDArray[np.float64]) -> Image:
-    """The sun's bloom, halo and diffraction spikes around the centre of a (3H, 3W) image, in
+    """The sun's veil, bloom, halo and diffraction spikes around the centre of a (3H, 3W) image, in
     grey levels of the frame (255: the clip), by the angle to the sun (the pixels' angular
     size from fx and fy): the clipped disc, a bloom and a halo falling exponentially with
-    angle, and GLARE_RAY_COUNT spikes."""
+    angle, GLARE_RAY_COUNT spikes, on a uniform veil of GLARE_VEIL_DN."""
     h, w = 3 * cam.height, 3 * cam.width
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    # Computed at half resolution and scaled up (it is smooth but for the disc and spikes,
+    # which the optics soften anyway): a quarter of the time.
+    yy, xx = np.mgrid[0:h:2, 0:w:2].astype(np.float32) + 0.5
     ax = (xx - (w - 1) / 2) / cam.fx
     ay = (yy - (h - 1) / 2) / cam.fy
     theta = np.degrees(np.hypot(ax, ay))  # small angles; the halo far out is faint anyway
     phi = np.arctan2(ay, ax)
-    level = 255.0 * np.exp(-theta / GLARE_BLOOM_DEG) + 90.0 * np.exp(-theta / GLARE_HALO_DEG)
+    level = 255.0 * np.exp(-theta / GLARE_BLOOM_DEG) + 120.0 * np.exp(-theta / GLARE_HALO_DEG)
     spikes = np.abs(np.cos(0.5 * GLARE_RAY_COUNT * phi)) ** 60
     level += 110.0 * spikes * np.exp(-theta / (2.5 * GLARE_BLOOM_DEG))
-    level = np.where(theta < 1.0, 255.0, level)
+    level = np.where(theta < 1.0, 255.0, level) + GLARE_VEIL_DN  # the veil: everywhere
     img = np.clip(level[:, :, None] * colour_bgr[None, None, :].astype(np.float32), 0, 255)
-    return img.astype(np.uint8)
+    return cv2.resize(img.astype(np.uint8), (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def ghost_sprite(radius_px: int, colour_bgr: NDArray[np.float64]) -> Image:

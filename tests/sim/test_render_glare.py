@@ -121,7 +121,7 @@ def test_leaves_over_the_sun_hide_the_disc_but_not_all_its_glare() -> None:
     frames, strengths = [], []
     for visible in (1.0, 0.0):
         img = dark.copy()
-        strengths.append(fr._glare(img, view, visible, np.zeros(3)))
+        strengths.append(fr._glare(img, view, visible, (8.0, 0.0, 0.0, 0.32)))
         frames.append(_grey(img))
     assert abs(strengths[1] / strengths[0] - LEAF_GLOW_SHARE) < 1e-9
     u, v = round(view.u_px), round(view.v_px)

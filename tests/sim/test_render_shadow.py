@@ -67,7 +67,7 @@ def test_in_the_lane_the_sun_side_rows_shadow_lies_away_from_the_sun_and_overcas
     s = 8.0
     x0, y0, h = (float(v) for v in field.centre.at(s))
     profile, n0, dn, _ = fr._row_shadow(s, x0, y0, h)
-    factor = profile[0, :, 0].astype(float)
+    factor = profile[0].astype(float)
     left = field.row_offset_at(field.left_row, s)
     right = field.row_offset_at(field.right_row, s)
 
@@ -79,7 +79,7 @@ def test_in_the_lane_the_sun_side_rows_shadow_lies_away_from_the_sun_and_overcas
     assert in_shadow < 0.8 * in_sun, (in_shadow, in_sun)
     dull = FieldRenderer(_field("early-straight", **lighting, overcast=0.8), CAM)
     got = dull._row_shadow(s, x0, y0, h)
-    flat = got[0][0, :, 0].astype(float) if got is not None else np.full_like(factor, 64.0)
+    flat = got[0][0].astype(float) if got is not None else np.full_like(factor, 64.0)
     assert np.ptp(flat) < 0.5 * np.ptp(factor)
 
 
