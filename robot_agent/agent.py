@@ -73,6 +73,7 @@ from robot_agent.hardware import (
 from robot_agent.lidar_rows import LIDAR_FORWARD_M, RowPrior, fit_rows
 from robot_agent.records import ControlRecord, Observation
 from robot_agent.row_curvature import RowCurvature
+from robot_agent.row_memory import RowMemory
 from robot_agent.row_visibility import unseen_rows
 from robot_agent.run_log import RunLog
 from robot_agent.safety import Safety, SafetyConfig, output_problem
@@ -88,6 +89,11 @@ ROW_NOT_SEEN = "row_not_seen"  # the outcome of a result not fused because a row
 # lost; 5 s at 0.6 m/s reaches 3 m back, before both.
 REWIND_S = 5.0
 SNAPSHOT_EVERY_S = 0.5  # copies of the estimator kept for a rewind, one per this period
+# A lost row restarts the estimate from the lane line of the metres before the gap
+# (robot_agent.row_memory) with these σ: the line's heading is good to about half a degree
+# over its 4 m, its offset to the EKF's few centimetres.
+MEMORY_SIGMA_HEADING_DEG = 0.5
+MEMORY_SIGMA_RATIO = 0.03
 
 
 class FramePerceiver(Protocol):
@@ -176,6 +182,8 @@ class Agent:
         self.mpc = Mpc(MpcConfig(), backend=cfg.mpc_backend)
         self.pid = YawRatePid()
         self.curvature = RowCurvature()
+        self.row_memory = RowMemory()
+        self._coast_drift_radps = 0.0  # what coasting takes off the gyro (row_memory)
         self._pending: deque[tuple[float, Observation | None]] = deque()
         self._next_control_s = now
         self._last_predict_s = now
@@ -263,8 +271,11 @@ class Agent:
         values = (obs.heading_deg, obs.distance_ratio, obs.sigma_heading_deg, obs.sigma_ratio)
         problem = output_problem(*values)
         unseen = unseen_rows(obs.row_visibility)
+        # while safety holds a row lost, a frame that happens to find green where the network
+        # puts the row (the next row beyond a gap, a weed) is not evidence of the row either
+        coast = bool(unseen) or bool(self.safety.blind_m())
         result = None
-        if problem is None and unseen and (self.estimator.state.initialised or self._placed):
+        if problem is None and coast and (self.estimator.state.initialised or self._placed):
             result = UpdateResult(ROW_NOT_SEEN, math.nan)  # coast: see the module's notes
             self.updates.append(result)
         elif problem is None:
@@ -273,6 +284,7 @@ class Agent:
             self.updates.append(result)
             if result.used:
                 self._fused_stamps.append(obs.stamp_s)
+                self.row_memory.mark(self.estimator.state)
                 sigma = obs.sigma_heading_deg
                 self.curvature.observe(
                     math.radians(obs.heading_deg), None if sigma is None else math.radians(sigma)
@@ -309,13 +321,34 @@ class Agent:
             return
         stamp, kept = self._snapshots[0]
         estimator = copy.deepcopy(kept)
+        self._coast_drift_radps = self.row_memory.drift_radps()
         for t, u, dt in self._inputs:
             if t > stamp + 1e-9:
-                estimator.predict(u, dt)
+                estimator.predict(self._coasting(u), dt)
         self.estimator = estimator
+        line = self.row_memory.lane_line(self._coast_drift_radps)
+        if line is not None:  # better than the rewound heading: see robot_agent.row_memory
+            w = self.config.lane_width_m
+            restart = Estimator(EstimatorConfig(lane_width_m=w), stamp_s=estimator.stamp_s)
+            restart.update(
+                Measurement(
+                    math.degrees(line.heading_rad),
+                    0.5 - line.left_offset_m / w,
+                    MEMORY_SIGMA_HEADING_DEG,
+                    MEMORY_SIGMA_RATIO,
+                )
+            )
+            self.estimator = restart
         self._snapshots.clear()
         self._fused_stamps = []
         self.rewinds += 1
+
+    def _coasting(self, u: ControlInput) -> ControlInput:
+        """The input the estimator predicts with: while a row is lost, the gyro less the
+        drift the row memory measured before the gap."""
+        if self._coast_drift_radps == 0.0:
+            return u
+        return ControlInput(u.speed_mps, u.yaw_rate_radps - self._coast_drift_radps)
 
     # ---- the control law -----------------------------------------------------------------
     def _control(self, now: float, v: float, omega: float | None) -> ControlRecord:
@@ -327,7 +360,10 @@ class Agent:
         u = ControlInput(v, 0.0 if omega is None else omega)
         if self.log is not None:
             self.log.input(now, u, dt)
-        state = self.estimator.predict(u, dt)
+        if not self.safety.blind_m():
+            self._coast_drift_radps = 0.0
+        state = self.estimator.predict(self._coasting(u), dt)
+        self.row_memory.move(u.speed_mps, u.yaw_rate_radps, dt)
         self._remember(now, u, dt)
         self.curvature.move(u.speed_mps * math.cos(state.heading_rad) * dt, u.yaw_rate_radps * dt)
         decision = self.safety.check(now)
@@ -449,6 +485,8 @@ class Agent:
             self._pending.clear()
             self._snapshots.clear()
             self._inputs.clear()
+            self.row_memory.forget()
+            self._coast_drift_radps = 0.0
             self._placed = True  # the estimator's prior: the lane centre, along the row
             self.curvature.reset()  # moved by a person: the row's bend is measured anew
             self.mpc.reset()

@@ -59,12 +59,19 @@ BLIND_LOST_SHARE = 0.5
 # (weeds, leaves of the next row)
 BLIND_FOUND_SHARE = 0.25
 BLIND_MIN_RESULTS = 5  # judge a row on at least this many results in the window
-# Coasting on odometry and the gyro keeps the estimate's heading error at the gap: in
-# early-long-gaps seed 4 help after 3 m without the agent's rewind let the robot leave its
-# lane first, help after 2 m with it stops the robot inside (docs/perception.md). The
-# distance counts from the first miss in the judging window, up to BLIND_WINDOW_M before the
-# loss, so 2 m here is 1–2 m driven after it.
-BLIND_HELP_AFTER_M = 2.0
+# How far a row may go unseen before the robot stops and asks. Coasting starts from the lane
+# line of the metres before the gap, with the gyro's drift measured there
+# (robot_agent.row_memory); in sim/scenarios/gaps-5m.toml the robot then drives 3.7-4.9 m
+# without a row through a 4.5-5.5 m gap (the distance counts from the first miss in the
+# judging metre, before the gap is reached), so 5.5 m lets it cross them; with 2 m (coasting
+# from a 5 s rewind, which kept the network's bent heading) it stopped in every one
+# (docs/perception.md, "Knowing when a row is not seen").
+BLIND_HELP_AFTER_M = 5.5
+# While a row is lost the robot slows to this share of the cruise speed, not to
+# SLOW_SPEED_SCALE: coasting drifts with the gyro's bias over time, so the lateral error
+# after a gap grows with the square of the time spent in it (½·b·v·t²: 5 m at 0.3 m/s with
+# b = 0.005 rad/s is 21 cm, at 0.48 m/s 13 cm, at 0.6 m/s 10 cm).
+BLIND_SPEED_SCALE = 0.8
 ROWS = ("left", "right")
 
 
@@ -85,6 +92,7 @@ class SafetyConfig:
     blind_lost_share: float = BLIND_LOST_SHARE
     blind_found_share: float = BLIND_FOUND_SHARE
     blind_help_after_m: float = BLIND_HELP_AFTER_M
+    blind_speed_scale: float = BLIND_SPEED_SCALE
     use_imu: bool = True
     sensor_name: str = "camera"  # the primary sensor (the LiDAR baseline watches its scanner)
 
@@ -241,6 +249,7 @@ class Safety:
     def check(self, now_s: float) -> SafetyDecision:
         cfg = self.config
         found: list[tuple[str, str]] = []
+        blind_slow = ""  # the reason for slowing while a row is not seen, if that is one
         if self._since(self._last_frame_s, now_s) > cfg.camera_timeout_s:
             found.append(
                 (
@@ -292,9 +301,8 @@ class Safety:
                     ),
                 )
             else:
-                found.append(
-                    (SLOW, f"cannot see the {rows} ({far:.1f} m so far): slowing on odometry")
-                )
+                blind_slow = f"cannot see the {rows} ({far:.1f} m so far): coasting on odometry"
+                found.append((SLOW, blind_slow))
         if self._latched is not None:
             found.append((self._latched[0], self._latched[1][0]))
         state = max((s for s, _ in found), key=SEVERITY.__getitem__, default=NOMINAL)
@@ -304,6 +312,8 @@ class Safety:
             self.events.append(SafetyEvent(now_s, self._state, state, all_reasons))
             self._state = state
         scale = {NOMINAL: 1.0, SLOW: cfg.slow_speed_scale}.get(state, 0.0)
+        if state == SLOW and reasons == (blind_slow,):  # slow only because a row is unseen
+            scale = cfg.blind_speed_scale
         return SafetyDecision(state, reasons or all_reasons, scale)
 
     @property

@@ -6,7 +6,17 @@ import math
 
 import pytest
 
-from robot_agent.safety import ESTOP, HELP, NOMINAL, SLOW, STOP, Safety, SafetyConfig
+from robot_agent.safety import (
+    BLIND_HELP_AFTER_M,
+    BLIND_SPEED_SCALE,
+    ESTOP,
+    HELP,
+    NOMINAL,
+    SLOW,
+    STOP,
+    Safety,
+    SafetyConfig,
+)
 
 DT = 0.05
 
@@ -124,19 +134,33 @@ def test_a_row_not_seen_slows_then_asks_for_help_with_the_row_and_distance() -> 
     t, d = _feed(s, 0.0, 2.0, unseen=())  # both rows seen: 1.2 m driven, nominal
     assert d.state == NOMINAL and abs(s.odometer_m - 1.2) < 0.05
     t, d = _feed(s, t, t + 1.0, unseen=("left",))  # 0.6 m without the left row: lost
-    assert d.state == SLOW and d.speed_scale == 0.5
+    # coasting: a little slower, not half speed (the drift grows with the time in the gap)
+    assert d.state == SLOW and d.speed_scale == BLIND_SPEED_SCALE
     assert d.reasons[0].startswith("cannot see the left row (") and "so far" in d.reasons[0]
     assert 0.0 < s.blind_m()["left"] < 1.0 and "right" not in s.blind_m()
-    # the robot drives on at half speed: 3 m take a while longer
-    t, d = _feed(s, t, t + 8.0, unseen=("left",), speed=0.3)
+    # 5 m on, still coasting: a 5 m gap is crossed without a stop
+    t, d = _feed(s, t, t + 9.0, unseen=("left",), speed=0.48)
+    assert d.state == SLOW and 4.0 < s.blind_m()["left"] < BLIND_HELP_AFTER_M
+    t, d = _feed(s, t, t + 2.0, unseen=("left",), speed=0.48)
     assert d.state == HELP and not d.may_drive
-    assert d.reasons[0].startswith("cannot see the left row for 2.0 m")
+    assert d.reasons[0].startswith(f"cannot see the left row for {BLIND_HELP_AFTER_M:.1f} m")
     helped = next(e for e in s.events if e.state == HELP)
     assert helped.previous == SLOW
     # a help request stays latched, whatever the camera sees next
     t, d = _feed(s, t, t + 3.0, unseen=())
     assert d.state == HELP
     assert s.reset(t).state == NOMINAL and s.blind_m() == {}
+
+
+def test_a_late_perception_result_slows_to_half_even_while_coasting() -> None:
+    s = Safety()
+    t, _ = _feed(s, 0.0, 2.0, unseen=())
+    t, d = _feed(s, t, t + 1.0, unseen=("left",))
+    assert d.speed_scale == BLIND_SPEED_SCALE
+    # no result for 0.5 s on top of the unseen row: the slower of both
+    t, d = _feed(s, t, t + 0.5, perception=False)
+    assert d.state == SLOW and d.speed_scale == 0.5
+    assert any("perception late" in r for r in d.reasons)
 
 
 def test_single_missed_frames_and_a_standing_robot_do_not_slow() -> None:

@@ -1,0 +1,90 @@
+"""Crossing 5 m gaps in the lane (issue 17's target: ≥ 90% crossed with no lane departure, no
+stalk contact and no stop; the network on rendered frames, 0.6 m/s, 20 FPS, IMU), in
+sim/scenarios/gaps-5m.toml (early corn, long gaps of 4.5–5.5 m drawn per row; in no suite)."""
+
+from __future__ import annotations
+
+import pytest
+
+from sim.closed_loop import DEFAULT_MODEL, LoopSpec, run_loop
+from sim.scenario import load_scenario
+from tests.robot_agent.gap_crossing import (
+    FIVE_M_GAP_M,
+    GapOutcome,
+    gap_outcomes,
+    lane_gaps,
+    share_interval,
+)
+
+pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped model is absent")
+
+SCENARIO = "sim/scenarios/gaps-5m.toml"
+MEASURE_SEEDS = tuple(range(8))
+MEASURE_M = 50.0  # one row field per run (rows are 60 m)
+
+
+def _run(seed: int, distance_m: float):  # type: ignore[no-untyped-def]
+    scenario = load_scenario(SCENARIO)
+    spec = LoopSpec(
+        scenario, perception="model", fps=20, speed_mps=0.6, distance_m=distance_m, seed=seed
+    )
+    return run_loop(spec), scenario
+
+
+def test_the_gap_counter_finds_the_scenarios_long_gaps() -> None:
+    from dataclasses import replace
+
+    from sim.closed_loop import _scenario_for
+
+    scenario = load_scenario(SCENARIO)
+    gaps = lane_gaps(_scenario_for(LoopSpec(scenario, distance_m=50, seed=7), 0))
+    lengths = [g.end_m - g.start_m for g in gaps]
+    # drawn 4.5–5.5 m; a plant spacing more on either end, or two overlapping ones merged
+    assert gaps and all(m >= 4.4 for m in lengths)
+    assert any(m <= FIVE_M_GAP_M for m in lengths)
+    assert replace(scenario, seed=1).gaps.long_length_max_m == 5.5
+
+
+def test_a_5_m_gap_in_the_left_row_is_crossed_in_the_lane() -> None:
+    # seed 7: the left row is missing from 4.9 m to 9.6 m
+    result, scenario = _run(seed=7, distance_m=11.0)
+    (outcome,) = [o for o in gap_outcomes(result, scenario) if o.gap.start_m > 4.0]
+    assert outcome.gap.rows == ("left",) and outcome.gap.end_m - outcome.gap.start_m > 4.5
+    assert outcome.crossed, outcome.causes
+    assert result.interventions == []
+    assert result.updates.get("row_not_seen", 0) > 20  # it crossed on odometry, not on guesses
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", MEASURE_SEEDS)
+def test_gaps_of_5_m_crossed(seed: int, gap_tally: list[GapOutcome]) -> None:
+    """One run per seed; the share over all seeds is printed by ``gap_tally``'s teardown
+    (``pytest -m slow -s tests/robot_agent/test_gap_crossing.py``)."""
+    result, scenario = _run(seed, MEASURE_M)
+    outcomes = gap_outcomes(result, scenario)
+    for o in outcomes:
+        print(
+            f"seed {seed}: gap {o.gap.start_m:.1f}–{o.gap.end_m:.1f} m "
+            f"({o.gap.end_m - o.gap.start_m:.1f} m, {' and '.join(o.gap.rows)}): "
+            f"{'crossed' if o.crossed else ', '.join(o.causes)}"
+        )
+    gap_tally.extend(outcomes)
+
+
+@pytest.fixture(scope="module")
+def gap_tally():  # type: ignore[no-untyped-def]
+    tally: list[GapOutcome] = []
+    yield tally
+    five = [o for o in tally if o.gap.end_m - o.gap.start_m <= FIVE_M_GAP_M]
+    longer = [o for o in tally if o.gap.end_m - o.gap.start_m > FIVE_M_GAP_M]
+    if five:
+        crossed = sum(o.crossed for o in five)
+        lo, hi = share_interval(crossed, len(five))
+        print(
+            f"\n5 m gaps crossed in the lane without a stop: {crossed} of {len(five)} "
+            f"({crossed / len(five):.0%}; 95%: {lo:.0%}–{hi:.0%})"
+        )
+    for name, group in (("5 m gaps", five), ("longer (overlapping) gaps", longer)):
+        left = sum(any(c in ("lane_departure", "stalk_contact") for c in o.causes) for o in group)
+        stops = sum("stalled" in o.causes for o in group)
+        print(f"{name}: {len(group)}, lane departure or stalk contact in {left}, a stop in {stops}")
