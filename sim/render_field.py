@@ -109,7 +109,7 @@ MIDRIB_MIN_PX = 0.6  # midribs thinner than this many pixels are not drawn
 
 # Row shadows (direct sun through the rows between a ground point and the sun).
 SHADOW_PROFILE_PX = 320  # samples of the shadow profile (5 lane widths: 1.2 cm in 0.76 m rows)
-SHADOW_PROFILE_ROWS = 2.0  # the profile spans the camera's lateral offset ± this many spacings
+SHADOW_PROFILE_ROWS = 2.0  # the profile spans the lane and this many lane widths either side
 SHADOW_LEAF_G = 0.5  # leaf projection on a ray (Ross-Nilson G for randomly oriented leaves)
 SHADOW_CLUMPING = 0.7  # Nilson clumping index of row crops: leaves bunch on the rows, gaps open
 SHADOW_STALK_SLAB_M = 0.06  # lateral spread of a row's stalks (planter scatter and braces)
@@ -1414,21 +1414,23 @@ def direct_sun_share(
     # Only the rows on the sun's side can stand between the ground here and the sun.
     beyond = hi + more if sin_b > 0 else lo - more if sin_b < 0 else more[:0]
     rows = np.concatenate([np.sort(rows_m), beyond])
-    n = n_m[:, None]
-    depth = np.zeros(len(n_m))
-    for offset, width, z_lo, z_hi, k in foliage.slabs():
-        t_lo, t_hi = z_lo / tan_el, z_hi / tan_el  # where the ray is within the slab's heights
-        centre = rows[None, :] + offset
-        if abs(sin_b) > 1e-6:
-            a = (centre - 0.5 * width - n) / sin_b
-            b = (centre + 0.5 * width - n) / sin_b
-            enter, leave = np.minimum(a, b), np.maximum(a, b)
-        else:  # down the row: inside a slab all the way, or never
-            inside = np.abs(centre - n) < 0.5 * width
-            enter = np.where(inside, -np.inf, np.inf)
-            leave = np.where(inside, np.inf, -np.inf)
-        path = np.minimum(leave, t_hi) - np.maximum(np.maximum(enter, t_lo), 0.0)
-        depth += k * sec_el * np.clip(path, 0.0, None).sum(axis=1)
+    slabs = np.asarray(foliage.slabs(), np.float64).reshape(-1, 5)
+    if len(slabs) == 0:
+        return np.ones(len(n_m))
+    offset, width, z_lo, z_hi, k = slabs.T  # (S,) each; axes below: (point, row, slab)
+    n = n_m[:, None, None]
+    centre = rows[None, :, None] + offset[None, None, :]
+    t_lo, t_hi = z_lo / tan_el, z_hi / tan_el  # where the ray is within the slab's heights
+    if abs(sin_b) > 1e-6:
+        a = (centre - 0.5 * width - n) / sin_b
+        b = (centre + 0.5 * width - n) / sin_b
+        enter, leave = np.minimum(a, b), np.maximum(a, b)
+    else:  # down the row: inside a slab all the way, or never
+        inside = np.abs(centre - n) < 0.5 * width
+        enter = np.where(inside, -np.inf, np.inf)
+        leave = np.where(inside, np.inf, -np.inf)
+    path = np.minimum(leave, t_hi) - np.maximum(np.maximum(enter, t_lo), 0.0)
+    depth = sec_el * (np.clip(path, 0.0, None) * k).sum(axis=(1, 2))
     return np.exp(-depth)
 
 
