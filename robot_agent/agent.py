@@ -320,6 +320,7 @@ class Agent:
         if not self._snapshots:
             return
         stamp, kept = self._snapshots[0]
+        latest = self.estimator.state  # its offset: the last results' d, fused until the loss
         estimator = copy.deepcopy(kept)
         self._coast_drift_radps = self.row_memory.drift_radps()
         for t, u, dt in self._inputs:
@@ -327,13 +328,16 @@ class Agent:
                 estimator.predict(self._coasting(u), dt)
         self.estimator = estimator
         line = self.row_memory.lane_line(self._coast_drift_radps)
-        if line is not None:  # better than the rewound heading: see robot_agent.row_memory
+        if line is not None and latest.initialised:
+            # the line's heading, not the rewound one (robot_agent.row_memory); the offset of
+            # the estimate at the loss, not the line's: in gaps-5m the line's, carried 3 m on
+            # with its heading, was 8-24 cm off where the last results' was within 1 cm
             w = self.config.lane_width_m
             restart = Estimator(EstimatorConfig(lane_width_m=w), stamp_s=estimator.stamp_s)
             restart.update(
                 Measurement(
                     math.degrees(line.heading_rad),
-                    0.5 - line.left_offset_m / w,
+                    0.5 - latest.left_offset_m / w,
                     MEMORY_SIGMA_HEADING_DEG,
                     MEMORY_SIGMA_RATIO,
                 )

@@ -11,8 +11,10 @@ agent integrates its own path from the same encoder speed and gyro rate the EKF 
 with, marks after each fused result where the lane centre was (the robot's position less its
 estimated offset, across the estimated row direction), and when a row is lost fits a line
 through the centre marks of a stretch that ends ``EXCLUDE_M`` before the loss: the row's
-direction is the line's, so the heading to start coasting with is the path's yaw now less it,
-and the offset is the robot's distance from the line.
+direction is the line's, so the heading to start coasting with is the path's yaw now less it.
+The line also gives the robot's distance from it, but carried metres on with the line's
+heading that is the rougher offset: the agent starts from the estimate's own offset at the
+loss (the last results' d) and the line's heading.
 """
 
 from __future__ import annotations

@@ -59,19 +59,19 @@ BLIND_LOST_SHARE = 0.5
 # (weeds, leaves of the next row)
 BLIND_FOUND_SHARE = 0.25
 BLIND_MIN_RESULTS = 5  # judge a row on at least this many results in the window
-# How far a row may go unseen before the robot stops and asks. Coasting starts from the lane
-# line of the metres before the gap, with the gyro's drift measured there
-# (robot_agent.row_memory); in sim/scenarios/gaps-5m.toml the robot then drives 3.7-4.9 m
-# without a row through a 4.5-5.5 m gap (the distance counts from the first miss in the
-# judging metre, before the gap is reached), so 5.5 m lets it cross them; with 2 m (coasting
-# from a 5 s rewind, which kept the network's bent heading) it stopped in every one
-# (docs/perception.md, "Knowing when a row is not seen").
-BLIND_HELP_AFTER_M = 5.5
-# While a row is lost the robot slows to this share of the cruise speed, not to
-# SLOW_SPEED_SCALE: coasting drifts with the gyro's bias over time, so the lateral error
-# after a gap grows with the square of the time spent in it (½·b·v·t²: 5 m at 0.3 m/s with
-# b = 0.005 rad/s is 21 cm, at 0.48 m/s 13 cm, at 0.6 m/s 10 cm).
-BLIND_SPEED_SCALE = 0.8
+# Coasting on odometry and the gyro keeps the estimate's heading error at the gap: in
+# early-long-gaps seed 4 help after 3 m without the agent's rewind let the robot leave its
+# lane first, help after 2 m with it stops the robot inside (docs/perception.md). The
+# distance counts from the first miss in the judging window, up to BLIND_WINDOW_M before the
+# loss, so 2 m here is 1-2 m driven after it. Coasting further crosses most 5 m gaps but
+# leaves the lane in some longer ones (SafetyConfig(blind_help_after_m=5.5): the gap-crossing
+# measurement in docs/perception.md, "Knowing when a row is not seen"), so 2 m stays.
+BLIND_HELP_AFTER_M = 2.0
+# The speed while a row is lost, a share of the cruise speed. Coasting drifts with the gyro's
+# bias over time, so the lateral error after a gap grows with the square of the time spent
+# in it (1/2 b v t^2: 5 m at 0.3 m/s with b = 0.005 rad/s is 21 cm, at 0.48 m/s 13 cm): a
+# longer coast wants a higher share (the measurement above used 0.8).
+BLIND_SPEED_SCALE = SLOW_SPEED_SCALE
 ROWS = ("left", "right")
 
 

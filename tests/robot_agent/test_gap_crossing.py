@@ -1,11 +1,19 @@
 """Crossing 5 m gaps in the lane (issue 17's target: ≥ 90% crossed with no lane departure, no
 stalk contact and no stop; the network on rendered frames, 0.6 m/s, 20 FPS, IMU), in
-sim/scenarios/gaps-5m.toml (early corn, long gaps of 4.5–5.5 m drawn per row; in no suite)."""
+sim/scenarios/gaps-5m.toml (early corn, long gaps of 4.5–5.5 m drawn per row; in no suite).
+
+The shipped safety stops after 2 m without a row; these runs coast up to ``COAST_M`` at
+``COAST_SPEED_SCALE`` of the cruise speed (``SafetyConfig``'s ``blind_help_after_m`` and
+``blind_speed_scale``), the longer coast the row memory (robot_agent.row_memory) is for."""
 
 from __future__ import annotations
 
+from functools import partial
+
 import pytest
 
+import robot_agent.agent
+from robot_agent.safety import SafetyConfig
 from sim.closed_loop import DEFAULT_MODEL, LoopSpec, run_loop
 from sim.scenario import load_scenario
 from tests.robot_agent.gap_crossing import (
@@ -21,6 +29,18 @@ pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped
 SCENARIO = "sim/scenarios/gaps-5m.toml"
 MEASURE_SEEDS = tuple(range(8))
 MEASURE_M = 50.0  # one row field per run (rows are 60 m)
+COAST_M = 5.5  # [m] the longest gap drawn
+COAST_SPEED_SCALE = 0.8
+
+
+@pytest.fixture
+def coasting(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The agent's safety coasts up to COAST_M before it asks."""
+    monkeypatch.setattr(
+        robot_agent.agent,
+        "SafetyConfig",
+        partial(SafetyConfig, blind_help_after_m=COAST_M, blind_speed_scale=COAST_SPEED_SCALE),
+    )
 
 
 def _run(seed: int, distance_m: float):  # type: ignore[no-untyped-def]
@@ -45,6 +65,7 @@ def test_the_gap_counter_finds_the_scenarios_long_gaps() -> None:
     assert replace(scenario, seed=1).gaps.long_length_max_m == 5.5
 
 
+@pytest.mark.usefixtures("coasting")
 def test_a_5_m_gap_in_the_left_row_is_crossed_in_the_lane() -> None:
     # seed 7: the left row is missing from 4.9 m to 9.6 m
     result, scenario = _run(seed=7, distance_m=11.0)
@@ -56,6 +77,7 @@ def test_a_5_m_gap_in_the_left_row_is_crossed_in_the_lane() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("coasting")
 @pytest.mark.parametrize("seed", MEASURE_SEEDS)
 def test_gaps_of_5_m_crossed(seed: int, gap_tally: list[GapOutcome]) -> None:
     """One run per seed; the share over all seeds is printed by ``gap_tally``'s teardown

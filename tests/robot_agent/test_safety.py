@@ -134,14 +134,11 @@ def test_a_row_not_seen_slows_then_asks_for_help_with_the_row_and_distance() -> 
     t, d = _feed(s, 0.0, 2.0, unseen=())  # both rows seen: 1.2 m driven, nominal
     assert d.state == NOMINAL and abs(s.odometer_m - 1.2) < 0.05
     t, d = _feed(s, t, t + 1.0, unseen=("left",))  # 0.6 m without the left row: lost
-    # coasting: a little slower, not half speed (the drift grows with the time in the gap)
-    assert d.state == SLOW and d.speed_scale == BLIND_SPEED_SCALE
+    assert d.state == SLOW and d.speed_scale == BLIND_SPEED_SCALE == 0.5
     assert d.reasons[0].startswith("cannot see the left row (") and "so far" in d.reasons[0]
     assert 0.0 < s.blind_m()["left"] < 1.0 and "right" not in s.blind_m()
-    # 5 m on, still coasting: a 5 m gap is crossed without a stop
-    t, d = _feed(s, t, t + 9.0, unseen=("left",), speed=0.48)
-    assert d.state == SLOW and 4.0 < s.blind_m()["left"] < BLIND_HELP_AFTER_M
-    t, d = _feed(s, t, t + 2.0, unseen=("left",), speed=0.48)
+    # the robot drives on at half speed: 3 m take a while longer
+    t, d = _feed(s, t, t + 8.0, unseen=("left",), speed=0.3)
     assert d.state == HELP and not d.may_drive
     assert d.reasons[0].startswith(f"cannot see the left row for {BLIND_HELP_AFTER_M:.1f} m")
     helped = next(e for e in s.events if e.state == HELP)
@@ -152,11 +149,22 @@ def test_a_row_not_seen_slows_then_asks_for_help_with_the_row_and_distance() -> 
     assert s.reset(t).state == NOMINAL and s.blind_m() == {}
 
 
-def test_a_late_perception_result_slows_to_half_even_while_coasting() -> None:
-    s = Safety()
+def test_a_longer_coast_drives_on_through_5_m_at_its_own_speed() -> None:
+    s = Safety(SafetyConfig(blind_help_after_m=5.5, blind_speed_scale=0.8))
     t, _ = _feed(s, 0.0, 2.0, unseen=())
     t, d = _feed(s, t, t + 1.0, unseen=("left",))
-    assert d.speed_scale == BLIND_SPEED_SCALE
+    assert d.state == SLOW and d.speed_scale == 0.8
+    t, d = _feed(s, t, t + 9.0, unseen=("left",), speed=0.48)  # 4.3 m more: still coasting
+    assert d.state == SLOW and 4.0 < s.blind_m()["left"] < 5.5
+    t, d = _feed(s, t, t + 2.0, unseen=("left",), speed=0.48)
+    assert d.state == HELP and d.reasons[0].startswith("cannot see the left row for 5.5 m")
+
+
+def test_a_late_perception_result_slows_to_half_even_while_coasting() -> None:
+    s = Safety(SafetyConfig(blind_speed_scale=0.8))
+    t, _ = _feed(s, 0.0, 2.0, unseen=())
+    t, d = _feed(s, t, t + 1.0, unseen=("left",))
+    assert d.speed_scale == 0.8
     # no result for 0.5 s on top of the unseen row: the slower of both
     t, d = _feed(s, t, t + 0.5, perception=False)
     assert d.state == SLOW and d.speed_scale == 0.5
