@@ -116,7 +116,7 @@ SHADOW_STALK_SLAB_M = 0.06  # lateral spread of a row's stalks (planter scatter 
 SHADOW_PENUMBRA_M = 0.02  # shadow edge blur: the sun's 0.53° over a few metres to the leaves
 SHADOW_OVERCAST_BLUR_M = 0.15  # extra blur at full overcast: light from the whole sky
 SHADOW_MAX_ROWS = 40  # rows beyond the field's own, repeated at its spacing towards the sun
-SHADOW_CACHE_SIZE = 64  # rows' shadow profiles kept per renderer (each a few kB)
+SHADOW_CACHE_SIZE = 512  # rows' shadow profiles kept per renderer (each under 1 kB)
 SHADOW_ONE = 64.0  # the shadow map's uint8 value for a factor of 1 (up to 4x brighter)
 
 # Sun in the image. The sun is 10⁴–10⁵ times brighter than the shaded canopy: in view it
@@ -347,7 +347,7 @@ class FieldRenderer:
         self.foliage = row_foliage(field)
         self.soil_lit_share = soil_lit_share(sc)
         # Rows' shadow profiles by lane (see _lane): a field has a few dozen lane widths and,
-        # in bends, directions; at most SHADOW_CACHE_SIZE are kept.
+        # in bends, directions (0.5° apart); at most SHADOW_CACHE_SIZE are kept.
         self.shadow_cache: dict[tuple, tuple] = {}
         self.sun_clear_cache: dict[tuple, tuple[NDArray[np.float64], float, float]] = {}
         # Switches for comparisons (tests, studies): both on in every frame otherwise.
@@ -684,12 +684,12 @@ class FieldRenderer:
         """The lane at ``s_cam`` for the rows' shadows: (cache key, right row's offset, lane
         width). The rows beyond stand at the lane's width (the row spacing, as it is here) on
         either side, and shadows are computed relative to the right row, so they change only
-        when the lane's width does by 1 cm or the rows' direction by 0.3° (under a twentieth
-        of a shadow band's width either way)."""
+        when the lane's width does by 1 cm or the rows' direction by 0.5° (about 1 cm of a
+        2 m shadow; under a twentieth of a shadow band's width either way)."""
         field = self.field
         right = field.row_offset_at(field.right_row, s_cam)
         width = field.row_offset_at(field.left_row, s_cam) - right
-        key = (round(heading / math.radians(0.3)), round(width / 0.01))
+        key = (round(heading / math.radians(0.5)), round(width / 0.01))
         return key, right, 0.01 * key[1]
 
     def _row_shadow(self, s_cam: float, x0: float, y0: float, heading: float):
@@ -1406,7 +1406,8 @@ def direct_sun_share(
     sec_el = math.sqrt(1.0 + tan_el * tan_el)
     sin_b = math.sin(sun_across_rad)
     # Rows repeated at the spacing, towards the sun, as far as the tallest shadow reaches.
-    spacing = float(np.median(np.diff(np.sort(rows_m)))) if len(rows_m) > 1 else 1.0
+    gaps = np.sort(np.diff(np.sort(rows_m)))
+    spacing = float(gaps[len(gaps) // 2]) if len(gaps) else 1.0  # the median gap, cheaply
     reach = foliage.top_m / tan_el * abs(sin_b) + spacing + foliage.leaf_edges_m[-1]
     lo, hi = float(rows_m.min()), float(rows_m.max())
     extra_n = min(SHADOW_MAX_ROWS, math.ceil(reach / max(spacing, 0.1))) if repeat_rows else 0
