@@ -67,7 +67,7 @@ def test_the_gap_counter_finds_the_scenarios_long_gaps() -> None:
 
 @pytest.mark.usefixtures("coasting")
 def test_a_5_m_gap_in_the_left_row_is_crossed_in_the_lane() -> None:
-    # seed 7: the left row is missing from 4.9 m to 9.6 m
+    # seed 7: the left row is missing from 4.9 m to 9.7 m
     result, scenario = _run(seed=7, distance_m=11.0)
     (outcome,) = [o for o in gap_outcomes(result, scenario) if o.gap.start_m > 4.0]
     assert outcome.gap.rows == ("left",) and outcome.gap.end_m - outcome.gap.start_m > 4.5
