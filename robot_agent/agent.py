@@ -297,7 +297,9 @@ class Agent:
             gated=result is not None and result.outcome == GATED,
             rows_unseen=None if obs.row_visibility is None else unseen,
         )
-        if set(self.safety.blind_m()) - lost_before:
+        if self.safety.blind_m() and not lost_before:
+            # the first row lost; a second one lost in the same stretch finds the estimate
+            # already coasting, with no result fused since the first to go back to
             self._rewind()
         if self.log is not None:
             self.log.perception(obs, result, problem)

@@ -19,7 +19,9 @@ A row is judged over the last ``blind_window_m`` driven (odometry's distance, so
 still judges nothing): it is *lost* once at least ``blind_lost_share`` of the results there
 did not see it (``robot_agent.row_visibility``), and found again when the share falls below
 ``blind_found_share``. Single frames that miss a row (a leaf, a short emergence gap) do not
-slow the robot; a row missing for a metre does.
+slow the robot; a row missing for a metre does. The distance to help counts over the whole
+stretch with a row lost (``coast_m``): where the left row's gap runs into the right's, the
+estimate has coasted since the first, and its error has grown all that way.
 """
 
 from __future__ import annotations
@@ -153,6 +155,10 @@ class Safety:
     _lost_since_m: dict[str, float | None] = field(
         init=False, default_factory=lambda: dict.fromkeys(ROWS)
     )
+    # where the present stretch with a row lost began: one row's gap running into the other's
+    # is one coast, since nothing is fused until both rows are back
+    _coast_since_m: float | None = field(init=False, default=None)
+    _coast_rows: set[str] = field(init=False, default_factory=set)  # rows lost in it
 
     # ---- observations -----------------------------------------------------------------
     def observe_frame(self, stamp_s: float, digest: bytes) -> None:
@@ -202,6 +208,14 @@ class Safety:
                 self._lost_since_m[row] = next(m for m, unseen in history if unseen)
             elif self._lost_since_m[row] is not None and share < cfg.blind_found_share:
                 self._lost_since_m[row] = None
+        lost = [m for m in self._lost_since_m.values() if m is not None]
+        if not lost:
+            self._coast_since_m = None
+            self._coast_rows.clear()
+            return
+        if self._coast_since_m is None:
+            self._coast_since_m = min(lost)
+        self._coast_rows.update(r for r, m in self._lost_since_m.items() if m is not None)
 
     def observe_imu(self, stamp_s: float) -> None:
         self._last_imu_s = stamp_s
@@ -228,6 +242,14 @@ class Safety:
             if since is not None
         }
 
+    def coast_m(self) -> float:
+        """How far the robot has driven since a row was first lost in the present stretch
+        with one or both rows lost (overlapping gaps, one row then the other, count as one);
+        0 with both rows seen."""
+        if self._coast_since_m is None:
+            return 0.0
+        return self._odometer_m - self._coast_since_m
+
     # ---- operator ---------------------------------------------------------------------
     def estop(self, now_s: float, reason: str = "e-stop pressed") -> SafetyDecision:
         self._latched = (ESTOP, (reason,))
@@ -240,6 +262,8 @@ class Safety:
         for row in ROWS:  # the person has seen where the robot is: judge the rows afresh
             self._row_history[row].clear()
             self._lost_since_m[row] = None
+        self._coast_since_m = None
+        self._coast_rows.clear()
         return self.check(now_s)
 
     # ---- decision ---------------------------------------------------------------------
@@ -290,8 +314,9 @@ class Safety:
                 )
         blind = self.blind_m()
         if blind:
-            rows = " and ".join(blind) + (" rows" if len(blind) > 1 else " row")
-            far = max(blind.values())
+            named = [r for r in ROWS if r in self._coast_rows or r in blind]
+            rows = " and ".join(named) + (" rows" if len(named) > 1 else " row")
+            far = self.coast_m()  # the stretch, not each row's own gap
             if far >= cfg.blind_help_after_m:
                 self._latched = self._latched or (
                     HELP,

@@ -27,7 +27,7 @@ from tests.robot_agent.gap_crossing import (
 pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped model is absent")
 
 SCENARIO = "sim/scenarios/gaps-5m.toml"
-MEASURE_SEEDS = tuple(range(8))
+MEASURE_SEEDS = tuple(range(24))  # about 24 gaps of 5 m
 MEASURE_M = 50.0  # one row field per run (rows are 60 m)
 COAST_M = 5.5  # [m] the longest gap drawn
 COAST_SPEED_SCALE = 0.8

@@ -160,6 +160,32 @@ def test_a_longer_coast_drives_on_through_5_m_at_its_own_speed() -> None:
     assert d.state == HELP and d.reasons[0].startswith("cannot see the left row for 5.5 m")
 
 
+def test_one_rows_gap_running_into_the_others_is_one_coast() -> None:
+    # gaps-5m's overlapping gaps: the left row missing, then the right one before the left is
+    # back; nothing is fused in between, so the coast counts from the first loss
+    s = Safety(SafetyConfig(blind_help_after_m=5.5, blind_speed_scale=0.8))
+    t, _ = _feed(s, 0.0, 2.0, unseen=())
+    t, d = _feed(s, t, t + 7.0, unseen=("left",), speed=0.48)  # about 3.4 m without the left
+    assert d.state == SLOW and 3.0 < s.coast_m() < 4.0
+    t, d = _feed(s, t, t + 1.0, unseen=("left", "right"), speed=0.48)
+    t, d = _feed(s, t, t + 4.0, unseen=("right",), speed=0.48)  # the left row is back
+    assert "left" not in s.blind_m() and s.blind_m()["right"] < 3.0  # the right's own gap
+    assert d.state == HELP  # but 5.5 m of coasting in all
+    assert d.reasons[0].startswith("cannot see the left and right rows for 5.5 m"), d.reasons
+    assert s.reset(t).state == NOMINAL and s.coast_m() == 0.0
+
+
+def test_rows_seen_between_two_gaps_start_a_new_coast() -> None:
+    s = Safety(SafetyConfig(blind_help_after_m=5.5, blind_speed_scale=0.8))
+    t, _ = _feed(s, 0.0, 2.0, unseen=())
+    t, d = _feed(s, t, t + 8.0, unseen=("left",), speed=0.48)  # 3.8 m without the left row
+    t, d = _feed(s, t, t + 3.0, unseen=())  # both rows back: fused again
+    assert d.state == NOMINAL and s.coast_m() == 0.0
+    t, d = _feed(s, t, t + 8.0, unseen=("right",), speed=0.48)  # another 3.8 m gap
+    assert d.state == SLOW and 3.0 < s.coast_m() < 4.5
+    assert d.reasons[0].startswith("cannot see the right row (")
+
+
 def test_a_late_perception_result_slows_to_half_even_while_coasting() -> None:
     s = Safety(SafetyConfig(blind_speed_scale=0.8))
     t, _ = _feed(s, 0.0, 2.0, unseen=())
