@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from sim.scenario import (
@@ -147,3 +149,15 @@ def test_a_base_can_be_a_scenario_file_relative_to_the_one_that_names_it(tmp_pat
     loop.write_text('base = "loop.toml"\n')
     with pytest.raises(ScenarioError, match="nest too deep"):
         load_scenario(loop)
+
+
+def test_the_docs_example_fields_load_with_what_they_say() -> None:
+    # docs/simulator.md draws these with `cropfollow sim preview`
+    examples = Path(__file__).resolve().parents[2] / "docs" / "examples"
+    sun = load_scenario(examples / "sun-ahead-early.toml")
+    assert sun.render.look == "field" and sun.lighting.sun_azimuth_deg == 0.0
+    mid = load_scenario(examples / "row-shadows-mid.toml")
+    grey = load_scenario(examples / "row-shadows-mid-overcast.toml")
+    assert mid.lighting.overcast == 0.0 and grey.lighting.overcast == 1.0
+    assert grey.lighting.sun_azimuth_deg == mid.lighting.sun_azimuth_deg == 90.0
+    assert grey.render.look == "field" and grey.seed == mid.seed
