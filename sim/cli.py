@@ -148,6 +148,13 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--report", type=Path, required=True, metavar="DIR")
     p.add_argument("--seeds", type=int, default=2, help="paired seeds per cell (default 2)")
     p.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        metavar="N",
+        help="seeds N, N+1, ... (default 0): more fields for an earlier report's cells",
+    )
+    p.add_argument(
         "--distance", type=float, default=100.0, metavar="M", help="per run (default 100)"
     )
     p.add_argument("--perception", choices=("noise", "model"), default="noise")
@@ -447,11 +454,13 @@ def _cmd_sim_eval(args: argparse.Namespace) -> int:
         raise ValueError(f"--target must be a positive distance in metres, got {args.target:g}")
     if args.seeds < 1:
         raise ValueError("--seeds must be at least 1")
+    if args.first_seed < 0:
+        raise ValueError(f"--first-seed must be 0 or more, got {args.first_seed}")
     from sim.closed_loop import DEFAULT_KEY, DEFAULT_METRICS, DEFAULT_MODEL
 
     config = EvalConfig(
         tuple(scenarios),
-        seeds=tuple(range(args.seeds)),
+        seeds=tuple(range(args.first_seed, args.first_seed + args.seeds)),
         distance_m=args.distance,
         perception=args.perception,
         studies=studies,

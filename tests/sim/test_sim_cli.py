@@ -114,3 +114,17 @@ def test_sim_run_refuses_bad_arguments_with_a_message(capsys) -> None:
     assert "--distance must be positive" in capsys.readouterr().err
     assert main(["sim", "run", "--scenario", "late-straight", "--fps", "200"]) == 2
     assert "--fps must lie in" in capsys.readouterr().err
+
+
+def test_sim_eval_first_seed_runs_the_later_fields(tmp_path, capsys) -> None:
+    import json
+
+    args = ["sim", "eval", "--scenario", "late-straight", "--studies", "headline"]
+    args += ["--distance", "3", "--workers", "1", "--seeds", "1", "--first-seed", "3"]
+    assert main([*args, "--report", str(tmp_path / "r")]) == 0
+    report = (tmp_path / "r" / "report.md").read_text()
+    assert "seeds [3]" in report
+    assert json.loads((tmp_path / "r" / "metrics.json").read_text())["config"]["seeds"] == [3]
+    capsys.readouterr()
+    assert main([*args[:-2], "--first-seed", "-1", "--report", str(tmp_path / "x")]) == 2
+    assert "--first-seed must be 0 or more" in capsys.readouterr().err
