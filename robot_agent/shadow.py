@@ -29,9 +29,10 @@ Checks, over the whole window (robust statistics, so that a few hard frames do n
 - life: the candidate's φ and d must vary at all (a constant model has std 0; a perfect
   one still follows the truth's own spread);
 - latency: p95 of the candidate's inference within the perception budget, and, when the
-  agent gives the active model's times too, within a factor of the active model's p95 on the
-  same frames (a CPU that makes the active model miss the budget too is judged by the
-  factor alone: the slowness is the machine's, not the candidate's).
+  agent gives the active model's times too, within a factor of the active model's on the
+  same frames (the median of the per-frame ratios, which one preempted frame does not move;
+  a CPU that makes the active model miss the budget too is judged by the factor alone: the
+  slowness is the machine's, not the candidate's).
 
 Every threshold is a ``ShadowThresholds`` field whose default is a constant below with its
 unit and source (``cropfollow bench shadow``, docs/ota.md).
@@ -79,7 +80,9 @@ MIN_MEDIAN_SIGMA_RATIO = 0.003  # [1] measured 5th percentiles 0.031 and up: a t
 # the capture → result time the agent's timing is built on (robot_agent.agent, from
 # `cropfollow bench perception`: INT8 p95 11.4 ms, plus frame transfer and margin)
 MAX_P95_LATENCY_MS = PERCEPTION_LATENCY_S * 1e3  # [ms]
-MAX_LATENCY_RATIO = 2.0  # [1] candidate p95 / active p95 on the same frames (measured 0.89–1.01)
+# [1] candidate / active inference time, median over the same frames (`cropfollow bench
+# shadow`: the p95 ratio of two networks of one size measured 0.89–1.01)
+MAX_LATENCY_RATIO = 2.0
 
 
 PREDICTION = "the EKF's prediction"
@@ -204,6 +207,7 @@ class ShadowJudge:
     _sigmas: list[tuple[float, float]] = field(init=False, default_factory=list)
     _latency_ms: list[float] = field(init=False, default_factory=list)
     _active_latency_ms: list[float] = field(init=False, default_factory=list)
+    _latency_ratios: list[float] = field(init=False, default_factory=list)  # same frame
     _out_of_range: int = field(init=False, default=0)
     _candidate_version: str = field(init=False, default="candidate")
     _active_version: str = field(init=False, default="active")
@@ -253,6 +257,8 @@ class ShadowJudge:
         self._latency_ms.append(candidate_latency_ms)
         if active_latency_ms is not None and math.isfinite(active_latency_ms):
             self._active_latency_ms.append(active_latency_ms)
+            if active_latency_ms > 0.0:
+                self._latency_ratios.append(candidate_latency_ms / active_latency_ms)
         if abs(c.heading_deg) > t.max_heading_deg or not (
             t.ratio_range[0] <= c.distance_ratio <= t.ratio_range[1]
         ):
@@ -376,10 +382,15 @@ class ShadowJudge:
     def _latency_problem(self, name: str) -> str | None:
         t = self.thresholds
         p95, active = self.latency_p95_ms(), self._active_latency_p95_ms()
-        if active is not None and active > 0.0 and p95 / active > t.max_latency_ratio:
+        # The factor is the median of the per-frame ratios: a frame that the scheduler
+        # preempted for one model and not the other moves a p95 of few frames by several
+        # times (a 6-frame judge on a loaded 2-core box: 7x for the same network) but not it.
+        ratio = float(np.median(self._latency_ratios)) if self._latency_ratios else None
+        if ratio is not None and ratio > t.max_latency_ratio:
             return (
-                f"{name}: inference p95 {p95:.1f} ms is {p95 / active:.1f}× the active model's "
-                f"{active:.1f} ms on the same frames (at most {t.max_latency_ratio:g}×)"
+                f"{name}: inference takes {ratio:.1f}× the active model's time on the same "
+                f"frames (median per frame; at most {t.max_latency_ratio:g}×): p95 {p95:.1f} ms "
+                f"against {active:.1f} ms"
             )
         if p95 > t.max_p95_latency_ms and (active is None or active <= t.max_p95_latency_ms):
             return (

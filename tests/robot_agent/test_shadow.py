@@ -163,11 +163,25 @@ def test_ten_times_slow_candidate_fails_on_latency() -> None:
     cand = results(w["h"] + w["sh"], w["d"] + w["sd"], "slow")
     v = feed(ShadowJudge(), active, cand, latency_ms=100.0, active_latency_ms=10.0).verdict()
     assert v.state == "fail"
-    assert "inference p95 100.0 ms is 10.0× the active model's 10.0 ms" in v.reason
+    assert "inference takes 10.0× the active model's time on the same frames" in v.reason
+    assert "p95 100.0 ms against 10.0 ms" in v.reason
     # without the active model's times the absolute budget decides
     v = feed(ShadowJudge(), active, cand, latency_ms=100.0, active_latency_ms=None).verdict()
     assert v.state == "fail"
     assert f"exceeds the perception budget {MAX_P95_LATENCY_MS:.0f} ms" in v.reason
+
+
+def test_a_preempted_frame_does_not_make_the_same_network_slow_but_3x_is() -> None:
+    w = world(7)
+    active = active_of(w)
+    cand = results(w["h"] + w["sh"], w["d"] + w["sd"], "same")
+    # every tenth frame the scheduler takes the core from the candidate's inference: its
+    # p95 is 7x the active model's, as a loaded box gave a 6-frame judge, yet it is as fast
+    lat = [3.5 if k % 10 == 0 else 0.5 for k in range(len(cand))]
+    v = feed(ShadowJudge(), active, cand, latency_ms=lat, active_latency_ms=0.5).verdict()
+    assert v.state == "pass", v.reason
+    v = feed(ShadowJudge(), active, cand, latency_ms=1.5, active_latency_ms=0.5).verdict()
+    assert v.state == "fail" and "3.0× the active model's time" in v.reason, v.reason
 
 
 def test_a_busy_cpu_slowing_both_models_is_not_the_candidate_s_fault() -> None:
