@@ -325,6 +325,7 @@ def _roll_out(
 SERVE_ROBOTS = 3
 SERVE_ROWS = 16
 SERVE_ROW_LENGTH_M = 40.0
+SERVE_PACE = 1.0  # real time: a served row takes as long as a robot's (sim.pacing)
 ROW_REST_S = 5.0  # a robot that finished a row waits this long before the demo starts the next
 POLL_S = 1.0  # how often the demo looks at its robots
 SECRET_DISTINCT_CHARS = 32  # app.config wants ≥ 25 distinct characters in the secret
@@ -439,6 +440,7 @@ class ServedFleet:
                 # the first robot's first row: a scripted fallen stalk, so a help request
                 # comes within seconds (real ones come about once in 2 km with the error model)
                 obstacle_first_run_at_m=SERVE_OBSTACLE_AT_M if i == 0 and o.ask_for_help else None,
+                pace=SERVE_PACE,  # people watch these rows on the tablet
             )
             t = threading.Thread(
                 target=serve, args=(spec, self.stop, lambda m: None), name=name, daemon=True

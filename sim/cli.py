@@ -254,6 +254,14 @@ def register(sub: Subparsers, groups: Groups) -> None:
         help="run the model updater (over-the-air deploys from the server's rollouts) with "
         "its models in DIR; needs --perception model",
     )
+    p.add_argument(
+        "--pace",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="simulated seconds per wall second (default 1: a row takes as long as on a "
+        "robot; 10: ten times faster; 0: as fast as the CPU allows)",
+    )
     p.set_defaults(handler=_cmd_sim_robot)
 
 
@@ -489,6 +497,10 @@ def _cmd_sim_robot(args: argparse.Namespace) -> int:
     )
     if not key:
         raise ValueError("give the robot's key with --key-file or CROPFOLLOW_ROBOT_KEY")
+    if not args.pace >= 0.0:
+        raise ValueError(
+            f"--pace must be 0 (as fast as it runs) or a positive speed-up, got {args.pace:g}"
+        )
     spec = SimRobotSpec(
         server=args.server,
         robot_id=args.robot_id,
@@ -501,6 +513,7 @@ def _cmd_sim_robot(args: argparse.Namespace) -> int:
         runs=args.runs,
         ask_for_help=args.ask_for_help,
         updater_dir=args.updater,
+        pace=args.pace or None,
     )
     try:
         runs = serve(spec, log=lambda m: print(m, flush=True))

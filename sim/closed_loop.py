@@ -54,6 +54,7 @@ from robot_agent.robot import PAUSE_POLL_S, PAUSED_STATUS_S, fleet_step
 from robot_agent.row_visibility import VisibilityConfig
 from robot_agent.run_log import RunLog
 from sim.noise_perception import ErrorModel, NoisePerceiver
+from sim.pacing import Pacer
 from sim.render import FrameEffects, Renderer
 from sim.robot import MAX_SPEED_MPS, TRACK_M
 from sim.scenario import Scenario
@@ -279,6 +280,7 @@ def run_loop(
     clips: ClipTap | None = None,
     truth: TruthLog | None = None,
     observe: Callable[[SimWorld, CameraFrame], Any] | None = None,
+    pace: float | None = None,
 ) -> LoopResult:
     """Drive the agent in the simulated field until ``spec.distance_m`` is covered.
 
@@ -296,7 +298,9 @@ def run_loop(
     ``on_tick`` is called after every control tick (the updater's step). ``truth`` (a
     ``sim.truth_log.TruthLog``) records the ground truth of every frame the agent reads.
     ``observe(world, frame)`` is shown every camera frame the agent reads, rendered, before
-    the perceiver sees it (``sim.error_fit`` measures the network on an oracle's run so)."""
+    the perceiver sees it (``sim.error_fit`` measures the network on an oracle's run so).
+    ``pace`` holds the run to the wall clock (simulated seconds per wall second, 1.0 real
+    time: a simulated robot that people watch, ``sim.pacing``); None runs as fast as it can."""
     if live_models is not None and not (spec.system == "cropfollow" and spec.perception == "model"):
         raise ValueError("live_models needs the cropfollow system with perception 'model'")
     if ask_for_help and fleet is None:
@@ -305,6 +309,7 @@ def run_loop(
         raise ValueError("obstacle_at_m needs ask_for_help (and a distance ≥ 0 m)")
     if clips is not None and spec.system == "lidar":
         raise ValueError("clips are camera frames: the lidar system has none to keep")
+    pacer = None if pace is None else Pacer(pace)
     wall0 = time.perf_counter()
     end_reason = ""
     perception_model = None
@@ -435,6 +440,8 @@ def run_loop(
                     live_models.after_tick(agent, s_m, now_s)
                 if on_tick is not None:
                     on_tick()
+                if pacer is not None:
+                    pacer.step(now_s)
                 if clips is not None:
                     clips.after_tick(s_m)
                 if fleet is not None:

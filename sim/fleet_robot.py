@@ -64,6 +64,9 @@ class SimRobotSpec:
     truth_dir: Path | None = None
     # the shipped scenario each growth stage drives (default STAGE_SCENARIO)
     stage_scenarios: tuple[tuple[str, str], ...] = ()
+    # simulated seconds per wall second (1.0: a row takes as long as a robot would, for
+    # people watching on a tablet); None: as fast as the CPU allows (sim.pacing)
+    pace: float | None = None
 
 
 def model_version(spec: SimRobotSpec) -> str:
@@ -157,6 +160,7 @@ def serve(spec: SimRobotSpec, stop: threading.Event | None = None, log=print) ->
                 on_tick=None if ota is None else ota.step,
                 clips=None if keeper is None else keeper.tap,
                 truth=truth,
+                pace=spec.pace,
             )
         finally:
             if truth is not None:

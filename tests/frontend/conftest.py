@@ -184,7 +184,12 @@ def live_fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveFleet]:
         for name in ("sim-1", "sim-2"):
             robot_id, key = made.robots[name]
             spec = SimRobotSpec(
-                server.http, robot_id, key, home / f"outbox-{name}.db", row_length_m=ROW_LENGTH_M
+                server.http,
+                robot_id,
+                key,
+                home / f"outbox-{name}.db",
+                row_length_m=ROW_LENGTH_M,
+                pace=1.0,  # real time: a row lasts while a test watches it
             )
             t = threading.Thread(
                 target=serve, args=(spec, stop, lambda m: None), name=name, daemon=True
