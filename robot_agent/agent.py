@@ -131,9 +131,12 @@ class AgentConfig:
     lidar_forward_m: float = LIDAR_FORWARD_M
     mpc_backend: str = "dense"  # robot_agent.box_qp: exact, no solver interface per step
     log_frame_every: int = 20  # keep one frame in this many in the run log
-    # the reference bends with the row's curvature from successive results (False: the
-    # paper's straight line, which cuts the corners of a curved row)
-    follow_curvature: bool = True
+    # the reference bends with the row's curvature from successive results. Off on the robot:
+    # the network's φ on a bend already leans into it (the image shows the rows ahead
+    # turning), and a bent reference on top cut the corners of a 9 m S-curve by 13.5 cm where
+    # the paper's straight line cut 4.0 cm (docs/control.md). On for a φ that is the
+    # heading to the row's tangent at the robot (the simulator's error model and oracle).
+    follow_curvature: bool = False
 
     def __post_init__(self) -> None:
         if self.system not in ("cropfollow", "lidar"):

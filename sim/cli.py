@@ -128,10 +128,18 @@ def register(sub: Subparsers, groups: Groups) -> None:
     )
     p.add_argument("--json", type=Path, metavar="OUT.json", help="write the metrics here")
     p.add_argument("--log", type=Path, metavar="RUN.mcap", help="record the run (MCAP)")
-    p.add_argument(
+    reference = p.add_mutually_exclusive_group()
+    reference.add_argument(
         "--straight-reference",
         action="store_true",
-        help="the paper's straight reference line instead of one that bends with the row",
+        help="the paper's straight reference line (the default with --perception model: the "
+        "network's heading already leans into a bend)",
+    )
+    reference.add_argument(
+        "--curved-reference",
+        action="store_true",
+        help="a reference that bends with the row's estimated curvature (the default with the "
+        "error model, the oracle and LiDAR)",
     )
     p.set_defaults(handler=_cmd_sim_run)
     p = sim_sub.add_parser(
@@ -365,7 +373,9 @@ def _cmd_sim_run(args: argparse.Namespace) -> int:
         key_paths=tuple(args.key or [DEFAULT_KEY]),
         metrics_path=args.metrics or DEFAULT_METRICS,
         log_path=args.log,
-        follow_curvature=not args.straight_reference,
+        follow_curvature=(
+            False if args.straight_reference else True if args.curved_reference else None
+        ),
     )
     result = run_loop(spec)
     m = result.metrics
@@ -395,7 +405,7 @@ def _cmd_sim_run(args: argparse.Namespace) -> int:
         f"{m['control_p99_ms']:.2f} ms; {m['realtime_factor']:.1f}x real time"
     )
     if m["could_run"] and m["corner_cut_m"] == m["corner_cut_m"]:  # NaN: no bends
-        reference = "straight reference" if args.straight_reference else "reference follows the row"
+        reference = "reference follows the row" if spec.curved_reference else "straight reference"
         side = "inside" if m["corner_cut_m"] >= 0 else "outside"
         print(
             f"on bends of 20 m radius or less ({reference}): {abs(m['corner_cut_m']) * 100:.1f} cm "

@@ -129,7 +129,9 @@ class LoopSpec:
     key_paths: tuple[Path, ...] = (DEFAULT_KEY,)
     metrics_path: Path = DEFAULT_METRICS
     log_path: Path | None = None
-    follow_curvature: bool = True  # False: the paper's straight reference line
+    # the reference bends with the row's estimated curvature (False: the paper's straight
+    # line); None: by what φ means, see curved_reference
+    follow_curvature: bool | None = None
 
     def __post_init__(self) -> None:
         if self.system not in SYSTEMS:
@@ -147,6 +149,18 @@ class LoopSpec:
                 f"--speed must lie in 0.05–{MAX_SPEED_MPS:g} m/s, got {self.speed_mps:g}: the "
                 f"simulated body's top speed is {MAX_SPEED_MPS:g} m/s (sim/robot.py MAX_SPEED_MPS)"
             )
+
+    @property
+    def curved_reference(self) -> bool:
+        """Whether the reference bends with the row. By default only where φ is the heading to
+        the row's tangent at the robot (the error model, the oracle, the LiDAR fit): the
+        network's φ on a bend already leans into it, as the image shows the rows ahead
+        turning, and bending the reference too cuts the corner twice (heldout-scurve-9m on
+        rendered frames: 13.5 cm inside with the curved reference, 4.0 cm with the straight
+        one; late-curved 10.2 and 3.4 cm; docs/control.md)."""
+        if self.follow_curvature is not None:
+            return self.follow_curvature
+        return not (self.system == "cropfollow" and self.perception == "model")
 
 
 @dataclass
@@ -411,7 +425,7 @@ def run_loop(
                     # the calibration a robot of this size would have (robot.toml); exactly
                     # the default's for TerraSentia's track
                     effective_track_m=EFFECTIVE_TRACK_M * sc.robot.track_m / TRACK_M,
-                    follow_curvature=spec.follow_curvature,
+                    follow_curvature=spec.curved_reference,
                 ),
                 log,
             )
@@ -667,7 +681,7 @@ def loop_metrics(r: LoopResult) -> dict[str, Any]:
         if could_run
         else math.nan,
         "corner_cut_m": _corner_cut(r.trace, weights) if could_run else math.nan,
-        "follow_curvature": r.spec.follow_curvature,
+        "follow_curvature": r.spec.curved_reference,
         "control_p50_ms": float(np.median(ms)),
         "control_p99_ms": float(np.percentile(ms, 99)),
         "perception_updates": total_updates,

@@ -10,7 +10,7 @@ import pytest
 
 from robot_agent.replay import replay
 from robot_agent.run_log import read_log
-from sim.closed_loop import LoopResult, LoopSpec, loop_metrics, run_loop
+from sim.closed_loop import DEFAULT_MODEL, LoopResult, LoopSpec, loop_metrics, run_loop
 from sim.noise_perception import ErrorComponent
 from sim.robot import MAX_SPEED_MPS
 from sim.scenario import ScenarioError, load_scenario, scenario_from_dict
@@ -280,6 +280,29 @@ def test_on_a_9_m_s_curve_the_reference_bends_with_the_row() -> None:
         cut[follow] = m["corner_cut_m"]
     assert cut[False] < -0.05  # outside the bends by more than 5 cm
     assert abs(cut[True]) < 0.05
+
+
+def test_the_reference_bends_by_default_only_where_phi_is_the_tangents() -> None:
+    sc = load_scenario("heldout-scurve-9m")
+    assert LoopSpec(sc).curved_reference  # the error model: φ against the row's tangent
+    assert LoopSpec(sc, system="oracle").curved_reference
+    assert not LoopSpec(sc, perception="model").curved_reference  # the network leans already
+    assert LoopSpec(sc, perception="model", follow_curvature=True).curved_reference
+    assert not LoopSpec(sc, follow_curvature=False).curved_reference
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped model is absent")
+def test_on_pixels_a_straight_reference_cuts_the_9_m_s_curve_less() -> None:
+    """The network's φ on a bend already leans into it: bending the reference too cuts the
+    corner twice (docs/control.md, "The curved reference on rendered frames")."""
+    sc = load_scenario("heldout-scurve-9m")
+    cut = {}
+    for follow in (False, True):
+        spec = LoopSpec(sc, perception="model", distance_m=30.0, fps=20.0, follow_curvature=follow)
+        m = run_loop(spec).metrics
+        cut[follow] = m["corner_cut_m"]
+    assert abs(cut[False]) < 0.05 < cut[True], cut
 
 
 def test_the_row_check_is_told_the_scenarios_lane_and_camera_height() -> None:
