@@ -78,6 +78,6 @@ def test_made_bad_candidates_fail_and_the_real_one_passes() -> None:
     assert "a constant output" in verdicts["constant"].reason
     assert "non-finite output at frame 1" in verdicts["NaN"].reason
     slow = verdicts[f"{SLOW_FACTOR:.0f}x slow"]
-    assert (
-        slow.state == "fail" and "p95 110.0 ms is 11.0× the active model's 10.0 ms" in slow.reason
-    )
+    assert slow.state == "fail", slow.reason
+    assert "inference takes 11.0× the active model's time on the same frames" in slow.reason
+    assert "p95 110.0 ms against 10.0 ms" in slow.reason
