@@ -205,6 +205,9 @@ class Agent:
         self._inputs: deque[tuple[float, ControlInput, float]] = deque()
         self._placed = False  # an operator has put the robot in the lane centre (reset)
         self.rewinds = 0
+        # per rewind, whether the coast started from the row memory's lane line (False: too
+        # few fused results before the loss, so from the rewound estimate's own heading)
+        self.coast_from_line: list[bool] = []
 
     @property
     def frames_perceived(self) -> int:
@@ -348,6 +351,7 @@ class Agent:
                 )
             )
             self.estimator = restart
+        self.coast_from_line.append(line is not None and latest.initialised)
         self._snapshots.clear()
         self._fused_stamps = []
         self.rewinds += 1

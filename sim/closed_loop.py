@@ -179,6 +179,9 @@ class LoopResult:
     field_seeds: list[int] = field(default_factory=list)  # each row's field, in driving order
     pushed_m: float = 0.0  # of distance_m, what people moved a stopped robot on (not driven)
     moving_s: float = 0.0  # time the body itself moved (true speed above MOVING_MPS)
+    # each time a lost row started a coast: where (s_m, run distance) and whether from the
+    # row memory's lane line (from_line; robot_agent.row_memory)
+    coasts: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def driven_m(self) -> float:
@@ -372,6 +375,7 @@ def run_loop(
     done_m, sim_t, row = 0.0, 0.0, 0
     pushed_m, moving_s = 0.0, 0.0
     field_seeds: list[int] = []
+    coasts: list[dict[str, Any]] = []
     rng = np.random.default_rng([spec.seed, 17])
     previews = _PreviewFrames()
     try:
@@ -435,6 +439,7 @@ def run_loop(
             if clips is not None:
                 clips.begin(agent)  # the row's world has its own clock
             seen, stalled_since = 0, None
+            coasts_seen = 0  # of this row's agent's coasts, those already recorded
             still = partial(previews.frame, world)  # the camera's view now, for a preview
             trace_every = max(1, round(1.0 / (TRACE_HZ * world.dt_s)))
             step = 0
@@ -456,6 +461,11 @@ def run_loop(
                     on_tick()
                 if pacer is not None:
                     pacer.step(now_s)
+                if len(agent.coast_from_line) > coasts_seen:
+                    coasts.extend(
+                        {"s_m": s_m, "from_line": f} for f in agent.coast_from_line[coasts_seen:]
+                    )
+                    coasts_seen = len(agent.coast_from_line)
                 if clips is not None:
                     clips.after_tick(s_m)
                 if fleet is not None:
@@ -587,6 +597,7 @@ def run_loop(
         field_seeds=field_seeds,
         pushed_m=pushed_m,
         moving_s=moving_s,
+        coasts=coasts,
     )
     result.metrics = loop_metrics(result)
     return result

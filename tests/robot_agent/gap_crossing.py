@@ -93,6 +93,14 @@ def gap_outcomes(result: LoopResult, scenario: Scenario) -> list[GapOutcome]:
     return out
 
 
+def coast_from_line(result: LoopResult, gap: Gap, lead_m: float = 2.5) -> bool | None:
+    """Whether the first coast of ``gap`` (from ``lead_m`` before it: the row is judged lost
+    up to a metre and a rewind before its first plant is missed) started from the row
+    memory's lane line; None when no coast started there."""
+    starts = [c for c in result.coasts if gap.start_m - lead_m <= c["s_m"] <= gap.end_m]
+    return bool(starts[0]["from_line"]) if starts else None
+
+
 def share_interval(crossed: int, met: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
     """Exact (Clopper–Pearson) interval on the share crossed."""
     if met <= 0 or not 0 <= crossed <= met:

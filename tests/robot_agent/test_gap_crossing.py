@@ -19,6 +19,7 @@ from sim.scenario import load_scenario
 from tests.robot_agent.gap_crossing import (
     FIVE_M_GAP_M,
     GapOutcome,
+    coast_from_line,
     gap_outcomes,
     lane_gaps,
     share_interval,
@@ -74,6 +75,8 @@ def test_a_5_m_gap_in_the_left_row_is_crossed_in_the_lane() -> None:
     assert outcome.crossed, outcome.causes
     assert result.interventions == []
     assert result.updates.get("row_not_seen", 0) > 20  # it crossed on odometry, not on guesses
+    # the coast began as the row was lost, a metre or two before the gap's first missing plant
+    assert [c for c in result.coasts if 2.5 <= c["s_m"] <= 9.7], result.coasts
 
 
 @pytest.mark.slow
@@ -85,20 +88,30 @@ def test_gaps_of_5_m_crossed(seed: int, gap_tally: list[GapOutcome]) -> None:
     result, scenario = _run(seed, MEASURE_M)
     outcomes = gap_outcomes(result, scenario)
     for o in outcomes:
+        line = coast_from_line(result, o.gap)
+        start = {True: "from the lane line", False: "without the lane line", None: "no coast"}
         print(
             f"seed {seed}: gap {o.gap.start_m:.1f}–{o.gap.end_m:.1f} m "
-            f"({o.gap.end_m - o.gap.start_m:.1f} m, {' and '.join(o.gap.rows)}): "
-            f"{'crossed' if o.crossed else ', '.join(o.causes)}"
+            f"({o.gap.end_m - o.gap.start_m:.1f} m, {' and '.join(o.gap.rows)}; "
+            f"{start[line]}): {'crossed' if o.crossed else ', '.join(o.causes)}"
         )
-    gap_tally.extend(outcomes)
+        gap_tally.append((o, line))
 
 
 @pytest.fixture(scope="module")
 def gap_tally():  # type: ignore[no-untyped-def]
-    tally: list[GapOutcome] = []
+    tally: list[tuple[GapOutcome, bool | None]] = []
     yield tally
-    five = [o for o in tally if o.gap.end_m - o.gap.start_m <= FIVE_M_GAP_M]
-    longer = [o for o in tally if o.gap.end_m - o.gap.start_m > FIVE_M_GAP_M]
+    five = [o for o, _ in tally if o.gap.end_m - o.gap.start_m <= FIVE_M_GAP_M]
+    longer = [o for o, _ in tally if o.gap.end_m - o.gap.start_m > FIVE_M_GAP_M]
+    for line, words in ((True, "from the lane line"), (False, "without it")):
+        group = [
+            o for o, lined in tally if lined is line and o.gap.end_m - o.gap.start_m <= FIVE_M_GAP_M
+        ]
+        if group:
+            print(
+                f"5 m gaps coasted {words}: {sum(o.crossed for o in group)} of {len(group)} crossed"
+            )
     if five:
         crossed = sum(o.crossed for o in five)
         lo, hi = share_interval(crossed, len(five))
