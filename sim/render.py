@@ -108,6 +108,36 @@ class FrameEffects:
     lens_leaf: LensLeaf | None = None
 
 
+@dataclass(frozen=True)
+class GroundFrames:
+    """The homographies that put the soil tile on the ground plane, warped at half resolution
+    (both looks; the field look also maps its row shadows through them)."""
+
+    world_from_tex: NDArray[np.float64]  # texel (u, v, 1) → ground (X, Y, 1)
+    image_from_world: NDArray[np.float64]  # ground (X, Y, 1) → image pixel
+    to_half: NDArray[np.float64]  # image pixel of the rows from ``top`` → half-resolution pixel
+    half_size: tuple[int, int]  # (width, height) of the half-resolution ground
+
+
+def ground_frames(
+    cam: Camera, r: NDArray[np.float64], c: NDArray[np.float64], top: int
+) -> GroundFrames:
+    """The ground's homographies for camera rotation ``r`` at ``c``, image rows from ``top``."""
+    tile_m = TEXTURE_PX * TEXTURE_RES_M
+    ox = math.floor(c[0] / tile_m) * tile_m
+    oy = math.floor(c[1] / tile_m) * tile_m
+    # Texture pixel (u, v) ↔ world (ox + u·res, oy + v·res, 0).
+    world_from_tex = np.array([[TEXTURE_RES_M, 0, ox], [0, TEXTURE_RES_M, oy], [0, 0, 1.0]])
+    image_from_world = cam.K @ np.column_stack([r[:, 0], r[:, 1], -r @ c])
+    # Warp at half resolution and scale up: the soil is soft at this range anyway, and the
+    # warp is the renderer's largest fixed cost.
+    half_w, half_h = (cam.width + 1) // 2, (cam.height - top + 1) // 2
+    sx, sy = half_w / cam.width, half_h / (cam.height - top)
+    # Pixel centres: x_small = (x + 0.5)·sx − 0.5, y_small = (y − top + 0.5)·sy − 0.5.
+    to_half = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, (0.5 - top) * sy - 0.5], [0, 0, 1.0]])
+    return GroundFrames(world_from_tex, image_from_world, to_half, (half_w, half_h))
+
+
 def warp_ground(
     texture: Image,
     cam: Camera,
@@ -120,19 +150,9 @@ def warp_ground(
     seen from camera rotation ``r`` at ``c``, into ``out``'s rows from ``top`` down (both looks)."""
     if top >= cam.height:
         return
-    tile_m = TEXTURE_PX * TEXTURE_RES_M
-    ox = math.floor(c[0] / tile_m) * tile_m
-    oy = math.floor(c[1] / tile_m) * tile_m
-    # Texture pixel (u, v) ↔ world (ox + u·res, oy + v·res, 0).
-    world_from_tex = np.array([[TEXTURE_RES_M, 0, ox], [0, TEXTURE_RES_M, oy], [0, 0, 1.0]])
-    image_from_world = cam.K @ np.column_stack([r[:, 0], r[:, 1], -r @ c])
-    h = image_from_world @ world_from_tex
-    # Warp at half resolution and scale up: the soil is soft at this range anyway, and the
-    # warp is the renderer's largest fixed cost.
-    half_w, half_h = (cam.width + 1) // 2, (cam.height - top + 1) // 2
-    sx, sy = half_w / cam.width, half_h / (cam.height - top)
-    # Pixel centres: x_small = (x + 0.5)·sx − 0.5, y_small = (y − top + 0.5)·sy − 0.5.
-    to_half = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, (0.5 - top) * sy - 0.5], [0, 0, 1.0]])
+    g = ground_frames(cam, r, c, top)
+    h = g.image_from_world @ g.world_from_tex
+    to_half, (half_w, half_h) = g.to_half, g.half_size
     small = cv2.warpPerspective(
         texture, to_half @ h, (half_w, half_h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP
     )

@@ -59,6 +59,7 @@ from sim.render import (
     FrameEffects,
     Image,
     LensLeaf,
+    ground_frames,
     noise_bank_px,
     warp_ground,
 )
@@ -636,14 +637,9 @@ class FieldRenderer:
         if shadow is None or top >= cam.height:
             warp_ground(self.soil, cam, r, c, top, out)
             return
-        tile_m = TEXTURE_PX * TEXTURE_RES_M
-        ox = math.floor(c[0] / tile_m) * tile_m
-        oy = math.floor(c[1] / tile_m) * tile_m
-        world_from_tex = np.array([[TEXTURE_RES_M, 0, ox], [0, TEXTURE_RES_M, oy], [0, 0, 1.0]])
-        image_from_world = cam.K @ np.column_stack([r[:, 0], r[:, 1], -r @ c])
-        half_w, half_h = (cam.width + 1) // 2, (cam.height - top + 1) // 2
-        sx, sy = half_w / cam.width, half_h / (cam.height - top)
-        to_half = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, (0.5 - top) * sy - 0.5], [0, 0, 1.0]])
+        g = ground_frames(cam, r, c, top)
+        world_from_tex, image_from_world, to_half = g.world_from_tex, g.image_from_world, g.to_half
+        half_w, half_h = g.half_size
         small = cv2.warpPerspective(
             self.soil,
             to_half @ image_from_world @ world_from_tex,
