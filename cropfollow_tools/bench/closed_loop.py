@@ -27,8 +27,9 @@ from sim.sweep import local_cores, run_sweep, simulated_metrics
 
 MODES = ("noise", "model", "oracle", "lidar")
 DEFAULT_MODES = ("noise", "model", "oracle")
-# issue 17: at 20 FPS, per core: the error model's kinematic loop ≥ 100x real time, the
-# network on rendered frames ≥ 5x
+# [x real time per CPU second, 20 FPS] the product's targets for evaluation sweeps: the error
+# model's kinematic loop ≥ 100x, the network on rendered frames ≥ 5x (measured against them by
+# this command: docs/cli.md, "Measured here")
 TARGET_REALTIME_PER_CORE = {"noise": 100.0, "model": 5.0}
 
 

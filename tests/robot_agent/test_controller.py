@@ -32,9 +32,17 @@ def test_reference_line_puts_the_robot_at_its_offset_and_the_row_at_minus_headin
     assert np.allclose(np.hypot(*np.diff(wp, axis=0).T), CFG.ds_m)
 
 
-def test_cross_track_jacobian_matches_finite_differences() -> None:
-    rng = np.random.default_rng(0)
-    line = ReferenceLine.from_state(math.radians(8.0), -0.07)
+@pytest.mark.parametrize(
+    ("seed", "heading_deg", "offset_m", "curvature_per_m"),
+    # the straight line, and bends of 9 m to the left and 5 m to the right (the arc's
+    # Jacobian through the chain rule, docs/control.md)
+    [(0, 8.0, -0.07, 0.0), (1, -6.0, 0.05, 1.0 / 9.0), (1, -6.0, 0.05, -1.0 / 5.0)],
+)
+def test_cross_track_jacobian_matches_finite_differences(
+    seed: int, heading_deg: float, offset_m: float, curvature_per_m: float
+) -> None:
+    rng = np.random.default_rng(seed)
+    line = ReferenceLine.from_state(math.radians(heading_deg), offset_m, curvature_per_m)
     rho = rng.normal(0.0, 0.4, CFG.horizon)
     _, jac = cross_track_jacobian(rho, line, CFG.ds_m)
     num = np.zeros_like(jac)

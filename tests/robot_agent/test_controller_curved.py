@@ -13,7 +13,6 @@ from robot_agent.controller import (
     MpcConfig,
     ReferenceLine,
     cross_track,
-    cross_track_jacobian,
     reference_heading,
     rollout,
 )
@@ -52,22 +51,6 @@ def test_a_straight_reference_is_the_limit_of_a_gentle_curve() -> None:
     gentle = ReferenceLine.from_state(math.radians(5.0), -0.04, 1e-9)
     x, y, _ = rollout(np.full(CFG.horizon, 0.3), CFG.ds_m)
     np.testing.assert_allclose(cross_track(x, y, gentle), cross_track(x, y, straight), atol=1e-8)
-
-
-@pytest.mark.parametrize("radius_m", [9.0, -5.0])
-def test_curved_jacobian_matches_finite_differences(radius_m: float) -> None:
-    rng = np.random.default_rng(1)
-    line = ReferenceLine.from_state(math.radians(-6.0), 0.05, 1.0 / radius_m)
-    rho = rng.normal(0.0, 0.4, CFG.horizon)
-    _, jac = cross_track_jacobian(rho, line, CFG.ds_m)
-    num = np.zeros_like(jac)
-    for j in range(CFG.horizon):
-        e = np.zeros(CFG.horizon)
-        e[j] = 1e-6
-        hi = cross_track(*rollout(rho + e, CFG.ds_m)[:2], line)
-        lo = cross_track(*rollout(rho - e, CFG.ds_m)[:2], line)
-        num[:, j] = (hi - lo) / 2e-6
-    np.testing.assert_allclose(jac, num, atol=1e-8)
 
 
 def test_on_a_9_m_bend_the_plan_follows_it_and_a_straight_line_would_cut_it() -> None:
