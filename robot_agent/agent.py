@@ -454,10 +454,16 @@ class Agent:
         """Read the gyro and encoders, run a control step when one is due (or a result was
         just fused), then the yaw-rate PID."""
         v, omega = self._yaw_rate()
-        due = now + 1e-9 >= self._next_control_s
-        if due:  # a late slot (real time) is not caught up with a burst of steps
-            self._next_control_s = max(self._next_control_s + 1.0 / self.config.control_hz, now)
-        if due or self._fused_stamps:  # a fresh result is acted on at once, not at the next slot
+        period_s = 1.0 / self.config.control_hz
+        if self._fused_stamps:
+            # a fresh result is acted on at once, and the next slot is a period after it: a
+            # slot just after a result would only re-solve on the same estimate moved a few
+            # centimetres (with the camera at the control rate, that was every second solve)
+            self._control(now, v, omega)
+            self._next_control_s = now + period_s
+        elif now + 1e-9 >= self._next_control_s:
+            # a late slot (real time) is not caught up with a burst of steps
+            self._next_control_s = max(self._next_control_s + period_s, now)
             self._control(now, v, omega)
         self._pid(now, omega)
 

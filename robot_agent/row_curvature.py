@@ -32,6 +32,12 @@ class RowCurvature:
     _s_m: float = 0.0
     _yaw_rad: float = 0.0
     _samples: deque[tuple[float, float, float]] = field(default_factory=deque)  # s, ψ_row, w
+    # Running weighted sums over the window (Σw, Σwx, Σwv, Σwx², Σwxv) of x = s − s₀ and
+    # v = ψ_row − ψ₀ from an anchor sample, so that the fit costs the same at any window
+    # length: control asks for it on every step. Rebuilt from the samples (and re-anchored)
+    # once the anchor has left the window, so rounding cannot build up over a long run.
+    _anchor: tuple[float, float] | None = None
+    _sums: list[float] = field(default_factory=lambda: [0.0] * 5)
 
     def move(self, ds_m: float, dyaw_rad: float) -> None:
         """The robot's motion since the last call: metres along the row and yaw turned."""
@@ -45,31 +51,46 @@ class RowCurvature:
         if not math.isfinite(heading_to_row_rad):
             return
         sigma = sigma_rad if sigma_rad is not None and sigma_rad > 0 else DEFAULT_SIGMA_RAD
-        self._samples.append((self._s_m, self._yaw_rad - heading_to_row_rad, sigma**-2))
+        sample = (self._s_m, self._yaw_rad - heading_to_row_rad, sigma**-2)
+        self._samples.append(sample)
+        if self._anchor is None:
+            self._anchor = sample[0], sample[1]
+        self._add(sample, 1.0)
         while self._samples and self._samples[0][0] < self._s_m - self.window_m:
-            self._samples.popleft()
+            self._add(self._samples.popleft(), -1.0)
+        if self._anchor[0] < self._s_m - self.window_m:
+            self._rebuild()
+
+    def _add(self, sample: tuple[float, float, float], sign: float) -> None:
+        assert self._anchor is not None
+        x, v, w = sample[0] - self._anchor[0], sample[1] - self._anchor[1], sign * sample[2]
+        t = self._sums
+        t[0] += w
+        t[1] += w * x
+        t[2] += w * v
+        t[3] += w * x * x
+        t[4] += w * x * v
+
+    def _rebuild(self) -> None:
+        self._sums = [0.0] * 5
+        self._anchor = (self._samples[0][0], self._samples[0][1]) if self._samples else None
+        for sample in self._samples:
+            self._add(sample, 1.0)
 
     def reset(self) -> None:
         """A person moved the robot (an intervention): what came before says nothing now."""
         self._samples.clear()
+        self._rebuild()
 
     def estimate(self) -> tuple[float, float]:
         """(κ in 1/m, its standard error); (0, inf) without enough span of results."""
         if len(self._samples) < 3 or self._samples[-1][0] - self._samples[0][0] < self.min_span_m:
             return 0.0, math.inf
-        sw = sx = sy = 0.0
-        for s, y, w in self._samples:
-            sw += w
-            sx += w * s
-            sy += w * y
-        mx, my = sx / sw, sy / sw
-        sxx = sxy = 0.0
-        for s, y, w in self._samples:
-            sxx += w * (s - mx) ** 2
-            sxy += w * (s - mx) * (y - my)
+        sw, swx, swv, swxx, swxv = self._sums
+        sxx = swxx - swx * swx / sw
         if sxx <= 0.0:
             return 0.0, math.inf
-        return sxy / sxx, math.sqrt(1.0 / sxx)
+        return (swxv - swx * swv / sw) / sxx, math.sqrt(1.0 / sxx)
 
     @property
     def curvature_per_m(self) -> float:

@@ -56,3 +56,26 @@ def test_the_estimate_is_held_to_what_the_controller_can_drive() -> None:
     assert est.curvature_per_m == MAX_CURVATURE_PER_M
     with pytest.raises(ValueError, match="motion must be finite"):
         est.move(float("nan"), 0.0)
+
+
+def test_the_running_fit_equals_a_fresh_fit_of_the_window_after_a_long_drive() -> None:
+    """The fit keeps running sums; after 200 m of a bending, weaving row (the anchor left
+    the window dozens of times) it must equal a weighted least-squares fit of the window's
+    samples done from scratch."""
+    rng = np.random.default_rng(3)
+    est = RowCurvature()
+    yaw, s = 0.0, 0.0
+    while s < 200.0:
+        ds = 0.02 + 0.02 * rng.random()
+        dyaw = 0.05 * math.sin(s / 7.0) * ds
+        est.move(ds, dyaw)
+        yaw, s = yaw + dyaw, s + ds
+        est.observe(0.02 * rng.standard_normal(), math.radians(1.0 + 3.0 * rng.random()))
+    window = np.array(est._samples)
+    assert window[0, 0] >= s - est.window_m and len(window) > 50
+    x, y, w = window.T
+    mx, my = np.average(x, weights=w), np.average(y, weights=w)
+    sxx = float(np.sum(w * (x - mx) ** 2))
+    k, se = est.estimate()
+    assert k == pytest.approx(float(np.sum(w * (x - mx) * (y - my))) / sxx, rel=1e-9, abs=1e-12)
+    assert se == pytest.approx(math.sqrt(1.0 / sxx), rel=1e-9)
