@@ -73,7 +73,8 @@ class RowCurvature:
 
     def _rebuild(self) -> None:
         self._sums = [0.0] * 5
-        self._anchor = (self._samples[0][0], self._samples[0][1]) if self._samples else None
+        # the newest sample: the anchor then stays in the window for a whole window's length
+        self._anchor = (self._samples[-1][0], self._samples[-1][1]) if self._samples else None
         for sample in self._samples:
             self._add(sample, 1.0)
 

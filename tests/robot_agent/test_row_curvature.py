@@ -79,3 +79,20 @@ def test_the_running_fit_equals_a_fresh_fit_of_the_window_after_a_long_drive() -
     k, se = est.estimate()
     assert k == pytest.approx(float(np.sum(w * (x - mx) * (y - my))) / sxx, rel=1e-9, abs=1e-12)
     assert se == pytest.approx(math.sqrt(1.0 / sxx), rel=1e-9)
+
+
+def test_the_running_sums_are_rebuilt_about_once_a_window() -> None:
+    est = RowCurvature()
+    rebuilds = 0
+    rebuild = est._rebuild
+
+    def counted() -> None:
+        nonlocal rebuilds
+        rebuilds += 1
+        rebuild()
+
+    est._rebuild = counted  # type: ignore[method-assign]
+    for _ in range(2000):  # 60 m at 3 cm a result: 20 windows of 3 m
+        est.move(0.03, 0.0)
+        est.observe(0.0)
+    assert 15 <= rebuilds <= 25
