@@ -186,6 +186,8 @@ class Agent:
         self.pid = YawRatePid()
         self.curvature = RowCurvature()
         self.row_memory = RowMemory()
+        # the view of the last result that said (open, or a closed canopy): see _rewind
+        self._canopy_closed: bool | None = None
         self._coast_drift_radps = 0.0  # what coasting takes off the gyro (row_memory)
         self._pending: deque[tuple[float, Observation | None]] = deque()
         self._next_control_s = now
@@ -277,6 +279,8 @@ class Agent:
         values = (obs.heading_deg, obs.distance_ratio, obs.sigma_heading_deg, obs.sigma_ratio)
         problem = output_problem(*values)
         unseen = unseen_rows(obs.row_visibility)
+        if obs.canopy_closed is not None:
+            self._canopy_closed = obs.canopy_closed
         # while safety holds a row lost, a frame that happens to find green where the network
         # puts the row (the next row beyond a gap, a weed) is not evidence of the row either
         coast = bool(unseen) or bool(self.safety.blind_m())
@@ -351,7 +355,12 @@ class Agent:
                 )
             )
             self.estimator = restart
-        self.coast_from_line.append(line is not None and latest.initialised)
+        from_line = line is not None and latest.initialised
+        self.coast_from_line.append(from_line)
+        # the longer coast only with the canopy open: under a closed one a gap is found from
+        # σ alone, late, when the estimate has already bent towards it (late-gaps seed 2:
+        # coasts from the line touched stalks 0.9 and 2.1 m in; docs/perception.md)
+        self.safety.coast_from_line(from_line and self._canopy_closed is False)
         self._snapshots.clear()
         self._fused_stamps = []
         self.rewinds += 1

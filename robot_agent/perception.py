@@ -28,7 +28,7 @@ from cropfollow.modelpack import (
 from cropfollow.preprocess import prepare
 from robot_agent.hardware import CameraFrame
 from robot_agent.records import PerceptionResult
-from robot_agent.row_visibility import DEFAULT_VISIBILITY, VisibilityConfig, row_visibility
+from robot_agent.row_visibility import DEFAULT_VISIBILITY, VisibilityConfig, row_view
 
 DEFAULT_THREADS = 2  # the robot's NUC-class CPU; the paper's ran the model at about 20 FPS
 
@@ -139,6 +139,7 @@ class Perception:
             ds = out.get("distance_ratio_sigma")
             heading, ratio = float(out["heading_deg"][0]), float(out["distance_ratio"][0])
             sigmas = (None if hs is None else float(hs[0]), None if ds is None else float(ds[0]))
+        visibility, closed = self._visibility(image_bgr, heading, ratio, sigmas[1], tilt_deg)
         return PerceptionResult(
             heading_deg=heading,
             distance_ratio=ratio,
@@ -146,7 +147,8 @@ class Perception:
             sigma_ratio=sigmas[1],
             stamp_s=stamp_s,
             model_version=self.version,
-            row_visibility=self._visibility(image_bgr, heading, ratio, sigmas[1], tilt_deg),
+            row_visibility=visibility,
+            canopy_closed=closed,
         )
 
     def _visibility(
@@ -156,14 +158,15 @@ class Perception:
         ratio: float,
         sigma_ratio: float | None,
         tilt_deg: tuple[float, float],
-    ) -> tuple[float, float] | None:
-        """Row visibility where this result puts the rows; None without a geometry, with the
-        check disabled, or for a result that is not finite (safety refuses it anyway)."""
+    ) -> tuple[tuple[float, float] | None, bool | None]:
+        """Row visibility where this result puts the rows, and whether the canopy was closed
+        over the frame; (None, None) without a geometry, with the check disabled, or for a
+        result that is not finite (safety refuses it anyway)."""
         if self.geometry is None or self.visibility is None:
-            return None
+            return None, None
         if not (math.isfinite(heading_deg) and math.isfinite(ratio)) or image_bgr.ndim != 3:
-            return None
-        return row_visibility(
+            return None, None
+        return row_view(
             image_bgr, heading_deg, ratio, self.geometry, self.visibility, tilt_deg, sigma_ratio
         )
 

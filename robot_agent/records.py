@@ -38,6 +38,9 @@ class Observation:
     # (left, right) row visibility in [0, 1] (robot_agent.row_visibility): is there crop where
     # this result puts each row? None when not measured (no camera geometry, a LiDAR fit)
     row_visibility: tuple[float, float] | None = None
+    # whether the visibility came from σ under a closed canopy (robot_agent.row_visibility);
+    # None when not measured
+    canopy_closed: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,7 @@ class PerceptionResult:
     stamp_s: float  # capture time of the frame
     model_version: str
     row_visibility: tuple[float, float] | None = None  # (left, right), see Observation
+    canopy_closed: bool | None = None  # see Observation
 
     def observation(self) -> Observation:
         return Observation(
@@ -61,6 +65,7 @@ class PerceptionResult:
             self.stamp_s,
             f"model {self.model_version}",
             self.row_visibility,
+            self.canopy_closed,
         )
 
 

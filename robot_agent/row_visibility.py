@@ -194,6 +194,23 @@ def visibility_from_sigma(sigma_ratio: float | None) -> tuple[float, float] | No
     return v, v
 
 
+def row_view(
+    image_bgr: NDArray[np.uint8],
+    heading_deg: float,
+    distance_ratio: float,
+    geometry: CameraGeometry,
+    config: VisibilityConfig = DEFAULT_VISIBILITY,
+    tilt_deg: tuple[float, float] = (0.0, 0.0),
+    sigma_ratio: float | None = None,
+) -> tuple[tuple[float, float] | None, bool]:
+    """(``row_visibility``'s answer, whether the canopy was closed over the frame): under a
+    closed canopy a missing row is found only from σ, late, and never one row alone."""
+    if image_bgr.ndim == 3 and canopy_closed(image_bgr):
+        return visibility_from_sigma(sigma_ratio), True
+    left, right = row_evidence(image_bgr, heading_deg, distance_ratio, geometry, config, tilt_deg)
+    return (visibility_from(left, config), visibility_from(right, config)), False
+
+
 def row_visibility(
     image_bgr: NDArray[np.uint8],
     heading_deg: float,
@@ -205,7 +222,6 @@ def row_visibility(
 ) -> tuple[float, float] | None:
     """(left, right) visibility in [0, 1] of the rows where perception puts them; under a
     closed canopy, from ``sigma_ratio`` (the network's σ of d) instead (the module's notes)."""
-    if image_bgr.ndim == 3 and canopy_closed(image_bgr):
-        return visibility_from_sigma(sigma_ratio)
-    left, right = row_evidence(image_bgr, heading_deg, distance_ratio, geometry, config, tilt_deg)
-    return visibility_from(left, config), visibility_from(right, config)
+    return row_view(
+        image_bgr, heading_deg, distance_ratio, geometry, config, tilt_deg, sigma_ratio
+    )[0]

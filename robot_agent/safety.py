@@ -65,15 +65,26 @@ BLIND_MIN_RESULTS = 5  # judge a row on at least this many results in the window
 # early-long-gaps seed 4 help after 3 m without the agent's rewind let the robot leave its
 # lane first, help after 2 m with it stops the robot inside (docs/perception.md). The
 # distance counts from the first miss in the judging window, up to BLIND_WINDOW_M before the
-# loss, so 2 m here is 1-2 m driven after it. Coasting further crosses most 5 m gaps but
-# leaves the lane in some longer ones (SafetyConfig(blind_help_after_m=5.5): the gap-crossing
-# measurement in docs/perception.md, "Knowing when a row is not seen"), so 2 m stays.
+# loss, so 2 m here is 1-2 m driven after it. Coasting 5.5 m from every loss crosses most
+# 5 m gaps but leaves the lane in some longer ones (the gap-crossing measurement in
+# docs/perception.md, "Crossing 5 m gaps"), so 2 m stays for a coast that does not begin
+# from the row memory's lane line (BLIND_HELP_AFTER_LINE_M below).
 BLIND_HELP_AFTER_M = 2.0
 # The speed while a row is lost, a share of the cruise speed. Coasting drifts with the gyro's
 # bias over time, so the lateral error after a gap grows with the square of the time spent
 # in it (1/2 b v t^2: 5 m at 0.3 m/s with b = 0.005 rad/s is 21 cm, at 0.48 m/s 13 cm): a
 # longer coast wants a higher share (the measurement above used 0.8).
 BLIND_SPEED_SCALE = SLOW_SPEED_SCALE
+# A coast that begins from the row memory's lane line (robot_agent.row_memory: the lane centre
+# fitted to the results of the metres before the gap) carries little heading error into it:
+# in the gap-crossing measurement (docs/perception.md, "Crossing 5 m gaps") every 5 m gap
+# coasted from the line for 5.5 m at 0.8 of the cruise speed was crossed in the lane, where
+# coasts without it touched stalks in 4 of 10. Such a coast may go on for this far, at this
+# speed, when the canopy is open (the agent says so: under a closed canopy a gap is found
+# late, from σ); one without the line (a gap soon after the start, after a restart or an
+# earlier gap) asks for help after BLIND_HELP_AFTER_M.
+BLIND_HELP_AFTER_LINE_M = 5.5  # [m] the longest gap drawn in gaps-5m
+BLIND_LINE_SPEED_SCALE = 0.8
 ROWS = ("left", "right")
 
 
@@ -95,6 +106,8 @@ class SafetyConfig:
     blind_found_share: float = BLIND_FOUND_SHARE
     blind_help_after_m: float = BLIND_HELP_AFTER_M
     blind_speed_scale: float = BLIND_SPEED_SCALE
+    blind_help_after_line_m: float = BLIND_HELP_AFTER_LINE_M
+    blind_line_speed_scale: float = BLIND_LINE_SPEED_SCALE
     use_imu: bool = True
     sensor_name: str = "camera"  # the primary sensor (the LiDAR baseline watches its scanner)
 
@@ -159,6 +172,7 @@ class Safety:
     # is one coast, since nothing is fused until both rows are back
     _coast_since_m: float | None = field(init=False, default=None)
     _coast_rows: set[str] = field(init=False, default_factory=set)  # rows lost in it
+    _coast_line: bool = field(init=False, default=False)  # did it begin from the lane line
 
     # ---- observations -----------------------------------------------------------------
     def observe_frame(self, stamp_s: float, digest: bytes) -> None:
@@ -212,6 +226,7 @@ class Safety:
         if not lost:
             self._coast_since_m = None
             self._coast_rows.clear()
+            self._coast_line = False
             return
         if self._coast_since_m is None:
             self._coast_since_m = min(lost)
@@ -242,6 +257,13 @@ class Safety:
             if since is not None
         }
 
+    def coast_from_line(self, from_line: bool) -> None:
+        """Whether the present stretch's coast began from the row memory's lane line (the
+        agent says so as it rewinds at the stretch's first loss): it may then coast for
+        ``blind_help_after_line_m`` at ``blind_line_speed_scale``."""
+        if self._coast_since_m is not None:
+            self._coast_line = from_line
+
     def coast_m(self) -> float:
         """How far the robot has driven since a row was first lost in the present stretch
         with one or both rows lost (overlapping gaps, one row then the other, count as one);
@@ -264,6 +286,7 @@ class Safety:
             self._lost_since_m[row] = None
         self._coast_since_m = None
         self._coast_rows.clear()
+        self._coast_line = False
         return self.check(now_s)
 
     # ---- decision ---------------------------------------------------------------------
@@ -317,7 +340,8 @@ class Safety:
             named = [r for r in ROWS if r in self._coast_rows or r in blind]
             rows = " and ".join(named) + (" rows" if len(named) > 1 else " row")
             far = self.coast_m()  # the stretch, not each row's own gap
-            if far >= cfg.blind_help_after_m:
+            limit = cfg.blind_help_after_line_m if self._coast_line else cfg.blind_help_after_m
+            if far >= limit:
                 self._latched = self._latched or (
                     HELP,
                     (
@@ -338,7 +362,7 @@ class Safety:
             self._state = state
         scale = {NOMINAL: 1.0, SLOW: cfg.slow_speed_scale}.get(state, 0.0)
         if state == SLOW and reasons == (blind_slow,):  # slow only because a row is unseen
-            scale = cfg.blind_speed_scale
+            scale = cfg.blind_line_speed_scale if self._coast_line else cfg.blind_speed_scale
         return SafetyDecision(state, reasons or all_reasons, scale)
 
     @property

@@ -80,11 +80,11 @@ def test_a_5_m_gap_in_the_left_row_is_crossed_in_the_lane() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.usefixtures("coasting")
 @pytest.mark.parametrize("seed", MEASURE_SEEDS)
 def test_gaps_of_5_m_crossed(seed: int, gap_tally: list[GapOutcome]) -> None:
-    """One run per seed; the share over all seeds is printed by ``gap_tally``'s teardown
-    (``pytest -m slow -s tests/robot_agent/test_gap_crossing.py``)."""
+    """One run per seed with the shipped safety (a coast from the lane line goes on for
+    5.5 m, one without it asks after 2 m); the share over all seeds is printed by
+    ``gap_tally``'s teardown (``pytest -m slow -s tests/robot_agent/test_gap_crossing.py``)."""
     result, scenario = _run(seed, MEASURE_M)
     outcomes = gap_outcomes(result, scenario)
     for o in outcomes:

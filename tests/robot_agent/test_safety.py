@@ -7,7 +7,9 @@ import math
 import pytest
 
 from robot_agent.safety import (
+    BLIND_HELP_AFTER_LINE_M,
     BLIND_HELP_AFTER_M,
+    BLIND_LINE_SPEED_SCALE,
     BLIND_SPEED_SCALE,
     ESTOP,
     HELP,
@@ -158,6 +160,32 @@ def test_a_longer_coast_drives_on_through_5_m_at_its_own_speed() -> None:
     assert d.state == SLOW and 4.0 < s.blind_m()["left"] < 5.5
     t, d = _feed(s, t, t + 2.0, unseen=("left",), speed=0.48)
     assert d.state == HELP and d.reasons[0].startswith("cannot see the left row for 5.5 m")
+
+
+def test_a_coast_from_the_lane_line_goes_on_for_its_own_distance_and_speed() -> None:
+    """The default config: a stretch whose coast began from the row memory's lane line may
+    go BLIND_HELP_AFTER_LINE_M at BLIND_LINE_SPEED_SCALE; the next stretch, told nothing,
+    asks after BLIND_HELP_AFTER_M again."""
+    s = Safety()
+    t, _ = _feed(s, 0.0, 2.0, unseen=())
+    s.coast_from_line(True)  # no row lost yet: nothing to apply it to
+    t, d = _feed(s, t, t + 1.0, unseen=("left",))
+    assert d.speed_scale == BLIND_SPEED_SCALE
+    s.coast_from_line(True)  # the agent, as it rewinds at the loss
+    t, d = _feed(s, t, t + 0.1, unseen=("left",))
+    assert d.state == SLOW and d.speed_scale == BLIND_LINE_SPEED_SCALE
+    t, d = _feed(s, t, t + 8.0, unseen=("left",), speed=0.48)  # past 2 m: still coasting
+    assert d.state == SLOW and BLIND_HELP_AFTER_M < s.coast_m() < BLIND_HELP_AFTER_LINE_M
+    t, d = _feed(s, t, t + 4.0, unseen=("left",), speed=0.48)
+    assert d.state == HELP
+    assert d.reasons[0].startswith(f"cannot see the left row for {BLIND_HELP_AFTER_LINE_M:.1f} m")
+    s.reset(t)  # a person moved it: the next stretch starts without the line
+    t, _ = _feed(s, t, t + 2.0, unseen=())
+    t, d = _feed(s, t, t + 1.0, unseen=("right",))
+    assert d.speed_scale == BLIND_SPEED_SCALE
+    t, d = _feed(s, t, t + 8.0, unseen=("right",), speed=0.3)
+    assert d.state == HELP
+    assert d.reasons[0].startswith(f"cannot see the right row for {BLIND_HELP_AFTER_M:.1f} m")
 
 
 def test_one_rows_gap_running_into_the_others_is_one_coast() -> None:
