@@ -25,13 +25,16 @@ encoders and the gyro instead, and safety slows and then asks for help
 (``robot_agent.safety``). The network's φ bends already as a gap comes into view, seconds
 before the check (which looks at the near rows) misses the row; so when safety declares a
 row lost, the estimate is rewound ``REWIND_S`` (to a copy kept then) and the encoder and gyro
-inputs since are replayed without the measurements. After an operator's reset the robot
+inputs since are replayed without the measurements. The rewound estimate takes its heading
+from the row memory's lane line where one can be fitted (``robot_agent.row_memory``); such a
+coast, with the canopy open, may go on for 5.5 m before safety asks, any other for 2 m
+(``SafetyConfig.blind_help_after_line_m``, ``Safety.coast_from_line``). After an operator's reset the robot
 starts from where the person put it (the lane centre, along the row: the estimator's prior),
 so a restart in a gap coasts from there; otherwise the first result starts the estimate.
 
 A control step also runs at once when a perception result has just been fused, so a frame
 reaches the motors after its inference, not after the next 20 Hz slot (DESIGN.md's ≤ 50 ms
-frame-to-command budget). Either way the estimator predicts at the control rate with v from
+frame-to-command budget), and the next slot comes a period after it. Either way the estimator predicts at the control rate with v from
 the wheel encoders and ω from the gyro (or, without an IMU, from the wheel-speed difference over the effective skid
 track), fuses each perception result at its capture time, and the PID tracks ω = ρ·v.
 """
