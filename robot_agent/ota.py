@@ -214,6 +214,14 @@ class FleetUpdater:
         except ValueError as exc:
             return False, f"bad deploy_model arguments: {exc}"
         self.updater.offer(deploy)
+        # The server judges a robot that has never reported an updater state by its acks and
+        # status alone (app/services/rollouts.py): a "done" while the old model runs reads as
+        # an install rolled back, and the updater's own first report comes at its next step,
+        # after the ack. So the "offered" goes into the outbox now, before the ack (one
+        # outbox, kept in order). Seen in the fleet demo: a healthy canary failed so.
+        first = self.updater.offered_report(deploy)
+        if first is not None:
+            self._report(first)
         generation = "" if deploy.generation is None else f" (generation {deploy.generation})"
         return True, f"offered {deploy.version} to the updater{generation}"
 

@@ -142,6 +142,30 @@ class Updater:
         with self._lock:
             self._offers.append(deploy)
 
+    def offered_report(self, deploy: Deploy) -> UpdateReport | None:
+        """The ``offered`` report of a deploy just ``offer``-ed, for the link to send before
+        the command's ack (``FleetUpdater.offer``); None when the updater already holds this
+        deploy (a command delivered twice: ``step`` reports where it stands). ``step``'s own
+        ``offered`` follows with the same fields, which the server keeps once."""
+        with self._lock:
+            cur = self.record.deploy
+            if cur is not None and cur.same_deploy(deploy):
+                return None
+        active = self.store.current()
+        return UpdateReport(
+            deploy.version,
+            deploy.sha256,
+            deploy.rollout_id,
+            deploy.generation,
+            "offered",
+            "",
+            0,
+            deploy.bytes,
+            previous_version=None if active is None else active.version,
+            rollback=deploy.rollback,
+            command_id=deploy.command_id,
+        )
+
     def step(self) -> str | None:
         """Take at most one transition, without blocking; the state (None: no deploy yet).
         The agent calls it from its loop (every frame or so); a test steps it one state at a

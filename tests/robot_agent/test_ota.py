@@ -153,3 +153,25 @@ def test_an_estop_while_activating_keeps_the_active_model(robot) -> None:  # typ
     for _ in range(5):
         ota.step(force=True)
     assert ota.updater.state == "shadow" and reporter.model_version == "v1"
+
+
+def test_the_offered_state_is_in_the_outbox_before_the_deploys_ack(robot) -> None:  # type: ignore[no-untyped-def]
+    """The server judges a robot that never reported an updater state by its acks: a "done"
+    for the deploy while v1 still runs read as a rolled-back install and failed a healthy
+    canary in the fleet demo. The link puts the ack after ``handle`` returns, so the
+    updater's "offered" must already be in the outbox then, before any updater step."""
+    reporter, ota, second = robot
+    ack = reporter.handle(_deploy(second, "v2", 1))
+    assert ack.state == "done", ack.detail
+    (first,) = _states(reporter)
+    assert (first.state, first.version, first.generation) == ("offered", "v2", 1)
+    assert first.previous_version == "v1" and first.command_id == "c1"
+    _step_until(ota, "shadow")
+    offered = [s for s in _states(reporter) if s.state == "offered"]
+    # the machine's own "offered" says the same (the server keeps one of the two)
+    assert all((s.version, s.generation, s.detail) == ("v2", 1, first.detail) for s in offered), (
+        offered
+    )
+    before = len(_states(reporter))
+    reporter.handle(_deploy(second, "v2", 1))  # delivered again: the updater holds it
+    assert len(_states(reporter)) == before  # nothing claimed before the step says where it is
