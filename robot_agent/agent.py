@@ -361,8 +361,8 @@ class Agent:
         from_line = line is not None and latest.initialised
         self.coast_from_line.append(from_line)
         # the longer coast only with the canopy open: under a closed one a gap is found from
-        # σ alone, late, when the estimate has already bent towards it (late-gaps seed 2:
-        # coasts from the line touched stalks 0.9 and 2.1 m in; docs/perception.md)
+        # σ alone, late, when the estimate has already bent towards it (late-gaps seed 2: a
+        # coast from the line touched a stalk 2.1 m in; docs/perception.md)
         self.safety.coast_from_line(from_line and self._canopy_closed is False)
         self._snapshots.clear()
         self._fused_stamps = []

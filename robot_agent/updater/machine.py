@@ -151,19 +151,9 @@ class Updater:
             cur = self.record.deploy
             if cur is not None and cur.same_deploy(deploy):
                 return None
-        active = self.store.current()
-        return UpdateReport(
-            deploy.version,
-            deploy.sha256,
-            deploy.rollout_id,
-            deploy.generation,
-            "offered",
-            "",
-            0,
-            deploy.bytes,
-            previous_version=None if active is None else active.version,
-            rollback=deploy.rollback,
-            command_id=deploy.command_id,
+        # the record ``_accept`` will make of it, reported as ``_set`` reports it
+        return self._as_report(
+            Record(deploy=deploy, state="offered", previous=self.store.current())
         )
 
     def step(self) -> str | None:
