@@ -246,6 +246,12 @@ async def link(ws: WebSocket, robot_id: int) -> None:
             for cmd in urgent:  # an e-stop goes down before the database is read again
                 await send(cmd)
                 pushed.add(cmd.id)
+            if urgent and live.closing is None:
+                # marked before the read: a command queued after the e-stop cannot reach the
+                # robot while the e-stop still reads queued
+                await to_thread.run_sync(
+                    _mark_sent, db, [c.id for c in urgent], limiter=app.state.link_writers
+                )
             due = await run_in_threadpool(_due_commands, db, sender, resend)
             if isinstance(due, Closing):
                 app.state.links.revoke(robot_id, due.code, due.reason)
@@ -253,7 +259,7 @@ async def link(ws: WebSocket, robot_id: int) -> None:
             due = [c for c in due if c.id not in pushed]
             for cmd in due:
                 await send(cmd)
-            sent = [c.id for c in (*urgent, *due)]
+            sent = [c.id for c in due]
             if sent and live.closing is None:
                 await to_thread.run_sync(_mark_sent, db, sent, limiter=app.state.link_writers)
             resend = False
