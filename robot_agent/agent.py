@@ -77,7 +77,7 @@ from robot_agent.lidar_rows import LIDAR_FORWARD_M, RowPrior, fit_rows
 from robot_agent.records import ControlRecord, Observation
 from robot_agent.row_curvature import RowCurvature
 from robot_agent.row_memory import RowMemory
-from robot_agent.row_visibility import unseen_rows
+from robot_agent.row_visibility import CanopySigmaReference, unseen_rows
 from robot_agent.run_log import RunLog
 from robot_agent.safety import Safety, SafetyConfig, output_problem
 
@@ -191,6 +191,8 @@ class Agent:
         self.row_memory = RowMemory()
         # the view of the last result that said (open, or a closed canopy): see _rewind
         self._canopy_closed: bool | None = None
+        # this row's own σ level under a closed canopy (a weedy field's is higher): see _fuse
+        self.canopy_sigma = CanopySigmaReference()
         self._coast_drift_radps = 0.0  # what coasting takes off the gyro (row_memory)
         self._pending: deque[tuple[float, Observation | None]] = deque()
         self._next_control_s = now
@@ -279,6 +281,12 @@ class Agent:
         )
 
     def _fuse(self, obs: Observation) -> None:
+        if obs.canopy_closed and obs.row_visibility is not None:
+            # perception judged σ against the fixed floor; the robot judges it against the
+            # row's own closed-canopy level too (row_visibility.CanopySigmaReference)
+            obs = replace(
+                obs, row_visibility=self.canopy_sigma.judge(obs.row_visibility, obs.sigma_ratio)
+            )
         values = (obs.heading_deg, obs.distance_ratio, obs.sigma_heading_deg, obs.sigma_ratio)
         problem = output_problem(*values)
         unseen = unseen_rows(obs.row_visibility)

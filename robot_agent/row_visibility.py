@@ -23,6 +23,7 @@ the shipped network's own φ and d: docs/perception.md, "Knowing when a row is n
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +57,17 @@ CANOPY_CLOSED_AT = 0.5  # share of leaf pixels in the top third: early ≤ 0.34,
 # mid-season frames with both rows there σ_d never reached it (p99 0.075); in
 # heldout-long-gaps seed 4, where both rows are gone for 8.7 m, 84% of frames did.
 CANOPY_SIGMA_RATIO = 0.08
+# σ_d's level under a closed canopy is the field's: with both rows there its median was 0.038
+# on late corn, 0.045–0.047 on mid soybean and 0.057 on soybean-mid-weedy (4 weeds a square
+# metre), where 9% of such frames passed 0.08 and stopped the robot as if both rows were gone.
+# So the robot also judges σ against its own recent level: both rows count as not seen from
+# this many times the median of its last closed-canopy results that saw them (or from
+# CANOPY_SIGMA_RATIO, whichever is higher). On the calibration fields: weedy soybean's p99
+# was 1.63x its median; with both rows gone σ_d's median was 2.0x soybean's level and 2.5x
+# corn's (docs/perception.md, "Knowing when a row is not seen").
+CANOPY_SIGMA_RISE = 1.7
+CANOPY_REFERENCE_RESULTS = 200  # the recent level: 10 s of results at 20 FPS
+CANOPY_REFERENCE_MIN_RESULTS = 40  # fewer (2 s): CANOPY_SIGMA_RATIO alone
 
 CAMERA_HEIGHT_M = 0.32  # [m] the simulator's and TerraSentia's camera over level ground
 LANE_WIDTH_M = 0.76  # [m] corn in 30-inch rows (robot_agent.estimator.LANE_WIDTH_M)
@@ -185,13 +197,57 @@ def visibility_from(evidence: RowEvidence, config: VisibilityConfig = DEFAULT_VI
     return float(min(max(0.5 * evidence.green / config.green_threshold, 0.0), 1.0))
 
 
-def visibility_from_sigma(sigma_ratio: float | None) -> tuple[float, float] | None:
-    """Both rows' visibility under a closed canopy, from the network's σ of d (None: the
-    network has no σ)."""
+def visibility_from_sigma(
+    sigma_ratio: float | None, threshold: float = CANOPY_SIGMA_RATIO
+) -> tuple[float, float] | None:
+    """Both rows' visibility under a closed canopy, from the network's σ of d: ½ at
+    ``threshold`` (None: the network has no σ)."""
     if sigma_ratio is None or not math.isfinite(sigma_ratio):
         return None
-    v = 1.0 if sigma_ratio <= 0 else min(1.0, 0.5 * CANOPY_SIGMA_RATIO / sigma_ratio)
+    v = 1.0 if sigma_ratio <= 0 else min(1.0, 0.5 * threshold / sigma_ratio)
     return v, v
+
+
+class CanopySigmaReference:
+    """One run's closed-canopy σ_d level: judges a result's σ against ``CANOPY_SIGMA_RISE``
+    times the median of the last ``CANOPY_REFERENCE_RESULTS`` closed-canopy results that saw
+    both rows (never below ``CANOPY_SIGMA_RATIO``), so a weedy field's higher σ is not a gap
+    while a jump from the field's own level still is. Only results judged seen join it: a
+    gap's σ never raises the bar that finds it."""
+
+    def __init__(
+        self,
+        results: int = CANOPY_REFERENCE_RESULTS,
+        min_results: int = CANOPY_REFERENCE_MIN_RESULTS,
+        rise: float = CANOPY_SIGMA_RISE,
+    ) -> None:
+        if not (1 <= min_results <= results) or not rise >= 1.0:
+            raise ValueError(
+                "the canopy σ reference needs 1 ≤ min_results ≤ results and a rise ≥ 1, got "
+                f"{min_results}, {results} and {rise}"
+            )
+        self._recent: deque[float] = deque(maxlen=results)
+        self._min_results = min_results
+        self._rise = rise
+
+    def threshold(self) -> float:
+        """The σ of d from which both rows count as not seen now."""
+        if len(self._recent) < self._min_results:
+            return CANOPY_SIGMA_RATIO
+        return max(CANOPY_SIGMA_RATIO, self._rise * float(np.median(self._recent)))
+
+    def judge(
+        self, visibility: tuple[float, float], sigma_ratio: float | None
+    ) -> tuple[float, float]:
+        """A closed-canopy result's (left, right) visibility, which perception judged from
+        ``sigma_ratio`` against CANOPY_SIGMA_RATIO, judged against ``threshold()`` instead
+        (scaled by their ratio, capped at 1); a result that then sees both rows joins the
+        reference."""
+        scale = self.threshold() / CANOPY_SIGMA_RATIO
+        v = (min(1.0, visibility[0] * scale), min(1.0, visibility[1] * scale))
+        if sigma_ratio is not None and math.isfinite(sigma_ratio) and seen(min(v)):
+            self._recent.append(sigma_ratio)
+        return v
 
 
 def row_view(

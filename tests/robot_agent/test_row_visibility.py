@@ -11,7 +11,11 @@ import pytest
 from cropfollow.camera import Camera, CameraPose
 from cropfollow.keypoints import CameraGeometry
 from robot_agent.row_visibility import (
+    CANOPY_REFERENCE_MIN_RESULTS,
+    CANOPY_REFERENCE_RESULTS,
     CANOPY_SIGMA_RATIO,
+    CANOPY_SIGMA_RISE,
+    CanopySigmaReference,
     VisibilityConfig,
     canopy_closed,
     row_evidence,
@@ -91,6 +95,51 @@ def test_under_a_closed_canopy_the_network_sigma_tells() -> None:
         unsure = row_visibility(img, 3.0, 0.45, GEOMETRY, sigma_ratio=0.1)
         assert unseen_rows(unsure) == ("left", "right")
     assert visibility_from_sigma(CANOPY_SIGMA_RATIO) == (0.5, 0.5)  # the threshold: ½
+
+
+def _judged(ref: CanopySigmaReference, sigma: float) -> tuple[float, float]:
+    """What the agent does with a closed-canopy result: perception's σ judgement, re-judged."""
+    v = visibility_from_sigma(sigma)
+    assert v is not None
+    return ref.judge(v, sigma)
+
+
+def test_a_weedy_fields_sigma_level_is_not_a_gap_but_a_jump_from_it_is() -> None:
+    """Weedy soybean's σ of d sits near 0.057 with scatter past 0.08 on rows that are there:
+    once the run has its level, those results see both rows; σ well above the level (both
+    rows gone) still does not."""
+    rng = np.random.default_rng(3)
+    ref = CanopySigmaReference()
+    early = _judged(ref, 0.085)  # no level yet: the fixed floor
+    assert unseen_rows(early) == ("left", "right")
+    weedy = np.clip(rng.normal(0.057, 0.012, 3 * CANOPY_REFERENCE_RESULTS), 0.02, None)
+    assert np.mean(weedy > CANOPY_SIGMA_RATIO) > 0.02  # the floor alone would miss rows
+    judged = [_judged(ref, float(x)) for x in weedy]
+    level = float(np.median(weedy[-CANOPY_REFERENCE_RESULTS:]))
+    assert ref.threshold() == pytest.approx(CANOPY_SIGMA_RISE * level, rel=0.06)
+    late = judged[CANOPY_REFERENCE_RESULTS:]
+    assert sum(bool(unseen_rows(v)) for v in late) / len(late) < 0.01
+    assert unseen_rows(_judged(ref, 2.2 * level)) == ("left", "right")
+    # a gap's results never join the level: a long one leaves the bar where it was
+    before = ref.threshold()
+    for _ in range(2 * CANOPY_REFERENCE_RESULTS):
+        assert unseen_rows(_judged(ref, 2.2 * level)) == ("left", "right")
+    assert ref.threshold() == before
+
+
+def test_a_clean_fields_level_leaves_the_fixed_floor() -> None:
+    """Late corn (σ ≈ 0.038 with both rows there): RISE × level is under the floor, so the
+    robot judges as perception did; what perception scripted as unseen stays unseen."""
+    ref = CanopySigmaReference()
+    for _ in range(CANOPY_REFERENCE_MIN_RESULTS):
+        assert _judged(ref, 0.038) == (1.0, 1.0)
+    assert ref.threshold() == CANOPY_SIGMA_RATIO
+    assert _judged(ref, 0.09) == visibility_from_sigma(0.09)
+    assert ref.judge((0.0, 1.0), 0.03) == (0.0, 1.0)  # a row seen missing stays missing
+    with pytest.raises(ValueError, match="min_results"):
+        CanopySigmaReference(results=10, min_results=20)
+    with pytest.raises(ValueError, match="rise"):
+        CanopySigmaReference(rise=0.5)
 
 
 def test_the_check_looks_where_perception_puts_the_row() -> None:
