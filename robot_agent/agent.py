@@ -19,7 +19,9 @@ Both clocks share one scheduling core: ``_read_capture`` (the primary sensor),
 ``robot_agent.records``; the robot process around the agent is ``robot_agent.robot``.
 
 A perception result that does not see a row (``Observation.row_visibility``,
-``robot_agent.row_visibility``) is not fused: in a long gap the network's φ and d are guesses
+``robot_agent.row_visibility``; under a closed canopy also one whose σ of d is only *unsure*
+against the row's own level, ``CanopySigmaReference``, which safety counts as half a miss)
+is not fused: in a long gap the network's φ and d are guesses
 (d near ½, φ off by several degrees) with a σ that looks confident, so the EKF coasts on the
 encoders and the gyro instead, and safety slows and then asks for help
 (``robot_agent.safety``). The network's φ bends already as a gap comes into view, seconds
@@ -87,6 +89,9 @@ PID_HZ = 100.0  # the gyro's rate
 PERCEPTION_LATENCY_S = 0.03  # lock-step: capture → result (`cropfollow bench perception`: INT8 p50 7.4 ms, p95 11.4 ms; plus frame transfer and margin)
 EFFECTIVE_TRACK_M = 0.39  # skid-steer effective track of TerraSentia (1.5 × 0.26 m geometric)
 ROW_NOT_SEEN = "row_not_seen"  # the outcome of a result not fused because a row was not seen
+# ... and of one not fused because, under a closed canopy, its σ of d was over the fixed floor
+# but under the row's own level's bar: not evidence either way (CanopySigmaReference)
+ROW_UNSURE = "row_unsure"
 # How far back a lost row rewinds the estimate: the network's φ bends as a gap comes into
 # view, before the band (0.5–2.5 m ahead) misses the row and the judging metre declares it
 # lost; 5 s at 0.6 m/s reaches 3 m back, before both.
@@ -281,15 +286,16 @@ class Agent:
         )
 
     def _fuse(self, obs: Observation) -> None:
-        if obs.canopy_closed and obs.row_visibility is not None:
-            # perception judged σ against the fixed floor; the robot judges it against the
-            # row's own closed-canopy level too (row_visibility.CanopySigmaReference)
-            obs = replace(
-                obs, row_visibility=self.canopy_sigma.judge(obs.row_visibility, obs.sigma_ratio)
-            )
         values = (obs.heading_deg, obs.distance_ratio, obs.sigma_heading_deg, obs.sigma_ratio)
         problem = output_problem(*values)
         unseen = unseen_rows(obs.row_visibility)
+        unsure = False
+        if obs.canopy_closed and obs.row_visibility is not None:
+            # perception judged σ against the fixed floor; against the row's own closed-canopy
+            # level (a weedy field's is higher) a result between the two is not fused and is
+            # half a miss to safety (row_visibility.CanopySigmaReference, safety.UNSURE_MISS)
+            judged = self.canopy_sigma.judge(obs.row_visibility, obs.sigma_ratio)
+            unsure = bool(unseen) and not unseen_rows(judged)
         if obs.canopy_closed is not None:
             self._canopy_closed = obs.canopy_closed
         # while safety holds a row lost, a frame that happens to find green where the network
@@ -297,7 +303,8 @@ class Agent:
         coast = bool(unseen) or bool(self.safety.blind_m())
         result = None
         if problem is None and coast and (self.estimator.state.initialised or self._placed):
-            result = UpdateResult(ROW_NOT_SEEN, math.nan)  # coast: see the module's notes
+            outcome = ROW_UNSURE if unsure else ROW_NOT_SEEN
+            result = UpdateResult(outcome, math.nan)  # coast: see the module's notes
             self.updates.append(result)
         elif problem is None:
             m = Measurement(*values)
@@ -317,6 +324,7 @@ class Agent:
             *values,
             gated=result is not None and result.outcome == GATED,
             rows_unseen=None if obs.row_visibility is None else unseen,
+            rows_unsure=unseen if unsure else (),
         )
         if self.safety.blind_m() and not lost_before:
             # the first row lost; a second one lost in the same stretch finds the estimate

@@ -18,6 +18,11 @@ there and rises to 0.08–0.10 when both rows are gone (while d still says ½); 
 the visibility ``½ · CANOPY_SIGMA_RATIO / σ_d`` (capped at 1), so they count as not seen from
 ``CANOPY_SIGMA_RATIO`` on. A network without σ gives None there (not measured). The thresholds and their false-alarm and hit rates on rendered frames with
 the shipped network's own φ and d: docs/perception.md, "Knowing when a row is not seen".
+
+σ's level under a closed canopy is the field's own (weeds raise it), so the agent also keeps
+a ``CanopySigmaReference`` for its row: a result over the fixed floor but under
+``CANOPY_SIGMA_RISE`` times the row's recent level (at most ``CANOPY_SIGMA_CEILING``) is
+*unsure*: not fused, and half a miss to safety (robot_agent.agent, safety.UNSURE_MISS).
 """
 
 from __future__ import annotations
@@ -66,6 +71,11 @@ CANOPY_SIGMA_RATIO = 0.08
 # was 1.63x its median; with both rows gone σ_d's median was 2.0x soybean's level and 2.5x
 # corn's (docs/perception.md, "Knowing when a row is not seen").
 CANOPY_SIGMA_RISE = 1.7
+# ... and never from above this: with both rows gone σ_d's median was 0.093 on soybean and
+# 0.096 on corn (25th percentile 0.085–0.088); a bar over it lets most of such a gap pass as
+# seen (a field whose left row was missing for metres at its start raised the bar to 0.118
+# and the robot left its lane in soybean-mid-long-gaps)
+CANOPY_SIGMA_CEILING = 0.09
 CANOPY_REFERENCE_RESULTS = 200  # the recent level: 10 s of results at 20 FPS
 CANOPY_REFERENCE_MIN_RESULTS = 40  # fewer (2 s): CANOPY_SIGMA_RATIO alone
 
@@ -212,8 +222,9 @@ class CanopySigmaReference:
     """One run's closed-canopy σ_d level: judges a result's σ against ``CANOPY_SIGMA_RISE``
     times the median of the last ``CANOPY_REFERENCE_RESULTS`` closed-canopy results that saw
     both rows (never below ``CANOPY_SIGMA_RATIO``), so a weedy field's higher σ is not a gap
-    while a jump from the field's own level still is. Only results judged seen join it: a
-    gap's σ never raises the bar that finds it."""
+    while a jump from the field's own level still is. Only results under the floor join it:
+    the bar can never rise past ``CANOPY_SIGMA_RISE × CANOPY_SIGMA_RATIO``, and a gap's σ
+    never raises the bar that finds it."""
 
     def __init__(
         self,
@@ -234,18 +245,22 @@ class CanopySigmaReference:
         """The σ of d from which both rows count as not seen now."""
         if len(self._recent) < self._min_results:
             return CANOPY_SIGMA_RATIO
-        return max(CANOPY_SIGMA_RATIO, self._rise * float(np.median(self._recent)))
+        level = self._rise * float(np.median(self._recent))
+        return min(CANOPY_SIGMA_CEILING, max(CANOPY_SIGMA_RATIO, level))
 
     def judge(
         self, visibility: tuple[float, float], sigma_ratio: float | None
     ) -> tuple[float, float]:
         """A closed-canopy result's (left, right) visibility, which perception judged from
         ``sigma_ratio`` against CANOPY_SIGMA_RATIO, judged against ``threshold()`` instead
-        (scaled by their ratio, capped at 1); a result that then sees both rows joins the
-        reference."""
+        (scaled by their ratio, capped at 1). Only a result that perception saw both rows in
+        joins the reference (σ under the floor): with every result judged seen joining, a
+        field where one row is often missing (σ 0.05–0.08) raised its own bar until both
+        rows gone (σ ≈ 0.095) passed as seen, and the robot left its lane
+        (soybean-mid-long-gaps)."""
         scale = self.threshold() / CANOPY_SIGMA_RATIO
         v = (min(1.0, visibility[0] * scale), min(1.0, visibility[1] * scale))
-        if sigma_ratio is not None and math.isfinite(sigma_ratio) and seen(min(v)):
+        if sigma_ratio is not None and math.isfinite(sigma_ratio) and seen(min(visibility)):
             self._recent.append(sigma_ratio)
         return v
 

@@ -17,8 +17,8 @@ per control step; ``check`` returns the decision and records every state change 
 
 A row is judged over the last ``blind_window_m`` driven (odometry's distance, so standing
 still judges nothing): it is *lost* once at least ``blind_lost_share`` of the results there
-did not see it (``robot_agent.row_visibility``), and found again when the share falls below
-``blind_found_share``. Single frames that miss a row (a leaf, a short emergence gap) do not
+did not see it (``robot_agent.row_visibility``; a result only unsure of it counts
+``UNSURE_MISS``), and found again when the share falls below ``blind_found_share``. Single frames that miss a row (a leaf, a short emergence gap) do not
 slow the robot; a row missing for a metre does. The distance to help counts over the whole
 stretch with a row lost (``coast_m``): where the left row's gap runs into the right's, the
 estimate has coasted since the first, and its error has grown all that way.
@@ -61,6 +61,12 @@ BLIND_LOST_SHARE = 0.5
 # (weeds, leaves of the next row)
 BLIND_FOUND_SHARE = 0.25
 BLIND_MIN_RESULTS = 5  # judge a row on at least this many results in the window
+# A result the agent is only unsure of (under a closed canopy: σ of d over the fixed floor but
+# under the row's own level's bar, robot_agent.row_visibility.CanopySigmaReference) counts as
+# this much of a miss: not counting it at all let both rows gone with σ ≈ 0.085–0.09 pass
+# unjudged while the results under the floor among them (d off by 10 cm) were fused, and the
+# robot left its lane in soybean-mid-long-gaps (3 departures in 800 m against 1 at the floor).
+UNSURE_MISS = 0.5
 # Coasting on odometry and the gyro keeps the estimate's heading error at the gap: in
 # early-long-gaps seed 4 help after 3 m without the agent's rewind let the robot leave its
 # lane first, help after 2 m with it stops the robot inside (docs/perception.md). The
@@ -161,8 +167,9 @@ class Safety:
     _last_odometry_s: float | None = field(init=False, default=None)
     _last_speed_mps: float = field(init=False, default=0.0)
     _odometer_m: float = field(init=False, default=0.0)  # distance driven, from the encoders
-    # per row: (odometer, not seen) of the results in the window, and where it was lost
-    _row_history: dict[str, deque[tuple[float, bool]]] = field(
+    # per row: (odometer, how much the result missed it: 1, UNSURE_MISS or 0) of the results
+    # in the window, and where it was lost
+    _row_history: dict[str, deque[tuple[float, float]]] = field(
         init=False, default_factory=lambda: {r: deque() for r in ROWS}
     )
     _lost_since_m: dict[str, float | None] = field(
@@ -189,10 +196,12 @@ class Safety:
         sigma_ratio: float | None = None,
         gated: bool = False,
         rows_unseen: tuple[str, ...] | None = None,
+        rows_unsure: tuple[str, ...] = (),
     ) -> str | None:
         """A perception result (``gated``: the estimator rejected it; ``rows_unseen``: the
-        rows, "left" and/or "right", it did not see, None when visibility is not measured).
-        Returns why the output is unusable, or None when it may be fused."""
+        rows, "left" and/or "right", it did not see, None when visibility is not measured;
+        ``rows_unsure``: rows among them it is only unsure of, which count ``UNSURE_MISS``
+        of a miss). Returns why the output is unusable, or None when it may be fused."""
         problem = output_problem(heading_deg, ratio, sigma_heading_deg, sigma_ratio)
         confident = (
             sigma_heading_deg is None or sigma_heading_deg <= self.config.max_sigma_heading_deg
@@ -202,24 +211,30 @@ class Safety:
         if problem is None:
             self._last_good_perception_s = stamp_s
             if rows_unseen is not None:
-                self._observe_rows(rows_unseen)
+                self._observe_rows(rows_unseen, rows_unsure)
         return problem
 
-    def _observe_rows(self, rows_unseen: tuple[str, ...]) -> None:
-        unknown = set(rows_unseen) - set(ROWS)
+    def _observe_rows(self, rows_unseen: tuple[str, ...], rows_unsure: tuple[str, ...]) -> None:
+        unknown = (set(rows_unseen) | set(rows_unsure)) - set(ROWS)
         if unknown:
             raise ValueError(f"rows_unseen names rows {sorted(unknown)}; rows are {ROWS}")
+        if not set(rows_unsure) <= set(rows_unseen):
+            raise ValueError(
+                f"rows_unsure {rows_unsure} must be among rows_unseen {rows_unseen}: a row "
+                "perception is unsure of is one it did not see at the fixed threshold"
+            )
         cfg, odo = self.config, self._odometer_m
         for row in ROWS:
             history = self._row_history[row]
-            history.append((odo, row in rows_unseen))
+            miss = UNSURE_MISS if row in rows_unsure else float(row in rows_unseen)
+            history.append((odo, miss))
             while history and history[0][0] < odo - cfg.blind_window_m:
                 history.popleft()
             if len(history) < BLIND_MIN_RESULTS:
                 continue
-            share = sum(1 for _, unseen in history if unseen) / len(history)
+            share = sum(m for _, m in history) / len(history)
             if self._lost_since_m[row] is None and share >= cfg.blind_lost_share:
-                self._lost_since_m[row] = next(m for m, unseen in history if unseen)
+                self._lost_since_m[row] = next(m for m, miss in history if miss > 0)
             elif self._lost_since_m[row] is not None and share < cfg.blind_found_share:
                 self._lost_since_m[row] = None
         lost = [m for m in self._lost_since_m.values() if m is not None]

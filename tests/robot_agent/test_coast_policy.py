@@ -84,3 +84,61 @@ def test_a_gap_too_soon_after_the_start_for_the_line_asks_after_2_m(
     assert [c["from_line"] for c in result.coasts][:1] == [False]
     asks = [iv for iv in result.interventions if iv["cause"] == "stalled"]
     assert asks and asks[0]["note"].startswith("cannot see the left row for 2.0 m"), asks
+
+
+def _sigma_oracle(sigma_at):  # type: ignore[no-untyped-def]
+    """The closed loop's oracle under a closed canopy, its σ of d scripted by ``sigma_at(s,
+    k)`` (metres of the run, the result's index) and its visibility judged from it as
+    perception does (against the fixed floor)."""
+    from robot_agent.row_visibility import visibility_from_sigma
+
+    plain = sim.closed_loop._oracle
+
+    def oracle(world):  # type: ignore[no-untyped-def]
+        see = plain(world)
+        count = [0]
+
+        def run(frame) -> Observation | None:  # type: ignore[no-untyped-def]
+            obs = see(frame)
+            if obs is None:
+                return None
+            count[0] += 1
+            sigma = sigma_at(world.truth(annotation=False).s_m - START_S_M, count[0])
+            return replace(
+                obs,
+                sigma_ratio=sigma,
+                row_visibility=visibility_from_sigma(sigma),
+                canopy_closed=True,
+            )
+
+        return run
+
+    return oracle
+
+
+def test_a_weedy_fields_sigma_over_the_floor_is_not_a_gap_but_both_rows_gone_is(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """σ of d near 0.055 with, from 8 to 20 m, three results in five at 0.086 (over the fixed
+    floor 0.08, under the bar the row's level gives): at the floor alone safety would lose
+    both rows and ask after 2 m; judged against the level, those results are neither fused
+    nor counted as missed, and the robot drives on. Then σ 0.1 (both rows gone) over
+    BLIND_M: it asks after 2 m."""
+
+    def sigma(s_m: float, k: int) -> float:
+        if BLIND_M[0] <= s_m <= BLIND_M[1]:
+            return 0.1
+        if 8.0 <= s_m <= 20.0 and k % 5 < 3:
+            return 0.086
+        return 0.055
+
+    monkeypatch.setattr(sim.closed_loop, "_oracle", _sigma_oracle(sigma))
+    spec = LoopSpec(
+        load_scenario(SCENARIO), system="oracle", speed_mps=0.6, distance_m=33.0, seed=SEED
+    )
+    result = run_loop(spec)
+    asks = [iv for iv in result.interventions if iv["cause"] == "stalled"]
+    assert len(asks) == 1, result.interventions
+    assert asks[0]["note"].startswith("cannot see the left and right rows for 2.0 m"), asks
+    assert BLIND_M[0] + 1.0 < asks[0]["s_m"] < BLIND_M[0] + 2.5
+    assert result.updates.get("row_unsure", 0) > 150  # 12 m at 3 in 5 of ~30 results a metre

@@ -13,6 +13,7 @@ from cropfollow.keypoints import CameraGeometry
 from robot_agent.row_visibility import (
     CANOPY_REFERENCE_MIN_RESULTS,
     CANOPY_REFERENCE_RESULTS,
+    CANOPY_SIGMA_CEILING,
     CANOPY_SIGMA_RATIO,
     CANOPY_SIGMA_RISE,
     CanopySigmaReference,
@@ -116,7 +117,8 @@ def test_a_weedy_fields_sigma_level_is_not_a_gap_but_a_jump_from_it_is() -> None
     assert np.mean(weedy > CANOPY_SIGMA_RATIO) > 0.02  # the floor alone would miss rows
     judged = [_judged(ref, float(x)) for x in weedy]
     level = float(np.median(weedy[-CANOPY_REFERENCE_RESULTS:]))
-    assert ref.threshold() == pytest.approx(CANOPY_SIGMA_RISE * level, rel=0.06)
+    bar = min(CANOPY_SIGMA_CEILING, CANOPY_SIGMA_RISE * level)
+    assert CANOPY_SIGMA_RATIO < ref.threshold() == pytest.approx(bar, rel=0.06)
     late = judged[CANOPY_REFERENCE_RESULTS:]
     assert sum(bool(unseen_rows(v)) for v in late) / len(late) < 0.01
     assert unseen_rows(_judged(ref, 2.2 * level)) == ("left", "right")
@@ -125,6 +127,17 @@ def test_a_weedy_fields_sigma_level_is_not_a_gap_but_a_jump_from_it_is() -> None
     for _ in range(2 * CANOPY_REFERENCE_RESULTS):
         assert unseen_rows(_judged(ref, 2.2 * level)) == ("left", "right")
     assert ref.threshold() == before
+
+
+def test_results_near_the_floor_cannot_raise_the_bar_past_its_cap() -> None:
+    """A field where one row is often missing keeps σ just under the floor for long: only
+    results perception saw both rows in join the level, and the bar never passes the ceiling,
+    so both rows gone (σ ≈ 0.095) are still found."""
+    ref = CanopySigmaReference()
+    for sigma in np.linspace(0.06, 0.2, 4 * CANOPY_REFERENCE_RESULTS):
+        _judged(ref, float(sigma))
+    assert ref.threshold() <= CANOPY_SIGMA_CEILING
+    assert unseen_rows(_judged(ref, 0.095)) == ("left", "right")
 
 
 def test_a_clean_fields_level_leaves_the_fixed_floor() -> None:

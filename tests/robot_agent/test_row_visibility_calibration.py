@@ -146,3 +146,80 @@ def test_false_alarms_on_sim_dataset_frames_of_the_standard_suite(tmp_path) -> N
     every = [v for flags in by.values() for v in flags]
     print(f"all | {_share(every)}")
     assert np.mean(every) <= 0.02
+
+
+# The closed-canopy σ level (robot_agent.row_visibility.CanopySigmaReference): frames near the
+# lane centre, as the closed loop drives (±4 cm, ±3°), on fields of no suite and the standard
+# suite's closed-canopy ones; never the held-out fields.
+LEVEL_FIELDS = ("late-straight", "soybean-mid", "soybean-mid-weedy")
+GAP_FIELDS = ("late-long-gaps", "soybean-mid-long-gaps")
+
+
+def _sigmas(name: str, fields: int, poses: int) -> dict[str, list[float]]:
+    """σ of d on closed-canopy frames: 'there' (both rows there), 'gone' (neither)."""
+    from robot_agent.perception import Perception
+    from robot_agent.row_visibility import canopy_closed
+
+    rng = np.random.default_rng(7)
+    base = load_scenario(name)
+    perception = Perception.from_file(
+        DEFAULT_MODEL, [DEFAULT_KEY], geometry=sim_geometry(LoopSpec(base))
+    )
+    out: dict[str, list[float]] = {"there": [], "gone": []}
+    for k in range(fields):
+        world = SimWorld(_scenario_for(LoopSpec(base, seed=200 + k), 0))
+        f = world.field
+        for s in np.linspace(2.0, base.rows.row_length_m - 4.0, poses):
+            x, y, hdg = f.centre.at(s)
+            centre = 0.5 * (
+                float(f.row_offset(f.left_row, s)) + float(f.row_offset(f.right_row, s))
+            )
+            e = centre + rng.uniform(-0.04, 0.04)
+            yaw = float(hdg) + math.radians(rng.uniform(-3.0, 3.0))
+            world.place_body(float(x - e * math.sin(hdg)), float(y + e * math.cos(hdg)), yaw)
+            image = world.render(dt_s=1 / 20)
+            if not canopy_closed(image):
+                continue
+            t = world.truth(annotation=False)
+            tilt = (t.roll_deg, t.pitch_deg - base.camera.pitch_deg)
+            sigma = perception.predict_image(image, 0.0, tilt).sigma_ratio
+            assert sigma is not None
+            plants = _row_plants(world, t.s_m)
+            if min(plants) >= PRESENT:
+                out["there"].append(sigma)
+            elif max(plants) == 0:
+                out["gone"].append(sigma)
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped model is absent")
+def test_the_closed_canopy_sigma_level_separates_weeds_from_gaps() -> None:
+    """A weedy field's σ of d with both rows there scatters up to less than CANOPY_SIGMA_RISE
+    times its median; with both rows gone σ's median is over CANOPY_SIGMA_CEILING (the bar
+    at its highest) and over RISE times the same crop's clean level. Prints the table
+    docs/perception.md quotes."""
+    from robot_agent.row_visibility import (
+        CANOPY_SIGMA_CEILING,
+        CANOPY_SIGMA_RATIO,
+        CANOPY_SIGMA_RISE,
+    )
+
+    table = {name: _sigmas(name, 2, 40) for name in LEVEL_FIELDS}
+    table |= {name: _sigmas(name, 4, 60) for name in GAP_FIELDS}
+    print("\nscenario | both rows there: n, median, p99, share > 0.08 | both gone: n, median")
+    for name, rec in table.items():
+        there, gone = np.asarray(rec["there"]), np.asarray(rec["gone"])
+        cells = f"{len(there)}, {np.median(there):.3f}, {np.percentile(there, 99):.3f}, "
+        cells += f"{np.mean(there > CANOPY_SIGMA_RATIO):.3f}"
+        gone_cells = f"{len(gone)}, {np.median(gone):.3f}" if len(gone) else "–"
+        print(f"{name} | {cells} | {gone_cells}")
+    weedy = np.asarray(table["soybean-mid-weedy"]["there"])
+    assert np.percentile(weedy, 99) < CANOPY_SIGMA_RISE * np.median(weedy)
+    for gaps, clean in (
+        ("late-long-gaps", "late-straight"),
+        ("soybean-mid-long-gaps", "soybean-mid"),
+    ):
+        level = np.median(table[clean]["there"])
+        gone = np.median(table[gaps]["gone"])
+        assert gone > max(CANOPY_SIGMA_CEILING, CANOPY_SIGMA_RISE * level), gaps

@@ -38,6 +38,7 @@ def _feed(
     frozen=False,
     speed=0.6,
     unseen=None,
+    unsure=None,
 ):
     t = t0
     decision = None
@@ -49,7 +50,10 @@ def _feed(
             safety.observe_frame(t, b"same" if frozen else k.to_bytes(4, "little"))
         if perception:
             rows = unseen(k) if callable(unseen) else unseen
-            safety.observe_perception(t, heading, 0.5, sigma, 0.03, gated=gated, rows_unseen=rows)
+            doubt = (unsure(k) if callable(unsure) else unsure) or ()
+            safety.observe_perception(
+                t, heading, 0.5, sigma, 0.03, gated=gated, rows_unseen=rows, rows_unsure=doubt
+            )
         if imu:
             safety.observe_imu(t)
         if odo:
@@ -253,3 +257,33 @@ def test_rows_unseen_must_name_rows_and_none_means_not_measured() -> None:
         s.observe_perception(0.0, 0.0, 0.5, 1.0, 0.03, rows_unseen=("middle",))
     _, d = _feed(s, 0.0, 10.0, unseen=None)  # no visibility measured: nothing tracked
     assert d.state == NOMINAL and s.blind_m() == {}
+
+
+def test_a_result_only_unsure_of_a_row_is_half_a_miss() -> None:
+    """Three results in five unsure of both rows (a weedy closed canopy): 0.3 of a miss, the
+    rows stay found. Three in five unsure and one missed (both rows gone with σ near the
+    bar): 0.5, lost. The same three in five as plain misses: lost."""
+    both = ("left", "right")
+    s = Safety()
+    _, d = _feed(
+        s,
+        0.0,
+        8.0,
+        unseen=lambda k: both if k % 5 < 3 else (),
+        unsure=lambda k: both if k % 5 < 3 else (),
+    )
+    assert d.state == NOMINAL and s.blind_m() == {}
+    s = Safety()
+    _, d = _feed(
+        s,
+        0.0,
+        3.0,
+        unseen=lambda k: both if k % 5 < 4 else (),
+        unsure=lambda k: both if k % 5 < 3 else (),
+    )
+    assert d.state == SLOW and set(s.blind_m()) == set(both)
+    s = Safety()
+    _, d = _feed(s, 0.0, 3.0, unseen=lambda k: both if k % 5 < 3 else ())
+    assert d.state == SLOW and set(s.blind_m()) == set(both)
+    with pytest.raises(ValueError, match="among rows_unseen"):
+        Safety().observe_perception(0.0, 0.0, 0.5, 1.0, 0.03, rows_unseen=(), rows_unsure=("left",))
