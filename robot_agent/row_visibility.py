@@ -62,19 +62,18 @@ CANOPY_CLOSED_AT = 0.5  # share of leaf pixels in the top third: early ≤ 0.34,
 # mid-season frames with both rows there σ_d never reached it (p99 0.075); in
 # heldout-long-gaps seed 4, where both rows are gone for 8.7 m, 84% of frames did.
 CANOPY_SIGMA_RATIO = 0.08
-# σ_d's level under a closed canopy is the field's: with both rows there its median was 0.038
-# on late corn, 0.045–0.047 on mid soybean and 0.057 on soybean-mid-weedy (4 weeds a square
-# metre), where 9% of such frames passed 0.08 and stopped the robot as if both rows were gone.
-# So the robot also judges σ against its own recent level: both rows count as not seen from
-# this many times the median of its last closed-canopy results that saw them (or from
-# CANOPY_SIGMA_RATIO, whichever is higher). On the calibration fields: weedy soybean's p99
-# was 1.63x its median; with both rows gone σ_d's median was 2.0x soybean's level and 2.5x
-# corn's (docs/perception.md, "Knowing when a row is not seen").
+# σ_d's level under a closed canopy is the field's. With both rows there (frames near the
+# lane centre; docs/perception.md, "Weeds under a closed canopy"): median 0.038 on late corn,
+# 0.045–0.047 on mid soybean, 0.057 on soybean-mid-weedy (4 weeds a square metre), where 8.7%
+# of them passed 0.08: a metre of such results stopped the robot as if both rows were gone.
+# So the agent also judges σ against its row's recent level: a result is unsure below this
+# many times the median of its last closed-canopy results the floor saw both rows in. Weedy
+# soybean's p99 was 1.63x its median; both rows gone were 2.1x soybean's level, 2.5x corn's.
 CANOPY_SIGMA_RISE = 1.7
-# ... and never from above this: with both rows gone σ_d's median was 0.093 on soybean and
-# 0.096 on corn (25th percentile 0.085–0.088); a bar over it lets most of such a gap pass as
-# seen (a field whose left row was missing for metres at its start raised the bar to 0.118
-# and the robot left its lane in soybean-mid-long-gaps)
+# ... and the bar never above this: with both rows gone σ_d's median was 0.096 on corn and
+# 0.100 on soybean; a bar over it lets much of such a gap pass (without a ceiling, a row
+# whose left row was missing from its start raised the bar to about 0.12 and the robot left
+# its lane in soybean-mid-long-gaps, commit 5a6632b)
 CANOPY_SIGMA_CEILING = 0.09
 CANOPY_REFERENCE_RESULTS = 200  # the recent level: 10 s of results at 20 FPS
 CANOPY_REFERENCE_MIN_RESULTS = 40  # fewer (2 s): CANOPY_SIGMA_RATIO alone
