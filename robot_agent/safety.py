@@ -18,8 +18,9 @@ per control step; ``check`` returns the decision and records every state change 
 A row is judged over the last ``blind_window_m`` driven (odometry's distance, so standing
 still judges nothing): it is *lost* once at least ``blind_lost_share`` of the results there
 did not see it (``robot_agent.row_visibility``; a result only unsure of it counts
-``UNSURE_MISS``), and found again when the share falls below ``blind_found_share``. Single frames that miss a row (a leaf, a short emergence gap) do not
-slow the robot; a row missing for a metre does. The distance to help counts over the whole
+``UNSURE_MISS``), and found again when the share falls below ``blind_found_share``. Single
+frames that miss a row (a leaf, a short emergence gap) do not slow the robot; a row missing
+for a metre does. The distance to help counts over the whole
 stretch with a row lost (``coast_m``): where the left row's gap runs into the right's, the
 estimate has coasted since the first, and its error has grown all that way.
 """
@@ -63,9 +64,10 @@ BLIND_FOUND_SHARE = 0.25
 BLIND_MIN_RESULTS = 5  # judge a row on at least this many results in the window
 # A result the agent is only unsure of (under a closed canopy: σ of d over the fixed floor but
 # under the row's own level's bar, robot_agent.row_visibility.CanopySigmaReference) counts as
-# this much of a miss: not counting it at all let both rows gone with σ ≈ 0.085–0.09 pass
-# unjudged while the results under the floor among them (d off by 10 cm) were fused, and the
-# robot left its lane in soybean-mid-long-gaps (3 departures in 800 m against 1 at the floor).
+# this much of a miss. Not counted at all, a stretch of such results would go unjudged while
+# the estimate coasts; as a full miss, a weedy field's scatter over the floor stops the robot
+# (three unsure in five: 0.3 of a metre missed; with one more missed, 0.5: lost). Design
+# choice; measured against not counting them in docs/perception.md (the same departures).
 UNSURE_MISS = 0.5
 # Coasting on odometry and the gyro keeps the estimate's heading error at the gap: in
 # early-long-gaps seed 4 help after 3 m without the agent's rewind let the robot leave its
