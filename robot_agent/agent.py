@@ -196,7 +196,8 @@ class Agent:
         self.row_memory = RowMemory()
         # the view of the last result that said (open, or a closed canopy): see _rewind
         self._canopy_closed: bool | None = None
-        # this row's own σ level under a closed canopy (a weedy field's is higher): see _fuse
+        # this row's own σ level under a closed canopy (a weedy field's is higher): see _fuse;
+        # kept through an operator's reset, which leaves the robot in the same field
         self.canopy_sigma = CanopySigmaReference()
         self._coast_drift_radps = 0.0  # what coasting takes off the gyro (row_memory)
         self._pending: deque[tuple[float, Observation | None]] = deque()
@@ -294,7 +295,8 @@ class Agent:
             # perception judged σ against the fixed floor; against the row's own closed-canopy
             # level (a weedy field's is higher) a result between the two is not fused and is
             # half a miss to safety (row_visibility.CanopySigmaReference, safety.UNSURE_MISS)
-            judged = self.canopy_sigma.judge(obs.row_visibility, obs.sigma_ratio)
+            learn = problem is None and not self.safety.blind_m()
+            judged = self.canopy_sigma.judge(obs.row_visibility, obs.sigma_ratio, learn)
             unsure = bool(unseen) and not unseen_rows(judged)
         if obs.canopy_closed is not None:
             self._canopy_closed = obs.canopy_closed

@@ -218,12 +218,14 @@ def visibility_from_sigma(
 
 
 class CanopySigmaReference:
-    """One run's closed-canopy σ_d level: judges a result's σ against ``CANOPY_SIGMA_RISE``
-    times the median of the last ``CANOPY_REFERENCE_RESULTS`` closed-canopy results that saw
-    both rows (never below ``CANOPY_SIGMA_RATIO``), so a weedy field's higher σ is not a gap
-    while a jump from the field's own level still is. Only results under the floor join it:
-    the bar can never rise past ``CANOPY_SIGMA_RISE × CANOPY_SIGMA_RATIO``, and a gap's σ
-    never raises the bar that finds it."""
+    """One row's closed-canopy σ_d level: judges a result's σ against ``CANOPY_SIGMA_RISE``
+    times the median of the last ``CANOPY_REFERENCE_RESULTS`` closed-canopy results that
+    joined it, never below ``CANOPY_SIGMA_RATIO`` nor above ``CANOPY_SIGMA_CEILING``, so a
+    weedy field's higher σ is not a gap while a jump from the field's own level still is.
+    Only results under the floor join (and only those the agent offers: not while a row is
+    held lost): results between the floor and the bar never lift the bar that judges them.
+    Under a closed canopy one missing row barely moves σ (0.05–0.08 in soybean), so such
+    results do join; the ceiling bounds what they can do."""
 
     def __init__(
         self,
@@ -248,18 +250,23 @@ class CanopySigmaReference:
         return min(CANOPY_SIGMA_CEILING, max(CANOPY_SIGMA_RATIO, level))
 
     def judge(
-        self, visibility: tuple[float, float], sigma_ratio: float | None
+        self, visibility: tuple[float, float], sigma_ratio: float | None, learn: bool = True
     ) -> tuple[float, float]:
         """A closed-canopy result's (left, right) visibility, which perception judged from
         ``sigma_ratio`` against CANOPY_SIGMA_RATIO, judged against ``threshold()`` instead
-        (scaled by their ratio, capped at 1). Only a result that perception saw both rows in
-        joins the reference (σ under the floor): with every result judged seen joining, a
-        field where one row is often missing (σ 0.05–0.08) raised its own bar until both
-        rows gone (σ ≈ 0.095) passed as seen, and the robot left its lane
-        (soybean-mid-long-gaps)."""
+        (scaled by their ratio, capped at 1). With ``learn``, a result perception saw both
+        rows in at the floor (σ under it) joins the reference after it is judged: with every
+        result judged seen joining, a row whose left row was missing for metres (σ
+        0.05–0.08) raised its own bar until both rows gone passed as seen, and the robot
+        left its lane (soybean-mid-long-gaps, commit 5a6632b)."""
         scale = self.threshold() / CANOPY_SIGMA_RATIO
         v = (min(1.0, visibility[0] * scale), min(1.0, visibility[1] * scale))
-        if sigma_ratio is not None and math.isfinite(sigma_ratio) and seen(min(visibility)):
+        if (
+            learn
+            and sigma_ratio is not None
+            and math.isfinite(sigma_ratio)
+            and seen(min(visibility))
+        ):
             self._recent.append(sigma_ratio)
         return v
 

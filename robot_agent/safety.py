@@ -65,10 +65,11 @@ BLIND_MIN_RESULTS = 5  # judge a row on at least this many results in the window
 # A result the agent is only unsure of (under a closed canopy: σ of d over the fixed floor but
 # under the row's own level's bar, robot_agent.row_visibility.CanopySigmaReference) counts as
 # this much of a miss. Not counted at all, a stretch of such results would go unjudged while
-# the estimate coasts; as a full miss, a weedy field's scatter over the floor stops the robot
-# (three unsure in five: 0.3 of a metre missed; with one more missed, 0.5: lost). Design
-# choice; measured against not counting them in docs/perception.md (the same departures).
-UNSURE_MISS = 0.5
+# the estimate coasts; as a full miss, a weedy field's scatter over the floor stops the robot.
+# Over half, so a metre of unsure results is lost even with a sixth of them seen (0.6 × 5/6 =
+# 0.5); three unsure in five (weedy soybean) are 0.36 of a miss. Design choice; measured
+# against not counting them in docs/perception.md.
+UNSURE_MISS = 0.6
 # Coasting on odometry and the gyro keeps the estimate's heading error at the gap: in
 # early-long-gaps seed 4 help after 3 m without the agent's rewind let the robot leave its
 # lane first, help after 2 m with it stops the robot inside (docs/perception.md). The

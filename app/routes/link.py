@@ -92,8 +92,8 @@ def _due_commands(db: Database, sender: Sender, resend: bool) -> list[Command] |
         return [commands.wire(c) for c in commands.to_send(conn, sender.robot_id, resend)]
 
 
-def _mark_sent(db: Database, ids: list[str]) -> None:
-    with db.write() as conn:
+def _mark_sent(db: Database, ids: list[str], urgent: bool = False) -> None:
+    with db.write(urgent=urgent) as conn:  # an e-stop's mark: the writer's fast lane
         for cid in ids:
             commands.set_state(conn, cid, "sent")
 
@@ -249,9 +249,8 @@ async def link(ws: WebSocket, robot_id: int) -> None:
             if urgent and live.closing is None:
                 # marked before the read: a command queued after the e-stop cannot reach the
                 # robot while the e-stop still reads queued
-                await to_thread.run_sync(
-                    _mark_sent, db, [c.id for c in urgent], limiter=app.state.link_writers
-                )
+                ids = [c.id for c in urgent]
+                await to_thread.run_sync(_mark_sent, db, ids, True, limiter=app.state.link_writers)
             due = await run_in_threadpool(_due_commands, db, sender, resend)
             if isinstance(due, Closing):
                 app.state.links.revoke(robot_id, due.code, due.reason)

@@ -121,9 +121,9 @@ def test_a_weedy_fields_sigma_over_the_floor_is_not_a_gap_but_both_rows_gone_is(
 ) -> None:
     """σ of d near 0.055 with, from 8 to 20 m, three results in five at 0.086 (over the fixed
     floor 0.08, under the bar the row's level gives): at the floor alone safety would lose
-    both rows and ask after 2 m; judged against the level, those results are neither fused
-    nor counted as missed, and the robot drives on. Then σ 0.1 (both rows gone) over
-    BLIND_M: it asks after 2 m."""
+    both rows and ask after 2 m; judged against the level, those results are unsure (not
+    fused, UNSURE_MISS of a miss each: 0.36 of the metre), and the robot drives on. Then σ
+    0.1 (both rows gone) over BLIND_M: it asks after 2 m."""
 
     def sigma(s_m: float, k: int) -> float:
         if BLIND_M[0] <= s_m <= BLIND_M[1]:

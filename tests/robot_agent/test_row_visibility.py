@@ -129,6 +129,29 @@ def test_a_weedy_fields_sigma_level_is_not_a_gap_but_a_jump_from_it_is() -> None
     assert ref.threshold() == before
 
 
+def test_only_results_under_the_floor_join_the_level() -> None:
+    """A level of 0.05 puts the bar at 0.085, between the floor and the ceiling: results at
+    0.083 are unsure (judged seen against the bar) and never join, so the bar stays; a
+    result offered without ``learn`` (a row held lost) does not join either."""
+    ref = CanopySigmaReference()
+    for _ in range(CANOPY_REFERENCE_RESULTS):
+        _judged(ref, 0.05)
+    bar = ref.threshold()
+    assert bar == pytest.approx(CANOPY_SIGMA_RISE * 0.05)
+    assert CANOPY_SIGMA_RATIO < bar < CANOPY_SIGMA_CEILING
+    for _ in range(2 * CANOPY_REFERENCE_RESULTS):
+        assert unseen_rows(_judged(ref, 0.083)) == ()  # unsure: seen against the bar
+    assert ref.threshold() == bar
+    v = visibility_from_sigma(0.07)
+    assert v is not None
+    for _ in range(2 * CANOPY_REFERENCE_RESULTS):
+        ref.judge(v, 0.07, learn=False)
+    assert ref.threshold() == bar
+    for _ in range(CANOPY_REFERENCE_RESULTS):
+        ref.judge(v, 0.07)
+    assert ref.threshold() == CANOPY_SIGMA_CEILING  # 1.7 × 0.07 = 0.119, capped
+
+
 def test_results_near_the_floor_cannot_raise_the_bar_past_its_cap() -> None:
     """A field where one row is often missing keeps σ just under the floor for long: only
     results perception saw both rows in join the level, and the bar never passes the ceiling,

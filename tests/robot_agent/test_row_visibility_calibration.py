@@ -195,10 +195,10 @@ def _sigmas(name: str, fields: int, poses: int) -> dict[str, list[float]]:
 @pytest.mark.slow
 @pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped model is absent")
 def test_the_closed_canopy_sigma_level_separates_weeds_from_gaps() -> None:
-    """A weedy field's σ of d with both rows there scatters up to less than CANOPY_SIGMA_RISE
-    times its median; with both rows gone σ's median is over CANOPY_SIGMA_CEILING (the bar
-    at its highest) and over RISE times the same crop's clean level. Prints the table
-    docs/perception.md quotes."""
+    """A weedy field's σ of d with both rows there passes its own bar (RISE times its median,
+    at most CANOPY_SIGMA_CEILING) far less often than the fixed floor; with both rows gone
+    σ's median is over the ceiling and over RISE times the same crop's clean level. Prints
+    the table docs/perception.md quotes."""
     from robot_agent.row_visibility import (
         CANOPY_SIGMA_CEILING,
         CANOPY_SIGMA_RATIO,
@@ -215,7 +215,12 @@ def test_the_closed_canopy_sigma_level_separates_weeds_from_gaps() -> None:
         gone_cells = f"{len(gone)}, {np.median(gone):.3f}" if len(gone) else "–"
         print(f"{name} | {cells} | {gone_cells}")
     weedy = np.asarray(table["soybean-mid-weedy"]["there"])
-    assert np.percentile(weedy, 99) < CANOPY_SIGMA_RISE * np.median(weedy)
+    bar = min(CANOPY_SIGMA_CEILING, CANOPY_SIGMA_RISE * float(np.median(weedy)))
+    over_floor, over_bar = np.mean(weedy > CANOPY_SIGMA_RATIO), np.mean(weedy > bar)
+    print(
+        f"soybean-mid-weedy: bar {bar:.3f}; over the floor {over_floor:.3f}, over the bar {over_bar:.3f}"
+    )
+    assert over_bar <= 0.25 * over_floor  # most of the weedy scatter over the floor is unsure
     for gaps, clean in (
         ("late-long-gaps", "late-straight"),
         ("soybean-mid-long-gaps", "soybean-mid"),

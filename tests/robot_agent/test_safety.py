@@ -260,9 +260,10 @@ def test_rows_unseen_must_name_rows_and_none_means_not_measured() -> None:
 
 
 def test_a_result_only_unsure_of_a_row_is_half_a_miss() -> None:
-    """Three results in five unsure of both rows (a weedy closed canopy): 0.3 of a miss, the
+    """Three results in five unsure of both rows (a weedy closed canopy): 0.36 of a miss, the
     rows stay found. Three in five unsure and one missed (both rows gone with σ near the
-    bar): 0.5, lost. The same three in five as plain misses: lost."""
+    bar): 0.56, lost. Five in six unsure: 0.5, lost. The same three in five as plain
+    misses: lost."""
     both = ("left", "right")
     s = Safety()
     _, d = _feed(
@@ -280,6 +281,15 @@ def test_a_result_only_unsure_of_a_row_is_half_a_miss() -> None:
         3.0,
         unseen=lambda k: both if k % 5 < 4 else (),
         unsure=lambda k: both if k % 5 < 3 else (),
+    )
+    assert d.state == SLOW and set(s.blind_m()) == set(both)
+    s = Safety()
+    _, d = _feed(
+        s,
+        0.0,
+        3.0,
+        unseen=lambda k: both if k % 6 < 5 else (),
+        unsure=lambda k: both if k % 6 < 5 else (),
     )
     assert d.state == SLOW and set(s.blind_m()) == set(both)
     s = Safety()
