@@ -64,11 +64,12 @@ CANOPY_CLOSED_AT = 0.5  # share of leaf pixels in the top third: early ≤ 0.34,
 CANOPY_SIGMA_RATIO = 0.08
 # σ_d's level under a closed canopy is the field's. With both rows there (frames near the
 # lane centre; docs/perception.md, "Weeds under a closed canopy"): median 0.038 on late corn,
-# 0.045–0.047 on mid soybean, 0.057 on soybean-mid-weedy (4 weeds a square metre), where 8.7%
-# of them passed 0.08: a metre of such results stopped the robot as if both rows were gone.
-# So the agent also judges σ against its row's recent level: a result is unsure below this
-# many times the median of its last closed-canopy results the floor saw both rows in. Weedy
-# soybean's p99 was 1.63x its median; both rows gone were 2.1x soybean's level, 2.5x corn's.
+# 0.045–0.047 on mid soybean, 0.056 on soybean-mid-weedy (4 weeds a square metre), where 5%
+# of them passed 0.08; in heavier weeds a metre of such results stopped the robot as if both
+# rows were gone. So the agent also judges σ against its row's recent level: a result is
+# unsure below this many times the median of its last closed-canopy results the floor saw
+# both rows in. Weedy soybean's p99 was 1.63x its median; both rows gone were 2.1x soybean's
+# level, 2.5x corn's.
 CANOPY_SIGMA_RISE = 1.7
 # ... and the bar never above this: with both rows gone σ_d's median was 0.096 on corn and
 # 0.100 on soybean; a bar over it lets much of such a gap pass (without a ceiling, a row

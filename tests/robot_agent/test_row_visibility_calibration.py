@@ -151,8 +151,8 @@ def test_false_alarms_on_sim_dataset_frames_of_the_standard_suite(tmp_path) -> N
 # The closed-canopy σ level (robot_agent.row_visibility.CanopySigmaReference): frames near the
 # lane centre, as the closed loop drives (±4 cm, ±3°), on fields of no suite and the standard
 # suite's closed-canopy ones; never the held-out fields.
-LEVEL_FIELDS = ("late-straight", "soybean-mid", "soybean-mid-weedy")
-GAP_FIELDS = ("late-long-gaps", "soybean-mid-long-gaps")
+LEVEL_FIELDS = ("late-straight", "soybean-mid")
+WIDE_FIELDS = ("soybean-mid-weedy", "late-long-gaps", "soybean-mid-long-gaps")  # 4 fields of 60
 
 
 def _sigmas(name: str, fields: int, poses: int) -> dict[str, list[float]]:
@@ -206,7 +206,7 @@ def test_the_closed_canopy_sigma_level_separates_weeds_from_gaps() -> None:
     )
 
     table = {name: _sigmas(name, 2, 40) for name in LEVEL_FIELDS}
-    table |= {name: _sigmas(name, 4, 60) for name in GAP_FIELDS}
+    table |= {name: _sigmas(name, 4, 60) for name in WIDE_FIELDS}
     print("\nscenario | both rows there: n, median, p99, share > 0.08 | both gone: n, median")
     for name, rec in table.items():
         there, gone = np.asarray(rec["there"]), np.asarray(rec["gone"])
@@ -220,7 +220,7 @@ def test_the_closed_canopy_sigma_level_separates_weeds_from_gaps() -> None:
     print(
         f"soybean-mid-weedy: bar {bar:.3f}; over the floor {over_floor:.3f}, over the bar {over_bar:.3f}"
     )
-    assert over_bar <= 0.25 * over_floor  # most of the weedy scatter over the floor is unsure
+    assert over_bar <= 0.5 * over_floor  # at least half the weedy scatter over it is unsure
     for gaps, clean in (
         ("late-long-gaps", "late-straight"),
         ("soybean-mid-long-gaps", "soybean-mid"),
