@@ -20,9 +20,9 @@ Both clocks share one scheduling core: ``_read_capture`` (the primary sensor),
 
 A perception result that does not see a row (``Observation.row_visibility``,
 ``robot_agent.row_visibility``; under a closed canopy also one whose σ of d is only *unsure*
-against the row's own level, ``CanopySigmaReference``, which safety counts as half a miss)
-is not fused: in a long gap the network's φ and d are guesses
-(d near ½, φ off by several degrees) with a σ that looks confident, so the EKF coasts on the
+against the row's own level, ``CanopySigmaReference``, which safety counts as part of a
+miss) is not fused: in a long gap the network's φ and d are guesses (d near ½, φ off by
+several degrees) with a σ that looks confident, so the EKF coasts on the
 encoders and the gyro instead, and safety slows and then asks for help
 (``robot_agent.safety``). The network's φ bends already as a gap comes into view, seconds
 before the check (which looks at the near rows) misses the row; so when safety declares a
@@ -294,7 +294,7 @@ class Agent:
         if obs.canopy_closed and obs.row_visibility is not None:
             # perception judged σ against the fixed floor; against the row's own closed-canopy
             # level (a weedy field's is higher) a result between the two is not fused and is
-            # half a miss to safety (row_visibility.CanopySigmaReference, safety.UNSURE_MISS)
+            # part of a miss to safety (row_visibility.CanopySigmaReference, safety.UNSURE_MISS)
             learn = problem is None and not self.safety.blind_m()
             judged = self.canopy_sigma.judge(obs.row_visibility, obs.sigma_ratio, learn)
             unsure = bool(unseen) and not unseen_rows(judged)

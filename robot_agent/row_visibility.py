@@ -22,7 +22,7 @@ the shipped network's own φ and d: docs/perception.md, "Knowing when a row is n
 σ's level under a closed canopy is the field's own (weeds raise it), so the agent also keeps
 a ``CanopySigmaReference`` for its row: a result over the fixed floor but under
 ``CANOPY_SIGMA_RISE`` times the row's recent level (at most ``CANOPY_SIGMA_CEILING``) is
-*unsure*: not fused, and half a miss to safety (robot_agent.agent, safety.UNSURE_MISS).
+*unsure*: not fused, and part of a miss to safety (robot_agent.agent, safety.UNSURE_MISS).
 """
 
 from __future__ import annotations
@@ -73,8 +73,8 @@ CANOPY_SIGMA_RATIO = 0.08
 CANOPY_SIGMA_RISE = 1.7
 # ... and the bar never above this: with both rows gone σ_d's median was 0.096 on corn and
 # 0.100 on soybean; a bar over it lets much of such a gap pass (without a ceiling, a row
-# whose left row was missing from its start raised the bar to about 0.12 and the robot left
-# its lane in soybean-mid-long-gaps, commit 5a6632b)
+# whose left row was missing from its start raised the bar until both rows gone passed as
+# seen, and the robot left its lane in soybean-mid-long-gaps, commit 5a6632b)
 CANOPY_SIGMA_CEILING = 0.09
 CANOPY_REFERENCE_RESULTS = 200  # the recent level: 10 s of results at 20 FPS
 CANOPY_REFERENCE_MIN_RESULTS = 40  # fewer (2 s): CANOPY_SIGMA_RATIO alone
@@ -207,14 +207,12 @@ def visibility_from(evidence: RowEvidence, config: VisibilityConfig = DEFAULT_VI
     return float(min(max(0.5 * evidence.green / config.green_threshold, 0.0), 1.0))
 
 
-def visibility_from_sigma(
-    sigma_ratio: float | None, threshold: float = CANOPY_SIGMA_RATIO
-) -> tuple[float, float] | None:
-    """Both rows' visibility under a closed canopy, from the network's σ of d: ½ at
-    ``threshold`` (None: the network has no σ)."""
+def visibility_from_sigma(sigma_ratio: float | None) -> tuple[float, float] | None:
+    """Both rows' visibility under a closed canopy, from the network's σ of d (None: the
+    network has no σ)."""
     if sigma_ratio is None or not math.isfinite(sigma_ratio):
         return None
-    v = 1.0 if sigma_ratio <= 0 else min(1.0, 0.5 * threshold / sigma_ratio)
+    v = 1.0 if sigma_ratio <= 0 else min(1.0, 0.5 * CANOPY_SIGMA_RATIO / sigma_ratio)
     return v, v
 
 
@@ -225,8 +223,8 @@ class CanopySigmaReference:
     weedy field's higher σ is not a gap while a jump from the field's own level still is.
     Only results under the floor join (and only those the agent offers: not while a row is
     held lost): results between the floor and the bar never lift the bar that judges them.
-    Under a closed canopy one missing row barely moves σ (0.05–0.08 in soybean), so such
-    results do join; the ceiling bounds what they can do."""
+    Under a closed canopy one missing row barely moves σ, so such results do join; the
+    ceiling bounds what they can do."""
 
     def __init__(
         self,
@@ -257,9 +255,9 @@ class CanopySigmaReference:
         ``sigma_ratio`` against CANOPY_SIGMA_RATIO, judged against ``threshold()`` instead
         (scaled by their ratio, capped at 1). With ``learn``, a result perception saw both
         rows in at the floor (σ under it) joins the reference after it is judged: with every
-        result judged seen joining, a row whose left row was missing for metres (σ
-        0.05–0.08) raised its own bar until both rows gone passed as seen, and the robot
-        left its lane (soybean-mid-long-gaps, commit 5a6632b)."""
+        result judged seen joining, a row whose left row was missing for metres raised its
+        own bar until both rows gone passed as seen, and the robot left its lane
+        (soybean-mid-long-gaps, commit 5a6632b)."""
         scale = self.threshold() / CANOPY_SIGMA_RATIO
         v = (min(1.0, visibility[0] * scale), min(1.0, visibility[1] * scale))
         if (

@@ -38,6 +38,19 @@ def _row_plants(world: SimWorld, s_m: float) -> tuple[int, int]:
     return counts[0], counts[1]
 
 
+def _place_near_centre(  # type: ignore[no-untyped-def]
+    world: SimWorld, s: float, rng, offset_m: float, yaw_deg: float
+) -> None:
+    """Put the body at ``s`` along the row, a uniform draw within ±``offset_m`` of the lane
+    centre and ±``yaw_deg`` of the row's direction."""
+    f = world.field
+    x, y, hdg = f.centre.at(s)
+    centre = 0.5 * (float(f.row_offset(f.left_row, s)) + float(f.row_offset(f.right_row, s)))
+    e = centre + rng.uniform(-offset_m, offset_m)
+    yaw = float(hdg) + math.radians(rng.uniform(-yaw_deg, yaw_deg))
+    world.place_body(float(x - e * math.sin(hdg)), float(y + e * math.cos(hdg)), yaw)
+
+
 def _measure(names: list[str]) -> dict[str, dict[str, list[bool]]]:
     """Per scenario: 'present' (row there: not seen?), 'absent' (row missing: not seen?),
     'both_gone' (per frame with neither row: both not seen?) and 'canopy' (per frame: a
@@ -55,16 +68,9 @@ def _measure(names: list[str]) -> dict[str, dict[str, list[bool]]]:
         rec = out.setdefault(name, {"present": [], "absent": [], "canopy": [], "both_gone": []})
         for k in range(FIELDS):
             world = SimWorld(_scenario_for(LoopSpec(base, seed=100 + k), 0))
-            f = world.field
             for _ in range(POSES):
                 s = rng.uniform(2.0, base.rows.row_length_m - 4.0)
-                x, y, hdg = f.centre.at(s)
-                centre = 0.5 * (
-                    float(f.row_offset(f.left_row, s)) + float(f.row_offset(f.right_row, s))
-                )
-                e = centre + rng.uniform(-0.08, 0.08)
-                yaw = float(hdg) + math.radians(rng.uniform(-6.0, 6.0))
-                world.place_body(float(x - e * math.sin(hdg)), float(y + e * math.cos(hdg)), yaw)
+                _place_near_centre(world, s, rng, 0.08, 6.0)
                 image = world.render(dt_s=1 / 15)
                 t = world.truth(annotation=False)
                 tilt = (t.roll_deg, t.pitch_deg - base.camera.pitch_deg)
@@ -168,15 +174,8 @@ def _sigmas(name: str, fields: int, poses: int) -> dict[str, list[float]]:
     out: dict[str, list[float]] = {"there": [], "gone": []}
     for k in range(fields):
         world = SimWorld(_scenario_for(LoopSpec(base, seed=200 + k), 0))
-        f = world.field
         for s in np.linspace(2.0, base.rows.row_length_m - 4.0, poses):
-            x, y, hdg = f.centre.at(s)
-            centre = 0.5 * (
-                float(f.row_offset(f.left_row, s)) + float(f.row_offset(f.right_row, s))
-            )
-            e = centre + rng.uniform(-0.04, 0.04)
-            yaw = float(hdg) + math.radians(rng.uniform(-3.0, 3.0))
-            world.place_body(float(x - e * math.sin(hdg)), float(y + e * math.cos(hdg)), yaw)
+            _place_near_centre(world, float(s), rng, 0.04, 3.0)
             image = world.render(dt_s=1 / 20)
             if not canopy_closed(image):
                 continue

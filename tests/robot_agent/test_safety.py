@@ -259,41 +259,30 @@ def test_rows_unseen_must_name_rows_and_none_means_not_measured() -> None:
     assert d.state == NOMINAL and s.blind_m() == {}
 
 
-def test_a_result_only_unsure_of_a_row_is_half_a_miss() -> None:
+def test_a_result_only_unsure_of_a_row_is_part_of_a_miss() -> None:
     """Three results in five unsure of both rows (a weedy closed canopy): 0.36 of a miss, the
     rows stay found. Three in five unsure and one missed (both rows gone with σ near the
     bar): 0.56, lost. Five in six unsure: 0.5, lost. The same three in five as plain
     misses: lost."""
     both = ("left", "right")
-    s = Safety()
-    _, d = _feed(
-        s,
-        0.0,
-        8.0,
-        unseen=lambda k: both if k % 5 < 3 else (),
-        unsure=lambda k: both if k % 5 < 3 else (),
-    )
+
+    def every(m: int, n: int):  # type: ignore[no-untyped-def]
+        """Both rows for the first m results of every n."""
+        return lambda k: both if k % n < m else ()
+
+    def judged(t1: float, unseen, unsure=None):  # type: ignore[no-untyped-def]
+        s = Safety()
+        _, d = _feed(s, 0.0, t1, unseen=unseen, unsure=unsure)
+        return d, s
+
+    d, s = judged(8.0, every(3, 5), every(3, 5))
     assert d.state == NOMINAL and s.blind_m() == {}
-    s = Safety()
-    _, d = _feed(
-        s,
-        0.0,
-        3.0,
-        unseen=lambda k: both if k % 5 < 4 else (),
-        unsure=lambda k: both if k % 5 < 3 else (),
-    )
-    assert d.state == SLOW and set(s.blind_m()) == set(both)
-    s = Safety()
-    _, d = _feed(
-        s,
-        0.0,
-        3.0,
-        unseen=lambda k: both if k % 6 < 5 else (),
-        unsure=lambda k: both if k % 6 < 5 else (),
-    )
-    assert d.state == SLOW and set(s.blind_m()) == set(both)
-    s = Safety()
-    _, d = _feed(s, 0.0, 3.0, unseen=lambda k: both if k % 5 < 3 else ())
-    assert d.state == SLOW and set(s.blind_m()) == set(both)
+    for unseen, unsure in (
+        (every(4, 5), every(3, 5)),
+        (every(5, 6), every(5, 6)),
+        (every(3, 5), None),
+    ):
+        d, s = judged(3.0, unseen, unsure)
+        assert d.state == SLOW and set(s.blind_m()) == set(both)
     with pytest.raises(ValueError, match="among rows_unseen"):
         Safety().observe_perception(0.0, 0.0, 0.5, 1.0, 0.03, rows_unseen=(), rows_unsure=("left",))
