@@ -102,6 +102,18 @@ SNAPSHOT_EVERY_S = 0.5  # copies of the estimator kept for a rewind, one per thi
 # over its 4 m, its offset to the EKF's few centimetres.
 MEMORY_SIGMA_HEADING_DEG = 0.5
 MEMORY_SIGMA_RATIO = 0.03
+ROW_ALONE = "row_alone"  # the outcome tag of a result fused from one row (see _fuse)
+# A result from one row is less sure than from two: on rendered frames of gaps-5m and
+# early-long-gaps (poses within 10 cm and 6° of the lane centre) sim-0.2's mean L1 with one
+# row missing was 2.3-2.8x its heading L1 and 1.3-1.9x its d L1 with both rows there, while
+# its own σ rose less (σ_d 1.3x). Its σ is scaled up by these before it is fused.
+ONE_ROW_SIGMA_SCALE_HEADING = 2.5
+ONE_ROW_SIGMA_SCALE_RATIO = 1.5
+# ... and it must agree with the estimate this well: good one-row results of sim-0.2 in
+# gaps-5m were within about 0.08 of d and 3° of φ of the estimate, the ones that put the seen
+# row on something else 0.2 and 10° off (a trace of seed 0 with every one-row result fused).
+ONE_ROW_GATE_RATIO = 0.1
+ONE_ROW_GATE_DEG = 5.0
 
 
 class FramePerceiver(Protocol):
@@ -145,6 +157,11 @@ class AgentConfig:
     # the paper's straight line cut 4.0 cm (docs/control.md). On for a φ that is the
     # heading to the row's tangent at the robot (the simulator's error model and oracle).
     follow_curvature: bool = False
+    # With the canopy open, a result that sees one row and not the other, from a network
+    # trusted with one row (Observation.one_row), is fused (its σ scaled by
+    # ONE_ROW_SIGMA_SCALE_*): the robot follows the row that is there where it would
+    # otherwise coast on odometry and ask after 2 m.
+    fuse_one_row: bool = True
 
     def __post_init__(self) -> None:
         if self.system not in ("cropfollow", "lidar"):
@@ -200,6 +217,8 @@ class Agent:
         # kept through an operator's reset, which leaves the robot in the same field
         self.canopy_sigma = CanopySigmaReference()
         self._coast_drift_radps = 0.0  # what coasting takes off the gyro (row_memory)
+        self._coast_on = False  # a row is lost and nothing is being fused (see _fuse)
+        self._one_row_trusted = False  # the last result's network is trusted from one row
         self._pending: deque[tuple[float, Observation | None]] = deque()
         self._next_control_s = now
         self._last_predict_s = now
@@ -300,40 +319,98 @@ class Agent:
             unsure = bool(unseen) and not unseen_rows(judged)
         if obs.canopy_closed is not None:
             self._canopy_closed = obs.canopy_closed
-        # while safety holds a row lost, a frame that happens to find green where the network
-        # puts the row (the next row beyond a gap, a weed) is not evidence of the row either
-        coast = bool(unseen) or bool(self.safety.blind_m())
+        self._one_row_trusted = obs.one_row
+        lost = set(self.safety.blind_m())
+        one_row = self._one_row(obs, unseen, lost, problem)
+        # while the robot coasts (a row lost and no row followed), a frame that happens to
+        # find green where the network puts the row (the next row beyond a gap, a weed) is
+        # not evidence of the row either
+        coast = not one_row and (bool(unseen) or (bool(lost) and not self._may_follow(lost)))
         result = None
         if problem is None and coast and (self.estimator.state.initialised or self._placed):
             outcome = ROW_UNSURE if unsure else ROW_NOT_SEEN
             result = UpdateResult(outcome, math.nan)  # coast: see the module's notes
             self.updates.append(result)
         elif problem is None:
-            m = Measurement(*values)
+            if one_row:
+                m = Measurement(
+                    obs.heading_deg,
+                    obs.distance_ratio,
+                    None
+                    if obs.sigma_heading_deg is None
+                    else obs.sigma_heading_deg * ONE_ROW_SIGMA_SCALE_HEADING,
+                    None
+                    if obs.sigma_ratio is None
+                    else obs.sigma_ratio * ONE_ROW_SIGMA_SCALE_RATIO,
+                )
+            else:
+                m = Measurement(*values)
             result = self.estimator.update(m, obs.stamp_s)
             self.updates.append(result)
             if result.used:
+                if one_row:
+                    self.updates.append(UpdateResult(ROW_ALONE, math.nan))
                 self._fused_stamps.append(obs.stamp_s)
                 self.row_memory.mark(self.estimator.state)
                 sigma = obs.sigma_heading_deg
                 self.curvature.observe(
                     math.radians(obs.heading_deg), None if sigma is None else math.radians(sigma)
                 )
+        fused = result is not None and result.used
         # one health record per result, with the estimator's verdict (a rejected one is unhealthy)
-        lost_before = set(self.safety.blind_m())
         self.safety.observe_perception(
             obs.stamp_s,
             *values,
             gated=result is not None and result.outcome == GATED,
             rows_unseen=None if obs.row_visibility is None else unseen,
             rows_unsure=unseen if unsure else (),
+            measured=fused,
         )
-        if self.safety.blind_m() and not lost_before:
-            # the first row lost; a second one lost in the same stretch finds the estimate
-            # already coasting, with no result fused since the first to go back to
+        lost = set(self.safety.blind_m())
+        if not lost:
+            self._coast_on = False
+        elif not self._coast_on and not self._may_follow(lost):
+            # coasting begins (a row lost with none followed, or the followed row lost too):
+            # the estimate of REWIND_S ago replayed; a second row lost in the same coast finds
+            # it already coasting, with no result fused since the first to go back to
+            self._coast_on = True
             self._rewind()
         if self.log is not None:
             self.log.perception(obs, result, problem)
+
+    def _may_follow(self, lost: set[str]) -> bool:
+        """Whether the robot may follow the row that is there: a network trusted from one row,
+        one row lost (or none), the canopy open, and no coast begun (once coasting, only both
+        rows found again end it)."""
+        return (
+            self.config.fuse_one_row
+            and self._one_row_trusted
+            and self._canopy_closed is False
+            and len(lost) <= 1
+            and not self._coast_on
+        )
+
+    def _one_row(
+        self, obs: Observation, unseen: tuple[str, ...], lost: set[str], problem: str | None
+    ) -> bool:
+        """Whether to fuse this result from the one row it sees: it misses exactly one row
+        (the lost one, if a row is lost), following is allowed, and its φ and d agree with
+        the estimate within ONE_ROW_GATE_*: over a gap the network sometimes puts the seen
+        row on the next row beyond it or on far plants (d off by a fifth of the lane, φ by
+        10°, gaps-5m seed 0), which the estimator's gate, with the widened σ, let through."""
+        if not obs.one_row or problem is not None or len(unseen) != 1:
+            return False
+        if not self._may_follow(lost):
+            return False
+        if obs.canopy_closed is not False or (lost and set(unseen) != lost):
+            return False
+        st = self.estimator.state
+        if not st.initialised:
+            return False
+        return (
+            abs(obs.distance_ratio - st.distance_ratio) <= ONE_ROW_GATE_RATIO
+            and abs(obs.heading_deg - st.heading_deg) <= ONE_ROW_GATE_DEG
+        )
 
     def _remember(self, now: float, u: ControlInput, dt: float) -> None:
         """Keep the inputs and, every ``SNAPSHOT_EVERY_S``, a copy of the estimator, for the
@@ -403,7 +480,7 @@ class Agent:
         u = ControlInput(v, 0.0 if omega is None else omega)
         if self.log is not None:
             self.log.input(now, u, dt)
-        if not self.safety.blind_m():
+        if not self._coast_on:
             self._coast_drift_radps = 0.0
         state = self.estimator.predict(self._coasting(u), dt)
         self.row_memory.move(u.speed_mps, u.yaw_rate_radps, dt)
@@ -536,6 +613,7 @@ class Agent:
             self._inputs.clear()
             self.row_memory.forget()
             self._coast_drift_radps = 0.0
+            self._coast_on = False
             self._placed = True  # the estimator's prior: the lane centre, along the row
             self.curvature.reset()  # moved by a person: the row's bend is measured anew
             self.mpc.reset()

@@ -86,6 +86,9 @@ class Perception:
             ) from exc
         self.spec = check_network(package, self.session)
         self.version = package.manifest.version
+        # the package says its network was trained and measured on frames with a row missing
+        # (`cropfollow model pack --one-row`; docs/perception.md, "Following one row")
+        self.one_row = package.manifest.training.get("one_row") is True
         self.output_names = [o.name for o in self.session.get_outputs()]
         blank = self.predict_image(np.zeros((self.spec.height, self.spec.width, 3), np.uint8), 0.0)
         if not (math.isfinite(blank.heading_deg) and math.isfinite(blank.distance_ratio)):
@@ -149,6 +152,7 @@ class Perception:
             model_version=self.version,
             row_visibility=visibility,
             canopy_closed=closed,
+            one_row=self.one_row,
         )
 
     def _visibility(

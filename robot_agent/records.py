@@ -41,6 +41,10 @@ class Observation:
     # whether the visibility came from σ under a closed canopy (robot_agent.row_visibility);
     # None when not measured
     canopy_closed: bool | None = None
+    # whether φ and d are trusted from one row when the other is not seen: a network trained
+    # on frames with a row missing whose package says so (manifest training "one_row"), or
+    # the simulator's oracle; the agent then follows that row instead of coasting
+    one_row: bool = False
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,7 @@ class PerceptionResult:
     model_version: str
     row_visibility: tuple[float, float] | None = None  # (left, right), see Observation
     canopy_closed: bool | None = None  # see Observation
+    one_row: bool = False  # see Observation
 
     def observation(self) -> Observation:
         return Observation(
@@ -66,6 +71,7 @@ class PerceptionResult:
             f"model {self.model_version}",
             self.row_visibility,
             self.canopy_closed,
+            self.one_row,
         )
 
 

@@ -94,6 +94,12 @@ BLIND_SPEED_SCALE = SLOW_SPEED_SCALE
 # earlier gap) asks for help after BLIND_HELP_AFTER_M.
 BLIND_HELP_AFTER_LINE_M = 5.5  # [m] the longest gap drawn in gaps-5m
 BLIND_LINE_SPEED_SCALE = 0.8
+# Following one row while the other is missing (the agent fuses results from the row that is
+# there with the canopy open): slower, as after a loss, and a person is asked after this much
+# of a row missing (a gap longer than emergence gaps are: a row end, a washout, a blocked
+# view), whatever the other row says.
+ONE_ROW_HELP_AFTER_M = 20.0  # [m] the longest gap drawn in the long-gap fields is 16 m
+ONE_ROW_SPEED_SCALE = BLIND_LINE_SPEED_SCALE
 ROWS = ("left", "right")
 
 
@@ -117,6 +123,8 @@ class SafetyConfig:
     blind_speed_scale: float = BLIND_SPEED_SCALE
     blind_help_after_line_m: float = BLIND_HELP_AFTER_LINE_M
     blind_line_speed_scale: float = BLIND_LINE_SPEED_SCALE
+    one_row_help_after_m: float = ONE_ROW_HELP_AFTER_M
+    one_row_speed_scale: float = ONE_ROW_SPEED_SCALE
     use_imu: bool = True
     sensor_name: str = "camera"  # the primary sensor (the LiDAR baseline watches its scanner)
 
@@ -183,6 +191,8 @@ class Safety:
     _coast_since_m: float | None = field(init=False, default=None)
     _coast_rows: set[str] = field(init=False, default_factory=set)  # rows lost in it
     _coast_line: bool = field(init=False, default=False)  # did it begin from the lane line
+    # a row is lost but the last result was fused (from the other row): following, not coasting
+    _following: bool = field(init=False, default=False)
 
     # ---- observations -----------------------------------------------------------------
     def observe_frame(self, stamp_s: float, digest: bytes) -> None:
@@ -200,11 +210,14 @@ class Safety:
         gated: bool = False,
         rows_unseen: tuple[str, ...] | None = None,
         rows_unsure: tuple[str, ...] = (),
+        measured: bool = False,
     ) -> str | None:
         """A perception result (``gated``: the estimator rejected it; ``rows_unseen``: the
         rows, "left" and/or "right", it did not see, None when visibility is not measured;
         ``rows_unsure``: rows among them it is only unsure of, which count ``UNSURE_MISS``
-        of a miss). Returns why the output is unusable, or None when it may be fused."""
+        of a miss; ``measured``: the agent fused it, so while a row is lost the robot follows
+        the other one rather than coasting). Returns why the output is unusable, or None when
+        it may be fused."""
         problem = output_problem(heading_deg, ratio, sigma_heading_deg, sigma_ratio)
         confident = (
             sigma_heading_deg is None or sigma_heading_deg <= self.config.max_sigma_heading_deg
@@ -215,6 +228,11 @@ class Safety:
             self._last_good_perception_s = stamp_s
             if rows_unseen is not None:
                 self._observe_rows(rows_unseen, rows_unsure)
+        if self._coast_since_m is not None and measured:
+            # following the row that is there: the coast, if one comes, starts from here
+            self._coast_since_m = self._odometer_m
+            self._coast_line = False
+        self._following = measured and self._coast_since_m is not None
         return problem
 
     def _observe_rows(self, rows_unseen: tuple[str, ...], rows_unsure: tuple[str, ...]) -> None:
@@ -305,6 +323,7 @@ class Safety:
         self._coast_since_m = None
         self._coast_rows.clear()
         self._coast_line = False
+        self._following = False
         return self.check(now_s)
 
     # ---- decision ---------------------------------------------------------------------
@@ -354,7 +373,28 @@ class Safety:
                     ),
                 )
         blind = self.blind_m()
-        if blind:
+        if blind and self._following:
+            # one row lost, the other followed: slower, and a person is asked only after
+            # ONE_ROW_HELP_AFTER_M of a row missing
+            named = [r for r in ROWS if r in blind]
+            rows = " and ".join(named) + (" rows" if len(named) > 1 else " row")
+            other = [r for r in ROWS if r not in blind]
+            far = max(blind.values())
+            if far >= cfg.one_row_help_after_m:
+                self._latched = self._latched or (
+                    HELP,
+                    (
+                        f"cannot see the {rows} for {far:.1f} m (a long gap or a blocked "
+                        "view): check the field and that the robot is in its lane, then resume",
+                    ),
+                )
+            else:
+                blind_slow = (
+                    f"cannot see the {rows} ({far:.1f} m so far): following the "
+                    f"{' and '.join(other) or 'other'} row alone"
+                )
+                found.append((SLOW, blind_slow))
+        elif blind:
             named = [r for r in ROWS if r in self._coast_rows or r in blind]
             rows = " and ".join(named) + (" rows" if len(named) > 1 else " row")
             far = self.coast_m()  # the stretch, not each row's own gap
@@ -380,7 +420,10 @@ class Safety:
             self._state = state
         scale = {NOMINAL: 1.0, SLOW: cfg.slow_speed_scale}.get(state, 0.0)
         if state == SLOW and reasons == (blind_slow,):  # slow only because a row is unseen
-            scale = cfg.blind_line_speed_scale if self._coast_line else cfg.blind_speed_scale
+            if self._following:
+                scale = cfg.one_row_speed_scale
+            else:
+                scale = cfg.blind_line_speed_scale if self._coast_line else cfg.blind_speed_scale
         return SafetyDecision(state, reasons or all_reasons, scale)
 
     @property

@@ -206,6 +206,7 @@ def _oracle(world: SimWorld):  # type: ignore[no-untyped-def]
             ORACLE_SIGMA_RATIO,
             frame.stamp_s,
             "oracle",
+            one_row=True,  # the truth, from either row
         )
 
     return run

@@ -295,6 +295,13 @@ def register(sub: Subparsers, groups: Groups) -> None:
         metavar="DIR",
         help="dataset whose validation frames become the test vectors (default: the export's training data)",
     )
+    p.add_argument(
+        "--one-row",
+        action="store_true",
+        help="declare that the network was trained on frames with a row missing and its "
+        "answers from one row were measured: the agent then follows the row that is there "
+        "instead of coasting (docs/perception.md, 'Following one row')",
+    )
     p.add_argument("--out", type=Path, required=True, metavar="MODEL.cfpkg")
     p.set_defaults(handler=_cmd_model_pack)
 
@@ -560,6 +567,7 @@ def _cmd_model_pack(args: argparse.Namespace) -> int:
         precision=precision,
         metrics_path=args.metrics,
         data=args.data,
+        one_row=args.one_row,
     )
     tmp = args.out.with_name(args.out.name + ".partial")
     tmp.write_bytes(data)

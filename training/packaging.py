@@ -131,7 +131,12 @@ def pack_export(
     precision: str = "int8",
     metrics_path: Path | None = None,
     data: Path | None = None,
+    one_row: bool = False,
 ) -> bytes:
+    """The signed package of an export. ``one_row``: declare in the manifest's training
+    record that the network was trained on frames with a row missing and its answers from
+    one row were measured, so the agent follows one row where the other is not seen
+    (robot_agent.agent; docs/perception.md, "Following one row")."""
     report_path = export_dir / "export.json"
     if not report_path.is_file():
         raise PackageError(f"{export_dir} has no export.json; run `cropfollow model export` first")
@@ -149,6 +154,8 @@ def pack_export(
     fields = manifest_fields(
         export, name=name, version=version, precision=precision, network=network, metrics=metrics
     )
+    if one_row:
+        fields["training"] = {**fields["training"], "one_row": True}
     from training.export import session
 
     network_bytes = (export_dir / network).read_bytes()

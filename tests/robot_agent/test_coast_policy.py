@@ -1,8 +1,10 @@
-"""The agent's coast policy through a one-row gap, on the simulator with perfect perception
-that does not see the missing row (its results say so, as the network's visibility check
-would): a coast that begins from the row memory's lane line with the canopy open drives on
-for ``BLIND_HELP_AFTER_LINE_M``, one under a closed canopy or without the line asks for help
-after ``BLIND_HELP_AFTER_M`` (robot_agent.safety, robot_agent.agent._rewind)."""
+"""The agent's coast policy through a gap, on the simulator with perfect perception that does
+not see the rows it is told to miss (its results say so, as the network's visibility check
+would). Neither row seen: a coast that begins from the row memory's lane line with the
+canopy open drives on for ``BLIND_HELP_AFTER_LINE_M``, one under a closed canopy or without
+the line asks for help after ``BLIND_HELP_AFTER_M`` (robot_agent.safety,
+robot_agent.agent._rewind). One row seen with the canopy open: the agent fuses its results
+and follows that row, slower, for up to ``ONE_ROW_HELP_AFTER_M``."""
 
 from __future__ import annotations
 
@@ -26,9 +28,9 @@ SEED = 9
 BLIND_M = (24.2, 28.2)
 
 
-def _blind_oracle(canopy_closed: bool, blind_m: tuple[float, float]):  # type: ignore[no-untyped-def]
-    """The closed loop's oracle, with the left row's visibility 0 while the camera is in
-    ``blind_m`` (metres of the run)."""
+def _blind_oracle(canopy_closed: bool, blind_m: tuple[float, float], both: bool = True):  # type: ignore[no-untyped-def]
+    """The closed loop's oracle, with the left row's visibility (``both``: and the right
+    row's) 0 while the camera is in ``blind_m`` (metres of the run)."""
     plain = sim.closed_loop._oracle
 
     def oracle(world):  # type: ignore[no-untyped-def]
@@ -40,8 +42,11 @@ def _blind_oracle(canopy_closed: bool, blind_m: tuple[float, float]):  # type: i
                 return None
             s = world.truth(annotation=False).s_m - START_S_M
             blind = blind_m[0] <= s <= blind_m[1]
+            seen = 0.0 if blind else 1.0
             return replace(
-                obs, row_visibility=(0.0 if blind else 1.0, 1.0), canopy_closed=canopy_closed
+                obs,
+                row_visibility=(seen, seen if both else 1.0),
+                canopy_closed=canopy_closed,
             )
 
         return run
@@ -49,8 +54,8 @@ def _blind_oracle(canopy_closed: bool, blind_m: tuple[float, float]):  # type: i
     return oracle
 
 
-def _run(monkeypatch: pytest.MonkeyPatch, canopy_closed: bool, blind_m=BLIND_M):  # type: ignore[no-untyped-def]
-    monkeypatch.setattr(sim.closed_loop, "_oracle", _blind_oracle(canopy_closed, blind_m))
+def _run(monkeypatch: pytest.MonkeyPatch, canopy_closed: bool, blind_m=BLIND_M, both=True):  # type: ignore[no-untyped-def]
+    monkeypatch.setattr(sim.closed_loop, "_oracle", _blind_oracle(canopy_closed, blind_m, both))
     spec = LoopSpec(
         load_scenario(SCENARIO), system="oracle", speed_mps=0.6, distance_m=33.0, seed=SEED
     )
@@ -72,7 +77,7 @@ def test_under_a_closed_canopy_the_same_coast_asks_after_2_m(
     result = _run(monkeypatch, canopy_closed=True)
     assert [c["from_line"] for c in result.coasts][:1] == [True]  # the line was there
     asks = [iv for iv in result.interventions if iv["cause"] == "stalled"]
-    assert asks and asks[0]["note"].startswith("cannot see the left row for 2.0 m"), asks
+    assert asks and asks[0]["note"].startswith("cannot see the left and right rows for 2.0 m"), asks
     assert BLIND_M[0] + 1.0 < asks[0]["s_m"] < BLIND_M[0] + 2.5
 
 
@@ -83,6 +88,22 @@ def test_a_gap_too_soon_after_the_start_for_the_line_asks_after_2_m(
     result = _run(monkeypatch, canopy_closed=False, blind_m=early)
     assert [c["from_line"] for c in result.coasts][:1] == [False]
     asks = [iv for iv in result.interventions if iv["cause"] == "stalled"]
+    assert asks and asks[0]["note"].startswith("cannot see the left and right rows for 2.0 m"), asks
+
+
+def test_with_the_canopy_open_one_row_seen_is_followed_not_coasted(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The left row unseen for 4 m (the right one seen): its results are fused from the right
+    row, so there is no coast and no rewind; the robot drives on, slower, and asks nothing.
+    Under a closed canopy (where perception never sees one row alone) the same script
+    coasts and asks after 2 m."""
+    result = _run(monkeypatch, canopy_closed=False, both=False)
+    assert result.coasts == [] and result.interventions == [], result.interventions
+    assert result.updates.get("row_alone", 0) > 100  # about 4 m of results
+    assert result.updates.get("row_not_seen", 0) == 0
+    closed = _run(monkeypatch, canopy_closed=True, both=False)
+    asks = [iv for iv in closed.interventions if iv["cause"] == "stalled"]
     assert asks and asks[0]["note"].startswith("cannot see the left row for 2.0 m"), asks
 
 

@@ -14,6 +14,8 @@ from robot_agent.safety import (
     ESTOP,
     HELP,
     NOMINAL,
+    ONE_ROW_HELP_AFTER_M,
+    ONE_ROW_SPEED_SCALE,
     SLOW,
     STOP,
     Safety,
@@ -39,6 +41,7 @@ def _feed(
     speed=0.6,
     unseen=None,
     unsure=None,
+    measured=False,
 ):
     t = t0
     decision = None
@@ -52,7 +55,15 @@ def _feed(
             rows = unseen(k) if callable(unseen) else unseen
             doubt = (unsure(k) if callable(unsure) else unsure) or ()
             safety.observe_perception(
-                t, heading, 0.5, sigma, 0.03, gated=gated, rows_unseen=rows, rows_unsure=doubt
+                t,
+                heading,
+                0.5,
+                sigma,
+                0.03,
+                gated=gated,
+                rows_unseen=rows,
+                rows_unsure=doubt,
+                measured=measured(k) if callable(measured) else measured,
             )
         if imu:
             safety.observe_imu(t)
@@ -190,6 +201,35 @@ def test_a_coast_from_the_lane_line_goes_on_for_its_own_distance_and_speed() -> 
     t, d = _feed(s, t, t + 8.0, unseen=("right",), speed=0.3)
     assert d.state == HELP
     assert d.reasons[0].startswith(f"cannot see the right row for {BLIND_HELP_AFTER_M:.1f} m")
+
+
+def test_following_one_row_drives_on_slower_and_asks_only_after_its_own_distance() -> None:
+    """The agent fuses results that see the right row only: the left row is lost (slower,
+    named), but there is no coast, so no help after 2 m; after ONE_ROW_HELP_AFTER_M of the
+    left row missing it asks. When the right row goes too (nothing fused), the coast counts
+    from the last fused result, and asks after BLIND_HELP_AFTER_M of it."""
+    s = Safety()
+    t, _ = _feed(s, 0.0, 2.0, unseen=(), measured=True)
+    t, d = _feed(s, t, t + 1.0, unseen=("left",), measured=True)
+    assert d.state == SLOW and d.speed_scale == ONE_ROW_SPEED_SCALE
+    assert d.reasons[0].startswith("cannot see the left row (")
+    assert d.reasons[0].endswith("following the right row alone")
+    t, d = _feed(s, t, t + 12.0, unseen=("left",), measured=True, speed=0.48)  # 5.8 m more
+    assert d.state == SLOW and s.blind_m()["left"] > BLIND_HELP_AFTER_LINE_M
+    assert s.coast_m() < 0.05  # the estimate is measured: nothing coasted
+    t, d = _feed(s, t, t + 3.0, unseen=("left", "right"), speed=0.48)  # 1.4 m of neither
+    assert d.state == SLOW and "coasting on odometry" in d.reasons[0]
+    assert d.speed_scale == BLIND_SPEED_SCALE and 1.0 < s.coast_m() < BLIND_HELP_AFTER_M
+    t, d = _feed(s, t, t + 2.0, unseen=("left", "right"), speed=0.48)
+    assert d.state == HELP
+    assert d.reasons[0].startswith(f"cannot see the left and right rows for {BLIND_HELP_AFTER_M}")
+    s.reset(t)
+    t, _ = _feed(s, t, t + 2.0, unseen=(), measured=True)
+    t, d = _feed(s, t, t + 40.0, unseen=("right",), measured=True, speed=0.48)  # 19.2 m
+    assert d.state == SLOW and s.blind_m()["right"] < ONE_ROW_HELP_AFTER_M
+    t, d = _feed(s, t, t + 4.0, unseen=("right",), measured=True, speed=0.48)
+    assert d.state == HELP
+    assert d.reasons[0].startswith(f"cannot see the right row for {ONE_ROW_HELP_AFTER_M:.1f} m")
 
 
 def test_one_rows_gap_running_into_the_others_is_one_coast() -> None:

@@ -165,6 +165,29 @@ def test_model_pack_command_takes_the_vectors_frames_from_data(
     assert f"wrote {target}" in capsys.readouterr().out
     package = open_package(target.read_bytes(), [load_public_key(public)])
     assert package.manifest.test_vectors is not None
+    assert "one_row" not in package.manifest.training
+    assert Perception(package, threads=1).one_row is False
+
+
+def test_pack_one_row_declares_it_and_the_robots_results_carry_it(
+    exported, signing, tiny_data, tmp_path
+) -> None:
+    """`model pack --one-row` writes training "one_row" into the manifest; the robot's
+    perception then marks each result as trusted from one row (the agent follows one row)."""
+    from cropfollow_tools.cli import main
+
+    out, _ = exported
+    private, public = signing
+    target = tmp_path / "m.cfpkg"
+    args = ["model", "pack", "--export", str(out), "--key", str(private), "--version", "0.3"]
+    assert main([*args, "--data", str(tiny_data), "--one-row", "--out", str(target)]) == 0
+    perception = Perception.from_file(target, [public], threads=1)
+    assert perception.package.manifest.training["one_row"] is True
+    # the rest of the training record is the export's
+    assert perception.package.manifest.training["data"]
+    frame = CameraFrame(np.zeros((240, 320, 3), np.uint8), 1.0, 1)
+    assert perception.predict(frame).one_row is True
+    assert perception.predict(frame).observation().one_row is True
 
 
 def test_an_int8_miss_is_an_error_unless_optional_and_auto_packs_fp32(
@@ -189,6 +212,7 @@ def test_an_int8_miss_is_an_error_unless_optional_and_auto_packs_fp32(
         precision="auto",
         metrics=None,
         data=None,
+        one_row=False,
         out=tmp_path / "t.cfpkg",
     )
     assert _cmd_model_pack(args) == 0
