@@ -4,15 +4,38 @@ stop). The gaps are read from the run's own field: each row's plants, as generat
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 from scipy.stats import beta
 
-from sim.closed_loop import LoopResult
+from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL, LoopResult
 from sim.field import Field, generate_field
 from sim.scenario import Scenario
 from sim.world import START_S_M
+
+# The slow measurements (the gap crossing, the one-row calibration) run the shipped model
+# unless these name a candidate package and the key that signed it: how a network not shipped
+# is measured with the same commands (models/README.md, sim-0.3).
+MEASURE_MODEL_ENV = "CROPFOLLOW_MEASURE_MODEL"
+MEASURE_KEY_ENV = "CROPFOLLOW_MEASURE_KEY"
+
+
+def measured_model() -> tuple[Path, Path]:
+    """(package, key) the slow measurements run: the shipped model, or the candidate that
+    ``CROPFOLLOW_MEASURE_MODEL`` and ``CROPFOLLOW_MEASURE_KEY`` name (both, or neither)."""
+    model, key = os.environ.get(MEASURE_MODEL_ENV), os.environ.get(MEASURE_KEY_ENV)
+    if (model is None) != (key is None):
+        raise ValueError(
+            f"set both {MEASURE_MODEL_ENV} (a model package) and {MEASURE_KEY_ENV} (the public "
+            "key that signed it), or neither to measure the shipped model"
+        )
+    if model is None or key is None:
+        return DEFAULT_MODEL, DEFAULT_KEY
+    return Path(model), Path(key)
+
 
 LONG_GAP_M = 3.0  # [m] a stretch of row this long without a plant is a long gap (short: ≤ 0.9 m)
 MARGIN_M = 1.0  # [m] an intervention this far before or after a gap counts against it

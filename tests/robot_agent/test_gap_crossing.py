@@ -8,6 +8,7 @@ The shipped safety stops after 2 m without a row; these runs coast up to ``COAST
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import partial
 
 import pytest
@@ -22,6 +23,7 @@ from tests.robot_agent.gap_crossing import (
     coast_from_line,
     gap_outcomes,
     lane_gaps,
+    measured_model,
     share_interval,
 )
 
@@ -44,11 +46,16 @@ def coasting(monkeypatch: pytest.MonkeyPatch) -> None:
     )
 
 
-def _run(seed: int, distance_m: float):  # type: ignore[no-untyped-def]
+def _run(seed: int, distance_m: float, candidate: bool = False):  # type: ignore[no-untyped-def]
+    """One run of gaps-5m; ``candidate``: with the package the measurement's environment
+    names, if any (gap_crossing.measured_model), else the shipped one."""
     scenario = load_scenario(SCENARIO)
     spec = LoopSpec(
         scenario, perception="model", fps=20, speed_mps=0.6, distance_m=distance_m, seed=seed
     )
+    if candidate:
+        model, key = measured_model()
+        spec = replace(spec, model_path=model, key_paths=(key,))
     return run_loop(spec), scenario
 
 
@@ -83,9 +90,11 @@ def test_a_5_m_gap_in_the_left_row_is_crossed_in_the_lane() -> None:
 @pytest.mark.parametrize("seed", MEASURE_SEEDS)
 def test_gaps_of_5_m_crossed(seed: int, gap_tally: list[GapOutcome]) -> None:
     """One run per seed with the shipped safety (a coast from the lane line goes on for
-    5.5 m, one without it asks after 2 m); the share over all seeds is printed by
-    ``gap_tally``'s teardown (``pytest -m slow -s tests/robot_agent/test_gap_crossing.py``)."""
-    result, scenario = _run(seed, MEASURE_M)
+    5.5 m, one without it asks after 2 m; a network trusted from one row follows the other
+    row); the share over all seeds is printed by ``gap_tally``'s teardown (``pytest -m slow
+    -s tests/robot_agent/test_gap_crossing.py``). The shipped model, or the candidate that
+    ``CROPFOLLOW_MEASURE_MODEL`` and ``CROPFOLLOW_MEASURE_KEY`` name."""
+    result, scenario = _run(seed, MEASURE_M, candidate=True)
     outcomes = gap_outcomes(result, scenario)
     for o in outcomes:
         line = coast_from_line(result, o.gap)

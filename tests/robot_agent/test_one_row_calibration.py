@@ -1,0 +1,108 @@
+"""The network's φ and d on rendered frames with one row missing, against both rows there:
+why the shipped sim-0.2 is not trusted from one row (its φ turns towards the missing row),
+and, for a candidate package named by ``CROPFOLLOW_MEASURE_MODEL`` and
+``CROPFOLLOW_MEASURE_KEY`` (tests/robot_agent/gap_crossing.measured_model), whether it may
+declare `model pack --one-row`. Prints the table docs/perception.md ("Following one row")
+quotes:
+
+    CROPFOLLOW_MEASURE_MODEL=sim-0.3.cfpkg CROPFOLLOW_MEASURE_KEY=KEY.pub \
+        .venv/bin/python -m pytest tests/robot_agent/test_one_row_calibration.py -m slow -s
+
+The fields are the gap measurement's and the long-gap field's (gaps-5m, early-long-gaps; in no
+suite and in no training set), seeds 300-303, poses within 10 cm and 6° of the lane centre.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL, LoopSpec, _scenario_for, sim_geometry
+from sim.scenario import load_scenario
+from sim.world import SimWorld
+from tests.robot_agent.gap_crossing import measured_model
+from tests.robot_agent.test_row_visibility_calibration import _place_near_centre, _row_plants
+
+SCENARIOS = ("gaps-5m", "early-long-gaps")
+FIELDS = 4
+POSES = 50
+
+
+def _models() -> dict[str, tuple]:  # type: ignore[type-arg]
+    models = {"shipped": (DEFAULT_MODEL, DEFAULT_KEY)}
+    candidate = measured_model()
+    if candidate != (DEFAULT_MODEL, DEFAULT_KEY):
+        models["candidate"] = candidate
+    return models
+
+
+def _errors(models: dict[str, tuple]) -> dict[tuple[str, str, str], list[tuple[float, float]]]:  # type: ignore[type-arg]
+    """(model, scenario, rows: both / no left / no right) → (φ error °, d error) per frame."""
+    from robot_agent.perception import Perception
+
+    rng = np.random.default_rng(7)
+    out: dict[tuple[str, str, str], list[tuple[float, float]]] = {}
+    for name in SCENARIOS:
+        base = load_scenario(name)
+        nets = {
+            m: Perception.from_file(path, [key], geometry=sim_geometry(LoopSpec(base)))
+            for m, (path, key) in models.items()
+        }
+        for k in range(FIELDS):
+            world = SimWorld(_scenario_for(LoopSpec(base, seed=300 + k), 0))
+            for _ in range(POSES):
+                s = rng.uniform(2.0, base.rows.row_length_m - 4.0)
+                _place_near_centre(world, s, rng, 0.10, 6.0)
+                image = world.render(dt_s=1 / 15)
+                t = world.truth(annotation=False)
+                left, right = _row_plants(world, t.s_m)
+                if min(left, right) >= 5:
+                    rows = "both"
+                elif max(left, right) >= 5 and min(left, right) == 0:
+                    rows = "no left" if left == 0 else "no right"
+                else:
+                    continue
+                tilt = (t.roll_deg, t.pitch_deg - base.camera.pitch_deg)
+                for m, net in nets.items():
+                    r = net.predict_image(image, 0.0, tilt)
+                    out.setdefault((m, name, rows), []).append(
+                        (r.heading_deg - t.heading_deg, r.distance_ratio - t.distance_ratio)
+                    )
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped model is absent")
+def test_with_one_row_missing_the_shipped_network_turns_towards_it() -> None:
+    models = _models()
+    table = _errors(models)
+    print("\nmodel | scenario | rows | frames | φ mean / L1 (°) | d mean / L1")
+    for (m, name, rows), v in sorted(table.items()):
+        a = np.asarray(v)
+        print(
+            f"{m} | {name} | {rows} | {len(a)} | {a[:, 0].mean():+.2f} / "
+            f"{np.abs(a[:, 0]).mean():.2f} | {a[:, 1].mean():+.3f} / {np.abs(a[:, 1]).mean():.3f}"
+        )
+
+    def turn(m: str) -> float:
+        """How far φ turns towards the missing row, the mean of both sides: towards a missing
+        left row is negative φ (CameraPose's yaw), towards a missing right row positive."""
+        no_left = np.mean([e[0] for n in SCENARIOS for e in table[(m, n, "no left")]])
+        no_right = np.mean([e[0] for n in SCENARIOS for e in table[(m, n, "no right")]])
+        return float(no_right - no_left) / 2
+
+    for m in models:
+        print(f"{m}: φ turned towards the missing row by {turn(m):+.2f}°")
+    # why the agent does not follow one row with the shipped network: it bends towards the gap
+    assert turn("shipped") > 1.5
+    if "candidate" in models:
+        # what a package may declare one_row on: far less turn, d within a twentieth of the
+        # lane (about 4 cm) with one row
+        assert abs(turn("candidate")) < 0.5 * turn("shipped")
+        d_one = [
+            abs(e[1])
+            for n in SCENARIOS
+            for r in ("no left", "no right")
+            for e in table[("candidate", n, r)]
+        ]
+        assert np.mean(d_one) < 0.05
