@@ -103,15 +103,17 @@ SNAPSHOT_EVERY_S = 0.5  # copies of the estimator kept for a rewind, one per thi
 MEMORY_SIGMA_HEADING_DEG = 0.5
 MEMORY_SIGMA_RATIO = 0.03
 ROW_ALONE = "row_alone"  # the outcome tag of a result fused from one row (see _fuse)
-# A result from one row is less sure than from two: on rendered frames of gaps-5m and
-# early-long-gaps (poses within 10 cm and 6° of the lane centre) sim-0.2's mean L1 with one
-# row missing was 2.3-2.8x its heading L1 and 1.3-1.9x its d L1 with both rows there, while
-# its own σ rose less (σ_d 1.3x). Its σ is scaled up by these before it is fused.
+# A result from one row is less sure than from two. On the one-row calibration's frames
+# (tests/robot_agent/test_one_row_calibration.py, docs/perception.md "Following one row") the
+# candidate sim-0.3's mean L1 with one row missing was 0.9-1.5x its φ L1 and 1.0-1.8x its d
+# L1 with both rows there (sim-0.2's, which is not trusted: 1.5-3.2x and 1.3-2.2x). Its σ is
+# scaled up by these before it is fused: a design choice at the top of sim-0.3's range in d
+# and over it in φ, whose error steers the robot towards the gap.
 ONE_ROW_SIGMA_SCALE_HEADING = 2.5
 ONE_ROW_SIGMA_SCALE_RATIO = 1.5
-# ... and it must agree with the estimate this well: good one-row results of sim-0.2 in
-# gaps-5m were within about 0.08 of d and 3° of φ of the estimate, the ones that put the seen
-# row on something else 0.2 and 10° off (a trace of seed 0 with every one-row result fused).
+# ... and it must agree with the estimate this well: a few times sim-0.3's one-row mean
+# errors there (0.02-0.04 in d, 1.5-2.6° in φ), far under what a result is off by that puts
+# the seen row on the next row beyond a gap (d off by a lane width's share, φ by many degrees)
 ONE_ROW_GATE_RATIO = 0.1
 ONE_ROW_GATE_DEG = 5.0
 
@@ -396,8 +398,8 @@ class Agent:
         """Whether to fuse this result from the one row it sees: it misses exactly one row
         (the lost one, if a row is lost), following is allowed, and its φ and d agree with
         the estimate within ONE_ROW_GATE_*: over a gap the network sometimes puts the seen
-        row on the next row beyond it or on far plants (d off by a fifth of the lane, φ by
-        10°, gaps-5m seed 0), which the estimator's gate, with the widened σ, let through."""
+        row on the next row beyond it or on far plants (a scratch trace of gaps-5m seed 0),
+        which the estimator's gate, with the widened σ, let through."""
         if not obs.one_row or problem is not None or len(unseen) != 1:
             return False
         if not self._may_follow(lost):
