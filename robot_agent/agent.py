@@ -366,7 +366,7 @@ class Agent:
             gated=result is not None and result.outcome == GATED,
             rows_unseen=None if obs.row_visibility is None else unseen,
             rows_unsure=unseen if unsure else (),
-            measured=fused,
+            measured=fused and self._may_follow(lost),  # following, not a stray fuse
         )
         lost = set(self.safety.blind_m())
         if not lost:
