@@ -118,6 +118,10 @@ ONE_ROW_GATE_RATIO = 0.1
 ONE_ROW_GATE_DEG = 5.0
 
 
+def _scaled(sigma: float | None, scale: float) -> float | None:
+    return None if sigma is None else sigma * scale
+
+
 class FramePerceiver(Protocol):
     def __call__(self, frame: CameraFrame) -> Observation | None: ...
 
@@ -334,19 +338,14 @@ class Agent:
             result = UpdateResult(outcome, math.nan)  # coast: see the module's notes
             self.updates.append(result)
         elif problem is None:
-            if one_row:
+            m = Measurement(*values)
+            if one_row:  # from one row: less sure than from two
                 m = Measurement(
-                    obs.heading_deg,
-                    obs.distance_ratio,
-                    None
-                    if obs.sigma_heading_deg is None
-                    else obs.sigma_heading_deg * ONE_ROW_SIGMA_SCALE_HEADING,
-                    None
-                    if obs.sigma_ratio is None
-                    else obs.sigma_ratio * ONE_ROW_SIGMA_SCALE_RATIO,
+                    m.heading_deg,
+                    m.distance_ratio,
+                    _scaled(m.sigma_heading_deg, ONE_ROW_SIGMA_SCALE_HEADING),
+                    _scaled(m.sigma_ratio, ONE_ROW_SIGMA_SCALE_RATIO),
                 )
-            else:
-                m = Measurement(*values)
             result = self.estimator.update(m, obs.stamp_s)
             self.updates.append(result)
             if result.used:
@@ -400,9 +399,8 @@ class Agent:
         the estimate within ONE_ROW_GATE_*: over a gap the network sometimes puts the seen
         row on the next row beyond it or on far plants (a scratch trace of gaps-5m seed 0),
         which the estimator's gate, with the widened σ, let through."""
-        if not obs.one_row or problem is not None or len(unseen) != 1:
-            return False
-        if not self._may_follow(lost):
+        # _may_follow reads this result's trust (set by _fuse before it asks)
+        if problem is not None or len(unseen) != 1 or not self._may_follow(lost):
             return False
         if obs.canopy_closed is not False or (lost and set(unseen) != lost):
             return False

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from cropfollow.messages import SAFETY_STATES, SafetyState
@@ -146,6 +147,12 @@ class SafetyEvent:
     previous: SafetyState
     state: SafetyState
     reasons: tuple[str, ...]
+
+
+def _rows_named(rows: Iterable[str]) -> str:
+    """The rows a safety reason names: 'left row', 'left and right rows'."""
+    named = list(rows)
+    return " and ".join(named) + (" rows" if len(named) > 1 else " row")
 
 
 def output_problem(
@@ -376,8 +383,7 @@ class Safety:
         if blind and self._following:
             # one row lost, the other followed: slower, and a person is asked only after
             # ONE_ROW_HELP_AFTER_M of a row missing
-            named = [r for r in ROWS if r in blind]
-            rows = " and ".join(named) + (" rows" if len(named) > 1 else " row")
+            rows = _rows_named(r for r in ROWS if r in blind)
             other = [r for r in ROWS if r not in blind]
             far = max(blind.values())
             if far >= cfg.one_row_help_after_m:
@@ -395,8 +401,7 @@ class Safety:
                 )
                 found.append((SLOW, blind_slow))
         elif blind:
-            named = [r for r in ROWS if r in self._coast_rows or r in blind]
-            rows = " and ".join(named) + (" rows" if len(named) > 1 else " row")
+            rows = _rows_named(r for r in ROWS if r in self._coast_rows or r in blind)
             far = self.coast_m()  # the stretch, not each row's own gap
             limit = cfg.blind_help_after_line_m if self._coast_line else cfg.blind_help_after_m
             if far >= limit:

@@ -17,11 +17,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL, LoopSpec, _scenario_for, sim_geometry
+from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL, LoopSpec, sim_geometry
 from sim.scenario import load_scenario
-from sim.world import SimWorld
 from tests.robot_agent.gap_crossing import measured_model
-from tests.robot_agent.test_row_visibility_calibration import _place_near_centre, _row_plants
+from tests.robot_agent.test_row_visibility_calibration import (
+    PRESENT,
+    _frames_near_centre,
+    _row_plants,
+)
 
 SCENARIOS = ("gaps-5m", "early-long-gaps")
 FIELDS = 4
@@ -48,26 +51,19 @@ def _errors(models: dict[str, tuple]) -> dict[tuple[str, str, str], list[tuple[f
             m: Perception.from_file(path, [key], geometry=sim_geometry(LoopSpec(base)))
             for m, (path, key) in models.items()
         }
-        for k in range(FIELDS):
-            world = SimWorld(_scenario_for(LoopSpec(base, seed=300 + k), 0))
-            for _ in range(POSES):
-                s = rng.uniform(2.0, base.rows.row_length_m - 4.0)
-                _place_near_centre(world, s, rng, 0.10, 6.0)
-                image = world.render(dt_s=1 / 15)
-                t = world.truth(annotation=False)
-                left, right = _row_plants(world, t.s_m)
-                if min(left, right) >= 5:
-                    rows = "both"
-                elif max(left, right) >= 5 and min(left, right) == 0:
-                    rows = "no left" if left == 0 else "no right"
-                else:
-                    continue
-                tilt = (t.roll_deg, t.pitch_deg - base.camera.pitch_deg)
-                for m, net in nets.items():
-                    r = net.predict_image(image, 0.0, tilt)
-                    out.setdefault((m, name, rows), []).append(
-                        (r.heading_deg - t.heading_deg, r.distance_ratio - t.distance_ratio)
-                    )
+        for world, image, t, tilt in _frames_near_centre(base, 300, rng, 0.10, 6.0, FIELDS, POSES):
+            left, right = _row_plants(world, t.s_m)
+            if min(left, right) >= PRESENT:
+                rows = "both"
+            elif max(left, right) >= PRESENT and min(left, right) == 0:
+                rows = "no left" if left == 0 else "no right"
+            else:
+                continue
+            for m, net in nets.items():
+                r = net.predict_image(image, 0.0, tilt)
+                out.setdefault((m, name, rows), []).append(
+                    (r.heading_deg - t.heading_deg, r.distance_ratio - t.distance_ratio)
+                )
     return out
 
 

@@ -51,6 +51,22 @@ def _place_near_centre(  # type: ignore[no-untyped-def]
     world.place_body(float(x - e * math.sin(hdg)), float(y + e * math.cos(hdg)), yaw)
 
 
+def _frames_near_centre(  # type: ignore[no-untyped-def]
+    base, first_seed: int, rng, offset_m: float, yaw_deg: float, fields: int, poses: int
+):
+    """(world, frame, truth, IMU tilt) of ``poses`` frames in each of ``fields`` fields of
+    ``base`` (closed-loop seeds from ``first_seed``, row 0), the body placed near the lane
+    centre (``_place_near_centre``) at a uniform draw along the row."""
+    for k in range(fields):
+        world = SimWorld(_scenario_for(LoopSpec(base, seed=first_seed + k), 0))
+        for _ in range(poses):
+            s = rng.uniform(2.0, base.rows.row_length_m - 4.0)
+            _place_near_centre(world, s, rng, offset_m, yaw_deg)
+            image = world.render(dt_s=1 / 15)
+            t = world.truth(annotation=False)
+            yield world, image, t, (t.roll_deg, t.pitch_deg - base.camera.pitch_deg)
+
+
 def _measure(names: list[str]) -> dict[str, dict[str, list[bool]]]:
     """Per scenario: 'present' (row there: not seen?), 'absent' (row missing: not seen?),
     'both_gone' (per frame with neither row: both not seen?) and 'canopy' (per frame: a
@@ -66,24 +82,17 @@ def _measure(names: list[str]) -> dict[str, dict[str, list[bool]]]:
             DEFAULT_MODEL, [DEFAULT_KEY], geometry=sim_geometry(LoopSpec(base))
         )
         rec = out.setdefault(name, {"present": [], "absent": [], "canopy": [], "both_gone": []})
-        for k in range(FIELDS):
-            world = SimWorld(_scenario_for(LoopSpec(base, seed=100 + k), 0))
-            for _ in range(POSES):
-                s = rng.uniform(2.0, base.rows.row_length_m - 4.0)
-                _place_near_centre(world, s, rng, 0.08, 6.0)
-                image = world.render(dt_s=1 / 15)
-                t = world.truth(annotation=False)
-                tilt = (t.roll_deg, t.pitch_deg - base.camera.pitch_deg)
-                rec["canopy"].append(canopy_closed(image))
-                unseen = unseen_rows(perception.predict_image(image, 0.0, tilt).row_visibility)
-                plants = _row_plants(world, t.s_m)
-                for row, n in zip(("left", "right"), plants, strict=True):
-                    if n >= PRESENT:
-                        rec["present"].append(row in unseen)
-                    elif n == 0:
-                        rec["absent"].append(row in unseen)
-                if max(plants) == 0:
-                    rec["both_gone"].append(len(unseen) == 2)
+        for world, image, t, tilt in _frames_near_centre(base, 100, rng, 0.08, 6.0, FIELDS, POSES):
+            rec["canopy"].append(canopy_closed(image))
+            unseen = unseen_rows(perception.predict_image(image, 0.0, tilt).row_visibility)
+            plants = _row_plants(world, t.s_m)
+            for row, n in zip(("left", "right"), plants, strict=True):
+                if n >= PRESENT:
+                    rec["present"].append(row in unseen)
+                elif n == 0:
+                    rec["absent"].append(row in unseen)
+            if max(plants) == 0:
+                rec["both_gone"].append(len(unseen) == 2)
     return out
 
 
