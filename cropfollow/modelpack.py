@@ -126,12 +126,22 @@ class Manifest(BaseModel):
     # optional: packages made before test vectors existed still open (the robot's self-test
     # then refuses them, docs/ota.md "Self-test")
     test_vectors: SelfTestVectors | None = None
+    # optional: a second network for the frames where ``network``'s result sees only one row
+    # with the canopy open, trained on such frames (robot_agent.perception; docs/perception.md,
+    # "Following one row"). Same input and outputs as ``network``; its own test vectors.
+    # Written only when present, so that a package without it keeps the manifest it had.
+    one_row_network: str | None = None
+    one_row_test_vectors: SelfTestVectors | None = None
 
     @field_validator("version")
     @classmethod
     def _safe_version(cls, v: str) -> str:
         # a version names the stored file and the download URL: cropfollow.messages' pattern
         return check_version(v)
+
+    def networks(self) -> tuple[str, ...]:
+        """The ONNX files the package runs: the main network, then the one-row network."""
+        return (self.network,) + (() if self.one_row_network is None else (self.one_row_network,))
 
 
 def sha256_hex(data: bytes) -> str:
@@ -215,14 +225,16 @@ def pack(
         manifest = Manifest.model_validate(fields)
     except ValidationError as exc:
         raise PackageError(f"manifest is incomplete or wrong: {_describe(exc)}") from exc
-    if manifest.network not in files:
-        raise PackageError(
-            f"the manifest's network {manifest.network!r} is not among the packed files"
-        )
+    for network in manifest.networks():
+        if network not in files:
+            raise PackageError(f"the manifest's network {network!r} is not among the packed files")
+    if manifest.one_row_network is not None and manifest.one_row_network == manifest.network:
+        raise PackageError("the one-row network must be a file of its own, not the main network")
     # a package without vectors keeps the manifest it had before the field existed
     exclude = set()
-    if manifest.test_vectors is None:
-        exclude.add("test_vectors")
+    for optional in ("test_vectors", "one_row_network", "one_row_test_vectors"):
+        if getattr(manifest, optional) is None:
+            exclude.add(optional)
     if manifest.family == "regression":
         exclude.add("family")
     dump = manifest.model_dump(exclude=exclude or None)
@@ -243,6 +255,11 @@ class Package:
 
     def network_bytes(self) -> bytes:
         return self.files[self.manifest.network]
+
+    def one_row_network_bytes(self) -> bytes | None:
+        """The one-row network (``Manifest.one_row_network``), None when the package has none."""
+        name = self.manifest.one_row_network
+        return None if name is None else self.files[name]
 
 
 def _describe(exc: ValidationError) -> str:
@@ -348,8 +365,9 @@ def open_package(
             if len(body) != entry.bytes or sha256_hex(body) != entry.sha256:
                 raise PackageError(f"checksum of {name} is wrong: the file was changed or damaged")
             files[name] = body
-        if manifest.network not in files:
-            raise PackageError(f"the manifest's network {manifest.network!r} is not in the package")
+        for network in manifest.networks():
+            if network not in files:
+                raise PackageError(f"the manifest's network {network!r} is not in the package")
     return Package(manifest, files)
 
 

@@ -28,7 +28,12 @@ from cropfollow.modelpack import (
 from cropfollow.preprocess import prepare
 from robot_agent.hardware import CameraFrame
 from robot_agent.records import PerceptionResult
-from robot_agent.row_visibility import DEFAULT_VISIBILITY, VisibilityConfig, row_view
+from robot_agent.row_visibility import (
+    DEFAULT_VISIBILITY,
+    VisibilityConfig,
+    row_view,
+    unseen_rows,
+)
 
 DEFAULT_THREADS = 2  # the robot's NUC-class CPU; the paper's ran the model at about 20 FPS
 
@@ -85,16 +90,31 @@ class Perception:
                 f"the network {package.manifest.network} does not load: {exc}"
             ) from exc
         self.spec = check_network(package, self.session)
+        # the package's one-row network, run only where the main one's result sees one row
+        # with the canopy open (Manifest.one_row_network; docs/perception.md, "Following one row")
+        self.one_row_session = None
+        one_row_bytes = package.one_row_network_bytes()
+        if one_row_bytes is not None:
+            try:
+                self.one_row_session = make_session(one_row_bytes, threads)
+            except Exception as exc:  # onnxruntime raises its own types for a bad graph
+                raise PackageError(
+                    f"the one-row network {package.manifest.one_row_network} does not load: {exc}"
+                ) from exc
+            check_network(package, self.one_row_session)
         self.version = package.manifest.version
         # the package says its network was trained and measured on frames with a row missing
         # (`cropfollow model pack --one-row`; docs/perception.md, "Following one row")
         self.one_row = package.manifest.training.get("one_row") is True
-        self.output_names = [o.name for o in self.session.get_outputs()]
-        blank = self.predict_image(np.zeros((self.spec.height, self.spec.width, 3), np.uint8), 0.0)
-        if not (math.isfinite(blank.heading_deg) and math.isfinite(blank.distance_ratio)):
-            raise PackageError(
-                "smoke test failed: the network gives non-finite outputs on a blank frame"
-            )
+        blank = prepare(np.zeros((self.spec.height, self.spec.width, 3), np.uint8), self.spec)
+        for session in (self.session, self.one_row_session):
+            if session is None:
+                continue
+            heading, ratio, _ = self._run(session, blank, (0.0, 0.0))
+            if not (math.isfinite(heading) and math.isfinite(ratio)):
+                raise PackageError(
+                    "smoke test failed: the network gives non-finite outputs on a blank frame"
+                )
 
     @classmethod
     def from_file(
@@ -117,31 +137,23 @@ class Perception:
         """``tilt_deg``: the robot's (roll, pitch) on top of the camera mount, for keypoint
         models (an IMU's; zero without one)."""
         x = prepare(image_bgr, self.spec)
-        out = dict(
-            zip(
-                self.output_names,
-                self.session.run(self.output_names, {self.package.manifest.input_name: x}),
-                strict=True,
-            )
-        )
-        if self.family == "keypoints":
-            assert self.geometry is not None
-            r = self.geometry.decode(
-                [float(out[n][0]) for n in KEYPOINT_OUTPUTS],
-                [float(out[n][0]) for n in KEYPOINT_SIGMA_OUTPUTS],
-                self.spec.width,
-                self.spec.height,
-                tilt_deg,
-            )
-            heading, ratio = r.heading_deg, r.distance_ratio
-            sigmas = (r.heading_sigma_deg, r.distance_ratio_sigma)
-        else:
-            # the network's output names are the exporter's (training/export.py); the records'
-            # σ names are the wire's (robot_agent.records)
-            hs = out.get("heading_sigma_deg")
-            ds = out.get("distance_ratio_sigma")
-            heading, ratio = float(out["heading_deg"][0]), float(out["distance_ratio"][0])
-            sigmas = (None if hs is None else float(hs[0]), None if ds is None else float(ds[0]))
+        result = self._result(self.session, x, image_bgr, stamp_s, tilt_deg, self.one_row)
+        if self.one_row_session is not None and _sees_one_row(result):
+            # the main network's φ over a missing row turns towards it (docs/perception.md,
+            # "Following one row"); the one-row network, trained on such frames, answers instead
+            return self._result(self.one_row_session, x, image_bgr, stamp_s, tilt_deg, True)
+        return result
+
+    def _result(
+        self,
+        session: Any,
+        x: NDArray[np.float32],
+        image_bgr: NDArray[np.uint8],
+        stamp_s: float,
+        tilt_deg: tuple[float, float],
+        one_row: bool,
+    ) -> PerceptionResult:
+        heading, ratio, sigmas = self._run(session, x, tilt_deg)
         visibility, closed = self._visibility(image_bgr, heading, ratio, sigmas[1], tilt_deg)
         return PerceptionResult(
             heading_deg=heading,
@@ -152,7 +164,35 @@ class Perception:
             model_version=self.version,
             row_visibility=visibility,
             canopy_closed=closed,
-            one_row=self.one_row,
+            one_row=one_row,
+        )
+
+    def _run(
+        self, session: Any, x: NDArray[np.float32], tilt_deg: tuple[float, float]
+    ) -> tuple[float, float, tuple[float | None, float | None]]:
+        """φ, d and their σ from one network on the prepared input."""
+        names = [o.name for o in session.get_outputs()]
+        out = dict(
+            zip(names, session.run(names, {self.package.manifest.input_name: x}), strict=True)
+        )
+        if self.family == "keypoints":
+            assert self.geometry is not None
+            r = self.geometry.decode(
+                [float(out[n][0]) for n in KEYPOINT_OUTPUTS],
+                [float(out[n][0]) for n in KEYPOINT_SIGMA_OUTPUTS],
+                self.spec.width,
+                self.spec.height,
+                tilt_deg,
+            )
+            return r.heading_deg, r.distance_ratio, (r.heading_sigma_deg, r.distance_ratio_sigma)
+        # the network's output names are the exporter's (training/export.py); the records'
+        # σ names are the wire's (robot_agent.records)
+        hs = out.get("heading_sigma_deg")
+        ds = out.get("distance_ratio_sigma")
+        return (
+            float(out["heading_deg"][0]),
+            float(out["distance_ratio"][0]),
+            (None if hs is None else float(hs[0]), None if ds is None else float(ds[0])),
         )
 
     def _visibility(
@@ -178,3 +218,14 @@ class Perception:
         """A camera frame → its result, stamped with its capture time (a keypoint model
         decodes with the frame's IMU tilt on top of the mount)."""
         return self.predict_image(frame.image, frame.stamp_s, frame.tilt_deg or (0.0, 0.0))
+
+
+def _sees_one_row(result: PerceptionResult) -> bool:
+    """Whether a result sees exactly one of the two rows with the canopy open: where the
+    one-row network answers instead (a closed canopy's visibility comes from σ and says
+    nothing of which row is missing)."""
+    return (
+        result.canopy_closed is False
+        and result.row_visibility is not None
+        and len(unseen_rows(result.row_visibility)) == 1
+    )

@@ -304,6 +304,42 @@ def register(sub: Subparsers, groups: Groups) -> None:
     )
     p.add_argument("--out", type=Path, required=True, metavar="MODEL.cfpkg")
     p.set_defaults(handler=_cmd_model_pack)
+    p = model_sub.add_parser(
+        "add-one-row",
+        help="a package with a second network for the frames where the first sees one row",
+        description=(
+            "Write OUT: PACKAGE's network, manifest and test vectors, and the export's network "
+            "as its one-row network, run only on frames where PACKAGE's network sees one row "
+            "with the canopy open (docs/perception.md, 'Following one row'), signed with --key. "
+            "The export must take PACKAGE's input and give its outputs; its own test vectors "
+            "come from validation frames of --data."
+        ),
+    )
+    p.add_argument("package", type=Path, metavar="PACKAGE")
+    p.add_argument(
+        "--trusted-key",
+        type=Path,
+        action="append",
+        required=True,
+        metavar="NAME.pub",
+        help="a key PACKAGE's signature verifies with (repeatable)",
+    )
+    p.add_argument(
+        "--export", type=Path, required=True, metavar="DIR", help="the one-row network's export"
+    )
+    p.add_argument(
+        "--key", type=Path, required=True, metavar="NAME.key", help="the key to sign OUT with"
+    )
+    p.add_argument("--version", required=True, help="OUT's version (not PACKAGE's)")
+    p.add_argument("--precision", choices=("int8", "fp32"), default="int8")
+    p.add_argument(
+        "--data",
+        type=Path,
+        metavar="DIR",
+        help="dataset whose validation frames become the one-row test vectors (default: the export's training data)",
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="MODEL.cfpkg")
+    p.set_defaults(handler=_cmd_model_add_one_row)
 
 
 def _training_precision_arg(p: argparse.ArgumentParser) -> None:
@@ -540,6 +576,38 @@ def _cmd_model_recover(args: argparse.Namespace) -> int:
         f"{r.frames} frames of {args.data} it gives the package's outputs within "
         f"{r.heading_l1_deg:.3f}° and {r.ratio_l1:.4f} mean L1 (with batch statistics, as "
         f"training starts: {r.train_mode_heading_l1_deg:.2f}°)"
+    )
+    return 0
+
+
+def _cmd_model_add_one_row(args: argparse.Namespace) -> int:
+    from cropfollow.modelpack import PackageError, load_public_key, open_package
+    from training.packaging import add_one_row_network
+
+    try:
+        base = open_package(args.package, [load_public_key(k) for k in args.trusted_key])
+        if base.manifest.version == args.version:
+            raise PackageError(
+                f"--version {args.version} is PACKAGE's own: a package with a one-row network "
+                "is a new version"
+            )
+        data = add_one_row_network(
+            base,
+            args.export,
+            args.key,
+            version=args.version,
+            precision=args.precision,
+            data=args.data,
+        )
+    except (PackageError, OSError) as e:
+        print(f"cropfollow model add-one-row: {e}", file=sys.stderr)
+        return 2
+    tmp = args.out.with_name(args.out.name + ".partial")
+    tmp.write_bytes(data)
+    tmp.replace(args.out)
+    print(
+        f"wrote {args.out} ({len(data) / 1e6:.1f} MB): {base.manifest.version}'s network with "
+        f"{args.export}'s as its one-row network"
     )
     return 0
 

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from cropfollow.modelpack import (
+    Package,
     PackageError,
     SelfTestVectors,
     encode_test_vector,
@@ -163,3 +164,76 @@ def pack_export(
         session(network_bytes, threads=1), fields, candidate_frames(export, data)
     ).model_dump()
     return pack(fields, {network: network_bytes}, load_private_key(key_path))
+
+
+ONE_ROW_NETWORK_FILE = {"int8": "one_row.int8.onnx", "fp32": "one_row.fp32.onnx"}
+
+
+def add_one_row_network(
+    base: Package,
+    export_dir: Path,
+    key_path: Path,
+    *,
+    version: str,
+    precision: str = "int8",
+    data: Path | None = None,
+) -> bytes:
+    """A new package, signed with ``key_path``: ``base``'s network, manifest and test vectors,
+    and the export's network as its one-row network (``Manifest.one_row_network``), run
+    only on the frames where the main network's result sees one row with the canopy open
+    (robot_agent.perception; docs/perception.md, "Following one row"). The export must take
+    the same input and give the same outputs as ``base``'s network; its own test vectors are
+    made from validation frames of ``data`` (default: the export's training data)."""
+    m = base.manifest
+    if m.one_row_network is not None:
+        raise PackageError(
+            f"{m.version} already has a one-row network ({m.one_row_network}); add one to a "
+            "package without"
+        )
+    if m.family != "regression":
+        raise PackageError(
+            f"a one-row network goes with a regression package; {m.version} is {m.family}"
+        )
+    report_path = export_dir / "export.json"
+    if not report_path.is_file():
+        raise PackageError(f"{export_dir} has no export.json; run `cropfollow model export` first")
+    export = json.loads(report_path.read_text())
+    theirs = {"input": m.input, "input_name": m.input_name, "outputs": m.model_dump()["outputs"]}
+    for field, want in theirs.items():
+        if export[field] != want:
+            raise PackageError(
+                f"the export's {field} is not the package's ({export[field]!r} against "
+                f"{want!r}): the one-row network must be fed and read as the main one is"
+            )
+    if export.get("family", "regression") != "regression":
+        raise PackageError("the one-row network must be a regression network (φ, d and σ)")
+    network = "model.int8.onnx" if precision == "int8" else "model.fp32.onnx"
+    if not (export_dir / network).is_file():
+        raise PackageError(f"{export_dir / network} is missing")
+    if precision == "int8" and not export.get("int8_within_target", False):
+        raise PackageError(
+            "the INT8 export missed its accuracy target against FP32; use --precision fp32"
+        )
+    from training.export import session
+
+    one_row_bytes = (export_dir / network).read_bytes()
+    fields = m.model_dump(exclude={"files", "signer"})
+    fields = {k: v for k, v in fields.items() if v is not None}
+    fields["version"] = version
+    fields["created_utc"] = dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    fields["one_row_network"] = ONE_ROW_NETWORK_FILE[precision]
+    fields["training"] = {
+        **m.training,
+        "base_version": m.version,
+        "one_row_network": {
+            "precision": precision,
+            "training": export["training"],
+            "int8_vs_fp32_mean_l1": export.get("int8_vs_fp32_mean_l1"),
+        },
+    }
+    fields["one_row_test_vectors"] = make_test_vectors(
+        session(one_row_bytes, threads=1), fields, candidate_frames(export, data)
+    ).model_dump()
+    files = dict(base.files)
+    files[fields["one_row_network"]] = one_row_bytes
+    return pack(fields, files, load_private_key(key_path))

@@ -45,26 +45,12 @@ def verify(data: bytes, trusted_keys: list[Path]) -> Package:
         package = open_package(data, [load_public_key(p) for p in trusted_keys])
     except PackageError as exc:
         raise RegistryError(f"package refused: {exc}") from exc
-    import onnxruntime as ort
-
-    try:
-        session = ort.InferenceSession(package.network_bytes(), providers=["CPUExecutionProvider"])
-    except Exception as exc:  # onnxruntime raises its own untyped errors
-        raise RegistryError(f"package refused: the ONNX network does not load: {exc}") from exc
-    try:
-        spec = check_network(package, session)
-        blank = np.zeros((1, 3, spec.height, spec.width), np.float32)
-        outputs = session.run(None, {package.manifest.input_name: blank})
-    except PackageError as exc:
-        raise RegistryError(f"package refused: {exc}") from exc
-    except Exception as exc:
-        raise RegistryError(
-            f"package refused: the network fails on its declared input: {exc}"
-        ) from exc
-    if not all(np.all(np.isfinite(o)) for o in outputs):
-        raise RegistryError(
-            "package refused: the network gives non-finite outputs on a blank frame"
-        )
+    for label, network in (
+        ("ONNX network", package.network_bytes()),
+        ("one-row network", package.one_row_network_bytes()),
+    ):
+        if network is not None:
+            _check_runs(package, network, label)
     return package
 
 
@@ -141,3 +127,27 @@ def move_alias(conn: sqlite3.Connection, alias: Alias, version: str, who: str) -
     return AliasMoved(
         alias=alias, version=version, previous=old["version"] if old else None, moved_utc=now
     )
+
+
+def _check_runs(package: Package, network: bytes, label: str) -> None:
+    """The network loads, takes the manifest's input and gives finite outputs on a blank frame."""
+    import onnxruntime as ort
+
+    try:
+        session = ort.InferenceSession(network, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own untyped errors
+        raise RegistryError(f"package refused: the {label} does not load: {exc}") from exc
+    try:
+        spec = check_network(package, session)
+        blank = np.zeros((1, 3, spec.height, spec.width), np.float32)
+        outputs = session.run(None, {package.manifest.input_name: blank})
+    except PackageError as exc:
+        raise RegistryError(f"package refused: {exc}") from exc
+    except Exception as exc:
+        raise RegistryError(
+            f"package refused: the {label} fails on its declared input: {exc}"
+        ) from exc
+    if not all(np.all(np.isfinite(o)) for o in outputs):
+        raise RegistryError(
+            f"package refused: the {label} gives non-finite outputs on a blank frame"
+        )

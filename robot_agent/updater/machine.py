@@ -546,7 +546,7 @@ class Updater:
             # a package from before test vectors (the shipped sim-0.2) can still be returned
             # to: it steered this robot, which is the evidence its vectors would give
             return f"no test vectors; {d.version} steered this robot before, a rollback needs none"
-        return run_self_test(v.package, v.session)
+        return run_self_test(v.package, v.session, v.one_row_session)
 
     def _steered_here(self, d: Deploy) -> bool:
         """Whether the deploy's package is the active or the previous model (by sha256)."""

@@ -1,7 +1,8 @@
 """Verify a downloaded package as the server does before it may be staged: size and sha256
 against the deploy, then ``cropfollow.modelpack.open_package`` (signature against the
 robot's trusted keys, complete manifest, every file's checksum) and ``check_network`` on an
-onnxruntime session (the network loads and takes the declared input, gives the outputs)."""
+onnxruntime session (the network loads and takes the declared input, gives the outputs),
+for the one-row network too where the package has one."""
 
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ class Verified:
     package: Package
     session: Any  # onnxruntime.InferenceSession of the package's network
     manifest_json: bytes
+    one_row_session: Any = None  # and of its one-row network, where it has one
 
 
 def verify_package(path: Path, deploy: Deploy, trusted: list[Ed25519PublicKey]) -> Verified:
@@ -45,7 +47,19 @@ def verify_package(path: Path, deploy: Deploy, trusted: list[Ed25519PublicKey]) 
     except Exception as exc:  # onnxruntime raises its own types for a bad graph
         raise PackageError(f"the network {package.manifest.network} does not load: {exc}") from exc
     check_network(package, session)
-    return Verified(package, session, package.manifest.model_dump_json(indent=2).encode())
+    one_row_session = None
+    one_row = package.one_row_network_bytes()
+    if one_row is not None:
+        try:
+            one_row_session = make_session(one_row, VERIFY_THREADS)
+        except Exception as exc:  # onnxruntime raises its own types for a bad graph
+            raise PackageError(
+                f"the one-row network {package.manifest.one_row_network} does not load: {exc}"
+            ) from exc
+        check_network(package, one_row_session)
+    return Verified(
+        package, session, package.manifest.model_dump_json(indent=2).encode(), one_row_session
+    )
 
 
 def order_refusal(deploy: Deploy, active: ModelRef | None, record: Record) -> str | None:

@@ -6,7 +6,7 @@ import io
 import zipfile
 
 from cropfollow.modelpack import write_keypair
-from tests.fleet import Fleet, package_bytes, tiny_network
+from tests.fleet import TINY_IO, Fleet, package_bytes, tiny_network
 
 OCTET = {"Content-Type": "application/octet-stream"}
 
@@ -74,6 +74,41 @@ def test_refusals_say_why_and_store_nothing(fleet: Fleet, tmp_path) -> None:
         assert r.status_code == 422 and why in r.json()["detail"], (name, r.text)
     assert fleet.client.get("/api/v1/models", headers=fleet.auth("viewer")).json()["total"] == 0
     assert not list(fleet.settings.models_dir.glob("*.cfpkg"))
+
+
+def test_a_packages_one_row_network_is_checked_as_its_main_one_is(fleet: Fleet) -> None:
+    """A package with a one-row network (``cropfollow model add-one-row``) is stored when
+    both networks run; a one-row network that does not load or takes another input is
+    refused with the reason, and nothing is stored."""
+    from cropfollow.modelpack import load_private_key, pack
+
+    fields = {
+        "name": "cropfollow-perception",
+        "created_utc": "2026-12-21T00:00:00Z",
+        "architecture": "test",
+        "variant": "combined",
+        "precision": "fp32",
+        "network": "model.onnx",
+        "one_row_network": "one_row.onnx",
+        **TINY_IO,
+        "training": {},
+        "metrics": {},
+    }
+    key = load_private_key(fleet.signing_key)
+
+    def two(version: str, one_row: bytes) -> bytes:
+        files = {"model.onnx": tiny_network(), "one_row.onnx": one_row}
+        return pack({**fields, "version": version}, files, key)
+
+    for one_row, why in (
+        (b"junk" * 10, "the one-row network does not load"),
+        (tiny_network(width=64), "shape"),
+    ):
+        r = _upload(fleet, two("5.0.0", one_row))
+        assert r.status_code == 422 and why in r.json()["detail"], r.text
+    assert fleet.client.get("/api/v1/models", headers=fleet.auth("viewer")).json()["total"] == 0
+    r = _upload(fleet, two("5.0.1", tiny_network()))
+    assert r.status_code == 201, r.text
 
 
 def test_versions_are_immutable(fleet: Fleet) -> None:

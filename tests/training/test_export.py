@@ -190,6 +190,60 @@ def test_pack_one_row_declares_it_and_the_robots_results_carry_it(
     assert perception.predict(frame).observation().one_row is True
 
 
+def test_add_one_row_puts_an_exports_network_beside_a_packages_own(
+    exported, signing, tiny_data, tmp_path, capsys
+) -> None:
+    """`model add-one-row PACKAGE --export DIR`: a new version with PACKAGE's network, vectors
+    and training record untouched and the export's network as its one-row network, with its
+    own test vectors; the robot's perception loads both and the self-test runs both."""
+    from cropfollow_tools.cli import main
+    from robot_agent.updater.selftest import run_self_test
+
+    out, _ = exported
+    private, public = signing
+    base = tmp_path / "base.cfpkg"
+    pack_args = ["model", "pack", "--export", str(out), "--key", str(private), "--version", "0.4"]
+    assert main([*pack_args, "--data", str(tiny_data), "--out", str(base)]) == 0
+    target = tmp_path / "two.cfpkg"
+    args = ["model", "add-one-row", str(base), "--trusted-key", str(public), "--export", str(out)]
+    args += ["--key", str(private), "--data", str(tiny_data)]
+    assert main([*args, "--version", "0.4", "--out", str(target)]) == 2
+    assert "is PACKAGE's own" in capsys.readouterr().err and not target.exists()
+    assert main([*args, "--version", "0.5", "--out", str(target)]) == 0
+    assert "as its one-row network" in capsys.readouterr().out
+    before = open_package(base.read_bytes(), [load_public_key(public)])
+    after = open_package(target.read_bytes(), [load_public_key(public)])
+    m = after.manifest
+    assert m.version == "0.5" and m.one_row_network == "one_row.int8.onnx"
+    assert after.network_bytes() == before.network_bytes()
+    assert after.one_row_network_bytes() == (out / "model.int8.onnx").read_bytes()
+    assert m.test_vectors == before.manifest.test_vectors and m.one_row_test_vectors is not None
+    assert (
+        m.training["base_version"] == "0.4"
+        and m.training["data"] == before.manifest.training["data"]
+    )
+    assert m.training["one_row_network"]["precision"] == "int8"
+    perception = Perception(after, threads=1)
+    assert perception.one_row_session is not None and perception.one_row is False
+    assert "one-row test vectors reproduce" in run_self_test(
+        after, perception.session, perception.one_row_session
+    )
+    # a package that has one already, and an export fed another way, are refused
+    again = [*args, "--version", "0.6", "--out", str(tmp_path / "three.cfpkg")]
+    assert main([again[0], again[1], str(target), *again[3:]]) == 2
+    assert "already has a one-row network" in capsys.readouterr().err
+    other = tmp_path / "other-export"
+    other.mkdir()
+    report = json.loads((out / "export.json").read_text())
+    report["input"] = {**report["input"], "width": report["input"]["width"] * 2}
+    (other / "export.json").write_text(json.dumps(report))
+    (other / "model.int8.onnx").write_bytes((out / "model.int8.onnx").read_bytes())
+    wrong = [*args, "--version", "0.7", "--out", str(tmp_path / "four.cfpkg")]
+    wrong[wrong.index(str(out))] = str(other)
+    assert main(wrong) == 2
+    assert "the export's input is not the package's" in capsys.readouterr().err
+
+
 def test_an_int8_miss_is_an_error_unless_optional_and_auto_packs_fp32(
     tiny_run, tiny_data, signing, tmp_path, monkeypatch, capsys
 ) -> None:
