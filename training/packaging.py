@@ -183,7 +183,8 @@ def add_one_row_network(
     only on the frames where the main network's result sees one row with the canopy open
     (robot_agent.perception; docs/perception.md, "Following one row"). The export must take
     the same input and give the same outputs as ``base``'s network; its own test vectors are
-    made from validation frames of ``data`` (default: the export's training data)."""
+    made from validation frames of ``data`` (default: the export's training data), and the
+    main network's too where ``base`` has none."""
     m = base.manifest
     if m.one_row_network is not None:
         raise PackageError(
@@ -231,8 +232,15 @@ def add_one_row_network(
             "int8_vs_fp32_mean_l1": export.get("int8_vs_fp32_mean_l1"),
         },
     }
+    frames = candidate_frames(export, data)
+    if m.test_vectors is None:
+        # a package from before test vectors (sim-0.2): the new one has them for both
+        # networks, so that the robot's self-test can pass it
+        fields["test_vectors"] = make_test_vectors(
+            session(base.network_bytes(), threads=1), fields, frames
+        ).model_dump()
     fields["one_row_test_vectors"] = make_test_vectors(
-        session(one_row_bytes, threads=1), fields, candidate_frames(export, data)
+        session(one_row_bytes, threads=1), fields, frames
     ).model_dump()
     files = dict(base.files)
     files[fields["one_row_network"]] = one_row_bytes

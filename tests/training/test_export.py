@@ -228,6 +228,14 @@ def test_add_one_row_puts_an_exports_network_beside_a_packages_own(
     assert "one-row test vectors reproduce" in run_self_test(
         after, perception.session, perception.one_row_session
     )
+    # a package from before test vectors (the shipped sim-0.2) gets them for its network too
+    from cropfollow.modelpack import Package
+    from training.packaging import add_one_row_network
+
+    old = Package(before.manifest.model_copy(update={"test_vectors": None}), before.files)
+    made = add_one_row_network(old, out, private, version="0.5b", data=tiny_data)
+    renewed = open_package(made, [load_public_key(public)]).manifest
+    assert renewed.test_vectors is not None and renewed.one_row_test_vectors is not None
     # a package that has one already, and an export fed another way, are refused
     again = [*args, "--version", "0.6", "--out", str(tmp_path / "three.cfpkg")]
     assert main([again[0], again[1], str(target), *again[3:]]) == 2
