@@ -64,6 +64,11 @@ class Perception:
     it puts them (``row_visibility``: ``robot_agent.row_visibility`` with ``visibility``, the
     lane width and camera height; None disables it), so that the agent knows a row it cannot
     see from one the network merely guesses.
+
+    A package with a one-row network (``Manifest.one_row_network``) has it answer instead
+    on the frames where the main network's result sees exactly one row with the canopy open;
+    its results are trusted from one row (``one_row``). ``use_one_row_network=False`` runs the
+    main network alone on every frame (to measure it).
     """
 
     def __init__(
@@ -72,6 +77,7 @@ class Perception:
         threads: int = DEFAULT_THREADS,
         geometry: CameraGeometry | None = None,
         visibility: VisibilityConfig | None = DEFAULT_VISIBILITY,
+        use_one_row_network: bool = True,
     ) -> None:
         self.package = package
         self.visibility = visibility
@@ -93,7 +99,7 @@ class Perception:
         # the package's one-row network, run only where the main one's result sees one row
         # with the canopy open (Manifest.one_row_network; docs/perception.md, "Following one row")
         self.one_row_session = None
-        one_row_bytes = package.one_row_network_bytes()
+        one_row_bytes = package.one_row_network_bytes() if use_one_row_network else None
         if one_row_bytes is not None:
             try:
                 self.one_row_session = make_session(one_row_bytes, threads)
@@ -124,9 +130,10 @@ class Perception:
         threads: int = DEFAULT_THREADS,
         geometry: CameraGeometry | None = None,
         visibility: VisibilityConfig | None = DEFAULT_VISIBILITY,
+        use_one_row_network: bool = True,
     ) -> Perception:
         keys = [load_public_key(k) for k in trusted_keys]
-        return cls(open_package(path, keys), threads, geometry, visibility)
+        return cls(open_package(path, keys), threads, geometry, visibility, use_one_row_network)
 
     def predict_image(
         self,

@@ -119,12 +119,18 @@ def test_the_one_row_network_answers_only_where_the_main_one_sees_one_row(tmp_pa
     assert closed.distance_ratio == pytest.approx(MAIN[1]) and closed.one_row is False
 
 
-def test_without_a_geometry_the_one_row_network_never_runs(tmp_path) -> None:
-    """No camera geometry: no row visibility, so no frame is known to show one row."""
+def test_without_a_geometry_or_when_told_not_to_the_one_row_network_never_runs(tmp_path) -> None:
+    """No camera geometry: no row visibility, so no frame is known to show one row; and
+    ``use_one_row_network=False`` measures the main network alone."""
     keys = keypair(tmp_path)
     package = open_package(two_network_package(keys.private), keys.trusted())
     r = _result(Perception(package, threads=1), (False, True))
     assert r.distance_ratio == pytest.approx(MAIN[1]) and r.row_visibility is None
+    alone = Perception(package, threads=1, geometry=GEOMETRY, use_one_row_network=False)
+    assert alone.one_row_session is None
+    r = _result(alone, (False, True))
+    assert r.distance_ratio == pytest.approx(MAIN[1]) and r.one_row is False
+    assert r.row_visibility is not None and r.row_visibility[0] < 0.5  # it does see one row
 
 
 def test_a_package_without_its_one_row_network_or_with_it_twice_is_refused(tmp_path) -> None:
@@ -180,7 +186,9 @@ def test_the_self_test_runs_the_one_row_networks_vectors_too(tmp_path) -> None:
         ),
         keys.trusted(),
     )
-    with pytest.raises(SelfTestError, match="one-row test vector 0: (heading_deg|distance_ratio) is"):
+    with pytest.raises(
+        SelfTestError, match=r"one-row test vector 0: (heading_deg|distance_ratio) is"
+    ):
         run_self_test(swapped, main, one_row)
     bare = two_network_package(keys.private, "t-5", one_row_test_vectors=None)
     with pytest.raises(SelfTestError, match="has no test vectors"):
