@@ -302,6 +302,20 @@ def register(sub: Subparsers, groups: Groups) -> None:
         "answers from one row were measured: the agent then follows the row that is there "
         "instead of coasting (docs/perception.md, 'Following one row')",
     )
+    p.add_argument(
+        "--one-row-from",
+        type=Path,
+        metavar="PACKAGE",
+        help="carry PACKAGE's one-row network (and its test vectors) into the new package, "
+        "e.g. the shipped one's beside a fine-tuned network (needs --one-row-key)",
+    )
+    p.add_argument(
+        "--one-row-key",
+        type=Path,
+        action="append",
+        metavar="NAME.pub",
+        help="a key --one-row-from's signature verifies with (repeatable)",
+    )
     p.add_argument("--out", type=Path, required=True, metavar="MODEL.cfpkg")
     p.set_defaults(handler=_cmd_model_pack)
     p = model_sub.add_parser(
@@ -627,16 +641,31 @@ def _cmd_model_pack(args: argparse.Namespace) -> int:
             + ("" if within else " (the INT8 export missed its accuracy target)"),
             file=sys.stderr,
         )
-    data = pack_export(
-        args.export,
-        args.key,
-        name=args.name,
-        version=args.version,
-        precision=precision,
-        metrics_path=args.metrics,
-        data=args.data,
-        one_row=args.one_row,
-    )
+    from cropfollow.modelpack import PackageError, load_public_key, open_package
+
+    try:
+        one_row_from = None
+        if args.one_row_from is not None:
+            if not args.one_row_key:
+                raise PackageError(
+                    "--one-row-from needs --one-row-key: the public key that signed it"
+                )
+            keys = [load_public_key(k) for k in args.one_row_key]
+            one_row_from = open_package(args.one_row_from, keys)
+        data = pack_export(
+            args.export,
+            args.key,
+            name=args.name,
+            version=args.version,
+            precision=precision,
+            metrics_path=args.metrics,
+            data=args.data,
+            one_row=args.one_row,
+            one_row_from=one_row_from,
+        )
+    except (PackageError, OSError) as e:
+        print(f"cropfollow model pack: {e}", file=sys.stderr)
+        return 2
     tmp = args.out.with_name(args.out.name + ".partial")
     tmp.write_bytes(data)
     tmp.replace(args.out)

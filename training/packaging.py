@@ -133,11 +133,14 @@ def pack_export(
     metrics_path: Path | None = None,
     data: Path | None = None,
     one_row: bool = False,
+    one_row_from: Package | None = None,
 ) -> bytes:
     """The signed package of an export. ``one_row``: declare in the manifest's training
     record that the network was trained on frames with a row missing and its answers from
     one row were measured, so the agent follows one row where the other is not seen
-    (robot_agent.agent; docs/perception.md, "Following one row")."""
+    (robot_agent.agent; docs/perception.md, "Following one row"). ``one_row_from``: a
+    package whose one-row network (and its test vectors and training record) the new
+    package carries too, e.g. the shipped one's beside a fine-tuned main network."""
     report_path = export_dir / "export.json"
     if not report_path.is_file():
         raise PackageError(f"{export_dir} has no export.json; run `cropfollow model export` first")
@@ -163,7 +166,42 @@ def pack_export(
     fields["test_vectors"] = make_test_vectors(
         session(network_bytes, threads=1), fields, candidate_frames(export, data)
     ).model_dump()
-    return pack(fields, {network: network_bytes}, load_private_key(key_path))
+    files = {network: network_bytes}
+    if one_row_from is not None:
+        _carry_one_row_network(one_row_from, fields, files)
+    return pack(fields, files, load_private_key(key_path))
+
+
+def _carry_one_row_network(
+    source: Package, fields: dict[str, Any], files: dict[str, bytes]
+) -> None:
+    """Put ``source``'s one-row network, its test vectors and training record into a new
+    package's ``fields`` and ``files``; it must be fed and read as the new main network is."""
+    m = source.manifest
+    one_row = source.one_row_network_bytes()
+    if m.one_row_network is None or one_row is None:
+        raise PackageError(f"{m.version} has no one-row network to carry")
+    if m.one_row_test_vectors is None:
+        raise PackageError(f"{m.version}'s one-row network has no test vectors to carry")
+    theirs = {"input": m.input, "input_name": m.input_name, "outputs": m.model_dump()["outputs"]}
+    for field, want in theirs.items():
+        if fields[field] != want:
+            raise PackageError(
+                f"{m.version}'s {field} is not the export's ({want!r} against "
+                f"{fields[field]!r}): its one-row network must be fed and read as the new one is"
+            )
+    if m.one_row_network in files:
+        raise PackageError(f"the one-row network's file {m.one_row_network} is the main network's")
+    fields["one_row_network"] = m.one_row_network
+    fields["one_row_test_vectors"] = m.one_row_test_vectors.model_dump()
+    fields["training"] = {
+        **fields["training"],
+        "one_row_network": {
+            **m.training.get("one_row_network", {}),
+            "carried_from": m.version,
+        },
+    }
+    files[m.one_row_network] = one_row
 
 
 ONE_ROW_NETWORK_FILE = {"int8": "one_row.int8.onnx", "fp32": "one_row.fp32.onnx"}

@@ -228,6 +228,34 @@ def test_add_one_row_puts_an_exports_network_beside_a_packages_own(
     assert "one-row test vectors reproduce" in run_self_test(
         after, perception.session, perception.one_row_session
     )
+    # a fine-tuned main network packed with --one-row-from keeps the one-row network
+    kept = tmp_path / "kept.cfpkg"
+    carry = [*pack_args[:-1], "0.8", "--data", str(tiny_data), "--one-row-from", str(target)]
+    assert main([*carry, "--out", str(kept)]) == 2
+    assert "needs --one-row-key" in capsys.readouterr().err and not kept.exists()
+    assert main([*carry, "--one-row-key", str(public), "--out", str(kept)]) == 0
+    carried = open_package(kept.read_bytes(), [load_public_key(public)])
+    assert carried.one_row_network_bytes() == after.one_row_network_bytes()
+    assert carried.manifest.one_row_test_vectors == m.one_row_test_vectors
+    assert carried.manifest.training["one_row_network"]["carried_from"] == "0.5"
+    assert (
+        main(
+            [
+                *pack_args[:-1],
+                "0.9",
+                "--data",
+                str(tiny_data),
+                "--one-row-from",
+                str(base),
+                "--one-row-key",
+                str(public),
+                "--out",
+                str(kept),
+            ]
+        )
+        == 2
+    )
+    assert "0.4 has no one-row network to carry" in capsys.readouterr().err
     # a package from before test vectors (the shipped sim-0.2) gets them for its network too
     from cropfollow.modelpack import Package
     from training.packaging import add_one_row_network
@@ -275,6 +303,8 @@ def test_an_int8_miss_is_an_error_unless_optional_and_auto_packs_fp32(
         metrics=None,
         data=None,
         one_row=False,
+        one_row_from=None,
+        one_row_key=None,
         out=tmp_path / "t.cfpkg",
     )
     assert _cmd_model_pack(args) == 0
