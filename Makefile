@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-dev
 DEMO   := out/demo
-MODEL  := models/cropfollow-perception-sim-0.2.cfpkg
+MODEL  := models/cropfollow-perception-sim-0.4.cfpkg
 MODEL_KEY := models/cropfollow-dev.pub
 
 .PHONY: test demo up bench lint format clean vendor flywheel-demo
@@ -58,26 +58,28 @@ demo: $(STAMP) $(CHROMIUM)  ## the main job, end to end on embedded defaults
 	$(BIN)/cropfollow agent replay $(DEMO)/closed-loop.mcap
 	# a second model version, made here: the shipped network recovered from its package,
 	# fine-tuned one epoch on new fields (seed 21), exported, evaluated on the same held-out
-	# frames as the shipped one, signed with a key made for this demo
+	# frames as the shipped one, signed with a key made for this demo, with the shipped
+	# package's one-row network beside it
 	rm -rf $(DEMO)/finetune-data $(DEMO)/finetune $(DEMO)/finetune-export $(DEMO)/signer
 	$(BIN)/cropfollow sim dataset --suite standard --count 640 --frames-per-run 40 --seed 21 \
 		--out $(DEMO)/finetune-data
 	$(BIN)/cropfollow model recover $(MODEL) --key $(MODEL_KEY) --data $(DEMO)/finetune-data \
-		--out $(DEMO)/sim-0.2-recovered.pt
+		--out $(DEMO)/sim-0.4-recovered.pt
 	$(BIN)/cropfollow train --data $(DEMO)/finetune-data --out $(DEMO)/finetune --model combined \
 		--sigma --input-size 160x120 --epochs 1 --lr 1e-5 --precision fp32 \
-		--init-checkpoint $(DEMO)/sim-0.2-recovered.pt
+		--init-checkpoint $(DEMO)/sim-0.4-recovered.pt
 	$(BIN)/cropfollow model export --checkpoint $(DEMO)/finetune/best.pt \
 		--data $(DEMO)/finetune-data --out $(DEMO)/finetune-export --int8-optional
 	$(BIN)/cropfollow keys generate --out $(DEMO)/signer --name demo
 	$(BIN)/cropfollow model pack --export $(DEMO)/finetune-export --key $(DEMO)/signer/demo.key \
-		--version sim-0.2-ft1 --precision auto --out $(DEMO)/sim-0.2-ft1.cfpkg
-	$(BIN)/cropfollow evaluate --model $(DEMO)/sim-0.2-ft1.cfpkg --key $(DEMO)/signer/demo.pub \
+		--version sim-0.4-ft1 --precision auto --one-row-from $(MODEL) --one-row-key $(MODEL_KEY) \
+		--out $(DEMO)/sim-0.4-ft1.cfpkg
+	$(BIN)/cropfollow evaluate --model $(DEMO)/sim-0.4-ft1.cfpkg --key $(DEMO)/signer/demo.pub \
 		--data $(DEMO)/dataset --split all --report $(DEMO)/perception-ft1
 	# the fleet: rows on the shipped model, then the second version rolled out through the
 	# API (canary first, then the rest) while the robots drive on, then rows on what each runs
 	$(BIN)/cropfollow sim fleet-demo --out $(DEMO)/fleet --robots 3 --runs 1 --row-length 20 \
-		--rollout $(DEMO)/sim-0.2-ft1.cfpkg --rollout-key $(DEMO)/signer/demo.pub
+		--rollout $(DEMO)/sim-0.4-ft1.cfpkg --rollout-key $(DEMO)/signer/demo.pub
 	# the tablet app against the served fleet demo, in headless Chromium: look at them
 	$(BIN)/cropfollow sim fleet-demo --serve --port 0 --out $(DEMO)/fleet-serve --screenshots $(DEMO)/ui
 	@echo "demo outputs are in $(DEMO)/ (the app's screens in $(DEMO)/ui/)"

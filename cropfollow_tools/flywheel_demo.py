@@ -68,7 +68,7 @@ class FlywheelOptions:
     row_length_m: float = 40.0
     epochs: int = 2
     speed_mps: float = 0.8
-    version: str = "sim-0.2-fw1"
+    version: str = "sim-0.4-fw1"
     scenarios: tuple[tuple[str, str], ...] = HARD_SCENARIOS
     shadow: Any = field(default_factory=lambda: demo_rollout.DEMO_SHADOW)
     probation: Any = field(default_factory=lambda: demo_rollout.DEMO_PROBATION)
@@ -247,6 +247,8 @@ def fine_tune(
             name="cropfollow-perception",
             version=o.version,
             precision=precision,
+            # the shipped package's one-row network stays beside the fine-tuned one
+            one_row_from=shipped if shipped.manifest.one_row_network is not None else None,
         )
     )
     old = evaluate(DEFAULT_MODEL, held_out, out / "eval-shipped", keys=[DEFAULT_KEY], split="all")

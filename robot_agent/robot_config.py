@@ -9,7 +9,7 @@ Relative paths are relative to the config file. Example::
     log_dir = "runs"                  # one MCAP run log per run
 
     [model]
-    package = "models/cropfollow-perception-sim-0.2.cfpkg"
+    package = "models/cropfollow-perception-sim-0.4.cfpkg"
     trusted_keys = ["models/cropfollow-dev.pub"]
     updater_dir = "models-ota"        # optional: take over-the-air deploys (needs [fleet])
 

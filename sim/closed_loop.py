@@ -77,7 +77,7 @@ ORACLE_SIGMA_RATIO = 0.01
 # against this file, so that a run works from any directory).
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 DEFAULT_METRICS = MODELS_DIR / "report-sim-0.2" / "metrics.json"
-DEFAULT_MODEL = MODELS_DIR / "cropfollow-perception-sim-0.2.cfpkg"
+DEFAULT_MODEL = MODELS_DIR / "cropfollow-perception-sim-0.4.cfpkg"
 DEFAULT_KEY = MODELS_DIR / "cropfollow-dev.pub"
 # What the robot tells the person it asks, per cause ({s}: metres along the run).
 HELP_REASONS: dict[InterventionCause, str] = {

@@ -69,6 +69,20 @@ def register(sub: Subparsers, groups: Groups) -> None:
         metavar="DIR",
         help="an export folder (model.fp32.onnx, model.int8.onnx)",
     )
+    p.add_argument(
+        "--package",
+        type=Path,
+        metavar="MODEL.cfpkg",
+        help="a package instead: its main network, and main then one-row network where it has "
+        "one (the work of a frame where one row is missing); needs --key",
+    )
+    p.add_argument(
+        "--key",
+        type=Path,
+        action="append",
+        metavar="NAME.pub",
+        help="a key --package verifies with",
+    )
     p.add_argument("--frames", type=int, default=200, help="timed frames per network (default 200)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default 2)")
     p.set_defaults(handler=_cmd_bench_perception)
@@ -289,10 +303,18 @@ def _cmd_bench_render(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_perception(args: argparse.Namespace) -> int:
-    from cropfollow_tools.bench.perception import bench_perception
+    from cropfollow_tools.bench.perception import bench_package, bench_perception
 
-    if args.export is None:
-        raise ValueError("give --export DIR (a folder written by `cropfollow model export`)")
+    if (args.export is None) == (args.package is None):
+        raise ValueError(
+            "give --export DIR (a folder written by `cropfollow model export`) or --package "
+            "MODEL.cfpkg --key NAME.pub, not both"
+        )
+    if args.package is not None:
+        if not args.key:
+            raise ValueError("--package needs --key NAME.pub: the public key that signed it")
+        _print(bench_package(args.package, args.key, args.frames, args.threads).lines())
+        return 0
     _print(bench_perception(args.export, args.frames, args.threads).lines())
     return 0
 

@@ -101,3 +101,81 @@ def bench_perception(export_dir: Path, frames: int = 200, threads: int = 2) -> P
         )
     variant = report["variant"] if family == "regression" else f"{family} ({report['variant']})"
     return PerceptionBench(variant, spec.width, spec.height, threads, frames, latency)
+
+
+@dataclass(frozen=True)
+class PackageBench:
+    """A package's networks as the robot runs them: the main network on every frame, and on
+    a frame where it sees one row (canopy open) the one-row network after it on the same
+    input (robot_agent.perception; docs/perception.md, "A one-row network beside the main
+    one")."""
+
+    version: str
+    threads: int
+    frames: int
+    latency: dict[str, Latency]  # "main", and "main + one-row" where the package has one
+
+    @property
+    def one_row_over_main(self) -> float | None:
+        both = self.latency.get("main + one-row")
+        return None if both is None else both.p50_ms / self.latency["main"].p50_ms
+
+    def lines(self) -> list[str]:
+        lines = [
+            f"bench perception: package {self.version}, {self.threads} onnxruntime thread(s), "
+            f"{self.frames} frames each, alternating; preprocessing and the network(s), "
+            f"without the row-visibility check; target p50 ≤ {TARGET_P50_MS:.0f} ms a frame"
+        ]
+        for what, v in self.latency.items():
+            lines.append(
+                f"{what}: p50 {v.p50_ms:.2f} ms, p95 {v.p95_ms:.2f} ms "
+                f"(min {v.min_ms:.2f}, max {v.max_ms:.2f})"
+            )
+        ratio = self.one_row_over_main
+        if ratio is not None:
+            lines.append(f"a one-row frame / a two-row frame, p50: {ratio:.2f}")
+        return lines
+
+
+def bench_package(
+    package_path: Path, trusted_keys: list[Path], frames: int = 200, threads: int = 2
+) -> PackageBench:
+    """Time a verified package's main network, and main then one-row network, per frame;
+    the two are timed in alternation so that the machine's noise falls on both alike."""
+    from cropfollow.modelpack import load_public_key, open_package
+
+    package = open_package(package_path, [load_public_key(k) for k in trusted_keys])
+    m = package.manifest
+    if m.family != "regression":
+        raise ValueError(f"{m.version} is a {m.family} package; time its export with --export")
+    spec = InputSpec.from_dict(m.input)
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (FRAME_HEIGHT, FRAME_WIDTH, 3), dtype=np.uint8)
+    sessions = [make_session(package.network_bytes(), threads)]
+    one_row = package.one_row_network_bytes()
+    if one_row is not None:
+        sessions.append(make_session(one_row, threads))
+    names = [[o.name for o in s.get_outputs()] for s in sessions]
+
+    def once(n: int) -> float:
+        t0 = time.perf_counter()
+        x = prepare(frame, spec)
+        for sess, outputs in zip(sessions[:n], names[:n], strict=True):
+            sess.run(outputs, {m.input_name: x})
+        return (time.perf_counter() - t0) * 1e3
+
+    cases = {"main": 1} | ({"main + one-row": 2} if one_row is not None else {})
+    for _ in range(10):
+        for n in cases.values():
+            once(n)
+    ms: dict[str, list[float]] = {k: [] for k in cases}
+    for _ in range(frames):
+        for what, n in cases.items():
+            ms[what].append(once(n))
+    latency = {}
+    for what, values in ms.items():
+        v = np.asarray(values)
+        latency[what] = Latency(
+            float(np.median(v)), float(np.percentile(v, 95)), float(v.min()), float(v.max())
+        )
+    return PackageBench(m.version, threads, frames, latency)

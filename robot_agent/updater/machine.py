@@ -543,8 +543,8 @@ class Updater:
         assert v is not None
         d = job.deploy
         if v.package.manifest.test_vectors is None and d.rollback and self._steered_here(d):
-            # a package from before test vectors (the shipped sim-0.2) can still be returned
-            # to: it steered this robot, which is the evidence its vectors would give
+            # a package from before test vectors (sim-0.2, shipped until sim-0.4) can still be
+            # returned to: it steered this robot, which is the evidence its vectors would give
             return f"no test vectors; {d.version} steered this robot before, a rollback needs none"
         return run_self_test(v.package, v.session, v.one_row_session)
 

@@ -261,11 +261,17 @@ def test_test_vectors_round_trip_and_a_package_without_them_keeps_its_manifest(k
     assert open_package(plain, [public]).manifest.test_vectors is None
 
 
-def test_the_shipped_model_without_vectors_still_opens() -> None:
+def test_the_shipped_model_opens_with_both_networks_and_their_vectors() -> None:
+    """sim-0.4: sim-0.2's network (packed before test vectors; they were added with the
+    one-row network) and sim-0.3's as its one-row network, each with its own vectors."""
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[2] / "models"
     package = open_package(
-        root / "cropfollow-perception-sim-0.2.cfpkg", [load_public_key(root / "cropfollow-dev.pub")]
+        root / "cropfollow-perception-sim-0.4.cfpkg", [load_public_key(root / "cropfollow-dev.pub")]
     )
-    assert package.manifest.version == "sim-0.2" and package.manifest.test_vectors is None
+    m = package.manifest
+    assert m.version == "sim-0.4" and m.training["base_version"] == "sim-0.2"
+    assert m.test_vectors is not None and m.one_row_test_vectors is not None
+    assert m.networks() == ("model.int8.onnx", "one_row.int8.onnx")
+    assert package.one_row_network_bytes() != package.network_bytes()

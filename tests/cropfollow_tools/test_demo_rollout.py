@@ -86,6 +86,6 @@ def test_the_fleet_demo_rolls_a_second_version_out_canary_first_then_the_rest(
     second = next(i for i, s in enumerate(lines) if s.startswith("  sim-rover-2: "))
     assert canary < second, text
     versions = {g["model_version"]: g for g in metrics["model_version"]}
-    assert set(versions) == {"sim-0.2", "t-2"}
+    assert set(versions) == {"sim-0.4", "t-2"}
     # each robot drove its row after the rollout on t-2 (and probation's row too)
     assert versions["t-2"]["distance_m"] >= 2 * 2 * 10.0 - 1.0

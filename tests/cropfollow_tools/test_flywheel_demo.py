@@ -59,7 +59,7 @@ def test_the_flywheel_goes_round_once(tmp_path: Path) -> None:
         assert d["mean"] == pytest.approx(gap, abs=1e-4) and d["low"] <= d["mean"] <= d["high"]
     assert figures["rollout"]["state"] in ("completed", "halted"), figures["rollout"]
     versions = {g["model_version"] for g in figures["m_per_intervention"]}
-    assert "sim-0.2" in versions
+    assert "sim-0.4" in versions  # the shipped model's
     if figures["rollout"]["state"] == "completed":
         assert o.version in versions, text
     assert json.loads((tmp_path / "fw" / "flywheel.json").read_text()) == figures

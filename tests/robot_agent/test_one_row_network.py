@@ -193,3 +193,12 @@ def test_the_self_test_runs_the_one_row_networks_vectors_too(tmp_path) -> None:
     bare = two_network_package(keys.private, "t-5", one_row_test_vectors=None)
     with pytest.raises(SelfTestError, match="has no test vectors"):
         run_self_test(open_package(bare, keys.trusted()), main, one_row)
+
+
+def test_the_shipped_package_loads_both_networks_and_passes_its_self_test() -> None:
+    from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL
+
+    perception = Perception.from_file(DEFAULT_MODEL, [DEFAULT_KEY], threads=1, geometry=GEOMETRY)
+    assert perception.one_row_session is not None and perception.one_row is False
+    summary = run_self_test(perception.package, perception.session, perception.one_row_session)
+    assert "one-row test vectors reproduce" in summary

@@ -201,5 +201,5 @@ def test_a_real_robot_with_an_updater_takes_a_deploy_while_idle(
         finally:
             stop.set()
             robot.join(60)
-    assert latest["version"] == "t-2" and latest["previous_version"] == "sim-0.2"
+    assert latest["version"] == "t-2" and latest["previous_version"] == "sim-0.4"
     assert any(p.name == "t-2" for p in (tmp_path / "models-ota").rglob("*"))  # stored

@@ -30,7 +30,8 @@ OCTET = {"Content-Type": "application/octet-stream"}
 
 
 def repack_shipped(signing_key: Path, version: str) -> bytes:
-    """The shipped network under a test version, signed by the test's key, with vectors."""
+    """The shipped networks (the main one and the one-row one, with its vectors) under a test
+    version, signed by the test's key, with new vectors for the main network."""
     shipped = open_package(DEFAULT_MODEL, [load_public_key(DEFAULT_KEY)])
     m = shipped.manifest
     fields: dict[str, Any] = m.model_dump(exclude={"files", "signer", "test_vectors"})
@@ -39,7 +40,7 @@ def repack_shipped(signing_key: Path, version: str) -> bytes:
     session = ort.InferenceSession(network, providers=["CPUExecutionProvider"])
     frames = np.random.default_rng(0).integers(0, 256, (6, 120, 160, 3), dtype=np.uint8)
     fields["test_vectors"] = make_test_vectors(session, fields, frames).model_dump()
-    return pack(fields, {m.network: network}, load_private_key(signing_key))
+    return pack(fields, dict(shipped.files), load_private_key(signing_key))
 
 
 def _updater(api: str, robot_id: int, viewer: dict) -> dict:
