@@ -43,7 +43,6 @@ track), fuses each perception result at its capture time, and the PID tracks ω 
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import math
 import threading
@@ -56,6 +55,7 @@ import numpy as np
 
 from cropfollow.messages import System
 from robot_agent.controller import Mpc, MpcConfig, ReferenceLine, YawRatePid
+from robot_agent.estimate_track import EstimateTrack
 from robot_agent.estimator import (
     GATED,
     LANE_WIDTH_M,
@@ -78,7 +78,6 @@ from robot_agent.hardware import (
 from robot_agent.lidar_rows import LIDAR_FORWARD_M, RowPrior, fit_rows
 from robot_agent.records import ControlRecord, Observation
 from robot_agent.row_curvature import RowCurvature
-from robot_agent.row_memory import RowMemory
 from robot_agent.row_visibility import CanopySigmaReference, unseen_rows
 from robot_agent.run_log import RunLog
 from robot_agent.safety import Safety, SafetyConfig, output_problem
@@ -92,16 +91,6 @@ ROW_NOT_SEEN = "row_not_seen"  # the outcome of a result not fused because a row
 # ... and of one not fused because, under a closed canopy, its σ of d was over the fixed floor
 # but under the row's own level's bar: not evidence either way (CanopySigmaReference)
 ROW_UNSURE = "row_unsure"
-# How far back a lost row rewinds the estimate: the network's φ bends as a gap comes into
-# view, before the band (0.5–2.5 m ahead) misses the row and the judging metre declares it
-# lost; 5 s at 0.6 m/s reaches 3 m back, before both.
-REWIND_S = 5.0
-SNAPSHOT_EVERY_S = 0.5  # copies of the estimator kept for a rewind, one per this period
-# A lost row restarts the estimate from the lane line of the metres before the gap
-# (robot_agent.row_memory) with these σ: the line's heading is good to about half a degree
-# over its 4 m, its offset to the EKF's few centimetres.
-MEMORY_SIGMA_HEADING_DEG = 0.5
-MEMORY_SIGMA_RATIO = 0.03
 ROW_ALONE = "row_alone"  # the outcome tag of a result fused from one row (see _fuse)
 # A result from one row is less sure than from two. On the one-row calibration's frames
 # (tests/robot_agent/test_one_row_calibration.py, docs/perception.md "Following one row") the
@@ -192,7 +181,8 @@ class Agent:
     perceiver: FramePerceiver | None = None  # required for the cropfollow system
     config: AgentConfig = field(default_factory=AgentConfig)
     log: RunLog | None = None
-    estimator: Estimator = field(init=False)
+    # the estimate and what a rewind needs (robot_agent.estimate_track)
+    track: EstimateTrack = field(init=False)
     safety: Safety = field(init=False)
     mpc: Mpc = field(init=False)
     pid: YawRatePid = field(init=False)
@@ -210,19 +200,17 @@ class Agent:
         if cfg.system == "lidar" and self.hardware.lidar is None:
             raise ValueError("the lidar system needs hardware.lidar")
         now = self.hardware.clock.now()
-        self.estimator = Estimator(EstimatorConfig(lane_width_m=cfg.lane_width_m), stamp_s=now)
+        self.track = EstimateTrack(EstimatorConfig(lane_width_m=cfg.lane_width_m), now)
         sensor = "LiDAR" if cfg.system == "lidar" else "camera"
         self.safety = Safety(SafetyConfig(use_imu=cfg.use_imu, sensor_name=sensor), start_s=now)
         self.mpc = Mpc(MpcConfig(), backend=cfg.mpc_backend)
         self.pid = YawRatePid()
         self.curvature = RowCurvature()
-        self.row_memory = RowMemory()
         # the view of the last result that said (open, or a closed canopy): see _rewind
         self._canopy_closed: bool | None = None
         # this row's own σ level under a closed canopy (a weedy field's is higher): see _fuse;
         # kept through an operator's reset, which leaves the robot in the same field
         self.canopy_sigma = CanopySigmaReference()
-        self._coast_drift_radps = 0.0  # what coasting takes off the gyro (row_memory)
         self._coast_on = False  # a row is lost and nothing is being fused (see _fuse)
         self._one_row_trusted = False  # the last result's network is trusted from one row
         self._pending: deque[tuple[float, Observation | None]] = deque()
@@ -238,14 +226,15 @@ class Agent:
         self._controlled_stamps: list[float] = []  # seen by a control step, not yet commanded
         self._lock = threading.Lock()
         self.last_record: ControlRecord | None = None
-        # for a rewind when a row is lost: estimator copies and the inputs since
-        self._snapshots: deque[tuple[float, Estimator]] = deque()
-        self._inputs: deque[tuple[float, ControlInput, float]] = deque()
         self._placed = False  # an operator has put the robot in the lane centre (reset)
         self.rewinds = 0
         # per rewind, whether the coast started from the row memory's lane line (False: too
         # few fused results before the loss, so from the rewound estimate's own heading)
         self.coast_from_line: list[bool] = []
+
+    @property
+    def estimator(self) -> Estimator:
+        return self.track.estimator
 
     @property
     def frames_perceived(self) -> int:
@@ -333,6 +322,7 @@ class Agent:
         # not evidence of the row either
         coast = not one_row and (bool(unseen) or (bool(lost) and not self._may_follow(lost)))
         result = None
+        given = None  # the measurement the estimator is given, for the run log
         if problem is None and coast and (self.estimator.state.initialised or self._placed):
             outcome = ROW_UNSURE if unsure else ROW_NOT_SEEN
             result = UpdateResult(outcome, math.nan)  # coast: see the module's notes
@@ -346,13 +336,13 @@ class Agent:
                     _scaled(m.sigma_heading_deg, ONE_ROW_SIGMA_SCALE_HEADING),
                     _scaled(m.sigma_ratio, ONE_ROW_SIGMA_SCALE_RATIO),
                 )
-            result = self.estimator.update(m, obs.stamp_s)
+            given = m
+            result = self.track.update(m, obs.stamp_s)
             self.updates.append(result)
             if result.used:
                 if one_row:
                     self.updates.append(UpdateResult(ROW_ALONE, math.nan))
                 self._fused_stamps.append(obs.stamp_s)
-                self.row_memory.mark(self.estimator.state)
                 sigma = obs.sigma_heading_deg
                 self.curvature.observe(
                     math.radians(obs.heading_deg), None if sigma is None else math.radians(sigma)
@@ -368,6 +358,7 @@ class Agent:
             measured=fused and self._may_follow(lost),  # following, not a stray fuse
         )
         lost = set(self.safety.blind_m())
+        rewound = False
         if not lost:
             self._coast_on = False
         elif not self._coast_on and not self._may_follow(lost):
@@ -376,8 +367,10 @@ class Agent:
             # it already coasting, with no result fused since the first to go back to
             self._coast_on = True
             self._rewind()
+            rewound = True
         if self.log is not None:
-            self.log.perception(obs, result, problem)
+            row_alone = one_row and result is not None and result.used
+            self.log.perception(obs, result, problem, given, rewound=rewound, row_alone=row_alone)
 
     def _may_follow(self, lost: set[str]) -> bool:
         """Whether the robot may follow the row that is there: a network trusted from one row,
@@ -412,63 +405,21 @@ class Agent:
             and abs(obs.heading_deg - st.heading_deg) <= ONE_ROW_GATE_DEG
         )
 
-    def _remember(self, now: float, u: ControlInput, dt: float) -> None:
-        """Keep the inputs and, every ``SNAPSHOT_EVERY_S``, a copy of the estimator, for the
-        last ``REWIND_S`` and one period more."""
-        self._inputs.append((now, u, dt))
-        if not self._snapshots or now - self._snapshots[-1][0] >= SNAPSHOT_EVERY_S:
-            self._snapshots.append((now, copy.deepcopy(self.estimator)))
-        keep_s = now - REWIND_S - SNAPSHOT_EVERY_S
-        while len(self._snapshots) > 1 and self._snapshots[1][0] <= now - REWIND_S:
-            self._snapshots.popleft()
-        while self._inputs and self._inputs[0][0] < keep_s:
-            self._inputs.popleft()
-
     def _rewind(self) -> None:
-        """A row was just declared lost: go back to the estimate of ``REWIND_S`` ago (or the
-        oldest kept) and replay the encoder and gyro inputs since, without the measurements."""
-        if not self._snapshots:
+        """A row was just declared lost: the estimate of ``REWIND_S`` ago with the encoder and
+        gyro inputs since, restarted from the row memory's lane line where it has one
+        (``EstimateTrack.rewind``)."""
+        restarted = self.track.rewind()
+        if restarted is None:
             return
-        stamp, kept = self._snapshots[0]
-        latest = self.estimator.state  # its offset: the last results' d, fused until the loss
-        estimator = copy.deepcopy(kept)
-        self._coast_drift_radps = self.row_memory.drift_radps()
-        for t, u, dt in self._inputs:
-            if t > stamp + 1e-9:
-                estimator.predict(self._coasting(u), dt)
-        self.estimator = estimator
-        line = self.row_memory.lane_line(self._coast_drift_radps)
-        if line is not None and latest.initialised:
-            # the line's heading, not the rewound one (robot_agent.row_memory); the offset of
-            # the estimate at the loss, not the line's: in gaps-5m the line's, carried 3 m on
-            # with its heading, was 8-24 cm off where the last results' was within 1 cm
-            w = self.config.lane_width_m
-            restart = Estimator(EstimatorConfig(lane_width_m=w), stamp_s=estimator.stamp_s)
-            restart.update(
-                Measurement(
-                    math.degrees(line.heading_rad),
-                    0.5 - latest.left_offset_m / w,
-                    MEMORY_SIGMA_HEADING_DEG,
-                    MEMORY_SIGMA_RATIO,
-                )
-            )
-            self.estimator = restart
-        from_line = line is not None and latest.initialised
+        from_line = restarted
         self.coast_from_line.append(from_line)
         # the longer coast only with the canopy open: under a closed one a gap is found from
         # σ alone, late, when the estimate has already bent towards it (late-gaps seed 2: a
         # coast from the line touched a stalk 2.1 m in; docs/perception.md)
         self.safety.coast_from_line(from_line and self._canopy_closed is False)
-        self._snapshots.clear()
         self._fused_stamps = []
         self.rewinds += 1
-
-    def _coasting(self, u: ControlInput) -> ControlInput:
-        """The input the estimator predicts with: while a row is lost, the gyro less the
-        drift the row memory measured before the gap."""
-        if self._coast_drift_radps == 0.0:
-            return u
-        return ControlInput(u.speed_mps, u.yaw_rate_radps - self._coast_drift_radps)
 
     # ---- the control law -----------------------------------------------------------------
     def _control(self, now: float, v: float, omega: float | None) -> ControlRecord:
@@ -479,12 +430,8 @@ class Agent:
         self._last_predict_s = now
         u = ControlInput(v, 0.0 if omega is None else omega)
         if self.log is not None:
-            self.log.input(now, u, dt)
-        if not self._coast_on:
-            self._coast_drift_radps = 0.0
-        state = self.estimator.predict(self._coasting(u), dt)
-        self.row_memory.move(u.speed_mps, u.yaw_rate_radps, dt)
-        self._remember(now, u, dt)
+            self.log.input(now, u, dt, coasting=self._coast_on)
+        state = self.track.predict(now, u, dt, coasting=self._coast_on)
         self.curvature.move(u.speed_mps * math.cos(state.heading_rad) * dt, u.yaw_rate_radps * dt)
         decision = self.safety.check(now)
         self._log_safety_events()
@@ -604,15 +551,9 @@ class Agent:
             self._log_safety_events()
             if self.log is not None:
                 self.log.safety_event(now, self.safety.state, "reset", (reason,))
-            self.estimator = Estimator(
-                EstimatorConfig(lane_width_m=self.config.lane_width_m), stamp_s=now
-            )
+            self.track.reset(now)
             self._last_predict_s = now
             self._pending.clear()
-            self._snapshots.clear()
-            self._inputs.clear()
-            self.row_memory.forget()
-            self._coast_drift_radps = 0.0
             self._coast_on = False
             self._placed = True  # the estimator's prior: the lane centre, along the row
             self.curvature.reset()  # moved by a person: the row's bend is measured anew

@@ -143,6 +143,25 @@ class PerceptionRecord(LogRecord):
     outcome: str | None = Field(description="the estimator's verdict; None when refused")
     nis: float | None = Field(description="normalised innovation squared")
     refused: str | None = Field(description="why the output was not given to the estimator")
+    # What the agent did with it, for an exact replay (robot_agent.replay). None in logs from
+    # before these fields: every result with an outcome was then replayed with its own σ.
+    given: bool | None = Field(
+        default=None,
+        description="given to the estimator (false: not fused, the estimate coasted)",
+    )
+    given_sigma_heading_deg: float | None = Field(
+        default=None, description="the σ of φ the estimator was given (widened from one row)"
+    )
+    given_sigma_ratio: float | None = Field(default=None, description="and of d")
+    rewound: bool = Field(
+        default=False, description="a coast began after this result: the estimate was rewound"
+    )
+    row_visibility: tuple[float, float] | None = Field(
+        default=None, description="(left, right) visibility of the rows where it put them"
+    )
+    canopy_closed: bool | None = None
+    one_row: bool = Field(default=False, description="its network is trusted from one row")
+    row_alone: bool = Field(default=False, description="fused from the one row it sees")
 
 
 class InputRecord(LogRecord):
@@ -153,6 +172,9 @@ class InputRecord(LogRecord):
     speed_mps: float
     yaw_rate_radps: float
     dt_s: float = Field(ge=0)
+    coasting: bool = Field(
+        default=False, description="a row lost with none followed: the gyro less the drift"
+    )
 
 
 class ControlLogRecord(LogRecord):

@@ -1,9 +1,14 @@
 """Process replay (after openpilot's): feed a recorded run back through one stage and diff.
 
-Estimation: every logged estimator input and every fused perception result, in the order the
-agent produced them, go through a fresh ``Estimator``; the state after each control step is
-compared with the logged one. With the same code the difference is zero; a change to the
-estimator shows up as a non-zero diff and a changed accept/reject count.
+Estimation: every logged estimator input and every perception result the agent gave the
+estimator (with the σ it gave: widened for one followed row), in the order the agent produced
+them, go through a fresh ``EstimateTrack`` (the agent's own: the EKF, the row memory and the
+copies a rewind needs), which rewinds where the agent's did (a row lost: ``rewound``) and
+coasts where it coasted; the state after each control step is compared with the logged one.
+With the same code the difference is zero, coasts and one-row following included; a change to
+the estimator or the rewind shows up as a non-zero diff and a changed accept/reject count.
+A log from before the agent recorded what it gave the estimator (no ``given``) is replayed as
+then: every result with an outcome fused with its own σ, no rewinds.
 
 Perception (optional): each logged frame (PNG, lossless) goes through a perceiver — the
 shipped model or a new one — and its output is compared with the logged result for that frame.
@@ -18,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from robot_agent.estimator import ControlInput, Estimator, EstimatorConfig, Measurement
+from robot_agent.estimate_track import EstimateTrack
+from robot_agent.estimator import ControlInput, EstimatorConfig, Measurement
 from robot_agent.hardware import CameraFrame
 from robot_agent.records import (
     CameraRecord,
@@ -35,6 +41,7 @@ from robot_agent.run_log import read_log
 class ReplayReport:
     control_steps: int = 0
     fused: int = 0
+    rewinds: int = 0
     outcome_changes: int = 0
     max_heading_diff_deg: float = 0.0
     max_ratio_diff: float = 0.0
@@ -45,7 +52,7 @@ class ReplayReport:
     def lines(self) -> list[str]:
         out = [
             f"estimation: {self.control_steps} control steps, {self.fused} perception results "
-            f"re-fused; max |Δheading| {self.max_heading_diff_deg:.3g}°, max |Δd| "
+            f"re-fused, {self.rewinds} rewind(s); max |Δheading| {self.max_heading_diff_deg:.3g}°, max |Δd| "
             f"{self.max_ratio_diff:.3g}; {self.outcome_changes} accept/reject decisions changed",
         ]
         if self.frames:
@@ -85,27 +92,38 @@ def replay(
     if not msgs or not isinstance(msgs[0][1], RunMeta):
         raise ValueError(f"{path} has no /meta record: not a CropFollow run log")
     config = config or EstimatorConfig(lane_width_m=msgs[0][1].lane_width_m)
-    est: Estimator | None = None
+    track: EstimateTrack | None = None
     report = ReplayReport()
     perception_at: dict[float, PerceptionRecord] = {}
     frames: list[CameraRecord] = []
+
     for _, m in msgs:
         if isinstance(m, InputRecord):
-            if est is None:
-                est = Estimator(config, stamp_s=m.stamp_s - m.dt_s)
-            est.predict(ControlInput(m.speed_mps, m.yaw_rate_radps), m.dt_s)
+            if track is None:
+                track = EstimateTrack(config, m.stamp_s - m.dt_s)
+            track.predict(
+                m.stamp_s, ControlInput(m.speed_mps, m.yaw_rate_radps), m.dt_s, m.coasting
+            )
         elif isinstance(m, PerceptionRecord):
             perception_at[m.stamp_s] = m
-            if m.outcome is None or m.heading_deg is None or m.distance_ratio is None:
-                continue  # refused before the estimator (invalid output)
-            if est is None:
-                est = Estimator(config, stamp_s=m.stamp_s)
-            meas = Measurement(m.heading_deg, m.distance_ratio, m.sigma_heading_deg, m.sigma_ratio)
-            r = est.update(meas, m.stamp_s)
-            report.fused += 1
-            report.outcome_changes += int(r.outcome != m.outcome)
-        elif isinstance(m, ControlLogRecord) and est is not None:
-            st = est.state
+            if m.given is None:  # a log from before `given`: every result with an outcome
+                given = not (m.outcome is None or m.heading_deg is None or m.distance_ratio is None)
+                sigmas = (m.sigma_heading_deg, m.sigma_ratio)
+            else:
+                given = m.given and m.heading_deg is not None and m.distance_ratio is not None
+                sigmas = (m.given_sigma_heading_deg, m.given_sigma_ratio)
+            if given:
+                assert m.heading_deg is not None and m.distance_ratio is not None
+                if track is None:
+                    track = EstimateTrack(config, m.stamp_s)
+                r = track.update(Measurement(m.heading_deg, m.distance_ratio, *sigmas), m.stamp_s)
+                report.fused += 1
+                report.outcome_changes += int(r.outcome != m.outcome)
+            if m.rewound and track is not None:
+                track.rewind()
+                report.rewinds += 1
+        elif isinstance(m, ControlLogRecord) and track is not None:
+            st = track.state
             report.control_steps += 1
             report.max_heading_diff_deg = max(
                 report.max_heading_diff_deg, abs(st.heading_deg - m.heading_deg)
@@ -114,7 +132,10 @@ def replay(
                 report.max_ratio_diff, abs(st.distance_ratio - m.distance_ratio)
             )
         elif isinstance(m, SafetyRecord) and m.state == "reset":
-            est = Estimator(config, stamp_s=m.stamp_s)
+            if track is None:
+                track = EstimateTrack(config, m.stamp_s)
+            else:
+                track.reset(m.stamp_s)
         elif isinstance(m, CameraRecord):
             frames.append(m)
     if perceiver is not None:

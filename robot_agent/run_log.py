@@ -31,7 +31,7 @@ from robot_agent.records import (
 )
 
 if TYPE_CHECKING:
-    from robot_agent.estimator import ControlInput, UpdateResult
+    from robot_agent.estimator import ControlInput, Measurement, UpdateResult
     from robot_agent.hardware import CameraFrame
     from robot_agent.records import ControlRecord, Observation
 
@@ -112,8 +112,17 @@ class RunLog:
         )
 
     def perception(
-        self, obs: Observation, result: UpdateResult | None, problem: str | None
+        self,
+        obs: Observation,
+        result: UpdateResult | None,
+        problem: str | None,
+        given: Measurement | None = None,
+        *,
+        rewound: bool = False,
+        row_alone: bool = False,
     ) -> None:
+        """``given``: the measurement the estimator was given (None: not given); ``rewound``:
+        a coast began after it; ``row_alone``: fused from the one row it sees."""
         self._write(
             "/perception",
             obs.stamp_s,
@@ -127,10 +136,18 @@ class RunLog:
                 "outcome": None if result is None else result.outcome,
                 "nis": None if result is None else _num(result.nis),
                 "refused": problem,
+                "given": given is not None,
+                "given_sigma_heading_deg": None if given is None else _num(given.sigma_heading_deg),
+                "given_sigma_ratio": None if given is None else _num(given.sigma_ratio),
+                "rewound": rewound,
+                "row_visibility": None if obs.row_visibility is None else list(obs.row_visibility),
+                "canopy_closed": obs.canopy_closed,
+                "one_row": obs.one_row,
+                "row_alone": row_alone,
             },
         )
 
-    def input(self, stamp_s: float, u: ControlInput, dt_s: float) -> None:
+    def input(self, stamp_s: float, u: ControlInput, dt_s: float, coasting: bool = False) -> None:
         self._write(
             "/input",
             stamp_s,
@@ -139,6 +156,7 @@ class RunLog:
                 "speed_mps": u.speed_mps,
                 "yaw_rate_radps": u.yaw_rate_radps,
                 "dt_s": dt_s,
+                "coasting": coasting,
             },
         )
 
