@@ -385,7 +385,9 @@ export default function Models({ query }) {
         initialSort=${{ key: "uploaded_utc", desc: true }}
         columns=${[
           { key: "version", label: "Version" },
-          { key: "variant", label: "Variant", value: (m) => `${m.manifest.variant ?? ""} ${m.manifest.precision ?? ""}`.trim() },
+          { key: "variant", label: "Variant", value: (m) => `${m.manifest.variant ?? ""} ${m.manifest.precision ?? ""}`.trim()
+              // a second network that answers where the first sees one row (docs/perception.md)
+              + (m.manifest.one_row_network ? " + one-row network" : "") },
           { key: "input", label: "Input", value: (m) => (m.manifest.input ? `${m.manifest.input.width}×${m.manifest.input.height}` : "") },
           { key: "signer", label: "Signer key", value: (m) => m.manifest.signer ?? "" },
           { key: "metrics", label: "Metrics (manifest)", value: (m) => metricText(m.metrics) },

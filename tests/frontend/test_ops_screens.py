@@ -275,6 +275,27 @@ def test_start_pause_and_roll_back_a_rollout(page, live_fleet) -> None:  # type:
     page.shot("rollout-rolled-back", full_page=True)
 
 
+def test_a_package_with_a_one_row_network_says_so_in_the_registry(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
+    from tests.robot_agent.test_one_row_network import two_network_package
+
+    key = live_fleet.db_path.parent / "keys" / "signing.key"
+    version = f"9.{uuid.uuid4().int % 1000}.1"
+    up = httpx.post(
+        f"{live_fleet.url}/api/v1/models", content=two_network_package(key, version),
+        headers={"Authorization": f"Bearer {live_fleet.tokens['admin']}",
+                 "Content-Type": "application/octet-stream"},
+    )  # fmt: skip
+    assert up.status_code == 201, up.text
+    plain = _upload(live_fleet, f"9.{uuid.uuid4().int % 1000}.2")
+    _go(page, "viewer", "/models")
+    table = page.locator("[data-testid=models-table]")
+    table.wait_for()
+    row = table.locator(f"tr:has-text('{version}')")
+    assert "combined fp32 + one-row network" in row.inner_text()
+    assert "one-row network" not in table.locator(f"tr:has-text('{plain}')").inner_text()
+    page.shot("models-one-row-network", full_page=True)
+
+
 def test_a_viewer_sees_models_and_admin_controls_disabled(page, live_fleet) -> None:  # type: ignore[no-untyped-def]
     _go(page, "viewer", "/models")
     page.locator("[data-testid=models-table]").wait_for()
