@@ -53,6 +53,16 @@ def test_the_flywheel_goes_round_once(tmp_path: Path) -> None:
     models = figures["models"]
     assert models["held_out_frames"] == figures["dataset"]["held_out"]
     assert {"heading_deg", "distance_ratio"} <= set(models["fine_tuned"])
+    # the fine-tuned package keeps the shipped one-row network beside its own
+    from cropfollow.modelpack import load_public_key, open_package
+    from sim.closed_loop import DEFAULT_KEY, DEFAULT_MODEL
+
+    shipped = open_package(DEFAULT_MODEL, [load_public_key(DEFAULT_KEY)])
+    tuned = open_package(
+        Path(models["package"]), [load_public_key(tmp_path / "fw" / "signer" / "flywheel.pub")]
+    )
+    assert tuned.one_row_network_bytes() == shipped.one_row_network_bytes() is not None
+    assert tuned.network_bytes() != shipped.network_bytes()
     for name, d in models["fine_tuned_minus_shipped"].items():
         # the paired difference is the two means' difference, inside its own interval
         gap = models["fine_tuned"][name] - models["shipped"][name]
