@@ -404,6 +404,8 @@ def _cmd_sim_run(args: argparse.Namespace) -> int:
         f"{track}; control step p50 {m['control_p50_ms']:.2f} ms, p99 "
         f"{m['control_p99_ms']:.2f} ms; {m['realtime_factor']:.1f}x real time"
     )
+    if result.updates:
+        print(perception_summary(result.updates, result.coasts))
     if m["could_run"] and m["corner_cut_m"] == m["corner_cut_m"]:  # NaN: no bends
         reference = "reference follows the row" if spec.curved_reference else "straight reference"
         side = "inside" if m["corner_cut_m"] >= 0 else "outside"
@@ -416,6 +418,32 @@ def _cmd_sim_run(args: argparse.Namespace) -> int:
         trajectory_plot(result, args.json.with_suffix(".png"))
         print(f"wrote {args.json} and {args.json.with_suffix('.png')}")
     return 0
+
+
+def perception_summary(updates: dict[str, int], coasts: list[dict[str, object]]) -> str:
+    """What the estimator made of the run's perception results, in words: how many it fused
+    (and of them, from one row alone), how many it did not because a row was not seen (or
+    was unsure), and the coasts (robot_agent.agent)."""
+    from robot_agent.agent import ROW_ALONE, ROW_NOT_SEEN, ROW_UNSURE
+    from robot_agent.estimator import ACCEPTED, GATED, INITIALISED, INVALID, RESET, TOO_OLD
+
+    alone = updates.get(ROW_ALONE, 0)
+    fused = sum(updates.get(k, 0) for k in (ACCEPTED, INITIALISED, RESET))
+    parts = [f"{fused} fused" + (f" ({alone} from one row alone)" if alone else "")]
+    for key, words in (
+        (ROW_NOT_SEEN, "not fused: a row not seen"),
+        (ROW_UNSURE, "not fused: unsure under the canopy"),
+        (GATED, "gated"),
+        (TOO_OLD, "too old"),
+        (INVALID, "invalid"),
+    ):
+        if updates.get(key):
+            parts.append(f"{updates[key]} {words}")
+    text = "perception results: " + ", ".join(parts)
+    if coasts:
+        line = sum(1 for c in coasts if c.get("from_line"))
+        text += f"; {len(coasts)} coast(s) on odometry and the gyro ({line} from the lane line)"
+    return text
 
 
 def _cmd_sim_fit_errors(args: argparse.Namespace) -> int:

@@ -102,6 +102,7 @@ def test_sim_run_writes_metrics_plot_and_a_replayable_log(tmp_path, capsys) -> N
     assert rc == 0
     text = capsys.readouterr().out
     assert "interventions: 0" in text and "cross-track RMSE" in text
+    assert "perception results: " in text and " fused" in text
     m = json.loads(out.read_text())
     assert m["system"] == "oracle" and m["distance_m"] >= 4.9 and m["m_per_intervention"] is None
     assert out.with_suffix(".png").stat().st_size > 1000
@@ -128,3 +129,16 @@ def test_sim_eval_first_seed_runs_the_later_fields(tmp_path, capsys) -> None:
     capsys.readouterr()
     assert main([*args[:-2], "--first-seed", "-1", "--report", str(tmp_path / "x")]) == 2
     assert "--first-seed must be 0 or more" in capsys.readouterr().err
+
+
+def test_the_perception_summary_says_what_the_estimator_made_of_the_results() -> None:
+    from sim.cli import perception_summary
+
+    updates = {"initialised": 1, "accepted": 325, "row_alone": 177, "row_not_seen": 26}
+    coasts = [{"s_m": 7.6, "from_line": True}]
+    assert perception_summary(updates, coasts) == (
+        "perception results: 326 fused (177 from one row alone), 26 not fused: a row not seen; "
+        "1 coast(s) on odometry and the gyro (1 from the lane line)"
+    )
+    plain = perception_summary({"accepted": 10, "gated": 2, "reset_after_rejections": 1}, [])
+    assert plain == "perception results: 11 fused, 2 gated"
