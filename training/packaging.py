@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from cropfollow.modelpack import (
+    Manifest,
     Package,
     PackageError,
     SelfTestVectors,
@@ -123,6 +124,35 @@ def candidate_frames(export: dict[str, Any], data: Path | None) -> np.ndarray:
     return load_frames(root, [rows[i] for i in take], InputSpec.from_dict(export["input"])).images
 
 
+def _read_export(export_dir: Path, precision: str, fp32_hint: str) -> tuple[dict[str, Any], str]:
+    """An export folder's report and the file name of its network at ``precision``, checked:
+    the report and the network exist, and an INT8 network met its accuracy target."""
+    report_path = export_dir / "export.json"
+    if not report_path.is_file():
+        raise PackageError(f"{export_dir} has no export.json; run `cropfollow model export` first")
+    export = json.loads(report_path.read_text())
+    network = "model.int8.onnx" if precision == "int8" else "model.fp32.onnx"
+    if not (export_dir / network).is_file():
+        raise PackageError(f"{export_dir / network} is missing")
+    if precision == "int8" and not export.get("int8_within_target", False):
+        raise PackageError(f"the INT8 export missed its accuracy target against FP32; {fp32_hint}")
+    return export, network
+
+
+def _io_mismatch(manifest: Manifest, other: dict[str, Any]) -> tuple[str, Any, Any] | None:
+    """The first of input, input name and outputs in which ``other`` (an export's report or
+    a new package's fields) differs from ``manifest``: (field, manifest's, other's)."""
+    ours = {
+        "input": manifest.input,
+        "input_name": manifest.input_name,
+        "outputs": manifest.model_dump()["outputs"],
+    }
+    for field, want in ours.items():
+        if other[field] != want:
+            return field, want, other[field]
+    return None
+
+
 def pack_export(
     export_dir: Path,
     key_path: Path,
@@ -141,17 +171,7 @@ def pack_export(
     (robot_agent.agent; docs/perception.md, "Following one row"). ``one_row_from``: a
     package whose one-row network (and its test vectors and training record) the new
     package carries too, e.g. the shipped one's beside a fine-tuned main network."""
-    report_path = export_dir / "export.json"
-    if not report_path.is_file():
-        raise PackageError(f"{export_dir} has no export.json; run `cropfollow model export` first")
-    export = json.loads(report_path.read_text())
-    network = "model.int8.onnx" if precision == "int8" else "model.fp32.onnx"
-    if not (export_dir / network).is_file():
-        raise PackageError(f"{export_dir / network} is missing")
-    if precision == "int8" and not export.get("int8_within_target", False):
-        raise PackageError(
-            "the INT8 export missed its accuracy target against FP32; pack --precision fp32 instead"
-        )
+    export, network = _read_export(export_dir, precision, "pack --precision fp32 instead")
     metrics: dict[str, Any] = {}
     if metrics_path is not None:
         metrics = json.loads(metrics_path.read_text())
@@ -183,13 +203,13 @@ def _carry_one_row_network(
         raise PackageError(f"{m.version} has no one-row network to carry")
     if m.one_row_test_vectors is None:
         raise PackageError(f"{m.version}'s one-row network has no test vectors to carry")
-    theirs = {"input": m.input, "input_name": m.input_name, "outputs": m.model_dump()["outputs"]}
-    for field, want in theirs.items():
-        if fields[field] != want:
-            raise PackageError(
-                f"{m.version}'s {field} is not the export's ({want!r} against "
-                f"{fields[field]!r}): its one-row network must be fed and read as the new one is"
-            )
+    mismatch = _io_mismatch(m, fields)
+    if mismatch is not None:
+        field, want, got = mismatch
+        raise PackageError(
+            f"{m.version}'s {field} is not the export's ({want!r} against {got!r}): its "
+            "one-row network must be fed and read as the new one is"
+        )
     if m.one_row_network in files:
         raise PackageError(f"the one-row network's file {m.one_row_network} is the main network's")
     fields["one_row_network"] = m.one_row_network
@@ -233,26 +253,16 @@ def add_one_row_network(
         raise PackageError(
             f"a one-row network goes with a regression package; {m.version} is {m.family}"
         )
-    report_path = export_dir / "export.json"
-    if not report_path.is_file():
-        raise PackageError(f"{export_dir} has no export.json; run `cropfollow model export` first")
-    export = json.loads(report_path.read_text())
-    theirs = {"input": m.input, "input_name": m.input_name, "outputs": m.model_dump()["outputs"]}
-    for field, want in theirs.items():
-        if export[field] != want:
-            raise PackageError(
-                f"the export's {field} is not the package's ({export[field]!r} against "
-                f"{want!r}): the one-row network must be fed and read as the main one is"
-            )
+    export, network = _read_export(export_dir, precision, "use --precision fp32")
+    mismatch = _io_mismatch(m, export)
+    if mismatch is not None:
+        field, want, got = mismatch
+        raise PackageError(
+            f"the export's {field} is not the package's ({got!r} against {want!r}): the "
+            "one-row network must be fed and read as the main one is"
+        )
     if export.get("family", "regression") != "regression":
         raise PackageError("the one-row network must be a regression network (φ, d and σ)")
-    network = "model.int8.onnx" if precision == "int8" else "model.fp32.onnx"
-    if not (export_dir / network).is_file():
-        raise PackageError(f"{export_dir / network} is missing")
-    if precision == "int8" and not export.get("int8_within_target", False):
-        raise PackageError(
-            "the INT8 export missed its accuracy target against FP32; use --precision fp32"
-        )
     from training.export import session
 
     one_row_bytes = (export_dir / network).read_bytes()

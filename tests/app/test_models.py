@@ -80,25 +80,12 @@ def test_a_packages_one_row_network_is_checked_as_its_main_one_is(fleet: Fleet) 
     """A package with a one-row network (``cropfollow model add-one-row``) is stored when
     both networks run; a one-row network that does not load or takes another input is
     refused with the reason, and nothing is stored."""
-    from cropfollow.modelpack import load_private_key, pack
-
-    fields = {
-        "name": "cropfollow-perception",
-        "created_utc": "2026-12-21T00:00:00Z",
-        "architecture": "test",
-        "variant": "combined",
-        "precision": "fp32",
-        "network": "model.onnx",
-        "one_row_network": "one_row.onnx",
-        **TINY_IO,
-        "training": {},
-        "metrics": {},
-    }
-    key = load_private_key(fleet.signing_key)
+    from tests.robot_agent.test_one_row_network import two_network_package
 
     def two(version: str, one_row: bytes) -> bytes:
-        files = {"model.onnx": tiny_network(), "one_row.onnx": one_row}
-        return pack({**fields, "version": version}, files, key)
+        return two_network_package(
+            fleet.signing_key, version, tiny_network(), one_row, vectors=False, **TINY_IO
+        )
 
     for one_row, why in (
         (b"junk" * 10, "the one-row network does not load"),

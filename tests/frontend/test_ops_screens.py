@@ -207,11 +207,12 @@ def test_a_field_schematic_shows_rows_done_and_interventions(page, live_fleet) -
     page.shot("field-tablet")
 
 
-def _upload(fleet: LiveFleet, version: str) -> str:
-    """A package of ``version`` signed with the fleet's key, uploaded as the admin."""
+def _upload(fleet: LiveFleet, version: str, package: bytes | None = None) -> str:
+    """A package of ``version`` signed with the fleet's key (or ``package``, made so),
+    uploaded as the admin."""
     key = fleet.db_path.parent / "keys" / "signing.key"
     up = httpx.post(
-        f"{fleet.url}/api/v1/models", content=package_bytes(key, version),
+        f"{fleet.url}/api/v1/models", content=package or package_bytes(key, version),
         headers={"Authorization": f"Bearer {fleet.tokens['admin']}",
                  "Content-Type": "application/octet-stream"},
     )  # fmt: skip
@@ -280,12 +281,7 @@ def test_a_package_with_a_one_row_network_says_so_in_the_registry(page, live_fle
 
     key = live_fleet.db_path.parent / "keys" / "signing.key"
     version = f"9.{uuid.uuid4().int % 1000}.1"
-    up = httpx.post(
-        f"{live_fleet.url}/api/v1/models", content=two_network_package(key, version),
-        headers={"Authorization": f"Bearer {live_fleet.tokens['admin']}",
-                 "Content-Type": "application/octet-stream"},
-    )  # fmt: skip
-    assert up.status_code == 201, up.text
+    _upload(live_fleet, version, two_network_package(key, version))
     plain = _upload(live_fleet, f"9.{uuid.uuid4().int % 1000}.2")
     _go(page, "viewer", "/models")
     table = page.locator("[data-testid=models-table]")

@@ -65,10 +65,20 @@ def _vectors(network: bytes) -> dict[str, object]:
     return make_test_vectors(make_session(network, 1), IO, candidate_frames()).model_dump()
 
 
-def two_network_package(key: Path, version: str = "t-1", **manifest: object) -> bytes:
+def two_network_package(
+    key: Path,
+    version: str = "t-1",
+    main: bytes | None = None,
+    one_row: bytes | None = None,
+    vectors: bool = True,
+    **manifest: object,
+) -> bytes:
+    """A signed package of two networks (default: constant ones answering MAIN and ONE_ROW),
+    with test vectors for both unless ``vectors`` is false (networks that do not run)."""
     from cropfollow.modelpack import load_private_key, pack
 
-    main, one_row = constant_network(MAIN), constant_network(ONE_ROW)
+    main = constant_network(MAIN) if main is None else main
+    one_row = constant_network(ONE_ROW) if one_row is None else one_row
     fields = {
         "name": "cropfollow-perception",
         "version": version,
@@ -81,8 +91,8 @@ def two_network_package(key: Path, version: str = "t-1", **manifest: object) -> 
         **IO,
         "training": {"data": "test"},
         "metrics": {},
-        "test_vectors": _vectors(main),
-        "one_row_test_vectors": _vectors(one_row),
+        "test_vectors": _vectors(main) if vectors else None,
+        "one_row_test_vectors": _vectors(one_row) if vectors else None,
     }
     fields.update(manifest)
     return pack(fields, {"model.onnx": main, "one_row.onnx": one_row}, load_private_key(key))
