@@ -409,10 +409,9 @@ class Agent:
         """A row was just declared lost: the estimate of ``REWIND_S`` ago with the encoder and
         gyro inputs since, restarted from the row memory's lane line where it has one
         (``EstimateTrack.rewind``)."""
-        restarted = self.track.rewind()
-        if restarted is None:
+        from_line = self.track.rewind()
+        if from_line is None:
             return
-        from_line = restarted
         self.coast_from_line.append(from_line)
         # the longer coast only with the canopy open: under a closed one a gap is found from
         # σ alone, late, when the estimate has already bent towards it (late-gaps seed 2: a

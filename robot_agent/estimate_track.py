@@ -90,25 +90,24 @@ class EstimateTrack:
             if t > stamp + 1e-9:
                 estimator.predict(self._coasting(u), dt)
         self.estimator = estimator
-        line = self.row_memory.lane_line(self.coast_drift_radps)
-        from_line = line is not None and latest.initialised
-        if line is not None and latest.initialised:
-            # the line's heading, not the rewound one (robot_agent.row_memory); the offset of
-            # the estimate at the loss, not the line's: in gaps-5m the line's, carried 3 m on
-            # with its heading, was 8-24 cm off where the last results' was within 1 cm
-            w = self.config.lane_width_m
-            restart = self._fresh(estimator.stamp_s)
-            restart.update(
-                Measurement(
-                    math.degrees(line.heading_rad),
-                    0.5 - latest.left_offset_m / w,
-                    MEMORY_SIGMA_HEADING_DEG,
-                    MEMORY_SIGMA_RATIO,
-                )
-            )
-            self.estimator = restart
         self._snapshots.clear()
-        return from_line
+        line = self.row_memory.lane_line(self.coast_drift_radps)
+        if line is None or not latest.initialised:
+            return False
+        # the line's heading, not the rewound one (robot_agent.row_memory); the offset of the
+        # estimate at the loss, not the line's: in gaps-5m the line's, carried 3 m on with its
+        # heading, was 8-24 cm off where the last results' was within 1 cm
+        w = self.config.lane_width_m
+        self.estimator = self._fresh(estimator.stamp_s)
+        self.estimator.update(
+            Measurement(
+                math.degrees(line.heading_rad),
+                0.5 - latest.left_offset_m / w,
+                MEMORY_SIGMA_HEADING_DEG,
+                MEMORY_SIGMA_RATIO,
+            )
+        )
+        return True
 
     def reset(self, now_s: float) -> None:
         """After an operator's reset: a fresh estimate, nothing to rewind to, no memory."""

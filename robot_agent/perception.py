@@ -25,7 +25,7 @@ from cropfollow.modelpack import (
     load_public_key,
     open_package,
 )
-from cropfollow.preprocess import prepare
+from cropfollow.preprocess import InputSpec, prepare
 from robot_agent.hardware import CameraFrame
 from robot_agent.records import PerceptionResult
 from robot_agent.row_visibility import (
@@ -51,6 +51,32 @@ def make_session(network: bytes, threads: int = DEFAULT_THREADS) -> Any:
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")
     return ort.InferenceSession(network, so, providers=["CPUExecutionProvider"])
+
+
+def load_networks(package: Package, threads: int, one_row: bool = True) -> tuple[Any, Any]:
+    """Sessions for the package's network and its one-row network (None without one, or
+    with ``one_row`` false), each checked to take the manifest's input and give its outputs;
+    PackageError saying which does not load."""
+    m = package.manifest
+    sessions = []
+    for label, name, network in (
+        ("network", m.network, package.network_bytes()),
+        (
+            "one-row network",
+            m.one_row_network,
+            package.one_row_network_bytes() if one_row else None,
+        ),
+    ):
+        if network is None:
+            sessions.append(None)
+            continue
+        try:
+            session = make_session(network, threads)
+        except Exception as exc:  # onnxruntime raises its own types for a bad graph
+            raise PackageError(f"the {label} {name} does not load: {exc}") from exc
+        check_network(package, session)
+        sessions.append(session)
+    return sessions[0], sessions[1]
 
 
 class Perception:
@@ -89,25 +115,16 @@ class Perception:
                 "them ([camera] calibration, mount_roll_deg and mount_pitch_deg in robot.toml)"
             )
         self.geometry = geometry
-        try:
-            self.session = make_session(package.network_bytes(), threads)
-        except Exception as exc:  # onnxruntime raises its own types for a bad graph
-            raise PackageError(
-                f"the network {package.manifest.network} does not load: {exc}"
-            ) from exc
-        self.spec = check_network(package, self.session)
-        # the package's one-row network, run only where the main one's result sees one row
-        # with the canopy open (Manifest.one_row_network; docs/perception.md, "Following one row")
-        self.one_row_session = None
-        one_row_bytes = package.one_row_network_bytes() if use_one_row_network else None
-        if one_row_bytes is not None:
-            try:
-                self.one_row_session = make_session(one_row_bytes, threads)
-            except Exception as exc:  # onnxruntime raises its own types for a bad graph
-                raise PackageError(
-                    f"the one-row network {package.manifest.one_row_network} does not load: {exc}"
-                ) from exc
-            check_network(package, self.one_row_session)
+        # the one-row network runs only where the main one's result sees one row with the
+        # canopy open (Manifest.one_row_network; docs/perception.md, "Following one row")
+        self.session, self.one_row_session = load_networks(package, threads, use_one_row_network)
+        self.spec = InputSpec.from_dict(package.manifest.input)  # as check_network read it
+        # each session's output names, read once: predict runs per frame
+        self._outputs = {
+            id(s): [o.name for o in s.get_outputs()]
+            for s in (self.session, self.one_row_session)
+            if s is not None
+        }
         self.version = package.manifest.version
         # the package says its network was trained and measured on frames with a row missing
         # (`cropfollow model pack --one-row`; docs/perception.md, "Following one row")
@@ -178,7 +195,7 @@ class Perception:
         self, session: Any, x: NDArray[np.float32], tilt_deg: tuple[float, float]
     ) -> tuple[float, float, tuple[float | None, float | None]]:
         """φ, d and their σ from one network on the prepared input."""
-        names = [o.name for o in session.get_outputs()]
+        names = self._outputs[id(session)]
         out = dict(
             zip(names, session.run(names, {self.package.manifest.input_name: x}), strict=True)
         )

@@ -594,6 +594,13 @@ def _cmd_model_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_whole(path: Path, data: bytes) -> None:
+    """Write under a temporary name, then rename: never half a package under the real one."""
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+
+
 def _cmd_model_add_one_row(args: argparse.Namespace) -> int:
     from cropfollow.modelpack import PackageError, load_public_key, open_package
     from training.packaging import add_one_row_network
@@ -616,9 +623,7 @@ def _cmd_model_add_one_row(args: argparse.Namespace) -> int:
     except (PackageError, OSError) as e:
         print(f"cropfollow model add-one-row: {e}", file=sys.stderr)
         return 2
-    tmp = args.out.with_name(args.out.name + ".partial")
-    tmp.write_bytes(data)
-    tmp.replace(args.out)
+    _write_whole(args.out, data)
     print(
         f"wrote {args.out} ({len(data) / 1e6:.1f} MB): {base.manifest.version}'s network with "
         f"{args.export}'s as its one-row network"
@@ -666,8 +671,6 @@ def _cmd_model_pack(args: argparse.Namespace) -> int:
     except (PackageError, OSError) as e:
         print(f"cropfollow model pack: {e}", file=sys.stderr)
         return 2
-    tmp = args.out.with_name(args.out.name + ".partial")
-    tmp.write_bytes(data)
-    tmp.replace(args.out)
+    _write_whole(args.out, data)
     print(f"wrote {args.out} ({len(data) / 1e6:.1f} MB)")
     return 0

@@ -13,7 +13,7 @@ import numpy as np
 from cropfollow.camera import Camera
 from cropfollow.keypoints import KEYPOINT_OUTPUTS, KEYPOINT_SIGMA_OUTPUTS, CameraGeometry
 from cropfollow.preprocess import InputSpec, prepare
-from robot_agent.perception import make_session
+from robot_agent.perception import load_networks, make_session
 
 TARGET_P50_MS = 20.0  # DESIGN.md: INT8, both outputs, ≤ 20 ms p50 per frame on 2 cores
 FRAME_WIDTH, FRAME_HEIGHT = 320, 240  # the camera frames the robot gets
@@ -26,6 +26,17 @@ class Latency:
     p95_ms: float
     min_ms: float
     max_ms: float
+
+    @classmethod
+    def of(cls, ms: list[float]) -> Latency:
+        v = np.asarray(ms)
+        return cls(float(np.median(v)), float(np.percentile(v, 95)), float(v.min()), float(v.max()))
+
+    def line(self, label: str) -> str:
+        return (
+            f"{label}: p50 {self.p50_ms:.2f} ms, p95 {self.p95_ms:.2f} ms "
+            f"(min {self.min_ms:.2f}, max {self.max_ms:.2f})"
+        )
 
 
 @dataclass(frozen=True)
@@ -51,11 +62,7 @@ class PerceptionBench:
             f"{self.input_height} from {FRAME_WIDTH}x{FRAME_HEIGHT} frames, {self.threads} "
             f"onnxruntime thread(s), {self.frames} frames; target INT8 p50 ≤ {TARGET_P50_MS:.0f} ms"
         ]
-        for precision, v in self.latency.items():
-            lines.append(
-                f"{precision}: p50 {v.p50_ms:.2f} ms, p95 {v.p95_ms:.2f} ms "
-                f"(min {v.min_ms:.2f}, max {v.max_ms:.2f})"
-            )
+        lines += [v.line(precision) for precision, v in self.latency.items()]
         lines.append(
             f"INT8 / FP32 p50: {self.int8_over_fp32:.2f}; INT8 p50 "
             f"{'meets' if self.meets_target else 'MISSES'} the target"
@@ -95,10 +102,7 @@ def bench_perception(export_dir: Path, frames: int = 200, threads: int = 2) -> P
             t0 = time.perf_counter()
             once()
             ms.append((time.perf_counter() - t0) * 1e3)
-        v = np.asarray(ms)
-        latency[precision] = Latency(
-            float(np.median(v)), float(np.percentile(v, 95)), float(v.min()), float(v.max())
-        )
+        latency[precision] = Latency.of(ms)
     variant = report["variant"] if family == "regression" else f"{family} ({report['variant']})"
     return PerceptionBench(variant, spec.width, spec.height, threads, frames, latency)
 
@@ -126,11 +130,7 @@ class PackageBench:
             f"{self.frames} frames each, alternating; preprocessing and the network(s), "
             f"without the row-visibility check; target p50 ≤ {TARGET_P50_MS:.0f} ms a frame"
         ]
-        for what, v in self.latency.items():
-            lines.append(
-                f"{what}: p50 {v.p50_ms:.2f} ms, p95 {v.p95_ms:.2f} ms "
-                f"(min {v.min_ms:.2f}, max {v.max_ms:.2f})"
-            )
+        lines += [v.line(what) for what, v in self.latency.items()]
         ratio = self.one_row_over_main
         if ratio is not None:
             lines.append(f"a one-row frame / a two-row frame, p50: {ratio:.2f}")
@@ -151,10 +151,8 @@ def bench_package(
     spec = InputSpec.from_dict(m.input)
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 256, (FRAME_HEIGHT, FRAME_WIDTH, 3), dtype=np.uint8)
-    sessions = [make_session(package.network_bytes(), threads)]
-    one_row = package.one_row_network_bytes()
-    if one_row is not None:
-        sessions.append(make_session(one_row, threads))
+    sessions = [s for s in load_networks(package, threads) if s is not None]
+    one_row = len(sessions) == 2
     names = [[o.name for o in s.get_outputs()] for s in sessions]
 
     def once(n: int) -> float:
@@ -164,7 +162,7 @@ def bench_package(
             sess.run(outputs, {m.input_name: x})
         return (time.perf_counter() - t0) * 1e3
 
-    cases = {"main": 1} | ({"main + one-row": 2} if one_row is not None else {})
+    cases = {"main": 1} | ({"main + one-row": 2} if one_row else {})
     for _ in range(10):
         for n in cases.values():
             once(n)
@@ -172,10 +170,5 @@ def bench_package(
     for _ in range(frames):
         for what, n in cases.items():
             ms[what].append(once(n))
-    latency = {}
-    for what, values in ms.items():
-        v = np.asarray(values)
-        latency[what] = Latency(
-            float(np.median(v)), float(np.percentile(v, 95)), float(v.min()), float(v.max())
-        )
+    latency = {what: Latency.of(values) for what, values in ms.items()}
     return PackageBench(m.version, threads, frames, latency)

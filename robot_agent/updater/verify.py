@@ -12,8 +12,8 @@ from typing import Any
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
-from cropfollow.modelpack import Package, PackageError, check_network, open_package, sha256_hex
-from robot_agent.perception import make_session
+from cropfollow.modelpack import Package, PackageError, open_package, sha256_hex
+from robot_agent.perception import load_networks
 from robot_agent.updater.journal import Deploy, Record
 from robot_agent.updater.store import ModelRef
 
@@ -42,21 +42,7 @@ def verify_package(path: Path, deploy: Deploy, trusted: list[Ed25519PublicKey]) 
         raise PackageError(
             f"the package is version {package.manifest.version!r}; the deploy says {deploy.version!r}"
         )
-    try:
-        session = make_session(package.network_bytes(), VERIFY_THREADS)
-    except Exception as exc:  # onnxruntime raises its own types for a bad graph
-        raise PackageError(f"the network {package.manifest.network} does not load: {exc}") from exc
-    check_network(package, session)
-    one_row_session = None
-    one_row = package.one_row_network_bytes()
-    if one_row is not None:
-        try:
-            one_row_session = make_session(one_row, VERIFY_THREADS)
-        except Exception as exc:  # onnxruntime raises its own types for a bad graph
-            raise PackageError(
-                f"the one-row network {package.manifest.one_row_network} does not load: {exc}"
-            ) from exc
-        check_network(package, one_row_session)
+    session, one_row_session = load_networks(package, VERIFY_THREADS)
     return Verified(
         package, session, package.manifest.model_dump_json(indent=2).encode(), one_row_session
     )
