@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from cropfollow.cli import Groups, Subparsers
 
@@ -394,6 +395,9 @@ def _cmd_sim_run(args: argparse.Namespace) -> int:
         else "could not run"
     )
     print(f"interventions: {m['interventions']} ({causes}); {per}")
+    obstacles = lane_obstacle_summary(m)
+    if obstacles:
+        print(obstacles)
     track = (
         f"cross-track RMSE {m['cross_track_rmse_m'] * 100:.1f} cm, p95 "
         f"{m['cross_track_p95_m'] * 100:.1f} cm; heading RMSE {m['heading_rmse_deg']:.2f}°"
@@ -418,6 +422,31 @@ def _cmd_sim_run(args: argparse.Namespace) -> int:
         trajectory_plot(result, args.json.with_suffix(".png"))
         print(f"wrote {args.json} and {args.json.with_suffix('.png')}")
     return 0
+
+
+def lane_obstacle_summary(m: dict[str, Any]) -> str:
+    """The run's lane obstacles in words (empty without any): how many it covered, how many
+    block every line its body can take (sim.passability) and how many interventions were
+    at those, with what is left of the rate without them."""
+    from cropfollow.stats import per_intervention
+
+    lane = m.get("lane_obstacles") or {}
+    if not lane.get("total"):
+        return ""
+    blocked = m.get("blocked_interventions", 0)
+    rest = m["interventions"] - blocked
+    per = per_intervention(m["distance_m"], rest)
+    lo, hi = per.interval_or_inf_m()
+    return (
+        f"lane obstacles: {lane['total']} covered, {lane['blocking']} blocking every line the "
+        f"body can take (a person clears those for any robot); {blocked} of the "
+        f"interventions were at them; without those, {rest}: m per intervention "
+        f"{_fmt_inf(per.point_or_inf_m())} (95%: {_fmt_inf(lo)}–{_fmt_inf(hi)})"
+    )
+
+
+def _fmt_inf(v: float) -> str:
+    return "∞" if v == float("inf") else f"{v:.0f}"
 
 
 def perception_summary(updates: dict[str, int], coasts: list[dict[str, object]]) -> str:

@@ -182,6 +182,9 @@ class LoopResult:
     # each time a lost row started a coast: where (s_m, run distance) and whether from the
     # row memory's lane line (from_line; robot_agent.row_memory)
     coasts: list[dict[str, Any]] = field(default_factory=list)
+    # lane obstacles (tall weeds, lodged stalks) in the stretch covered: how many, and how
+    # many no line of the body passes (sim.passability), a floor under the interventions
+    lane_obstacles: dict[str, int] = field(default_factory=lambda: {"total": 0, "blocking": 0})
 
     @property
     def driven_m(self) -> float:
@@ -377,6 +380,7 @@ def run_loop(
     pushed_m, moving_s = 0.0, 0.0
     field_seeds: list[int] = []
     coasts: list[dict[str, Any]] = []
+    lane_obstacles = {"total": 0, "blocking": 0}
     rng = np.random.default_rng([spec.seed, 17])
     previews = _PreviewFrames()
     try:
@@ -498,6 +502,8 @@ def run_loop(
                             "row": row,
                             "t_s": sim_t + iv.t_s,
                         }
+                        if iv.blocked:
+                            record["blocked"] = True
                         interventions.append(record)
                         if live_models is not None:
                             live_models.intervention(now_s, record["cause"])
@@ -573,6 +579,13 @@ def run_loop(
                     )
             done_m = row_start + world.distance_m
             sim_t += world.t_s
+            if world.field.stalk_obstacle_id is not None:
+                # the obstacles in the stretch it covered, and those no line passes: the floor
+                # under its interventions
+                reached = world.lane_position()[0]
+                here = [o for o in world.passability.obstacles if o.s_from_m <= reached]
+                lane_obstacles["total"] += len(here)
+                lane_obstacles["blocking"] += sum(not o.passable for o in here)
             control_ms += agent.control_ms
             for u in agent.updates:
                 updates[u.outcome] = updates.get(u.outcome, 0) + 1
@@ -598,6 +611,7 @@ def run_loop(
         field_seeds=field_seeds,
         pushed_m=pushed_m,
         moving_s=moving_s,
+        lane_obstacles=lane_obstacles,
         coasts=coasts,
     )
     result.metrics = loop_metrics(result)
@@ -683,6 +697,9 @@ def loop_metrics(r: LoopResult) -> dict[str, Any]:
         # distance per intervention, 95% (Garwood): D / upper rate … D / lower rate
         "m_per_intervention_95": list(per.interval_or_inf_m()),
         "interventions_by_cause": causes,
+        # at lane obstacles no line of the body passes (a person clears them for any robot)
+        "blocked_interventions": sum(bool(iv.get("blocked")) for iv in r.interventions),
+        "lane_obstacles": dict(r.lane_obstacles),
         "cross_track_rmse_m": _weighted_rms(r.trace["offset_m"], weights)
         if could_run
         else math.nan,

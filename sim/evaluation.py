@@ -95,6 +95,7 @@ class Cell:
         for r in self.runs:
             for k, v in r["interventions_by_cause"].items():
                 causes[k] = causes.get(k, 0) + v
+        lane = [r.get("lane_obstacles") or {} for r in self.runs]
         return {
             **self.label,
             "runs": len(self.runs),
@@ -103,6 +104,11 @@ class Cell:
             "m_per_intervention": per.point_or_inf_m(),
             "m_per_intervention_95": list(per.interval_or_inf_m()),
             "causes": causes,
+            # interventions at lane obstacles no line of the body passes (sim.passability),
+            # and the lane obstacles its runs covered: all, and those that block the lane
+            "blocked_interventions": sum(r.get("blocked_interventions", 0) for r in self.runs),
+            "lane_obstacles": sum(x.get("total", 0) for x in lane),
+            "blocking_obstacles": sum(x.get("blocking", 0) for x in lane),
             # the fields its runs drove: the same for every system of a paired study
             "fields": sorted({f for r in self.runs for f in r["field_seeds"]}),
             "cross_track_rmse_m": rmse,
@@ -121,6 +127,11 @@ def _fmt_m(v: float) -> str:
 def _row(s: dict[str, Any], keys: list[str]) -> str:
     lo, hi = s["m_per_intervention_95"]
     causes = ", ".join(f"{k} {v}" for k, v in sorted(s["causes"].items())) or "—"
+    if s.get("lane_obstacles"):
+        causes += (
+            f"; lane obstacles {s['lane_obstacles']}, {s['blocking_obstacles']} blocking, "
+            f"{s['blocked_interventions']} interventions at those"
+        )
     could_run = s.get("could_run", True)
     per = (
         f"{_fmt_m(s['m_per_intervention'])} ({_fmt_m(lo)}–{_fmt_m(hi)})"
@@ -346,6 +357,34 @@ def run_eval(
                 f"{target:,.0f} m: {verdict}.",
                 "",
             ]
+            floor = sum(s.get("blocking_obstacles", 0) for s in cf)
+            if floor:
+                blocked = sum(s.get("blocked_interventions", 0) for s in cf)
+                rest = per_intervention(dist, n - blocked)
+                ceiling = dist / floor
+                headline |= {
+                    "blocking_obstacles": floor,
+                    "blocked_interventions": blocked,
+                    "ceiling_m_per_intervention": ceiling,
+                    "m_per_other_intervention": rest.point_or_inf_m(),
+                    "m_per_other_intervention_95": list(rest.interval_or_inf_m()),
+                }
+                reach = (
+                    ", under the target: it is out of reach on these fields for any robot "
+                    "of this footprint"
+                    if ceiling < target
+                    else ""
+                )
+                lines += [
+                    f"The runs covered {floor} lane obstacles that block every line the "
+                    f"robot's body can take (`sim.passability`: a person clears them for any "
+                    f"robot of this footprint), so no robot of it drives these fields better "
+                    f"than {_fmt_m(ceiling)} m per intervention{reach}. {blocked} of the "
+                    f"{n} interventions were at them; the other {n - blocked}: "
+                    f"{_fmt_m(rest.point_or_inf_m())} m per intervention (95%: "
+                    f"{_fmt_m(rest.interval_or_inf_m()[0])}–{_fmt_m(rest.interval_or_inf_m()[1])}).",
+                    "",
+                ]
     plots = sorted((report / "trajectories").glob("*.png"))
     if plots:
         lines += ["## Trajectories (first seed of each cell)", ""]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -26,6 +27,7 @@ from robot_agent.estimator import wrap
 from robot_agent.hardware import CameraFrame, ImuSample, LidarScan, OdometrySample
 from robot_agent.lidar_rows import LIDAR_FORWARD_M
 from sim.field import Field, generate_field
+from sim.passability import Passability, lane_passability
 from sim.render import CameraWorldPose, Renderer
 from sim.robot import BodyState, SkidSteer
 from sim.scenario import Scenario
@@ -63,6 +65,9 @@ class Intervention:
     cause: InterventionCause  # STALK_CONTACT or LANE_DEPARTURE
     x_m: float
     y_m: float
+    # a stalk contact at a lane obstacle no line of this body's width passes
+    # (sim.passability): a person had to clear it whatever the robot did
+    blocked: bool = False
 
 
 @dataclass(frozen=True)
@@ -300,9 +305,9 @@ class SimWorld:
         if cause is None:
             return
         st = self.body.state
-        self.interventions.append(Intervention(self.t_s, s, cause, st.x_m, st.y_m))
-        if cause == STALK_CONTACT:
-            self._clear_obstacles(s)
+        touched = self._clear_obstacles(s) if cause == STALK_CONTACT else set()
+        blocked = bool(touched & self.blocking_obstacles)
+        self.interventions.append(Intervention(self.t_s, s, cause, st.x_m, st.y_m, blocked))
         self.place_in_lane(s)
 
     def _stalk_contact(self, s: float) -> bool:
@@ -334,19 +339,35 @@ class SimWorld:
         inside &= ~self._cleared[lo:hi]
         return bool(np.any(inside))
 
-    def _clear_obstacles(self, s: float) -> None:
+    def _clear_obstacles(self, s: float) -> set[int]:
         """What the person does at a stalk contact besides putting the robot back: moves the
         lane obstacles it touched (a tall weed pulled, a lodged stalk lifted aside) out of
-        the way, every circle of each; a row's own plants stay."""
+        the way, every circle of each; a row's own plants stay. Returns their ids."""
         f = self.field
         if self._cleared is None or f.stalk_obstacle_id is None:
-            return
+            return set()
         lo, hi = np.searchsorted(f.stalk_s, [s - CONTACT_WINDOW_M, s + CONTACT_WINDOW_M])
         inside = self.body.footprint_contains(f.stalk_xy[lo:hi], f.stalk_radius_m[lo:hi])
         touched = f.stalk_obstacle_id[lo:hi][inside & ~self._cleared[lo:hi]]
         touched = touched[touched >= 0]
         if len(touched):
             self._cleared |= np.isin(f.stalk_obstacle_id, touched)
+        return {int(i) for i in touched}
+
+    @cached_property
+    def passability(self) -> Passability:
+        """The robot's lane obstacles over the whole row and whether its body can pass each
+        (computed when first asked: at a stalk contact in a field with lane obstacles, or
+        for a run's report)."""
+        r = self.scenario.robot
+        return lane_passability(self.field, r.body_width_m, r.body_length_m)
+
+    @property
+    def blocking_obstacles(self) -> set[int]:
+        """Ids of the lane obstacles that no line of this body passes."""
+        if self.field.stalk_obstacle_id is None:
+            return set()
+        return {o.obstacle_id for o in self.passability.obstacles if not o.passable}
 
     def _clearance(self, s: float) -> _ContactBound:
         """The body's clearance now to every stalk within CONTACT_WINDOW_M +
