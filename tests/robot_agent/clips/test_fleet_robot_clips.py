@@ -96,6 +96,14 @@ def test_a_capture_and_an_estop_from_the_tablet_leave_a_tagged_clip_that_goes_up
                 what="the clip uploaded and listed",
             )
             assert listed["trigger"] == "estop"
+            # listed from the clip's first request on; the robot marks it sent when the
+            # server's answer to its last bytes reaches it (waited for here on the server's
+            # side: a ClipStore opened on the robot's folder now would write its index too)
+            until(
+                lambda: httpx.get(f"{api}/clips/{sha}", headers=viewer).json()["state"] == "stored",
+                timeout_s=RUN_S,
+                what="the whole clip stored",
+            )
         finally:
             stop.set()
             t.join(30)
