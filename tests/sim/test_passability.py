@@ -77,7 +77,7 @@ def test_stalks_fallen_across_the_lane_block_it_and_no_line_gets_past() -> None:
 
 def test_stalks_leaning_a_little_leave_a_line_past_them() -> None:
     f = _lodged(30.0, 33.0)
-    blocking, passable = _check_against_contacts(f)
+    _, passable = _check_against_contacts(f)
     assert passable >= 3
     # alone, such a stalk (0.04–0.23 m out of its row) leaves a line past it; only two
     # within a body length of each other can shut the lane
