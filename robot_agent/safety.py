@@ -18,7 +18,9 @@ per control step; ``check`` returns the decision and records every state change 
 A row is judged over the last ``blind_window_m`` driven (odometry's distance, so standing
 still judges nothing): it is *lost* once at least ``blind_lost_share`` of the results there
 did not see it (``robot_agent.row_visibility``; a result only unsure of it counts
-``UNSURE_MISS``), and found again when the share falls below ``blind_found_share``. Single
+``UNSURE_MISS``), and found again when the share falls below ``blind_found_share`` or, on a
+coast that does not start from the lane line, every result over the last
+``blind_found_run_m`` saw it. Single
 frames that miss a row (a leaf, a short emergence gap) do not slow the robot; a row missing
 for a metre does. The distance to help counts over the whole
 stretch with a row lost (``coast_m``): where the left row's gap runs into the right's, the
@@ -63,6 +65,16 @@ BLIND_LOST_SHARE = 0.5
 # (weeds, leaves of the next row)
 BLIND_FOUND_SHARE = 0.25
 BLIND_MIN_RESULTS = 5  # judge a row on at least this many results in the window
+# ... or, on a coast that asks after BLIND_HELP_AFTER_M, found again once every result over
+# this much driven saw it (at least BLIND_MIN_RESULTS of them): by the share alone a lost row
+# is found only after 0.75 m of results see it, and the estimate coasts on all that way with
+# the row in plain view, which a 2 m coast cannot spare (late-gaps seed 0 stopped with both
+# rows in view). A run of results is more than the odd green frame the share's hysteresis is
+# there for. A coast from the lane line keeps the share alone: its 5.5 m cover two gaps close
+# together as one stretch from the line, where a row found between them would start the
+# second without it, to ask after 2 m (gaps-5m seed 16; docs/perception.md, "Finding a row
+# again"). Design choice.
+BLIND_FOUND_RUN_M = 0.3
 # A result the agent is only unsure of (under a closed canopy: σ of d over the fixed floor but
 # under the row's own level's bar, robot_agent.row_visibility.CanopySigmaReference) counts as
 # this much of a miss. Not counted at all, a stretch of such results would go unjudged while
@@ -120,6 +132,7 @@ class SafetyConfig:
     blind_window_m: float = BLIND_WINDOW_M
     blind_lost_share: float = BLIND_LOST_SHARE
     blind_found_share: float = BLIND_FOUND_SHARE
+    blind_found_run_m: float = BLIND_FOUND_RUN_M  # 0: by the share alone
     blind_help_after_m: float = BLIND_HELP_AFTER_M
     blind_speed_scale: float = BLIND_SPEED_SCALE
     blind_help_after_line_m: float = BLIND_HELP_AFTER_LINE_M
@@ -265,6 +278,16 @@ class Safety:
                 self._lost_since_m[row] = next(m for m, miss in history if miss > 0)
             elif self._lost_since_m[row] is not None and share < cfg.blind_found_share:
                 self._lost_since_m[row] = None
+            elif (
+                self._lost_since_m[row] is not None
+                and not self._coast_line
+                and self._seen_throughout(history, odo)
+            ):
+                self._lost_since_m[row] = None
+                # found by the run: the misses before it are the gap's, and judged again
+                # they would lose the row on the next result
+                while history and history[0][0] < odo - cfg.blind_found_run_m:
+                    history.popleft()
         lost = [m for m in self._lost_since_m.values() if m is not None]
         if not lost:
             self._coast_since_m = None
@@ -274,6 +297,19 @@ class Safety:
         if self._coast_since_m is None:
             self._coast_since_m = min(lost)
         self._coast_rows.update(r for r, m in self._lost_since_m.items() if m is not None)
+
+    def _seen_throughout(self, history: deque[tuple[float, float]], odo_m: float) -> bool:
+        """Whether every result over the last ``blind_found_run_m`` driven saw the row, with
+        at least BLIND_MIN_RESULTS of them and the run reaching back that far."""
+        run_m = self.config.blind_found_run_m
+        if run_m <= 0:
+            return False
+        for count, (at_m, miss) in enumerate(reversed(history)):
+            if odo_m - at_m > run_m:
+                return count >= BLIND_MIN_RESULTS
+            if miss > 0:
+                return False
+        return False  # the window holds no result from that far back: not yet a run
 
     def observe_imu(self, stamp_s: float) -> None:
         self._last_imu_s = stamp_s

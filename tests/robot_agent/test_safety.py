@@ -291,6 +291,42 @@ def test_both_rows_lost_name_both_and_found_again_clears_slow() -> None:
     assert d.state == NOMINAL and s.blind_m() == {}
 
 
+def test_a_lost_row_seen_on_every_result_for_a_short_run_is_found_again() -> None:
+    """By the share alone a lost row is found after 0.75 m of results see it; seen on every
+    result for BLIND_FOUND_RUN_M it is found then, and stays found (the gap's misses before
+    the run are not judged again). Odd seen frames amid misses are no run."""
+    s = Safety()
+    t, _ = _feed(s, 0.0, 2.0, unseen=())
+    t, d = _feed(s, t, t + 2.0, unseen=("left",), speed=0.3)  # 0.6 m without it: lost
+    assert "left" in s.blind_m()
+    # every third result sees it: never a run, and the share stays over a quarter
+    t, d = _feed(s, t, t + 3.0, unseen=lambda k: () if k % 3 == 0 else ("left",), speed=0.3)
+    assert "left" in s.blind_m()
+    t, d = _feed(s, t, t + 0.9, unseen=(), speed=0.3)  # 0.27 m seen: not yet
+    assert "left" in s.blind_m()
+    t, d = _feed(s, t, t + 0.2, unseen=(), speed=0.3)  # past 0.3 m of them: found
+    assert s.blind_m() == {} and s.coast_m() == 0.0
+    t, d = _feed(s, t, t + 0.5, unseen=(), speed=0.3)
+    assert s.blind_m() == {} and d.state == NOMINAL  # not lost again on the old misses
+    # by the share alone (the run rule off) the same 0.33 m of seen results leave it lost
+    old = Safety(SafetyConfig(blind_found_run_m=0.0))
+    t, _ = _feed(old, 0.0, 2.0, unseen=())
+    t, _ = _feed(old, t, t + 2.0, unseen=("left",), speed=0.3)
+    t, _ = _feed(old, t, t + 1.1, unseen=(), speed=0.3)
+    assert "left" in old.blind_m()
+    t, _ = _feed(old, t, t + 1.6, unseen=(), speed=0.3)  # 0.81 m in all: found by the share
+    assert old.blind_m() == {}
+    # a coast from the lane line keeps the share alone: two gaps close together stay one
+    # stretch from the line rather than the second starting without it
+    line = Safety()
+    t, _ = _feed(line, 0.0, 2.0, unseen=())
+    t, _ = _feed(line, t, t + 1.0, unseen=("left",), speed=0.48)
+    line.coast_from_line(True)
+    t, _ = _feed(line, t, t + 2.0, unseen=("left",), speed=0.48)
+    t, _ = _feed(line, t, t + 1.1, unseen=(), speed=0.3)
+    assert "left" in line.blind_m() and line.coast_m() > 1.0
+
+
 def test_rows_unseen_must_name_rows_and_none_means_not_measured() -> None:
     s = Safety()
     with pytest.raises(ValueError, match="middle"):
