@@ -142,3 +142,29 @@ def test_the_perception_summary_says_what_the_estimator_made_of_the_results() ->
     )
     plain = perception_summary({"accepted": 10, "gated": 2, "reset_after_rejections": 1}, [])
     assert plain == "perception results: 11 fused, 2 gated"
+
+
+def test_sim_run_counts_the_lane_obstacles_and_those_no_line_passes(tmp_path, capsys) -> None:
+    import json
+
+    field = tmp_path / "lodged.toml"
+    field.write_text(
+        'base = "late-straight"\nseed = 7\n[rows]\nrow_length_m = 20.0\n'
+        "[crop]\nlodged_per_m = 0.3\nlodged_lean_min_deg = 50.0\nlodged_lean_max_deg = 60.0\n"
+    )
+    out = tmp_path / "run.json"
+    args = ["sim", "run", "--scenario", str(field), "--system", "oracle", "--distance", "15"]
+    assert main([*args, "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    m = json.loads(out.read_text())
+    lane = m["lane_obstacles"]
+    assert lane["blocking"] >= 1 and m["blocked_interventions"] == lane["blocking"]
+    line = next(x for x in text.splitlines() if x.startswith("lane obstacles: "))
+    assert f"{lane['total']} covered, {lane['blocking']} blocking every line" in line
+    assert f"{m['blocked_interventions']} of the interventions were at them" in line
+    # a field without lane obstacles says nothing of them
+    assert (
+        main(["sim", "run", "--scenario", "late-straight", "--system", "oracle", "--distance", "3"])
+        == 0
+    )
+    assert "lane obstacles" not in capsys.readouterr().out
