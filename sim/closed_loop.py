@@ -723,6 +723,10 @@ def loop_metrics(r: LoopResult) -> dict[str, Any]:
     }
 
 
+INTERVENTION_BGR = (0, 0, 220)  # red
+BLOCKED_BGR = (160, 0, 140)  # purple: at a lane obstacle no line of the body passes
+
+
 def trajectory_plot(r: LoopResult, path: Path) -> None:
     """Lateral offset from the lane centre against distance, lane edges, interventions."""
     import cv2
@@ -753,7 +757,8 @@ def trajectory_plot(r: LoopResult, path: Path) -> None:
         cv2.polylines(img, [np.stack([xs, ys], 1)], False, (200, 80, 20), 1, cv2.LINE_AA)
     for iv in r.interventions:
         x, _ = px(iv["s_m"], 0.0)
-        cv2.line(img, (int(x), pad), (int(x), h - pad), (0, 0, 220), 1)
+        colour = BLOCKED_BGR if iv.get("blocked") else INTERVENTION_BGR
+        cv2.line(img, (int(x), pad), (int(x), h - pad), colour, 1)
     m = r.metrics
     rmse = (
         f"cross-track RMSE {m['cross_track_rmse_m'] * 100:.1f} cm"
@@ -767,7 +772,8 @@ def trajectory_plot(r: LoopResult, path: Path) -> None:
     cv2.putText(img, title, (pad, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(
         img,
-        "lateral offset (m), +0.5 .. -0.5; red: interventions",
+        "lateral offset (m), +0.5 .. -0.5; red: interventions"
+        + ("; purple: at obstacles no line passes" if m.get("blocked_interventions") else ""),
         (pad, h - 12),
         cv2.FONT_HERSHEY_SIMPLEX,
         0.4,

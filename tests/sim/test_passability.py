@@ -8,10 +8,11 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
-from sim.closed_loop import LoopSpec, run_loop
+from sim.closed_loop import BLOCKED_BGR, LoopSpec, run_loop, trajectory_plot
 from sim.evaluation import EvalConfig, run_eval
 from sim.field import Field, generate_field
 from sim.passability import LaneObstacle, lane_passability
@@ -157,6 +158,10 @@ def test_a_run_and_the_evaluation_count_them_and_the_ceiling_they_put_on_a_suite
     # intervention is at one
     assert m["blocked_interventions"] == lane["blocking"]
     assert sum(bool(iv.get("blocked")) for iv in r.interventions) == lane["blocking"]
+    # the trajectory plot draws them in their own colour
+    trajectory_plot(r, tmp_path / "run.png")
+    img = cv2.imread(str(tmp_path / "run.png"))
+    assert np.all(img == BLOCKED_BGR, axis=2).sum() > 100
     out = run_eval(
         EvalConfig(
             scenarios=(sc,), seeds=(0,), distance_m=20.0, studies=("headline",), workers=1,
