@@ -60,7 +60,12 @@ def robot(tmp_path: Path):  # type: ignore[no-untyped-def]
         "robot-key",
         [key.with_suffix(".pub")],
         first,
-        shadow=ShadowThresholds(min_frames=5, min_distance_m=0.0),
+        # the flow, not this machine's timing: six frames' inference times on a shared CPU
+        # judged the same network 4x slower than itself once (latency verdicts are tested
+        # with given times in test_shadow.py)
+        shadow=ShadowThresholds(
+            min_frames=5, min_distance_m=0.0, max_p95_latency_ms=1e6, max_latency_ratio=1e6
+        ),
         transport=_server({"v2": second}),
     )
     yield reporter, ota, second
