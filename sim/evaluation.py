@@ -361,13 +361,14 @@ def run_eval(
             if floor:
                 blocked = sum(s.get("blocked_interventions", 0) for s in cf)
                 rest = per_intervention(dist, n - blocked)
+                rest_lo, rest_hi = rest.interval_or_inf_m()
                 ceiling = dist / floor
                 headline |= {
                     "blocking_obstacles": floor,
                     "blocked_interventions": blocked,
                     "ceiling_m_per_intervention": ceiling,
                     "m_per_other_intervention": rest.point_or_inf_m(),
-                    "m_per_other_intervention_95": list(rest.interval_or_inf_m()),
+                    "m_per_other_intervention_95": [rest_lo, rest_hi],
                 }
                 reach = (
                     ", under the target: it is out of reach on these fields for any robot "
@@ -382,7 +383,7 @@ def run_eval(
                     f"than {_fmt_m(ceiling)} m per intervention{reach}. {blocked} of the "
                     f"{n} interventions were at them; the other {n - blocked}: "
                     f"{_fmt_m(rest.point_or_inf_m())} m per intervention (95%: "
-                    f"{_fmt_m(rest.interval_or_inf_m()[0])}–{_fmt_m(rest.interval_or_inf_m()[1])}).",
+                    f"{_fmt_m(rest_lo)}–{_fmt_m(rest_hi)}).",
                     "",
                 ]
     plots = sorted((report / "trajectories").glob("*.png"))

@@ -306,7 +306,7 @@ class SimWorld:
             return
         st = self.body.state
         touched = self._clear_obstacles(s) if cause == STALK_CONTACT else set()
-        blocked = bool(touched & self.blocking_obstacles)
+        blocked = bool(touched) and bool(touched & self.blocking_obstacles)
         self.interventions.append(Intervention(self.t_s, s, cause, st.x_m, st.y_m, blocked))
         self.place_in_lane(s)
 
@@ -362,12 +362,12 @@ class SimWorld:
         r = self.scenario.robot
         return lane_passability(self.field, r.body_width_m, r.body_length_m)
 
-    @property
-    def blocking_obstacles(self) -> set[int]:
+    @cached_property
+    def blocking_obstacles(self) -> frozenset[int]:
         """Ids of the lane obstacles that no line of this body passes."""
         if self.field.stalk_obstacle_id is None:
-            return set()
-        return {o.obstacle_id for o in self.passability.obstacles if not o.passable}
+            return frozenset()
+        return frozenset(o.obstacle_id for o in self.passability.obstacles if not o.passable)
 
     def _clearance(self, s: float) -> _ContactBound:
         """The body's clearance now to every stalk within CONTACT_WINDOW_M +
