@@ -107,3 +107,32 @@ def per_intervention(distance_m: float, interventions: int) -> PerIntervention:
     return PerIntervention(
         distance_m, interventions, distance_m / interventions, distance_m / hi, distance_m / lo
     )
+
+
+def more_often_p(count_a: int, distance_a_m: float, count_b: int, distance_b_m: float) -> float:
+    """One-sided exact p-value that A's interventions come more often per metre than B's.
+
+    Conditional on the total n = a + b, A's count is binomial with p = d_A / (d_A + d_B)
+    when the two rates are equal, so the p-value is P(X ≥ a) for X ~ Binomial(n, p) (the
+    conditional test for two Poisson rates; exact, no large-count approximation). 1.0 when
+    neither had one: no evidence either way. Used for orderings such as "fewer
+    interventions at a higher frame rate", which two overlapping intervals cannot decide."""
+    if count_a < 0 or count_b < 0:
+        raise ValueError(f"counts cannot be negative, got {count_a} and {count_b}")
+    if not (distance_a_m > 0 and distance_b_m > 0):
+        raise ValueError(
+            f"both distances must be positive, got {distance_a_m} m and {distance_b_m} m"
+        )
+    n = count_a + count_b
+    p = distance_a_m / (distance_a_m + distance_b_m)
+    # the upper tail, term by term in log space (n is at most a few hundred here)
+    tail = 0.0
+    for k in range(count_a, n + 1):
+        tail += math.exp(
+            math.lgamma(n + 1)
+            - math.lgamma(k + 1)
+            - math.lgamma(n - k + 1)
+            + (k * math.log(p) if k else 0.0)
+            + ((n - k) * math.log1p(-p) if n - k else 0.0)
+        )
+    return min(1.0, tail)

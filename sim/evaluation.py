@@ -30,6 +30,7 @@ from sim.closed_loop import (
     trajectory_plot,
     write_json,
 )
+from sim.orderings import fps_orderings, ordering_lines
 from sim.scenario import Scenario
 from sim.sweep import SweepPlan, run_sweep
 
@@ -316,8 +317,12 @@ def run_eval(
         "intervals on the intervention rate. Everything here is measured in the simulator.",
         "",
     ]
+    orderings = None
     for title, keys, study in tables:
         lines += _table(title, keys, results[study])
+        if study == "fps" and results[study]:
+            orderings = fps_orderings(results[study])
+            lines += ordering_lines(orderings)
     headline = None
     target = config.target_m
     if "headline" in results or "systems" in results:
@@ -404,5 +409,7 @@ def run_eval(
         "tables": results,
         "headline": headline,
     }
+    if orderings is not None:
+        metrics["orderings"] = orderings
     write_json(metrics, report / "metrics.json")
     return metrics

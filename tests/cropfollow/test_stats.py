@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from cropfollow.stats import per_intervention, poisson_cdf, poisson_interval
+from cropfollow.stats import more_often_p, per_intervention, poisson_cdf, poisson_interval
 
 
 @pytest.mark.parametrize("k", [0, 1, 2, 5, 17, 100, 1000])
@@ -43,3 +43,26 @@ def test_metres_per_intervention() -> None:
     assert per_intervention(0.0, 0).low_m is None
     with pytest.raises(ValueError, match="negative"):
         per_intervention(-1.0, 0)
+
+
+@pytest.mark.parametrize(
+    ("a", "da", "b", "db"), [(9, 1200.0, 1, 1200.0), (5, 240.0, 2, 240.0), (3, 100.0, 7, 300.0)]
+)
+def test_more_often_is_the_binomial_tail_given_the_total(a, da, b, db) -> None:
+    binom = pytest.importorskip("scipy.stats").binom
+    p = more_often_p(a, da, b, db)
+    assert p == pytest.approx(binom.sf(a - 1, a + b, da / (da + db)), rel=1e-9)
+
+
+def test_more_often_known_cases_and_bad_input() -> None:
+    # 9 against 1 in equal metres: P(X ≥ 9 | n 10, ½) = 11 / 1024
+    assert more_often_p(9, 1200.0, 1, 1200.0) == pytest.approx(11 / 1024)
+    assert more_often_p(1, 1200.0, 9, 1200.0) == pytest.approx(1 - 1 / 1024)
+    assert more_often_p(0, 100.0, 0, 100.0) == 1.0  # nothing either way: no evidence
+    assert more_often_p(4, 100.0, 0, 100.0) == pytest.approx(1 / 16)
+    # the same counts in twice the metres for A are weaker evidence that A comes more often
+    assert more_often_p(4, 200.0, 2, 100.0) > more_often_p(4, 100.0, 2, 100.0)
+    with pytest.raises(ValueError, match="negative"):
+        more_often_p(-1, 100.0, 0, 100.0)
+    with pytest.raises(ValueError, match="positive"):
+        more_often_p(1, 0.0, 0, 100.0)

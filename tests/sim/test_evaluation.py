@@ -65,3 +65,27 @@ def test_the_headline_study_drives_cropfollow_alone_and_judges_the_target_given(
     report = (tmp_path / "report.md").read_text()
     assert "CropFollow with IMU, by scenario" in report and "target ≥ 500 m" in report
     assert "lidar" not in report  # the other systems are not driven
+
+
+def test_the_frame_rate_study_judges_the_papers_orderings(tmp_path) -> None:
+    sc = scenario_from_dict({"base": "late-straight", "rows": {"row_length_m": 8.0}})
+    config = EvalConfig((sc,), seeds=(0,), distance_m=2.0, studies=("fps",), workers=1)
+    metrics = run_eval(config, tmp_path)
+    cells = metrics["tables"]["fps"]
+    assert len(cells) == 8
+    o = metrics["orderings"]
+    assert o["imu"]["count"] == [
+        sum(c["interventions"] for c in cells if c["IMU"] == k) for k in ("without", "with")
+    ]
+    assert o["frame_rate"]["with"]["fps"] == [22.0, 10.0, 5.0, 2.3]
+    assert o["frame_rate"]["without"]["distance_m"] == [
+        c["distance_m"]
+        for f in (22.0, 10.0, 5.0, 2.3)
+        for c in cells
+        if c["IMU"] == "without" and c["fps"] == f
+    ]
+    report = (tmp_path / "report.md").read_text()
+    table_at = report.index("(ii) CropFollow across frame rates")
+    assert report.index("### The paper's orderings") > table_at
+    assert "interventions at 22/10/5/2.3 FPS" in report
+    assert json.loads((tmp_path / "metrics.json").read_text())["orderings"]["imu"]["count"]
