@@ -132,8 +132,13 @@ class LoopSpec:
     # the reference bends with the row's estimated curvature (False: the paper's straight
     # line); None: by what φ means, see curved_reference
     follow_curvature: bool | None = None
+    # onnxruntime's intra-op threads for the network (None: the robot's own,
+    # robot_agent.perception.DEFAULT_THREADS); a run's results do not depend on it
+    inference_threads: int | None = None
 
     def __post_init__(self) -> None:
+        if self.inference_threads is not None and self.inference_threads < 1:
+            raise ValueError(f"inference threads must be at least 1, got {self.inference_threads}")
         if self.system not in SYSTEMS:
             raise ValueError(f"--system must be one of {', '.join(SYSTEMS)}, got {self.system!r}")
         if self.perception not in PERCEPTION_MODES:
@@ -337,12 +342,16 @@ def run_loop(
     error_model = None
     if spec.system == "cropfollow" and live_models is None:
         if spec.perception == "model":
-            from robot_agent.perception import Perception
+            from robot_agent.perception import DEFAULT_THREADS, Perception
 
             model = _need(spec.model_path, "the model package", "--model")
             keys = [_need(k, "the trusted key", "--key") for k in spec.key_paths]
             perception_model = Perception.from_file(
-                model, keys, geometry=sim_geometry(spec), visibility=sim_visibility(spec)
+                model,
+                keys,
+                threads=spec.inference_threads or DEFAULT_THREADS,
+                geometry=sim_geometry(spec),
+                visibility=sim_visibility(spec),
             )
         else:
             error_model = ErrorModel.from_metrics(

@@ -20,7 +20,7 @@ import socket
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from sim.closed_loop import LoopResult, LoopSpec, run_loop
@@ -132,6 +132,20 @@ def _run_one(index: int, spec: LoopSpec) -> LoopResult:
         raise
 
 
+def _one_core(spec: LoopSpec) -> LoopSpec:
+    """A run on a worker of its own: one core's work. The network then runs on one
+    onnxruntime thread unless the spec says otherwise: two workers of two threads each would
+    oversubscribe the cores, and one thread does a frame in less CPU time than two (the same
+    answers: threads only split the work)."""
+    if (
+        spec.system == "cropfollow"
+        and spec.perception == "model"
+        and spec.inference_threads is None
+    ):
+        return replace(spec, inference_threads=1)
+    return spec
+
+
 def _worker_init() -> None:
     # One run per process at a time: OpenCV's own thread pool would only fight the other
     # workers for the cores (results do not depend on it).
@@ -156,7 +170,7 @@ def _run_in_processes(specs: list[LoopSpec], workers: int, done: Callable) -> No
     else:
         ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init) as pool:
-        pending = {pool.submit(_run_one, i, s): i for i, s in enumerate(specs)}
+        pending = {pool.submit(_run_one, i, _one_core(s)): i for i, s in enumerate(specs)}
         try:
             while pending:
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -224,7 +238,7 @@ def _run_on_ray(specs: list[LoopSpec], address: str, done: Callable) -> None:
         started = True
     try:
         task = ray.remote(num_cpus=1)(_run_on_ray_worker)
-        pending = {task.remote(i, s): i for i, s in enumerate(specs)}
+        pending = {task.remote(i, _one_core(s)): i for i, s in enumerate(specs)}  # 1 CPU a task
         while pending:
             finished, _ = ray.wait(list(pending), num_returns=1)
             for ref in finished:

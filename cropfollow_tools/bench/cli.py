@@ -251,6 +251,13 @@ def register(sub: Subparsers, groups: Groups) -> None:
     p.add_argument("--fps", type=float, default=20.0, help="camera frames/s (default 20)")
     p.add_argument("--speed", type=float, default=0.6, help="m/s (default 0.6)")
     p.add_argument(
+        "--inference-threads",
+        default=None,
+        metavar="N,N,…",
+        help="time the model mode at each of these onnxruntime thread counts, taking turns "
+        "(default: the robot's 2; a sweep's workers use 1 each)",
+    )
+    p.add_argument(
         "--workers",
         default=None,
         metavar="N,N,…",
@@ -331,6 +338,7 @@ def _cmd_bench_agent(args: argparse.Namespace) -> int:
         args.model or DEFAULT_MODEL,
         args.key or [DEFAULT_KEY],
         args.metrics or DEFAULT_METRICS,
+        _thread_list(args.inference_threads),
     )
     _print(result.lines())
     return 0
@@ -428,6 +436,17 @@ def _worker_list(text: str | None) -> list[int] | None:
     return [] if counts == [0] else counts
 
 
+def _thread_list(text: str | None) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ValueError(
+            f"--inference-threads takes thread counts like 2,1; got {text!r}"
+        ) from None
+
+
 def _cmd_bench_closed_loop(args: argparse.Namespace) -> int:
     from cropfollow_tools.bench.closed_loop import DEFAULT_MODES, bench_closed_loop
     from sim.closed_loop import DEFAULT_KEY, DEFAULT_METRICS, DEFAULT_MODEL
@@ -448,6 +467,7 @@ def _cmd_bench_closed_loop(args: argparse.Namespace) -> int:
         args.model or DEFAULT_MODEL,
         tuple(args.key or [DEFAULT_KEY]),
         args.metrics or DEFAULT_METRICS,
+        _thread_list(args.inference_threads),
     )
     _print(result.lines())
     if args.json:

@@ -43,6 +43,7 @@ def mode_spec(
     model_path: Path = DEFAULT_MODEL,
     key_paths: tuple[Path, ...] = (DEFAULT_KEY,),
     metrics_path: Path = DEFAULT_METRICS,
+    inference_threads: int | None = None,
 ) -> LoopSpec:
     """One closed-loop run of a bench mode."""
     if mode not in MODES:
@@ -59,6 +60,7 @@ def mode_spec(
         model_path=model_path,
         key_paths=key_paths,
         metrics_path=metrics_path,
+        inference_threads=inference_threads if mode == "model" else None,
     )
 
 
@@ -77,6 +79,14 @@ class ModeBench:
     wall_s: list[float]
     cpu_s: list[float]  # this process's CPU time, all its threads
     distance_m: float
+    # the network's onnxruntime threads (model mode; None: the robot's own)
+    inference_threads: int | None = None
+
+    @property
+    def label(self) -> str:
+        if self.inference_threads is None:
+            return self.mode
+        return f"{self.mode}/{self.inference_threads}t"
 
     @property
     def realtime(self) -> dict[str, float]:
@@ -97,7 +107,7 @@ class ModeBench:
             else ""
         )
         return (
-            f"{self.mode:7} {rt['median']:6.1f}x real time (min {rt['min']:.1f}, max "
+            f"{self.label:9} {rt['median']:6.1f}x real time (min {rt['min']:.1f}, max "
             f"{rt['max']:.1f}); per CPU second {cpu['median']:6.1f}x (min {cpu['min']:.1f}, "
             f"max {cpu['max']:.1f}){verdict}"
         )
@@ -233,14 +243,23 @@ def bench_closed_loop(
     model_path: Path = DEFAULT_MODEL,
     key_paths: tuple[Path, ...] = (DEFAULT_KEY,),
     metrics_path: Path = DEFAULT_METRICS,
+    inference_threads: tuple[int, ...] | None = None,
 ) -> ClosedLoopBench:
     """Time each mode's run REPEATS times, then a sweep on each worker count (1 first: the
     serial run the others are compared with). ``workers``: None: 1, 2, 4, … up to the cores;
     [] skips the sweep. ``sweep_runs``: None: twice the largest worker count.
     ``ray_address``: the sweep also on Ray (``sim.sweep.run_sweep``'s addresses), after the
-    serial run."""
+    serial run. ``inference_threads``: the model mode is timed at each of these onnxruntime
+    thread counts (None: the robot's own), the variants taking turns within each repeat so
+    that the machine's changing load falls on them alike."""
     if repeats < 1 or sweep_repeats < 1:
         raise ValueError("--repeats and --sweep-repeats must be at least 1")
+    if inference_threads is not None and (
+        not inference_threads or any(n < 1 for n in inference_threads)
+    ):
+        raise ValueError(
+            f"--inference-threads must be thread counts of at least 1, got {inference_threads}"
+        )
     cores = local_cores()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     counts = worker_counts(cores) if workers is None else sorted(set(workers))
@@ -252,22 +271,39 @@ def bench_closed_loop(
     if counts and runs < 1:
         raise ValueError(f"--sweep-runs must be at least 1, got {runs}")
 
-    def spec(mode: str, seed: int = 0) -> LoopSpec:
+    def spec(mode: str, seed: int = 0, threads: int | None = None) -> LoopSpec:
         return mode_spec(
-            scenario, mode, distance_m, fps, speed_mps, seed, model_path, key_paths, metrics_path
+            scenario,
+            mode,
+            distance_m,
+            fps,
+            speed_mps,
+            seed,
+            model_path,
+            key_paths,
+            metrics_path,
+            threads,
         )
 
-    mode_benches = []
-    for mode in modes:
-        s = spec(mode)
-        sims, walls, cpus = [], [], []
-        for _ in range(repeats):
+    variants = [
+        (mode, threads)
+        for mode in modes
+        for threads in (inference_threads or (None,) if mode == "model" else (None,))
+    ]
+    timed: dict[tuple[str, int | None], tuple[list[float], list[float], list[float]]] = {
+        v: ([], [], []) for v in variants
+    }
+    for _ in range(repeats):
+        for mode, threads in variants:
+            sims, walls, cpus = timed[(mode, threads)]
             wall0, cpu0 = time.perf_counter(), time.process_time()
-            r = run_loop(s)
+            r = run_loop(spec(mode, 0, threads))
             walls.append(time.perf_counter() - wall0)
             cpus.append(time.process_time() - cpu0)
             sims.append(r.sim_time_s)
-        mode_benches.append(ModeBench(mode, sims, walls, cpus, distance_m))
+    mode_benches = [
+        ModeBench(mode, *timed[(mode, threads)], distance_m, threads) for mode, threads in variants
+    ]
     sweeps: list[SweepTiming] = []
     if counts:
         specs = [spec(sweep_mode, seed) for seed in range(runs)]

@@ -88,3 +88,19 @@ def test_a_ray_address_nobody_answers_at_fails_at_once() -> None:
     with pytest.raises(ValueError, match="is not host:port"):
         run_sweep(small_specs(), ray_address="somewhere")
     assert not ray.is_initialized()
+
+
+def test_workers_run_the_network_on_one_thread_with_the_same_answers() -> None:
+    sc = scenario_from_dict({"base": "late-gaps", "rows": {"row_length_m": 8.0}})
+    specs = [LoopSpec(sc, perception="model", distance_m=1.0, seed=s) for s in (0, 1)]
+    serial: list[LoopResult] = []
+    run_sweep(specs, workers=1, on_result=lambda i, r: serial.append(r))
+    assert [r.spec.inference_threads for r in serial] == [None, None]  # the robot's two
+    parallel: dict[int, LoopResult] = {}
+    run_sweep(specs, workers=2, on_result=lambda i, r: parallel.__setitem__(i, r))
+    assert [parallel[i].spec.inference_threads for i in (0, 1)] == [1, 1]  # a worker is a core
+    for i in (0, 1):
+        assert simulated(parallel[i].metrics) == simulated(serial[i].metrics)
+        assert parallel[i].trace["offset_m"] == serial[i].trace["offset_m"]
+    with pytest.raises(ValueError, match="inference threads must be at least 1"):
+        LoopSpec(sc, perception="model", inference_threads=0)

@@ -55,3 +55,30 @@ def test_the_command_writes_its_figures_and_checks_its_options(tmp_path, capsys)
     assert main([*argv, "--workers", "one,two"]) == 2
     assert "--workers takes worker counts" in capsys.readouterr().err
     assert main([*argv, "--repeats", "0", "--workers", "0"]) == 2
+
+
+def test_the_model_mode_is_timed_at_each_thread_count_given(capsys) -> None:
+    sc = scenario_from_dict({"base": "late-straight", "rows": {"row_length_m": 8.0}})
+    r = bench_closed_loop(
+        sc,
+        distance_m=0.6,
+        repeats=2,
+        modes=("noise", "model"),
+        workers=[],
+        inference_threads=(2, 1),
+    )
+    assert [(m.mode, m.inference_threads) for m in r.modes] == [
+        ("noise", None),
+        ("model", 2),
+        ("model", 1),
+    ]
+    # the same runs: only the threads differ
+    assert r.modes[1].sim_s == r.modes[2].sim_s and len(r.modes[2].sim_s) == 2
+    lines = r.lines()
+    assert lines[2].startswith("model/2t") and lines[3].startswith("model/1t")
+    assert "target ≥ 5x per core" in lines[3]
+    with pytest.raises(ValueError, match="--inference-threads must be thread counts"):
+        bench_closed_loop(sc, distance_m=0.6, repeats=1, workers=[], inference_threads=(0,))
+    argv = ["bench", "closed-loop", "--mode", "noise", "--distance", "1", "--workers", "0"]
+    assert main([*argv, "--inference-threads", "two"]) == 2
+    assert "--inference-threads takes thread counts" in capsys.readouterr().err
