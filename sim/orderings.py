@@ -17,6 +17,7 @@ from cropfollow.stats import more_often_p
 
 SIGNIFICANCE = 0.05  # one-sided level an ordering is called shown at
 IMU_SETTINGS = ("with", "without")
+MONOTONE_TOLERANCE = 0.01  # relative: rates this close count as equal
 
 
 def _pool(cells: list[dict[str, Any]]) -> tuple[int, float]:
@@ -57,9 +58,11 @@ def fps_orderings(summaries: list[dict[str, Any]]) -> dict[str, Any]:
             "interventions": [c["interventions"] for c in cells],
             "distance_m": [c["distance_m"] for c in cells],
             "per_km": per_km,
-            # the rate never falls as the frame rate falls
+            # the rate never falls as the frame rate falls (within MONOTONE_TOLERANCE: equal
+            # counts in cells whose driven metres differ by centimetres are equal rates)
             "monotone": all(
-                a is not None and b is not None and b >= a for a, b in pairwise(per_km)
+                a is not None and b is not None and b >= a * (1.0 - MONOTONE_TOLERANCE)
+                for a, b in pairwise(per_km)
             ),
             "lowest_vs_highest": _compare(
                 (low["interventions"], low["distance_m"]),

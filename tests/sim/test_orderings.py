@@ -41,6 +41,13 @@ def test_a_reversed_or_weak_ordering_is_not_shown() -> None:
     assert o["imu"]["p_value"] == pytest.approx(0.0835342, rel=1e-5)
     without = o["frame_rate"]["without"]
     assert without["monotone"]  # equal counts at 10 and 5 FPS do not break it
+    # ... nor do the centimetres by which cells' driven metres differ
+    cells = _cells([0, 0, 0, 0], [2, 3, 3, 8])
+    # 3 in 1,199.9 m at 10 FPS, 3 in 1,200.2 m at 5 FPS (without the IMU)
+    cells[5]["distance_m"], cells[6]["distance_m"] = 1199.9, 1200.2
+    assert fps_orderings(cells)["frame_rate"]["without"]["monotone"]
+    cells[6]["distance_m"] = 1300.0  # 3 in 1,300 m at 5 FPS: fewer per metre than at 10
+    assert not fps_orderings(cells)["frame_rate"]["without"]["monotone"]
     assert not without["lowest_vs_highest"]["shown"]  # 5 against 2
     falling = o["frame_rate"]["with"]  # more at 22 than at 2.3 FPS: the reverse
     assert falling["lowest_vs_highest"]["p_value"] == 1.0 and not falling["monotone"]
