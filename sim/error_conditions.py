@@ -3,14 +3,19 @@ the conditional error model (``sim.noise_perception``).
 
 A frame's condition is the first of these that holds:
 
+- ``occluded``: a leaf lies over the lens (``sim.sensors.CameraEffects``: the frame's
+  ``FrameEffects.lens_leaf``, drawn with or without pixels, so the error model's runs see the
+  leaves a rendered run of the same seed sees). A dark blur over a third of the image is
+  what the network answers through, whatever the rows do;
 - ``gap``: a row of the robot's lane has no plant over ``GAP_IN_VIEW_M`` or more of the
   stretch the camera sees well (``VIEW_M`` ahead of the camera, along the row). The network
   then sees one row, or none;
 - ``weeds``: the field's lane has at least ``WEEDY_PER_M2`` weeds a square metre;
 - ``clear``: neither.
 
-Crop and growth stage come from the scenario. Lens leaves are not a condition here: the
-error model runs without rendering, and a leaf on the lens lives in the renderer's effects.
+Crop and growth stage come from the scenario. An error model fitted before ``occluded``
+existed has no such bins; its frames are judged without it (``FrameConditions(occlusion=False)``)
+so that a leaf's frames keep the gap, weeds or clear bin they were fitted in.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ if TYPE_CHECKING:
     from sim.field import Field
     from sim.world import SimWorld
 
-CONDITIONS = ("gap", "weeds", "clear")  # in the order a frame is given one
+CONDITIONS = ("occluded", "gap", "weeds", "clear")  # in the order a frame is given one
 # The camera (0.32 m up, pitched 10° down, 0.25 m ahead of the body) sees a row's plants
 # clearly from about 0.5 m to 4 m ahead; beyond, rows merge into the canopy.
 VIEW_M = (0.5, 4.0)
@@ -74,9 +79,13 @@ class FrameConditions:
     """The condition of the world's frames; the lane's plants are indexed once per field."""
 
     world: SimWorld
+    occlusion: bool = True  # False: no frame is ``occluded`` (a model fitted without it)
     _rows: LaneRows | None = None
 
     def __call__(self) -> str:
+        effects = self.world.frame_effects
+        if self.occlusion and effects is not None and effects.lens_leaf is not None:
+            return "occluded"
         if self._rows is None:
             self._rows = LaneRows.of(self.world.field)
         s, _, _ = self.world.lane_position()

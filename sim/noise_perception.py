@@ -9,8 +9,8 @@ the same scene, so a real model's errors are correlated). The reported σ is the
 scaled by the component the error came from, as a heteroscedastic model would report.
 
 A conditional model (``cropfollow sim fit-errors``, ``sim.error_fit``) holds such a mixture per
-crop, growth stage and frame condition (``sim.error_conditions``: a gap in a lane row in
-view, a weedy lane, clear), fitted to the network's own errors on rendered frames, with the
+crop, growth stage and frame condition (``sim.error_conditions``: a leaf over the lens, a
+gap in a lane row in view, a weedy lane, clear), fitted to the network's own errors on rendered frames, with the
 bias of its errors (a network can sit a steady few centimetres to one side) and the σ it
 actually reported on its near and its far misses — so that a network that stays confident in
 a gap is modelled as confident. A frame whose (crop, stage, condition) was not fitted on
@@ -131,6 +131,12 @@ class ErrorModel:
         )
 
     @property
+    def occlusion_fitted(self) -> bool:
+        """Whether the fit had the ``occluded`` condition (fits before it did not: their
+        frames with a leaf over the lens were binned by the rows and weeds alone)."""
+        return any(k[2] == "occluded" for k in self.bins)
+
+    @property
     def overall(self) -> BinErrors:
         return BinErrors(OutputErrors(self.heading_deg), OutputErrors(self.ratio))
 
@@ -216,7 +222,9 @@ class NoisePerceiver:
         self._dt_s = 0.0 if last is None else max(0.0, frame.stamp_s - last)
         if self.model.conditional:
             if self.conditions is None:
-                self.conditions = FrameConditions(self.world)  # type: ignore[arg-type]
+                self.conditions = FrameConditions(  # type: ignore[arg-type]
+                    self.world, occlusion=self.model.occlusion_fitted
+                )
             condition = self.conditions()
             self.conditions_seen[condition] = self.conditions_seen.get(condition, 0) + 1
             crop = self.world.scenario.crop  # type: ignore[attr-defined]

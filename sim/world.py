@@ -28,7 +28,7 @@ from robot_agent.hardware import CameraFrame, ImuSample, LidarScan, OdometrySamp
 from robot_agent.lidar_rows import LIDAR_FORWARD_M
 from sim.field import Field, generate_field
 from sim.passability import Passability, lane_passability
-from sim.render import CameraWorldPose, Renderer
+from sim.render import CameraWorldPose, FrameEffects, Renderer
 from sim.robot import BodyState, SkidSteer
 from sim.scenario import Scenario
 from sim.sensors import (
@@ -154,6 +154,8 @@ class SimWorld:
             self.camera_model.fy,
             np.random.default_rng([scenario.seed, 5]),
         )
+        # the effects of the latest frame (None before the first): its leaf over the lens
+        self.frame_effects: FrameEffects | None = None
         self._lidar_rng = np.random.default_rng([scenario.seed, 6])
         self._obstacles = (
             lidar_obstacles(self.field, scenario.sensors.lidar_height_m) if lidar else None
@@ -260,17 +262,23 @@ class SimWorld:
         if self.renderer is None:
             self.renderer = Renderer(self.field, self.camera_model)
         p = pose or self.camera_pose()
-        dt = (
-            dt_s
-            if dt_s is not None
-            else max(self.t_s - self._last_frame_s, 1.0 / self.scenario.camera.fps)
-        )
         pitch = p.pitch_rad - math.radians(self.scenario.camera.pitch_deg)
+        dt = self._frame_dt(dt_s)
         pitch_rate = (pitch - self._last_pitch) / max(dt, 1e-3)
         self._last_pitch = pitch
+        return self.renderer.render(p, self._next_effects(dt, pitch_rate))
+
+    def _frame_dt(self, dt_s: float | None) -> float:
+        if dt_s is not None:
+            return dt_s
+        return max(self.t_s - self._last_frame_s, 1.0 / self.scenario.camera.fps)
+
+    def _next_effects(self, dt_s: float, pitch_rate_radps: float) -> FrameEffects:
         self._last_frame_s = self.t_s
-        effects = self.effects.next(self.t_s, dt, self.body.state.true_yaw_rate_radps, pitch_rate)
-        return self.renderer.render(p, effects)
+        self.frame_effects = self.effects.next(
+            self.t_s, dt_s, self.body.state.true_yaw_rate_radps, pitch_rate_radps
+        )
+        return self.frame_effects
 
     # -- time -----------------------------------------------------------------------------
 
@@ -424,7 +432,15 @@ class SimWorld:
         self._odom = OdometrySample(t, left, right)
         if frame_due:
             self._next_frame_s += 1.0 / self.scenario.camera.fps
-            image = self.render() if self.render_frames else NO_PIXELS
+            if self.render_frames:
+                image = self.render()
+            else:
+                # the frame's effects all the same (a leaf over the lens is a condition of
+                # the error model, sim.error_conditions): the effects' own random stream
+                # draws the same whatever the rates, so a run with pixels sees the same
+                # leaves; the pitch rate, for blur only, is not worth the terrain lookup here
+                self._next_effects(self._frame_dt(None), 0.0)
+                image = NO_PIXELS
             self._frame = CameraFrame(image, t, self._frame_seq)
             self._frame_seq += 1
             self._frame_read = False

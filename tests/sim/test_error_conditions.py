@@ -65,3 +65,41 @@ def test_conditions_clear_weeds_and_a_gap_in_view() -> None:
         )
         assert (c == "gap") == (bare >= GAP_IN_VIEW_M), (s, c, bare)
     assert "gap" in seen and "weeds" in seen  # a gap outranks the weeds
+
+
+def _leaf_frames(world: SimWorld, conditions: FrameConditions, steps: int) -> list[tuple]:
+    """(seq, the frame's leaf or None, its condition) for every frame over ``steps`` ticks."""
+    out = []
+    for _ in range(steps):
+        world.step()
+        frame = world.camera.read()
+        if frame is not None:
+            leaf = world.frame_effects.lens_leaf
+            out.append((frame.seq, None if leaf is None else leaf.cx, conditions()))
+    return out
+
+
+def test_a_leaf_over_the_lens_is_its_own_condition_with_or_without_pixels() -> None:
+    sc = scenario_from_dict(
+        {"base": "late-straight", "gaps": NO_GAPS, "camera": {"leaf_over_lens_per_min": 30.0}}
+    )
+    events = SimWorld(sc, render_frames=False, frame_events=True)
+    seen = _leaf_frames(events, FrameConditions(events), 1000)
+    assert {c for _, leaf, c in seen if leaf is not None} == {"occluded"}
+    assert {c for _, leaf, c in seen if leaf is None} == {"clear"}
+    assert 0.05 < np.mean([leaf is not None for _, leaf, _ in seen]) < 0.9
+    # the same leaves, frame by frame, as a run with pixels of the same seed
+    rendered = SimWorld(sc, render_frames=True)
+    assert _leaf_frames(rendered, FrameConditions(rendered), 1000) == seen
+    # a model fitted before the condition existed judges those frames by rows and weeds
+    older = SimWorld(sc, render_frames=False, frame_events=True)
+    assert {
+        c for _, _, c in _leaf_frames(older, FrameConditions(older, occlusion=False), 1000)
+    } == {"clear"}
+    # no leaves configured: never occluded
+    plain = SimWorld(
+        scenario_from_dict({"base": "late-straight", "gaps": NO_GAPS}),
+        frame_events=True,
+        render_frames=False,
+    )
+    assert {c for _, _, c in _leaf_frames(plain, FrameConditions(plain), 300)} == {"clear"}

@@ -170,3 +170,46 @@ def test_a_bins_errors_persist_for_its_fitted_time_whatever_the_frame_rate(tmp_p
     plain = _bin("clear", 500, 0.0, 0.02, 0.02)  # no fitted persistence: 0.6 a frame
     err, _ = _draws(_conditional(tmp_path, [plain]), "clear", n=20000)
     assert np.corrcoef(err[:-1], err[1:])[0, 1] == pytest.approx(0.6, abs=0.03)
+
+
+def test_frames_with_a_leaf_over_the_lens_draw_the_occluded_bin_where_one_was_fitted(
+    tmp_path,
+) -> None:
+    from sim.noise_perception import NoisePerceiver
+    from sim.scenario import scenario_from_dict
+    from sim.world import SimWorld
+
+    sc = scenario_from_dict(
+        {
+            "base": "late-straight",
+            "gaps": {"rate_per_m": 0.0, "long_rate_per_m": 0.0},
+            "camera": {"leaf_over_lens_per_min": 30.0},
+        }
+    )
+
+    def errors(model: ErrorModel) -> tuple[np.ndarray, np.ndarray, dict]:
+        world = SimWorld(sc, render_frames=False, frame_events=True)
+        p = NoisePerceiver(world, model, np.random.default_rng(5))
+        err, leaf = [], []
+        for _ in range(3000):
+            world.step()
+            frame = world.camera.read()
+            if frame is not None:
+                obs = p(frame)
+                err.append(obs.distance_ratio - world.truth().distance_ratio)
+                leaf.append(world.frame_effects.lens_leaf is not None)
+        return np.array(err), np.array(leaf), p.conditions_seen
+
+    fitted = _conditional(
+        tmp_path, [_bin("occluded", 100, 0.2, 0.01, 0.02), _bin("clear", 500, 0.0, 0.01, 0.02)]
+    )
+    assert fitted.occlusion_fitted
+    err, leaf, seen = errors(fitted)
+    assert leaf.sum() > 40 and seen["occluded"] == leaf.sum() and seen["clear"] == (~leaf).sum()
+    assert err[leaf].mean() == pytest.approx(0.2, abs=0.02)
+    assert abs(err[~leaf].mean()) < 0.02
+    # fitted before the condition: a leaf's frames keep the bin they were fitted in
+    older = _conditional(tmp_path, [_bin("clear", 500, 0.0, 0.01, 0.02)])
+    assert not older.occlusion_fitted
+    err, leaf, seen = errors(older)
+    assert set(seen) == {"clear"} and abs(err[leaf].mean()) < 0.02
