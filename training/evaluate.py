@@ -131,6 +131,10 @@ class Predictor:
             package = open_package(source, [load_public_key(k) for k in keys or []])
             self.spec = InputSpec.from_dict(package.manifest.input)
             self._sess = session(package.network_bytes())
+            one_row = package.one_row_network_bytes()
+            # the package's second network (robot_agent.perception answers with it where the
+            # main one's result sees one row with the canopy open)
+            self._one_row_sess = None if one_row is None else session(one_row)
             self._run_onnx = run_onnx
             self.validation_runs = list(package.manifest.training.get("validation_runs", []))
             self.name = (
@@ -151,6 +155,7 @@ class Predictor:
                 self.family = "regression"
                 self.spec = InputSpec(config.model.input_width, config.model.input_height)
             self._torch = model
+            self._one_row_sess = None
             self.validation_runs = list(state.get("val_runs", []))
             self.name = f"checkpoint {source} (epoch {state.get('epoch')})"
 
@@ -166,6 +171,17 @@ class Predictor:
 
             return predict(self._torch, frames, self.spec)
         return self._run_onnx(self._sess, x.numpy())
+
+    @property
+    def has_one_row_network(self) -> bool:
+        return self._one_row_sess is not None
+
+    def one_row(self, frames: FrameSet) -> dict[str, np.ndarray]:
+        """The package's one-row network's φ, d (and σ) on every frame."""
+        if self._one_row_sess is None:
+            raise ValueError(f"{self.name} has no one-row network")
+        x = to_input(torch.from_numpy(frames.images), self.spec)
+        return self._run_onnx(self._one_row_sess, x.numpy())
 
     def _keypoints(self, frames: FrameSet, data: Path | None) -> dict[str, np.ndarray]:
         from cropfollow.keypoints import (
@@ -278,6 +294,31 @@ def evaluate(
             "median_baseline_l1": {k: v.__dict__ for k, v in btab.items()},
             "baseline_over_model_mean_l1": {k: btab[k].mean / max(tab[k].mean, 1e-12) for k in tab},
         }
+    if predictor.has_one_row_network and predictor.family != "keypoints":
+        one = predictor.one_row(frames)
+        tab = l1_table(one["heading_deg"], one["distance_ratio"], th, td)
+        metrics["one_row_network"] = {
+            "l1": {k: v.__dict__ for k, v in tab.items()},
+            "by_scenario": {},
+        }
+        if "heading_sigma_deg" in one:
+            metrics["one_row_network"]["sigma_calibration"] = {
+                "heading_deg": calibration(one["heading_deg"] - th, one["heading_sigma_deg"]),
+                "distance_ratio": calibration(
+                    one["distance_ratio"] - td, one["distance_ratio_sigma"]
+                ),
+            }
+        for name, mask in breakdown_groups(eval_rows, extra).items():
+            if not name.startswith("scenario="):
+                continue
+            # beside the main network's own row of the breakdown, on the same frames
+            sub = l1_table(
+                one["heading_deg"][mask], one["distance_ratio"][mask], th[mask], td[mask]
+            )
+            metrics["one_row_network"]["by_scenario"][name.removeprefix("scenario=")] = {
+                "frames": int(mask.sum()),
+                **{k: v.__dict__ for k, v in sub.items()},
+            }
     if "decoded" in pred:
         # keypoints that did not decode count with the blind result's error (φ 0, d ½)
         metrics["not_decoded"] = int((~pred["decoded"]).sum())
@@ -381,6 +422,36 @@ def _markdown(m: dict[str, Any]) -> str:
                 f"Camera-mount bins are lower..upper (lower inclusive), edges {edges}.",
                 "",
             ]
+    if "one_row_network" in m:
+        o = m["one_row_network"]
+        oh, od = o["l1"]["heading_deg"], o["l1"]["distance_ratio"]
+        lines += [
+            "## The package's one-row network",
+            "",
+            "On the robot it answers instead of the main network only where the main one's "
+            "result sees exactly one row with the canopy open (row visibility, from the "
+            "frame's pixels and the camera's geometry); these labels cannot say which frames "
+            "those are, so here it is scored on every frame beside the main one.",
+            "",
+            "| network | heading ° (mean / median / p95) | d (mean / median / p95) |",
+            "|---|---|---|",
+            f"| main | {_fmt(L1Stats(**mh), 2)} | {_fmt(L1Stats(**md), 4)} |",
+            f"| one-row | {_fmt(L1Stats(**oh), 2)} | {_fmt(L1Stats(**od), 4)} |",
+            "",
+        ]
+        if o["by_scenario"]:
+            lines += [
+                "| scenario | frames | main: heading ° / d mean | one-row: heading ° / d mean |",
+                "|---|---|---|---|",
+            ]
+            for name, b in o["by_scenario"].items():
+                main = m["breakdown"][f"scenario={name}"]
+                lines.append(
+                    f"| {name} | {b['frames']} "
+                    f"| {main['heading_deg']['mean']:.2f} / {main['distance_ratio']['mean']:.4f} "
+                    f"| {b['heading_deg']['mean']:.2f} / {b['distance_ratio']['mean']:.4f} |"
+                )
+            lines.append("")
     if "sigma_calibration" in m:
         c = m["sigma_calibration"]
         lines += [

@@ -237,3 +237,39 @@ def test_evaluate_breaks_down_by_scenario_and_mount(tiny_run, tiny_data, tmp_pat
     report = (tmp_path / "m" / "report.md").read_text()
     assert "| camera_pitch_deg=10.. |" in report and "| scenario=" in report
     assert "edges camera_pitch_deg: 0, 5, 10" in report
+
+
+def test_a_package_with_a_one_row_network_is_scored_on_both(tiny_data, tmp_path) -> None:
+    """The shipped package carries a one-row network: the report scores it on the same frames
+    beside the main one, overall and per scenario; a checkpoint has none and no such part."""
+    from pathlib import Path
+
+    from training.data import load_frames, read_labels
+    from training.evaluate import Predictor
+
+    models = Path(__file__).resolve().parents[2] / "models"
+    package, key = models / "cropfollow-perception-sim-0.4.cfpkg", models / "cropfollow-dev.pub"
+    m = evaluate(package, tiny_data, tmp_path, keys=[key], split="all")
+    one = m["one_row_network"]
+    # its own answers, scored against the same truth: recompute them directly
+    predictor = Predictor(package, [key])
+    frames = load_frames(tiny_data, read_labels(tiny_data), predictor.spec)
+    answers = predictor.one_row(frames)
+    assert one["l1"]["heading_deg"]["mean"] == pytest.approx(
+        float(np.mean(np.abs(answers["heading_deg"] - frames.heading_deg)))
+    )
+    # a different network from the main one: its errors are not the main one's
+    assert one["l1"]["heading_deg"]["mean"] != pytest.approx(m["model_l1"]["heading_deg"]["mean"])
+    assert set(one["by_scenario"]) == {"early-straight", "late-straight"}
+    assert sum(b["frames"] for b in one["by_scenario"].values()) == m["frames"] == 72
+    assert 0.0 <= one["sigma_calibration"]["distance_ratio"]["within_1sigma"] <= 1.0
+    report = (tmp_path / "report.md").read_text()
+    assert "## The package's one-row network" in report and "| one-row |" in report
+    assert "| late-straight | 36 |" in report
+    assert json.loads((tmp_path / "metrics.json").read_text())["one_row_network"]["l1"]
+
+
+def test_a_checkpoint_has_no_one_row_part(tiny_run, tiny_data, tmp_path) -> None:
+    m = evaluate(tiny_run / "checkpoint.pt", tiny_data, tmp_path)
+    assert "one_row_network" not in m
+    assert "one-row network" not in (tmp_path / "report.md").read_text()
