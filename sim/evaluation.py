@@ -30,7 +30,12 @@ from sim.closed_loop import (
     trajectory_plot,
     write_json,
 )
-from sim.orderings import fps_orderings, ordering_lines
+from sim.orderings import (
+    fps_orderings,
+    ordering_lines,
+    systems_ordering_lines,
+    systems_orderings,
+)
 from sim.scenario import Scenario
 from sim.sweep import SweepPlan, run_sweep
 
@@ -317,12 +322,15 @@ def run_eval(
         "intervals on the intervention rate. Everything here is measured in the simulator.",
         "",
     ]
-    orderings = None
+    orderings: dict[str, Any] = {}
     for title, keys, study in tables:
         lines += _table(title, keys, results[study])
         if study == "fps" and results[study]:
-            orderings = fps_orderings(results[study])
-            lines += ordering_lines(orderings)
+            orderings["fps"] = fps_orderings(results[study])
+            lines += ordering_lines(orderings["fps"])
+        if study == "systems" and results[study]:
+            orderings["systems"] = systems_orderings(results[study])
+            lines += systems_ordering_lines(orderings["systems"])
     headline = None
     target = config.target_m
     if "headline" in results or "systems" in results:
@@ -409,7 +417,7 @@ def run_eval(
         "tables": results,
         "headline": headline,
     }
-    if orderings is not None:
+    if orderings:
         metrics["orderings"] = orderings
     write_json(metrics, report / "metrics.json")
     return metrics

@@ -72,6 +72,75 @@ def fps_orderings(summaries: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def systems_orderings(summaries: list[dict[str, Any]]) -> dict[str, Any]:
+    """The systems study's cells (``{"stage", "system", "IMU", "interventions",
+    "distance_m", "could_run"}``) → per growth stage, the paper's claims: CropFollow has
+    interventions less often than the LiDAR system (with the IMU, and without), and each
+    system less often with its IMU than without. A cell that could not run (people pushed it
+    further than it drove) has no rate to compare: its comparisons say so."""
+    out: dict[str, Any] = {}
+    for stage in sorted({c["stage"] for c in summaries}):
+        cells = {(c["system"], c["IMU"]): c for c in summaries if c["stage"] == stage}
+        claims = {
+            "cropfollow_vs_lidar_with_imu": _pair(cells, ("lidar", "with"), ("cropfollow", "with")),
+            "cropfollow_vs_lidar_without_imu": _pair(
+                cells, ("lidar", "without"), ("cropfollow", "without")
+            ),
+            "imu_cropfollow": _pair(cells, ("cropfollow", "without"), ("cropfollow", "with")),
+            "imu_lidar": _pair(cells, ("lidar", "without"), ("lidar", "with")),
+        }
+        out[stage] = {k: v for k, v in claims.items() if v is not None}
+    return out
+
+
+def _pair(
+    cells: dict[tuple[str, str], dict[str, Any]], more: tuple[str, str], fewer: tuple[str, str]
+) -> dict[str, Any] | None:
+    """Whether cell ``more`` has interventions more often than cell ``fewer``."""
+    a, b = cells.get(more), cells.get(fewer)
+    if a is None or b is None:
+        return None
+    stuck = [list(k) for k, c in ((more, a), (fewer, b)) if not c.get("could_run", True)]
+    if stuck:
+        return {"could_not_run": stuck}
+    return _compare((a["interventions"], a["distance_m"]), (b["interventions"], b["distance_m"]))
+
+
+SYSTEMS_CLAIMS = {
+    "cropfollow_vs_lidar_with_imu": "the LiDAR system more often than CropFollow, both with the IMU",
+    "cropfollow_vs_lidar_without_imu": "the LiDAR system more often than CropFollow, both without it",
+    "imu_cropfollow": "CropFollow more often without the IMU than with it",
+    "imu_lidar": "the LiDAR system more often without the IMU than with it",
+}
+
+
+def systems_ordering_lines(orderings: dict[str, Any]) -> list[str]:
+    """The report's paragraph on the systems study's orderings."""
+    lines = [
+        "### The paper's orderings",
+        "",
+        "The paper (late season, 3,726 m): LiDAR 13 and 72 interventions with and without the "
+        "IMU, CropFollow 7 and 8 (its p < 10⁻³); early season the LiDAR cannot run. Each claim "
+        "below is the exact conditional test of two Poisson rates "
+        "(`cropfollow.stats.more_often_p`).",
+        "",
+    ]
+    for stage, claims in orderings.items():
+        for key, c in claims.items():
+            if "could_not_run" in c:
+                who = ", ".join(f"{s} {imu} the IMU" for s, imu in c["could_not_run"])
+                lines.append(
+                    f"- {stage}: {SYSTEMS_CLAIMS[key]}: {who} could not run, nothing to compare."
+                )
+                continue
+            (ka, kb), (ma, mb) = c["count"], c["distance_m"]
+            lines.append(
+                f"- {stage}: {SYSTEMS_CLAIMS[key]}: {ka} in {ma:,.0f} m against {kb} in "
+                f"{mb:,.0f} m; {_p_words(c)}."
+            )
+    return [*lines, ""]
+
+
 def _p_words(c: dict[str, Any]) -> str:
     if c["p_value"] is None:
         return "not driven"

@@ -33,6 +33,20 @@ def test_eval_tables_pair_systems_on_the_same_fields(tmp_path) -> None:
         lo, hi = c["m_per_intervention_95"]
         assert lo <= c["m_per_intervention"] <= hi
     assert metrics["headline"]["distance_m"] > 3.5
+    # the paper's claims on the systems table, per growth stage, in the report below it
+    claims = metrics["orderings"]["systems"]["late"]
+    assert set(claims) == {
+        "cropfollow_vs_lidar_with_imu",
+        "cropfollow_vs_lidar_without_imu",
+        "imu_cropfollow",
+        "imu_lidar",
+    }
+    by = {(c["system"], c["IMU"]): c for c in cells}
+    assert claims["imu_lidar"]["count"] == [
+        by[("lidar", "without")]["interventions"],
+        by[("lidar", "with")]["interventions"],
+    ]
+    assert report.index("### The paper's orderings") > report.index("(i) Interventions")
     assert list((tmp_path / "trajectories").glob("*.png")) and "![" in report
     json.loads((tmp_path / "metrics.json").read_text())  # infinities written as null: valid JSON
 
@@ -73,7 +87,7 @@ def test_the_frame_rate_study_judges_the_papers_orderings(tmp_path) -> None:
     metrics = run_eval(config, tmp_path)
     cells = metrics["tables"]["fps"]
     assert len(cells) == 8
-    o = metrics["orderings"]
+    o = metrics["orderings"]["fps"]
     assert o["imu"]["count"] == [
         sum(c["interventions"] for c in cells if c["IMU"] == k) for k in ("without", "with")
     ]
@@ -88,4 +102,4 @@ def test_the_frame_rate_study_judges_the_papers_orderings(tmp_path) -> None:
     table_at = report.index("(ii) CropFollow across frame rates")
     assert report.index("### The paper's orderings") > table_at
     assert "interventions at 22/10/5/2.3 FPS" in report
-    assert json.loads((tmp_path / "metrics.json").read_text())["orderings"]["imu"]["count"]
+    assert json.loads((tmp_path / "metrics.json").read_text())["orderings"]["fps"]["imu"]["count"]

@@ -53,3 +53,56 @@ def test_a_reversed_or_weak_ordering_is_not_shown() -> None:
     assert falling["lowest_vs_highest"]["p_value"] == 1.0 and not falling["monotone"]
     text = "\n".join(ordering_lines(o))
     assert "falls somewhere" in text and "**shown**" not in text
+
+
+def _system_cells(late: dict, early: dict | None = None) -> list[dict]:
+    out = []
+    for stage, counts in (("late", late), ("early", early or {})):
+        for (system, imu), (k, m, ran) in counts.items():
+            out.append(
+                {
+                    "stage": stage,
+                    "system": system,
+                    "IMU": imu,
+                    "interventions": k,
+                    "distance_m": m,
+                    "could_run": ran,
+                }
+            )
+    return out
+
+
+def test_the_papers_systems_table_shows_its_claims_and_early_lidar_cannot_run() -> None:
+    from sim.orderings import systems_ordering_lines, systems_orderings
+
+    # the paper's late season: LiDAR 13 / 72, CropFollow 7 / 8 in 3,726 m each
+    late = {
+        ("lidar", "with"): (13, 3726.0, True),
+        ("lidar", "without"): (72, 3726.0, True),
+        ("cropfollow", "with"): (7, 3726.0, True),
+        ("cropfollow", "without"): (8, 3726.0, True),
+    }
+    early = {
+        ("lidar", "with"): (30, 10.0, False),  # pushed further than it drove
+        ("lidar", "without"): (30, 10.0, False),
+        ("cropfollow", "with"): (3, 1120.0, True),
+        ("cropfollow", "without"): (4, 1120.0, True),
+    }
+    o = systems_orderings(_system_cells(late, early))
+    assert o["late"]["cropfollow_vs_lidar_without_imu"]["shown"]  # 72 against 8
+    assert o["late"]["cropfollow_vs_lidar_without_imu"]["p_value"] < 1e-3  # as the paper says
+    assert o["late"]["imu_lidar"]["shown"]  # 72 against 13
+    assert not o["late"]["cropfollow_vs_lidar_with_imu"]["shown"]  # 13 against 7: p ≈ 0.13
+    assert not o["late"]["imu_cropfollow"]["shown"]  # 8 against 7
+    assert o["early"]["cropfollow_vs_lidar_with_imu"] == {"could_not_run": [["lidar", "with"]]}
+    assert o["early"]["imu_lidar"] == {"could_not_run": [["lidar", "without"], ["lidar", "with"]]}
+    assert not o["early"]["imu_cropfollow"]["shown"]
+    text = "\n".join(systems_ordering_lines(o))
+    assert (
+        "late: the LiDAR system more often than CropFollow, both without it: 72 in 3,726 m" in text
+    )
+    assert (
+        "early: the LiDAR system more often than CropFollow, both with the IMU: lidar with the IMU could not run"
+        in text
+    )
+    assert text.count("**shown**") == 2
