@@ -50,7 +50,12 @@ from sim.truth_log import read_truth
 HARD_SCENARIOS = (("early", "soybean-mid"), ("late", "late-weeds-occlusion"))
 LABEL_EVERY = 3  # label every third frame of a clip: neighbours at 15 FPS are near copies
 HOLDOUT_SHARE = 0.25  # of the labelled runs, held out to judge the models on field frames
-CAPTURE_AFTER_S = 2.0  # a person captures a clip this long (wall clock) after a row starts
+# A person captures a clip this far into a row (the run's distance, from its telemetry: about
+# 4 s of approach in the clip at 0.8 m/s), or this long after first seeing it run if the
+# telemetry has not said so by then (it waits behind a clip's upload). A fixed 2 s alone
+# missed whole rows once the simulated rows ran faster than that.
+CAPTURE_AFTER_M = 3.0
+CAPTURE_AFTER_S = 0.5
 SETTLE_S = 5.0  # clips counted and none uploading for this long: the robots are done
 UPLOAD_TIMEOUT_S = 300.0
 SIM_FRAMES = 640  # simulator frames of the hard rows trained beside the field's
@@ -80,15 +85,18 @@ class FlywheelOptions:
             raise ValueError(f"--epochs must be at least 1, got {self.epochs}")
 
 
-def _capture_once_a_row(api: Api, rows: _Rows, started: dict[str, float]) -> None:
-    """A person on the tablet captures a clip a couple of seconds into each running row."""
+def _capture_once_a_row(api: Api, rows: _Rows, seen: dict[str, float]) -> None:
+    """A person on the tablet captures a clip a few metres into each running row. ``seen``:
+    when each row was first seen running (-1 once captured)."""
     now = time.monotonic()
     for robot_id, run_id in rows.current.items():
-        if run_id is None or started.get(run_id, 0.0) < 0:
+        if run_id is None or seen.get(run_id) == -1.0:
             continue
-        if now - started.setdefault(run_id, now) < CAPTURE_AFTER_S:
+        first = seen.setdefault(run_id, now)
+        far = api.get(f"/runs/{run_id}")["distance_m"] >= CAPTURE_AFTER_M
+        if not far and now - first < CAPTURE_AFTER_S:
             continue
-        started[run_id] = -1.0  # captured
+        seen[run_id] = -1.0
         # a 409 (the robot went offline) or the row ending meanwhile: nothing to capture
         with contextlib.suppress(urllib.error.HTTPError):
             api.post(f"/robots/{robot_id}/capture")
@@ -361,7 +369,7 @@ def flywheel_demo(out: Path, o: FlywheelOptions, log=print) -> dict[str, Any]:  
         wait_for_robots(admin, ids)
         log(f"1. {o.robots} robot(s) drive {o.rows_before} hard row(s) each on the shipped model")
         rows = _Rows(admin, seeded.field_id, ids, o.speed_mps, log)
-        captured: dict[str, float] = {}  # run → when first seen (-1: captured)
+        captured: dict[str, float] = {}  # run → when first seen running (-1: captured)
         _drive(rows, admin, captured, lambda i: rows.started[i] >= o.rows_before)
         clips = _wait_for_uploads(admin, log)
         log("2. label the clips' frames through the labelling API (standing in for a person)")
