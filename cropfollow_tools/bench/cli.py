@@ -338,7 +338,6 @@ def _cmd_bench_agent(args: argparse.Namespace) -> int:
         args.model or DEFAULT_MODEL,
         args.key or [DEFAULT_KEY],
         args.metrics or DEFAULT_METRICS,
-        _thread_list(args.inference_threads),
     )
     _print(result.lines())
     return 0

@@ -43,3 +43,11 @@ def test_bench_agent_returns_the_run_and_its_latencies(tmp_path: Path) -> None:
     assert r.lines()[1].startswith(latency_summary(r.command_latency_ms))
     with pytest.raises(ValueError, match="--seconds must be positive"):
         bench_agent(load_scenario("late-straight"), 0.0, "noise", Path("-"), [], metrics)
+
+
+def test_the_command_runs_from_its_arguments(tmp_path: Path, capsys) -> None:
+    from cropfollow_tools.cli import main
+
+    argv = ["bench", "agent", "--seconds", "0.5", "--perception", "noise"]
+    assert main([*argv, "--metrics", str(_metrics(tmp_path))]) == 0
+    assert "control step:" in capsys.readouterr().out
