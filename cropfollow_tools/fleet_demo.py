@@ -253,12 +253,14 @@ class _Rows:
         )  # fmt: skip
         self.started = {i: 0 for i in ids}
         self.current: dict[int, str | None] = {i: None for i in ids}
+        # each robot's current row as ``step`` last read it (None: not read yet)
+        self.record: dict[int, dict[str, Any] | None] = {i: None for i in ids}
 
     def step(self, may_start: Callable[[int], bool]) -> None:
         """Log the rows that ended; start one on each idle robot that MAY_START."""
         for i in self.ids:
             if self.current[i]:
-                run = self.api.get(f"/runs/{self.current[i]}")
+                run = self.record[i] = self.api.get(f"/runs/{self.current[i]}")
                 if not run["end_reason"]:
                     continue
                 self.log(
@@ -279,6 +281,7 @@ class _Rows:
                     },
                 )
                 self.current[i], self.started[i] = run["id"], self.started[i] + 1
+                self.record[i] = None
 
     def drive_until(self, done: Callable[[int], bool], timeout_s: float | None = None) -> None:
         """Keep starting rows until every robot is DONE and none is on a row."""

@@ -93,7 +93,8 @@ def _capture_once_a_row(api: Api, rows: _Rows, seen: dict[str, float]) -> None:
         if run_id is None or seen.get(run_id) == -1.0:
             continue
         first = seen.setdefault(run_id, now)
-        far = api.get(f"/runs/{run_id}")["distance_m"] >= CAPTURE_AFTER_M
+        record = rows.record[robot_id]  # as the rows' step just read it
+        far = record is not None and record["distance_m"] >= CAPTURE_AFTER_M
         if not far and now - first < CAPTURE_AFTER_S:
             continue
         seen[run_id] = -1.0
