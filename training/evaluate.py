@@ -279,7 +279,8 @@ def evaluate(
     mount_columns = [c for c in MOUNT_BIN_EDGES if c in extra]
     if mount_columns:
         metrics["mount_bin_edges"] = {c: list(MOUNT_BIN_EDGES[c]) for c in mount_columns}
-    for name, mask in breakdown_groups(eval_rows, extra).items():
+    groups = breakdown_groups(eval_rows, extra)
+    for name, mask in groups.items():
         tab = l1_table(pred["heading_deg"][mask], pred["distance_ratio"][mask], th[mask], td[mask])
         # The same baseline predictor (the median label) on the subset's frames.
         btab = l1_table(
@@ -308,7 +309,7 @@ def evaluate(
                     one["distance_ratio"] - td, one["distance_ratio_sigma"]
                 ),
             }
-        for name, mask in breakdown_groups(eval_rows, extra).items():
+        for name, mask in groups.items():
             if not name.startswith("scenario="):
                 continue
             # beside the main network's own row of the breakdown, on the same frames
