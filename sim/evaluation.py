@@ -31,8 +31,8 @@ from sim.closed_loop import (
     write_json,
 )
 from sim.orderings import (
+    fps_ordering_lines,
     fps_orderings,
-    ordering_lines,
     systems_ordering_lines,
     systems_orderings,
 )
@@ -327,7 +327,7 @@ def run_eval(
         lines += _table(title, keys, results[study])
         if study == "fps" and results[study]:
             orderings["fps"] = fps_orderings(results[study])
-            lines += ordering_lines(orderings["fps"])
+            lines += fps_ordering_lines(orderings["fps"])
         if study == "systems" and results[study]:
             orderings["systems"] = systems_orderings(results[study])
             lines += systems_ordering_lines(orderings["systems"])

@@ -1,11 +1,13 @@
-"""The paper's orderings in the frame-rate study, judged with an exact test.
+"""The paper's orderings in the frame-rate and systems studies, judged with an exact test.
 
 The paper's frame-rate table (Table "tds-field-tests", its best model) has no interventions
 with the IMU at any of 22/10/5/2.3 FPS, and without it the most at the lowest rate (9 at
 2.3 FPS, 0–1 at 22). Two orderings follow: interventions come more often without the IMU
 than with it, and more often at a low frame rate than at a high one. Whether a table shows
 them is a comparison of two Poisson rates, which overlapping intervals on each cannot
-decide; `cropfollow.stats.more_often_p` is the exact conditional test for it.
+decide; `cropfollow.stats.more_often_p` is the exact conditional test for it. The systems
+table's claims (Table "interventions": the LiDAR system more often than CropFollow, each
+more often without its IMU) are judged the same way, per growth stage.
 """
 
 from __future__ import annotations
@@ -150,8 +152,8 @@ def _p_words(c: dict[str, Any]) -> str:
     return f"one-sided exact p = {c['p_value']:.3g}: {verdict} at {SIGNIFICANCE:g}"
 
 
-def ordering_lines(orderings: dict[str, Any]) -> list[str]:
-    """The report's paragraph on the orderings."""
+def fps_ordering_lines(orderings: dict[str, Any]) -> list[str]:
+    """The report's paragraph on the frame-rate study's orderings."""
     imu = orderings["imu"]
     (ka, kb), (ma, mb) = imu["count"], imu["distance_m"]
     lines = [

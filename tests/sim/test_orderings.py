@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from sim.orderings import fps_orderings, ordering_lines
+from sim.orderings import fps_ordering_lines, fps_orderings
 
 
 def _cells(with_imu: list[int], without_imu: list[int], metres: float = 1200.0) -> list[dict]:
@@ -27,7 +27,7 @@ def test_the_papers_table_shows_both_orderings() -> None:
     with_imu = o["frame_rate"]["with"]
     assert with_imu["lowest_vs_highest"]["p_value"] == 1.0
     assert not with_imu["lowest_vs_highest"]["shown"]
-    text = "\n".join(ordering_lines(o))
+    text = "\n".join(fps_ordering_lines(o))
     assert "without it 9 interventions in 4,800 m, with it 0 in 4,800 m" in text
     assert "0/0/0/9 interventions at 22/10/5/2.3 FPS" in text
     assert "no interventions in either: nothing to order" in text
@@ -51,7 +51,7 @@ def test_a_reversed_or_weak_ordering_is_not_shown() -> None:
     assert not without["lowest_vs_highest"]["shown"]  # 5 against 2
     falling = o["frame_rate"]["with"]  # more at 22 than at 2.3 FPS: the reverse
     assert falling["lowest_vs_highest"]["p_value"] == 1.0 and not falling["monotone"]
-    text = "\n".join(ordering_lines(o))
+    text = "\n".join(fps_ordering_lines(o))
     assert "falls somewhere" in text and "**shown**" not in text
 
 
